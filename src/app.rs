@@ -1,0 +1,188 @@
+//! The subcommands, as library functions the thin binary calls.
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+use crate::core::design::{Design, DesignInputs};
+use crate::core::ne::{self, Equilibrium, NeError};
+use crate::record::RunRecord;
+use crate::report::summary::{summarize, Summary};
+use crate::report::{figures, io_err, write_edges, write_trajectory, ReportError};
+use crate::scenario::{Mode, Scenario, ScenarioError};
+use crate::sim::{simulate, substeps};
+use crate::sweep::{self, SweepConfig};
+use crate::theory;
+
+#[derive(Debug, Error)]
+pub enum AppError {
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error(transparent)]
+    Report(#[from] ReportError),
+    #[error("equilibrium: {0}")]
+    Ne(#[from] NeError),
+    #[error("{0}")]
+    Usage(String),
+}
+
+/// Which parameters a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DesignChoice {
+    /// The scenario's own parameters.
+    Scenario,
+    /// The parameters Section 3's theory guarantees (see `qnash design`).
+    Theory,
+}
+
+/// Loads the scenario, applying the theory design on top when asked.
+pub fn load(
+    path: Option<&Path>,
+    overrides: &[String],
+    design: DesignChoice,
+    inputs: &DesignInputs,
+) -> Result<(Scenario, Equilibrium), AppError> {
+    let sc = Scenario::load(path, overrides)?;
+    let eq = ne::solve(sc.game(), &sc.init[0])?;
+    if design == DesignChoice::Scenario {
+        return Ok((sc, eq));
+    }
+    let d = theory::design_for(&sc, &eq.ne, inputs);
+    let mut ov = overrides.to_vec();
+    ov.extend(theory::theory_overrides(&d));
+    tracing::info!(?ov, "theory design overrides");
+    Ok((Scenario::load(path, &ov)?, eq))
+}
+
+pub fn default_out(sc: &Scenario) -> PathBuf {
+    PathBuf::from("results").join(&sc.name)
+}
+
+fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), ReportError> {
+    let text = serde_json::to_string_pretty(v).expect("summaries serialise");
+    std::fs::write(path, text + "\n").map_err(io_err(path))
+}
+
+/// Writes summary.json, trajectory.csv, edges.csv and Fig. 3 for one run.
+pub fn write_run(out: &Path, sc: &Scenario, ne: &[f64], rec: &RunRecord, summary: &Summary) -> Result<(), ReportError> {
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    write_json(&out.join("summary.json"), summary)?;
+    write_trajectory(&out.join("trajectory.csv"), rec, sc.game().blocks())?;
+    write_edges(&out.join("edges.csv"), rec)?;
+    figures::fig3(out, rec, sc.game().blocks(), ne)
+}
+
+pub struct SimOptions<'a> {
+    pub scenario: Option<&'a Path>,
+    pub overrides: &'a [String],
+    pub out: Option<PathBuf>,
+    pub compare: bool,
+    pub design: DesignChoice,
+    pub design_inputs: DesignInputs,
+    pub progress: bool,
+}
+
+/// `qnash sim`: returns the summary of the scenario's own mode.
+pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
+    let (sc, eq) = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
+    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
+    let steps = substeps(&sc);
+    let rec = simulate(&sc, &eq.ne, sc.mode, o.progress);
+    let summary = summarize(&sc, &eq.ne, sc.mode, &rec, steps);
+    write_run(&out, &sc, &eq.ne, &rec, &summary)?;
+    let mut runs = vec![(sc.mode, rec)];
+    if o.compare {
+        for m in [Mode::Quantized, Mode::SampledF64, Mode::Continuous] {
+            if m != sc.mode {
+                let r = simulate(&sc, &eq.ne, m, o.progress);
+                let s = summarize(&sc, &eq.ne, m, &r, steps);
+                write_json(&out.join(format!("summary-{}.json", m.as_str())), &s)?;
+                runs.push((m, r));
+            }
+        }
+    }
+    let labelled: Vec<(&str, &RunRecord)> = runs.iter().map(|(m, r)| (m.as_str(), r)).collect();
+    figures::fig4(&out, &labelled)?;
+    println!("{}", summary.human());
+    println!("wrote {}", out.display());
+    Ok(summary)
+}
+
+/// `qnash design`.
+pub fn design(scenario: Option<&Path>, overrides: &[String], inputs: &DesignInputs) -> Result<Design, AppError> {
+    let (sc, eq) = load(scenario, overrides, DesignChoice::Scenario, inputs)?;
+    Ok(theory::design_for(&sc, &eq.ne, inputs))
+}
+
+pub fn design_human(d: &Design) -> String {
+    let mut s = String::new();
+    let row = |s: &mut String, k: &str, v: String| *s += &format!("  {k:<34} {v}\n");
+    s += "constants\n";
+    row(&mut s, "mu, theta, theta_F", format!("{:.6}, {:.6}, {:.6}", d.mu, d.theta, d.theta_f));
+    row(&mut s, "lambda2, lambda_N", format!("{:.6}, {:.6}", d.lambda2, d.lambda_n));
+    s += "theory design\n";
+    row(&mut s, "alpha/epsilon (min)", format!("{:.6} ({:.6})", d.alpha_over_epsilon, d.alpha_over_epsilon_min));
+    row(&mut s, "alpha, epsilon, beta, a1, a2", format!("{:.6}, {}, {}, {}, {}", d.alpha, d.epsilon, d.beta, d.a1, d.a2));
+    row(&mut s, "nu, gamma, rho", format!("{:.6e}, {:.6e}, {:.6e}", d.nu, d.gamma, d.rho));
+    row(&mut s, "T (largest meeting a1)", format!("{:.6e} s", d.period));
+    row(&mut s, "s0, L, L0", format!("{:.6e}, {}, {}", d.scale0, d.levels, d.initial_levels));
+    row(&mut s, "bits/message, bound", format!("{}, {:.6e} bit/s", d.bits_per_message, d.bandwidth_bound_bps));
+    row(
+        &mut s,
+        "Theorem 3 B0 (symbol, message)",
+        format!("{:.6e}, {:.6e} bit/s (T0 {:.3e}, L0 {})", d.b0_bps, d.b0_message_bps, d.b0_period, d.b0_levels),
+    );
+    row(
+        &mut s,
+        "fit B0 ~ c1 gamma + c2",
+        format!(
+            "c1 {:.6e}, c2 {:.6e} on gamma in [{:.3e}, {:.3e}] (paper c1 {:.6e})",
+            d.c1, d.c2, d.fit_gamma_range[0], d.fit_gamma_range[1], d.c1_paper
+        ),
+    );
+    row(&mut s, "rate-distortion gamma log2 e", format!("{:.6e} bit/s", d.rate_distortion_bound_bps));
+    s += "the scenario's own parameters\n";
+    for c in &d.conditions {
+        s += &format!("  [{}] {:<14} {}\n", if c.holds { "holds" } else { "FAILS" }, c.name, c.detail);
+    }
+    s
+}
+
+/// `qnash sweep`: writes sweep.csv and Fig. 5 and returns the points.
+pub fn run_sweep(
+    scenario: Option<&Path>,
+    overrides: &[String],
+    cfg: &SweepConfig,
+    out: Option<PathBuf>,
+    progress: bool,
+) -> Result<Vec<figures::SweepPoint>, AppError> {
+    if cfg.gammas.is_empty() || cfg.gammas.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
+        return Err(AppError::Usage("--gamma needs a list of positive numbers".into()));
+    }
+    if cfg.periods.iter().any(|t| !(t.is_finite() && *t > 0.0)) || cfg.periods.is_empty() || cfg.max_levels < 1 {
+        return Err(AppError::Usage("--periods needs positive numbers and --max-levels >= 1".into()));
+    }
+    let (sc, eq) = load(scenario, overrides, DesignChoice::Scenario, &cfg.design)?;
+    let out = out.unwrap_or_else(|| default_out(&sc).join("sweep"));
+    std::fs::create_dir_all(&out).map_err(io_err(&out))?;
+    let pts = sweep::sweep(&sc, &eq.ne, cfg, progress)?;
+    sweep::write_csv(&out.join("sweep.csv"), &pts)?;
+    figures::fig5(&out, &pts)?;
+    println!("{:>8} {:>7} {:>4} {:>12} {:>12} {:>12} {:>10} {:>6}", "gamma", "T", "L", "B [bit/s]", "B0 msg", "R-D", "rate", "tried");
+    for p in &pts {
+        let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.4}"));
+        println!(
+            "{:>8.4} {:>7} {:>4} {:>12} {:>12.4} {:>12.4} {:>10} {:>6}",
+            p.gamma,
+            f(p.period),
+            p.levels.map_or("-".into(), |l| l.to_string()),
+            f(p.measured_bps),
+            p.b0_message_bps,
+            p.rate_distortion_bps,
+            f(p.fitted_rate),
+            p.runs_tried
+        );
+    }
+    println!("wrote {}", out.display());
+    Ok(pts)
+}

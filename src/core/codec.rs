@@ -1,0 +1,201 @@
+//! The wire form of one quantized message: n symbols in 2L+1 levels, packed mixed-radix.
+//!
+//! Symbols become digits 0..=2L in base B = 2L+1. Digits are grouped into chunks of the most digits
+//! whose value range B^m fits a u128; each chunk is written in exactly bitlen(B^m - 1) bits,
+//! MSB first, with bitvec. So a message costs at most one bit over n log2 B per chunk, and exactly
+//! ceil(n log2 B) bits whenever that is at most 64 (one chunk). The last byte is zero-padded.
+
+use bitvec::prelude::*;
+use thiserror::Error;
+
+#[derive(Debug, Error, Clone, PartialEq, Eq)]
+pub enum DecodeError {
+    /// The one "ran out of bytes" error: the buffer is shorter than a message.
+    #[error("frame too short: need {need} bytes, got {got}")]
+    Short { need: usize, got: usize },
+    #[error("frame too long: expected {need} bytes, got {got}")]
+    Oversized { need: usize, got: usize },
+    #[error("chunk {chunk} holds {value}, outside the {digits}-digit range of base {base}")]
+    OutOfRange { chunk: usize, value: u128, digits: usize, base: u64 },
+    #[error("padding bits after the payload are not zero")]
+    Padding,
+}
+
+/// Packing layout for one (n, L) pair.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Packer {
+    n: usize,
+    levels: u32,
+    base: u128,
+    /// (digits, bits, base^digits) for each chunk, in order.
+    chunks: Vec<(usize, usize, u128)>,
+    payload_bits: usize,
+}
+
+fn bitlen(v: u128) -> usize {
+    128 - v.leading_zeros() as usize
+}
+
+impl Packer {
+    pub fn new(n: usize, levels: u32) -> Self {
+        assert!(levels >= 1, "L >= 1 is validated before a packer is built");
+        let base = 2 * levels as u128 + 1;
+        let mut full = 1usize;
+        let mut range = base;
+        while let Some(next) = range.checked_mul(base) {
+            range = next;
+            full += 1;
+        }
+        let mut chunks = Vec::new();
+        let mut left = n;
+        while left > 0 {
+            let m = left.min(full);
+            let r = base.pow(m as u32);
+            chunks.push((m, bitlen(r - 1), r));
+            left -= m;
+        }
+        let payload_bits = chunks.iter().map(|c| c.1).sum();
+        Self { n, levels, base, chunks, payload_bits }
+    }
+
+    pub fn symbols(&self) -> usize {
+        self.n
+    }
+
+    pub fn levels(&self) -> u32 {
+        self.levels
+    }
+
+    /// Bits that carry information (before byte padding).
+    pub fn payload_bits(&self) -> usize {
+        self.payload_bits
+    }
+
+    /// Bytes of the frame: ceil(payload_bits / 8).
+    pub fn frame_len(&self) -> usize {
+        self.payload_bits.div_ceil(8)
+    }
+
+    /// n log2(2L+1), the information content of a message.
+    pub fn theoretical_bits(&self) -> f64 {
+        self.n as f64 * (self.base as f64).log2()
+    }
+
+    /// Symbols in -L..=L are packed; a symbol outside that range is a caller bug.
+    pub fn encode(&self, symbols: &[i32]) -> Vec<u8> {
+        assert_eq!(symbols.len(), self.n, "one symbol per component");
+        let mut bits: BitVec<u8, Msb0> = BitVec::with_capacity(self.frame_len() * 8);
+        let mut idx = 0;
+        for &(m, nbits, _) in &self.chunks {
+            let mut v: u128 = 0;
+            for &s in &symbols[idx..idx + m] {
+                let d = (s as i64 + self.levels as i64) as u128;
+                assert!(d < self.base, "symbol {s} outside -L..=L for L = {}", self.levels);
+                v = v * self.base + d;
+            }
+            idx += m;
+            let start = bits.len();
+            bits.resize(start + nbits, false);
+            bits[start..].store_be::<u128>(v);
+        }
+        bits.resize(self.frame_len() * 8, false);
+        bits.into_vec()
+    }
+
+    pub fn decode(&self, frame: &[u8]) -> Result<Vec<i32>, DecodeError> {
+        let need = self.frame_len();
+        if frame.len() < need {
+            return Err(DecodeError::Short { need, got: frame.len() });
+        }
+        if frame.len() > need {
+            return Err(DecodeError::Oversized { need, got: frame.len() });
+        }
+        let bits = frame.view_bits::<Msb0>();
+        if bits[self.payload_bits..].any() {
+            return Err(DecodeError::Padding);
+        }
+        let mut out = vec![0i32; self.n];
+        let mut pos = 0;
+        let mut idx = 0;
+        for (c, &(m, nbits, range)) in self.chunks.iter().enumerate() {
+            let mut v: u128 = bits[pos..pos + nbits].load_be::<u128>();
+            pos += nbits;
+            if v >= range {
+                return Err(DecodeError::OutOfRange { chunk: c, value: v, digits: m, base: self.base as u64 });
+            }
+            for slot in out[idx..idx + m].iter_mut().rev() {
+                *slot = (v % self.base) as i32 - self.levels as i32;
+                v /= self.base;
+            }
+            idx += m;
+        }
+        Ok(out)
+    }
+}
+
+/// The sampled-f64 baseline's wire form: each element as 64 big-endian bits.
+pub fn encode_f64(values: &[f64]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_be_bytes()).collect()
+}
+
+pub fn decode_f64(frame: &[u8], n: usize) -> Result<Vec<f64>, DecodeError> {
+    let need = 8 * n;
+    match frame.len().cmp(&need) {
+        std::cmp::Ordering::Less => Err(DecodeError::Short { need, got: frame.len() }),
+        std::cmp::Ordering::Greater => Err(DecodeError::Oversized { need, got: frame.len() }),
+        std::cmp::Ordering::Equal => Ok(frame.chunks_exact(8).map(|c| f64::from_be_bytes(c.try_into().unwrap())).collect()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn paper_message_is_24_bits() {
+        let p = Packer::new(15, 1);
+        assert_eq!(p.payload_bits(), 24); // ceil(15 log2 3) = ceil(23.77)
+        assert_eq!(p.frame_len(), 3);
+        assert!((p.theoretical_bits() - 23.774).abs() < 1e-3);
+    }
+
+    #[test]
+    fn short_long_padding_and_range_errors() {
+        let p = Packer::new(15, 1);
+        assert_eq!(p.decode(&[0, 0]), Err(DecodeError::Short { need: 3, got: 2 }));
+        assert_eq!(p.decode(&[0, 0, 0, 0]), Err(DecodeError::Oversized { need: 3, got: 4 }));
+        // 24 bits all set: 2^24-1 > 3^15-1, an out-of-range chunk value.
+        assert!(matches!(p.decode(&[0xff, 0xff, 0xff]), Err(DecodeError::OutOfRange { .. })));
+        let q = Packer::new(3, 1); // 27 values -> 5 bits, 3 bits of padding
+        assert_eq!(q.decode(&[0b0000_0001]), Err(DecodeError::Padding));
+        assert_eq!(decode_f64(&[0; 7], 1), Err(DecodeError::Short { need: 8, got: 7 }));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+        #[test]
+        fn round_trip_and_bit_budget(levels in 1u32..=1000, n in 1usize..=2000, seed in any::<u64>()) {
+            let p = Packer::new(n, levels);
+            let mut rng = crate::core::rng::SplitMix64::new(seed);
+            let syms: Vec<i32> = (0..n).map(|_| (rng.next_u64() % (2 * levels as u64 + 1)) as i32 - levels as i32).collect();
+            let frame = p.encode(&syms);
+            prop_assert_eq!(frame.len(), p.frame_len());
+            prop_assert_eq!(p.decode(&frame).unwrap(), syms);
+            let theory = p.theoretical_bits();
+            if theory.ceil() <= 64.0 {
+                prop_assert!(p.payload_bits() as f64 <= theory.ceil());
+            }
+            prop_assert!((p.payload_bits() as f64) <= theory + p.chunks.len() as f64 + 1e-9);
+        }
+
+        #[test]
+        fn decoding_arbitrary_bytes_never_yields_an_out_of_range_symbol(levels in 1u32..50, n in 1usize..60, bytes in proptest::collection::vec(any::<u8>(), 0..64)) {
+            let p = Packer::new(n, levels);
+            if let Ok(syms) = p.decode(&bytes) {
+                prop_assert_eq!(syms.len(), n);
+                prop_assert!(syms.iter().all(|s| s.unsigned_abs() <= levels));
+            }
+        }
+    }
+}

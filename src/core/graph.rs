@@ -1,0 +1,258 @@
+//! Communication graphs: undirected, connected, weighted, no self-loops. Player ids are 0-based
+//! inside the library and 1-based wherever a person reads or writes them, as in the paper.
+
+use nalgebra::{DMatrix, SymmetricEigen};
+use thiserror::Error;
+
+use super::rng::SplitMix64;
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum GraphError {
+    #[error("graph is disconnected; its components are {}", fmt_components(.0))]
+    Disconnected(Vec<Vec<usize>>),
+    #[error("self-loop on player {0}")]
+    SelfLoop(usize),
+    #[error("edge [{0}, {1}] names a player outside 1..={2}")]
+    OutOfRange(usize, usize, usize),
+    #[error("edge [{0}, {1}] is listed twice")]
+    Duplicate(usize, usize),
+    #[error("edge weight {0} on [{1}, {2}] must be finite and > 0")]
+    BadWeight(f64, usize, usize),
+    #[error("{0}")]
+    Spec(String),
+}
+
+fn fmt_components(c: &[Vec<usize>]) -> String {
+    c.iter()
+        .map(|comp| format!("{{{}}}", comp.iter().map(|v| (v + 1).to_string()).collect::<Vec<_>>().join(", ")))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+#[derive(Debug, Clone)]
+pub struct Graph {
+    /// Sorted neighbour lists with weights; sorting fixes the order of every consensus sum.
+    adj: Vec<Vec<(usize, f64)>>,
+}
+
+impl Graph {
+    /// From 0-based edges and weights; checks range, loops, duplicates and connectivity.
+    pub fn from_edges(players: usize, edges: &[(usize, usize)], weights: Option<&[f64]>) -> Result<Self, GraphError> {
+        if let Some(w) = weights {
+            if w.len() != edges.len() {
+                return Err(GraphError::Spec(format!("graph.weights has {} values for {} edges", w.len(), edges.len())));
+            }
+        }
+        let mut adj = vec![Vec::new(); players];
+        for (e, &(i, j)) in edges.iter().enumerate() {
+            if i >= players || j >= players {
+                return Err(GraphError::OutOfRange(i + 1, j + 1, players));
+            }
+            if i == j {
+                return Err(GraphError::SelfLoop(i + 1));
+            }
+            let w = weights.map_or(1.0, |w| w[e]);
+            if !(w.is_finite() && w > 0.0) {
+                return Err(GraphError::BadWeight(w, i + 1, j + 1));
+            }
+            if adj[i].iter().any(|&(k, _)| k == j) {
+                return Err(GraphError::Duplicate(i + 1, j + 1));
+            }
+            adj[i].push((j, w));
+            adj[j].push((i, w));
+        }
+        for list in &mut adj {
+            list.sort_by_key(|&(j, _)| j);
+        }
+        let g = Self { adj };
+        let comps = g.components();
+        if comps.len() > 1 {
+            return Err(GraphError::Disconnected(comps));
+        }
+        Ok(g)
+    }
+
+    pub fn ring(n: usize) -> Result<Self, GraphError> {
+        match n {
+            0 => Err(GraphError::Spec("a graph needs at least one player".into())),
+            1 => Self::from_edges(1, &[], None),
+            2 => Self::from_edges(2, &[(0, 1)], None),
+            _ => Self::from_edges(n, &(0..n).map(|i| (i, (i + 1) % n)).collect::<Vec<_>>(), None),
+        }
+    }
+
+    pub fn path(n: usize) -> Result<Self, GraphError> {
+        Self::from_edges(n, &(1..n).map(|i| (i - 1, i)).collect::<Vec<_>>(), None)
+    }
+
+    pub fn star(n: usize) -> Result<Self, GraphError> {
+        Self::from_edges(n, &(1..n).map(|i| (0, i)).collect::<Vec<_>>(), None)
+    }
+
+    pub fn complete(n: usize) -> Result<Self, GraphError> {
+        let edges: Vec<_> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
+        Self::from_edges(n, &edges, None)
+    }
+
+    /// rows x cols lattice; `rows` defaults to the largest divisor of n not above sqrt(n).
+    pub fn grid(n: usize, rows: Option<usize>) -> Result<Self, GraphError> {
+        let rows = rows.unwrap_or_else(|| (1..=n).filter(|r| n % r == 0 && r * r <= n).max().unwrap_or(1));
+        if rows == 0 || n % rows != 0 {
+            return Err(GraphError::Spec(format!("graph.rows = {rows} does not divide the {n} players")));
+        }
+        let cols = n / rows;
+        let mut edges = Vec::new();
+        for r in 0..rows {
+            for c in 0..cols {
+                let v = r * cols + c;
+                if c + 1 < cols {
+                    edges.push((v, v + 1));
+                }
+                if r + 1 < rows {
+                    edges.push((v, v + cols));
+                }
+            }
+        }
+        Self::from_edges(n, &edges, None)
+    }
+
+    /// Erdos-Renyi G(n, p) from `seed`; refused (components named) if the draw is disconnected.
+    pub fn random(n: usize, p: f64, seed: u64) -> Result<Self, GraphError> {
+        if !(0.0..=1.0).contains(&p) {
+            return Err(GraphError::Spec(format!("graph.p = {p} must be in [0, 1]")));
+        }
+        let mut rng = SplitMix64::new(seed);
+        let mut edges = Vec::new();
+        for i in 0..n {
+            for j in i + 1..n {
+                if rng.next_f64() < p {
+                    edges.push((i, j));
+                }
+            }
+        }
+        Self::from_edges(n, &edges, None).map_err(|e| match e {
+            GraphError::Disconnected(c) => GraphError::Spec(format!(
+                "random graph (seed {seed}, p {p}) is disconnected; its components are {}; pick another seed or a larger p",
+                fmt_components(&c)
+            )),
+            e => e,
+        })
+    }
+
+    pub fn players(&self) -> usize {
+        self.adj.len()
+    }
+
+    /// Sorted (neighbour, weight) pairs of player i.
+    pub fn neighbors(&self, i: usize) -> &[(usize, f64)] {
+        &self.adj[i]
+    }
+
+    pub fn degree(&self, i: usize) -> usize {
+        self.adj[i].len()
+    }
+
+    /// Undirected edges (i < j) with weights, in lexicographic order.
+    pub fn edges(&self) -> Vec<(usize, usize, f64)> {
+        let mut out = Vec::new();
+        for (i, list) in self.adj.iter().enumerate() {
+            for &(j, w) in list {
+                if i < j {
+                    out.push((i, j, w));
+                }
+            }
+        }
+        out
+    }
+
+    fn components(&self) -> Vec<Vec<usize>> {
+        let n = self.adj.len();
+        let mut seen = vec![false; n];
+        let mut comps = Vec::new();
+        for s in 0..n {
+            if seen[s] {
+                continue;
+            }
+            let mut comp = vec![s];
+            seen[s] = true;
+            let mut idx = 0;
+            while idx < comp.len() {
+                let v = comp[idx];
+                idx += 1;
+                for &(u, _) in &self.adj[v] {
+                    if !seen[u] {
+                        seen[u] = true;
+                        comp.push(u);
+                    }
+                }
+            }
+            comp.sort_unstable();
+            comps.push(comp);
+        }
+        comps
+    }
+
+    pub fn laplacian(&self) -> DMatrix<f64> {
+        let n = self.adj.len();
+        let mut l = DMatrix::zeros(n, n);
+        for (i, list) in self.adj.iter().enumerate() {
+            for &(j, w) in list {
+                l[(i, j)] -= w;
+                l[(i, i)] += w;
+            }
+        }
+        l
+    }
+
+    /// Laplacian eigenvalues in ascending order.
+    pub fn spectrum(&self) -> Vec<f64> {
+        let mut ev: Vec<f64> = SymmetricEigen::new(self.laplacian()).eigenvalues.iter().cloned().collect();
+        ev.sort_by(|a, b| a.total_cmp(b));
+        ev
+    }
+
+    /// (lambda_2, lambda_N); lambda_2 = 0 for a single player.
+    pub fn lambda2_lambda_n(&self) -> (f64, f64) {
+        let ev = self.spectrum();
+        (ev.get(1).cloned().unwrap_or(0.0), ev.last().cloned().unwrap_or(0.0))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ring_of_five_spectrum() {
+        let (l2, ln) = Graph::ring(5).unwrap().lambda2_lambda_n();
+        assert!((l2 - 1.381966).abs() < 1e-6);
+        assert!((ln - 3.618034).abs() < 1e-6);
+    }
+
+    #[test]
+    fn disconnected_graph_names_components() {
+        let err = Graph::from_edges(4, &[(0, 1), (2, 3)], None).unwrap_err();
+        assert_eq!(err, GraphError::Disconnected(vec![vec![0, 1], vec![2, 3]]));
+        assert!(err.to_string().contains("{1, 2}, {3, 4}"));
+    }
+
+    #[test]
+    fn bad_edges_are_refused() {
+        assert_eq!(Graph::from_edges(3, &[(1, 1)], None).unwrap_err(), GraphError::SelfLoop(2));
+        assert_eq!(Graph::from_edges(3, &[(0, 5)], None).unwrap_err(), GraphError::OutOfRange(1, 6, 3));
+        assert!(matches!(Graph::from_edges(2, &[(0, 1), (1, 0)], None), Err(GraphError::Duplicate(..))));
+        assert!(matches!(Graph::from_edges(2, &[(0, 1)], Some(&[-1.0])), Err(GraphError::BadWeight(..))));
+    }
+
+    #[test]
+    fn kinds_have_expected_degrees() {
+        assert_eq!(Graph::star(6).unwrap().degree(0), 5);
+        assert_eq!(Graph::complete(6).unwrap().edges().len(), 15);
+        assert_eq!(Graph::grid(6, None).unwrap().edges().len(), 7);
+        assert_eq!(Graph::path(4).unwrap().edges().len(), 3);
+        let g = Graph::random(12, 0.5, 7).unwrap();
+        let again = Graph::random(12, 0.5, 7).unwrap();
+        assert_eq!(g.edges(), again.edges());
+        assert!(Graph::random(12, 0.0, 7).unwrap_err().to_string().contains("seed 7"));
+    }
+}

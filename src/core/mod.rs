@@ -1,0 +1,10 @@
+//! The numeric core: no I/O, no async, no clock. Everything here is deterministic.
+
+pub mod codec;
+pub mod design;
+pub mod dynamics;
+pub mod game;
+pub mod graph;
+pub mod ne;
+pub mod quantizer;
+pub mod rng;

@@ -1,0 +1,98 @@
+//! The Nash equilibrium, computed centrally: the reference every run is measured against.
+
+use nalgebra::DVector;
+use thiserror::Error;
+
+use super::game::{constants, Game};
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum NeError {
+    #[error("the linear system H x = -h is singular")]
+    Singular,
+    #[error("gradient play did not reach residual {tol:e} in {iters} iterations (residual {residual:e})")]
+    NoConvergence { iters: usize, residual: f64, tol: f64 },
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Equilibrium {
+    pub ne: Vec<f64>,
+    /// |F(x*)|.
+    pub residual: f64,
+    pub method: &'static str,
+}
+
+pub fn residual(game: &dyn Game, x: &[f64]) -> f64 {
+    let mut f = vec![0.0; x.len()];
+    game.pseudo_gradient(x, &mut f);
+    f.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+/// Affine games: LU solve of H x = -h. Otherwise: the projection-free gradient play
+/// x <- x - (mu / theta_F^2) F(x), a contraction with factor sqrt(1 - mu^2/theta_F^2) for a
+/// mu-strongly monotone, theta_F-Lipschitz F, started at `start`.
+pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
+    if let Some((h, hv)) = game.affine() {
+        let x = h.clone().lu().solve(&(-hv)).ok_or(NeError::Singular)?;
+        let ne: Vec<f64> = x.iter().cloned().collect();
+        return Ok(Equilibrium { residual: residual(game, &ne), ne, method: "LU solve of H x = -h" });
+    }
+    let k = constants(game, start, 10.0);
+    let step = k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE);
+    let mut x = DVector::from_column_slice(start);
+    let mut f = vec![0.0; start.len()];
+    let tol = 1e-12;
+    let iters = 1_000_000;
+    for _ in 0..iters {
+        game.pseudo_gradient(x.as_slice(), &mut f);
+        let r = f.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if r < tol {
+            return Ok(Equilibrium { ne: x.iter().cloned().collect(), residual: r, method: "gradient play, step mu/theta_F^2" });
+        }
+        for (xi, fi) in x.iter_mut().zip(&f) {
+            *xi -= step * fi;
+        }
+    }
+    Err(NeError::NoConvergence { iters, residual: residual(game, x.as_slice()), tol })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::game::AffineGame;
+
+    #[test]
+    fn paper_equilibrium_matches_the_printed_table() {
+        let a: Vec<f64> = (0..5).map(|i| 0.96 - 0.05 * i as f64).collect();
+        let b = (0..5).map(|i| (0..3).map(|r| 9.0 + 2.0 * r as f64 + 4.0 * i as f64).collect()).collect();
+        let g = AffineGame::energy(a, b, 0.001, vec![10.0, 12.0, 14.0]).unwrap();
+        let printed = [
+            3.7608, 4.7165, 5.6722, 7.4709, 8.3692, 9.2675, 11.1473, 11.9816, 12.8159, 14.7838, 15.5462, 16.3086, 18.3724, 19.0535, 19.7345,
+        ];
+        let eq = solve(&g, &[0.0; 15]).unwrap();
+        for (x, p) in eq.ne.iter().zip(printed) {
+            assert!((x - p).abs() < 1e-4, "{x} vs {p}");
+        }
+        assert!(eq.residual < 1e-10);
+    }
+
+    #[derive(Debug)]
+    struct Cubic;
+    impl Game for Cubic {
+        fn blocks(&self) -> &[usize] {
+            &[1, 1]
+        }
+        fn cost(&self, i: usize, x: &[f64]) -> f64 {
+            x[i].powi(4) / 12.0 + x[i] * x[i] - x[i] + 0.5 * x[0] * x[1]
+        }
+        fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]) {
+            out[0] = x[i].powi(3) / 3.0 + 2.0 * x[i] - 1.0 + 0.5 * x[1 - i];
+        }
+    }
+
+    #[test]
+    fn gradient_play_solves_a_nonaffine_game() {
+        let eq = solve(&Cubic, &[3.0, -2.0]).unwrap();
+        assert!(eq.residual < 1e-12);
+        assert!((eq.ne[0] - eq.ne[1]).abs() < 1e-9, "symmetric game, symmetric NE");
+    }
+}

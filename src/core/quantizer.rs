@@ -1,0 +1,201 @@
+//! The uniform quantizer of the paper's eq. (quanter), the zoom-in scale s(k) = s0 e^{-gamma k T},
+//! and the differential encoder/decoder pair of Section 3.
+//!
+//! Encoder and decoder run the same floating-point operations in the same order, so a decoder's
+//! x_hat is bit-identical to the sender's own copy: that is what lets neighbours rebuild a lost
+//! player and lets the lockstep run equal the simulation bit for bit.
+
+/// q(v) with 2L+1 levels: 0 on (-1/2, 1/2), i on [(2i-1)/2, (2i+1)/2), saturating at +-L, odd.
+pub fn quantize(v: f64, levels: u32) -> i32 {
+    let l = levels as f64;
+    let mag = v.abs();
+    // NaN compares false everywhere and maps to 0, so a non-finite input can never leave the range.
+    let q = if mag < 0.5 || mag.is_nan() { 0.0 } else { (mag + 0.5).floor().min(l) };
+    if v < 0.0 {
+        -(q as i32)
+    } else {
+        q as i32
+    }
+}
+
+/// |v| > L + 1/2: the quantizer clipped and the error is no longer bounded by s/2.
+pub fn saturates(v: f64, levels: u32) -> bool {
+    v.abs() > levels as f64 + 0.5
+}
+
+/// The zoom-in schedule.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Schedule {
+    pub scale0: f64,
+    pub decay: f64,
+    pub period: f64,
+    /// L for k >= 1.
+    pub levels: u32,
+    /// L0 for the first message.
+    pub initial_levels: u32,
+}
+
+impl Schedule {
+    /// s(k) = s0 e^{-gamma k T}. Every party computes it with this one expression.
+    pub fn scale(&self, k: u64) -> f64 {
+        self.scale0 * (-(self.decay * self.period) * k as f64).exp()
+    }
+
+    pub fn levels_at(&self, k: u64) -> u32 {
+        if k == 0 {
+            self.initial_levels
+        } else {
+            self.levels
+        }
+    }
+
+    /// The least L0 >= 1 for which no component of any initial estimate saturates at scale s0.
+    pub fn auto_initial_levels(scale0: f64, initial: &[Vec<f64>]) -> u32 {
+        let m = initial.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+        ((m / scale0 - 0.5).ceil().max(1.0)).min(u32::MAX as f64 / 4.0) as u32
+    }
+}
+
+/// Sender side: quantizes x(kT) against its own decoded copy x_hat.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    xhat: Vec<f64>,
+    next_k: u64,
+}
+
+/// What one encode produced.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    pub k: u64,
+    pub symbols: Vec<i32>,
+    pub saturations: u32,
+}
+
+impl Encoder {
+    pub fn new(n: usize) -> Self {
+        Self { xhat: vec![0.0; n], next_k: 0 }
+    }
+
+    pub fn xhat(&self) -> &[f64] {
+        &self.xhat
+    }
+
+    pub fn next_k(&self) -> u64 {
+        self.next_k
+    }
+
+    pub fn encode(&mut self, x: &[f64], sched: &Schedule) -> Encoded {
+        let k = self.next_k;
+        let s = sched.scale(k);
+        let levels = sched.levels_at(k);
+        let mut saturations = 0;
+        let symbols = x
+            .iter()
+            .zip(&self.xhat)
+            .map(|(xi, hi)| {
+                let v = if k == 0 { xi / s } else { (xi - hi) / s };
+                saturations += saturates(v, levels) as u32;
+                quantize(v, levels)
+            })
+            .collect::<Vec<_>>();
+        apply(&mut self.xhat, k, &symbols, sched);
+        self.next_k += 1;
+        Encoded { k, symbols, saturations }
+    }
+}
+
+/// Receiver side: rebuilds the sender's x_hat from its symbol stream.
+#[derive(Debug, Clone)]
+pub struct Decoder {
+    xhat: Vec<f64>,
+    next_k: u64,
+}
+
+impl Decoder {
+    pub fn new(n: usize) -> Self {
+        Self { xhat: vec![0.0; n], next_k: 0 }
+    }
+
+    /// A decoder resumed from a known x_hat (after a full-precision resync).
+    pub fn resumed(xhat: Vec<f64>, next_k: u64) -> Self {
+        Self { xhat, next_k }
+    }
+
+    pub fn xhat(&self) -> &[f64] {
+        &self.xhat
+    }
+
+    pub fn next_k(&self) -> u64 {
+        self.next_k
+    }
+
+    pub fn apply(&mut self, symbols: &[i32], sched: &Schedule) -> u64 {
+        let k = self.next_k;
+        apply(&mut self.xhat, k, symbols, sched);
+        self.next_k += 1;
+        k
+    }
+}
+
+fn apply(xhat: &mut [f64], k: u64, symbols: &[i32], sched: &Schedule) {
+    let s = sched.scale(k);
+    for (h, &q) in xhat.iter_mut().zip(symbols) {
+        *h = if k == 0 { s * q as f64 } else { *h + s * q as f64 };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn quantizer_matches_the_paper_cases() {
+        let l = 3;
+        assert_eq!(quantize(0.0, l), 0);
+        assert_eq!(quantize(0.4999, l), 0);
+        assert_eq!(quantize(-0.4999, l), 0);
+        assert_eq!(quantize(0.5, l), 1);
+        assert_eq!(quantize(-0.5, l), -1);
+        assert_eq!(quantize(1.4999, l), 1);
+        assert_eq!(quantize(1.5, l), 2);
+        assert_eq!(quantize(3.4999, l), 3);
+        assert_eq!(quantize(3.5, l), 3);
+        assert_eq!(quantize(1e9, l), 3);
+        assert_eq!(quantize(-1e9, l), -3);
+        assert_eq!(quantize(f64::NAN, l), 0);
+        assert!(!saturates(3.5, l));
+        assert!(saturates(3.5000001, l));
+    }
+
+    proptest! {
+        #[test]
+        fn quantizer_is_odd_bounded_and_within_half(v in -50.0f64..50.0, l in 1u32..20) {
+            let q = quantize(v, l);
+            prop_assert_eq!(quantize(-v, l), -q);
+            prop_assert!(q.unsigned_abs() <= l);
+            if !saturates(v, l) {
+                prop_assert!((v - q as f64).abs() <= 0.5);
+            }
+        }
+
+        #[test]
+        fn decoder_tracks_encoder_bit_for_bit(xs in proptest::collection::vec(-20.0f64..20.0, 1..40), steps in 1usize..30) {
+            let sched = Schedule { scale0: 0.5, decay: 0.3, period: 0.1, levels: 2, initial_levels: Schedule::auto_initial_levels(0.5, std::slice::from_ref(&xs)) };
+            let mut enc = Encoder::new(xs.len());
+            let mut dec = Decoder::new(xs.len());
+            let mut x = xs.clone();
+            for step in 0..steps {
+                let e = enc.encode(&x, &sched);
+                prop_assert_eq!(dec.apply(&e.symbols, &sched), step as u64);
+                for (a, b) in enc.xhat().iter().zip(dec.xhat()) {
+                    prop_assert_eq!(a.to_bits(), b.to_bits());
+                }
+                if step == 0 {
+                    prop_assert_eq!(e.saturations, 0);
+                }
+                for v in &mut x { *v *= 0.97; }
+            }
+        }
+    }
+}

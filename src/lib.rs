@@ -1,0 +1,27 @@
+//! qnash: distributed Nash equilibrium seeking under quantized communication, after Chen, Ma,
+//! Liang and Li, run as N player processes over TCP and measured.
+//!
+//! # Layout
+//! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches.
+//! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`], [`core::graph`],
+//!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
+//!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows),
+//!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`].
+//! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out.
+//! - [`sim`]: drives N players in memory through the same bytes the network carries.
+//! - [`scenario`]: TOML loading, `--set` overrides and validation.
+//! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
+//! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
+
+// Numeric kernels index several arrays with one loop variable; iterator chains would hide that.
+#![allow(clippy::needless_range_loop)]
+
+pub mod app;
+pub mod core;
+pub mod player;
+pub mod record;
+pub mod report;
+pub mod scenario;
+pub mod sim;
+pub mod sweep;
+pub mod theory;

@@ -1,0 +1,293 @@
+//! The sans-IO player: inputs are a tick, a received frame and the time they happen at; outputs
+//! are the frame to broadcast and plain counters. No sockets, no clock: the in-process simulator
+//! and the networked player drive this same machine, which is why they agree bit for bit.
+
+use std::sync::Arc;
+
+use thiserror::Error;
+
+use crate::core::codec::{decode_f64, encode_f64, DecodeError, Packer};
+use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
+use crate::core::game::Game;
+use crate::core::quantizer::{Decoder, Encoder, Schedule};
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum PlayerError {
+    #[error("player {me}: frame from {from}, which is not a neighbour")]
+    UnknownPeer { me: usize, from: usize },
+    #[error("player {me}: bad frame k = {k} from player {from}: {source}")]
+    Decode { me: usize, from: usize, k: u64, source: DecodeError },
+    #[error("player {me}: tick {got} out of order (expected {expected})")]
+    TickOrder { me: usize, expected: u64, got: u64 },
+}
+
+/// How a link's messages are formed.
+#[derive(Debug, Clone)]
+pub enum LinkCodec {
+    /// The paper's scheme: differential, zoom-in, 2L+1 levels, mixed-radix packed.
+    Quantized { schedule: Schedule, first: Packer, rest: Packer },
+    /// Baseline: x(kT) as raw f64, 64 bits an element.
+    Float64 { n: usize },
+}
+
+impl LinkCodec {
+    pub fn quantized(schedule: Schedule, n: usize) -> Self {
+        Self::Quantized { schedule, first: Packer::new(n, schedule.initial_levels), rest: Packer::new(n, schedule.levels) }
+    }
+
+    /// Bytes of frame k; fixed by the scenario, so the stream needs no header.
+    pub fn frame_len(&self, k: u64) -> usize {
+        match self {
+            Self::Quantized { first, rest, .. } => if k == 0 { first } else { rest }.frame_len(),
+            Self::Float64 { n } => 8 * n,
+        }
+    }
+
+    pub fn payload_bits(&self, k: u64) -> usize {
+        match self {
+            Self::Quantized { first, rest, .. } => if k == 0 { first } else { rest }.payload_bits(),
+            Self::Float64 { n } => 64 * n,
+        }
+    }
+}
+
+/// Everything a player knows before the run starts.
+#[derive(Debug, Clone)]
+pub struct PlayerConfig {
+    pub id: usize,
+    pub game: Arc<dyn Game>,
+    /// Sorted (neighbour id, a_ij).
+    pub neighbors: Vec<(usize, f64)>,
+    pub alpha: f64,
+    pub epsilon: f64,
+    pub period: f64,
+    pub substeps: usize,
+    pub codec: LinkCodec,
+    /// x*, for reporting the player's own error only.
+    pub ne: Vec<f64>,
+}
+
+/// When a frame takes effect.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Arrival {
+    /// At its own sampling instant kT (the zero-delay model: simulation and lockstep).
+    Sampled,
+    /// At this simulated time (real time: a late frame is applied when it arrives).
+    At(f64),
+}
+
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PlayerStats {
+    pub frames_sent: u64,
+    pub payload_bits_sent: u64,
+    pub saturations: u64,
+    pub frames_applied: u64,
+}
+
+#[derive(Debug, Clone)]
+enum OwnCopy {
+    Quantized(Encoder),
+    Float64(Vec<f64>),
+}
+
+#[derive(Debug, Clone)]
+enum PeerCopy {
+    Quantized(Decoder),
+    Float64 { xhat: Vec<f64>, next_k: u64 },
+}
+
+impl PeerCopy {
+    fn next_k(&self) -> u64 {
+        match self {
+            Self::Quantized(d) => d.next_k(),
+            Self::Float64 { next_k, .. } => *next_k,
+        }
+    }
+
+    fn xhat(&self) -> &[f64] {
+        match self {
+            Self::Quantized(d) => d.xhat(),
+            Self::Float64 { xhat, .. } => xhat,
+        }
+    }
+}
+
+/// One outgoing broadcast.
+#[derive(Debug, Clone)]
+pub struct Outgoing {
+    pub k: u64,
+    pub frame: Vec<u8>,
+    pub payload_bits: usize,
+    pub saturations: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct Player {
+    cfg: PlayerConfig,
+    x: Vec<f64>,
+    /// Simulated time x is integrated to.
+    t: f64,
+    next_tick: u64,
+    own: OwnCopy,
+    peers: Vec<PeerCopy>,
+    rk: Rk4,
+    drive: Vec<f64>,
+    stats: PlayerStats,
+}
+
+impl Player {
+    pub fn new(cfg: PlayerConfig, x0: Vec<f64>) -> Self {
+        let n = x0.len();
+        let own = match cfg.codec {
+            LinkCodec::Quantized { .. } => OwnCopy::Quantized(Encoder::new(n)),
+            LinkCodec::Float64 { .. } => OwnCopy::Float64(vec![0.0; n]),
+        };
+        let peers = cfg
+            .neighbors
+            .iter()
+            .map(|_| match cfg.codec {
+                LinkCodec::Quantized { .. } => PeerCopy::Quantized(Decoder::new(n)),
+                LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat: vec![0.0; n], next_k: 0 },
+            })
+            .collect();
+        Self { rk: Rk4::new(n), drive: vec![0.0; n], x: x0, t: 0.0, next_tick: 0, own, peers, cfg, stats: PlayerStats::default() }
+    }
+
+    pub fn id(&self) -> usize {
+        self.cfg.id
+    }
+
+    pub fn config(&self) -> &PlayerConfig {
+        &self.cfg
+    }
+
+    pub fn state(&self) -> &[f64] {
+        &self.x
+    }
+
+    /// Only for the step-size check: the same player with a different RK4 resolution.
+    pub fn set_substeps(&mut self, substeps: usize) {
+        self.cfg.substeps = substeps.max(1);
+    }
+
+    pub fn stats(&self) -> &PlayerStats {
+        &self.stats
+    }
+
+    pub fn next_tick(&self) -> u64 {
+        self.next_tick
+    }
+
+    /// |x^i - x*|.
+    pub fn error(&self) -> f64 {
+        self.x.iter().zip(&self.cfg.ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()
+    }
+
+    /// This player's own decoded estimate xhat^i, identical to every neighbour's copy of it.
+    pub fn own_xhat(&self) -> &[f64] {
+        match &self.own {
+            OwnCopy::Quantized(e) => e.xhat(),
+            OwnCopy::Float64(v) => v,
+        }
+    }
+
+    /// Neighbour `j`'s estimate as decoded here, if j is a neighbour.
+    pub fn peer_xhat(&self, j: usize) -> Option<&[f64]> {
+        self.peer_index(j).map(|p| self.peers[p].xhat())
+    }
+
+    /// The next k expected from neighbour `j` (the resume point of that link).
+    pub fn peer_next_k(&self, j: usize) -> Option<u64> {
+        self.peer_index(j).map(|p| self.peers[p].next_k())
+    }
+
+    fn peer_index(&self, j: usize) -> Option<usize> {
+        self.cfg.neighbors.iter().position(|&(id, _)| id == j)
+    }
+
+    /// Tick k is complete once frame k went out and every neighbour's frame k was applied.
+    pub fn tick_complete(&self, k: u64) -> bool {
+        self.next_tick > k && self.peers.iter().all(|p| p.next_k() > k)
+    }
+
+    /// Integrates x from its current time to `now` with the current decoded estimates. A neighbour
+    /// not yet heard from (real time only) contributes nothing rather than a zero estimate.
+    pub fn advance_to(&mut self, now: f64) {
+        let dt = now - self.t;
+        if dt <= 0.0 {
+            return;
+        }
+        let own = match &self.own {
+            OwnCopy::Quantized(e) => e.xhat(),
+            OwnCopy::Float64(v) => v.as_slice(),
+        };
+        let heard = self.cfg.neighbors.iter().zip(&self.peers).filter(|(_, p)| p.next_k() > 0);
+        consensus_drive(self.cfg.alpha, own, heard.map(|(&(_, w), p)| (w, p.xhat())), &mut self.drive);
+        let h = self.cfg.period / self.cfg.substeps as f64;
+        let ratio = dt / h;
+        let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
+        let flow = HeldFlow { game: self.cfg.game.as_ref(), player: self.cfg.id, epsilon: self.cfg.epsilon, drive: &self.drive };
+        self.rk.player(&flow, &mut self.x, dt, steps);
+        self.t = now;
+    }
+
+    /// Samples x(kT), encodes frame k and returns it for broadcast to every neighbour.
+    pub fn on_tick(&mut self, k: u64, now: f64) -> Result<Outgoing, PlayerError> {
+        if k != self.next_tick {
+            return Err(PlayerError::TickOrder { me: self.cfg.id, expected: self.next_tick, got: k });
+        }
+        self.advance_to(now);
+        let (frame, saturations) = match (&mut self.own, &self.cfg.codec) {
+            (OwnCopy::Quantized(enc), LinkCodec::Quantized { schedule, first, rest }) => {
+                let e = enc.encode(&self.x, schedule);
+                (if k == 0 { first } else { rest }.encode(&e.symbols), e.saturations)
+            }
+            (OwnCopy::Float64(v), LinkCodec::Float64 { .. }) => {
+                v.copy_from_slice(&self.x);
+                (encode_f64(&self.x), 0)
+            }
+            _ => unreachable!("own copy and codec are built together"),
+        };
+        let payload_bits = self.cfg.codec.payload_bits(k);
+        self.next_tick += 1;
+        self.stats.frames_sent += 1;
+        self.stats.payload_bits_sent += payload_bits as u64;
+        self.stats.saturations += saturations as u64;
+        Ok(Outgoing { k, frame, payload_bits, saturations })
+    }
+
+    /// Applies the next frame of neighbour `from`'s stream; returns its k.
+    pub fn on_frame(&mut self, from: usize, frame: &[u8], at: Arrival) -> Result<u64, PlayerError> {
+        let me = self.cfg.id;
+        let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
+        let k = self.peers[p].next_k();
+        // Decode before touching any state, so a bad frame changes nothing.
+        let decoded = match &self.cfg.codec {
+            LinkCodec::Quantized { first, rest, .. } => if k == 0 { first } else { rest }.decode(frame).map(Decoded::Symbols),
+            LinkCodec::Float64 { n } => decode_f64(frame, *n).map(Decoded::Values),
+        }
+        .map_err(|source| PlayerError::Decode { me, from, k, source })?;
+        let now = match at {
+            Arrival::Sampled => k as f64 * self.cfg.period,
+            Arrival::At(t) => t,
+        };
+        self.advance_to(now);
+        match (&mut self.peers[p], decoded, &self.cfg.codec) {
+            (PeerCopy::Quantized(d), Decoded::Symbols(s), LinkCodec::Quantized { schedule, .. }) => {
+                d.apply(&s, schedule);
+            }
+            (PeerCopy::Float64 { xhat, next_k }, Decoded::Values(v), _) => {
+                *xhat = v;
+                *next_k += 1;
+            }
+            _ => unreachable!("peer copy and codec are built together"),
+        }
+        self.stats.frames_applied += 1;
+        Ok(k)
+    }
+}
+
+enum Decoded {
+    Symbols(Vec<i32>),
+    Values(Vec<f64>),
+}

@@ -1,0 +1,90 @@
+//! What a run produced, in one shape whether it ran in memory or over the network.
+
+use serde::Serialize;
+
+/// Sampled at t = kT for k = 0..=ticks.
+#[derive(Debug, Clone, Default)]
+pub struct Trajectory {
+    pub times: Vec<f64>,
+    /// Per sample: |x^i - x*| for each player.
+    pub player_errors: Vec<Vec<f64>>,
+    /// Per sample: every player's x^i, concatenated (N n values).
+    pub estimates: Vec<Vec<f64>>,
+}
+
+/// |x - 1 (x) x*| from the per-player errors; one formula so every driver computes the same bits.
+pub fn total_error(player_errors: &[f64]) -> f64 {
+    player_errors.iter().map(|e| e * e).sum::<f64>().sqrt()
+}
+
+impl Trajectory {
+    pub fn push(&mut self, t: f64, errors: Vec<f64>, estimates: Vec<f64>) {
+        self.times.push(t);
+        self.player_errors.push(errors);
+        self.estimates.push(estimates);
+    }
+
+    pub fn total_errors(&self) -> Vec<f64> {
+        self.player_errors.iter().map(|e| total_error(e)).collect()
+    }
+}
+
+/// Counts for one directed edge, at the encoder.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct EdgeCount {
+    /// 1-based ids.
+    pub from: usize,
+    pub to: usize,
+    pub messages: u64,
+    pub payload_bits: u64,
+    /// Bits of messages k >= 1: the steady state the bandwidth definition takes the limit of.
+    pub steady_payload_bits: u64,
+    pub steady_messages: u64,
+}
+
+#[derive(Debug, Clone)]
+pub struct RunRecord {
+    pub trajectory: Trajectory,
+    pub edges: Vec<EdgeCount>,
+    pub saturations: u64,
+    pub final_states: Vec<Vec<f64>>,
+    pub ticks: u64,
+    pub wall_seconds: f64,
+    /// Over the first period: max |x(n substeps) - x(2n substeps)| / max |x(2n) - x(0)|.
+    pub rk4_step_check: Option<f64>,
+}
+
+/// Least-squares slope of ln(error) on [from, to], negated, with samples under `floor` left out
+/// (they sit at round-off and would bend the fit). Returns (rate, points used).
+pub fn fit_rate(times: &[f64], errors: &[f64], from: f64, to: f64, floor: f64) -> Option<(f64, usize)> {
+    let pts: Vec<(f64, f64)> = times
+        .iter()
+        .zip(errors)
+        .filter(|(t, e)| **t >= from && **t <= to && **e > floor && e.is_finite())
+        .map(|(t, e)| (*t, e.ln()))
+        .collect();
+    if pts.len() < 3 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let mt = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mt).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mt) * (p.1 - my)).sum();
+    (sxx > 0.0).then(|| (-sxy / sxx, pts.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fit_recovers_an_exponential_rate_and_skips_the_floor() {
+        let times: Vec<f64> = (0..100).map(|k| k as f64 * 0.1).collect();
+        let errors: Vec<f64> = times.iter().map(|t| (3.0 * (-0.7 * t).exp()).max(1e-2)).collect();
+        let (rate, used) = fit_rate(&times, &errors, 0.0, 10.0, 1.01e-2).unwrap();
+        assert!((rate - 0.7).abs() < 1e-9);
+        assert!(used < 100);
+        assert!(fit_rate(&times, &errors, 20.0, 30.0, 0.0).is_none());
+    }
+}

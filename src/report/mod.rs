@@ -1,0 +1,68 @@
+//! Reporting: summary.json, the CSVs and the plots, from a [`crate::record::RunRecord`].
+
+pub mod figures;
+pub mod plots;
+pub mod summary;
+
+use std::path::Path;
+
+use thiserror::Error;
+
+use crate::record::RunRecord;
+
+#[derive(Debug, Error)]
+pub enum ReportError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}: {source}")]
+    Csv { path: String, source: csv::Error },
+    #[error("plot {path}: {msg}")]
+    Plot { path: String, msg: String },
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io { path: path.display().to_string(), source }
+}
+
+fn csv_err(path: &Path) -> impl Fn(csv::Error) -> ReportError + '_ {
+    move |source| ReportError::Csv { path: path.display().to_string(), source }
+}
+
+/// trajectory.csv: t, total error, per-player errors, then every estimate x^i_j[r].
+pub fn write_trajectory(path: &Path, rec: &RunRecord, blocks: &[usize]) -> Result<(), ReportError> {
+    let mut w = csv::Writer::from_path(path).map_err(csv_err(path))?;
+    let big_n = blocks.len();
+    let mut header = vec!["t".to_string(), "error".to_string()];
+    header.extend((1..=big_n).map(|i| format!("error_{i}")));
+    for i in 1..=big_n {
+        for (j, &nj) in blocks.iter().enumerate() {
+            header.extend((1..=nj).map(|r| format!("x{i}_{}_{r}", j + 1)));
+        }
+    }
+    w.write_record(&header).map_err(csv_err(path))?;
+    let totals = rec.trajectory.total_errors();
+    for (s, t) in rec.trajectory.times.iter().enumerate() {
+        let mut row = vec![fmt(*t), fmt(totals[s])];
+        row.extend(rec.trajectory.player_errors[s].iter().map(|v| fmt(*v)));
+        row.extend(rec.trajectory.estimates[s].iter().map(|v| fmt(*v)));
+        w.write_record(&row).map_err(csv_err(path))?;
+    }
+    w.flush().map_err(io_err(path))
+}
+
+/// Shortest text that parses back to the same f64.
+fn fmt(v: f64) -> String {
+    format!("{v:?}")
+}
+
+/// edges.csv: one row per directed edge.
+pub fn write_edges(path: &Path, rec: &RunRecord) -> Result<(), ReportError> {
+    let mut w = csv::Writer::from_path(path).map_err(csv_err(path))?;
+    if rec.edges.is_empty() {
+        w.write_record(["from", "to", "messages", "payload_bits", "steady_messages", "steady_payload_bits"]).map_err(csv_err(path))?;
+    }
+    for e in &rec.edges {
+        w.serialize(e).map_err(csv_err(path))?;
+    }
+    w.flush().map_err(io_err(path))
+}

@@ -1,0 +1,139 @@
+//! summary.json and the short human summary.
+
+use serde::Serialize;
+
+use crate::core::codec::Packer;
+use crate::record::{fit_rate, RunRecord};
+use crate::scenario::{Mode, Scenario};
+
+/// Errors below this are round-off, not convergence, and are left out of the rate fit.
+pub const FIT_FLOOR: f64 = 1e-12;
+/// The rate is fitted on t in [FIT_START * duration, duration].
+pub const FIT_START: f64 = 0.2;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub source: String,
+    pub digest: String,
+    pub mode: String,
+    pub players: usize,
+    pub n: usize,
+    pub ne: Vec<f64>,
+    pub initial_error: f64,
+    pub final_error: f64,
+    /// -slope of a least-squares fit of ln(error) over `convergence_window`.
+    pub convergence_rate: Option<f64>,
+    pub convergence_window: [f64; 2],
+    pub convergence_fit_points: usize,
+    pub ticks: u64,
+    pub period: f64,
+    pub levels: u32,
+    pub initial_levels: u32,
+    pub scale0: f64,
+    pub decay: f64,
+    pub alpha: f64,
+    pub epsilon: f64,
+    pub substeps: usize,
+    pub rk4_step_check: Option<f64>,
+    pub payload_bits_per_message: Option<usize>,
+    pub theoretical_bits_per_message: Option<f64>,
+    pub bandwidth_bound_bps: Option<f64>,
+    /// Max over directed edges of steady-state (k >= 1) payload bits per simulated second.
+    pub measured_bandwidth_bps: Option<f64>,
+    pub saturations: u64,
+    pub final_states: Vec<Vec<f64>>,
+    pub wall_seconds: f64,
+    /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter...).
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+pub fn summarize(sc: &Scenario, ne: &[f64], mode: Mode, rec: &RunRecord, substeps: usize) -> Summary {
+    let errors = rec.trajectory.total_errors();
+    let end = rec.ticks as f64 * sc.period;
+    let window = [FIT_START * end, end];
+    let fit = fit_rate(&rec.trajectory.times, &errors, window[0], window[1], FIT_FLOOR);
+    let n = sc.game().dim();
+    let (bits, theory, bound) = match mode {
+        Mode::Quantized => {
+            let p = Packer::new(n, sc.levels);
+            (Some(p.payload_bits()), Some(p.theoretical_bits()), Some(p.theoretical_bits() / sc.period))
+        }
+        Mode::SampledF64 => (Some(64 * n), Some(64.0 * n as f64), Some(64.0 * n as f64 / sc.period)),
+        Mode::Continuous => (None, None, None),
+    };
+    let measured = rec
+        .edges
+        .iter()
+        .filter(|e| e.steady_messages > 0)
+        .map(|e| e.steady_payload_bits as f64 / (e.steady_messages as f64 * sc.period))
+        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    Summary {
+        scenario: sc.name.clone(),
+        source: sc.source.clone(),
+        digest: sc.digest(),
+        mode: mode.as_str().into(),
+        players: sc.graph.players(),
+        n,
+        ne: ne.to_vec(),
+        initial_error: errors.first().cloned().unwrap_or(f64::NAN),
+        final_error: errors.last().cloned().unwrap_or(f64::NAN),
+        convergence_rate: fit.map(|f| f.0),
+        convergence_window: window,
+        convergence_fit_points: fit.map_or(0, |f| f.1),
+        ticks: rec.ticks,
+        period: sc.period,
+        levels: sc.levels,
+        initial_levels: sc.resolved_initial_levels(),
+        scale0: sc.scale0,
+        decay: sc.decay,
+        alpha: sc.alpha,
+        epsilon: sc.epsilon,
+        substeps,
+        rk4_step_check: rec.rk4_step_check,
+        payload_bits_per_message: bits,
+        theoretical_bits_per_message: theory,
+        bandwidth_bound_bps: bound,
+        measured_bandwidth_bps: measured,
+        saturations: rec.saturations,
+        final_states: rec.final_states.clone(),
+        wall_seconds: rec.wall_seconds,
+        extra: Default::default(),
+    }
+}
+
+fn opt(v: Option<f64>, unit: &str) -> String {
+    v.map_or_else(|| "n/a".into(), |v| format!("{v:.4} {unit}"))
+}
+
+impl Summary {
+    /// A few lines for a person.
+    pub fn human(&self) -> String {
+        let mut s = String::new();
+        s += &format!("scenario {} ({}), mode {}, N = {}, n = {}\n", self.scenario, self.source, self.mode, self.players, self.n);
+        s += &format!(
+            "  ticks {} x T = {} s, L = {}, L0 = {}, s0 = {}, gamma = {}\n",
+            self.ticks, self.period, self.levels, self.initial_levels, self.scale0, self.decay
+        );
+        s += &format!(
+            "  error {:.4e} -> {:.4e}, fitted rate {} on t in [{:.1}, {:.1}]\n",
+            self.initial_error,
+            self.final_error,
+            opt(self.convergence_rate, "1/s"),
+            self.convergence_window[0],
+            self.convergence_window[1]
+        );
+        if let Some(b) = self.payload_bits_per_message {
+            s += &format!(
+                "  payload {} bits/message (theory {:.3}), measured {} vs bound {}\n",
+                b,
+                self.theoretical_bits_per_message.unwrap_or(f64::NAN),
+                opt(self.measured_bandwidth_bps, "bit/s"),
+                opt(self.bandwidth_bound_bps, "bit/s")
+            );
+        }
+        s += &format!("  saturations {}, wall {:.3} s\n", self.saturations, self.wall_seconds);
+        s
+    }
+}
