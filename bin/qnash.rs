@@ -6,6 +6,10 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use qnash::app::{self, DesignChoice};
 use qnash::core::design::DesignInputs;
+use qnash::net::coordinator::LinkReset;
+use qnash::net::launch::{self, CoordinatorOptions, RunOptions};
+use qnash::net::node::{self, NodeArgs};
+use qnash::net::proto::ClockMode;
 use qnash::sweep::SweepConfig;
 
 #[derive(Parser)]
@@ -51,8 +55,84 @@ impl Theory {
     }
 }
 
+#[derive(Args, Clone)]
+struct NetFlags {
+    /// lockstep: bit-exact and as fast as possible; realtime: ticks at k T / time-scale.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    clock: ClockMode,
+    /// Real time runs this many times faster than simulated time.
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
+    /// Output folder (default results/<name>/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Send each player's full state every M ticks (errors go every tick).
+    #[arg(long, default_value_t = 1)]
+    telemetry_every: u64,
+    /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
+    #[arg(long, default_value_t = 256)]
+    history: u32,
+}
+
+fn parse_reset(s: &str) -> Result<LinkReset, String> {
+    let p: Vec<&str> = s.split(':').collect();
+    let num = |v: &str| v.parse::<u64>().map_err(|_| format!("{s}: expected TICK:PLAYER:PEER"));
+    match p.as_slice() {
+        [k, i, j] => Ok(LinkReset { at: num(k)?, player: num(i)? as u32, peer: num(j)? as u32 }),
+        _ => Err(format!("{s}: expected TICK:PLAYER:PEER")),
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
+    /// Launch the coordinator and N player processes on 127.0.0.1 and run the scenario over TCP.
+    Run {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        net: NetFlags,
+        /// Test hook: at tick K player I closes its link to J (repeatable), e.g. 100:1:2.
+        #[arg(long = "reset-link", value_name = "K:I:J", value_parser = parse_reset)]
+        reset_link: Vec<LinkReset>,
+        /// No progress bar or table.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// One player process (started by `qnash run`, srun, or by hand).
+    Player {
+        /// 1-based player id; defaults to SLURM_PROCID (rank 0 is the coordinator).
+        #[arg(long)]
+        id: Option<u32>,
+        /// Coordinator address host:port.
+        #[arg(long, conflicts_with = "coordinator_file")]
+        coordinator: Option<String>,
+        /// A file the coordinator writes its address to (waited for).
+        #[arg(long)]
+        coordinator_file: Option<PathBuf>,
+        /// Where to accept neighbour links.
+        #[arg(long, default_value = "127.0.0.1:0")]
+        listen: String,
+        /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET).
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
+        /// Log here instead of stderr.
+        #[arg(long)]
+        log_file: Option<PathBuf>,
+    },
+    /// The coordinator alone, for players launched elsewhere.
+    Coordinator {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        net: NetFlags,
+        #[arg(long, default_value = "127.0.0.1:0")]
+        listen: String,
+        /// Write the bound address here for `qnash player --coordinator-file`.
+        #[arg(long)]
+        addr_file: Option<PathBuf>,
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
+    },
     /// Deterministic in-process run of N sans-IO players.
     Sim {
         #[command(flatten)]
@@ -117,13 +197,93 @@ enum Cmd {
     },
 }
 
+fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
+    match log_file {
+        Some(p) => {
+            let f = std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("log file {}", p.display()))?;
+            tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).with_writer(std::sync::Mutex::new(f)).init();
+        }
+        None => tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init(),
+    }
+    Ok(())
+}
+
+async fn coordinator_address(addr: Option<String>, file: Option<PathBuf>) -> anyhow::Result<String> {
+    if let Some(a) = addr {
+        return Ok(a);
+    }
+    let f = file.context("give --coordinator ADDR or --coordinator-file FILE")?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    loop {
+        if let Ok(s) = std::fs::read_to_string(&f) {
+            if !s.trim().is_empty() {
+                return Ok(s.trim().to_string());
+            }
+        }
+        anyhow::ensure!(std::time::Instant::now() < deadline, "coordinator file {} did not appear", f.display());
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
+}
+
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    match &cli.cmd {
+        Cmd::Player { log_file, .. } => init_tracing(log_file.as_deref(), "info")?,
+        _ => init_tracing(None, "warn")?,
+    }
     match cli.cmd {
+        Cmd::Run { common, net, reset_link, quiet } => {
+            let opts = RunOptions {
+                scenario: common.scenario,
+                overrides: common.set,
+                clock: net.clock,
+                time_scale: net.time_scale,
+                out: net.out,
+                telemetry_every: net.telemetry_every,
+                history: net.history,
+                resets: reset_link,
+                progress: !quiet,
+            };
+            runtime()?.block_on(launch::run(opts)).context("qnash run")?;
+        }
+        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _ } => {
+            let id = match id {
+                Some(i) => i,
+                None => {
+                    std::env::var("SLURM_PROCID").context("no --id and no SLURM_PROCID")?.parse().context("SLURM_PROCID is not a number")?
+                }
+            };
+            anyhow::ensure!(id >= 1, "player ids start at 1 (rank 0 is the coordinator)");
+            let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
+            let rt = runtime()?;
+            let coordinator = rt.block_on(coordinator_address(coordinator, coordinator_file))?;
+            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: std::time::Duration::from_secs(60) };
+            if let Err(e) = rt.block_on(node::run(args)) {
+                tracing::error!("{e}");
+                return Err(e).context("qnash player");
+            }
+        }
+        Cmd::Coordinator { common, net, listen, addr_file, secret_file } => {
+            let opts = CoordinatorOptions {
+                scenario: common.scenario,
+                overrides: common.set,
+                listen,
+                addr_file,
+                clock: net.clock,
+                time_scale: net.time_scale,
+                out: net.out,
+                telemetry_every: net.telemetry_every,
+                history: net.history,
+                secret_file,
+                progress: true,
+            };
+            runtime()?.block_on(launch::coordinate(opts)).context("qnash coordinator")?;
+        }
         Cmd::Sim { common, out, compare, design, theory } => {
             let opts = app::SimOptions {
                 scenario: common.scenario.as_deref(),

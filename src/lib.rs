@@ -9,6 +9,8 @@
 //!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`].
 //! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
+//! - [`net`]: the networked system: players as processes over TCP, the coordinator, `qnash run`;
+//!   [`net::transport`] alone owns sockets.
 //! - [`scenario`]: TOML loading, `--set` overrides and validation.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
@@ -18,6 +20,7 @@
 
 pub mod app;
 pub mod core;
+pub mod net;
 pub mod player;
 pub mod record;
 pub mod report;

@@ -17,6 +17,8 @@ pub enum PlayerError {
     UnknownPeer { me: usize, from: usize },
     #[error("player {me}: bad frame k = {k} from player {from}: {source}")]
     Decode { me: usize, from: usize, k: u64, source: DecodeError },
+    #[error("player {me}: resync from {from} has {got} values, expected {need}")]
+    Resync { me: usize, from: usize, got: usize, need: usize },
     #[error("player {me}: tick {got} out of order (expected {expected})")]
     TickOrder { me: usize, expected: u64, got: u64 },
 }
@@ -284,6 +286,28 @@ impl Player {
         }
         self.stats.frames_applied += 1;
         Ok(k)
+    }
+}
+
+impl Player {
+    /// Restarts neighbour `from`'s decoder at full precision: its x_hat after frame next_k - 1.
+    /// In lockstep (`Arrival::Sampled`) it takes effect at that frame's sampling instant.
+    pub fn resync_peer(&mut self, from: usize, next_k: u64, xhat: Vec<f64>, at: Arrival) -> Result<(), PlayerError> {
+        let me = self.cfg.id;
+        let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
+        if xhat.len() != self.x.len() {
+            return Err(PlayerError::Resync { me, from, got: xhat.len(), need: self.x.len() });
+        }
+        let now = match at {
+            Arrival::Sampled => next_k.saturating_sub(1) as f64 * self.cfg.period,
+            Arrival::At(t) => t,
+        };
+        self.advance_to(now);
+        self.peers[p] = match self.cfg.codec {
+            LinkCodec::Quantized { .. } => PeerCopy::Quantized(Decoder::resumed(xhat, next_k)),
+            LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat, next_k },
+        };
+        Ok(())
     }
 }
 

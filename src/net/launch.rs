@@ -1,0 +1,281 @@
+//! `qnash run`: the coordinator in this process plus N `qnash player` children on 127.0.0.1,
+//! supervised: a child that dies ends the run with its exit status, and SIGINT/SIGTERM stop every
+//! child (each also has PR_SET_PDEATHSIG, so none outlives a killed launcher).
+
+use std::path::{Path, PathBuf};
+use std::process::{ExitStatus, Stdio};
+
+use thiserror::Error;
+use tokio::sync::mpsc;
+
+use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun};
+use super::netreport;
+use super::proto::ClockMode;
+use crate::app::{default_out, write_run, AppError};
+use crate::core::ne;
+use crate::report::figures;
+use crate::report::summary::{summarize, Summary};
+use crate::report::{io_err, ReportError};
+use crate::scenario::{Mode, Scenario};
+use crate::sim::substeps;
+
+#[derive(Debug, Error)]
+pub enum LaunchError {
+    #[error(transparent)]
+    App(#[from] AppError),
+    #[error(transparent)]
+    Report(#[from] ReportError),
+    #[error(transparent)]
+    Coordinator(#[from] CoordError),
+    #[error("{what}: {source}")]
+    Io { what: String, source: std::io::Error },
+    #[error("player {id} (pid {pid}) exited unexpectedly: {status}")]
+    PlayerDied { id: u32, pid: u32, status: String },
+    #[error("interrupted by {0}; every player process was stopped")]
+    Interrupted(&'static str),
+    #[error("{0}")]
+    Usage(String),
+}
+
+pub struct RunOptions {
+    pub scenario: Option<PathBuf>,
+    pub overrides: Vec<String>,
+    pub clock: ClockMode,
+    pub time_scale: f64,
+    pub out: Option<PathBuf>,
+    pub telemetry_every: u64,
+    pub history: u32,
+    pub resets: Vec<LinkReset>,
+    pub progress: bool,
+}
+
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
+    let what = what.into();
+    move |source| LaunchError::Io { what, source }
+}
+
+fn kill_all(pids: &[u32]) {
+    for &pid in pids {
+        // SAFETY: kill(2) with a pid we spawned; a stale pid at worst yields ESRCH.
+        unsafe {
+            libc::kill(pid as libc::pid_t, libc::SIGKILL);
+        }
+    }
+}
+
+fn spawn_player(exe: &Path, id: u32, coordinator: &str, secret_file: &Path, logs: &Path) -> Result<tokio::process::Child, LaunchError> {
+    let stderr = std::fs::File::create(logs.join(format!("player-{id}.stderr"))).map_err(io("player stderr file"))?;
+    let mut cmd = tokio::process::Command::new(exe);
+    cmd.arg("player")
+        .args(["--id", &id.to_string(), "--coordinator", coordinator, "--listen", "127.0.0.1:0"])
+        .arg("--log-file")
+        .arg(logs.join(format!("player-{id}.log")))
+        .env("QNASH_SECRET_FILE", secret_file)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .kill_on_drop(true);
+    // SAFETY: the closure runs in the forked child before exec and only calls prctl, which is
+    // async-signal-safe.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
+            Ok(())
+        });
+    }
+    cmd.spawn().map_err(io(format!("spawn player {id}")))
+}
+
+/// Everything after the ticks: summary.json with the network figures, CSVs, plots, the table.
+pub fn write_outputs(
+    out: &Path,
+    sc: &Scenario,
+    ne: &[f64],
+    net: &NetRun,
+    clock: ClockMode,
+    time_scale: f64,
+    print: bool,
+) -> Result<Summary, LaunchError> {
+    let mut summary = summarize(sc, ne, sc.mode, &net.record, substeps(sc));
+    summary.extra = netreport::fields(sc, net, clock, time_scale);
+    write_run(out, sc, ne, &net.record, &summary)?;
+    figures::fig4(out, &[(sc.mode.as_str(), &net.record)])?;
+    if sc.mode == Mode::Quantized {
+        netreport::bitrate_plot(out, sc, net, 10.min(sc.ticks() as usize / 2).max(1))?;
+    }
+    if print {
+        println!("{}", summary.human());
+        let x = &summary.extra;
+        println!(
+            "  clock {}, wire {:.2} bit/s, kernel {:.2} bit/s, payload/bound {:.5}, startup {:.3} s, {:.0} ticks/s",
+            x["clock"].as_str().unwrap_or("?"),
+            x["wire_bandwidth_bps"].as_f64().unwrap_or(0.0),
+            x["tcp_bytes_sent_bps"].as_f64().unwrap_or(0.0),
+            x["bound_ratio"].as_f64().unwrap_or(0.0),
+            x["startup_seconds"].as_f64().unwrap_or(0.0),
+            x["ticks_per_wall_second"].as_f64().unwrap_or(0.0),
+        );
+        if let Some(j) = x.get("tick_jitter") {
+            println!(
+                "  tick jitter p50 {} ms, p99 {} ms, max {} ms; late messages {}",
+                j["p50_ms"], j["p99_ms"], j["max_ms"], x["late_messages"]
+            );
+        }
+        print!("{}", netreport::table(sc, net, clock));
+        println!("wrote {}", out.display());
+    }
+    Ok(summary)
+}
+
+pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
+    if !(o.time_scale.is_finite() && o.time_scale > 0.0) {
+        return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", o.time_scale)));
+    }
+    let sc = Scenario::load(o.scenario.as_deref(), &o.overrides).map_err(AppError::from)?;
+    if sc.mode == Mode::Continuous {
+        return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
+    }
+    let eq = ne::solve(sc.game(), &sc.init[0]).map_err(AppError::from)?;
+    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs).map_err(io_err(&logs)).map_err(LaunchError::from)?;
+    let secret_file = out.join(".secret");
+    let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
+
+    let coord = Coordinator::bind("127.0.0.1:0").await.map_err(io("bind coordinator"))?;
+    let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
+    let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
+    let big_n = sc.graph.players() as u32;
+    let (exit_tx, mut exits) = mpsc::unbounded_channel::<(u32, u32, std::io::Result<ExitStatus>)>();
+    let mut pids = Vec::new();
+    for id in 1..=big_n {
+        let mut child = match spawn_player(&exe, id, &addr, &secret_file, &logs) {
+            Ok(c) => c,
+            Err(e) => {
+                kill_all(&pids);
+                return Err(e);
+            }
+        };
+        let pid = child.id().unwrap_or(0);
+        pids.push(pid);
+        let tx = exit_tx.clone();
+        tokio::spawn(async move {
+            let st = child.wait().await;
+            let _ = tx.send((id, pid, st));
+        });
+    }
+    drop(exit_tx);
+    tracing::info!(%addr, ?pids, "coordinator up, players spawned");
+
+    let cfg = CoordinatorConfig {
+        scenario: sc.clone(),
+        clock: o.clock,
+        time_scale: o.time_scale,
+        telemetry_every: o.telemetry_every,
+        history: o.history,
+        secret,
+        resets: o.resets.clone(),
+        progress: o.progress,
+        run_file: Some(out.join("run.json")),
+    };
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
+    let coordinated = coord.run(cfg);
+    tokio::pin!(coordinated);
+    let result = loop {
+        tokio::select! {
+            r = &mut coordinated => break r.map_err(LaunchError::from),
+            e = exits.recv() => match e {
+                Some((id, pid, Ok(st))) if !st.success() => break Err(LaunchError::PlayerDied { id, pid, status: st.to_string() }),
+                Some((id, pid, Err(err))) => break Err(LaunchError::PlayerDied { id, pid, status: err.to_string() }),
+                // A clean exit is a player that already sent its final report.
+                Some(_) | None => {}
+            },
+            _ = tokio::signal::ctrl_c() => break Err(LaunchError::Interrupted("SIGINT")),
+            _ = term.recv() => break Err(LaunchError::Interrupted("SIGTERM")),
+        }
+    };
+    // The coordinator often sees a dead player's socket close before its exit status is in:
+    // wait a moment for the status, which says more (signal, exit code).
+    let result = match result {
+        Err(LaunchError::Coordinator(CoordError::PlayerLost { id, tick, reason })) => {
+            let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(2);
+            let mut died = None;
+            while let Ok(Some((eid, pid, st))) = tokio::time::timeout_at(deadline, exits.recv()).await {
+                if eid == id {
+                    died = Some(LaunchError::PlayerDied { id, pid, status: st.map_or_else(|e| e.to_string(), |s| s.to_string()) });
+                    break;
+                }
+            }
+            Err(died.unwrap_or(LaunchError::Coordinator(CoordError::PlayerLost { id, tick, reason })))
+        }
+        other => other,
+    };
+    let net = match result {
+        Ok(net) => net,
+        Err(e) => {
+            kill_all(&pids);
+            tracing::error!("{e}");
+            return Err(e);
+        }
+    };
+    // Players exit once the coordinator hangs up; give them a moment, then make sure.
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(10);
+    let mut running = pids.clone();
+    while !running.is_empty() {
+        match tokio::time::timeout_at(deadline, exits.recv()).await {
+            Ok(Some((_, pid, _))) => running.retain(|p| *p != pid),
+            _ => break,
+        }
+    }
+    kill_all(&running);
+    write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, o.progress)
+}
+
+pub struct CoordinatorOptions {
+    pub scenario: Option<PathBuf>,
+    pub overrides: Vec<String>,
+    pub listen: String,
+    pub addr_file: Option<PathBuf>,
+    pub clock: ClockMode,
+    pub time_scale: f64,
+    pub out: Option<PathBuf>,
+    pub telemetry_every: u64,
+    pub history: u32,
+    pub secret_file: Option<PathBuf>,
+    pub progress: bool,
+}
+
+/// `qnash coordinator`: the coordinator alone, for players launched by hand, on other hosts or by
+/// srun. It prints its address and, with `addr_file`, writes it there (atomically) for players
+/// started with `--coordinator-file`.
+pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, LaunchError> {
+    let sc = Scenario::load(o.scenario.as_deref(), &o.overrides).map_err(AppError::from)?;
+    if sc.mode == Mode::Continuous {
+        return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
+    }
+    let eq = ne::solve(sc.game(), &sc.init[0]).map_err(AppError::from)?;
+    let secret = super::load_secret(o.secret_file.as_deref()).map_err(LaunchError::Usage)?;
+    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
+    std::fs::create_dir_all(&out).map_err(io_err(&out)).map_err(LaunchError::from)?;
+    let coord = Coordinator::bind(&o.listen).await.map_err(io(format!("bind {}", o.listen)))?;
+    let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
+    println!("coordinator listening on {addr} for {} players", sc.graph.players());
+    if let Some(f) = &o.addr_file {
+        let tmp = f.with_extension("tmp");
+        std::fs::write(&tmp, &addr).map_err(io(format!("write {}", tmp.display())))?;
+        std::fs::rename(&tmp, f).map_err(io(format!("rename to {}", f.display())))?;
+    }
+    let cfg = CoordinatorConfig {
+        scenario: sc.clone(),
+        clock: o.clock,
+        time_scale: o.time_scale,
+        telemetry_every: o.telemetry_every,
+        history: o.history,
+        secret,
+        resets: Vec::new(),
+        progress: o.progress,
+        run_file: Some(out.join("run.json")),
+    };
+    let net = coord.run(cfg).await?;
+    write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, true)
+}

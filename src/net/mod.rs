@@ -1,0 +1,78 @@
+//! The networked system: player processes linked by TCP along the graph's edges, and a coordinator
+//! that keeps the sampling clock and collects telemetry.
+//!
+//! - [`proto`]: message types, framing and HMACs (pure bytes);
+//! - [`transport`]: the only owner of sockets;
+//! - [`link`]: one graph edge's connection life: handshake, replay, resync, reconnects;
+//! - [`node`]: a player process around the sans-IO [`crate::player::Player`];
+//! - [`coordinator`]: registration, the clock, telemetry, results;
+//! - [`launch`]: `qnash run`, which is the coordinator plus N `qnash player` children.
+
+pub mod coordinator;
+pub mod launch;
+pub mod link;
+pub mod netreport;
+pub mod node;
+pub mod proto;
+pub mod transport;
+
+use std::path::Path;
+
+/// Bytes from the kernel's CSPRNG, for nonces and run secrets.
+pub fn random_bytes<const N: usize>() -> [u8; N] {
+    let mut out = [0u8; N];
+    let mut filled = 0;
+    while filled < N {
+        // SAFETY: writes at most N - filled bytes into the live buffer.
+        let rc = unsafe { libc::getrandom(out[filled..].as_mut_ptr() as *mut libc::c_void, N - filled, 0) };
+        if rc > 0 {
+            filled += rc as usize;
+        } else if std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted {
+            panic!("getrandom failed: {}", std::io::Error::last_os_error());
+        }
+    }
+    out
+}
+
+/// The run secret: from QNASH_SECRET_FILE (or `file`), else QNASH_SECRET as hex. Never argv.
+pub fn load_secret(file: Option<&Path>) -> Result<Vec<u8>, String> {
+    let from_env = std::env::var_os("QNASH_SECRET_FILE").map(std::path::PathBuf::from);
+    if let Some(p) = file.map(Path::to_path_buf).or(from_env) {
+        let text = std::fs::read_to_string(&p).map_err(|e| format!("secret file {}: {e}", p.display()))?;
+        return hex_decode(text.trim()).ok_or_else(|| format!("secret file {}: not hex", p.display()));
+    }
+    if let Ok(hex) = std::env::var("QNASH_SECRET") {
+        return hex_decode(hex.trim()).ok_or_else(|| "QNASH_SECRET: not hex".to_string());
+    }
+    Err("no run secret: set QNASH_SECRET_FILE (a file with the hex secret, mode 0600) or QNASH_SECRET".into())
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn hex_decode(s: &str) -> Option<Vec<u8>> {
+    if s.len() % 2 != 0 || s.is_empty() {
+        return None;
+    }
+    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(s.get(i..i + 2)?, 16).ok()).collect()
+}
+
+/// Writes a fresh secret to `path` with mode 0600, created exclusively so no one else's file is reused.
+pub fn write_secret(path: &Path) -> std::io::Result<Vec<u8>> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let secret = random_bytes::<32>().to_vec();
+    let _ = std::fs::remove_file(path);
+    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(path)?;
+    f.write_all(hex(&secret).as_bytes())?;
+    Ok(secret)
+}
+
+/// Peak resident set size of this process, from /proc/self/status (VmHWM), in KiB.
+pub fn peak_rss_kb() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
+        .unwrap_or(0)
+}

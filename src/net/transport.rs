@@ -1,0 +1,198 @@
+//! The one module that owns sockets: TCP listeners and connections, length-prefixed messages,
+//! fixed-size frames, and the kernel's TCP_INFO. Every read here is cancel-safe (bytes go into a
+//! buffer the reader keeps), so callers can race reads against other events in `select!`.
+
+use std::io;
+use std::net::SocketAddr;
+use std::os::fd::AsRawFd;
+use std::time::Duration;
+
+use serde::{de::DeserializeOwned, Serialize};
+use thiserror::Error;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
+use tokio::net::{TcpListener, TcpStream};
+
+use super::proto::{self, ProtoError};
+
+#[derive(Debug, Error)]
+pub enum TransportError {
+    #[error("i/o: {0}")]
+    Io(#[from] io::Error),
+    #[error("protocol: {0}")]
+    Proto(#[from] ProtoError),
+    #[error("connection closed by peer")]
+    Closed,
+    #[error("timed out after {0:?}")]
+    Timeout(Duration),
+}
+
+pub struct Listener(TcpListener);
+
+impl Listener {
+    pub async fn bind(addr: &str) -> io::Result<Self> {
+        Ok(Self(TcpListener::bind(addr).await?))
+    }
+
+    pub fn local_addr(&self) -> io::Result<SocketAddr> {
+        self.0.local_addr()
+    }
+
+    pub async fn accept(&self) -> io::Result<(Reader, Writer, SocketAddr)> {
+        let (s, addr) = self.0.accept().await?;
+        let (r, w) = split(s)?;
+        Ok((r, w, addr))
+    }
+}
+
+fn split(s: TcpStream) -> io::Result<(Reader, Writer)> {
+    // Frames are 3 bytes for the paper; Nagle would hold them back for an ACK.
+    s.set_nodelay(true)?;
+    let (r, w) = s.into_split();
+    Ok((Reader { rd: r, buf: Vec::with_capacity(256), read: 0 }, Writer { wr: w, written: 0 }))
+}
+
+pub async fn connect(addr: &str) -> io::Result<(Reader, Writer)> {
+    split(TcpStream::connect(addr).await?)
+}
+
+pub struct Reader {
+    rd: OwnedReadHalf,
+    buf: Vec<u8>,
+    read: u64,
+}
+
+impl Reader {
+    /// Buffers until at least `n` bytes are held. Cancel-safe.
+    async fn fill(&mut self, n: usize) -> Result<(), TransportError> {
+        while self.buf.len() < n {
+            self.buf.reserve(n - self.buf.len());
+            let got = self.rd.read_buf(&mut self.buf).await?;
+            if got == 0 {
+                return Err(TransportError::Closed);
+            }
+            self.read += got as u64;
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, n: usize) -> Vec<u8> {
+        let rest = self.buf.split_off(n);
+        std::mem::replace(&mut self.buf, rest)
+    }
+
+    /// One length-prefixed message. Cancel-safe.
+    pub async fn recv<T: DeserializeOwned>(&mut self) -> Result<T, TransportError> {
+        self.fill(4).await?;
+        let len = proto::body_len(self.buf[..4].try_into().expect("4 bytes buffered"))?;
+        self.fill(4 + len).await?;
+        let whole = self.take(4 + len);
+        Ok(proto::decode(&whole[4..])?)
+    }
+
+    pub async fn recv_timeout<T: DeserializeOwned>(&mut self, limit: Duration) -> Result<T, TransportError> {
+        tokio::time::timeout(limit, self.recv()).await.map_err(|_| TransportError::Timeout(limit))?
+    }
+
+    /// Exactly `len` bytes: one headerless frame. Cancel-safe.
+    pub async fn frame(&mut self, len: usize) -> Result<Vec<u8>, TransportError> {
+        self.fill(len).await?;
+        Ok(self.take(len))
+    }
+
+    pub fn bytes_read(&self) -> u64 {
+        self.read
+    }
+}
+
+pub struct Writer {
+    wr: OwnedWriteHalf,
+    written: u64,
+}
+
+/// The kernel's view of one connection's send side.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TcpCounters {
+    pub bytes_sent: u64,
+    pub segs_out: u64,
+}
+
+impl Writer {
+    /// Writes one length-prefixed message; returns the bytes written.
+    pub async fn send<T: Serialize>(&mut self, msg: &T) -> Result<usize, TransportError> {
+        let buf = proto::encode(msg);
+        self.raw(&buf).await?;
+        Ok(buf.len())
+    }
+
+    /// Writes bytes as they are (a frame, or deliberately malformed input in fault tests).
+    pub async fn raw(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        self.wr.write_all(bytes).await?;
+        self.written += bytes.len() as u64;
+        Ok(())
+    }
+
+    pub fn bytes_written(&self) -> u64 {
+        self.written
+    }
+
+    pub async fn shutdown(&mut self) {
+        let _ = self.wr.shutdown().await;
+    }
+
+    /// TCP_INFO's bytes_sent and segs_out for this connection (Linux).
+    pub fn tcp_counters(&self) -> Option<TcpCounters> {
+        let fd = self.wr.as_ref().as_raw_fd();
+        // SAFETY: tcp_info is plain old data; getsockopt writes at most `len` bytes into it and
+        // the fd stays open for the duration of the call because `self` owns the stream.
+        unsafe {
+            let mut info: libc::tcp_info = std::mem::zeroed();
+            let mut len = std::mem::size_of::<libc::tcp_info>() as libc::socklen_t;
+            let rc = libc::getsockopt(fd, libc::IPPROTO_TCP, libc::TCP_INFO, &mut info as *mut _ as *mut libc::c_void, &mut len);
+            (rc == 0).then_some(TcpCounters { bytes_sent: info.tcpi_bytes_sent, segs_out: info.tcpi_segs_out as u64 })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::proto::LinkMsg;
+
+    #[tokio::test]
+    async fn messages_and_frames_cross_a_real_socket() {
+        let l = Listener::bind("127.0.0.1:0").await.unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let server = tokio::spawn(async move {
+            let (mut r, mut w, _) = l.accept().await.unwrap();
+            let m: LinkMsg = r.recv().await.unwrap();
+            let f = r.frame(3).await.unwrap();
+            w.send(&m).await.unwrap();
+            w.raw(&f).await.unwrap();
+            (r.bytes_read(), w.tcp_counters())
+        });
+        let (mut r, mut w) = connect(&addr).await.unwrap();
+        let m = LinkMsg::Refused { reason: "x".into() };
+        let n = w.send(&m).await.unwrap();
+        w.raw(&[1, 2, 3]).await.unwrap();
+        assert_eq!(r.recv::<LinkMsg>().await.unwrap(), m);
+        assert_eq!(r.frame(3).await.unwrap(), vec![1, 2, 3]);
+        let (read, tcp) = server.await.unwrap();
+        assert_eq!(read as usize, n + 3);
+        assert!(tcp.unwrap().bytes_sent >= (n + 3) as u64);
+        w.shutdown().await;
+    }
+
+    #[tokio::test]
+    async fn a_lying_length_prefix_is_refused_without_allocating() {
+        let l = Listener::bind("127.0.0.1:0").await.unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        tokio::spawn(async move {
+            let (_r, mut w) = connect(&addr).await.unwrap();
+            w.raw(&[0xff, 0xff, 0xff, 0xff, 1, 2]).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        });
+        let (mut r, _w, _) = l.accept().await.unwrap();
+        assert!(matches!(r.recv::<LinkMsg>().await, Err(TransportError::Proto(ProtoError::TooLong(_)))));
+    }
+}

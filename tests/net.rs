@@ -1,0 +1,276 @@
+//! The networked system over real processes and real TCP on 127.0.0.1.
+
+mod common;
+use common::*;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use qnash::net::proto::{self, LinkMsg, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
+
+fn sim(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().arg("sim").args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
+
+fn net(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().args(["run", "--quiet"]).args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
+
+#[test]
+fn lockstep_run_equals_the_simulation_bit_for_bit() {
+    let d = tmpdir("net-lockstep");
+    let s = sim(&d.join("sim"), &[]);
+    let r = net(&d.join("run"), &[]);
+    assert_eq!(s["final_states"], r["final_states"], "final states differ");
+    // The error series and every estimate, as text of the exact f64s.
+    assert_eq!(
+        std::fs::read_to_string(d.join("sim/trajectory.csv")).unwrap(),
+        std::fs::read_to_string(d.join("run/trajectory.csv")).unwrap()
+    );
+    assert_eq!(r["clock"], "lockstep");
+    assert_eq!(r["payload_bits_per_message"], 24);
+    assert_eq!(r["messages_lost"], 0);
+    assert_eq!(r["messages_duplicated"], 0);
+    assert_eq!(r["messages_sent"], 400 * 10);
+    let edges = r["per_edge"].as_array().unwrap();
+    assert_eq!(edges.len(), 10);
+    for e in edges {
+        assert!(e["tcp_bytes_sent"].as_u64().unwrap() >= e["wire_bytes"].as_u64().unwrap(), "the kernel sent at least the frames: {e}");
+        assert!(e["tcp_segs_out"].as_u64().unwrap() > 0);
+        assert_eq!(e["wire_bytes"], 5 + 399 * 3, "k = 0 frame of 35 bits then 399 frames of 24 bits, no header");
+    }
+    for f in ["bitrate.png", "bitrate.svg", "fig3_estimates.png", "fig4_error.png", "edges.csv", "logs/player-1.log"] {
+        assert!(d.join("run").join(f).exists(), "missing {f}");
+    }
+    let mode = std::fs::metadata(d.join("run/.secret")).unwrap();
+    assert_eq!(std::os::unix::fs::PermissionsExt::mode(&mode.permissions()) & 0o777, 0o600);
+}
+
+#[test]
+fn sampled_f64_mode_also_matches() {
+    let d = tmpdir("net-f64");
+    let set = ["--set", "run.mode=\"sampled-f64\"", "--set", "run.duration=5"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &set);
+    assert_eq!(s["final_states"], r["final_states"]);
+    assert_eq!(r["payload_bits_per_message"], 64 * 15);
+}
+
+fn resets() -> Vec<String> {
+    (1..40).flat_map(|i| ["--reset-link".to_string(), format!("{}:{}:{}", i * 10, i % 5 + 1, (i + 1) % 5 + 1)]).collect()
+}
+
+#[test]
+fn link_resets_replay_or_resync_and_change_nothing() {
+    let d = tmpdir("net-reset");
+    let s = sim(&d.join("sim"), &[]);
+    let args = resets();
+    let mut a: Vec<&str> = args.iter().map(String::as_str).collect();
+    let r = net(&d.join("replay"), &a);
+    assert_eq!(s["final_states"], r["final_states"]);
+    assert!(r["reconnects"].as_u64().unwrap() >= 39, "{}", r["reconnects"]);
+    assert!(r["messages_replayed"].as_u64().unwrap() > 0, "frames were in flight at some of 39 resets");
+    assert_eq!(r["resyncs"], 0);
+    assert!(r["overhead_bits"]["replay"].as_u64().unwrap() > 0);
+    assert_eq!(r["messages_lost"], 0);
+    assert_eq!(r["messages_duplicated"], 0);
+    // With no history every gap is resynchronised at full precision: still bit-identical.
+    a.extend(["--history", "0"]);
+    let z = net(&d.join("resync"), &a);
+    assert_eq!(s["final_states"], z["final_states"]);
+    assert!(z["resyncs"].as_u64().unwrap() > 0);
+    assert_eq!(z["messages_replayed"], 0);
+    assert!(z["overhead_bits"]["resync"].as_u64().unwrap() >= 8 * 8 * 15);
+    assert_eq!(z["messages_lost"], 0);
+}
+
+#[test]
+fn realtime_meets_the_bound_and_reports_jitter() {
+    let d = tmpdir("net-realtime");
+    let r = net(&d, &["--clock", "realtime", "--time-scale", "10"]);
+    let ideal = 24.0 / (15.0 * 3f64.log2());
+    let ratio = r["bound_ratio"].as_f64().unwrap();
+    assert!((ratio / ideal - 1.0).abs() < 0.01, "bound ratio {ratio} vs ceil(bits)/bits {ideal}");
+    for k in ["p50_ms", "p99_ms", "max_ms"] {
+        assert!(r["tick_jitter"][k].is_number(), "jitter lacks {k}");
+    }
+    assert_eq!(r["tick_jitter"]["samples"], 400 * 5);
+    assert!(r["late_messages"].is_u64());
+    assert!(r["measured_bandwidth_bps_wall"].as_f64().unwrap() > 0.0);
+    assert!(r["final_error"].as_f64().unwrap() < 1e-3, "real-time run did not converge: {}", r["final_error"]);
+    assert_eq!(r["messages_lost"], 0);
+}
+
+/// Starts `qnash run` in the background and waits for its run.json.
+#[allow(clippy::zombie_processes)] // the child is returned, and every caller waits on it
+fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    let mut child = qnash()
+        .args(["run", "--quiet"])
+        .args(extra)
+        .arg("--out")
+        .arg(dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(t) = std::fs::read_to_string(dir.join("run.json")) {
+            if let Ok(v) = serde_json::from_str(&t) {
+                return (child, v);
+            }
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!("run.json never appeared: {}", String::from_utf8_lossy(&out.stderr));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn send_raw(addr: &str, bytes: &[u8]) {
+    if let Ok(mut s) = TcpStream::connect(addr) {
+        let _ = s.set_read_timeout(Some(Duration::from_millis(500)));
+        let _ = s.write_all(bytes);
+        let mut sink = [0u8; 256];
+        let _ = s.read(&mut sink);
+    }
+}
+
+#[test]
+fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
+    let d = tmpdir("net-garbage");
+    let set = ["--set", "run.duration=1500"];
+    let s = sim(&d.join("sim"), &set);
+    let (child, info) = start(&d.join("run"), &set);
+    let digest = info["digest"].as_str().unwrap().to_string();
+    let players = info["players"].as_array().unwrap().clone();
+    let coord = info["coordinator"].as_str().unwrap().to_string();
+    let mut rng = qnash::core::rng::SplitMix64::new(0x6a7ba6e);
+    for p in &players {
+        let addr = p["listen"].as_str().unwrap();
+        let id = p["id"].as_u64().unwrap() as u32;
+        let mut junk = vec![0u8; 64];
+        rng.fill_bytes(&mut junk);
+        send_raw(addr, &junk);
+        let hello = |version, digest: &str, from, to| {
+            proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [1; 32], resume: 0 })
+        };
+        // Links are dialed by the lower id; player 1 has none below it, so its impostor dials the
+        // wrong way and is refused before any MAC.
+        let neighbour = if id == 1 { 2 } else { id - 1 };
+        send_raw(addr, &hello(PROTOCOL_VERSION + 1, &digest, neighbour, id));
+        send_raw(addr, &hello(PROTOCOL_VERSION, "not-the-digest", neighbour, id));
+        send_raw(addr, &hello(PROTOCOL_VERSION, &digest, neighbour, id % 5 + 1));
+        // A well-formed impostor: right version, digest and ids, but no secret for the MAC.
+        if let Ok(mut sck) = TcpStream::connect(addr) {
+            sck.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+            sck.write_all(&hello(PROTOCOL_VERSION, &digest, neighbour, id)).unwrap();
+            let mut len = [0u8; 4];
+            if sck.read_exact(&mut len).is_ok() {
+                let mut body = vec![0u8; proto::body_len(len).unwrap()];
+                sck.read_exact(&mut body).unwrap();
+                let _ = sck.write_all(&proto::encode(&LinkMsg::Response { mac: [0; 32], resync: None }));
+                let _ = sck.read(&mut body);
+            }
+        }
+    }
+    let mut junk = vec![0u8; 100];
+    rng.fill_bytes(&mut junk);
+    send_raw(&coord, &junk);
+    if let Ok(mut sck) = TcpStream::connect(&coord) {
+        sck.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let mut len = [0u8; 4];
+        sck.read_exact(&mut len).unwrap();
+        let mut body = vec![0u8; proto::body_len(len).unwrap()];
+        sck.read_exact(&mut body).unwrap();
+        assert!(matches!(proto::decode::<ToPlayer>(&body).unwrap(), ToPlayer::Challenge { .. }));
+        let reg = ToCoordinator::Register {
+            version: PROTOCOL_VERSION,
+            id: 1,
+            listen: "127.0.0.1:1".into(),
+            pid: 1,
+            nonce: [0; 32],
+            mac: [0; 32],
+        };
+        sck.write_all(&proto::encode(&reg)).unwrap();
+        let _ = sck.read(&mut body);
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = json(&d.join("run/summary.json"));
+    assert_eq!(s["final_states"], r["final_states"], "garbage changed the result");
+    let refused = &r["refused"];
+    assert!(refused["bad_handshakes"].as_u64().unwrap() > 4 * 5, "{refused}");
+    assert!(refused["auth_failures"].as_u64().unwrap() >= 4, "{refused}");
+    assert!(refused["coordinator_registrations"].as_u64().unwrap() >= 2, "{refused}");
+    let log = std::fs::read_to_string(d.join("run/logs/player-1.log")).unwrap();
+    assert!(log.contains("refused data connection") && log.contains("digest"), "refusals are logged");
+}
+
+/// Established TCP connections of `pid` whose far end is not `exclude_port`, from /proc.
+fn established_peers(pid: u32, exclude_port: u16) -> usize {
+    let inodes: std::collections::HashSet<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .unwrap()
+        .filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())
+        .filter_map(|l| l.to_str()?.strip_prefix("socket:[")?.strip_suffix(']').map(String::from))
+        .collect();
+    let tcp = std::fs::read_to_string(format!("/proc/{pid}/net/tcp")).unwrap();
+    tcp.lines()
+        .skip(1)
+        .filter(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let remote_port = u16::from_str_radix(f[2].rsplit(':').next().unwrap(), 16).unwrap();
+            f[3] == "01" && inodes.contains(f[9]) && remote_port != exclude_port
+        })
+        .count()
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.contains(") Z "))
+}
+
+#[test]
+fn peer_connections_follow_the_graph_and_sigterm_leaves_no_orphans() {
+    let d = tmpdir("net-sigterm");
+    // A star: the hub has degree 4, the leaves 1. Real time at 1x keeps it running.
+    let (child, info) = start(&d, &["--clock", "realtime", "--set", "graph.kind=\"star\""]);
+    let coord_port: u16 = info["coordinator"].as_str().unwrap().rsplit(':').next().unwrap().parse().unwrap();
+    let pids: Vec<u32> = info["players"].as_array().unwrap().iter().map(|p| p["pid"].as_u64().unwrap() as u32).collect();
+    for (i, &pid) in pids.iter().enumerate() {
+        let degree = if i == 0 { 4 } else { 1 };
+        assert_eq!(established_peers(pid, coord_port), degree, "player {} peer connections", i + 1);
+    }
+    // SAFETY: signalling the child we spawned.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("SIGTERM"), "{}", String::from_utf8_lossy(&out.stderr));
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while pids.iter().any(|&p| alive(p)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let left: Vec<u32> = pids.iter().copied().filter(|&p| alive(p)).collect();
+    assert!(left.is_empty(), "orphaned players: {left:?}");
+}
+
+#[test]
+fn a_killed_player_is_reported_with_its_exit_status() {
+    let d = tmpdir("net-kill");
+    let (child, info) = start(&d, &["--clock", "realtime"]);
+    let victim = info["players"][2]["pid"].as_u64().unwrap() as i32;
+    // SAFETY: signalling a player process of the run we spawned.
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    let started = Instant::now();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(started.elapsed() < Duration::from_secs(20), "the run hung after a player died");
+    assert!(err.contains("player 3"), "{err}");
+    assert!(err.contains("signal: 9"), "{err}");
+}
