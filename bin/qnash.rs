@@ -74,6 +74,22 @@ struct NetFlags {
     history: u32,
 }
 
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
+    Net {
+        #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
+        players: Vec<usize>,
+        #[arg(long, default_value_t = 2000)]
+        ticks: u64,
+        /// Where the generated scenarios and run outputs go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
 fn parse_reset(s: &str) -> Result<LinkReset, String> {
     let p: Vec<&str> = s.split(':').collect();
     let num = |v: &str| v.parse::<u64>().map_err(|_| format!("{s}: expected TICK:PLAYER:PEER"));
@@ -118,6 +134,11 @@ enum Cmd {
         /// Log here instead of stderr.
         #[arg(long)]
         log_file: Option<PathBuf>,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
     },
     /// The coordinator alone, for players launched elsewhere.
     Coordinator {
@@ -266,6 +287,16 @@ fn main() -> anyhow::Result<()> {
             if let Err(e) = rt.block_on(node::run(args)) {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");
+            }
+        }
+        Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json } } => {
+            let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("qnash-bench-{}", std::process::id())));
+            std::fs::create_dir_all(&dir)?;
+            let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                print!("{}", qnash::bench::table(&rows));
             }
         }
         Cmd::Coordinator { common, net, listen, addr_file, secret_file } => {

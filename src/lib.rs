@@ -13,12 +13,14 @@
 //!   [`net::transport`] alone owns sockets.
 //! - [`scenario`]: TOML loading, `--set` overrides and validation.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
+//! - [`bench`]: `qnash bench net`, networked against in-process ticks per second.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
 
 // Numeric kernels index several arrays with one loop variable; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]
 
 pub mod app;
+pub mod bench;
 pub mod core;
 pub mod net;
 pub mod player;

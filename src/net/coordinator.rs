@@ -48,6 +48,8 @@ pub struct CoordinatorConfig {
     pub progress: bool,
     /// Written once every player is ready: addresses and pids, for tests and operators.
     pub run_file: Option<PathBuf>,
+    /// When the launch began (before children were spawned), for the start-up time.
+    pub launched: Option<Instant>,
 }
 
 /// Everything a networked run measured.
@@ -156,7 +158,7 @@ impl Coordinator {
                 _ => return Err(CoordError::Timeout { what: "every player's links to come up".into() }),
             }
         }
-        let startup_seconds = started.elapsed().as_secs_f64();
+        let startup_seconds = cfg.launched.unwrap_or(started).elapsed().as_secs_f64();
         if let Some(path) = &cfg.run_file {
             let players: Vec<_> =
                 (0..big_n as usize).map(|i| serde_json::json!({ "id": i + 1, "pid": pids[i], "listen": addrs[i] })).collect();

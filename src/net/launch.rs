@@ -142,6 +142,7 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let secret_file = out.join(".secret");
     let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
 
+    let launched = std::time::Instant::now();
     let coord = Coordinator::bind("127.0.0.1:0").await.map_err(io("bind coordinator"))?;
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
@@ -177,6 +178,7 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
         resets: o.resets.clone(),
         progress: o.progress,
         run_file: Some(out.join("run.json")),
+        launched: Some(launched),
     };
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
     let coordinated = coord.run(cfg);
@@ -275,6 +277,7 @@ pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, LaunchError> {
         resets: Vec::new(),
         progress: o.progress,
         run_file: Some(out.join("run.json")),
+        launched: None,
     };
     let net = coord.run(cfg).await?;
     write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, true)

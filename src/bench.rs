@@ -1,0 +1,100 @@
+//! `qnash bench net`: lockstep ticks per second of N player processes against the in-process
+//! simulation of the same scenario, in one run, with start-up time and per-player peak RSS.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::core::ne;
+use crate::net::launch::{self, LaunchError, RunOptions};
+use crate::net::proto::ClockMode;
+use crate::scenario::Scenario;
+use crate::sim::simulate;
+
+/// A Cournot game of `players` firms on the ring: n = N, so a message has N symbols.
+pub fn ring_scenario(players: usize, ticks: u64) -> String {
+    let costs: Vec<String> = (0..players).map(|i| format!("{}", 1 + i % 3)).collect();
+    let zeros = vec!["0"; players].join(", ");
+    format!(
+        "name = \"bench-ring-{players}\"\n[game]\nkind = \"cournot\"\nplayers = {players}\nintercept = 20.0\nslope = 0.5\nmarginal_cost = [{}]\n\
+         [graph]\nkind = \"ring\"\n[init]\nactions = [{zeros}]\n[dynamics]\nalpha = 2.0\nepsilon = 2.0\n\
+         [quantizer]\nperiod = 0.1\nlevels = 2\nscale0 = 5.0\ndecay = 0.05\n[run]\nduration = {}\n",
+        costs.join(", "),
+        ticks as f64 * 0.1
+    )
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NetBenchRow {
+    pub players: usize,
+    pub ticks: u64,
+    pub sim_ticks_per_second: f64,
+    pub net_ticks_per_second: f64,
+    /// net / sim, from the same run.
+    pub ratio: f64,
+    pub startup_seconds: f64,
+    pub peak_rss_kb_max: u64,
+    pub peak_rss_kb_mean: f64,
+}
+
+pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBenchRow>, LaunchError> {
+    let mut rows = Vec::new();
+    for &players in sizes {
+        let text = ring_scenario(players, ticks);
+        let path: PathBuf = dir.join(format!("ring-{players}.toml"));
+        std::fs::write(&path, &text).map_err(|source| LaunchError::Io { what: format!("write {}", path.display()), source })?;
+        let sc = Scenario::from_str(&text, &path.display().to_string(), &[]).map_err(crate::app::AppError::from)?;
+        let eq = ne::solve(sc.game(), &sc.init[0]).map_err(crate::app::AppError::from)?;
+        let t0 = Instant::now();
+        let rec = simulate(&sc, &eq.ne, sc.mode, false);
+        let sim_tps = rec.ticks as f64 / t0.elapsed().as_secs_f64();
+        let opts = RunOptions {
+            scenario: Some(path),
+            overrides: Vec::new(),
+            clock: ClockMode::Lockstep,
+            time_scale: 1.0,
+            out: Some(dir.join(format!("run-{players}"))),
+            telemetry_every: 1,
+            history: 256,
+            resets: Vec::new(),
+            progress: false,
+        };
+        let s = launch::run(opts).await?;
+        let x = &s.extra;
+        let net_tps = x["ticks_per_wall_second"].as_f64().unwrap_or(0.0);
+        let rss: Vec<u64> = x["peak_rss_kb"].as_array().map(|a| a.iter().filter_map(|p| p[1].as_u64()).collect()).unwrap_or_default();
+        rows.push(NetBenchRow {
+            players,
+            ticks: rec.ticks,
+            sim_ticks_per_second: sim_tps,
+            net_ticks_per_second: net_tps,
+            ratio: net_tps / sim_tps,
+            startup_seconds: x["startup_seconds"].as_f64().unwrap_or(0.0),
+            peak_rss_kb_max: rss.iter().copied().max().unwrap_or(0),
+            peak_rss_kb_mean: rss.iter().sum::<u64>() as f64 / rss.len().max(1) as f64,
+        });
+    }
+    Ok(rows)
+}
+
+pub fn table(rows: &[NetBenchRow]) -> String {
+    let mut s = format!(
+        "{:>7} {:>6} {:>14} {:>14} {:>9} {:>10} {:>14} {:>14}\n",
+        "players", "ticks", "sim ticks/s", "net ticks/s", "net/sim", "startup s", "peak RSS max", "peak RSS mean"
+    );
+    for r in rows {
+        s += &format!(
+            "{:>7} {:>6} {:>14.0} {:>14.0} {:>9.5} {:>10.3} {:>11} KiB {:>10.0} KiB\n",
+            r.players,
+            r.ticks,
+            r.sim_ticks_per_second,
+            r.net_ticks_per_second,
+            r.ratio,
+            r.startup_seconds,
+            r.peak_rss_kb_max,
+            r.peak_rss_kb_mean
+        );
+    }
+    s
+}
