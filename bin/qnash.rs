@@ -72,6 +72,10 @@ struct NetFlags {
     /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
     #[arg(long, default_value_t = 256)]
     history: u32,
+    /// Real time: refresh every decoder at full precision after this many consecutive saturated
+    /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
+    #[arg(long, default_value_t = 3)]
+    refresh_after: u32,
 }
 
 #[derive(Subcommand)]
@@ -267,6 +271,7 @@ fn main() -> anyhow::Result<()> {
                 out: net.out,
                 telemetry_every: net.telemetry_every,
                 history: net.history,
+                refresh_after: net.refresh_after,
                 resets: reset_link,
                 progress: !quiet,
             };
@@ -310,6 +315,7 @@ fn main() -> anyhow::Result<()> {
                 out: net.out,
                 telemetry_every: net.telemetry_every,
                 history: net.history,
+                refresh_after: net.refresh_after,
                 secret_file,
                 progress: true,
             };

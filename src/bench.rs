@@ -57,6 +57,7 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
             out: Some(dir.join(format!("run-{players}"))),
             telemetry_every: 1,
             history: 256,
+            refresh_after: 3,
             resets: Vec::new(),
             progress: false,
         };

@@ -11,7 +11,7 @@
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
 //! - [`net`]: the networked system: players as processes over TCP, the coordinator, `qnash run`;
 //!   [`net::transport`] alone owns sockets.
-//! - [`scenario`]: TOML loading, `--set` overrides and validation.
+//! - [`scenario`]: TOML loading, `--set` overrides and validation; [`faults`]: the fault schedule.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
 //! - [`bench`]: `qnash bench net`, networked against in-process ticks per second.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
@@ -22,6 +22,7 @@
 pub mod app;
 pub mod bench;
 pub mod core;
+pub mod faults;
 pub mod net;
 pub mod player;
 pub mod record;

@@ -57,6 +57,8 @@ struct RawScenario {
     dynamics: RawDynamics,
     quantizer: RawQuantizer,
     run: RawRun,
+    #[serde(default)]
+    faults: Vec<crate::faults::RawFault>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -178,6 +180,8 @@ pub struct Scenario {
     pub decay: f64,
     pub duration: f64,
     pub mode: Mode,
+    /// The `[[faults]]` schedule, sorted by tick; executed by `qnash run`, ignored by `qnash sim`.
+    pub faults: Vec<crate::faults::Fault>,
 }
 
 /// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
@@ -348,6 +352,8 @@ impl Scenario {
         if duration / period > 1e8 {
             return Err(cx.err("run.duration", format!("{} ticks of T = {period} is more than 1e8", duration / period)));
         }
+        let ticks = (duration / period).round().max(1.0) as u64;
+        let faults = crate::faults::validate(raw.faults, &graph, period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
         Ok(Self {
             name: raw.name,
             description: raw.description,
@@ -366,6 +372,7 @@ impl Scenario {
             decay,
             duration,
             mode: raw.run.mode,
+            faults,
         })
     }
 

@@ -38,6 +38,7 @@ pub fn player_config(sc: &Scenario, id: usize, ne: &[f64], mode: Mode) -> Player
         substeps: substeps(sc),
         codec,
         ne: ne.to_vec(),
+        refresh_after: None,
     }
 }
 

@@ -35,10 +35,28 @@ pub struct Schedule {
     pub initial_levels: u32,
 }
 
+/// Where a stream's zoom-in started: s(k) = scale e^{-gamma (k - k0) T} for k >= k0. Every
+/// stream starts at (0, s0), the paper's schedule; a full-precision refresh after a fault may
+/// zoom back out by starting a new epoch, which decoders learn with the resync.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Epoch {
+    pub k0: u64,
+    pub scale: f64,
+}
+
 impl Schedule {
     /// s(k) = s0 e^{-gamma k T}. Every party computes it with this one expression.
     pub fn scale(&self, k: u64) -> f64 {
-        self.scale0 * (-(self.decay * self.period) * k as f64).exp()
+        self.scale_in(&self.origin(), k)
+    }
+
+    /// The paper's epoch: (0, s0).
+    pub fn origin(&self) -> Epoch {
+        Epoch { k0: 0, scale: self.scale0 }
+    }
+
+    pub fn scale_in(&self, e: &Epoch, k: u64) -> f64 {
+        e.scale * (-(self.decay * self.period) * k.saturating_sub(e.k0) as f64).exp()
     }
 
     pub fn levels_at(&self, k: u64) -> u32 {
@@ -61,6 +79,7 @@ impl Schedule {
 pub struct Encoder {
     xhat: Vec<f64>,
     next_k: u64,
+    epoch: Option<Epoch>,
 }
 
 /// What one encode produced.
@@ -73,7 +92,17 @@ pub struct Encoded {
 
 impl Encoder {
     pub fn new(n: usize) -> Self {
-        Self { xhat: vec![0.0; n], next_k: 0 }
+        Self { xhat: vec![0.0; n], next_k: 0, epoch: None }
+    }
+
+    /// An encoder resumed from its decoders' copy, for a player restarted after a crash.
+    pub fn resumed(xhat: Vec<f64>, next_k: u64, epoch: Epoch) -> Self {
+        Self { xhat, next_k, epoch: Some(epoch) }
+    }
+
+    /// The zoom-in epoch in force (the paper's unless a refresh started a new one).
+    pub fn epoch(&self, sched: &Schedule) -> Epoch {
+        self.epoch.unwrap_or_else(|| sched.origin())
     }
 
     pub fn xhat(&self) -> &[f64] {
@@ -84,9 +113,19 @@ impl Encoder {
         self.next_k
     }
 
+    /// x_hat := x exactly, and the zoom-in restarts at `scale` from here. The refresh takes a
+    /// stream position of its own, so every position still names one state (decoders must be
+    /// resynchronised to it).
+    pub fn refresh(&mut self, x: &[f64], scale: f64) {
+        self.xhat.copy_from_slice(x);
+        self.next_k += 1;
+        self.epoch = Some(Epoch { k0: self.next_k, scale });
+    }
+
     pub fn encode(&mut self, x: &[f64], sched: &Schedule) -> Encoded {
         let k = self.next_k;
-        let s = sched.scale(k);
+        let epoch = self.epoch(sched);
+        let s = sched.scale_in(&epoch, k);
         let levels = sched.levels_at(k);
         let mut saturations = 0;
         let symbols = x
@@ -98,7 +137,7 @@ impl Encoder {
                 quantize(v, levels)
             })
             .collect::<Vec<_>>();
-        apply(&mut self.xhat, k, &symbols, sched);
+        apply(&mut self.xhat, k, &symbols, s);
         self.next_k += 1;
         Encoded { k, symbols, saturations }
     }
@@ -109,16 +148,21 @@ impl Encoder {
 pub struct Decoder {
     xhat: Vec<f64>,
     next_k: u64,
+    epoch: Option<Epoch>,
 }
 
 impl Decoder {
     pub fn new(n: usize) -> Self {
-        Self { xhat: vec![0.0; n], next_k: 0 }
+        Self { xhat: vec![0.0; n], next_k: 0, epoch: None }
     }
 
-    /// A decoder resumed from a known x_hat (after a full-precision resync).
-    pub fn resumed(xhat: Vec<f64>, next_k: u64) -> Self {
-        Self { xhat, next_k }
+    /// A decoder resumed from a known x_hat and epoch (after a full-precision resync).
+    pub fn resumed(xhat: Vec<f64>, next_k: u64, epoch: Epoch) -> Self {
+        Self { xhat, next_k, epoch: Some(epoch) }
+    }
+
+    pub fn epoch(&self, sched: &Schedule) -> Epoch {
+        self.epoch.unwrap_or_else(|| sched.origin())
     }
 
     pub fn xhat(&self) -> &[f64] {
@@ -131,14 +175,14 @@ impl Decoder {
 
     pub fn apply(&mut self, symbols: &[i32], sched: &Schedule) -> u64 {
         let k = self.next_k;
-        apply(&mut self.xhat, k, symbols, sched);
+        let s = sched.scale_in(&self.epoch(sched), k);
+        apply(&mut self.xhat, k, symbols, s);
         self.next_k += 1;
         k
     }
 }
 
-fn apply(xhat: &mut [f64], k: u64, symbols: &[i32], sched: &Schedule) {
-    let s = sched.scale(k);
+fn apply(xhat: &mut [f64], k: u64, symbols: &[i32], s: f64) {
     for (h, &q) in xhat.iter_mut().zip(symbols) {
         *h = if k == 0 { s * q as f64 } else { *h + s * q as f64 };
     }

@@ -8,7 +8,7 @@ use std::process::{ExitStatus, Stdio};
 use thiserror::Error;
 use tokio::sync::mpsc;
 
-use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun};
+use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, ProcFault};
 use super::netreport;
 use super::proto::ClockMode;
 use crate::app::{default_out, write_run, AppError};
@@ -45,6 +45,7 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     pub telemetry_every: u64,
     pub history: u32,
+    pub refresh_after: u32,
     pub resets: Vec<LinkReset>,
     pub progress: bool,
 }
@@ -122,9 +123,94 @@ pub fn write_outputs(
             );
         }
         print!("{}", netreport::table(sc, net, clock));
+        print!("{}", netreport::fault_table(sc, net));
+        println!("  decoder agreement {}, lost {}, duplicated {}", x["decoder_agreement"], x["messages_lost"], x["messages_duplicated"]);
         println!("wrote {}", out.display());
     }
     Ok(summary)
+}
+
+type Exit = (u32, u32, std::io::Result<ExitStatus>);
+
+/// The children of one run, by player id, and the exits faults caused on purpose.
+struct Flock {
+    exe: PathBuf,
+    addr: String,
+    secret_file: PathBuf,
+    logs: PathBuf,
+    pids: std::collections::HashMap<u32, u32>,
+    expected: std::collections::HashSet<u32>,
+    exit_tx: mpsc::UnboundedSender<Exit>,
+    floods: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Flock {
+    fn spawn(&mut self, id: u32) -> Result<(), LaunchError> {
+        let mut child = spawn_player(&self.exe, id, &self.addr, &self.secret_file, &self.logs)?;
+        let pid = child.id().unwrap_or(0);
+        self.pids.insert(id, pid);
+        let tx = self.exit_tx.clone();
+        tokio::spawn(async move {
+            let st = child.wait().await;
+            let _ = tx.send((id, pid, st));
+        });
+        Ok(())
+    }
+
+    fn signal(&self, id: u32, sig: libc::c_int) -> Option<u32> {
+        let pid = *self.pids.get(&id)?;
+        // SAFETY: kill(2) on a child we spawned and still track.
+        unsafe {
+            libc::kill(pid as libc::pid_t, sig);
+        }
+        Some(pid)
+    }
+
+    fn all(&self) -> Vec<u32> {
+        self.pids.values().copied().collect()
+    }
+
+    /// Carries out a process fault; a kill schedules its restart on `respawn`.
+    fn execute(&mut self, f: ProcFault, respawn: &mpsc::UnboundedSender<u32>) -> Result<(), LaunchError> {
+        match f {
+            ProcFault::Kill { id, restart_after } => {
+                if let Some(pid) = self.signal(id, libc::SIGKILL) {
+                    self.expected.insert(pid);
+                    tracing::info!(id, pid, ?restart_after, "fault: SIGKILL, restart scheduled");
+                }
+                let tx = respawn.clone();
+                tokio::spawn(async move {
+                    tokio::time::sleep(restart_after).await;
+                    let _ = tx.send(id);
+                });
+            }
+            ProcFault::Pause { id, lasting } => {
+                if let Some(pid) = self.signal(id, libc::SIGSTOP) {
+                    tracing::info!(id, pid, ?lasting, "fault: SIGSTOP");
+                    tokio::spawn(async move {
+                        tokio::time::sleep(lasting).await;
+                        // SAFETY: SIGCONT to the child we stopped; ESRCH at worst.
+                        unsafe {
+                            libc::kill(pid as libc::pid_t, libc::SIGCONT);
+                        }
+                    });
+                }
+            }
+            ProcFault::Garbage { id, addr, digest, connections, seed, neighbour } => {
+                let floods = self.floods.clone();
+                floods.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                tokio::spawn(async move {
+                    let made = super::garbage::flood(addr, digest, id, neighbour, connections, seed).await;
+                    tracing::info!(id, made, "garbage flood done");
+                    floods.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+                });
+            }
+            ProcFault::OsCut { i, j, .. } => {
+                return Err(LaunchError::Usage(format!("os-partition of [{i}, {j}] needs qnash run --netns (root, ip, nft)")));
+            }
+        }
+        Ok(())
+    }
 }
 
 pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
@@ -147,38 +233,42 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
     let big_n = sc.graph.players() as u32;
-    let (exit_tx, mut exits) = mpsc::unbounded_channel::<(u32, u32, std::io::Result<ExitStatus>)>();
-    let mut pids = Vec::new();
+    let (exit_tx, mut exits) = mpsc::unbounded_channel::<Exit>();
+    let floods = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut flock = Flock {
+        exe,
+        addr: addr.clone(),
+        secret_file,
+        logs,
+        pids: Default::default(),
+        expected: Default::default(),
+        exit_tx,
+        floods: floods.clone(),
+    };
     for id in 1..=big_n {
-        let mut child = match spawn_player(&exe, id, &addr, &secret_file, &logs) {
-            Ok(c) => c,
-            Err(e) => {
-                kill_all(&pids);
-                return Err(e);
-            }
-        };
-        let pid = child.id().unwrap_or(0);
-        pids.push(pid);
-        let tx = exit_tx.clone();
-        tokio::spawn(async move {
-            let st = child.wait().await;
-            let _ = tx.send((id, pid, st));
-        });
+        if let Err(e) = flock.spawn(id) {
+            kill_all(&flock.all());
+            return Err(e);
+        }
     }
-    drop(exit_tx);
-    tracing::info!(%addr, ?pids, "coordinator up, players spawned");
+    tracing::info!(%addr, pids = ?flock.all(), "coordinator up, players spawned");
 
+    let (proc_tx, mut proc_rx) = mpsc::unbounded_channel();
+    let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<u32>();
     let cfg = CoordinatorConfig {
         scenario: sc.clone(),
         clock: o.clock,
         time_scale: o.time_scale,
         telemetry_every: o.telemetry_every,
         history: o.history,
+        refresh_after: o.refresh_after,
         secret,
         resets: o.resets.clone(),
         progress: o.progress,
         run_file: Some(out.join("run.json")),
         launched: Some(launched),
+        proc_faults: Some(proc_tx),
+        pending_floods: floods,
     };
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
     let coordinated = coord.run(cfg);
@@ -186,7 +276,15 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let result = loop {
         tokio::select! {
             r = &mut coordinated => break r.map_err(LaunchError::from),
+            f = proc_rx.recv() => if let Some(f) = f {
+                if let Err(e) = flock.execute(f, &respawn_tx) { break Err(e); }
+            },
+            id = respawn_rx.recv() => if let Some(id) = id {
+                tracing::info!(id, "fault: restarting player");
+                if let Err(e) = flock.spawn(id) { break Err(e); }
+            },
             e = exits.recv() => match e {
+                Some((_, pid, _)) if flock.expected.remove(&pid) => {}
                 Some((id, pid, Ok(st))) if !st.success() => break Err(LaunchError::PlayerDied { id, pid, status: st.to_string() }),
                 Some((id, pid, Err(err))) => break Err(LaunchError::PlayerDied { id, pid, status: err.to_string() }),
                 // A clean exit is a player that already sent its final report.
@@ -203,7 +301,7 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
             let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(2);
             let mut died = None;
             while let Ok(Some((eid, pid, st))) = tokio::time::timeout_at(deadline, exits.recv()).await {
-                if eid == id {
+                if eid == id && !flock.expected.contains(&pid) {
                     died = Some(LaunchError::PlayerDied { id, pid, status: st.map_or_else(|e| e.to_string(), |s| s.to_string()) });
                     break;
                 }
@@ -215,14 +313,14 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let net = match result {
         Ok(net) => net,
         Err(e) => {
-            kill_all(&pids);
+            kill_all(&flock.all());
             tracing::error!("{e}");
             return Err(e);
         }
     };
     // Players exit once the coordinator hangs up; give them a moment, then make sure.
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(10);
-    let mut running = pids.clone();
+    let mut running = flock.all();
     while !running.is_empty() {
         match tokio::time::timeout_at(deadline, exits.recv()).await {
             Ok(Some((_, pid, _))) => running.retain(|p| *p != pid),
@@ -243,6 +341,7 @@ pub struct CoordinatorOptions {
     pub out: Option<PathBuf>,
     pub telemetry_every: u64,
     pub history: u32,
+    pub refresh_after: u32,
     pub secret_file: Option<PathBuf>,
     pub progress: bool,
 }
@@ -273,11 +372,14 @@ pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, LaunchError> {
         time_scale: o.time_scale,
         telemetry_every: o.telemetry_every,
         history: o.history,
+        refresh_after: o.refresh_after,
         secret,
         resets: Vec::new(),
         progress: o.progress,
         run_file: Some(out.join("run.json")),
         launched: None,
+        proc_faults: None,
+        pending_floods: Default::default(),
     };
     let net = coord.run(cfg).await?;
     write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, true)

@@ -7,6 +7,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use tokio::time::Instant;
+
 use tokio::sync::mpsc;
 
 use super::proto::{self, LinkMsg, LinkReport, Nonce, Resync, PROTOCOL_VERSION};
@@ -19,10 +21,21 @@ const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 /// A frame handed to every link, with the sender's x_hat after it (for a resync).
 #[derive(Debug, Clone)]
 pub struct OutFrame {
+    /// Stream position of this frame.
     pub k: u64,
+    /// Stream position after it: k + 1, or k + 2 when the sender refreshed x_hat at full
+    /// precision after it (the peer must then be resynchronised).
+    pub next_k: u64,
     pub bytes: Arc<[u8]>,
     pub payload_bits: u64,
-    pub xhat: Arc<[f64]>,
+    /// The sender's stream state after this frame, for resyncing a peer.
+    pub state: Arc<Resync>,
+}
+
+impl OutFrame {
+    fn refresh(&self) -> bool {
+        self.next_k > self.k + 1
+    }
 }
 
 #[derive(Debug)]
@@ -33,10 +46,17 @@ pub enum LinkEvent {
     Down { peer: u32, reason: String },
 }
 
-#[derive(Debug, Clone, Copy)]
+/// Commands from the node, including the transport's fault layer.
+#[derive(Debug, Clone)]
 pub enum LinkCmd {
     /// Close the current connection (the dialer reconnects).
     Reset,
+    /// Fault layer: close the link and refuse it for this long, then repair it.
+    Cut(Duration),
+    /// Fault layer: hold every outgoing frame this long, for this long.
+    Delay { hold: Duration, lasting: Duration },
+    /// The peer restarted and listens here now.
+    Redirect(String),
     /// The run is ending: a peer hanging up is now expected, not a fault to repair.
     Finishing,
 }
@@ -49,11 +69,15 @@ pub struct Refusals {
 }
 
 /// A connection that passed the acceptor's first checks, waiting for its link to finish it.
+/// An authenticated connection, handed to its link to finish.
 pub struct Accepted {
     reader: Reader,
     writer: Writer,
-    nonce: Nonce,
+    /// The next k the dialer expects from us.
     resume: u64,
+    /// The resume point we announced in the Challenge.
+    announced: u64,
+    incoming: Option<Resync>,
 }
 
 pub struct LinkSpec {
@@ -65,6 +89,19 @@ pub struct LinkSpec {
     pub digest: String,
     pub codec: LinkCodec,
     pub history: usize,
+    /// Where the streams stand when the link starts: zero for a fresh run, the neighbours'
+    /// state for a player restarted after a kill.
+    pub start: LinkStart,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct LinkStart {
+    /// The next k this end expects from the peer.
+    pub recv_next: u64,
+    /// Frames this end's stream already holds (sent by an earlier incarnation).
+    pub produced: u64,
+    /// The stream state after frame produced - 1, for resyncing a peer that lags.
+    pub latest: Option<Resync>,
 }
 
 impl LinkSpec {
@@ -77,8 +114,10 @@ impl LinkSpec {
 struct Outbox {
     history: VecDeque<OutFrame>,
     produced: u64,
-    latest: Option<Arc<[f64]>>,
+    latest: Option<Arc<Resync>>,
     cap: usize,
+    /// A refresh the peer has not been given yet: its decoder state cannot follow from frames.
+    refresh_pending: bool,
 }
 
 enum Plan {
@@ -89,8 +128,14 @@ enum Plan {
 
 impl Outbox {
     fn push(&mut self, f: OutFrame) {
-        self.produced = f.k + 1;
-        self.latest = Some(f.xhat.clone());
+        self.produced = f.next_k;
+        self.latest = Some(f.state.clone());
+        if f.refresh() {
+            // Frames before a refresh cannot rebuild the refreshed state: only a resync can.
+            self.history.clear();
+            self.refresh_pending = true;
+            return;
+        }
         self.history.push_back(f);
         while self.history.len() > self.cap {
             self.history.pop_front();
@@ -101,14 +146,16 @@ impl Outbox {
         if resume > self.produced {
             return Err(format!("peer resumes at k = {resume}, but only {} frames exist", self.produced));
         }
+        if self.refresh_pending {
+            return Ok(Plan::Resync(self.latest.as_deref().expect("a refresh follows a frame").clone()));
+        }
         if resume == self.produced {
             return Ok(Plan::Nothing);
         }
         if self.history.front().is_some_and(|f| f.k <= resume) {
             return Ok(Plan::Replay(resume));
         }
-        let xhat = self.latest.as_ref().expect("frames were produced").to_vec();
-        Ok(Plan::Resync(Resync { next_k: self.produced, xhat }))
+        Ok(Plan::Resync(self.latest.as_deref().expect("frames were produced").clone()))
     }
 }
 
@@ -117,47 +164,99 @@ fn ids(me: u32, peer: u32, dialer: bool) -> ([u8; 4], [u8; 4]) {
     (from.to_be_bytes(), to.to_be_bytes())
 }
 
-/// Accepts data connections, checks version, digest and ids, and routes each to its link.
+/// Where the acceptor routes an authenticated connection, and the resume point it announces.
+pub struct Route {
+    pub tx: mpsc::Sender<Accepted>,
+    pub recv_next: Arc<AtomicU64>,
+}
+
+/// Accepts data connections and runs the acceptor's side of the handshake up to and including
+/// the MAC check, so that nothing unauthenticated ever reaches (or stalls) a link: version,
+/// digest, ids and the dialer's HMAC are checked here, and failures are refused and counted.
 pub async fn accept_loop(
     listener: Listener,
     me: u32,
     digest: String,
-    routes: HashMap<u32, mpsc::Sender<Accepted>>,
+    secret: Arc<[u8]>,
+    routes: HashMap<u32, Route>,
     refusals: Arc<Refusals>,
 ) {
     let routes = Arc::new(routes);
     loop {
-        let Ok((mut r, mut w, addr)) = listener.accept().await else { continue };
-        let (routes, digest, refusals) = (routes.clone(), digest.clone(), refusals.clone());
+        let Ok((r, w, addr)) = listener.accept().await else { continue };
+        let (routes, digest, refusals, secret) = (routes.clone(), digest.clone(), refusals.clone(), secret.clone());
         tokio::spawn(async move {
-            let refuse = |reason: String| {
-                refusals.bad_handshakes.fetch_add(1, Ordering::Relaxed);
+            if let Err((mut w, reason, auth)) = authenticate(r, w, me, &digest, &secret, &routes).await {
+                let counter = if auth { &refusals.auth_failures } else { &refusals.bad_handshakes };
+                counter.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(%addr, %reason, "refused data connection");
-                reason
-            };
-            let reason = match r.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await {
-                Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
-                    if version != PROTOCOL_VERSION {
-                        refuse(format!("protocol version {version}, this player speaks {PROTOCOL_VERSION}"))
-                    } else if d != digest {
-                        refuse(format!("scenario digest {d} is not this run's {digest}"))
-                    } else if to != me {
-                        refuse(format!("hello addressed to player {to}, this is player {me}"))
-                    } else if from > me && routes.contains_key(&from) {
-                        refuse(format!("player {from} has the higher id and must accept, not dial, player {me}"))
-                    } else if let Some(route) = routes.get(&from) {
-                        let _ = route.send(Accepted { reader: r, writer: w, nonce, resume }).await;
-                        return;
-                    } else {
-                        refuse(format!("player {from} is not a neighbour of player {me}"))
-                    }
-                }
-                Ok(other) => refuse(format!("expected Hello, got {other:?}")),
-                Err(e) => refuse(format!("bad handshake: {e}")),
-            };
-            let _ = w.send(&LinkMsg::Refused { reason }).await;
+                let _ = w.send(&LinkMsg::Refused { reason }).await;
+            }
         });
     }
+}
+
+type Refusal = (Writer, String, bool);
+
+async fn authenticate(
+    mut r: Reader,
+    mut w: Writer,
+    me: u32,
+    digest: &str,
+    secret: &[u8],
+    routes: &HashMap<u32, Route>,
+) -> Result<(), Refusal> {
+    let (from, nonce, resume) = match r.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await {
+        Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
+            let bad = |why: String| Err::<(), String>(why);
+            let check = if version != PROTOCOL_VERSION {
+                bad(format!("protocol version {version}, this player speaks {PROTOCOL_VERSION}"))
+            } else if d != digest {
+                bad(format!("scenario digest {d} is not this run's {digest}"))
+            } else if to != me {
+                bad(format!("hello addressed to player {to}, this is player {me}"))
+            } else if !routes.contains_key(&from) {
+                bad(format!("player {from} is not a neighbour of player {me}"))
+            } else if from > me {
+                bad(format!("player {from} has the higher id and must accept, not dial, player {me}"))
+            } else {
+                Ok(())
+            };
+            if let Err(why) = check {
+                return Err((w, why, false));
+            }
+            (from, nonce, resume)
+        }
+        Ok(other) => return Err((w, format!("expected Hello, got {other:?}"), false)),
+        Err(e) => return Err((w, format!("bad handshake: {e}"), false)),
+    };
+    let route = &routes[&from];
+    let (f, t) = ids(me, from, false);
+    let nonce_a: Nonce = random_bytes();
+    let mac = proto::mac(secret, "acceptor", &proto::link_fields(&nonce, digest, &f, &t));
+    let announced = route.recv_next.load(Ordering::SeqCst);
+    if w.send(&LinkMsg::Challenge { nonce: nonce_a, mac, resume: announced }).await.is_err() {
+        return Ok(());
+    }
+    match r.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await {
+        Ok(LinkMsg::Response { mac, resync }) => {
+            if !proto::verify(secret, "dialer", &proto::link_fields(&nonce_a, digest, &f, &t), &mac) {
+                return Err((w, format!("connection claiming to be player {from} failed HMAC authentication"), true));
+            }
+            let _ = route.tx.send(Accepted { reader: r, writer: w, resume, announced, incoming: resync }).await;
+            Ok(())
+        }
+        Ok(other) => Err((w, format!("expected Response, got {other:?}"), false)),
+        Err(e) => Err((w, format!("bad handshake: {e}"), false)),
+    }
+}
+
+enum Attempt {
+    Connected(Conn),
+    /// A command (reset, cut) ended the attempt; go round again.
+    Interrupted,
+    /// The run is over.
+    Over,
 }
 
 struct Conn {
@@ -176,15 +275,21 @@ pub struct Link {
     report: Arc<Mutex<LinkReport>>,
     refusals: Arc<Refusals>,
     outbox: Outbox,
-    /// The next k this end expects from the peer: its resume point.
+    /// The next k this end expects from the peer: its resume point (shared with the acceptor).
     recv_next: u64,
+    shared_next: Arc<AtomicU64>,
     tcp_total: TcpCounters,
     finishing: bool,
+    cut_until: Option<Instant>,
+    delay: Option<(Duration, Instant)>,
+    /// Frames held by the delay fault: (due, bytes), in order.
+    held: VecDeque<(Instant, Arc<[u8]>)>,
 }
 
 pub struct LinkHandles {
     pub out: mpsc::UnboundedSender<OutFrame>,
     pub accepted: mpsc::Sender<Accepted>,
+    pub recv_next: Arc<AtomicU64>,
     pub cmds: mpsc::UnboundedSender<LinkCmd>,
     pub report: Arc<Mutex<LinkReport>>,
 }
@@ -195,7 +300,15 @@ impl Link {
         let (acc_tx, accepted) = mpsc::channel(8);
         let (cmd_tx, cmds) = mpsc::unbounded_channel();
         let report = Arc::new(Mutex::new(LinkReport { peer: spec.peer, ..Default::default() }));
-        let outbox = Outbox { history: VecDeque::new(), produced: 0, latest: None, cap: spec.history };
+        let outbox = Outbox {
+            history: VecDeque::new(),
+            produced: spec.start.produced,
+            latest: spec.start.latest.clone().map(Arc::new),
+            cap: spec.history,
+            refresh_pending: false,
+        };
+        let recv_next = spec.start.recv_next;
+        let shared_next = Arc::new(AtomicU64::new(recv_next));
         let link = Self {
             spec,
             out,
@@ -205,11 +318,15 @@ impl Link {
             report: report.clone(),
             refusals,
             outbox,
-            recv_next: 0,
+            recv_next,
+            shared_next: shared_next.clone(),
             tcp_total: TcpCounters::default(),
             finishing: false,
+            cut_until: None,
+            delay: None,
+            held: VecDeque::new(),
         };
-        (link, LinkHandles { out: out_tx, accepted: acc_tx, cmds: cmd_tx, report })
+        (link, LinkHandles { out: out_tx, accepted: acc_tx, recv_next: shared_next, cmds: cmd_tx, report })
     }
 
     fn push(&mut self, f: OutFrame) {
@@ -228,8 +345,15 @@ impl Link {
     pub async fn run(mut self) {
         let mut attempt = 0u32;
         loop {
+            if !self.sit_out_cut().await {
+                break;
+            }
             let conn = if self.spec.dialer() { self.dial(&mut attempt).await } else { self.wait_accept().await };
-            let Some(conn) = conn else { break };
+            let conn = match conn {
+                Attempt::Connected(c) => c,
+                Attempt::Interrupted => continue,
+                Attempt::Over => break,
+            };
             attempt = 0;
             let end = self.stream(conn).await;
             match end {
@@ -240,37 +364,100 @@ impl Link {
                 }
             }
         }
-        self.report.lock().expect("report lock").tcp_bytes_sent = self.tcp_total.bytes_sent;
-        self.report.lock().expect("report lock").tcp_segs_out = self.tcp_total.segs_out;
+        let mut r = self.report.lock().expect("report lock");
+        r.tcp_bytes_sent = self.tcp_total.bytes_sent;
+        r.tcp_segs_out = self.tcp_total.segs_out;
     }
 
-    /// Dials with backoff until a handshake succeeds; None when the run is over.
-    async fn dial(&mut self, attempt: &mut u32) -> Option<Conn> {
+    /// Applies a command; true when it interrupts the current connection or attempt.
+    fn command(&mut self, cmd: LinkCmd) -> bool {
+        match cmd {
+            LinkCmd::Reset => true,
+            LinkCmd::Cut(d) => {
+                tracing::warn!(peer = self.spec.peer, ?d, "fault layer: link cut");
+                self.cut_until = Some(Instant::now() + d);
+                true
+            }
+            LinkCmd::Delay { hold, lasting } => {
+                tracing::warn!(peer = self.spec.peer, ?hold, ?lasting, "fault layer: delaying every frame");
+                self.delay = Some((hold, Instant::now() + lasting));
+                false
+            }
+            LinkCmd::Redirect(addr) => {
+                tracing::info!(peer = self.spec.peer, %addr, "peer moved");
+                self.spec.peer_addr = addr;
+                false
+            }
+            LinkCmd::Finishing => {
+                self.finishing = true;
+                false
+            }
+        }
+    }
+
+    /// While the link is cut: keep collecting frames, refuse the peer, obey commands. False when
+    /// the run ended meanwhile.
+    async fn sit_out_cut(&mut self) -> bool {
+        while let Some(until) = self.cut_until {
+            if Instant::now() >= until {
+                self.cut_until = None;
+                tracing::info!(peer = self.spec.peer, "fault layer: link repaired");
+                break;
+            }
+            tokio::select! {
+                f = self.out.recv() => match f { Some(f) => self.push(f), None => return false },
+                c = self.cmds.recv() => if let Some(c) = c { self.command(c); },
+                a = self.accepted.recv() => if let Some(mut a) = a {
+                    let _ = a.writer.send(&LinkMsg::Refused { reason: "link partitioned (fault layer)".into() }).await;
+                },
+                _ = tokio::time::sleep_until(until) => {}
+            }
+        }
+        true
+    }
+
+    /// Dials with backoff until a handshake succeeds. Frames and commands that arrive while it
+    /// waits are handled without restarting the wait (frames come every tick, faster than the
+    /// backoff, and must not postpone the dial forever).
+    async fn dial(&mut self, attempt: &mut u32) -> Attempt {
         loop {
-            let delay = Duration::from_millis((10u64 << (*attempt).min(6)).min(500));
             if *attempt > 0 {
-                tokio::select! {
-                    f = self.out.recv() => match f { Some(f) => { self.push(f); continue; } None => return None },
-                    _ = tokio::time::sleep(delay) => {}
+                let until = Instant::now() + Duration::from_millis((10u64 << (*attempt).min(6)).min(500));
+                loop {
+                    tokio::select! {
+                        f = self.out.recv() => match f { Some(f) => self.push(f), None => return Attempt::Over },
+                        c = self.cmds.recv() => if let Some(c) = c {
+                            let redirect = matches!(c, LinkCmd::Redirect(_));
+                            if self.command(c) {
+                                return Attempt::Interrupted;
+                            }
+                            // The peer is back at a new address: dial it now.
+                            if redirect {
+                                break;
+                            }
+                        },
+                        _ = tokio::time::sleep_until(until) => break,
+                    }
                 }
             }
             *attempt += 1;
             let Ok((reader, writer)) = transport::connect(&self.spec.peer_addr).await else { continue };
             match self.dialer_handshake(reader, writer).await {
-                Ok(c) => return Some(c),
+                Ok(c) => return Attempt::Connected(c),
                 Err(e) => tracing::warn!(peer = self.spec.peer, "link handshake failed: {e}"),
             }
         }
     }
 
-    async fn wait_accept(&mut self) -> Option<Conn> {
+    async fn wait_accept(&mut self) -> Attempt {
         loop {
             tokio::select! {
-                f = self.out.recv() => match f { Some(f) => self.push(f), None => return None },
+                f = self.out.recv() => match f { Some(f) => self.push(f), None => return Attempt::Over },
+                c = self.cmds.recv() => if let Some(c) = c { if self.command(c) { return Attempt::Interrupted; } },
                 a = self.accepted.recv() => {
-                    let a = a?;
+                    let Some(a) = a else { return Attempt::Over };
                     match self.acceptor_handshake(a).await {
-                        Ok(c) => return Some(c),
+                        Ok(c) => return Attempt::Connected(c),
                         Err(e) => tracing::warn!(peer = self.spec.peer, "link handshake failed: {e}"),
                     }
                 }
@@ -329,27 +516,23 @@ impl Link {
     }
 
     async fn acceptor_handshake(&mut self, a: Accepted) -> Result<Conn, String> {
-        let Accepted { mut reader, mut writer, nonce, resume } = a;
-        let s = &self.spec;
-        let (from, to) = ids(s.me, s.peer, false);
-        let nonce_a: Nonce = random_bytes();
-        let mac = proto::mac(&s.secret, "acceptor", &proto::link_fields(&nonce, &s.digest, &from, &to));
-        writer.send(&LinkMsg::Challenge { nonce: nonce_a, mac, resume: self.recv_next }).await.map_err(|e| e.to_string())?;
-        let incoming = match reader.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await.map_err(|e| e.to_string())? {
-            LinkMsg::Response { mac, resync } => {
-                if !proto::verify(&s.secret, "dialer", &proto::link_fields(&nonce_a, &s.digest, &from, &to), &mac) {
-                    let why = self.auth_failed(&format!("connection claiming to be player {}", s.peer));
-                    let _ = writer.send(&LinkMsg::Refused { reason: why.clone() }).await;
-                    return Err(why);
-                }
-                resync
-            }
-            other => return Err(format!("expected Response, got {other:?}")),
-        };
+        let Accepted { reader, mut writer, resume, announced, incoming } = a;
         let (resync, replay) = self.resync_for(resume)?;
         let sent_resync = resync.as_ref().map(|r| r.xhat.len());
         writer.send(&LinkMsg::Accept { resync }).await.map_err(|e| e.to_string())?;
-        self.established(reader, writer, incoming, replay, sent_resync).await
+        // Frames read from the old connection after the Challenge went out start the new stream
+        // too: read past them, so each frame is applied once.
+        let dup = if incoming.is_none() { self.recv_next.saturating_sub(announced) } else { 0 };
+        let mut c = self.established(reader, writer, incoming, replay, sent_resync).await?;
+        for i in 0..dup {
+            let len = self.spec.codec.frame_len(announced + i);
+            tokio::time::timeout(HANDSHAKE_TIMEOUT, c.reader.frame(len))
+                .await
+                .map_err(|_| "replayed frame did not come".to_string())?
+                .map_err(|e| e.to_string())?;
+        }
+        self.report.lock().expect("report lock").frames_received_twice += dup;
+        Ok(c)
     }
 
     /// After a successful handshake: apply an incoming resync, replay what the peer missed.
@@ -372,6 +555,7 @@ impl Link {
                 ));
             }
             self.recv_next = r.next_k;
+            self.shared_next.store(r.next_k, Ordering::SeqCst);
             self.report.lock().expect("report lock").resyncs_received += 1;
             let _ = self.events.send(LinkEvent::Resync { peer: self.spec.peer, resync: r });
         }
@@ -391,6 +575,7 @@ impl Link {
             match sent_resync {
                 // A resync travels inside the handshake: count its values as resync, the rest as handshake.
                 Some(n) => {
+                    self.outbox.refresh_pending = false;
                     rep.resyncs_sent += 1;
                     rep.resync_bytes += 8 * n as u64 + 10;
                     rep.handshake_bytes += handshake.saturating_sub(8 * n as u64 + 10);
@@ -411,35 +596,60 @@ impl Link {
 
     /// Streams until the run ends (Ok) or the connection breaks (Err with the reason).
     async fn stream(&mut self, mut c: Conn) -> Result<(), String> {
+        // Frames still held by a delay belong to the old connection; replay covers them.
+        self.held.clear();
         let result = loop {
+            let next_due = self.held.front().map(|h| h.0);
             tokio::select! {
-                cmd = self.cmds.recv() => match cmd {
-                    Some(LinkCmd::Reset) => break Err("reset by command".to_string()),
-                    Some(LinkCmd::Finishing) => self.finishing = true,
-                    None => {}
-                },
+                cmd = self.cmds.recv() => {
+                    if let Some(cmd) = cmd {
+                        if self.command(cmd) {
+                            break Err("closed by command or fault layer".to_string());
+                        }
+                    }
+                }
                 a = self.accepted.recv(), if !self.spec.dialer() => {
                     // The dialer came back on a new connection: the old one is dead to it.
                     let Some(a) = a else { continue };
                     self.fold_tcp(&c);
+                    self.held.clear();
                     match self.acceptor_handshake(a).await {
                         Ok(next) => c = next,
-                        Err(e) => break Err(e),
+                        Err(e) => break Err(format!("reconnection failed: {e}")),
+                    }
+                }
+                _ = tokio::time::sleep_until(next_due.unwrap_or_else(Instant::now)), if next_due.is_some() => {
+                    let (_, bytes) = self.held.pop_front().expect("a held frame is due");
+                    if let Err(e) = self.write_frame(&mut c, &bytes).await {
+                        break Err(e);
                     }
                 }
                 f = self.out.recv() => {
                     let Some(f) = f else { break Ok(()) };
                     let bytes = f.bytes.clone();
+                    let refresh = f.refresh();
                     self.push(f);
-                    if let Err(e) = c.writer.raw(&bytes).await {
-                        break Err(format!("write: {e}"));
+                    if refresh {
+                        // Reconnect so the handshake carries the full-precision state.
+                        break Err("refreshing the peer's decoder at full precision".to_string());
                     }
-                    self.report.lock().expect("report lock").wire_frame_bytes += bytes.len() as u64;
+                    let now = Instant::now();
+                    match self.delay {
+                        Some((hold, until)) if now < until => self.held.push_back((now + hold, bytes)),
+                        // Order is kept: nothing overtakes a frame still held.
+                        _ if !self.held.is_empty() => self.held.push_back((now, bytes)),
+                        _ => {
+                            if let Err(e) = self.write_frame(&mut c, &bytes).await {
+                                break Err(e);
+                            }
+                        }
+                    }
                 }
                 r = c.reader.frame(self.spec.codec.frame_len(self.recv_next)) => match r {
                     Ok(bytes) => {
                         let k = self.recv_next;
                         self.recv_next += 1;
+                        self.shared_next.store(self.recv_next, Ordering::SeqCst);
                         self.report.lock().expect("report lock").frames_received += 1;
                         let _ = self.events.send(LinkEvent::Frame { peer: self.spec.peer, k, bytes });
                     }
@@ -451,6 +661,12 @@ impl Link {
         self.fold_tcp(&c);
         c.writer.shutdown().await;
         result
+    }
+
+    async fn write_frame(&mut self, c: &mut Conn, bytes: &[u8]) -> Result<(), String> {
+        c.writer.raw(bytes).await.map_err(|e| format!("write: {e}"))?;
+        self.report.lock().expect("report lock").wire_frame_bytes += bytes.len() as u64;
+        Ok(())
     }
 
     fn fold_tcp(&mut self, c: &Conn) {

@@ -8,7 +8,9 @@
 //! - [`coordinator`]: registration, the clock, telemetry, results;
 //! - [`launch`]: `qnash run`, which is the coordinator plus N `qnash player` children.
 
+pub mod audit;
 pub mod coordinator;
+pub mod garbage;
 pub mod launch;
 pub mod link;
 pub mod netreport;

@@ -4,6 +4,7 @@
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 
+use super::audit;
 use super::coordinator::NetRun;
 use super::proto::ClockMode;
 use crate::core::codec::Packer;
@@ -31,7 +32,10 @@ pub struct EdgeFigures {
     pub replayed: u64,
     pub resyncs: u64,
     pub overhead_bits: u64,
-    /// Audit, counted at the receiver `to`.
+    /// Audit. `sent` is the sender's stream position at the end (every frame it ever produced,
+    /// across restarts); `applied`, `duplicated` and `late` are counted at the receiver `to`;
+    /// `lost` is what the receiver's copy lacks at the end plus any gap it detected.
+    pub sent: u64,
     pub applied: u64,
     pub duplicated: u64,
     pub lost: u64,
@@ -58,8 +62,11 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
     for f in &net.finals {
         for l in &f.links {
             let rx = net.finals.iter().find(|g| g.id == l.peer).and_then(|g| g.links.iter().find(|m| m.peer == f.id));
-            let (applied, dup, skipped, late) =
-                rx.map_or((0, 0, 0, 0), |m| (m.frames_applied, m.frames_duplicated, m.frames_skipped_by_resync, m.late_frames));
+            let (applied, dup, gaps, late) =
+                rx.map_or((0, 0, 0, 0), |m| (m.frames_applied, m.frames_duplicated, m.frames_out_of_order, m.late_frames));
+            let sent = f.own.next_k;
+            let held =
+                net.finals.iter().find(|g| g.id == l.peer).and_then(|g| g.copies.iter().find(|c| c.0 == f.id)).map_or(0, |c| c.1.next_k);
             let overhead = 8 * (l.handshake_bytes + l.replay_bytes + l.resync_bytes);
             out.push(EdgeFigures {
                 from: f.id,
@@ -78,9 +85,10 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
                 replayed: l.frames_replayed,
                 resyncs: l.resyncs_sent,
                 overhead_bits: overhead,
+                sent,
                 applied,
                 duplicated: dup,
-                lost: l.frames_queued.saturating_sub(applied + skipped),
+                lost: sent.saturating_sub(held) + gaps,
                 late,
             });
         }
@@ -120,7 +128,7 @@ pub fn fields(sc: &Scenario, net: &NetRun, clock: ClockMode, time_scale: f64) ->
         json!({ "handshake": handshake, "replay": replay, "resync": resync, "total": handshake + replay + resync }),
     );
     m.insert("telemetry_bytes".into(), json!(fin.iter().map(|f| f.telemetry_bytes).sum::<u64>()));
-    m.insert("messages_sent".into(), json!(sum(&|x| x.messages)));
+    m.insert("messages_sent".into(), json!(sum(&|x| x.sent)));
     m.insert("messages_applied".into(), json!(sum(&|x| x.applied)));
     m.insert("messages_replayed".into(), json!(sum(&|x| x.replayed)));
     m.insert("messages_duplicated".into(), json!(sum(&|x| x.duplicated)));
@@ -147,7 +155,44 @@ pub fn fields(sc: &Scenario, net: &NetRun, clock: ClockMode, time_scale: f64) ->
     m.insert("ticks_per_wall_second".into(), json!(net.record.ticks as f64 / net.tick_wall_seconds.max(1e-9)));
     m.insert("peak_rss_kb".into(), json!(fin.iter().map(|f| (f.id, f.peak_rss_kb)).collect::<Vec<_>>()));
     m.insert("per_edge".into(), serde_json::to_value(&e).expect("edges serialise"));
+    let agreement = audit::agreement(&net.samples, &net.finals, net_every(sc, net));
+    m.insert("decoder_agreement".into(), json!(agreement.decoder_agreement));
+    m.insert("audit".into(), serde_json::to_value(&agreement).expect("audit serialises"));
+    let faults = audit::faults(&sc.graph, &net.samples, &net.finals, &net.tick_wall, &net.faults);
+    m.insert("faults".into(), serde_json::to_value(&faults).expect("faults serialise"));
+    m.insert("missing_samples".into(), json!(net.missing_samples));
     m
+}
+
+fn net_every(_sc: &Scenario, net: &NetRun) -> u64 {
+    net.telemetry_every.max(1)
+}
+
+/// The fault table `qnash run` prints.
+pub fn fault_table(sc: &Scenario, net: &NetRun) -> String {
+    let faults = audit::faults(&sc.graph, &net.samples, &net.finals, &net.tick_wall, &net.faults);
+    if faults.is_empty() {
+        return String::new();
+    }
+    let mut s = format!(
+        "{:>12} {:>8} {:>6} {:>18} {:>16} {:>14}\n",
+        "fault", "target", "tick", "window [wall s]", "recovered after", "recovery bits"
+    );
+    for f in faults {
+        let target = match f.target {
+            crate::faults::Target::Player(i) => format!("{i}"),
+            crate::faults::Target::Link(i, j) => format!("{i}-{j}"),
+        };
+        let rec = match (f.recovered_after_ticks, f.recovered_after_s) {
+            (Some(t), Some(w)) => format!("{t} ticks, {w:.3} s"),
+            _ => "NOT RECOVERED".into(),
+        };
+        s += &format!(
+            "{:>12} {:>8} {:>6} {:>8.3} - {:>7.3} {:>16} {:>14}\n",
+            f.kind, target, f.at_tick, f.start_s, f.end_s, rec, f.recovery_bits
+        );
+    }
+    s
 }
 
 /// Bit rate on the wire per directed edge over time (window of `window` ticks) against the bound.
@@ -155,12 +200,14 @@ pub fn bitrate_plot(dir: &std::path::Path, sc: &Scenario, net: &NetRun, window: 
     let bound = Packer::new(sc.game().dim(), sc.levels).theoretical_bits() / sc.period;
     let mut series = Vec::new();
     let mut idx = 0;
-    for (p, w) in net.wire.iter().enumerate() {
+    for (p, samples) in net.samples.iter().enumerate() {
         for slot in 0..sc.graph.degree(p) {
-            let pts: Vec<(f64, f64)> = (window..w.len())
-                .map(|k| {
-                    let bits = 8.0 * (w[k].get(slot).copied().unwrap_or(0) - w[k - window].get(slot).copied().unwrap_or(0)) as f64;
-                    (k as f64 * sc.period, bits / (window as f64 * sc.period))
+            let bytes = |k: usize| samples.get(k).and_then(|s| s.as_ref()).and_then(|s| s.wire_bytes.get(slot).copied());
+            // A restarted player counts from zero again: the difference saturates rather than wrap.
+            let pts: Vec<(f64, f64)> = (window..samples.len())
+                .filter_map(|k| {
+                    let bits = 8.0 * bytes(k)?.saturating_sub(bytes(k - window)?) as f64;
+                    Some((k as f64 * sc.period, bits / (window as f64 * sc.period)))
                 })
                 .collect();
             series.push(Series {

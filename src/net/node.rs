@@ -10,12 +10,14 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 use tokio::sync::mpsc;
 
-use super::link::{accept_loop, Link, LinkCmd, LinkEvent, LinkHandles, LinkSpec, OutFrame, Refusals};
-use super::proto::{self, ClockMode, FinalReport, LinkReport, Nonce, Sample, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION};
+use super::link::{accept_loop, Link, LinkCmd, LinkEvent, LinkHandles, LinkSpec, LinkStart, OutFrame, Refusals, Route};
+use super::proto::{
+    self, ClockMode, CopyDigest, FinalReport, LinkFault, LinkReport, Nonce, Sample, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
+};
 use super::transport::{self, Listener, Reader, TransportError, Writer};
 use super::{peak_rss_kb, random_bytes};
 use crate::core::ne;
-use crate::player::{Arrival, Player};
+use crate::player::{Arrival, Player, Rebuild};
 use crate::scenario::{Mode, Scenario};
 use crate::sim::player_config;
 
@@ -114,9 +116,26 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         return Err(setup(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
     let eq = ne::solve(sc.game(), &sc.init[0]).map_err(|e| setup(e.to_string()))?;
-    let cfg = player_config(&sc, me, &eq.ne, sc.mode);
+    let mut cfg = player_config(&sc, me, &eq.ne, sc.mode);
+    if welcome.clock == ClockMode::Realtime {
+        cfg.refresh_after = Some(welcome.refresh_after);
+    }
     let codec = cfg.codec.clone();
-    let player = Player::new(cfg, sc.init[me].clone());
+    let mut player = Player::new(cfg, sc.init[me].clone());
+    let mut starts: HashMap<u32, LinkStart> = HashMap::new();
+    if let Some(r) = &welcome.recovery {
+        for (peer, s) in &r.peers {
+            starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
+        }
+        let rebuild = Rebuild {
+            own: r.own.clone(),
+            peers: r.peers.iter().map(|(p, s)| ((*p - 1) as usize, s.clone())).collect(),
+            next_tick: r.next_tick,
+            time: r.time,
+        };
+        player.rebuild(rebuild).map_err(|e| setup(e.to_string()))?;
+        tracing::warn!(id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
+    }
     tracing::info!(id, listen, digest = %sc.digest(), "registered");
 
     let (ev_tx, mut events) = mpsc::unbounded_channel();
@@ -140,21 +159,24 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
             digest: welcome.digest.clone(),
             codec: codec.clone(),
             history: welcome.history as usize,
+            start: starts.remove(&peer).unwrap_or_default(),
         };
         let (link, handles) = Link::new(spec, ev_tx.clone(), refusals.clone());
-        routes.insert(peer, handles.accepted.clone());
+        routes.insert(peer, Route { tx: handles.accepted.clone(), recv_next: handles.recv_next.clone() });
         links.push((peer, handles, tokio::spawn(link.run())));
     }
     drop(ev_tx);
-    let acceptor = tokio::spawn(accept_loop(listener, id, welcome.digest.clone(), routes, refusals.clone()));
+    let acceptor = tokio::spawn(accept_loop(listener, id, welcome.digest.clone(), secret.clone(), routes, refusals.clone()));
 
     let mut up = std::collections::HashSet::new();
+    // A restarted player in real time gets frames before all its links are up: keep them.
+    let mut early = Vec::new();
     while up.len() < links.len() {
         match tokio::time::timeout(Duration::from_secs(60), events.recv()).await {
             Ok(Some(LinkEvent::Up { peer })) => {
                 up.insert(peer);
             }
-            Ok(Some(other)) => tracing::debug!(?other, "before ready"),
+            Ok(Some(other)) => early.push(other),
             _ => {
                 return Err(setup(format!(
                     "links to {:?} did not come up",
@@ -190,6 +212,9 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         schedule_start: None,
         ticks: 0,
     };
+    for ev in early {
+        node.on_link(ev);
+    }
     let finish = node.event_loop(&mut cr, &mut events).await?;
     // Realtime: frames of the last ticks may still be in flight; apply them before reporting.
     let drain_until = Instant::now() + Duration::from_secs(5);
@@ -230,6 +255,8 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         auth_failures: refusals.auth_failures.load(Ordering::Relaxed),
         decode_errors: node.decode_errors,
         telemetry_bytes: node.ctl.bytes_written(),
+        own: node.own_digest(),
+        copies: node.copy_digests(),
     };
     node.ctl.send(&ToCoordinator::Final(Box::new(report))).await.map_err(ctl_err)?;
     // Wait for the coordinator to hang up, so our Final is read before the socket closes.
@@ -239,6 +266,15 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
 }
 
 impl Node {
+    fn own_digest(&self) -> CopyDigest {
+        let (next_k, digest) = self.player.own_digest();
+        CopyDigest { next_k, digest }
+    }
+
+    fn copy_digests(&self) -> Vec<(u32, CopyDigest)> {
+        self.player.copy_digests().into_iter().map(|(j, next_k, digest)| (j as u32 + 1, CopyDigest { next_k, digest })).collect()
+    }
+
     fn period(&self) -> f64 {
         self.player.config().period
     }
@@ -280,6 +316,31 @@ impl Node {
                             }
                             None => tracing::warn!(peer, "reset asked for a link this player does not have"),
                         },
+                        ToPlayer::LinkFault { peer, fault } => match self.index.get(&peer) {
+                            Some(&i) => {
+                                let cmd = match fault {
+                                    LinkFault::Cut { ms } => LinkCmd::Cut(Duration::from_millis(ms)),
+                                    LinkFault::Delay { hold_ms, lasting_ms } => {
+                                        LinkCmd::Delay { hold: Duration::from_secs_f64(hold_ms / 1e3), lasting: Duration::from_millis(lasting_ms) }
+                                    }
+                                };
+                                let _ = self.links[i].1.cmds.send(cmd);
+                            }
+                            None => tracing::warn!(peer, "fault asked for a link this player does not have"),
+                        },
+                        ToPlayer::ShareState { of } => {
+                            let Some(copy) = self.player.peer_state((of - 1) as usize) else {
+                                tracing::warn!(of, "asked to share the state of a non-neighbour");
+                                continue;
+                            };
+                            let own = self.player.own_state();
+                            self.ctl.send(&ToCoordinator::StateShare { of, copy, own }).await.map_err(|source| NodeError::Control { id, source })?;
+                        }
+                        ToPlayer::PeerMoved { peer, addr } => {
+                            if let Some(&i) = self.index.get(&peer) {
+                                let _ = self.links[i].1.cmds.send(LinkCmd::Redirect(addr));
+                            }
+                        }
                         other => tracing::warn!(?other, "unexpected control message"),
                     }
                 }
@@ -302,11 +363,24 @@ impl Node {
             }
             ClockMode::Lockstep => None,
         };
+        if self.welcome.clock == ClockMode::Realtime && k > self.player.next_tick() && self.welcome.recovery.is_some() {
+            tracing::warn!(k, expected = self.player.next_tick(), "restarted in real time: skipping the ticks missed while down");
+            self.player.skip_to(k);
+        }
         let out = self.player.on_tick(k, k as f64 * self.period()).map_err(|e| NodeError::Setup { id: self.id, msg: e.to_string() })?;
         self.current = Some(k);
         self.tick_at = Some(now);
         self.ticks = k + 1;
-        let frame = OutFrame { k, bytes: out.frame.into(), payload_bits: out.payload_bits as u64, xhat: self.player.own_xhat().into() };
+        if out.refresh.is_some() {
+            tracing::warn!(k, "sustained saturation: refreshing every decoder at full precision");
+        }
+        let frame = OutFrame {
+            k: out.stream_k,
+            next_k: out.next_stream_k,
+            bytes: out.frame.into(),
+            payload_bits: out.payload_bits as u64,
+            state: Arc::new(self.player.own_state()),
+        };
         for (_, h) in &self.links {
             let _ = h.out.send(frame.clone());
         }
@@ -319,6 +393,16 @@ impl Node {
             saturations: self.player.stats().saturations,
             wire_bytes: self.links.iter().map(|(_, h)| h.report.lock().expect("report lock").wire_frame_bytes).collect(),
             lateness_us,
+            own: self.own_digest(),
+            copies: self.copy_digests(),
+            overhead_bytes: self
+                .links
+                .iter()
+                .map(|(_, h)| {
+                    let r = h.report.lock().expect("report lock");
+                    r.handshake_bytes + r.replay_bytes + r.resync_bytes
+                })
+                .collect(),
         };
         self.ctl.send(&ToCoordinator::Sample(Box::new(sample))).await.map_err(|source| NodeError::Control { id: self.id, source })?;
         Ok(())
@@ -380,10 +464,11 @@ impl Node {
                     let expected = self.player.peer_next_k((peer - 1) as usize).unwrap_or(0);
                     self.recv[i].frames_skipped_by_resync += resync.next_k.saturating_sub(expected);
                 }
-                if let Err(e) = self.player.resync_peer((peer - 1) as usize, resync.next_k, resync.xhat, at) {
+                let next_k = resync.next_k;
+                if let Err(e) = self.player.resync_peer((peer - 1) as usize, resync, at) {
                     tracing::error!("{e}");
                 } else {
-                    tracing::info!(peer, next_k = resync.next_k, "decoder resynchronised at full precision");
+                    tracing::info!(peer, next_k, "decoder resynchronised at full precision");
                 }
             }
             LinkEvent::Up { peer } => tracing::info!(peer, "link up"),

@@ -6,7 +6,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sha2::Sha256;
 use thiserror::Error;
 
-use crate::player::PlayerStats;
+use crate::player::{PlayerStats, StreamState};
 
 pub const PROTOCOL_VERSION: u32 = 1;
 /// Largest control or handshake message accepted; anything longer is garbage or an attack.
@@ -62,6 +62,45 @@ pub enum ToPlayer {
     ResetLink {
         peer: u32,
     },
+    /// The transport's fault layer, on the link to `peer`.
+    LinkFault {
+        peer: u32,
+        fault: LinkFault,
+    },
+    /// Report your own x_hat and your copy of player `of`'s, so `of` can be rebuilt.
+    ShareState {
+        of: u32,
+    },
+    /// `peer` restarted and now listens at `addr`.
+    PeerMoved {
+        peer: u32,
+        addr: String,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum LinkFault {
+    /// Close the link and refuse it for `ms` milliseconds, then repair it.
+    Cut { ms: u64 },
+    /// Hold every outgoing frame `hold_ms` milliseconds, for `lasting_ms`.
+    Delay { hold_ms: f64, lasting_ms: u64 },
+}
+
+/// A restarted player's state, gathered from its neighbours.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recovery {
+    pub own: StreamState,
+    /// (neighbour id, its own stream).
+    pub peers: Vec<(u32, StreamState)>,
+    pub next_tick: u64,
+    pub time: f64,
+}
+
+/// A digest of one x_hat copy at a stream position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CopyDigest {
+    pub next_k: u64,
+    pub digest: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,17 +115,40 @@ pub struct Welcome {
     pub time_scale: f64,
     pub telemetry_every: u64,
     pub history: u32,
+    /// Present when this player restarts after a kill.
+    pub recovery: Option<Recovery>,
+    /// Real time: consecutive saturated messages before a full-precision refresh (0: never).
+    pub refresh_after: u32,
 }
 
 /// Player -> coordinator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToCoordinator {
-    Register { version: u32, id: u32, listen: String, pid: u32, nonce: Nonce, mac: Tag },
-    Ready { peers: u32 },
+    Register {
+        version: u32,
+        id: u32,
+        listen: String,
+        pid: u32,
+        nonce: Nonce,
+        mac: Tag,
+    },
+    Ready {
+        peers: u32,
+    },
     Sample(Box<Sample>),
-    Done { k: u64 },
+    Done {
+        k: u64,
+    },
     Final(Box<FinalReport>),
-    Failed { reason: String },
+    Failed {
+        reason: String,
+    },
+    /// Reply to ShareState.
+    StateShare {
+        of: u32,
+        copy: StreamState,
+        own: StreamState,
+    },
 }
 
 /// Telemetry for tick k, taken right after the player sampled x(kT).
@@ -103,6 +165,11 @@ pub struct Sample {
     /// Real time only: how late this tick was processed, in microseconds, against the player's
     /// own schedule start + k T / scale (monotonic clock, so no cross-host clock sync is needed).
     pub lateness_us: Option<i64>,
+    /// Audit: this player's own x_hat and its copy of each neighbour's, as digests.
+    pub own: CopyDigest,
+    pub copies: Vec<(u32, CopyDigest)>,
+    /// Cumulative handshake + replay + resync bytes per link, in neighbour order.
+    pub overhead_bytes: Vec<u64>,
 }
 
 /// Per directed link i -> peer, from i's side.
@@ -126,6 +193,8 @@ pub struct LinkReport {
     pub tcp_segs_out: u64,
     /// Receive side of peer -> i.
     pub frames_received: u64,
+    /// Frames a reconnect delivered again and the link read past (never applied).
+    pub frames_received_twice: u64,
     pub frames_applied: u64,
     pub frames_duplicated: u64,
     pub frames_out_of_order: u64,
@@ -147,6 +216,8 @@ pub struct FinalReport {
     pub auth_failures: u64,
     pub decode_errors: u64,
     pub telemetry_bytes: u64,
+    pub own: CopyDigest,
+    pub copies: Vec<(u32, CopyDigest)>,
 }
 
 /// Link handshake, dialer (lower id) and acceptor.
@@ -180,12 +251,8 @@ pub enum LinkMsg {
     },
 }
 
-/// Full-precision restart of a decoder: the sender's x_hat after frame next_k - 1.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Resync {
-    pub next_k: u64,
-    pub xhat: Vec<f64>,
-}
+/// Full-precision restart of a decoder: the sender's stream state (position, x_hat, epoch).
+pub type Resync = crate::player::StreamState;
 
 /// Length-prefixed (u32 big-endian) postcard encoding.
 pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {

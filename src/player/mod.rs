@@ -11,15 +11,18 @@ use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
 use crate::core::game::Game;
 use crate::core::quantizer::{Decoder, Encoder, Schedule};
 
+mod recovery;
+pub use recovery::{xhat_digest, Rebuild, StreamState};
+
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum PlayerError {
-    #[error("player {me}: frame from {from}, which is not a neighbour")]
+    #[error("player {}: frame from {}, which is not a neighbour", .me + 1, .from + 1)]
     UnknownPeer { me: usize, from: usize },
-    #[error("player {me}: bad frame k = {k} from player {from}: {source}")]
+    #[error("player {}: bad frame k = {k} from player {}: {source}", .me + 1, .from + 1)]
     Decode { me: usize, from: usize, k: u64, source: DecodeError },
-    #[error("player {me}: resync from {from} has {got} values, expected {need}")]
+    #[error("player {}: state from {} has {got} values, expected {need}", .me + 1, .from + 1)]
     Resync { me: usize, from: usize, got: usize, need: usize },
-    #[error("player {me}: tick {got} out of order (expected {expected})")]
+    #[error("player {}: tick {got} out of order (expected {expected})", .me + 1)]
     TickOrder { me: usize, expected: u64, got: u64 },
 }
 
@@ -67,6 +70,12 @@ pub struct PlayerConfig {
     pub codec: LinkCodec,
     /// x*, for reporting the player's own error only.
     pub ne: Vec<f64>,
+    /// Refresh x_hat := x at full precision after this many consecutive saturated messages.
+    /// The zoom-in scale only shrinks, so a fault that pushes x away from x_hat by more than
+    /// (L + 1/2) s(k) is never tracked again; the refresh is the zoom-out the scheme lacks. Real
+    /// time only: in lockstep (and the simulator) faults hold the clock and cannot cause it, and
+    /// the run must stay bit-exact.
+    pub refresh_after: Option<u32>,
 }
 
 /// When a frame takes effect.
@@ -84,6 +93,8 @@ pub struct PlayerStats {
     pub payload_bits_sent: u64,
     pub saturations: u64,
     pub frames_applied: u64,
+    /// Full-precision refreshes after sustained saturation.
+    pub refreshes: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -117,10 +128,19 @@ impl PeerCopy {
 /// One outgoing broadcast.
 #[derive(Debug, Clone)]
 pub struct Outgoing {
+    /// The tick.
     pub k: u64,
+    /// This frame's position in the player's stream; equal to the tick unless a restart in real
+    /// time or a refresh moved the stream.
+    pub stream_k: u64,
+    /// The stream position after this frame (one more, or two after a refresh).
+    pub next_stream_k: u64,
     pub frame: Vec<u8>,
     pub payload_bits: usize,
     pub saturations: u32,
+    /// After this frame the encoder refreshed x_hat := x at full precision and zoomed out (see
+    /// [`PlayerConfig::refresh_after`]); every neighbour's decoder must be resynchronised to it.
+    pub refresh: Option<StreamState>,
 }
 
 #[derive(Debug, Clone)]
@@ -135,6 +155,11 @@ pub struct Player {
     rk: Rk4,
     drive: Vec<f64>,
     stats: PlayerStats,
+    /// Float64 streams count frames; a rebuilt player starts from its neighbours' count.
+    float_base: u64,
+    sat_streak: u32,
+    /// x at the previous tick, for the zoom-out scale of a refresh.
+    last_sample: Vec<f64>,
 }
 
 impl Player {
@@ -152,7 +177,20 @@ impl Player {
                 LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat: vec![0.0; n], next_k: 0 },
             })
             .collect();
-        Self { rk: Rk4::new(n), drive: vec![0.0; n], x: x0, t: 0.0, next_tick: 0, own, peers, cfg, stats: PlayerStats::default() }
+        Self {
+            rk: Rk4::new(n),
+            drive: vec![0.0; n],
+            x: x0,
+            t: 0.0,
+            next_tick: 0,
+            own,
+            peers,
+            cfg,
+            stats: PlayerStats::default(),
+            float_base: 0,
+            sat_streak: 0,
+            last_sample: Vec::new(),
+        }
     }
 
     pub fn id(&self) -> usize {
@@ -239,10 +277,11 @@ impl Player {
             return Err(PlayerError::TickOrder { me: self.cfg.id, expected: self.next_tick, got: k });
         }
         self.advance_to(now);
+        let stream_k = self.own_next_k();
         let (frame, saturations) = match (&mut self.own, &self.cfg.codec) {
             (OwnCopy::Quantized(enc), LinkCodec::Quantized { schedule, first, rest }) => {
                 let e = enc.encode(&self.x, schedule);
-                (if k == 0 { first } else { rest }.encode(&e.symbols), e.saturations)
+                (if e.k == 0 { first } else { rest }.encode(&e.symbols), e.saturations)
             }
             (OwnCopy::Float64(v), LinkCodec::Float64 { .. }) => {
                 v.copy_from_slice(&self.x);
@@ -250,12 +289,20 @@ impl Player {
             }
             _ => unreachable!("own copy and codec are built together"),
         };
-        let payload_bits = self.cfg.codec.payload_bits(k);
+        self.sat_streak = if saturations > 0 { self.sat_streak + 1 } else { 0 };
+        let refresh = match self.cfg.refresh_after {
+            Some(r) if r > 0 && self.sat_streak >= r => self.refresh(),
+            _ => None,
+        };
+        if self.cfg.refresh_after.is_some() {
+            self.last_sample.clone_from(&self.x);
+        }
+        let payload_bits = self.cfg.codec.payload_bits(stream_k);
         self.next_tick += 1;
         self.stats.frames_sent += 1;
         self.stats.payload_bits_sent += payload_bits as u64;
         self.stats.saturations += saturations as u64;
-        Ok(Outgoing { k, frame, payload_bits, saturations })
+        Ok(Outgoing { k, stream_k, next_stream_k: self.own_next_k(), frame, payload_bits, saturations, refresh })
     }
 
     /// Applies the next frame of neighbour `from`'s stream; returns its k.
@@ -286,28 +333,6 @@ impl Player {
         }
         self.stats.frames_applied += 1;
         Ok(k)
-    }
-}
-
-impl Player {
-    /// Restarts neighbour `from`'s decoder at full precision: its x_hat after frame next_k - 1.
-    /// In lockstep (`Arrival::Sampled`) it takes effect at that frame's sampling instant.
-    pub fn resync_peer(&mut self, from: usize, next_k: u64, xhat: Vec<f64>, at: Arrival) -> Result<(), PlayerError> {
-        let me = self.cfg.id;
-        let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
-        if xhat.len() != self.x.len() {
-            return Err(PlayerError::Resync { me, from, got: xhat.len(), need: self.x.len() });
-        }
-        let now = match at {
-            Arrival::Sampled => next_k.saturating_sub(1) as f64 * self.cfg.period,
-            Arrival::At(t) => t,
-        };
-        self.advance_to(now);
-        self.peers[p] = match self.cfg.codec {
-            LinkCodec::Quantized { .. } => PeerCopy::Quantized(Decoder::resumed(xhat, next_k)),
-            LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat, next_k },
-        };
-        Ok(())
     }
 }
 

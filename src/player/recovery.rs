@@ -1,0 +1,163 @@
+//! Keeping copies of x_hat in agreement through faults: full-precision resyncs, the refresh
+//! (zoom-out) after sustained saturation, rebuilding a restarted player from its neighbours, and
+//! the digests the audit compares.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Arrival, LinkCodec, OwnCopy, PeerCopy, Player, PlayerError};
+use crate::core::quantizer::{Decoder, Encoder, Epoch};
+
+/// One stream's decoder state, exactly: position, x_hat and zoom-in epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StreamState {
+    pub next_k: u64,
+    pub xhat: Vec<f64>,
+    pub epoch: Epoch,
+}
+
+/// What a restarted player rebuilds itself from: its own stream as its neighbours decoded it,
+/// and each neighbour's own stream.
+#[derive(Debug, Clone)]
+pub struct Rebuild {
+    pub own: StreamState,
+    /// (neighbour, its stream).
+    pub peers: Vec<(usize, StreamState)>,
+    pub next_tick: u64,
+    pub time: f64,
+}
+
+/// A 64-bit digest of a stream state: SHA-256 of the position, the epoch and the f64 bits.
+pub fn xhat_digest(s: &StreamState) -> u64 {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(s.next_k.to_le_bytes());
+    h.update(s.epoch.k0.to_le_bytes());
+    h.update(s.epoch.scale.to_bits().to_le_bytes());
+    for v in &s.xhat {
+        h.update(v.to_bits().to_le_bytes());
+    }
+    u64::from_le_bytes(h.finalize()[..8].try_into().expect("8 bytes"))
+}
+
+impl Player {
+    fn origin(&self) -> Epoch {
+        match &self.cfg.codec {
+            LinkCodec::Quantized { schedule, .. } => schedule.origin(),
+            LinkCodec::Float64 { .. } => Epoch { k0: 0, scale: 0.0 },
+        }
+    }
+
+    /// The next k of this player's own stream.
+    pub fn own_next_k(&self) -> u64 {
+        match &self.own {
+            OwnCopy::Quantized(e) => e.next_k(),
+            OwnCopy::Float64(_) => self.stats.frames_sent + self.float_base,
+        }
+    }
+
+    pub fn own_state(&self) -> StreamState {
+        let epoch = match (&self.own, &self.cfg.codec) {
+            (OwnCopy::Quantized(e), LinkCodec::Quantized { schedule, .. }) => e.epoch(schedule),
+            _ => self.origin(),
+        };
+        StreamState { next_k: self.own_next_k(), xhat: self.own_xhat().to_vec(), epoch }
+    }
+
+    pub fn peer_state(&self, j: usize) -> Option<StreamState> {
+        let p = &self.peers[self.peer_index(j)?];
+        let epoch = match (p, &self.cfg.codec) {
+            (PeerCopy::Quantized(d), LinkCodec::Quantized { schedule, .. }) => d.epoch(schedule),
+            _ => self.origin(),
+        };
+        Some(StreamState { next_k: p.next_k(), xhat: p.xhat().to_vec(), epoch })
+    }
+
+    fn copy_from(&self, s: StreamState) -> PeerCopy {
+        match self.cfg.codec {
+            LinkCodec::Quantized { .. } => PeerCopy::Quantized(Decoder::resumed(s.xhat, s.next_k, s.epoch)),
+            LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat: s.xhat, next_k: s.next_k },
+        }
+    }
+
+    /// x_hat := x at full precision after sustained saturation, with the zoom-in restarted at a
+    /// scale that covers the last tick's motion and the tracking error that was not followed.
+    pub(super) fn refresh(&mut self) -> Option<StreamState> {
+        let OwnCopy::Quantized(enc) = &mut self.own else { return None };
+        let LinkCodec::Quantized { schedule, .. } = &self.cfg.codec else { return None };
+        let inf = |a: &[f64], b: &[f64]| a.iter().zip(b).fold(0.0f64, |m, (u, v)| m.max((u - v).abs()));
+        let lag = inf(&self.x, enc.xhat());
+        let motion = if self.last_sample.len() == self.x.len() { inf(&self.x, &self.last_sample) } else { 0.0 };
+        let now = schedule.scale_in(&enc.epoch(schedule), enc.next_k() + 1);
+        let scale = now.max(2.0 * motion.max(lag) / (schedule.levels as f64 + 0.5));
+        enc.refresh(&self.x, scale);
+        self.sat_streak = 0;
+        self.stats.refreshes += 1;
+        Some(self.own_state())
+    }
+
+    /// Rebuilds a restarted player without a checkpoint: x^i := xhat^i as its neighbours decoded
+    /// it (off by at most the quantization error), every decoder from the neighbour's own copy.
+    pub fn rebuild(&mut self, r: Rebuild) -> Result<(), PlayerError> {
+        let me = self.cfg.id;
+        let n = self.x.len();
+        for (j, s) in &r.peers {
+            if s.xhat.len() != n {
+                return Err(PlayerError::Resync { me, from: *j, got: s.xhat.len(), need: n });
+            }
+        }
+        if r.own.xhat.len() != n {
+            return Err(PlayerError::Resync { me, from: me, got: r.own.xhat.len(), need: n });
+        }
+        self.x = r.own.xhat.clone();
+        let own_next_k = r.own.next_k;
+        self.own = match self.cfg.codec {
+            LinkCodec::Quantized { .. } => OwnCopy::Quantized(Encoder::resumed(r.own.xhat, r.own.next_k, r.own.epoch)),
+            LinkCodec::Float64 { .. } => OwnCopy::Float64(r.own.xhat),
+        };
+        for (j, s) in r.peers {
+            let p = self.peer_index(j).ok_or(PlayerError::UnknownPeer { me, from: j })?;
+            self.peers[p] = self.copy_from(s);
+        }
+        self.float_base = own_next_k.saturating_sub(self.stats.frames_sent);
+        self.next_tick = r.next_tick;
+        self.t = r.time;
+        Ok(())
+    }
+
+    /// Real time, after a restart: the clock moved on while this player was down. Jump to tick k
+    /// without integrating the time it was not running; its stream keeps its own position.
+    pub fn skip_to(&mut self, k: u64) {
+        if k > self.next_tick {
+            self.next_tick = k;
+            self.t = self.t.max(k as f64 * self.cfg.period);
+        }
+    }
+
+    /// Digest of this player's own stream: (next k, digest).
+    pub fn own_digest(&self) -> (u64, u64) {
+        let s = self.own_state();
+        (s.next_k, xhat_digest(&s))
+    }
+
+    /// Digests of every neighbour copy: (neighbour, next k, digest).
+    pub fn copy_digests(&self) -> Vec<(usize, u64, u64)> {
+        self.cfg.neighbors.iter().filter_map(|&(j, _)| self.peer_state(j).map(|s| (j, s.next_k, xhat_digest(&s)))).collect()
+    }
+
+    /// Restarts neighbour `from`'s decoder at full precision. In lockstep (`Arrival::Sampled`)
+    /// it takes effect at the sampling instant of the frame before next_k.
+    pub fn resync_peer(&mut self, from: usize, s: StreamState, at: Arrival) -> Result<(), PlayerError> {
+        let me = self.cfg.id;
+        let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
+        if s.xhat.len() != self.x.len() {
+            return Err(PlayerError::Resync { me, from, got: s.xhat.len(), need: self.x.len() });
+        }
+        let now = match at {
+            Arrival::Sampled => s.next_k.saturating_sub(1) as f64 * self.cfg.period,
+            Arrival::At(t) => t,
+        };
+        self.advance_to(now);
+        self.peers[p] = self.copy_from(s);
+        Ok(())
+    }
+}
