@@ -117,6 +117,14 @@ enum Cmd {
         /// No progress bar or table.
         #[arg(long)]
         quiet: bool,
+        /// Run each player in its own network namespace (needs root, ip, nft); os-partition
+        /// faults turn this on.
+        #[arg(long)]
+        netns: bool,
+        /// Players write an on-disk checkpoint every tick and a killed player restores x^i from
+        /// it (exact) instead of from its neighbours' copies (off by the quantization error).
+        #[arg(long)]
+        checkpoint: bool,
     },
     /// One player process (started by `qnash run`, srun, or by hand).
     Player {
@@ -138,6 +146,9 @@ enum Cmd {
         /// Log here instead of stderr.
         #[arg(long)]
         log_file: Option<PathBuf>,
+        /// Checkpoint folder (see `qnash run --checkpoint`).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
     },
     /// Benchmarks.
     Bench {
@@ -262,7 +273,7 @@ fn main() -> anyhow::Result<()> {
         _ => init_tracing(None, "warn")?,
     }
     match cli.cmd {
-        Cmd::Run { common, net, reset_link, quiet } => {
+        Cmd::Run { common, net, reset_link, quiet, netns, checkpoint } => {
             let opts = RunOptions {
                 scenario: common.scenario,
                 overrides: common.set,
@@ -274,10 +285,12 @@ fn main() -> anyhow::Result<()> {
                 refresh_after: net.refresh_after,
                 resets: reset_link,
                 progress: !quiet,
+                netns,
+                checkpoint,
             };
             runtime()?.block_on(launch::run(opts)).context("qnash run")?;
         }
-        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _ } => {
+        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint } => {
             let id = match id {
                 Some(i) => i,
                 None => {
@@ -288,7 +301,7 @@ fn main() -> anyhow::Result<()> {
             let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
             let rt = runtime()?;
             let coordinator = rt.block_on(coordinator_address(coordinator, coordinator_file))?;
-            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: std::time::Duration::from_secs(60) };
+            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: std::time::Duration::from_secs(60), checkpoint };
             if let Err(e) = rt.block_on(node::run(args)) {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");

@@ -60,6 +60,8 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
             refresh_after: 3,
             resets: Vec::new(),
             progress: false,
+            netns: false,
+            checkpoint: false,
         };
         let s = launch::run(opts).await?;
         let x = &s.extra;

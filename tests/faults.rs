@@ -144,3 +144,13 @@ fn a_bad_fault_schedule_is_refused_with_its_key() {
     let err = run_err(qnash().args(["run", "--set", "faults=[{at=99999,kind=\"pause\",target=2,duration=1.0}]"]));
     assert!(err.contains("faults[0].at") && err.contains("past"), "{err}");
 }
+
+#[test]
+fn with_a_checkpoint_a_killed_player_resumes_bit_for_bit() {
+    let d = tmpdir("fault-checkpoint");
+    let base = sim(&d.join("sim"), &[]);
+    let s = run(&d.join("run"), &["--checkpoint"], "{at=100,kind=\"kill\",target=5,duration=0.3}");
+    survived(&s, &["kill"]);
+    assert_eq!(s["final_states"], base["final_states"], "an exact x^i from disk loses nothing");
+    assert!(std::fs::read_to_string(d.join("run/logs/player-5.log")).unwrap().contains("restored from the on-disk checkpoint"));
+}

@@ -81,3 +81,32 @@ fn syntax_error_gives_a_line() {
     let (err, file) = refused("syntax", "name = \"x\"\n[game\nkind = 1\n");
     assert!(err.contains(&file) && err.contains("line 2"), "{err}");
 }
+
+mod fuzzlike {
+    //! Proptest equivalents of the cargo-fuzz scenario target, in the normal suite.
+    use proptest::prelude::*;
+    use qnash::scenario::Scenario;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(300))]
+        #[test]
+        fn arbitrary_text_never_panics(text in ".{0,400}") {
+            let _ = Scenario::from_str(&text, "p.toml", &[]);
+        }
+
+        #[test]
+        fn mutated_paper_scenarios_never_panic(pos in 0usize..2000, len in 0usize..40, insert in "[\\[\\]=.,0-9a-z\" \n-]{0,20}") {
+            let base = qnash::scenario::PAPER_ENERGY;
+            let start = pos.min(base.len());
+            let end = (start + len).min(base.len());
+            let (start, end) = (base.floor_char_boundary(start), base.floor_char_boundary(end));
+            let text = format!("{}{}{}", &base[..start], insert, &base[end..]);
+            let _ = Scenario::from_str(&text, "p.toml", &[]);
+        }
+
+        #[test]
+        fn overrides_never_panic(key in "[a-z_.]{0,20}", value in ".{0,20}") {
+            let _ = Scenario::from_str(qnash::scenario::PAPER_ENERGY, "p.toml", &[format!("{key}={value}")]);
+        }
+    }
+}

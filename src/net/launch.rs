@@ -9,6 +9,7 @@ use thiserror::Error;
 use tokio::sync::mpsc;
 
 use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, ProcFault};
+use super::netns::Netns;
 use super::netreport;
 use super::proto::ClockMode;
 use crate::app::{default_out, write_run, AppError};
@@ -48,6 +49,10 @@ pub struct RunOptions {
     pub refresh_after: u32,
     pub resets: Vec<LinkReset>,
     pub progress: bool,
+    /// Run every player in its own network namespace (root, ip, nft); implied by os-partition faults.
+    pub netns: bool,
+    /// Players checkpoint to <out>/checkpoints after every tick and restore from it after a kill.
+    pub checkpoint: bool,
 }
 
 fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
@@ -64,13 +69,37 @@ fn kill_all(pids: &[u32]) {
     }
 }
 
-fn spawn_player(exe: &Path, id: u32, coordinator: &str, secret_file: &Path, logs: &Path) -> Result<tokio::process::Child, LaunchError> {
+/// Where a player runs: on loopback, or inside its network namespace at its own address.
+#[derive(Clone)]
+struct Place {
+    netns: Option<String>,
+    listen: String,
+    checkpoint: Option<PathBuf>,
+}
+
+fn spawn_player(
+    exe: &Path,
+    id: u32,
+    coordinator: &str,
+    secret_file: &Path,
+    logs: &Path,
+    place: &Place,
+) -> Result<tokio::process::Child, LaunchError> {
     let stderr = std::fs::File::create(logs.join(format!("player-{id}.stderr"))).map_err(io("player stderr file"))?;
-    let mut cmd = tokio::process::Command::new(exe);
+    let mut cmd = match &place.netns {
+        // `ip netns exec` execs the player in place, so the pid and PDEATHSIG carry over.
+        Some(ns) => {
+            let mut c = tokio::process::Command::new("ip");
+            c.args(["netns", "exec", ns]).arg(exe);
+            c
+        }
+        None => tokio::process::Command::new(exe),
+    };
     cmd.arg("player")
-        .args(["--id", &id.to_string(), "--coordinator", coordinator, "--listen", "127.0.0.1:0"])
+        .args(["--id", &id.to_string(), "--coordinator", coordinator, "--listen", &place.listen])
         .arg("--log-file")
         .arg(logs.join(format!("player-{id}.log")))
+        .args(place.checkpoint.iter().flat_map(|c| [std::ffi::OsStr::new("--checkpoint"), c.as_os_str()]))
         .env("QNASH_SECRET_FILE", secret_file)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -142,11 +171,21 @@ struct Flock {
     expected: std::collections::HashSet<u32>,
     exit_tx: mpsc::UnboundedSender<Exit>,
     floods: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    netns: Option<std::sync::Arc<Netns>>,
+    checkpoint: Option<PathBuf>,
 }
 
 impl Flock {
+    fn place(&self, id: u32) -> Place {
+        let checkpoint = self.checkpoint.clone();
+        match &self.netns {
+            Some(ns) => Place { netns: Some(ns.name(id)), listen: format!("{}:0", ns.player_ip(id)), checkpoint },
+            None => Place { netns: None, listen: "127.0.0.1:0".into(), checkpoint },
+        }
+    }
+
     fn spawn(&mut self, id: u32) -> Result<(), LaunchError> {
-        let mut child = spawn_player(&self.exe, id, &self.addr, &self.secret_file, &self.logs)?;
+        let mut child = spawn_player(&self.exe, id, &self.addr, &self.secret_file, &self.logs, &self.place(id))?;
         let pid = child.id().unwrap_or(0);
         self.pids.insert(id, pid);
         let tx = self.exit_tx.clone();
@@ -205,8 +244,19 @@ impl Flock {
                     floods.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
                 });
             }
-            ProcFault::OsCut { i, j, .. } => {
-                return Err(LaunchError::Usage(format!("os-partition of [{i}, {j}] needs qnash run --netns (root, ip, nft)")));
+            ProcFault::OsCut { i, j, lasting } => {
+                let Some(ns) = self.netns.clone() else {
+                    return Err(LaunchError::Usage(format!("os-partition of [{i}, {j}] needs the players in network namespaces")));
+                };
+                ns.cut(i, j).map_err(|e| LaunchError::Usage(e.to_string()))?;
+                tracing::info!(i, j, ?lasting, "fault: nft drop rule between the players' namespaces");
+                tokio::spawn(async move {
+                    tokio::time::sleep(lasting).await;
+                    let r = tokio::task::spawn_blocking(move || ns.repair(i)).await;
+                    if let Ok(Err(e)) = r {
+                        tracing::error!("os-partition repair: {e}");
+                    }
+                });
             }
         }
         Ok(())
@@ -229,7 +279,16 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
 
     let launched = std::time::Instant::now();
-    let coord = Coordinator::bind("127.0.0.1:0").await.map_err(io("bind coordinator"))?;
+    let want_netns = o.netns || sc.faults.iter().any(|f| f.kind == crate::faults::FaultKind::OsPartition);
+    let netns = if want_netns {
+        Some(std::sync::Arc::new(
+            Netns::create(sc.graph.players() as u32).map_err(|e| LaunchError::Usage(format!("os-level faults: {e}")))?,
+        ))
+    } else {
+        None
+    };
+    let bind = netns.as_ref().map_or_else(|| "127.0.0.1:0".to_string(), |ns| format!("{}:0", ns.coordinator_ip()));
+    let coord = Coordinator::bind(&bind).await.map_err(io("bind coordinator"))?;
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
     let big_n = sc.graph.players() as u32;
@@ -244,7 +303,14 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
         expected: Default::default(),
         exit_tx,
         floods: floods.clone(),
+        netns: netns.clone(),
+        checkpoint: None,
     };
+    if o.checkpoint {
+        let dir = out.join("checkpoints");
+        std::fs::create_dir_all(&dir).map_err(io("checkpoint folder"))?;
+        flock.checkpoint = Some(dir);
+    }
     for id in 1..=big_n {
         if let Err(e) = flock.spawn(id) {
             kill_all(&flock.all());

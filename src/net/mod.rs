@@ -13,6 +13,7 @@ pub mod coordinator;
 pub mod garbage;
 pub mod launch;
 pub mod link;
+pub mod netns;
 pub mod netreport;
 pub mod node;
 pub mod proto;

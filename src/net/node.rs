@@ -12,7 +12,8 @@ use tokio::sync::mpsc;
 
 use super::link::{accept_loop, Link, LinkCmd, LinkEvent, LinkHandles, LinkSpec, LinkStart, OutFrame, Refusals, Route};
 use super::proto::{
-    self, ClockMode, CopyDigest, FinalReport, LinkFault, LinkReport, Nonce, Sample, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
+    self, Checkpoint, ClockMode, CopyDigest, FinalReport, LinkFault, LinkReport, Nonce, Sample, ToCoordinator, ToPlayer, Welcome,
+    PROTOCOL_VERSION,
 };
 use super::transport::{self, Listener, Reader, TransportError, Writer};
 use super::{peak_rss_kb, random_bytes};
@@ -36,6 +37,8 @@ pub struct NodeArgs {
     pub secret: Vec<u8>,
     /// How long to keep trying the coordinator (it may start after us under Slurm).
     pub connect_timeout: Duration,
+    /// Write a checkpoint here after every tick, and restore x^i from it after a restart.
+    pub checkpoint: Option<std::path::PathBuf>,
 }
 
 struct Node {
@@ -54,6 +57,16 @@ struct Node {
     tick_at: Option<Instant>,
     schedule_start: Option<Instant>,
     ticks: u64,
+    checkpoint: Option<std::path::PathBuf>,
+}
+
+fn checkpoint_path(dir: &std::path::Path, id: u32) -> std::path::PathBuf {
+    dir.join(format!("player-{id}.ckpt"))
+}
+
+fn read_checkpoint(dir: &std::path::Path, id: u32) -> Option<Checkpoint> {
+    let bytes = std::fs::read(checkpoint_path(dir, id)).ok()?;
+    proto::decode_prefixed::<Checkpoint>(&bytes).ok().filter(|c| c.id == id)
 }
 
 async fn connect_retry(addr: &str, limit: Duration) -> Result<(Reader, Writer), std::io::Error> {
@@ -127,8 +140,13 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         for (peer, s) in &r.peers {
             starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
         }
+        let checkpoint = args.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).filter(|c| c.own == r.own).map(|c| c.x);
+        if checkpoint.is_some() {
+            tracing::warn!(id, "restarted: x^i restored from the on-disk checkpoint");
+        }
         let rebuild = Rebuild {
             own: r.own.clone(),
+            checkpoint,
             peers: r.peers.iter().map(|(p, s)| ((*p - 1) as usize, s.clone())).collect(),
             next_tick: r.next_tick,
             time: r.time,
@@ -211,6 +229,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         tick_at: None,
         schedule_start: None,
         ticks: 0,
+        checkpoint: args.checkpoint.clone(),
     };
     for ev in early {
         node.on_link(ev);
@@ -405,6 +424,15 @@ impl Node {
                 .collect(),
         };
         self.ctl.send(&ToCoordinator::Sample(Box::new(sample))).await.map_err(|source| NodeError::Control { id: self.id, source })?;
+        if let Some(dir) = &self.checkpoint {
+            // Written after the tick's frame left, atomically (rename), not fsynced: it survives
+            // the process, not the machine.
+            let c = Checkpoint { id: self.id, x: self.player.state().to_vec(), time: self.player.time(), own: self.player.own_state() };
+            let (path, tmp) = (checkpoint_path(dir, self.id), checkpoint_path(dir, self.id).with_extension("tmp"));
+            if let Err(e) = std::fs::write(&tmp, proto::encode(&c)).and_then(|_| std::fs::rename(&tmp, &path)) {
+                tracing::error!("checkpoint {}: {e}", path.display());
+            }
+        }
         Ok(())
     }
 

@@ -360,3 +360,12 @@ mod tests {
         }
     }
 }
+
+/// A player's on-disk checkpoint, written after every tick with `--checkpoint`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    pub id: u32,
+    pub x: Vec<f64>,
+    pub time: f64,
+    pub own: StreamState,
+}

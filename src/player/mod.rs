@@ -205,6 +205,11 @@ impl Player {
         &self.x
     }
 
+    /// Simulated time x is integrated to.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+
     /// Only for the step-size check: the same player with a different RK4 resolution.
     pub fn set_substeps(&mut self, substeps: usize) {
         self.cfg.substeps = substeps.max(1);

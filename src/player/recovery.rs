@@ -20,6 +20,9 @@ pub struct StreamState {
 #[derive(Debug, Clone)]
 pub struct Rebuild {
     pub own: StreamState,
+    /// x^i from an on-disk checkpoint at the same stream position, when one was kept; without
+    /// it x^i := the decoded x_hat^i.
+    pub checkpoint: Option<Vec<f64>>,
     /// (neighbour, its stream).
     pub peers: Vec<(usize, StreamState)>,
     pub next_tick: u64,
@@ -108,7 +111,10 @@ impl Player {
         if r.own.xhat.len() != n {
             return Err(PlayerError::Resync { me, from: me, got: r.own.xhat.len(), need: n });
         }
-        self.x = r.own.xhat.clone();
+        self.x = match r.checkpoint {
+            Some(x) if x.len() == n => x,
+            _ => r.own.xhat.clone(),
+        };
         let own_next_k = r.own.next_k;
         self.own = match self.cfg.codec {
             LinkCodec::Quantized { .. } => OwnCopy::Quantized(Encoder::resumed(r.own.xhat, r.own.next_k, r.own.epoch)),

@@ -1,0 +1,137 @@
+//! Players in network namespaces, so a link can be cut by the kernel rather than by our own
+//! fault layer: each player gets a namespace with a veth into a bridge in the root namespace, and
+//! an `os-partition` fault adds an nft drop rule between two players' addresses.
+//! Needs root, `ip` and `nft`; everything is torn down when the run ends.
+
+use std::process::Command;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum NetnsError {
+    #[error("network namespaces need {0}")]
+    Missing(String),
+    #[error("`{cmd}` failed: {stderr}")]
+    Command { cmd: String, stderr: String },
+}
+
+/// Why namespaces cannot be used here, if they cannot.
+pub fn unavailable() -> Option<String> {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        return Some("root".into());
+    }
+    for tool in ["ip", "nft"] {
+        if Command::new(tool).arg("-V").output().map_or(true, |o| !o.status.success())
+            && Command::new(tool).arg("--version").output().map_or(true, |o| !o.status.success())
+        {
+            return Some(format!("the `{tool}` command (apt-get install iproute2 nftables)"));
+        }
+    }
+    None
+}
+
+fn run(args: &[&str]) -> Result<(), NetnsError> {
+    let out =
+        Command::new(args[0]).args(&args[1..]).output().map_err(|e| NetnsError::Command { cmd: args.join(" "), stderr: e.to_string() })?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(NetnsError::Command { cmd: args.join(" "), stderr: String::from_utf8_lossy(&out.stderr).trim().to_string() })
+    }
+}
+
+/// One run's namespaces: `qn<tag>-<i>` for player i at 10.201.<net>.<i>, the coordinator on
+/// the bridge at 10.201.<net>.254.
+pub struct Netns {
+    tag: u32,
+    net: u8,
+    players: u32,
+    up: bool,
+}
+
+impl Netns {
+    pub fn create(players: u32) -> Result<Self, NetnsError> {
+        if let Some(m) = unavailable() {
+            return Err(NetnsError::Missing(m));
+        }
+        if players > 250 {
+            return Err(NetnsError::Missing("at most 250 players per bridge".into()));
+        }
+        let tag = std::process::id() % 100_000;
+        let mut me = Self { tag, net: (20 + tag % 200) as u8, players, up: true };
+        if let Err(e) = me.build() {
+            me.destroy();
+            return Err(e);
+        }
+        Ok(me)
+    }
+
+    fn bridge(&self) -> String {
+        format!("qnbr{}", self.tag)
+    }
+
+    pub fn name(&self, i: u32) -> String {
+        format!("qn{}-{i}", self.tag)
+    }
+
+    pub fn player_ip(&self, i: u32) -> String {
+        format!("10.201.{}.{i}", self.net)
+    }
+
+    pub fn coordinator_ip(&self) -> String {
+        format!("10.201.{}.254", self.net)
+    }
+
+    fn build(&mut self) -> Result<(), NetnsError> {
+        let br = self.bridge();
+        run(&["ip", "link", "add", &br, "type", "bridge"])?;
+        run(&["ip", "addr", "add", &format!("{}/24", self.coordinator_ip()), "dev", &br])?;
+        run(&["ip", "link", "set", &br, "up"])?;
+        for i in 1..=self.players {
+            let ns = self.name(i);
+            let (host, inner) = (format!("qh{}-{i}", self.tag), format!("qp{}-{i}", self.tag));
+            run(&["ip", "netns", "add", &ns])?;
+            run(&["ip", "link", "add", &host, "type", "veth", "peer", "name", &inner])?;
+            run(&["ip", "link", "set", &inner, "netns", &ns])?;
+            run(&["ip", "link", "set", &host, "master", &br])?;
+            run(&["ip", "link", "set", &host, "up"])?;
+            run(&["ip", "-n", &ns, "addr", "add", &format!("{}/24", self.player_ip(i)), "dev", &inner])?;
+            run(&["ip", "-n", &ns, "link", "set", &inner, "up"])?;
+            run(&["ip", "-n", &ns, "link", "set", "lo", "up"])?;
+        }
+        Ok(())
+    }
+
+    /// Drops every packet between players i and j, in i's namespace (both directions).
+    pub fn cut(&self, i: u32, j: u32) -> Result<(), NetnsError> {
+        let ns = self.name(i);
+        let peer = self.player_ip(j);
+        run(&["ip", "netns", "exec", &ns, "nft", "add", "table", "inet", "qnash"])?;
+        run(&["ip", "netns", "exec", &ns, "nft", "add", "chain", "inet", "qnash", "out", "{ type filter hook output priority 0 ; }"])?;
+        run(&["ip", "netns", "exec", &ns, "nft", "add", "chain", "inet", "qnash", "in", "{ type filter hook input priority 0 ; }"])?;
+        run(&["ip", "netns", "exec", &ns, "nft", "add", "rule", "inet", "qnash", "out", "ip", "daddr", &peer, "drop"])?;
+        run(&["ip", "netns", "exec", &ns, "nft", "add", "rule", "inet", "qnash", "in", "ip", "saddr", &peer, "drop"])
+    }
+
+    pub fn repair(&self, i: u32) -> Result<(), NetnsError> {
+        run(&["ip", "netns", "exec", &self.name(i), "nft", "delete", "table", "inet", "qnash"])
+    }
+
+    pub fn destroy(&mut self) {
+        if !self.up {
+            return;
+        }
+        self.up = false;
+        for i in 1..=self.players {
+            let _ = run(&["ip", "netns", "delete", &self.name(i)]);
+        }
+        let _ = run(&["ip", "link", "delete", &self.bridge()]);
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        self.destroy();
+    }
+}
