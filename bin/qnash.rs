@@ -7,7 +7,7 @@ use clap::{Args, Parser, Subcommand};
 use qnash::app::{self, DesignChoice};
 use qnash::core::design::DesignInputs;
 use qnash::net::coordinator::LinkReset;
-use qnash::net::launch::{self, CoordinatorOptions, RunOptions};
+use qnash::net::launch::{self, CoordinatorOptions, NetOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
 use qnash::net::proto::ClockMode;
 use qnash::sweep::SweepConfig;
@@ -42,6 +42,21 @@ struct Theory {
     /// rho_0 > 1 in Theorem 3's construction.
     #[arg(long, default_value_t = std::f64::consts::E)]
     rho0: f64,
+}
+
+impl NetFlags {
+    fn options(self, common: Common) -> NetOptions {
+        NetOptions {
+            scenario: common.scenario,
+            overrides: common.set,
+            clock: self.clock,
+            time_scale: self.time_scale,
+            out: self.out,
+            telemetry_every: self.telemetry_every,
+            history: self.history,
+            refresh_after: self.refresh_after,
+        }
+    }
 }
 
 impl Theory {
@@ -274,20 +289,7 @@ fn main() -> anyhow::Result<()> {
     }
     match cli.cmd {
         Cmd::Run { common, net, reset_link, quiet, netns, checkpoint } => {
-            let opts = RunOptions {
-                scenario: common.scenario,
-                overrides: common.set,
-                clock: net.clock,
-                time_scale: net.time_scale,
-                out: net.out,
-                telemetry_every: net.telemetry_every,
-                history: net.history,
-                refresh_after: net.refresh_after,
-                resets: reset_link,
-                progress: !quiet,
-                netns,
-                checkpoint,
-            };
+            let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
             runtime()?.block_on(launch::run(opts)).context("qnash run")?;
         }
         Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint } => {
@@ -318,20 +320,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::Coordinator { common, net, listen, addr_file, secret_file } => {
-            let opts = CoordinatorOptions {
-                scenario: common.scenario,
-                overrides: common.set,
-                listen,
-                addr_file,
-                clock: net.clock,
-                time_scale: net.time_scale,
-                out: net.out,
-                telemetry_every: net.telemetry_every,
-                history: net.history,
-                refresh_after: net.refresh_after,
-                secret_file,
-                progress: true,
-            };
+            let opts = CoordinatorOptions { net: net.options(common), listen, addr_file, secret_file };
             runtime()?.block_on(launch::coordinate(opts)).context("qnash coordinator")?;
         }
         Cmd::Sim { common, out, compare, design, theory } => {

@@ -7,7 +7,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::core::ne;
-use crate::net::launch::{self, LaunchError, RunOptions};
+use crate::net::launch::{self, LaunchError, NetOptions, RunOptions};
 use crate::net::proto::ClockMode;
 use crate::scenario::Scenario;
 use crate::sim::simulate;
@@ -50,14 +50,16 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
         let rec = simulate(&sc, &eq.ne, sc.mode, false);
         let sim_tps = rec.ticks as f64 / t0.elapsed().as_secs_f64();
         let opts = RunOptions {
-            scenario: Some(path),
-            overrides: Vec::new(),
-            clock: ClockMode::Lockstep,
-            time_scale: 1.0,
-            out: Some(dir.join(format!("run-{players}"))),
-            telemetry_every: 1,
-            history: 256,
-            refresh_after: 3,
+            net: NetOptions {
+                scenario: Some(path),
+                overrides: Vec::new(),
+                clock: ClockMode::Lockstep,
+                time_scale: 1.0,
+                out: Some(dir.join(format!("run-{players}"))),
+                telemetry_every: 1,
+                history: 256,
+                refresh_after: 3,
+            },
             resets: Vec::new(),
             progress: false,
             netns: false,

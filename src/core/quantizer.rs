@@ -74,28 +74,22 @@ impl Schedule {
     }
 }
 
-/// Sender side: quantizes x(kT) against its own decoded copy x_hat.
+/// One copy of a stream's decoded estimate x_hat. Every receiver keeps one per neighbour, and
+/// the sender keeps its own inside its [`Encoder`] and updates it through the same
+/// [`Decoder::apply`]: one code path is what makes all copies bit-identical.
 #[derive(Debug, Clone)]
-pub struct Encoder {
+pub struct Decoder {
     xhat: Vec<f64>,
     next_k: u64,
     epoch: Option<Epoch>,
 }
 
-/// What one encode produced.
-#[derive(Debug, Clone)]
-pub struct Encoded {
-    pub k: u64,
-    pub symbols: Vec<i32>,
-    pub saturations: u32,
-}
-
-impl Encoder {
+impl Decoder {
     pub fn new(n: usize) -> Self {
         Self { xhat: vec![0.0; n], next_k: 0, epoch: None }
     }
 
-    /// An encoder resumed from its decoders' copy, for a player restarted after a crash.
+    /// A copy resumed from a known x_hat and epoch (after a full-precision resync or a restart).
     pub fn resumed(xhat: Vec<f64>, next_k: u64, epoch: Epoch) -> Self {
         Self { xhat, next_k, epoch: Some(epoch) }
     }
@@ -113,72 +107,76 @@ impl Encoder {
         self.next_k
     }
 
-    /// x_hat := x exactly, and the zoom-in restarts at `scale` from here. The refresh takes a
-    /// stream position of its own, so every position still names one state (decoders must be
-    /// resynchronised to it).
-    pub fn refresh(&mut self, x: &[f64], scale: f64) {
-        self.xhat.copy_from_slice(x);
-        self.next_k += 1;
-        self.epoch = Some(Epoch { k0: self.next_k, scale });
-    }
-
-    pub fn encode(&mut self, x: &[f64], sched: &Schedule) -> Encoded {
-        let k = self.next_k;
-        let epoch = self.epoch(sched);
-        let s = sched.scale_in(&epoch, k);
-        let levels = sched.levels_at(k);
-        let mut saturations = 0;
-        let symbols = x
-            .iter()
-            .zip(&self.xhat)
-            .map(|(xi, hi)| {
-                let v = if k == 0 { xi / s } else { (xi - hi) / s };
-                saturations += saturates(v, levels) as u32;
-                quantize(v, levels)
-            })
-            .collect::<Vec<_>>();
-        apply(&mut self.xhat, k, &symbols, s);
-        self.next_k += 1;
-        Encoded { k, symbols, saturations }
-    }
-}
-
-/// Receiver side: rebuilds the sender's x_hat from its symbol stream.
-#[derive(Debug, Clone)]
-pub struct Decoder {
-    xhat: Vec<f64>,
-    next_k: u64,
-    epoch: Option<Epoch>,
-}
-
-impl Decoder {
-    pub fn new(n: usize) -> Self {
-        Self { xhat: vec![0.0; n], next_k: 0, epoch: None }
-    }
-
-    /// A decoder resumed from a known x_hat and epoch (after a full-precision resync).
-    pub fn resumed(xhat: Vec<f64>, next_k: u64, epoch: Epoch) -> Self {
-        Self { xhat, next_k, epoch: Some(epoch) }
-    }
-
-    pub fn epoch(&self, sched: &Schedule) -> Epoch {
-        self.epoch.unwrap_or_else(|| sched.origin())
-    }
-
-    pub fn xhat(&self) -> &[f64] {
-        &self.xhat
-    }
-
-    pub fn next_k(&self) -> u64 {
-        self.next_k
-    }
-
+    /// Applies message next_k; returns its k.
     pub fn apply(&mut self, symbols: &[i32], sched: &Schedule) -> u64 {
         let k = self.next_k;
         let s = sched.scale_in(&self.epoch(sched), k);
         apply(&mut self.xhat, k, symbols, s);
         self.next_k += 1;
         k
+    }
+}
+
+/// Sender side: quantizes x(kT) against its own decoded copy x_hat.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    own: Decoder,
+}
+
+/// What one encode produced.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    pub k: u64,
+    pub symbols: Vec<i32>,
+    pub saturations: u32,
+}
+
+impl Encoder {
+    pub fn new(n: usize) -> Self {
+        Self { own: Decoder::new(n) }
+    }
+
+    /// An encoder resumed from its decoders' copy, for a player restarted after a crash.
+    pub fn resumed(xhat: Vec<f64>, next_k: u64, epoch: Epoch) -> Self {
+        Self { own: Decoder::resumed(xhat, next_k, epoch) }
+    }
+
+    pub fn epoch(&self, sched: &Schedule) -> Epoch {
+        self.own.epoch(sched)
+    }
+
+    pub fn xhat(&self) -> &[f64] {
+        self.own.xhat()
+    }
+
+    pub fn next_k(&self) -> u64 {
+        self.own.next_k()
+    }
+
+    /// x_hat := x exactly, and the zoom-in restarts at `scale` from here. The refresh takes a
+    /// stream position of its own, so every position still names one state (decoders must be
+    /// resynchronised to it).
+    pub fn refresh(&mut self, x: &[f64], scale: f64) {
+        let next_k = self.own.next_k + 1;
+        self.own = Decoder::resumed(x.to_vec(), next_k, Epoch { k0: next_k, scale });
+    }
+
+    pub fn encode(&mut self, x: &[f64], sched: &Schedule) -> Encoded {
+        let k = self.own.next_k;
+        let s = sched.scale_in(&self.own.epoch(sched), k);
+        let levels = sched.levels_at(k);
+        let mut saturations = 0;
+        let symbols = x
+            .iter()
+            .zip(&self.own.xhat)
+            .map(|(xi, hi)| {
+                let v = if k == 0 { xi / s } else { (xi - hi) / s };
+                saturations += saturates(v, levels) as u32;
+                quantize(v, levels)
+            })
+            .collect::<Vec<_>>();
+        self.own.apply(&symbols, sched);
+        Encoded { k, symbols, saturations }
     }
 }
 

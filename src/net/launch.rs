@@ -38,7 +38,9 @@ pub enum LaunchError {
     Usage(String),
 }
 
-pub struct RunOptions {
+/// What `qnash run` and `qnash coordinator` share: the scenario, the clock and the run's knobs.
+#[derive(Debug, Clone)]
+pub struct NetOptions {
     pub scenario: Option<PathBuf>,
     pub overrides: Vec<String>,
     pub clock: ClockMode,
@@ -47,6 +49,45 @@ pub struct RunOptions {
     pub telemetry_every: u64,
     pub history: u32,
     pub refresh_after: u32,
+}
+
+impl NetOptions {
+    /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
+    fn prepare(&self) -> Result<(Scenario, Vec<f64>, PathBuf), LaunchError> {
+        if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
+            return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.time_scale)));
+        }
+        let sc = Scenario::load(self.scenario.as_deref(), &self.overrides).map_err(AppError::from)?;
+        if sc.mode == Mode::Continuous {
+            return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
+        }
+        let eq = ne::solve(sc.game(), &sc.init[0]).map_err(AppError::from)?;
+        let out = self.out.clone().unwrap_or_else(|| default_out(&sc));
+        std::fs::create_dir_all(&out).map_err(io_err(&out)).map_err(LaunchError::from)?;
+        Ok((sc, eq.ne, out))
+    }
+
+    fn coordinator(&self, sc: &Scenario, secret: Vec<u8>, out: &Path, progress: bool) -> CoordinatorConfig {
+        CoordinatorConfig {
+            scenario: sc.clone(),
+            clock: self.clock,
+            time_scale: self.time_scale,
+            telemetry_every: self.telemetry_every,
+            history: self.history,
+            refresh_after: self.refresh_after,
+            secret,
+            resets: Vec::new(),
+            progress,
+            run_file: Some(out.join("run.json")),
+            launched: None,
+            proc_faults: None,
+            pending_floods: Default::default(),
+        }
+    }
+}
+
+pub struct RunOptions {
+    pub net: NetOptions,
     pub resets: Vec<LinkReset>,
     pub progress: bool,
     /// Run every player in its own network namespace (root, ip, nft); implied by os-partition faults.
@@ -264,15 +305,7 @@ impl Flock {
 }
 
 pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
-    if !(o.time_scale.is_finite() && o.time_scale > 0.0) {
-        return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", o.time_scale)));
-    }
-    let sc = Scenario::load(o.scenario.as_deref(), &o.overrides).map_err(AppError::from)?;
-    if sc.mode == Mode::Continuous {
-        return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
-    }
-    let eq = ne::solve(sc.game(), &sc.init[0]).map_err(AppError::from)?;
-    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
+    let (sc, ne, out) = o.net.prepare()?;
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io_err(&logs)).map_err(LaunchError::from)?;
     let secret_file = out.join(".secret");
@@ -322,19 +355,11 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
     let (proc_tx, mut proc_rx) = mpsc::unbounded_channel();
     let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<u32>();
     let cfg = CoordinatorConfig {
-        scenario: sc.clone(),
-        clock: o.clock,
-        time_scale: o.time_scale,
-        telemetry_every: o.telemetry_every,
-        history: o.history,
-        refresh_after: o.refresh_after,
-        secret,
         resets: o.resets.clone(),
-        progress: o.progress,
-        run_file: Some(out.join("run.json")),
         launched: Some(launched),
         proc_faults: Some(proc_tx),
         pending_floods: floods,
+        ..o.net.coordinator(&sc, secret, &out, o.progress)
     };
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
     let coordinated = coord.run(cfg);
@@ -394,36 +419,22 @@ pub async fn run(o: RunOptions) -> Result<Summary, LaunchError> {
         }
     }
     kill_all(&running);
-    write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, o.progress)
+    write_outputs(&out, &sc, &ne, &net, o.net.clock, o.net.time_scale, o.progress)
 }
 
 pub struct CoordinatorOptions {
-    pub scenario: Option<PathBuf>,
-    pub overrides: Vec<String>,
+    pub net: NetOptions,
     pub listen: String,
     pub addr_file: Option<PathBuf>,
-    pub clock: ClockMode,
-    pub time_scale: f64,
-    pub out: Option<PathBuf>,
-    pub telemetry_every: u64,
-    pub history: u32,
-    pub refresh_after: u32,
     pub secret_file: Option<PathBuf>,
-    pub progress: bool,
 }
 
 /// `qnash coordinator`: the coordinator alone, for players launched by hand, on other hosts or by
 /// srun. It prints its address and, with `addr_file`, writes it there (atomically) for players
 /// started with `--coordinator-file`.
 pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, LaunchError> {
-    let sc = Scenario::load(o.scenario.as_deref(), &o.overrides).map_err(AppError::from)?;
-    if sc.mode == Mode::Continuous {
-        return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
-    }
-    let eq = ne::solve(sc.game(), &sc.init[0]).map_err(AppError::from)?;
+    let (sc, ne, out) = o.net.prepare()?;
     let secret = super::load_secret(o.secret_file.as_deref()).map_err(LaunchError::Usage)?;
-    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
-    std::fs::create_dir_all(&out).map_err(io_err(&out)).map_err(LaunchError::from)?;
     let coord = Coordinator::bind(&o.listen).await.map_err(io(format!("bind {}", o.listen)))?;
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
     println!("coordinator listening on {addr} for {} players", sc.graph.players());
@@ -432,21 +443,6 @@ pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, LaunchError> {
         std::fs::write(&tmp, &addr).map_err(io(format!("write {}", tmp.display())))?;
         std::fs::rename(&tmp, f).map_err(io(format!("rename to {}", f.display())))?;
     }
-    let cfg = CoordinatorConfig {
-        scenario: sc.clone(),
-        clock: o.clock,
-        time_scale: o.time_scale,
-        telemetry_every: o.telemetry_every,
-        history: o.history,
-        refresh_after: o.refresh_after,
-        secret,
-        resets: Vec::new(),
-        progress: o.progress,
-        run_file: Some(out.join("run.json")),
-        launched: None,
-        proc_faults: None,
-        pending_floods: Default::default(),
-    };
-    let net = coord.run(cfg).await?;
-    write_outputs(&out, &sc, &eq.ne, &net, o.clock, o.time_scale, true)
+    let net = coord.run(o.net.coordinator(&sc, secret, &out, true)).await?;
+    write_outputs(&out, &sc, &ne, &net, o.net.clock, o.net.time_scale, true)
 }
