@@ -37,6 +37,8 @@ pub struct EdgeFigures {
     /// `lost` is what the receiver's copy lacks at the end plus any gap it detected.
     pub sent: u64,
     pub applied: u64,
+    /// Frames a full-precision resync made unnecessary (counted neither applied nor lost).
+    pub superseded: u64,
     pub duplicated: u64,
     pub lost: u64,
     pub late: u64,
@@ -62,8 +64,9 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
     for f in &net.finals {
         for l in &f.links {
             let rx = net.finals.iter().find(|g| g.id == l.peer).and_then(|g| g.links.iter().find(|m| m.peer == f.id));
-            let (applied, dup, gaps, late) =
-                rx.map_or((0, 0, 0, 0), |m| (m.frames_applied, m.frames_duplicated, m.frames_out_of_order, m.late_frames));
+            let (applied, dup, gaps, late, superseded) = rx.map_or((0, 0, 0, 0, 0), |m| {
+                (m.frames_applied, m.frames_duplicated, m.frames_out_of_order, m.late_frames, m.frames_skipped_by_resync)
+            });
             let sent = f.own.next_k;
             let held =
                 net.finals.iter().find(|g| g.id == l.peer).and_then(|g| g.copies.iter().find(|c| c.0 == f.id)).map_or(0, |c| c.1.next_k);
@@ -87,6 +90,7 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
                 overhead_bits: overhead,
                 sent,
                 applied,
+                superseded,
                 duplicated: dup,
                 lost: sent.saturating_sub(held) + gaps,
                 late,

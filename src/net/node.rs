@@ -58,6 +58,8 @@ struct Node {
     schedule_start: Option<Instant>,
     ticks: u64,
     checkpoint: Option<std::path::PathBuf>,
+    /// The tick at which each link's previous frame was applied.
+    last_arrival: Vec<Option<u64>>,
 }
 
 fn checkpoint_path(dir: &std::path::Path, id: u32) -> std::path::PathBuf {
@@ -230,7 +232,9 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         schedule_start: None,
         ticks: 0,
         checkpoint: args.checkpoint.clone(),
+        last_arrival: Vec::new(),
     };
+    node.last_arrival = vec![None; node.links.len()];
     for ev in early {
         node.on_link(ev);
     }
@@ -476,9 +480,14 @@ impl Node {
                 match self.player.on_frame(from, &bytes, at) {
                     Ok(_) => {
                         self.recv[i].frames_applied += 1;
-                        if self.player.next_tick() > k + 1 {
+                        // One frame per peer per tick: a frame that comes more than a tick after the
+                        // previous one was late (stream positions may be offset from ticks after a
+                        // restart or refresh, so compare arrivals, not k).
+                        let tick = self.player.next_tick();
+                        if self.last_arrival[i].is_some_and(|t| tick > t + 1) {
                             self.recv[i].late_frames += 1;
                         }
+                        self.last_arrival[i] = Some(tick);
                     }
                     Err(e) => {
                         self.decode_errors += 1;

@@ -87,8 +87,6 @@ pub struct NetRun {
     pub record: RunRecord,
     pub finals: Vec<FinalReport>,
     pub samples: Vec<Vec<Option<Sample>>>,
-    /// [player][k] cumulative frame bytes per link, in neighbour order.
-    pub wire: Vec<Vec<Vec<u64>>>,
     pub lateness_us: Vec<i64>,
     pub coordinator_lateness_us: Vec<i64>,
     pub refused_registrations: u64,
@@ -191,7 +189,6 @@ impl Coordinator {
             in_tx,
             reg_rx,
             samples: vec![vec![None; ticks as usize]; big_n as usize],
-            wire: vec![Vec::new(); big_n as usize],
             lateness: Vec::new(),
             coord_lateness: Vec::new(),
             tick_wall: Vec::new(),
@@ -224,7 +221,6 @@ impl Coordinator {
             record,
             finals,
             samples: c.samples,
-            wire: c.wire,
             lateness_us: c.lateness,
             coordinator_lateness_us: c.coord_lateness,
             refused_registrations: refused.load(Ordering::Relaxed),
@@ -247,7 +243,6 @@ struct Coord<'a> {
     in_tx: mpsc::UnboundedSender<(u32, u32, Result<ToCoordinator, TransportError>)>,
     reg_rx: mpsc::Receiver<Registered>,
     samples: Vec<Vec<Option<Sample>>>,
-    wire: Vec<Vec<Vec<u64>>>,
     lateness: Vec<i64>,
     coord_lateness: Vec<i64>,
     tick_wall: Vec<f64>,
@@ -324,7 +319,6 @@ impl Coord<'_> {
         if let Some(l) = s.lateness_us {
             self.lateness.push(l);
         }
-        self.wire[i].push(s.wire_bytes.clone());
         if let Some(slot) = self.samples.get_mut(i).and_then(|v| v.get_mut(s.k as usize)) {
             *slot = Some(s);
         }
@@ -335,7 +329,7 @@ impl Coord<'_> {
             return;
         }
         let errs: Option<Vec<f64>> = self.samples.iter().map(|v| v.get(k as usize).and_then(|s| s.as_ref().map(|s| s.error))).collect();
-        let bits: u64 = self.wire.iter().filter_map(|w| w.last()).flatten().sum();
+        let bits: u64 = self.samples.iter().filter_map(|v| v.get(k as usize)?.as_ref()).flat_map(|s| s.wire_bytes.iter()).sum();
         let secs = (k + 1) as f64 * self.sc().period;
         if let Some(e) = errs {
             self.bar.set_message(format!("error {:.3e}, {:.1} bit/s on the wire (all links)", total_error(&e), bits as f64 * 8.0 / secs));

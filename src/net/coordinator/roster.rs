@@ -136,13 +136,11 @@ impl Coord<'_> {
         let recovery = if best.1.next_k == 0 {
             None
         } else {
-            let own_next_k = best.1.next_k;
             let time = match self.cfg.clock {
                 ClockMode::Lockstep => best.1.next_k.saturating_sub(1) as f64 * self.sc().period,
                 // The clock went on while it was down; it resumes at the tick to come.
                 ClockMode::Realtime => self.next_tick as f64 * self.sc().period,
             };
-            let _ = own_next_k;
             Some(Recovery {
                 own: best.1.clone(),
                 peers: shares.iter().map(|(j, _, own)| (*j, own.clone())).collect(),
