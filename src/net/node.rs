@@ -397,6 +397,9 @@ impl Node {
         if out.refresh.is_some() {
             tracing::warn!(k, "sustained saturation: refreshing every decoder at full precision");
         }
+        // Snapshot before this tick's frame is handed over, so the count is every frame before k
+        // (in lockstep all of them are written by now) and does not race the link's write of k.
+        let wire_bytes: Vec<u64> = self.links.iter().map(|(_, h)| h.report.lock().expect("report lock").wire_frame_bytes).collect();
         let frame = OutFrame {
             k: out.stream_k,
             next_k: out.next_stream_k,
@@ -414,7 +417,7 @@ impl Node {
             error: self.player.error(),
             state: (k % every == 0).then(|| self.player.state().to_vec()),
             saturations: self.player.stats().saturations,
-            wire_bytes: self.links.iter().map(|(_, h)| h.report.lock().expect("report lock").wire_frame_bytes).collect(),
+            wire_bytes,
             lateness_us,
             own: self.own_digest(),
             copies: self.copy_digests(),
