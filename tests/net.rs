@@ -100,7 +100,10 @@ fn realtime_meets_the_bound_and_reports_jitter() {
     }
     assert_eq!(r["tick_jitter"]["samples"], 400 * 5);
     assert!(r["late_messages"].is_u64());
-    assert!(r["measured_bandwidth_bps_wall"].as_f64().unwrap() > 0.0);
+    // Per wall second at time-scale 10: ten times the per-simulated-second figures.
+    let (wall, sim) = (r["measured_bandwidth_bps_wall"].as_f64().unwrap(), r["measured_bandwidth_bps"].as_f64().unwrap());
+    assert!(wall > 5.0 * sim && wall < 11.0 * sim, "{wall} vs {sim}");
+    assert!(r["tcp_bytes_sent_bps_wall"].as_f64().unwrap() > r["wire_bandwidth_bps_wall"].as_f64().unwrap());
     assert!(r["final_error"].as_f64().unwrap() < 1e-3, "real-time run did not converge: {}", r["final_error"]);
     assert_eq!(r["messages_lost"], 0);
 }

@@ -28,6 +28,7 @@ pub struct EdgeFigures {
     /// Real time only: the same per wall-clock second.
     pub payload_bps_wall: Option<f64>,
     pub wire_bps_wall: Option<f64>,
+    pub tcp_bytes_sent_bps_wall: Option<f64>,
     pub connections: u64,
     pub replayed: u64,
     pub resyncs: u64,
@@ -84,6 +85,7 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
                 tcp_segs_out: l.tcp_segs_out,
                 payload_bps_wall: wall.map(|w| l.payload_bits as f64 / w),
                 wire_bps_wall: wall.map(|w| 8.0 * l.wire_frame_bytes as f64 / w),
+                tcp_bytes_sent_bps_wall: wall.map(|w| 8.0 * l.tcp_bytes_sent as f64 / w),
                 connections: l.connections,
                 replayed: l.frames_replayed,
                 resyncs: l.resyncs_sent,
@@ -123,6 +125,7 @@ pub fn fields(sc: &Scenario, net: &NetRun, clock: ClockMode, time_scale: f64) ->
     if clock == ClockMode::Realtime {
         m.insert("measured_bandwidth_bps_wall".into(), json!(max_of(&e, |x| x.payload_bps_wall.unwrap_or(0.0))));
         m.insert("wire_bandwidth_bps_wall".into(), json!(max_of(&e, |x| x.wire_bps_wall.unwrap_or(0.0))));
+        m.insert("tcp_bytes_sent_bps_wall".into(), json!(max_of(&e, |x| x.tcp_bytes_sent_bps_wall.unwrap_or(0.0))));
     }
     let handshake: u64 = fin.iter().flat_map(|f| &f.links).map(|l| 8 * l.handshake_bytes).sum();
     let replay: u64 = fin.iter().flat_map(|f| &f.links).map(|l| 8 * l.replay_bytes).sum();
