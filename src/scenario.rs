@@ -182,6 +182,8 @@ pub struct Scenario {
     pub mode: Mode,
     /// The `[[faults]]` schedule, sorted by tick; executed by `qnash run`, ignored by `qnash sim`.
     pub faults: Vec<crate::faults::Fault>,
+    /// Every random seed the scenario uses (graph draw, garbage faults), for the logs and summary.
+    pub seeds: Vec<(String, u64)>,
 }
 
 /// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
@@ -354,6 +356,11 @@ impl Scenario {
         }
         let ticks = (duration / period).round().max(1.0) as u64;
         let faults = crate::faults::validate(raw.faults, &graph, period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
+        let mut seeds: Vec<(String, u64)> =
+            raw.graph.seed.filter(|_| raw.graph.kind.as_deref() == Some("random")).map(|s| ("graph".to_string(), s)).into_iter().collect();
+        for (i, f) in faults.iter().enumerate().filter(|(_, f)| f.kind == crate::faults::FaultKind::Garbage) {
+            seeds.push((format!("faults[{i}] garbage"), f.seed));
+        }
         Ok(Self {
             name: raw.name,
             description: raw.description,
@@ -373,6 +380,7 @@ impl Scenario {
             duration,
             mode: raw.run.mode,
             faults,
+            seeds,
         })
     }
 

@@ -250,3 +250,16 @@ duration = 30.0
     assert!(s["final_error"].as_f64().unwrap() < 1e-3);
     assert_eq!(s["initial_levels"], 4);
 }
+
+#[test]
+fn random_graph_seed_is_logged_and_reproducible() {
+    let (a, b) = (tmpdir("seed-a"), tmpdir("seed-b"));
+    let set = ["--set", "graph.kind=\"random\"", "--set", "graph.seed=3", "--set", "graph.p=0.7", "--set", "run.duration=5"];
+    let out = run_ok(qnash().arg("sim").args(set).arg("--out").arg(&a));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("seed graph: 3"));
+    run_ok(qnash().arg("sim").args(set).arg("--out").arg(&b));
+    let (sa, sb) = (json(&a.join("summary.json")), json(&b.join("summary.json")));
+    assert_eq!(sa["seeds"], serde_json::json!([["graph", 3]]));
+    assert_eq!(sa["final_states"], sb["final_states"]);
+    assert_eq!(std::fs::read(a.join("edges.csv")).unwrap(), std::fs::read(b.join("edges.csv")).unwrap());
+}

@@ -44,6 +44,8 @@ pub struct Summary {
     pub saturations: u64,
     pub final_states: Vec<Vec<f64>>,
     pub wall_seconds: f64,
+    /// Every random seed the run used, by what it seeded.
+    pub seeds: Vec<(String, u64)>,
     /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter...).
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
@@ -99,6 +101,7 @@ pub fn summarize(sc: &Scenario, ne: &[f64], mode: Mode, rec: &RunRecord, substep
         saturations: rec.saturations,
         final_states: rec.final_states.clone(),
         wall_seconds: rec.wall_seconds,
+        seeds: sc.seeds.clone(),
         extra: Default::default(),
     }
 }
@@ -134,6 +137,9 @@ impl Summary {
             );
         }
         s += &format!("  saturations {}, wall {:.3} s\n", self.saturations, self.wall_seconds);
+        for (what, seed) in &self.seeds {
+            s += &format!("  seed {what}: {seed}\n");
+        }
         s
     }
 }
