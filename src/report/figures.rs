@@ -39,7 +39,8 @@ pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result
             x_label: "t [s]".into(),
             y_label: "estimate".into(),
             log_y: false,
-            legend_low: false,
+            // The converged lines run along the right edge; below the lowest one there is room.
+            legend_low: true,
             series,
         });
     }

@@ -99,7 +99,9 @@ where
         draw_legend(&mut chart, labelled, p.legend_low)
     } else {
         let pad = 0.05 * (y1 - y0).abs().max(1e-9);
-        let mut chart = builder.build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
+        // A legend in the lower right gets room of its own below the data.
+        let below = if p.legend_low { 6.0 * pad } else { pad };
+        let mut chart = builder.build_cartesian_2d(x0..x1, (y0 - below)..(y1 + pad))?;
         chart.configure_mesh().x_desc(&p.x_label).y_desc(&p.y_label).label_style(("sans-serif", 14)).draw()?;
         for s in &p.series {
             add_series(&mut chart, s, s.points.iter().cloned().filter(|(x, y)| x.is_finite() && y.is_finite()))?;
