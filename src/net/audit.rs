@@ -115,13 +115,6 @@ pub fn agreement(samples: &[Vec<Option<Sample>>], finals: &[FinalReport], every:
     }
 }
 
-fn involved(f: &Fault) -> Vec<u32> {
-    match f.target {
-        Target::Player(i) => vec![i],
-        Target::Link(i, j) => vec![i, j],
-    }
-}
-
 /// Every directed link (holder, owner) with an end among `players`.
 fn links(graph: &Graph, players: &[u32]) -> Vec<(u32, u32)> {
     let mut out = Vec::new();
@@ -170,7 +163,7 @@ pub fn faults(
         .iter()
         .map(|r| {
             let end_tick = tick_wall.iter().position(|&w| w >= r.end_s).unwrap_or(tick_wall.len()).max(r.fault.at_tick as usize);
-            let players = involved(&r.fault);
+            let players = r.fault.players();
             let pairs = links(graph, &players);
             let back = (end_tick..ticks).find(|&k| restored(samples, &own, &pairs, k));
             let recovery_bits = back.map_or(0, |k| {

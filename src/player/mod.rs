@@ -236,11 +236,6 @@ impl Player {
         }
     }
 
-    /// Neighbour `j`'s estimate as decoded here, if j is a neighbour.
-    pub fn peer_xhat(&self, j: usize) -> Option<&[f64]> {
-        self.peer_index(j).map(|p| self.peers[p].xhat())
-    }
-
     /// The next k expected from neighbour `j` (the resume point of that link).
     pub fn peer_next_k(&self, j: usize) -> Option<u64> {
         self.peer_index(j).map(|p| self.peers[p].next_k())

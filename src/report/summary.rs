@@ -17,6 +17,8 @@ pub struct Summary {
     pub source: String,
     pub digest: String,
     pub mode: String,
+    /// The game's kind: energy, quadratic or cournot.
+    pub game: String,
     pub players: usize,
     pub n: usize,
     pub ne: Vec<f64>,
@@ -76,6 +78,7 @@ pub fn summarize(sc: &Scenario, ne: &[f64], mode: Mode, rec: &RunRecord, substep
         source: sc.source.clone(),
         digest: sc.digest(),
         mode: mode.as_str().into(),
+        game: sc.game.kind().into(),
         players: sc.graph.players(),
         n,
         ne: ne.to_vec(),
