@@ -7,7 +7,8 @@
 //!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
 //!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows),
 //!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`].
-//! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out.
+//! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out;
+//!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
 //! - [`net`]: the networked system: players as processes over TCP, the coordinator, `qnash run`;
 //!   [`net::transport`] alone owns sockets.

@@ -5,8 +5,11 @@
 //! - [`transport`]: the only owner of sockets;
 //! - [`link`]: one graph edge's connection life: handshake, replay, resync, reconnects;
 //! - [`node`]: a player process around the sans-IO [`crate::player::Player`];
-//! - [`coordinator`]: registration, the clock, telemetry, results;
-//! - [`launch`]: `qnash run`, which is the coordinator plus N `qnash player` children.
+//! - [`coordinator`]: registration, the clock, faults, rejoins, telemetry, results;
+//! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
+//! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
+//! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
+//! - [`netreport`]: the network figures, the bit-rate plot and the tables.
 
 pub mod audit;
 pub mod coordinator;
