@@ -14,7 +14,7 @@
 //!   [`net::transport`] alone owns sockets.
 //! - [`scenario`]: TOML loading, `--set` overrides and validation; [`faults`]: the fault schedule.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
-//! - [`bench`]: `qnash bench net`, networked against in-process ticks per second.
+//! - [`bench`](mod@bench): `qnash bench net`, networked against in-process ticks per second.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
 
 // Numeric kernels index several arrays with one loop variable; iterator chains would hide that.

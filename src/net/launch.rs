@@ -92,7 +92,7 @@ pub struct RunOptions {
     pub progress: bool,
     /// Run every player in its own network namespace (root, ip, nft); implied by os-partition faults.
     pub netns: bool,
-    /// Players checkpoint to <out>/checkpoints after every tick and restore from it after a kill.
+    /// Players checkpoint to `<out>/checkpoints` after every tick and restore from it after a kill.
     pub checkpoint: bool,
 }
 

@@ -41,8 +41,8 @@ fn run(args: &[&str]) -> Result<(), NetnsError> {
     }
 }
 
-/// One run's namespaces: `qn<tag>-<i>` for player i at 10.201.<net>.<i>, the coordinator on
-/// the bridge at 10.201.<net>.254.
+/// One run's namespaces: `qn<tag>-<i>` for player i at `10.201.<net>.<i>`, the coordinator on
+/// the bridge at `10.201.<net>.254`.
 pub struct Netns {
     tag: u32,
     net: u8,

@@ -6,8 +6,8 @@ use super::plots::{color, write, Panel, Series};
 use super::ReportError;
 use crate::record::RunRecord;
 
-/// Fig. 3: for each action dimension r, every player's estimate of every x_j[r] (colour = owner j),
-/// with x*_j[r] dashed.
+/// Fig. 3: for each action dimension r, every player's estimate of every `x_j[r]` (colour = owner j),
+/// with `x*_j[r]` dashed.
 pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result<(), ReportError> {
     let n: usize = blocks.iter().sum();
     let big_n = blocks.len();

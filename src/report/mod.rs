@@ -28,7 +28,7 @@ fn csv_err(path: &Path) -> impl Fn(csv::Error) -> ReportError + '_ {
     move |source| ReportError::Csv { path: path.display().to_string(), source }
 }
 
-/// trajectory.csv: t, total error, per-player errors, then every estimate x^i_j[r].
+/// trajectory.csv: t, total error, per-player errors, then every estimate `x^i_j[r]`.
 pub fn write_trajectory(path: &Path, rec: &RunRecord, blocks: &[usize]) -> Result<(), ReportError> {
     let mut w = csv::Writer::from_path(path).map_err(csv_err(path))?;
     let big_n = blocks.len();

@@ -1,8 +1,8 @@
 //! The coordinator: registers N authenticated players, tells each only its neighbours'
 //! addresses, keeps the sampling clock (lockstep or real time), executes the fault schedule,
 //! rebuilds killed players from their neighbours, collects telemetry and the final reports.
-//! [`roster`] keeps who is registered, down or rejoining; [`faults`] starts scheduled faults;
-//! [`intake`] authenticates registrations and turns telemetry into a run record.
+//! `roster` keeps who is registered, down or rejoining; `faults` starts scheduled faults;
+//! `intake` authenticates registrations and turns telemetry into a run record.
 
 mod faults;
 mod intake;

@@ -1,7 +1,7 @@
 //! One graph edge, seen from one end: connect or accept, authenticate, agree on resume points,
 //! replay what the peer missed (or resync it at full precision when the history is too short),
 //! then stream headerless frames both ways until the connection breaks, and start over.
-//! [`handshake`] holds the authentication on both sides.
+//! `handshake` holds the authentication on both sides.
 
 mod handshake;
 pub use handshake::{accept_loop, Route};
