@@ -10,7 +10,7 @@ use crate::record::RunRecord;
 use crate::report::summary::{summarize, Summary};
 use crate::report::{figures, io_err, write_edges, write_trajectory, ReportError};
 use crate::scenario::{Mode, Scenario, ScenarioError};
-use crate::sim::{simulate, substeps};
+use crate::sim::simulate;
 use crate::sweep::{self, SweepConfig};
 use crate::theory;
 
@@ -86,7 +86,7 @@ pub struct SimOptions<'a> {
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let (sc, eq) = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
     let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
-    let steps = substeps(&sc);
+    let steps = sc.substeps;
     let rec = simulate(&sc, &eq.ne, sc.mode, o.progress);
     let summary = summarize(&sc, &eq.ne, sc.mode, &rec, steps);
     write_run(&out, &sc, &eq.ne, &rec, &summary)?;

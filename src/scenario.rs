@@ -8,7 +8,8 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use thiserror::Error;
 
-use crate::core::game::{AffineGame, Game, GameError};
+use crate::core::dynamics::default_substeps;
+use crate::core::game::{constants, AffineGame, Game, GameError};
 use crate::core::graph::{Graph, GraphError};
 
 /// The paper scenario, embedded so `qnash sim` and `qnash run` work with no file at hand.
@@ -171,7 +172,9 @@ pub struct Scenario {
     pub init: Vec<Vec<f64>>,
     pub alpha: f64,
     pub epsilon: f64,
-    pub substeps: Option<usize>,
+    /// RK4 sub-steps per period: `dynamics.substeps`, else [`default_substeps`] from the flow's
+    /// largest rate, resolved once here.
+    pub substeps: usize,
     pub period: f64,
     pub levels: u32,
     /// None means "auto" (computed from the initial states).
@@ -184,6 +187,11 @@ pub struct Scenario {
     pub faults: Vec<crate::faults::Fault>,
     /// Every random seed the scenario uses (graph draw, garbage faults), for the logs and summary.
     pub seeds: Vec<(String, u64)>,
+}
+
+/// Messages k = 0..ticks-1, then the final state at ticks * T.
+fn tick_count(duration: f64, period: f64) -> u64 {
+    (duration / period).round().max(1.0) as u64
 }
 
 /// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
@@ -354,7 +362,13 @@ impl Scenario {
         if duration / period > 1e8 {
             return Err(cx.err("run.duration", format!("{} ticks of T = {period} is more than 1e8", duration / period)));
         }
-        let ticks = (duration / period).round().max(1.0) as u64;
+        let ticks = tick_count(duration, period);
+        // Continuous couples all players, so the bound covers consensus and gradient together.
+        let substeps = d.substeps.unwrap_or_else(|| {
+            let k = constants(&game, &init[0], 1.0);
+            let (_, lambda_n) = graph.lambda2_lambda_n();
+            default_substeps(period, alpha * lambda_n + epsilon * k.theta_f)
+        });
         let faults = crate::faults::validate(raw.faults, &graph, period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
         let mut seeds: Vec<(String, u64)> =
             raw.graph.seed.filter(|_| raw.graph.kind.as_deref() == Some("random")).map(|s| ("graph".to_string(), s)).into_iter().collect();
@@ -371,7 +385,7 @@ impl Scenario {
             init,
             alpha,
             epsilon,
-            substeps: d.substeps,
+            substeps,
             period,
             levels: q.levels as u32,
             initial_levels,
@@ -386,7 +400,7 @@ impl Scenario {
 
     /// Ticks in the run: messages k = 0..ticks-1, then the final state at ticks * T.
     pub fn ticks(&self) -> u64 {
-        (self.duration / self.period).round().max(1.0) as u64
+        tick_count(self.duration, self.period)
     }
 
     /// L0, resolving "auto".

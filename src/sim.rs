@@ -6,21 +6,11 @@ use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::core::dynamics::{default_substeps, Continuous};
-use crate::core::game::{constants, Game};
+use crate::core::dynamics::Continuous;
+use crate::core::game::Game;
 use crate::player::{Arrival, LinkCodec, Player, PlayerConfig};
 use crate::record::{EdgeCount, RunRecord, Trajectory};
 use crate::scenario::{Mode, Scenario};
-
-/// Sub-steps per period: the scenario's, or the default bound from the flow's largest rate.
-pub fn substeps(sc: &Scenario) -> usize {
-    sc.substeps.unwrap_or_else(|| {
-        let k = constants(sc.game(), &sc.init[0], 1.0);
-        let (_, lambda_n) = sc.graph.lambda2_lambda_n();
-        // Continuous couples all players; the held flow only sees eps * theta_own.
-        default_substeps(sc.period, sc.alpha * lambda_n + sc.epsilon * k.theta_f)
-    })
-}
 
 pub fn player_config(sc: &Scenario, id: usize, ne: &[f64], mode: Mode) -> PlayerConfig {
     let n = sc.game.dim();
@@ -35,7 +25,7 @@ pub fn player_config(sc: &Scenario, id: usize, ne: &[f64], mode: Mode) -> Player
         alpha: sc.alpha,
         epsilon: sc.epsilon,
         period: sc.period,
-        substeps: substeps(sc),
+        substeps: sc.substeps,
         codec,
         ne: ne.to_vec(),
         refresh_after: None,
@@ -158,7 +148,7 @@ fn simulate_continuous(sc: &Scenario, ne: &[f64], show_progress: bool) -> RunRec
         epsilon: sc.epsilon,
     };
     let mut xs = sc.init.clone();
-    let steps = substeps(sc);
+    let steps = sc.substeps;
     let ticks = sc.ticks();
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();
     let mut traj = Trajectory::default();

@@ -11,7 +11,7 @@ use crate::core::design::{self, DesignInputs};
 use crate::report::figures::SweepPoint;
 use crate::report::summary::summarize;
 use crate::scenario::{Mode, Scenario, ScenarioError};
-use crate::sim::{simulate, substeps};
+use crate::sim::simulate;
 use crate::theory;
 
 #[derive(Debug, Clone)]
@@ -86,7 +86,7 @@ fn point(base: &Scenario, ne: &[f64], cfg: &SweepConfig, gamma: f64) -> Result<S
         ]);
         let sc = Scenario::from_str(&base.text, &base.source, &ov)?;
         let rec = simulate(&sc, ne, Mode::Quantized, false);
-        let s = summarize(&sc, ne, Mode::Quantized, &rec, substeps(&sc));
+        let s = summarize(&sc, ne, Mode::Quantized, &rec, sc.substeps);
         out.runs_tried += 1;
         let rate_ok = s.convergence_rate.is_some_and(|r| r >= (1.0 - cfg.rate_slack) * gamma);
         if rate_ok && s.final_error <= cfg.tolerance {

@@ -18,7 +18,6 @@ use crate::report::figures;
 use crate::report::summary::{summarize, Summary};
 use crate::report::{io_err, ReportError};
 use crate::scenario::{Mode, Scenario};
-use crate::sim::substeps;
 
 #[derive(Debug, Error)]
 pub enum LaunchError {
@@ -167,8 +166,9 @@ pub fn write_outputs(
     time_scale: f64,
     print: bool,
 ) -> Result<Summary, LaunchError> {
-    let mut summary = summarize(sc, ne, sc.mode, &net.record, substeps(sc));
-    summary.extra = netreport::fields(sc, net, clock, time_scale);
+    let mut summary = summarize(sc, ne, sc.mode, &net.record, sc.substeps);
+    let fig = netreport::figures(sc, net, clock);
+    summary.extra = netreport::fields(sc, net, &fig, clock, time_scale);
     write_run(out, sc, ne, &net.record, &summary)?;
     figures::fig4(out, &[(sc.mode.as_str(), &net.record)])?;
     if sc.mode == Mode::Quantized {
@@ -192,8 +192,8 @@ pub fn write_outputs(
                 j["p50_ms"], j["p99_ms"], j["max_ms"], x["late_messages"]
             );
         }
-        print!("{}", netreport::table(sc, net, clock));
-        print!("{}", netreport::fault_table(sc, net));
+        print!("{}", netreport::table(&fig.edges));
+        print!("{}", netreport::fault_table(&fig.faults));
         println!("  decoder agreement {}, lost {}, duplicated {}", x["decoder_agreement"], x["messages_lost"], x["messages_duplicated"]);
         println!("wrote {}", out.display());
     }

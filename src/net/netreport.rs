@@ -106,26 +106,41 @@ fn max_of(e: &[EdgeFigures], f: impl Fn(&EdgeFigures) -> f64) -> f64 {
     e.iter().map(f).fold(0.0, f64::max)
 }
 
+/// What the report derives from a run, computed once and shared by summary.json and the tables.
+pub struct Figures {
+    pub edges: Vec<EdgeFigures>,
+    pub agreement: audit::Agreement,
+    pub faults: Vec<audit::FaultReport>,
+}
+
+pub fn figures(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Figures {
+    Figures {
+        edges: edges(sc, net, clock),
+        agreement: audit::agreement(&net.samples, &net.finals, net.telemetry_every.max(1)),
+        faults: audit::faults(&sc.graph, &net.samples, &net.finals, &net.tick_wall, &net.faults),
+    }
+}
+
 /// The fields `qnash run` adds to summary.json.
-pub fn fields(sc: &Scenario, net: &NetRun, clock: ClockMode, time_scale: f64) -> Map<String, Value> {
-    let e = edges(sc, net, clock);
+pub fn fields(sc: &Scenario, net: &NetRun, fig: &Figures, clock: ClockMode, time_scale: f64) -> Map<String, Value> {
+    let e = &fig.edges;
     let bound = match sc.mode {
         Mode::SampledF64 => 64.0 * sc.game().dim() as f64 / sc.period,
         _ => Packer::new(sc.game().dim(), sc.levels).theoretical_bits() / sc.period,
     };
-    let measured = max_of(&e, |x| x.payload_bps);
+    let measured = max_of(e, |x| x.payload_bps);
     let sum = |f: &dyn Fn(&EdgeFigures) -> u64| e.iter().map(f).sum::<u64>();
     let fin = &net.finals;
     let mut m = Map::new();
     m.insert("clock".into(), json!(clock));
     m.insert("time_scale".into(), json!(time_scale));
-    m.insert("wire_bandwidth_bps".into(), json!(max_of(&e, |x| x.wire_bps)));
-    m.insert("tcp_bytes_sent_bps".into(), json!(max_of(&e, |x| x.tcp_bytes_sent_bps)));
+    m.insert("wire_bandwidth_bps".into(), json!(max_of(e, |x| x.wire_bps)));
+    m.insert("tcp_bytes_sent_bps".into(), json!(max_of(e, |x| x.tcp_bytes_sent_bps)));
     m.insert("bound_ratio".into(), json!(measured / bound));
     if clock == ClockMode::Realtime {
-        m.insert("measured_bandwidth_bps_wall".into(), json!(max_of(&e, |x| x.payload_bps_wall.unwrap_or(0.0))));
-        m.insert("wire_bandwidth_bps_wall".into(), json!(max_of(&e, |x| x.wire_bps_wall.unwrap_or(0.0))));
-        m.insert("tcp_bytes_sent_bps_wall".into(), json!(max_of(&e, |x| x.tcp_bytes_sent_bps_wall.unwrap_or(0.0))));
+        m.insert("measured_bandwidth_bps_wall".into(), json!(max_of(e, |x| x.payload_bps_wall.unwrap_or(0.0))));
+        m.insert("wire_bandwidth_bps_wall".into(), json!(max_of(e, |x| x.wire_bps_wall.unwrap_or(0.0))));
+        m.insert("tcp_bytes_sent_bps_wall".into(), json!(max_of(e, |x| x.tcp_bytes_sent_bps_wall.unwrap_or(0.0))));
     }
     let handshake: u64 = fin.iter().flat_map(|f| &f.links).map(|l| 8 * l.handshake_bytes).sum();
     let replay: u64 = fin.iter().flat_map(|f| &f.links).map(|l| 8 * l.replay_bytes).sum();
@@ -161,23 +176,16 @@ pub fn fields(sc: &Scenario, net: &NetRun, clock: ClockMode, time_scale: f64) ->
     m.insert("tick_wall_seconds".into(), json!(net.tick_wall_seconds));
     m.insert("ticks_per_wall_second".into(), json!(net.record.ticks as f64 / net.tick_wall_seconds.max(1e-9)));
     m.insert("peak_rss_kb".into(), json!(fin.iter().map(|f| (f.id, f.peak_rss_kb)).collect::<Vec<_>>()));
-    m.insert("per_edge".into(), serde_json::to_value(&e).expect("edges serialise"));
-    let agreement = audit::agreement(&net.samples, &net.finals, net_every(sc, net));
-    m.insert("decoder_agreement".into(), json!(agreement.decoder_agreement));
-    m.insert("audit".into(), serde_json::to_value(&agreement).expect("audit serialises"));
-    let faults = audit::faults(&sc.graph, &net.samples, &net.finals, &net.tick_wall, &net.faults);
-    m.insert("faults".into(), serde_json::to_value(&faults).expect("faults serialise"));
+    m.insert("per_edge".into(), serde_json::to_value(e).expect("edges serialise"));
+    m.insert("decoder_agreement".into(), json!(fig.agreement.decoder_agreement));
+    m.insert("audit".into(), serde_json::to_value(&fig.agreement).expect("audit serialises"));
+    m.insert("faults".into(), serde_json::to_value(&fig.faults).expect("faults serialise"));
     m.insert("missing_samples".into(), json!(net.missing_samples));
     m
 }
 
-fn net_every(_sc: &Scenario, net: &NetRun) -> u64 {
-    net.telemetry_every.max(1)
-}
-
 /// The fault table `qnash run` prints.
-pub fn fault_table(sc: &Scenario, net: &NetRun) -> String {
-    let faults = audit::faults(&sc.graph, &net.samples, &net.finals, &net.tick_wall, &net.faults);
+pub fn fault_table(faults: &[audit::FaultReport]) -> String {
     if faults.is_empty() {
         return String::new();
     }
@@ -240,12 +248,12 @@ pub fn bitrate_plot(dir: &std::path::Path, sc: &Scenario, net: &NetRun, window: 
 }
 
 /// The table `qnash run` prints.
-pub fn table(sc: &Scenario, net: &NetRun, clock: ClockMode) -> String {
+pub fn table(edges: &[EdgeFigures]) -> String {
     let mut s = format!(
         "{:>5} {:>5} {:>9} {:>12} {:>12} {:>12} {:>7} {:>8} {:>6} {:>5} {:>5}\n",
         "from", "to", "messages", "payload b/s", "wire b/s", "tcp b/s", "segs", "overhead", "replay", "lost", "dup"
     );
-    for e in edges(sc, net, clock) {
+    for e in edges {
         s += &format!(
             "{:>5} {:>5} {:>9} {:>12.2} {:>12.2} {:>12.2} {:>7} {:>8} {:>6} {:>5} {:>5}\n",
             e.from,
