@@ -76,6 +76,8 @@ fn link_resets_replay_or_resync_and_change_nothing() {
     assert!(r["messages_replayed"].as_u64().unwrap() > 0, "frames were in flight at some of 39 resets");
     assert_eq!(r["resyncs"], 0);
     assert!(r["overhead_bits"]["replay"].as_u64().unwrap() > 0);
+    // Frames a reconnect carried twice are read past at the link, never applied twice.
+    assert!(r["per_edge"].as_array().unwrap().iter().all(|e| e["received_twice"].is_u64()));
     assert_eq!(r["messages_lost"], 0);
     assert_eq!(r["messages_duplicated"], 0);
     // With no history every gap is resynchronised at full precision: still bit-identical.

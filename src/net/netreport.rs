@@ -38,6 +38,8 @@ pub struct EdgeFigures {
     /// `lost` is what the receiver's copy lacks at the end plus any gap it detected.
     pub sent: u64,
     pub applied: u64,
+    /// Frames a reconnect delivered again, read past by the receiver's link and never applied.
+    pub received_twice: u64,
     /// Frames a full-precision resync made unnecessary (counted neither applied nor lost).
     pub superseded: u64,
     pub duplicated: u64,
@@ -52,7 +54,8 @@ fn percentile(sorted: &[i64], p: f64) -> i64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-fn jitter(v: &[i64]) -> Value {
+/// p50, p99 and max of |lateness|, from microseconds, in milliseconds.
+pub fn jitter(v: &[i64]) -> Value {
     let mut s: Vec<i64> = v.iter().map(|x| x.abs()).collect();
     s.sort_unstable();
     json!({ "samples": s.len(), "p50_ms": percentile(&s, 0.5) as f64 / 1e3, "p99_ms": percentile(&s, 0.99) as f64 / 1e3, "max_ms": s.last().copied().unwrap_or(0) as f64 / 1e3 })
@@ -65,8 +68,15 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
     for f in &net.finals {
         for l in &f.links {
             let rx = net.finals.iter().find(|g| g.id == l.peer).and_then(|g| g.links.iter().find(|m| m.peer == f.id));
-            let (applied, dup, gaps, late, superseded) = rx.map_or((0, 0, 0, 0, 0), |m| {
-                (m.frames_applied, m.frames_duplicated, m.frames_out_of_order, m.late_frames, m.frames_skipped_by_resync)
+            let (applied, dup, gaps, late, superseded, twice) = rx.map_or((0, 0, 0, 0, 0, 0), |m| {
+                (
+                    m.frames_applied,
+                    m.frames_duplicated,
+                    m.frames_out_of_order,
+                    m.late_frames,
+                    m.frames_skipped_by_resync,
+                    m.frames_received_twice,
+                )
             });
             let sent = f.own.next_k;
             let held =
@@ -92,6 +102,7 @@ pub fn edges(sc: &Scenario, net: &NetRun, clock: ClockMode) -> Vec<EdgeFigures> 
                 overhead_bits: overhead,
                 sent,
                 applied,
+                received_twice: twice,
                 superseded,
                 duplicated: dup,
                 lost: sent.saturating_sub(held) + gaps,
