@@ -95,6 +95,13 @@ struct NetFlags {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Wake-up lateness of a bare sleep loop: the machine's floor under real-time tick jitter.
+    Clock {
+        #[arg(long, default_value_t = 10.0)]
+        period_ms: f64,
+        #[arg(long, default_value_t = 400)]
+        ticks: u64,
+    },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
         #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
@@ -308,6 +315,11 @@ fn main() -> anyhow::Result<()> {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");
             }
+        }
+        Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
+            anyhow::ensure!(period_ms > 0.0 && period_ms.is_finite(), "--period-ms must be > 0");
+            let j = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks));
+            println!("sleep loop, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j["p50_ms"], j["p99_ms"], j["max_ms"]);
         }
         Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json } } => {
             let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("qnash-bench-{}", std::process::id())));

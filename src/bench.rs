@@ -103,3 +103,16 @@ pub fn table(rows: &[NetBenchRow]) -> String {
     }
     s
 }
+
+/// `qnash bench clock`: how late a bare tokio sleep loop wakes at the given period on this
+/// machine, the floor under the real-time clock's tick jitter (same runtime, no qnash work).
+pub async fn clock(period: std::time::Duration, ticks: u64) -> serde_json::Value {
+    let start = tokio::time::Instant::now();
+    let mut late = Vec::with_capacity(ticks as usize);
+    for k in 1..=ticks {
+        let due = start + period * k as u32;
+        tokio::time::sleep_until(due).await;
+        late.push((tokio::time::Instant::now() - due).as_micros() as i64);
+    }
+    crate::net::netreport::jitter(&late)
+}
