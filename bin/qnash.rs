@@ -6,10 +6,12 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use qnash::app::{self, DesignChoice};
 use qnash::core::design::DesignInputs;
+use qnash::core::id::PlayerId;
 use qnash::net::coordinator::LinkReset;
-use qnash::net::launch::{self, CoordinatorOptions, NetOptions, RunOptions};
+use qnash::net::launch::{CoordinatorOptions, NetOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
 use qnash::net::proto::ClockMode;
+use qnash::net::timeouts;
 use qnash::sweep::SweepConfig;
 
 #[derive(Parser)]
@@ -61,12 +63,9 @@ impl NetFlags {
 
 impl Theory {
     fn inputs(&self) -> anyhow::Result<DesignInputs> {
-        anyhow::ensure!(self.beta > 0.0 && self.beta < 1.0, "--beta must be in (0, 1)");
-        anyhow::ensure!(self.a1 > 0.0 && self.a1 < 1.0, "--a1 must be in (0, 1)");
-        anyhow::ensure!(self.a2 > 0.0, "--a2 must be > 0");
-        anyhow::ensure!(self.rho0 > 1.0, "--rho0 must be > 1");
-        anyhow::ensure!(self.ratio.is_none_or(|r| r > 0.0), "--ratio must be > 0");
-        Ok(DesignInputs { ratio: self.ratio, beta: self.beta, a1: self.a1, a2: self.a2, rho0: self.rho0 })
+        DesignInputs { ratio: self.ratio, beta: self.beta, a1: self.a1, a2: self.a2, rho0: self.rho0 }
+            .validate()
+            .map_err(anyhow::Error::msg)
     }
 }
 
@@ -117,11 +116,12 @@ enum BenchCmd {
 }
 
 fn parse_reset(s: &str) -> Result<LinkReset, String> {
+    let bad = || format!("{s}: expected TICK:PLAYER:PEER with player ids from 1");
     let p: Vec<&str> = s.split(':').collect();
-    let num = |v: &str| v.parse::<u64>().map_err(|_| format!("{s}: expected TICK:PLAYER:PEER"));
+    let id = |v: &str| v.parse::<u32>().ok().and_then(PlayerId::from_number).ok_or_else(bad);
     match p.as_slice() {
-        [k, i, j] => Ok(LinkReset { at: num(k)?, player: num(i)? as u32, peer: num(j)? as u32 }),
-        _ => Err(format!("{s}: expected TICK:PLAYER:PEER")),
+        [k, i, j] => Ok(LinkReset { at: k.parse().map_err(|_| bad())?, player: id(i)?, peer: id(j)? }),
+        _ => Err(bad()),
     }
 }
 
@@ -267,23 +267,6 @@ fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Re
     Ok(())
 }
 
-async fn coordinator_address(addr: Option<String>, file: Option<PathBuf>) -> anyhow::Result<String> {
-    if let Some(a) = addr {
-        return Ok(a);
-    }
-    let f = file.context("give --coordinator ADDR or --coordinator-file FILE")?;
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-    loop {
-        if let Ok(s) = std::fs::read_to_string(&f) {
-            if !s.trim().is_empty() {
-                return Ok(s.trim().to_string());
-            }
-        }
-        anyhow::ensure!(std::time::Instant::now() < deadline, "coordinator file {} did not appear", f.display());
-        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    }
-}
-
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
 }
@@ -297,20 +280,15 @@ fn main() -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Run { common, net, reset_link, quiet, netns, checkpoint } => {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
-            runtime()?.block_on(launch::run(opts)).context("qnash run")?;
+            runtime()?.block_on(app::run(opts)).context("qnash run")?;
         }
         Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint } => {
-            let id = match id {
-                Some(i) => i,
-                None => {
-                    std::env::var("SLURM_PROCID").context("no --id and no SLURM_PROCID")?.parse().context("SLURM_PROCID is not a number")?
-                }
-            };
-            anyhow::ensure!(id >= 1, "player ids start at 1 (rank 0 is the coordinator)");
+            let id = node::resolve_id(id).map_err(anyhow::Error::msg)?;
             let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
             let rt = runtime()?;
-            let coordinator = rt.block_on(coordinator_address(coordinator, coordinator_file))?;
-            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: std::time::Duration::from_secs(60), checkpoint };
+            let coordinator =
+                rt.block_on(node::coordinator_address(coordinator, coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
+            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: timeouts::COORDINATOR_CONNECT, checkpoint };
             if let Err(e) = rt.block_on(node::run(args)) {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");
@@ -319,11 +297,10 @@ fn main() -> anyhow::Result<()> {
         Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
             anyhow::ensure!(period_ms > 0.0 && period_ms.is_finite(), "--period-ms must be > 0");
             let j = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks));
-            println!("sleep loop, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j["p50_ms"], j["p99_ms"], j["max_ms"]);
+            println!("sleep loop, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
         }
         Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json } } => {
-            let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("qnash-bench-{}", std::process::id())));
-            std::fs::create_dir_all(&dir)?;
+            let dir = qnash::bench::bench_dir(out)?;
             let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
@@ -333,7 +310,7 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Coordinator { common, net, listen, addr_file, secret_file } => {
             let opts = CoordinatorOptions { net: net.options(common), listen, addr_file, secret_file };
-            runtime()?.block_on(launch::coordinate(opts)).context("qnash coordinator")?;
+            runtime()?.block_on(app::coordinate(opts)).context("qnash coordinator")?;
         }
         Cmd::Sim { common, out, compare, design, theory } => {
             let opts = app::SimOptions {
@@ -356,8 +333,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Cmd::Ne { common, json } => {
-            let (_, eq) =
-                app::load(common.scenario.as_deref(), &common.set, DesignChoice::Scenario, &DesignInputs::default()).context("qnash ne")?;
+            let eq = app::ne(common.scenario.as_deref(), &common.set).context("qnash ne")?;
             if json {
                 println!("{}", serde_json::json!({ "ne": eq.ne, "residual": eq.residual, "method": eq.method }));
             } else {
@@ -378,7 +354,7 @@ fn main() -> anyhow::Result<()> {
                 rate_slack,
                 scale_gains: !fixed_gains,
             };
-            app::run_sweep(common.scenario.as_deref(), &common.set, &cfg, out, true).context("qnash sweep")?;
+            app::run_sweep(common.scenario.as_deref(), &cfg, out, true).context("qnash sweep")?;
         }
     }
     Ok(())

@@ -1,15 +1,19 @@
-//! The subcommands, as library functions the thin binary calls.
+//! The subcommands, as library functions the thin binary calls: each loads what it needs, runs,
+//! writes its outputs and prints what a person reads.
 
 use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
 use crate::core::design::{Design, DesignInputs};
-use crate::core::ne::{self, Equilibrium, NeError};
+use crate::core::ne::NeError;
+use crate::net::launch::{self, CoordinatorOptions, LaunchError, Launched, RunOptions};
 use crate::record::RunRecord;
+use crate::report::figures::{self, SweepPoint};
+use crate::report::network::{self, NetFigures};
 use crate::report::summary::{summarize, Summary};
-use crate::report::{figures, io_err, write_edges, write_trajectory, ReportError};
-use crate::scenario::{Mode, Scenario, ScenarioError};
+use crate::report::{default_out, io_err, write_json, write_run, ReportError};
+use crate::scenario::{Mode, Scenario, ScenarioError, Setup};
 use crate::sim::simulate;
 use crate::sweep::{self, SweepConfig};
 use crate::theory;
@@ -22,6 +26,8 @@ pub enum AppError {
     Report(#[from] ReportError),
     #[error("equilibrium: {0}")]
     Ne(#[from] NeError),
+    #[error(transparent)]
+    Launch(#[from] LaunchError),
     #[error("{0}")]
     Usage(String),
 }
@@ -35,41 +41,17 @@ pub enum DesignChoice {
     Theory,
 }
 
-/// Loads the scenario, applying the theory design on top when asked.
-pub fn load(
-    path: Option<&Path>,
-    overrides: &[String],
-    design: DesignChoice,
-    inputs: &DesignInputs,
-) -> Result<(Scenario, Equilibrium), AppError> {
-    let sc = Scenario::load(path, overrides)?;
-    let eq = ne::solve(sc.game(), &sc.init[0])?;
+/// Loads the scenario, applying the theory design on top when asked, and solves its equilibrium.
+pub fn load(path: Option<&Path>, overrides: &[String], design: DesignChoice, inputs: &DesignInputs) -> Result<Setup, AppError> {
+    let setup = Setup::new(Scenario::load(path, overrides)?)?;
     if design == DesignChoice::Scenario {
-        return Ok((sc, eq));
+        return Ok(setup);
     }
-    let d = theory::design_for(&sc, &eq.ne, inputs);
+    let d = theory::design_for(&setup, inputs);
     let mut ov = overrides.to_vec();
     ov.extend(theory::theory_overrides(&d));
     tracing::info!(?ov, "theory design overrides");
-    Ok((Scenario::load(path, &ov)?, eq))
-}
-
-pub fn default_out(sc: &Scenario) -> PathBuf {
-    PathBuf::from("results").join(&sc.name)
-}
-
-fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), ReportError> {
-    let text = serde_json::to_string_pretty(v).expect("summaries serialise");
-    std::fs::write(path, text + "\n").map_err(io_err(path))
-}
-
-/// Writes summary.json, trajectory.csv, edges.csv and Fig. 3 for one run.
-pub fn write_run(out: &Path, sc: &Scenario, ne: &[f64], rec: &RunRecord, summary: &Summary) -> Result<(), ReportError> {
-    std::fs::create_dir_all(out).map_err(io_err(out))?;
-    write_json(&out.join("summary.json"), summary)?;
-    write_trajectory(&out.join("trajectory.csv"), rec, sc.game().blocks())?;
-    write_edges(&out.join("edges.csv"), rec)?;
-    figures::fig3(out, rec, sc.game().blocks(), ne)
+    Ok(Setup { scenario: Scenario::load(path, &ov)?, ..setup })
 }
 
 pub struct SimOptions<'a> {
@@ -84,19 +66,18 @@ pub struct SimOptions<'a> {
 
 /// `qnash sim`: returns the summary of the scenario's own mode.
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
-    let (sc, eq) = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
-    let out = o.out.clone().unwrap_or_else(|| default_out(&sc));
-    let steps = sc.substeps;
-    let rec = simulate(&sc, &eq.ne, sc.mode, o.progress);
-    let summary = summarize(&sc, &eq.ne, sc.mode, &rec, steps);
-    write_run(&out, &sc, &eq.ne, &rec, &summary)?;
-    let mut runs = vec![(sc.mode, rec)];
+    let setup = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
+    let out = o.out.clone().unwrap_or_else(|| default_out(&setup.scenario));
+    let rec = simulate(&setup, o.progress);
+    let summary = summarize(&setup, &rec);
+    write_run(&out, &setup, &rec, &summary)?;
+    let mut runs = vec![(setup.mode, rec)];
     if o.compare {
         for m in [Mode::Quantized, Mode::SampledF64, Mode::Continuous] {
-            if m != sc.mode {
-                let r = simulate(&sc, &eq.ne, m, o.progress);
-                let s = summarize(&sc, &eq.ne, m, &r, steps);
-                write_json(&out.join(format!("summary-{}.json", m.as_str())), &s)?;
+            if m != setup.mode {
+                let other = setup.in_mode(m);
+                let r = simulate(&other, o.progress);
+                write_json(&out.join(format!("summary-{}.json", m.as_str())), &summarize(&other, &r))?;
                 runs.push((m, r));
             }
         }
@@ -108,10 +89,71 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     Ok(summary)
 }
 
+/// The summary of a networked run with its network figures, and every output written.
+pub fn net_outputs(l: &Launched) -> Result<Summary, AppError> {
+    let mut summary = summarize(&l.setup, &l.net.record);
+    summary.net = Some(network::figures(&l.setup, &l.net, l.clock, l.time_scale));
+    write_run(&l.out, &l.setup, &l.net.record, &summary)?;
+    figures::fig4(&l.out, &[(l.setup.mode.as_str(), &l.net.record)])?;
+    if l.setup.mode == Mode::Quantized {
+        network::bitrate_plot(&l.out, &l.setup, &l.net, 10.min(l.net.record.ticks as usize / 2).max(1))?;
+    }
+    Ok(summary)
+}
+
+/// The lines `qnash run` prints under the summary.
+pub fn net_human(x: &NetFigures) -> String {
+    let clock = x.clock.as_str();
+    let mut s = format!(
+        "  clock {clock}, wire {:.2} bit/s, kernel {:.2} bit/s, payload/bound {:.5}, startup {:.3} s, {:.0} ticks/s\n",
+        x.wire_bandwidth_bps, x.tcp_bytes_sent_bps, x.bound_ratio, x.startup_seconds, x.ticks_per_wall_second,
+    );
+    if let Some(j) = &x.tick_jitter {
+        s += &format!("  tick jitter p50 {} ms, p99 {} ms, max {} ms; late messages {}\n", j.p50_ms, j.p99_ms, j.max_ms, x.late_messages);
+    }
+    s += &network::table(&x.per_edge);
+    s += &network::fault_table(&x.faults);
+    s += &format!("  decoder agreement {}, lost {}, duplicated {}\n", x.decoder_agreement, x.messages_lost, x.messages_duplicated);
+    s
+}
+
+fn print_net(summary: &Summary, out: &Path) {
+    println!("{}", summary.human());
+    if let Some(x) = &summary.net {
+        print!("{}", net_human(x));
+    }
+    println!("wrote {}", out.display());
+}
+
+/// `qnash run`.
+pub async fn run(o: RunOptions) -> Result<Summary, AppError> {
+    let print = o.progress;
+    let l = launch::run(o).await?;
+    let summary = net_outputs(&l)?;
+    if print {
+        print_net(&summary, &l.out);
+    }
+    Ok(summary)
+}
+
+/// `qnash coordinator`.
+pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, AppError> {
+    let l = launch::coordinate(o).await?;
+    let summary = net_outputs(&l)?;
+    print_net(&summary, &l.out);
+    Ok(summary)
+}
+
+/// `qnash ne`.
+pub fn ne(scenario: Option<&Path>, overrides: &[String]) -> Result<crate::core::ne::Equilibrium, AppError> {
+    let sc = Scenario::load(scenario, overrides)?;
+    Ok(crate::core::ne::solve(sc.game(), &sc.init[0])?)
+}
+
 /// `qnash design`.
 pub fn design(scenario: Option<&Path>, overrides: &[String], inputs: &DesignInputs) -> Result<Design, AppError> {
-    let (sc, eq) = load(scenario, overrides, DesignChoice::Scenario, inputs)?;
-    Ok(theory::design_for(&sc, &eq.ne, inputs))
+    let setup = load(scenario, overrides, DesignChoice::Scenario, inputs)?;
+    Ok(theory::design_for(&setup, inputs))
 }
 
 pub fn design_human(d: &Design) -> String {
@@ -149,23 +191,17 @@ pub fn design_human(d: &Design) -> String {
 }
 
 /// `qnash sweep`: writes sweep.csv and Fig. 5 and returns the points.
-pub fn run_sweep(
-    scenario: Option<&Path>,
-    overrides: &[String],
-    cfg: &SweepConfig,
-    out: Option<PathBuf>,
-    progress: bool,
-) -> Result<Vec<figures::SweepPoint>, AppError> {
+pub fn run_sweep(scenario: Option<&Path>, cfg: &SweepConfig, out: Option<PathBuf>, progress: bool) -> Result<Vec<SweepPoint>, AppError> {
     if cfg.gammas.is_empty() || cfg.gammas.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
         return Err(AppError::Usage("--gamma needs a list of positive numbers".into()));
     }
     if cfg.periods.iter().any(|t| !(t.is_finite() && *t > 0.0)) || cfg.periods.is_empty() || cfg.max_levels < 1 {
         return Err(AppError::Usage("--periods needs positive numbers and --max-levels >= 1".into()));
     }
-    let (sc, eq) = load(scenario, overrides, DesignChoice::Scenario, &cfg.design)?;
-    let out = out.unwrap_or_else(|| default_out(&sc).join("sweep"));
+    let setup = load(scenario, &cfg.overrides, DesignChoice::Scenario, &cfg.design)?;
+    let out = out.unwrap_or_else(|| default_out(&setup.scenario).join("sweep"));
     std::fs::create_dir_all(&out).map_err(io_err(&out))?;
-    let pts = sweep::sweep(&sc, &eq.ne, cfg, progress)?;
+    let pts = sweep::sweep(&setup, cfg, progress)?;
     sweep::write_csv(&out.join("sweep.csv"), &pts)?;
     figures::fig5(&out, &pts)?;
     println!("{:>8} {:>7} {:>4} {:>12} {:>12} {:>12} {:>10} {:>6}", "gamma", "T", "L", "B [bit/s]", "B0 msg", "R-D", "rate", "tried");

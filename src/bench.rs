@@ -6,10 +6,11 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::core::ne;
+use crate::app::AppError;
 use crate::net::launch::{self, LaunchError, NetOptions, RunOptions};
 use crate::net::proto::ClockMode;
-use crate::scenario::Scenario;
+use crate::report::network::{self, Jitter};
+use crate::scenario::{Scenario, Setup};
 use crate::sim::simulate;
 
 /// A Cournot game of `players` firms on the ring: n = N, so a message has N symbols.
@@ -38,16 +39,22 @@ pub struct NetBenchRow {
     pub peak_rss_kb_mean: f64,
 }
 
-pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBenchRow>, LaunchError> {
+/// The folder a bench writes to: `out`, or a fresh one under the system's temporary folder.
+pub fn bench_dir(out: Option<PathBuf>) -> Result<PathBuf, AppError> {
+    let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("qnash-bench-{}", std::process::id())));
+    std::fs::create_dir_all(&dir).map_err(|source| LaunchError::Io { what: format!("create {}", dir.display()), source })?;
+    Ok(dir)
+}
+
+pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBenchRow>, AppError> {
     let mut rows = Vec::new();
     for &players in sizes {
         let text = ring_scenario(players, ticks);
         let path: PathBuf = dir.join(format!("ring-{players}.toml"));
         std::fs::write(&path, &text).map_err(|source| LaunchError::Io { what: format!("write {}", path.display()), source })?;
-        let sc = Scenario::from_str(&text, &path.display().to_string(), &[]).map_err(crate::app::AppError::from)?;
-        let eq = ne::solve(sc.game(), &sc.init[0]).map_err(crate::app::AppError::from)?;
+        let setup = Setup::new(Scenario::from_str(&text, &path.display().to_string(), &[])?)?;
         let t0 = Instant::now();
-        let rec = simulate(&sc, &eq.ne, sc.mode, false);
+        let rec = simulate(&setup, false);
         let sim_tps = rec.ticks as f64 / t0.elapsed().as_secs_f64();
         let opts = RunOptions {
             net: NetOptions {
@@ -65,17 +72,17 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
             netns: false,
             checkpoint: false,
         };
-        let s = launch::run(opts).await?;
-        let x = &s.extra;
-        let net_tps = x["ticks_per_wall_second"].as_f64().unwrap_or(0.0);
-        let rss: Vec<u64> = x["peak_rss_kb"].as_array().map(|a| a.iter().filter_map(|p| p[1].as_u64()).collect()).unwrap_or_default();
+        let l = launch::run(opts).await?;
+        let x = network::figures(&l.setup, &l.net, l.clock, l.time_scale);
+        let net_tps = x.ticks_per_wall_second;
+        let rss: Vec<u64> = x.peak_rss_kb.iter().map(|p| p.1).collect();
         rows.push(NetBenchRow {
             players,
             ticks: rec.ticks,
             sim_ticks_per_second: sim_tps,
             net_ticks_per_second: net_tps,
             ratio: net_tps / sim_tps,
-            startup_seconds: x["startup_seconds"].as_f64().unwrap_or(0.0),
+            startup_seconds: x.startup_seconds,
             peak_rss_kb_max: rss.iter().copied().max().unwrap_or(0),
             peak_rss_kb_mean: rss.iter().sum::<u64>() as f64 / rss.len().max(1) as f64,
         });
@@ -106,7 +113,7 @@ pub fn table(rows: &[NetBenchRow]) -> String {
 
 /// `qnash bench clock`: how late a bare tokio sleep loop wakes at the given period on this
 /// machine, the floor under the real-time clock's tick jitter (same runtime, no qnash work).
-pub async fn clock(period: std::time::Duration, ticks: u64) -> serde_json::Value {
+pub async fn clock(period: std::time::Duration, ticks: u64) -> Jitter {
     let start = tokio::time::Instant::now();
     let mut late = Vec::with_capacity(ticks as usize);
     for k in 1..=ticks {
@@ -114,5 +121,5 @@ pub async fn clock(period: std::time::Duration, ticks: u64) -> serde_json::Value
         tokio::time::sleep_until(due).await;
         late.push((tokio::time::Instant::now() - due).as_micros() as i64);
     }
-    crate::net::netreport::jitter(&late)
+    Jitter::of(&late)
 }

@@ -23,7 +23,6 @@
 pub mod app;
 pub mod bench;
 pub mod core;
-pub mod faults;
 pub mod net;
 pub mod player;
 pub mod record;

@@ -2,6 +2,8 @@
 
 use serde::Serialize;
 
+use crate::core::id::PlayerId;
+
 /// Sampled at t = kT for k = 0..=ticks.
 #[derive(Debug, Clone, Default)]
 pub struct Trajectory {
@@ -30,16 +32,21 @@ impl Trajectory {
 }
 
 /// Counts for one directed edge, at the encoder.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct EdgeCount {
-    /// 1-based ids.
-    pub from: usize,
-    pub to: usize,
+    pub from: PlayerId,
+    pub to: PlayerId,
     pub messages: u64,
     pub payload_bits: u64,
     /// Bits of messages k >= 1: the steady state the bandwidth definition takes the limit of.
     pub steady_payload_bits: u64,
     pub steady_messages: u64,
+}
+
+impl EdgeCount {
+    pub fn new(from: PlayerId, to: PlayerId) -> Self {
+        Self { from, to, messages: 0, payload_bits: 0, steady_payload_bits: 0, steady_messages: 0 }
+    }
 }
 
 #[derive(Debug, Clone)]

@@ -1,40 +1,15 @@
 //! The deterministic in-process run: N sans-IO players exchanging the very bytes the network
 //! carries, in a fixed order, plus the continuous (ideal-communication) baseline.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::core::dynamics::Continuous;
-use crate::core::game::Game;
-use crate::player::{Arrival, LinkCodec, Player, PlayerConfig};
+use crate::core::id::PlayerId;
+use crate::player::{Arrival, Player};
 use crate::record::{EdgeCount, RunRecord, Trajectory};
-use crate::scenario::{Mode, Scenario};
-
-pub fn player_config(sc: &Scenario, id: usize, ne: &[f64], mode: Mode) -> PlayerConfig {
-    let n = sc.game.dim();
-    let codec = match mode {
-        Mode::SampledF64 => LinkCodec::Float64 { n },
-        _ => LinkCodec::quantized(sc.schedule(), n),
-    };
-    PlayerConfig {
-        id,
-        game: sc.game.clone() as Arc<dyn Game>,
-        neighbors: sc.graph.neighbors(id).to_vec(),
-        alpha: sc.alpha,
-        epsilon: sc.epsilon,
-        period: sc.period,
-        substeps: sc.substeps,
-        codec,
-        ne: ne.to_vec(),
-        refresh_after: None,
-    }
-}
-
-pub fn build_players(sc: &Scenario, ne: &[f64], mode: Mode) -> Vec<Player> {
-    (0..sc.graph.players()).map(|i| Player::new(player_config(sc, i, ne, mode), sc.init[i].clone())).collect()
-}
+use crate::scenario::{Mode, Setup};
 
 fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64, show: bool) {
     if !show {
@@ -54,32 +29,34 @@ fn sample(players: &[Player], t: f64, traj: &mut Trajectory) {
     traj.push(t, players.iter().map(Player::error).collect(), players.iter().flat_map(|p| p.state().iter().cloned()).collect());
 }
 
-/// Runs the scenario in memory in the given mode.
-pub fn simulate(sc: &Scenario, ne: &[f64], mode: Mode, show_progress: bool) -> RunRecord {
-    match mode {
-        Mode::Continuous => simulate_continuous(sc, ne, show_progress),
-        _ => simulate_sampled(sc, ne, mode, show_progress),
+/// Runs the scenario in memory in the setup's mode.
+pub fn simulate(setup: &Setup, show_progress: bool) -> RunRecord {
+    match setup.mode {
+        Mode::Continuous => simulate_continuous(setup, show_progress),
+        _ => simulate_sampled(setup, show_progress),
     }
 }
 
-fn simulate_sampled(sc: &Scenario, ne: &[f64], mode: Mode, show_progress: bool) -> RunRecord {
+fn simulate_sampled(setup: &Setup, show_progress: bool) -> RunRecord {
     let started = Instant::now();
-    let mut players = build_players(sc, ne, mode);
+    let sc = &setup.scenario;
+    let sampling = setup.sampling();
+    let mut players = setup.players();
     let big_n = players.len();
-    let ticks = sc.ticks();
+    let ticks = sampling.ticks;
     let mut traj = Trajectory::default();
     let mut edges: Vec<EdgeCount> = Vec::new();
     let mut edge_index = vec![Vec::new(); big_n];
     for i in 0..big_n {
         for &(j, _) in sc.graph.neighbors(i) {
             edge_index[i].push(edges.len());
-            edges.push(EdgeCount { from: i + 1, to: j + 1, ..Default::default() });
+            edges.push(EdgeCount::new(PlayerId::from_index(i), PlayerId::from_index(j)));
         }
     }
     let mut bar = None;
     let mut rk4_check = None;
     for k in 0..ticks {
-        let now = k as f64 * sc.period;
+        let now = sampling.time(k);
         let mut out = Vec::with_capacity(big_n);
         for p in players.iter_mut() {
             out.push(p.on_tick(k, now).expect("ticks are issued in order"));
@@ -87,7 +64,7 @@ fn simulate_sampled(sc: &Scenario, ne: &[f64], mode: Mode, show_progress: bool) 
         sample(&players, now, &mut traj);
         for (i, msg) in out.iter().enumerate() {
             for (slot, &(j, _)) in sc.graph.neighbors(i).iter().enumerate() {
-                players[j].on_frame(i, &msg.frame, Arrival::Sampled).expect("frames made by the same codec decode");
+                players[j].on_frame(PlayerId::from_index(i), &msg.frame, Arrival::Sampled).expect("frames made by the same codec decode");
                 let e = &mut edges[edge_index[i][slot]];
                 e.messages += 1;
                 e.payload_bits += msg.payload_bits as u64;
@@ -98,11 +75,11 @@ fn simulate_sampled(sc: &Scenario, ne: &[f64], mode: Mode, show_progress: bool) 
             }
         }
         if k == 0 {
-            rk4_check = Some(step_check(&players, sc.period));
+            rk4_check = Some(step_check(&players, sampling.period));
         }
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
-    let end = ticks as f64 * sc.period;
+    let end = sampling.end();
     for p in players.iter_mut() {
         p.advance_to(end);
     }
@@ -139,8 +116,9 @@ fn step_check(players: &[Player], period: f64) -> f64 {
     diff / motion.max(f64::MIN_POSITIVE)
 }
 
-fn simulate_continuous(sc: &Scenario, ne: &[f64], show_progress: bool) -> RunRecord {
+fn simulate_continuous(setup: &Setup, show_progress: bool) -> RunRecord {
     let started = Instant::now();
+    let (sc, ne, sampling) = (&setup.scenario, &setup.ne, setup.sampling());
     let sys = Continuous {
         game: sc.game(),
         neighbors: (0..sc.graph.players()).map(|i| sc.graph.neighbors(i).to_vec()).collect(),
@@ -149,28 +127,28 @@ fn simulate_continuous(sc: &Scenario, ne: &[f64], show_progress: bool) -> RunRec
     };
     let mut xs = sc.init.clone();
     let steps = sc.substeps;
-    let ticks = sc.ticks();
+    let ticks = sampling.ticks;
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();
     let mut traj = Trajectory::default();
     let mut bar = None;
     let mut check = None;
     for k in 0..ticks {
-        traj.push(k as f64 * sc.period, err(&xs), xs.iter().flatten().cloned().collect());
+        traj.push(sampling.time(k), err(&xs), xs.iter().flatten().cloned().collect());
         if k == 0 {
             let mut a = xs.clone();
             let mut b = xs.clone();
-            sys.integrate(&mut a, sc.period, steps);
-            sys.integrate(&mut b, sc.period, 2 * steps);
+            sys.integrate(&mut a, sampling.period, steps);
+            sys.integrate(&mut b, sampling.period, 2 * steps);
             let flat = |v: &[Vec<f64>]| v.iter().flatten().cloned().collect::<Vec<_>>();
             let (a, b, x0) = (flat(&a), flat(&b), flat(&xs));
             let diff = a.iter().zip(&b).map(|(u, v)| (u - v).abs()).fold(0.0, f64::max);
             let motion = b.iter().zip(&x0).map(|(u, v)| (u - v).abs()).fold(0.0, f64::max);
             check = Some(diff / motion.max(f64::MIN_POSITIVE));
         }
-        sys.integrate(&mut xs, sc.period, steps);
+        sys.integrate(&mut xs, sampling.period, steps);
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
-    traj.push(ticks as f64 * sc.period, err(&xs), xs.iter().flatten().cloned().collect());
+    traj.push(sampling.end(), err(&xs), xs.iter().flatten().cloned().collect());
     if let Some(pb) = bar {
         pb.finish_and_clear();
     }

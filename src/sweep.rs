@@ -8,9 +8,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::core::codec::Packer;
 use crate::core::design::{self, DesignInputs};
+use crate::core::sampling::Sampling;
 use crate::report::figures::SweepPoint;
 use crate::report::summary::summarize;
-use crate::scenario::{Mode, Scenario, ScenarioError};
+use crate::scenario::{Mode, Scenario, ScenarioError, Setup};
 use crate::sim::simulate;
 use crate::theory;
 
@@ -33,12 +34,18 @@ pub struct SweepConfig {
     pub scale_gains: bool,
 }
 
+/// n log2(2L+1) / T for a candidate (T, L).
+fn bound(n: usize, levels: u32, period: f64) -> f64 {
+    Sampling { period, ticks: 0, message_bits: Packer::new(n, levels).theoretical_bits() }.bound_bps()
+}
+
 /// Duration that lets an error of e0 fall to tol at rate gamma, with 25% slack.
 pub fn duration_for(base: f64, e0: f64, tol: f64, gamma: f64, cap: f64) -> f64 {
     (1.25 * (e0 / tol).ln().max(1.0) / gamma).max(base).min(cap)
 }
 
-fn point(base: &Scenario, ne: &[f64], cfg: &SweepConfig, gamma: f64) -> Result<SweepPoint, ScenarioError> {
+fn point(setup: &Setup, cfg: &SweepConfig, gamma: f64) -> Result<SweepPoint, ScenarioError> {
+    let (base, ne) = (&setup.scenario, &setup.ne);
     if cfg.scale_gains && base.decay <= 0.0 {
         return Err(ScenarioError::Invalid {
             file: base.source.clone(),
@@ -51,7 +58,7 @@ fn point(base: &Scenario, ne: &[f64], cfg: &SweepConfig, gamma: f64) -> Result<S
     let e0 = base.init.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()).sum::<f64>().sqrt();
     let duration = duration_for(base.duration, e0, cfg.tolerance, gamma, cfg.max_duration);
     let mut cands: Vec<(f64, f64, u32)> =
-        cfg.periods.iter().flat_map(|&t| (1..=cfg.max_levels).map(move |l| (Packer::new(n, l).theoretical_bits() / t, t, l))).collect();
+        cfg.periods.iter().flat_map(|&t| (1..=cfg.max_levels).map(move |l| (bound(n, l, t), t, l))).collect();
     cands.sort_by(|a, b| a.0.total_cmp(&b.0));
     let cx = theory::context(base, ne);
     let prob = theory::problem(base, &cx);
@@ -84,9 +91,9 @@ fn point(base: &Scenario, ne: &[f64], cfg: &SweepConfig, gamma: f64) -> Result<S
             format!("run.duration={duration:?}"),
             "run.mode=\"quantized\"".to_string(),
         ]);
-        let sc = Scenario::from_str(&base.text, &base.source, &ov)?;
-        let rec = simulate(&sc, ne, Mode::Quantized, false);
-        let s = summarize(&sc, ne, Mode::Quantized, &rec, sc.substeps);
+        let run = Setup { scenario: Scenario::from_str(&base.text, &base.source, &ov)?, ne: ne.clone(), mode: Mode::Quantized };
+        let rec = simulate(&run, false);
+        let s = summarize(&run, &rec);
         out.runs_tried += 1;
         let rate_ok = s.convergence_rate.is_some_and(|r| r >= (1.0 - cfg.rate_slack) * gamma);
         if rate_ok && s.final_error <= cfg.tolerance {
@@ -103,7 +110,7 @@ fn point(base: &Scenario, ne: &[f64], cfg: &SweepConfig, gamma: f64) -> Result<S
 }
 
 /// Runs every gamma on `threads` worker threads; results come back in gamma order.
-pub fn sweep(base: &Scenario, ne: &[f64], cfg: &SweepConfig, show_progress: bool) -> Result<Vec<SweepPoint>, ScenarioError> {
+pub fn sweep(setup: &Setup, cfg: &SweepConfig, show_progress: bool) -> Result<Vec<SweepPoint>, ScenarioError> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<SweepPoint, ScenarioError>>>> = Mutex::new((0..cfg.gammas.len()).map(|_| None).collect());
     let bar = if show_progress { ProgressBar::new(cfg.gammas.len() as u64) } else { ProgressBar::hidden() };
@@ -115,7 +122,7 @@ pub fn sweep(base: &Scenario, ne: &[f64], cfg: &SweepConfig, show_progress: bool
                 if idx >= cfg.gammas.len() {
                     break;
                 }
-                let r = point(base, ne, cfg, cfg.gammas[idx]);
+                let r = point(setup, cfg, cfg.gammas[idx]);
                 results.lock().expect("no worker panics while holding the lock")[idx] = Some(r);
                 bar.inc(1);
             });

@@ -2,7 +2,7 @@
 
 use crate::core::design::{self, Design, DesignInputs, Problem, UserParams};
 use crate::core::game::{constants, Constants};
-use crate::scenario::Scenario;
+use crate::scenario::{Scenario, Setup};
 
 fn inf_norm<'a>(v: impl IntoIterator<Item = &'a f64>) -> f64 {
     v.into_iter().fold(0.0, |a, x| a.max(x.abs()))
@@ -47,8 +47,9 @@ pub fn user_params(sc: &Scenario) -> UserParams {
     }
 }
 
-pub fn design_for(sc: &Scenario, ne: &[f64], inputs: &DesignInputs) -> Design {
-    let cx = context(sc, ne);
+pub fn design_for(setup: &Setup, inputs: &DesignInputs) -> Design {
+    let sc = &setup.scenario;
+    let cx = context(sc, &setup.ne);
     design::design(&problem(sc, &cx), inputs, &user_params(sc))
 }
 

@@ -8,6 +8,7 @@ use std::net::TcpStream;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use qnash::core::id::PlayerId;
 use qnash::net::proto::{self, LinkMsg, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
 
 fn sim(dir: &Path, extra: &[&str]) -> serde_json::Value {
@@ -163,7 +164,8 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
         let mut junk = vec![0u8; 64];
         rng.fill_bytes(&mut junk);
         send_raw(addr, &junk);
-        let hello = |version, digest: &str, from, to| {
+        let hello = |version, digest: &str, from: u32, to: u32| {
+            let (from, to) = (PlayerId::from_number(from).unwrap(), PlayerId::from_number(to).unwrap());
             proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [1; 32], resume: 0 })
         };
         // Links are dialed by the lower id; player 1 has none below it, so its impostor dials the
@@ -197,7 +199,7 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
         assert!(matches!(proto::decode::<ToPlayer>(&body).unwrap(), ToPlayer::Challenge { .. }));
         let reg = ToCoordinator::Register {
             version: PROTOCOL_VERSION,
-            id: 1,
+            id: PlayerId::from_number(1).unwrap(),
             listen: "127.0.0.1:1".into(),
             pid: 1,
             nonce: [0; 32],

@@ -8,6 +8,7 @@ use serde::Serialize;
 use super::codec::Packer;
 use super::game::Constants;
 use super::quantizer::Schedule;
+use super::sampling::Sampling;
 
 /// The free choices of the theory.
 #[derive(Debug, Clone, Copy)]
@@ -19,6 +20,19 @@ pub struct DesignInputs {
     pub a2: f64,
     /// rho_0 > 1 of Theorem 3's proof.
     pub rho0: f64,
+}
+
+impl DesignInputs {
+    /// Refuses inputs outside the theory's ranges, naming the flag.
+    pub fn validate(self) -> Result<Self, String> {
+        let check = |ok: bool, msg: &str| if ok { Ok(()) } else { Err(msg.to_string()) };
+        check(self.beta > 0.0 && self.beta < 1.0, "--beta must be in (0, 1)")?;
+        check(self.a1 > 0.0 && self.a1 < 1.0, "--a1 must be in (0, 1)")?;
+        check(self.a2 > 0.0 && self.a2.is_finite(), "--a2 must be > 0")?;
+        check(self.rho0 > 1.0 && self.rho0.is_finite(), "--rho0 must be > 1")?;
+        check(self.ratio.is_none_or(|r| r > 0.0 && r.is_finite()), "--ratio must be > 0")?;
+        Ok(self)
+    }
 }
 
 impl Default for DesignInputs {
@@ -197,7 +211,7 @@ pub fn design(p: &Problem, inp: &DesignInputs, user: &UserParams) -> Design {
         levels,
         initial_levels,
         bits_per_message: packer.payload_bits(),
-        bandwidth_bound_bps: packer.theoretical_bits() / period,
+        bandwidth_bound_bps: Sampling { period, ticks: 0, message_bits: packer.theoretical_bits() }.bound_bps(),
         b0_bps,
         b0_message_bps: b0_bps * p.n as f64,
         b0_period,

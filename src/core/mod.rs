@@ -5,6 +5,8 @@ pub mod design;
 pub mod dynamics;
 pub mod game;
 pub mod graph;
+pub mod id;
 pub mod ne;
 pub mod quantizer;
 pub mod rng;
+pub mod sampling;

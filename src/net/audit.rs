@@ -7,14 +7,15 @@ use serde::Serialize;
 
 use super::proto::{FinalReport, Sample};
 use crate::core::graph::Graph;
-use crate::faults::{Fault, FaultKind, Target};
+use crate::core::id::PlayerId;
+use crate::scenario::faults::{Fault, Target};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Divergence {
     pub tick: Option<u64>,
-    /// 1-based: the player holding the copy, and the player it is a copy of.
-    pub holder: u32,
-    pub owner: u32,
+    /// The player holding the copy, and the player it is a copy of.
+    pub holder: PlayerId,
+    pub owner: PlayerId,
     pub next_k: u64,
 }
 
@@ -57,7 +58,7 @@ pub struct FaultReport {
     pub recovery_bits: u64,
 }
 
-type Owners = HashMap<(u32, u64), u64>;
+type Owners = HashMap<(PlayerId, u64), u64>;
 
 fn owners(samples: &[Vec<Option<Sample>>], finals: &[FinalReport]) -> Owners {
     let mut m = HashMap::new();
@@ -75,14 +76,15 @@ pub fn agreement(samples: &[Vec<Option<Sample>>], finals: &[FinalReport], every:
     let own = owners(samples, finals);
     let (mut checks, mut agreed) = (0u64, 0u64);
     let mut first: Option<Divergence> = None;
-    let check = |tick: Option<u64>, holder: u32, owner: u32, next_k: u64, digest: u64, first: &mut Option<Divergence>| -> Option<bool> {
-        let want = own.get(&(owner, next_k))?;
-        let ok = *want == digest;
-        if !ok && first.as_ref().is_none_or(|f| f.tick > tick) {
-            *first = Some(Divergence { tick, holder, owner, next_k });
-        }
-        Some(ok)
-    };
+    let check =
+        |tick: Option<u64>, holder: PlayerId, owner: PlayerId, next_k: u64, digest: u64, first: &mut Option<Divergence>| -> Option<bool> {
+            let want = own.get(&(owner, next_k))?;
+            let ok = *want == digest;
+            if !ok && first.as_ref().is_none_or(|f| f.tick > tick) {
+                *first = Some(Divergence { tick, holder, owner, next_k });
+            }
+            Some(ok)
+        };
     for s in samples.iter().flatten().flatten().filter(|s| s.k % every.max(1) == 0) {
         for (owner, c) in &s.copies {
             if let Some(ok) = check(Some(s.k), s.id, *owner, c.next_k, c.digest, &mut first) {
@@ -116,38 +118,31 @@ pub fn agreement(samples: &[Vec<Option<Sample>>], finals: &[FinalReport], every:
 }
 
 /// Every directed link (holder, owner) with an end among `players`.
-fn links(graph: &Graph, players: &[u32]) -> Vec<(u32, u32)> {
+fn links(graph: &Graph, players: &[PlayerId]) -> Vec<(PlayerId, PlayerId)> {
     let mut out = Vec::new();
-    for h in 0..graph.players() {
-        for &(o, _) in graph.neighbors(h) {
-            let (h1, o1) = (h as u32 + 1, o as u32 + 1);
-            if players.contains(&h1) || players.contains(&o1) {
-                out.push((h1, o1));
+    for h in PlayerId::all(graph.players()) {
+        for &(o, _) in graph.neighbors(h.index()) {
+            let o = PlayerId::from_index(o);
+            if players.contains(&h) || players.contains(&o) {
+                out.push((h, o));
             }
         }
     }
     out
 }
 
-fn restored(samples: &[Vec<Option<Sample>>], own: &Owners, pairs: &[(u32, u32)], k: usize) -> bool {
+fn restored(samples: &[Vec<Option<Sample>>], own: &Owners, pairs: &[(PlayerId, PlayerId)], k: usize) -> bool {
     pairs.iter().all(|&(h, o)| {
-        let (Some(Some(hs)), Some(Some(os))) = (samples[(h - 1) as usize].get(k), samples[(o - 1) as usize].get(k)) else { return false };
+        let (Some(Some(hs)), Some(Some(os))) = (samples[h.index()].get(k), samples[o.index()].get(k)) else { return false };
         let Some((_, c)) = hs.copies.iter().find(|(p, _)| *p == o) else { return false };
         c.next_k + 1 >= os.own.next_k && own.get(&(o, c.next_k)) == Some(&c.digest)
     })
 }
 
-fn overhead_at(graph: &Graph, samples: &[Vec<Option<Sample>>], h: u32, o: u32, k: usize) -> Option<u64> {
-    let slot = graph.neighbors((h - 1) as usize).iter().position(|&(j, _)| j as u32 + 1 == o)?;
-    samples[(h - 1) as usize]
-        .get(..=k.min(samples[(h - 1) as usize].len().saturating_sub(1)))?
-        .iter()
-        .rev()
-        .flatten()
-        .next()?
-        .overhead_bytes
-        .get(slot)
-        .copied()
+fn overhead_at(graph: &Graph, samples: &[Vec<Option<Sample>>], h: PlayerId, o: PlayerId, k: usize) -> Option<u64> {
+    let slot = graph.neighbors(h.index()).iter().position(|&(j, _)| j == o.index())?;
+    let mine = &samples[h.index()];
+    mine.get(..=k.min(mine.len().saturating_sub(1)))?.iter().rev().flatten().next()?.overhead_bytes.get(slot).copied()
 }
 
 pub fn faults(
@@ -162,12 +157,12 @@ pub fn faults(
     records
         .iter()
         .map(|r| {
-            let end_tick = tick_wall.iter().position(|&w| w >= r.end_s).unwrap_or(tick_wall.len()).max(r.fault.at_tick as usize);
+            let end_tick = tick_wall.iter().position(|&w| w >= r.end_s).unwrap_or(tick_wall.len()).max(r.fault.at() as usize);
             let players = r.fault.players();
             let pairs = links(graph, &players);
             let back = (end_tick..ticks).find(|&k| restored(samples, &own, &pairs, k));
             let recovery_bits = back.map_or(0, |k| {
-                let start = r.fault.at_tick.saturating_sub(1) as usize;
+                let start = r.fault.at().saturating_sub(1) as usize;
                 let moved: u64 = pairs
                     .iter()
                     .map(|&(h, o)| {
@@ -184,9 +179,9 @@ pub fn faults(
                 8 * (moved + r.state_bytes)
             });
             FaultReport {
-                kind: r.fault.kind.as_str(),
-                target: r.fault.target,
-                at_tick: r.fault.at_tick,
+                kind: r.fault.name(),
+                target: r.fault.target(),
+                at_tick: r.fault.at(),
                 start_s: r.start_s,
                 end_s: r.end_s,
                 end_tick: end_tick as u64,
@@ -196,9 +191,4 @@ pub fn faults(
             }
         })
         .collect()
-}
-
-/// Whether a fault kind needs the launcher (processes, sockets from outside, namespaces).
-pub fn needs_launcher(kind: FaultKind) -> bool {
-    matches!(kind, FaultKind::Kill | FaultKind::Pause | FaultKind::Garbage | FaultKind::OsPartition)
 }

@@ -2,16 +2,15 @@
 //! prefixes, handshakes with the wrong version, digest or ids, and well-formed handshakes with a
 //! wrong MAC. Every one must be refused and counted, and change nothing.
 
-use std::time::Duration;
-
 use tokio::task::JoinSet;
 
 use super::proto::{self, LinkMsg, PROTOCOL_VERSION};
-use super::transport;
+use super::{timeouts, transport};
+use crate::core::id::PlayerId;
 use crate::core::rng::SplitMix64;
 
 /// What one connection tries.
-fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: u32, neighbour: u32) -> Vec<Vec<u8>> {
+fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: PlayerId, neighbour: PlayerId) -> Vec<Vec<u8>> {
     let hello = |version, digest: &str, from, to| {
         proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [7; 32], resume: 0 })
     };
@@ -27,7 +26,7 @@ fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: u32, neighbour: u
         1 => vec![vec![0x7f, 0xff, 0xff, 0xff, 1, 2, 3]],
         2 => vec![hello(PROTOCOL_VERSION + 1 + (rng.next_u64() % 100) as u32, digest, neighbour, target)],
         3 => vec![hello(PROTOCOL_VERSION, "0000000000000000", neighbour, target)],
-        4 => vec![hello(PROTOCOL_VERSION, digest, neighbour, target + 1000)],
+        4 => vec![hello(PROTOCOL_VERSION, digest, neighbour, PlayerId::from_index(target.index() + 1000))],
         _ => {
             let mut mac = [0u8; 32];
             rng.fill_bytes(&mut mac);
@@ -37,8 +36,8 @@ fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: u32, neighbour: u
 }
 
 /// Opens `connections` bad connections to `addr`, 32 at a time; returns how many were made.
-pub async fn flood(addr: String, digest: String, target: u32, neighbour: u32, connections: u32, seed: u64) -> u32 {
-    tracing::info!(%addr, target, connections, seed, "garbage fault: seed");
+pub async fn flood(addr: String, digest: String, target: PlayerId, neighbour: PlayerId, connections: u32, seed: u64) -> u32 {
+    tracing::info!(%addr, %target, connections, seed, "garbage fault: seed");
     let mut rng = SplitMix64::new(seed);
     let mut set = JoinSet::new();
     let mut made = 0;
@@ -52,13 +51,13 @@ pub async fn flood(addr: String, digest: String, target: u32, neighbour: u32, co
                     w.raw(p).await.ok()?;
                     if n + 1 < parts.len() {
                         // Wait for the Challenge before the forged Response.
-                        let _ = r.recv_timeout::<LinkMsg>(Duration::from_secs(2)).await;
+                        let _ = r.recv_timeout::<LinkMsg>(timeouts::GARBAGE_REPLY).await;
                     }
                 }
-                let _ = r.recv_timeout::<LinkMsg>(Duration::from_secs(2)).await;
+                let _ = r.recv_timeout::<LinkMsg>(timeouts::GARBAGE_REPLY).await;
                 Some(())
             };
-            tokio::time::timeout(Duration::from_secs(5), run).await.ok().flatten().is_some()
+            tokio::time::timeout(timeouts::GARBAGE_ATTEMPT, run).await.ok().flatten().is_some()
         });
         while set.len() >= 32 {
             made += set.join_next().await.and_then(|r| r.ok()).map_or(0, |ok| ok as u32);

@@ -9,7 +9,7 @@
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
-//! - [`netreport`]: the network figures, the bit-rate plot and the tables.
+//! - [`timeouts`]: every bound on a wait, by name.
 
 pub mod audit;
 pub mod coordinator;
@@ -17,9 +17,9 @@ pub mod garbage;
 pub mod launch;
 pub mod link;
 pub mod netns;
-pub mod netreport;
 pub mod node;
 pub mod proto;
+pub mod timeouts;
 pub mod transport;
 
 use std::path::Path;

@@ -7,6 +7,8 @@ use std::process::Command;
 
 use thiserror::Error;
 
+use crate::core::id::PlayerId;
+
 #[derive(Debug, Error)]
 pub enum NetnsError {
     #[error("network namespaces need {0}")]
@@ -71,11 +73,11 @@ impl Netns {
         format!("qnbr{}", self.tag)
     }
 
-    pub fn name(&self, i: u32) -> String {
+    pub fn name(&self, i: PlayerId) -> String {
         format!("qn{}-{i}", self.tag)
     }
 
-    pub fn player_ip(&self, i: u32) -> String {
+    pub fn player_ip(&self, i: PlayerId) -> String {
         format!("10.201.{}.{i}", self.net)
     }
 
@@ -88,7 +90,7 @@ impl Netns {
         run(&["ip", "link", "add", &br, "type", "bridge"])?;
         run(&["ip", "addr", "add", &format!("{}/24", self.coordinator_ip()), "dev", &br])?;
         run(&["ip", "link", "set", &br, "up"])?;
-        for i in 1..=self.players {
+        for i in PlayerId::all(self.players as usize) {
             let ns = self.name(i);
             let (host, inner) = (format!("qh{}-{i}", self.tag), format!("qp{}-{i}", self.tag));
             run(&["ip", "netns", "add", &ns])?;
@@ -104,7 +106,7 @@ impl Netns {
     }
 
     /// Drops every packet between players i and j, in i's namespace (both directions).
-    pub fn cut(&self, i: u32, j: u32) -> Result<(), NetnsError> {
+    pub fn cut(&self, i: PlayerId, j: PlayerId) -> Result<(), NetnsError> {
         let ns = self.name(i);
         let peer = self.player_ip(j);
         run(&["ip", "netns", "exec", &ns, "nft", "add", "table", "inet", "qnash"])?;
@@ -114,7 +116,7 @@ impl Netns {
         run(&["ip", "netns", "exec", &ns, "nft", "add", "rule", "inet", "qnash", "in", "ip", "saddr", &peer, "drop"])
     }
 
-    pub fn repair(&self, i: u32) -> Result<(), NetnsError> {
+    pub fn repair(&self, i: PlayerId) -> Result<(), NetnsError> {
         run(&["ip", "netns", "exec", &self.name(i), "nft", "delete", "table", "inet", "qnash"])
     }
 
@@ -123,7 +125,7 @@ impl Netns {
             return;
         }
         self.up = false;
-        for i in 1..=self.players {
+        for i in PlayerId::all(self.players as usize) {
             let _ = run(&["ip", "netns", "delete", &self.name(i)]);
         }
         let _ = run(&["ip", "link", "delete", &self.bridge()]);

@@ -6,6 +6,9 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use sha2::Sha256;
 use thiserror::Error;
 
+use std::time::Duration;
+
+use crate::core::id::PlayerId;
 use crate::player::{PlayerStats, StreamState};
 
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -34,10 +37,18 @@ pub enum ClockMode {
     Realtime,
 }
 
+impl ClockMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Lockstep => "lockstep",
+            Self::Realtime => "realtime",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PeerInfo {
-    /// 1-based.
-    pub id: u32,
+    pub id: PlayerId,
     pub addr: String,
 }
 
@@ -60,30 +71,31 @@ pub enum ToPlayer {
     },
     /// Close the link to `peer` now; the dialer reconnects and replays.
     ResetLink {
-        peer: u32,
+        peer: PlayerId,
     },
     /// The transport's fault layer, on the link to `peer`.
     LinkFault {
-        peer: u32,
+        peer: PlayerId,
         fault: LinkFault,
     },
     /// Report your own x_hat and your copy of player `of`'s, so `of` can be rebuilt.
     ShareState {
-        of: u32,
+        of: PlayerId,
     },
     /// `peer` restarted and now listens at `addr`.
     PeerMoved {
-        peer: u32,
+        peer: PlayerId,
         addr: String,
     },
 }
 
+/// The transport's fault layer on one link; durations are wall time.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum LinkFault {
-    /// Close the link and refuse it for `ms` milliseconds, then repair it.
-    Cut { ms: u64 },
-    /// Hold every outgoing frame `hold_ms` milliseconds, for `lasting_ms`.
-    Delay { hold_ms: f64, lasting_ms: u64 },
+    /// Close the link and refuse it for `lasting`, then repair it.
+    Cut { lasting: Duration },
+    /// Hold every outgoing frame for `hold`, during `lasting`.
+    Delay { hold: Duration, lasting: Duration },
 }
 
 /// A restarted player's state, gathered from its neighbours.
@@ -91,7 +103,7 @@ pub enum LinkFault {
 pub struct Recovery {
     pub own: StreamState,
     /// (neighbour id, its own stream).
-    pub peers: Vec<(u32, StreamState)>,
+    pub peers: Vec<(PlayerId, StreamState)>,
     pub next_tick: u64,
     pub time: f64,
 }
@@ -126,7 +138,7 @@ pub struct Welcome {
 pub enum ToCoordinator {
     Register {
         version: u32,
-        id: u32,
+        id: PlayerId,
         listen: String,
         pid: u32,
         nonce: Nonce,
@@ -145,7 +157,7 @@ pub enum ToCoordinator {
     },
     /// Reply to ShareState.
     StateShare {
-        of: u32,
+        of: PlayerId,
         copy: StreamState,
         own: StreamState,
     },
@@ -154,7 +166,7 @@ pub enum ToCoordinator {
 /// Telemetry for tick k, taken right after the player sampled x(kT).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sample {
-    pub id: u32,
+    pub id: PlayerId,
     pub k: u64,
     pub error: f64,
     /// x^i(kT), every `telemetry_every` ticks.
@@ -167,15 +179,21 @@ pub struct Sample {
     pub lateness_us: Option<i64>,
     /// Audit: this player's own x_hat and its copy of each neighbour's, as digests.
     pub own: CopyDigest,
-    pub copies: Vec<(u32, CopyDigest)>,
+    pub copies: Vec<(PlayerId, CopyDigest)>,
     /// Cumulative handshake + replay + resync bytes per link, in neighbour order.
     pub overhead_bytes: Vec<u64>,
 }
 
 /// Per directed link i -> peer, from i's side.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LinkReport {
-    pub peer: u32,
+    pub peer: PlayerId,
+    pub stats: LinkStats,
+}
+
+/// A link's counters, send side (i -> peer) and receive side (peer -> i).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LinkStats {
     pub frames_queued: u64,
     pub payload_bits: u64,
     pub steady_frames: u64,
@@ -206,7 +224,7 @@ pub struct LinkReport {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalReport {
-    pub id: u32,
+    pub id: PlayerId,
     pub state: Vec<f64>,
     pub error: f64,
     pub stats: PlayerStats,
@@ -217,7 +235,7 @@ pub struct FinalReport {
     pub decode_errors: u64,
     pub telemetry_bytes: u64,
     pub own: CopyDigest,
-    pub copies: Vec<(u32, CopyDigest)>,
+    pub copies: Vec<(PlayerId, CopyDigest)>,
 }
 
 /// Link handshake, dialer (lower id) and acceptor.
@@ -227,8 +245,8 @@ pub enum LinkMsg {
     Hello {
         version: u32,
         digest: String,
-        from: u32,
-        to: u32,
+        from: PlayerId,
+        to: PlayerId,
         nonce: Nonce,
         resume: u64,
     },
@@ -323,6 +341,11 @@ pub fn link_fields<'a>(nonce: &'a [u8], digest: &'a str, from: &'a [u8; 4], to: 
     [nonce, digest.as_bytes(), from, to]
 }
 
+/// A player id as MAC input.
+pub fn id_bytes(id: PlayerId) -> [u8; 4] {
+    id.number().to_be_bytes()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -330,7 +353,8 @@ mod tests {
 
     #[test]
     fn round_trip_and_prefix() {
-        let m = LinkMsg::Hello { version: 1, digest: "ab".into(), from: 1, to: 2, nonce: [7; 32], resume: 9 };
+        let (from, to) = (PlayerId::from_index(0), PlayerId::from_index(1));
+        let m = LinkMsg::Hello { version: 1, digest: "ab".into(), from, to, nonce: [7; 32], resume: 9 };
         let buf = encode(&m);
         assert_eq!(decode_prefixed::<LinkMsg>(&buf).unwrap(), m);
         assert!(matches!(decode_prefixed::<LinkMsg>(&buf[..buf.len() - 1]), Err(ProtoError::Short { .. })));
@@ -364,7 +388,7 @@ mod tests {
 /// A player's on-disk checkpoint, written after every tick with `--checkpoint`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Checkpoint {
-    pub id: u32,
+    pub id: PlayerId,
     pub x: Vec<f64>,
     pub time: f64,
     pub own: StreamState,

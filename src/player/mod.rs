@@ -9,21 +9,23 @@ use thiserror::Error;
 use crate::core::codec::{decode_f64, encode_f64, DecodeError, Packer};
 use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
 use crate::core::game::Game;
+use crate::core::id::PlayerId;
 use crate::core::quantizer::{Decoder, Encoder, Schedule};
+use crate::core::sampling::Sampling;
 
 mod recovery;
 pub use recovery::{xhat_digest, Rebuild, StreamState};
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum PlayerError {
-    #[error("player {}: frame from {}, which is not a neighbour", .me + 1, .from + 1)]
-    UnknownPeer { me: usize, from: usize },
-    #[error("player {}: bad frame k = {k} from player {}: {source}", .me + 1, .from + 1)]
-    Decode { me: usize, from: usize, k: u64, source: DecodeError },
-    #[error("player {}: state from {} has {got} values, expected {need}", .me + 1, .from + 1)]
-    Resync { me: usize, from: usize, got: usize, need: usize },
-    #[error("player {}: tick {got} out of order (expected {expected})", .me + 1)]
-    TickOrder { me: usize, expected: u64, got: u64 },
+    #[error("player {me}: frame from {from}, which is not a neighbour")]
+    UnknownPeer { me: PlayerId, from: PlayerId },
+    #[error("player {me}: bad frame k = {k} from player {from}: {source}")]
+    Decode { me: PlayerId, from: PlayerId, k: u64, source: DecodeError },
+    #[error("player {me}: state from {from} has {got} values, expected {need}")]
+    Resync { me: PlayerId, from: PlayerId, got: usize, need: usize },
+    #[error("player {me}: tick {got} out of order (expected {expected})")]
+    TickOrder { me: PlayerId, expected: u64, got: u64 },
 }
 
 /// How a link's messages are formed.
@@ -59,13 +61,14 @@ impl LinkCodec {
 /// Everything a player knows before the run starts.
 #[derive(Debug, Clone)]
 pub struct PlayerConfig {
-    pub id: usize,
+    pub id: PlayerId,
     pub game: Arc<dyn Game>,
     /// Sorted (neighbour id, a_ij).
-    pub neighbors: Vec<(usize, f64)>,
+    pub neighbors: Vec<(PlayerId, f64)>,
     pub alpha: f64,
     pub epsilon: f64,
-    pub period: f64,
+    /// The sampling instants kT.
+    pub sampling: Sampling,
     pub substeps: usize,
     pub codec: LinkCodec,
     /// x*, for reporting the player's own error only.
@@ -193,7 +196,7 @@ impl Player {
         }
     }
 
-    pub fn id(&self) -> usize {
+    pub fn id(&self) -> PlayerId {
         self.cfg.id
     }
 
@@ -237,11 +240,11 @@ impl Player {
     }
 
     /// The next k expected from neighbour `j` (the resume point of that link).
-    pub fn peer_next_k(&self, j: usize) -> Option<u64> {
+    pub fn peer_next_k(&self, j: PlayerId) -> Option<u64> {
         self.peer_index(j).map(|p| self.peers[p].next_k())
     }
 
-    fn peer_index(&self, j: usize) -> Option<usize> {
+    fn peer_index(&self, j: PlayerId) -> Option<usize> {
         self.cfg.neighbors.iter().position(|&(id, _)| id == j)
     }
 
@@ -263,10 +266,10 @@ impl Player {
         };
         let heard = self.cfg.neighbors.iter().zip(&self.peers).filter(|(_, p)| p.next_k() > 0);
         consensus_drive(self.cfg.alpha, own, heard.map(|(&(_, w), p)| (w, p.xhat())), &mut self.drive);
-        let h = self.cfg.period / self.cfg.substeps as f64;
+        let h = self.cfg.sampling.period / self.cfg.substeps as f64;
         let ratio = dt / h;
         let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
-        let flow = HeldFlow { game: self.cfg.game.as_ref(), player: self.cfg.id, epsilon: self.cfg.epsilon, drive: &self.drive };
+        let flow = HeldFlow { game: self.cfg.game.as_ref(), player: self.cfg.id.index(), epsilon: self.cfg.epsilon, drive: &self.drive };
         self.rk.player(&flow, &mut self.x, dt, steps);
         self.t = now;
     }
@@ -306,7 +309,7 @@ impl Player {
     }
 
     /// Applies the next frame of neighbour `from`'s stream; returns its k.
-    pub fn on_frame(&mut self, from: usize, frame: &[u8], at: Arrival) -> Result<u64, PlayerError> {
+    pub fn on_frame(&mut self, from: PlayerId, frame: &[u8], at: Arrival) -> Result<u64, PlayerError> {
         let me = self.cfg.id;
         let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
         let k = self.peers[p].next_k();
@@ -317,7 +320,7 @@ impl Player {
         }
         .map_err(|source| PlayerError::Decode { me, from, k, source })?;
         let now = match at {
-            Arrival::Sampled => k as f64 * self.cfg.period,
+            Arrival::Sampled => self.cfg.sampling.time(k),
             Arrival::At(t) => t,
         };
         self.advance_to(now);

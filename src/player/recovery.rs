@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::{Arrival, LinkCodec, OwnCopy, PeerCopy, Player, PlayerError};
+use crate::core::id::PlayerId;
 use crate::core::quantizer::{Decoder, Encoder, Epoch};
 
 /// One stream's decoder state, exactly: position, x_hat and zoom-in epoch.
@@ -24,7 +25,7 @@ pub struct Rebuild {
     /// it x^i := the decoded x_hat^i.
     pub checkpoint: Option<Vec<f64>>,
     /// (neighbour, its stream).
-    pub peers: Vec<(usize, StreamState)>,
+    pub peers: Vec<(PlayerId, StreamState)>,
     pub next_tick: u64,
     pub time: f64,
 }
@@ -66,7 +67,7 @@ impl Player {
         StreamState { next_k: self.own_next_k(), xhat: self.own_xhat().to_vec(), epoch }
     }
 
-    pub fn peer_state(&self, j: usize) -> Option<StreamState> {
+    pub fn peer_state(&self, j: PlayerId) -> Option<StreamState> {
         let p = &self.peers[self.peer_index(j)?];
         let epoch = match (p, &self.cfg.codec) {
             (PeerCopy::Quantized(d), LinkCodec::Quantized { schedule, .. }) => d.epoch(schedule),
@@ -135,7 +136,7 @@ impl Player {
     pub fn skip_to(&mut self, k: u64) {
         if k > self.next_tick {
             self.next_tick = k;
-            self.t = self.t.max(k as f64 * self.cfg.period);
+            self.t = self.t.max(self.cfg.sampling.time(k));
         }
     }
 
@@ -146,20 +147,20 @@ impl Player {
     }
 
     /// Digests of every neighbour copy: (neighbour, next k, digest).
-    pub fn copy_digests(&self) -> Vec<(usize, u64, u64)> {
+    pub fn copy_digests(&self) -> Vec<(PlayerId, u64, u64)> {
         self.cfg.neighbors.iter().filter_map(|&(j, _)| self.peer_state(j).map(|s| (j, s.next_k, xhat_digest(&s)))).collect()
     }
 
     /// Restarts neighbour `from`'s decoder at full precision. In lockstep (`Arrival::Sampled`)
     /// it takes effect at the sampling instant of the frame before next_k.
-    pub fn resync_peer(&mut self, from: usize, s: StreamState, at: Arrival) -> Result<(), PlayerError> {
+    pub fn resync_peer(&mut self, from: PlayerId, s: StreamState, at: Arrival) -> Result<(), PlayerError> {
         let me = self.cfg.id;
         let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
         if s.xhat.len() != self.x.len() {
             return Err(PlayerError::Resync { me, from, got: s.xhat.len(), need: self.x.len() });
         }
         let now = match at {
-            Arrival::Sampled => s.next_k.saturating_sub(1) as f64 * self.cfg.period,
+            Arrival::Sampled => self.cfg.sampling.time(s.next_k.saturating_sub(1)),
             Arrival::At(t) => t,
         };
         self.advance_to(now);

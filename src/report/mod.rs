@@ -1,14 +1,17 @@
 //! Reporting: summary.json, the CSVs and the plots, from a [`crate::record::RunRecord`].
 
 pub mod figures;
+pub mod network;
 pub mod plots;
 pub mod summary;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
 use crate::record::RunRecord;
+use crate::scenario::{Scenario, Setup};
+use summary::Summary;
 
 #[derive(Debug, Error)]
 pub enum ReportError {
@@ -18,6 +21,26 @@ pub enum ReportError {
     Csv { path: String, source: csv::Error },
     #[error("plot {path}: {msg}")]
     Plot { path: String, msg: String },
+}
+
+/// results/<scenario name>/, where a run writes when no --out is given.
+pub fn default_out(sc: &Scenario) -> PathBuf {
+    PathBuf::from("results").join(&sc.name)
+}
+
+pub fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), ReportError> {
+    let text = serde_json::to_string_pretty(v).expect("summaries serialise");
+    std::fs::write(path, text + "\n").map_err(io_err(path))
+}
+
+/// Writes summary.json, trajectory.csv, edges.csv and Fig. 3 for one run.
+pub fn write_run(out: &Path, setup: &Setup, rec: &RunRecord, summary: &Summary) -> Result<(), ReportError> {
+    let blocks = setup.scenario.game().blocks();
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    write_json(&out.join("summary.json"), summary)?;
+    write_trajectory(&out.join("trajectory.csv"), rec, blocks)?;
+    write_edges(&out.join("edges.csv"), rec)?;
+    figures::fig3(out, rec, blocks, &setup.ne)
 }
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {

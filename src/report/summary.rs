@@ -2,9 +2,10 @@
 
 use serde::Serialize;
 
+use super::network::NetFigures;
 use crate::core::codec::Packer;
 use crate::record::{fit_rate, RunRecord};
-use crate::scenario::{Mode, Scenario};
+use crate::scenario::{Mode, Setup};
 
 /// Errors below this are round-off, not convergence, and are left out of the rate fit.
 pub const FIT_FLOOR: f64 = 1e-12;
@@ -48,30 +49,29 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Every random seed the run used, by what it seeded.
     pub seeds: Vec<(String, u64)>,
-    /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter...).
+    /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter, the audit).
     #[serde(flatten)]
-    pub extra: serde_json::Map<String, serde_json::Value>,
+    pub net: Option<NetFigures>,
 }
 
-pub fn summarize(sc: &Scenario, ne: &[f64], mode: Mode, rec: &RunRecord, substeps: usize) -> Summary {
+pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
+    let (sc, ne, mode) = (&setup.scenario, &setup.ne, setup.mode);
+    let sampling = setup.sampling();
     let errors = rec.trajectory.total_errors();
-    let end = rec.ticks as f64 * sc.period;
+    let end = sampling.end();
     let window = [FIT_START * end, end];
     let fit = fit_rate(&rec.trajectory.times, &errors, window[0], window[1], FIT_FLOOR);
     let n = sc.game().dim();
-    let (bits, theory, bound) = match mode {
-        Mode::Quantized => {
-            let p = Packer::new(n, sc.levels);
-            (Some(p.payload_bits()), Some(p.theoretical_bits()), Some(p.theoretical_bits() / sc.period))
-        }
-        Mode::SampledF64 => (Some(64 * n), Some(64.0 * n as f64), Some(64.0 * n as f64 / sc.period)),
-        Mode::Continuous => (None, None, None),
+    let (bits, bound) = match mode {
+        Mode::Quantized => (Some(Packer::new(n, sc.levels).payload_bits()), Some(sampling.bound_bps())),
+        Mode::SampledF64 => (Some(64 * n), Some(sampling.bound_bps())),
+        Mode::Continuous => (None, None),
     };
     let measured = rec
         .edges
         .iter()
         .filter(|e| e.steady_messages > 0)
-        .map(|e| e.steady_payload_bits as f64 / (e.steady_messages as f64 * sc.period))
+        .map(|e| sampling.per_second(e.steady_payload_bits as f64 / e.steady_messages as f64))
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
     Summary {
         scenario: sc.name.clone(),
@@ -95,17 +95,17 @@ pub fn summarize(sc: &Scenario, ne: &[f64], mode: Mode, rec: &RunRecord, substep
         decay: sc.decay,
         alpha: sc.alpha,
         epsilon: sc.epsilon,
-        substeps,
+        substeps: sc.substeps,
         rk4_step_check: rec.rk4_step_check,
         payload_bits_per_message: bits,
-        theoretical_bits_per_message: theory,
+        theoretical_bits_per_message: bits.map(|_| sampling.message_bits),
         bandwidth_bound_bps: bound,
         measured_bandwidth_bps: measured,
         saturations: rec.saturations,
         final_states: rec.final_states.clone(),
         wall_seconds: rec.wall_seconds,
         seeds: sc.seeds.clone(),
-        extra: Default::default(),
+        net: None,
     }
 }
 

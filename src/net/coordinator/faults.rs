@@ -1,54 +1,82 @@
-//! Starting the scheduled faults at their tick: link faults go to both ends of the link,
-//! process faults to the launcher.
+//! What a scheduled fault turns into when its tick comes: commands to both ends of a link, or a
+//! process fault for the launcher. Durations become wall time here, once.
 
-use super::*;
+use std::time::Duration;
 
-impl Coord<'_> {
-    pub(super) async fn start_faults(&mut self, k: u64) -> Result<(), CoordError> {
-        let due: Vec<Fault> = self.sc().faults.iter().filter(|f| f.at_tick == k).cloned().collect();
-        for f in due {
-            let wall = Duration::from_secs_f64(f.duration / self.cfg.time_scale);
-            let start_s = self.now_s();
-            tracing::info!(kind = f.kind.as_str(), target = ?f.target, k, "fault starts");
-            let proc_tx = self.cfg.proc_faults.clone();
-            let to_launcher = |p: ProcFault| proc_tx.as_ref().map(|tx| tx.send(p));
-            match (f.kind, f.target) {
-                (FaultKind::Kill, Target::Player(id)) => {
-                    self.slots[(id - 1) as usize].phase = Phase::Dying;
-                    to_launcher(ProcFault::Kill { id, restart_after: wall });
-                }
-                (FaultKind::Pause, Target::Player(id)) => {
-                    to_launcher(ProcFault::Pause { id, lasting: wall });
-                }
-                (FaultKind::Garbage, Target::Player(id)) => {
-                    let addr = self.slots[(id - 1) as usize].listen.clone();
-                    let neighbour = self.sc().graph.neighbors((id - 1) as usize)[0].0 as u32 + 1;
-                    to_launcher(ProcFault::Garbage {
-                        id,
-                        addr,
-                        digest: self.sc().digest(),
-                        connections: f.connections,
-                        seed: f.seed,
-                        neighbour,
-                    });
-                }
-                (FaultKind::OsPartition, Target::Link(i, j)) => {
-                    to_launcher(ProcFault::OsCut { i, j, lasting: wall });
-                }
-                (FaultKind::Partition | FaultKind::Delay, Target::Link(i, j)) => {
-                    let fault = if f.kind == FaultKind::Partition {
-                        LinkFault::Cut { ms: wall.as_millis() as u64 }
-                    } else {
-                        LinkFault::Delay { hold_ms: f.delay_ms / self.cfg.time_scale, lasting_ms: wall.as_millis() as u64 }
-                    };
-                    self.send(i, &ToPlayer::LinkFault { peer: j, fault }).await?;
-                    self.send(j, &ToPlayer::LinkFault { peer: i, fault }).await?;
-                }
-                (kind, target) => return Err(CoordError::Fault { kind: kind.as_str(), target, why: "wrong target".into() }),
-            }
-            let end_s = if f.kind == FaultKind::Kill { f64::INFINITY } else { start_s + wall.as_secs_f64() };
-            self.records.push(FaultRecord { fault: f, start_s, end_s, state_bytes: 0 });
+use super::ProcFault;
+use crate::core::id::PlayerId;
+use crate::net::proto::LinkFault;
+use crate::scenario::faults::Fault;
+
+/// One step of carrying a fault out.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Step {
+    /// The player is about to be killed: its connection dropping is expected.
+    Dying(PlayerId),
+    /// To the launcher.
+    Process(ProcFault),
+    /// To `to`, about its link to `peer`.
+    Link { to: PlayerId, peer: PlayerId, fault: LinkFault },
+}
+
+/// Simulated time to wall time at `time_scale`; a duration too long for a `Duration` saturates.
+pub(super) fn wall(d: Duration, time_scale: f64) -> Duration {
+    Duration::try_from_secs_f64(d.as_secs_f64() / time_scale).unwrap_or(Duration::MAX)
+}
+
+/// The steps of `f`. `listen` is where the target player accepts links, `neighbour` one of its
+/// neighbours (whose identity garbage handshakes claim).
+pub(super) fn steps(f: &Fault, time_scale: f64, listen: &str, neighbour: PlayerId, digest: &str) -> Vec<Step> {
+    let both =
+        |i: PlayerId, j: PlayerId, fault: LinkFault| vec![Step::Link { to: i, peer: j, fault }, Step::Link { to: j, peer: i, fault }];
+    match *f {
+        Fault::Kill { player, down, .. } => {
+            vec![Step::Dying(player), Step::Process(ProcFault::Kill { id: player, restart_after: wall(down, time_scale) })]
         }
-        Ok(())
+        Fault::Pause { player, lasting, .. } => vec![Step::Process(ProcFault::Pause { id: player, lasting: wall(lasting, time_scale) })],
+        Fault::Garbage { player, connections, seed, .. } => vec![Step::Process(ProcFault::Garbage {
+            id: player,
+            addr: listen.to_string(),
+            digest: digest.to_string(),
+            connections,
+            seed,
+            neighbour,
+        })],
+        Fault::OsPartition { link, lasting, .. } => {
+            vec![Step::Process(ProcFault::OsCut { i: link.0, j: link.1, lasting: wall(lasting, time_scale) })]
+        }
+        Fault::Partition { link, lasting, .. } => both(link.0, link.1, LinkFault::Cut { lasting: wall(lasting, time_scale) }),
+        Fault::Delay { link, lasting, hold, .. } => {
+            both(link.0, link.1, LinkFault::Delay { hold: wall(hold, time_scale), lasting: wall(lasting, time_scale) })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::faults::Edge;
+
+    fn id(n: u32) -> PlayerId {
+        PlayerId::from_number(n).unwrap()
+    }
+
+    #[test]
+    fn a_partition_goes_to_both_ends_in_wall_time() {
+        let f = Fault::Partition { at: 5, link: Edge(id(1), id(2)), lasting: Duration::from_secs(2) };
+        let s = steps(&f, 10.0, "", id(2), "");
+        let cut = LinkFault::Cut { lasting: Duration::from_millis(200) };
+        assert_eq!(s, vec![Step::Link { to: id(1), peer: id(2), fault: cut }, Step::Link { to: id(2), peer: id(1), fault: cut }]);
+    }
+
+    #[test]
+    fn a_kill_marks_the_player_dying_before_the_launcher_acts() {
+        let f = Fault::Kill { at: 1, player: id(3), down: Duration::from_secs(1) };
+        let s = steps(&f, 1.0, "", id(2), "");
+        assert_eq!(s[0], Step::Dying(id(3)));
+        assert!(
+            matches!(s[1], Step::Process(ProcFault::Kill { id: i, restart_after }) if i == id(3) && restart_after == Duration::from_secs(1))
+        );
+        assert_eq!(wall(Duration::from_secs(1), 1e-300), Duration::MAX, "a huge wall time saturates instead of panicking");
     }
 }

@@ -1,13 +1,31 @@
-//! Authenticated registration, forwarding each player's messages, and the run record.
+//! The coordinator's port: every connection is challenged, authenticated registrations go to the
+//! coordinator's loop, the rest are refused with a log line and counted; and each registered
+//! player's messages are forwarded to the loop, tagged with the connection they came on.
 
-use super::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
-pub(super) async fn forward(
-    id: u32,
-    gen: u32,
-    mut r: Reader,
-    tx: mpsc::UnboundedSender<(u32, u32, Result<ToCoordinator, TransportError>)>,
-) {
+use tokio::sync::mpsc;
+
+use crate::core::id::PlayerId;
+use crate::net::proto::{self, Nonce, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
+use crate::net::transport::{Listener, Reader, TransportError, Writer};
+use crate::net::{random_bytes, timeouts};
+
+/// An authenticated registration, with its connection.
+pub(super) struct Registered {
+    pub(super) id: PlayerId,
+    pub(super) listen: String,
+    pub(super) pid: u32,
+    pub(super) nonce: Nonce,
+    pub(super) reader: Reader,
+    pub(super) writer: Writer,
+}
+
+/// A message from player `id`'s connection of generation `gen`.
+pub(super) type Inbound = (PlayerId, u32, Result<ToCoordinator, TransportError>);
+
+pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, tx: mpsc::UnboundedSender<Inbound>) {
     loop {
         let m = r.recv::<ToCoordinator>().await;
         let end = m.is_err();
@@ -17,91 +35,52 @@ pub(super) async fn forward(
     }
 }
 
-/// Challenges every connection; authenticated registrations go to the coordinator, the rest are
-/// refused with a log line and counted.
 pub(super) async fn accept_registrations(
     listener: Listener,
-    big_n: u32,
+    players: usize,
     secret: Arc<[u8]>,
     tx: mpsc::Sender<Registered>,
     refused: Arc<AtomicU64>,
-    open: Arc<AtomicBool>,
 ) {
     loop {
-        let Ok((mut reader, mut writer, addr)) = listener.accept().await else { continue };
-        let (secret, tx, refused, open) = (secret.clone(), tx.clone(), refused.clone(), open.clone());
+        let Ok((reader, writer, addr)) = listener.accept().await else { continue };
+        let (secret, tx, refused) = (secret.clone(), tx.clone(), refused.clone());
         tokio::spawn(async move {
-            let nonce: Nonce = random_bytes();
-            if writer.send(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce }).await.is_err() {
-                return;
+            if let Err((mut writer, reason)) = challenge(reader, writer, players, &secret, &tx).await {
+                refused.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(%addr, %reason, "refused control connection");
+                let _ = writer.send(&ToPlayer::Refused { reason }).await;
             }
-            let reason = match reader.recv_timeout::<ToCoordinator>(Duration::from_secs(10)).await {
-                Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac }) => {
-                    if version != PROTOCOL_VERSION {
-                        format!("protocol version {version}, the coordinator speaks {PROTOCOL_VERSION}")
-                    } else if !proto::verify(&secret, "register", &[&nonce, &id.to_be_bytes(), listen.as_bytes()], &mac) {
-                        format!("registration as player {id} failed HMAC authentication")
-                    } else if id == 0 || id > big_n {
-                        format!("player id {id} is outside 1..={big_n}")
-                    } else if !open.load(Ordering::Relaxed) {
-                        "registration is closed".to_string()
-                    } else {
-                        let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer }).await;
-                        return;
-                    }
-                }
-                Ok(other) => format!("expected Register, got {other:?}"),
-                Err(e) => format!("bad registration: {e}"),
-            };
-            refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(%addr, %reason, "refused control connection");
-            let _ = writer.send(&ToPlayer::Refused { reason }).await;
         });
     }
 }
 
-pub(super) fn build_record(cfg: &CoordinatorConfig, samples: &[Vec<Option<Sample>>], finals: &[FinalReport], wall: f64) -> RunRecord {
-    let sc = &cfg.scenario;
-    let mut traj = Trajectory::default();
-    let ticks = sc.ticks();
-    let every = cfg.telemetry_every.max(1);
-    for k in (0..ticks).step_by(every as usize) {
-        let row: Option<Vec<&Sample>> = samples.iter().map(|v| v[k as usize].as_ref()).collect();
-        let Some(row) = row else { continue };
-        let Some(states) = row.iter().map(|s| s.state.clone()).collect::<Option<Vec<_>>>() else { continue };
-        traj.push(k as f64 * sc.period, row.iter().map(|s| s.error).collect(), states.concat());
+async fn challenge(
+    mut reader: Reader,
+    mut writer: Writer,
+    players: usize,
+    secret: &[u8],
+    tx: &mpsc::Sender<Registered>,
+) -> Result<(), (Writer, String)> {
+    let nonce: Nonce = random_bytes();
+    if writer.send(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce }).await.is_err() {
+        return Ok(());
     }
-    traj.push(
-        ticks as f64 * sc.period,
-        finals.iter().map(|f| f.error).collect(),
-        finals.iter().flat_map(|f| f.state.iter().cloned()).collect(),
-    );
-    let edges = finals
-        .iter()
-        .flat_map(|f| {
-            f.links.iter().map(move |l| EdgeCount {
-                from: f.id as usize,
-                to: l.peer as usize,
-                messages: l.frames_queued,
-                payload_bits: l.payload_bits,
-                steady_payload_bits: l.steady_payload_bits,
-                steady_messages: l.steady_frames,
-            })
-        })
-        .collect();
-    // Saturations are cumulative per process; a restarted player's earlier count is in its samples.
-    let saturations = samples
-        .iter()
-        .zip(finals)
-        .map(|(v, f)| v.iter().flatten().map(|s| s.saturations).max().unwrap_or(0).max(f.stats.saturations))
-        .sum();
-    RunRecord {
-        trajectory: traj,
-        edges,
-        saturations,
-        final_states: finals.iter().map(|f| f.state.clone()).collect(),
-        ticks,
-        wall_seconds: wall,
-        rk4_step_check: None,
-    }
+    let reason = match reader.recv_timeout::<ToCoordinator>(timeouts::REGISTER).await {
+        Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac }) => {
+            if version != PROTOCOL_VERSION {
+                format!("protocol version {version}, the coordinator speaks {PROTOCOL_VERSION}")
+            } else if !proto::verify(secret, "register", &[&nonce, &proto::id_bytes(id), listen.as_bytes()], &mac) {
+                format!("registration as player {id} failed HMAC authentication")
+            } else if id.index() >= players {
+                format!("player id {id} is outside 1..={players}")
+            } else {
+                let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer }).await;
+                return Ok(());
+            }
+        }
+        Ok(other) => format!("expected Register, got {other:?}"),
+        Err(e) => format!("bad registration: {e}"),
+    };
+    Err((writer, reason))
 }

@@ -1,162 +1,209 @@
-//! Registration, kills and rejoins: who is live, and rebuilding a restarted player from its
-//! neighbours' copies of its stream.
+//! Who is registered, live, down or rejoining, and the decisions a restart needs: which
+//! neighbours to ask for the restarted player's state, and the recovery built from their answers.
+//! No I/O here; the coordinator's loop carries the decisions out.
 
-use super::*;
+use crate::core::graph::Graph;
+use crate::core::id::PlayerId;
+use crate::core::sampling::Sampling;
+use crate::net::proto::{ClockMode, Nonce, Recovery};
+use crate::net::transport::Writer;
+use crate::player::StreamState;
 
-impl Coord<'_> {
-    /// First registration of every player, Welcome, and Ready from all.
-    pub(super) async fn register_all(&mut self) -> Result<(), CoordError> {
-        let big_n = self.slots.len();
-        let mut nonces: Vec<Option<Nonce>> = vec![None; big_n];
-        while nonces.iter().any(Option::is_none) {
-            let r = tokio::time::timeout(Duration::from_secs(120), self.reg_rx.recv()).await.map_err(|_| CoordError::Timeout {
-                what: format!(
-                    "players {:?} to register",
-                    nonces.iter().enumerate().filter(|s| s.1.is_none()).map(|s| s.0 + 1).collect::<Vec<_>>()
-                ),
-            })?;
-            let Some(mut r) = r else { break };
-            let i = (r.id - 1) as usize;
-            if nonces[i].is_some() {
-                self.refused.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(id = r.id, "second registration for the same id refused");
-                let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
-                continue;
-            }
-            tracing::info!(id = r.id, listen = %r.listen, pid = r.pid, "player registered");
-            nonces[i] = Some(r.nonce);
-            self.attach(r);
-        }
-        for (i, nonce) in nonces.iter().enumerate() {
-            let w = self.welcome(i as u32 + 1, nonce.as_ref().expect("registered"), None);
-            self.send(i as u32 + 1, &ToPlayer::Welcome(Box::new(w))).await?;
-            self.slots[i].phase = Phase::Welcomed;
-        }
-        while self.slots.iter().any(|s| !matches!(s.phase, Phase::Live)) {
-            let ev = tokio::time::timeout(Duration::from_secs(120), self.next_event())
-                .await
-                .map_err(|_| CoordError::Timeout { what: "every player's links to come up".into() })??;
-            self.handle(ev).await?;
-        }
-        Ok(())
+#[derive(Debug)]
+pub(super) enum Phase {
+    Live,
+    /// Killed on purpose: its connection is expected to drop.
+    Dying,
+    Down,
+    /// Re-registered; waiting for its neighbours' state, then for Ready.
+    Rejoining(Rejoin),
+    /// Sent its Welcome; waiting for Ready.
+    Welcomed,
+}
+
+#[derive(Debug)]
+pub(super) struct Rejoin {
+    pub(super) nonce: Nonce,
+    pub(super) asked: Vec<PlayerId>,
+    pub(super) shares: Vec<Share>,
+    pub(super) listen: String,
+}
+
+/// A neighbour's answer to ShareState: its copy of the restarted player's stream, and its own.
+#[derive(Debug, Clone)]
+pub(super) struct Share {
+    pub(super) from: PlayerId,
+    pub(super) copy: StreamState,
+    pub(super) own: StreamState,
+}
+
+pub(super) struct Slot {
+    pub(super) writer: Option<Writer>,
+    /// Bumped at every registration, so messages of a dead connection are told apart.
+    pub(super) gen: u32,
+    pub(super) phase: Phase,
+    pub(super) listen: String,
+    pub(super) pid: u32,
+}
+
+pub(super) struct Roster {
+    slots: Vec<Slot>,
+}
+
+/// Why a registration is refused.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Refusal {
+    /// The id is registered and not down.
+    NotDown,
+    /// A restarted player with no live neighbour to rebuild it from.
+    NoHolder,
+}
+
+impl Roster {
+    pub(super) fn new(players: usize) -> Self {
+        Self { slots: (0..players).map(|_| Slot { writer: None, gen: 0, phase: Phase::Down, listen: String::new(), pid: 0 }).collect() }
     }
 
-    pub(super) fn live(&self) -> bool {
+    pub(super) fn slot(&self, id: PlayerId) -> &Slot {
+        &self.slots[id.index()]
+    }
+
+    pub(super) fn slot_mut(&mut self, id: PlayerId) -> &mut Slot {
+        &mut self.slots[id.index()]
+    }
+
+    pub(super) fn ids(&self) -> impl Iterator<Item = PlayerId> {
+        PlayerId::all(self.slots.len())
+    }
+
+    pub(super) fn all_live(&self) -> bool {
         self.slots.iter().all(|s| matches!(s.phase, Phase::Live))
     }
 
-    pub(super) async fn handle(&mut self, ev: Event) -> Result<(), CoordError> {
-        match ev {
-            Event::Reg(mut r) => {
-                let i = (r.id - 1) as usize;
-                if !matches!(self.slots[i].phase, Phase::Down) {
-                    self.refused.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!(id = r.id, "registration for a player that is not down refused");
-                    let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
-                    return Ok(());
-                }
-                tracing::info!(id = r.id, pid = r.pid, "player re-registered after a kill");
-                let (nonce, listen) = (r.nonce, r.listen.clone());
-                let id = self.attach(r);
-                let asked: Vec<u32> = self
-                    .sc()
-                    .graph
-                    .neighbors(i)
-                    .iter()
-                    .map(|&(j, _)| j as u32 + 1)
-                    .filter(|&j| matches!(self.slots[(j - 1) as usize].phase, Phase::Live))
-                    .collect();
-                if asked.is_empty() {
-                    return Err(CoordError::Fault {
-                        kind: "kill",
-                        target: Target::Player(id),
-                        why: "no neighbour is alive to rebuild it from".into(),
-                    });
-                }
-                for &j in &asked {
-                    self.send(j, &ToPlayer::ShareState { of: id }).await?;
-                }
-                self.slots[i].phase = Phase::Rejoining { nonce, asked, shares: Vec::new(), listen };
-            }
-            Event::Msg(id, gen, m) => {
-                let i = (id - 1) as usize;
-                if gen != self.slots[i].gen {
-                    return Ok(());
-                }
-                match m {
-                    Err(e) => {
-                        if matches!(self.slots[i].phase, Phase::Dying) {
-                            tracing::info!(id, "killed player connection closed, as expected");
-                            self.slots[i].phase = Phase::Down;
-                            self.slots[i].writer = None;
-                            return Ok(());
-                        }
-                        return Err(lost(id, self.next_tick, e));
-                    }
-                    Ok(ToCoordinator::Sample(s)) => self.sample(*s),
-                    Ok(ToCoordinator::Done { k }) => self.done[i] = Some(k),
-                    Ok(ToCoordinator::Ready { .. }) => {
-                        if let Phase::Welcomed = self.slots[i].phase {
-                            self.slots[i].phase = Phase::Live;
-                            let now = self.now_s();
-                            if let Some(r) = self
-                                .records
-                                .iter_mut()
-                                .rev()
-                                .find(|r| r.fault.kind == FaultKind::Kill && r.fault.target == Target::Player(id))
-                            {
-                                r.end_s = now;
-                            }
-                        }
-                    }
-                    Ok(ToCoordinator::StateShare { of, copy, own }) => self.share(id, of, copy, own).await?,
-                    Ok(ToCoordinator::Final(f)) => self.finals[i] = Some(*f),
-                    Ok(ToCoordinator::Failed { reason }) => return Err(CoordError::PlayerFailed { id, reason }),
-                    Ok(ToCoordinator::Register { .. }) => tracing::warn!(id, "registration on an open connection ignored"),
-                }
-            }
-        }
-        Ok(())
+    pub(super) fn is_live(&self, id: PlayerId) -> bool {
+        matches!(self.slot(id).phase, Phase::Live)
     }
 
-    /// A neighbour's state for a rejoining player; once all asked have answered, welcome it.
-    pub(super) async fn share(&mut self, from: u32, of: u32, copy: StreamState, own: StreamState) -> Result<(), CoordError> {
-        let o = (of - 1) as usize;
-        let bytes = proto::encode(&ToCoordinator::StateShare { of, copy: copy.clone(), own: own.clone() }).len() as u64;
-        let Phase::Rejoining { asked, shares, .. } = &mut self.slots[o].phase else { return Ok(()) };
-        shares.push((from, copy, own));
-        if shares.len() < asked.len() {
-            return Ok(());
+    pub(super) fn pids(&self) -> Vec<u32> {
+        self.slots.iter().map(|s| s.pid).collect()
+    }
+
+    /// A new connection for `id`; returns its generation.
+    pub(super) fn attach(&mut self, id: PlayerId, writer: Writer, listen: String, pid: u32) -> u32 {
+        let slot = self.slot_mut(id);
+        slot.gen += 1;
+        slot.writer = Some(writer);
+        slot.listen = listen;
+        slot.pid = pid;
+        slot.gen
+    }
+
+    /// A killed player registers again: the live neighbours to ask for its state.
+    pub(super) fn rejoin_holders(&self, id: PlayerId, graph: &Graph) -> Result<Vec<PlayerId>, Refusal> {
+        if !matches!(self.slot(id).phase, Phase::Down) {
+            return Err(Refusal::NotDown);
         }
-        let Phase::Rejoining { nonce, shares, listen, .. } = std::mem::replace(&mut self.slots[o].phase, Phase::Welcomed) else {
-            unreachable!()
-        };
-        // The copy furthest along is the owner's newest x_hat; in lockstep they are all equal.
-        let best = shares.iter().max_by_key(|s| s.1.next_k).expect("at least one share");
-        let recovery = if best.1.next_k == 0 {
-            None
-        } else {
-            let time = match self.cfg.clock {
-                ClockMode::Lockstep => best.1.next_k.saturating_sub(1) as f64 * self.sc().period,
-                // The clock went on while it was down; it resumes at the tick to come.
-                ClockMode::Realtime => self.next_tick as f64 * self.sc().period,
-            };
-            Some(Recovery {
-                own: best.1.clone(),
-                peers: shares.iter().map(|(j, _, own)| (*j, own.clone())).collect(),
-                next_tick: self.next_tick,
-                time,
-            })
-        };
-        let recovery_bytes = recovery.as_ref().map_or(0, |r| proto::encode(r).len() as u64);
-        if let Some(r) = self.records.iter_mut().rev().find(|r| r.fault.kind == FaultKind::Kill && r.fault.target == Target::Player(of)) {
-            r.state_bytes += bytes * shares.len() as u64 + recovery_bytes;
+        let asked: Vec<PlayerId> =
+            graph.neighbors(id.index()).iter().map(|&(j, _)| PlayerId::from_index(j)).filter(|&j| self.is_live(j)).collect();
+        if asked.is_empty() {
+            return Err(Refusal::NoHolder);
         }
-        let w = self.welcome(of, &nonce, recovery);
-        self.send(of, &ToPlayer::Welcome(Box::new(w))).await?;
-        for &(j, _) in self.sc().graph.neighbors(o).to_vec().iter() {
-            self.send(j as u32 + 1, &ToPlayer::PeerMoved { peer: of, addr: listen.clone() }).await?;
+        Ok(asked)
+    }
+
+    /// Records a share for rejoining player `of`; once every asked neighbour answered, the slot
+    /// moves to Welcomed and the completed rejoin is returned.
+    pub(super) fn add_share(&mut self, of: PlayerId, share: Share) -> Option<Rejoin> {
+        let slot = self.slot_mut(of);
+        let Phase::Rejoining(r) = &mut slot.phase else { return None };
+        if !r.asked.contains(&share.from) || r.shares.iter().any(|s| s.from == share.from) {
+            return None;
         }
-        Ok(())
+        r.shares.push(share);
+        if r.shares.len() < r.asked.len() {
+            return None;
+        }
+        match std::mem::replace(&mut slot.phase, Phase::Welcomed) {
+            Phase::Rejoining(r) => Some(r),
+            _ => unreachable!("matched above"),
+        }
+    }
+}
+
+/// The recovery a restarted player is welcomed with: the copy of its stream furthest along (the
+/// owner's newest x_hat; in lockstep all copies are equal) and each neighbour's own stream.
+pub(super) fn recovery(shares: &[Share], clock: ClockMode, next_tick: u64, sampling: &Sampling) -> Option<Recovery> {
+    let best = shares.iter().max_by_key(|s| s.copy.next_k)?;
+    if best.copy.next_k == 0 {
+        return None;
+    }
+    let time = match clock {
+        ClockMode::Lockstep => sampling.time(best.copy.next_k.saturating_sub(1)),
+        // The clock went on while it was down; it resumes at the tick to come.
+        ClockMode::Realtime => sampling.time(next_tick),
+    };
+    Some(Recovery { own: best.copy.clone(), peers: shares.iter().map(|s| (s.from, s.own.clone())).collect(), next_tick, time })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::quantizer::Epoch;
+
+    fn state(next_k: u64) -> StreamState {
+        StreamState { next_k, xhat: vec![next_k as f64], epoch: Epoch { k0: 0, scale: 1.0 } }
+    }
+
+    fn id(n: u32) -> PlayerId {
+        PlayerId::from_number(n).unwrap()
+    }
+
+    fn live(n: usize) -> Roster {
+        let mut r = Roster::new(n);
+        for s in &mut r.slots {
+            s.phase = Phase::Live;
+        }
+        r
+    }
+
+    #[test]
+    fn a_restart_asks_only_live_neighbours() {
+        let g = Graph::ring(5).unwrap();
+        let mut r = live(5);
+        assert_eq!(r.rejoin_holders(id(5), &g), Err(Refusal::NotDown));
+        r.slot_mut(id(5)).phase = Phase::Down;
+        assert_eq!(r.rejoin_holders(id(5), &g), Ok(vec![id(1), id(4)]));
+        r.slot_mut(id(4)).phase = Phase::Down;
+        assert_eq!(r.rejoin_holders(id(5), &g), Ok(vec![id(1)]));
+        r.slot_mut(id(1)).phase = Phase::Dying;
+        assert_eq!(r.rejoin_holders(id(5), &g), Err(Refusal::NoHolder));
+    }
+
+    #[test]
+    fn a_rejoin_completes_once_every_asked_neighbour_answered_once() {
+        let mut r = live(5);
+        let rejoin = Rejoin { nonce: [0; 32], asked: vec![id(1), id(4)], shares: Vec::new(), listen: "x".into() };
+        r.slot_mut(id(5)).phase = Phase::Rejoining(rejoin);
+        let share = |from| Share { from: id(from), copy: state(7), own: state(9) };
+        assert!(r.add_share(id(5), share(1)).is_none());
+        assert!(r.add_share(id(5), share(1)).is_none(), "a second answer from the same neighbour is ignored");
+        assert!(r.add_share(id(5), share(3)).is_none(), "an answer nobody asked for is ignored");
+        let done = r.add_share(id(5), share(4)).expect("both answered");
+        assert_eq!(done.shares.len(), 2);
+        assert!(matches!(r.slot(id(5)).phase, Phase::Welcomed));
+        assert!(r.add_share(id(5), share(4)).is_none());
+    }
+
+    #[test]
+    fn recovery_takes_the_copy_furthest_along() {
+        let s = Sampling { period: 0.1, ticks: 400, message_bits: 24.0 };
+        let shares = vec![Share { from: id(1), copy: state(7), own: state(9) }, Share { from: id(4), copy: state(8), own: state(8) }];
+        let r = recovery(&shares, ClockMode::Lockstep, 8, &s).unwrap();
+        assert_eq!(r.own.next_k, 8);
+        assert_eq!(r.time.to_bits(), s.time(7).to_bits());
+        assert_eq!(r.peers.len(), 2);
+        assert_eq!(recovery(&shares, ClockMode::Realtime, 12, &s).unwrap().time.to_bits(), s.time(12).to_bits());
+        let fresh = vec![Share { from: id(1), copy: state(0), own: state(0) }];
+        assert!(recovery(&fresh, ClockMode::Lockstep, 0, &s).is_none(), "nothing sent yet: start from the scenario");
     }
 }

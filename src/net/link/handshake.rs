@@ -14,10 +14,10 @@ pub struct Route {
 /// digest, ids and the dialer's HMAC are checked here, and failures are refused and counted.
 pub async fn accept_loop(
     listener: Listener,
-    me: u32,
+    me: PlayerId,
     digest: String,
     secret: Arc<[u8]>,
-    routes: HashMap<u32, Route>,
+    routes: HashMap<PlayerId, Route>,
     refusals: Arc<Refusals>,
 ) {
     let routes = Arc::new(routes);
@@ -40,12 +40,12 @@ type Refusal = (Writer, String, bool);
 async fn authenticate(
     mut r: Reader,
     mut w: Writer,
-    me: u32,
+    me: PlayerId,
     digest: &str,
     secret: &[u8],
-    routes: &HashMap<u32, Route>,
+    routes: &HashMap<PlayerId, Route>,
 ) -> Result<(), Refusal> {
-    let (from, nonce, resume) = match r.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await {
+    let (from, nonce, resume) = match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
             let bad = |why: String| Err::<(), String>(why);
             let check = if version != PROTOCOL_VERSION {
@@ -77,7 +77,7 @@ async fn authenticate(
     if w.send(&LinkMsg::Challenge { nonce: nonce_a, mac, resume: announced }).await.is_err() {
         return Ok(());
     }
-    match r.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await {
+    match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Response { mac, resync }) => {
             if !proto::verify(secret, "dialer", &proto::link_fields(&nonce_a, digest, &f, &t), &mac) {
                 return Err((w, format!("connection claiming to be player {from} failed HMAC authentication"), true));
@@ -102,7 +102,7 @@ impl Link {
         let hello =
             LinkMsg::Hello { version: PROTOCOL_VERSION, digest: s.digest.clone(), from: s.me, to: s.peer, nonce, resume: self.recv_next };
         writer.send(&hello).await.map_err(|e| e.to_string())?;
-        let (nonce_a, peer_resume) = match reader.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await.map_err(|e| e.to_string())? {
+        let (nonce_a, peer_resume) = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
             LinkMsg::Challenge { nonce: na, mac, resume } => {
                 let (from, to) = ids(s.me, s.peer, true);
                 if !proto::verify(&s.secret, "acceptor", &proto::link_fields(&nonce, &s.digest, &from, &to), &mac) {
@@ -118,7 +118,7 @@ impl Link {
         let (resync, replay) = self.resync_for(peer_resume)?;
         let sent_resync = resync.as_ref().map(|r| r.xhat.len());
         writer.send(&LinkMsg::Response { mac, resync }).await.map_err(|e| e.to_string())?;
-        let incoming = match reader.recv_timeout::<LinkMsg>(HANDSHAKE_TIMEOUT).await.map_err(|e| e.to_string())? {
+        let incoming = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
             LinkMsg::Accept { resync } => resync,
             LinkMsg::Refused { reason } => return Err(format!("refused by player {}: {reason}", self.spec.peer)),
             other => return Err(format!("expected Accept, got {other:?}")),
@@ -137,7 +137,7 @@ impl Link {
         let mut c = self.established(reader, writer, incoming, replay, sent_resync).await?;
         for i in 0..dup {
             let len = self.spec.codec.frame_len(announced + i);
-            tokio::time::timeout(HANDSHAKE_TIMEOUT, c.reader.frame(len))
+            tokio::time::timeout(timeouts::HANDSHAKE, c.reader.frame(len))
                 .await
                 .map_err(|_| "replayed frame did not come".to_string())?
                 .map_err(|e| e.to_string())?;
@@ -172,7 +172,7 @@ impl Link {
         }
         let mut replayed = (0u64, 0u64);
         if let Some(from) = replay {
-            let frames: Vec<Arc<[u8]>> = self.outbox.history.iter().filter(|f| f.k >= from).map(|f| f.bytes.clone()).collect();
+            let frames: Vec<Arc<[u8]>> = self.outbox.replay_from(from).map(|f| f.bytes.clone()).collect();
             for b in frames {
                 writer.raw(&b).await.map_err(|e| e.to_string())?;
                 replayed = (replayed.0 + 1, replayed.1 + b.len() as u64);
@@ -186,7 +186,7 @@ impl Link {
             match sent_resync {
                 // A resync travels inside the handshake: count its values as resync, the rest as handshake.
                 Some(n) => {
-                    self.outbox.refresh_pending = false;
+                    self.outbox.resync_sent();
                     rep.resyncs_sent += 1;
                     rep.resync_bytes += 8 * n as u64 + 10;
                     rep.handshake_bytes += handshake.saturating_sub(8 * n as u64 + 10);

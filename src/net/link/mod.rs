@@ -4,6 +4,7 @@
 //! `handshake` holds the authentication on both sides.
 
 mod handshake;
+mod outbox;
 pub use handshake::{accept_loop, Route};
 
 use std::collections::{HashMap, VecDeque};
@@ -11,16 +12,15 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-use tokio::sync::mpsc;
-
-use super::proto::{self, LinkMsg, LinkReport, Nonce, Resync, PROTOCOL_VERSION};
-use super::random_bytes;
+use self::outbox::{Outbox, Plan};
+use super::proto::{self, LinkFault, LinkMsg, LinkStats, Nonce, Resync, PROTOCOL_VERSION};
 use super::transport::{self, Listener, Reader, TcpCounters, TransportError, Writer};
+use super::{random_bytes, timeouts};
+use crate::core::id::PlayerId;
 use crate::player::LinkCodec;
-
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// A frame handed to every link, with the sender's x_hat after it (for a resync).
 #[derive(Debug, Clone)]
@@ -44,10 +44,10 @@ impl OutFrame {
 
 #[derive(Debug)]
 pub enum LinkEvent {
-    Frame { peer: u32, k: u64, bytes: Vec<u8> },
-    Resync { peer: u32, resync: Resync },
-    Up { peer: u32 },
-    Down { peer: u32, reason: String },
+    Frame { peer: PlayerId, k: u64, bytes: Vec<u8> },
+    Resync { peer: PlayerId, resync: Resync },
+    Up { peer: PlayerId },
+    Down { peer: PlayerId, reason: String },
 }
 
 /// Commands from the node, including the transport's fault layer.
@@ -55,10 +55,8 @@ pub enum LinkEvent {
 pub enum LinkCmd {
     /// Close the current connection (the dialer reconnects).
     Reset,
-    /// Fault layer: close the link and refuse it for this long, then repair it.
-    Cut(Duration),
-    /// Fault layer: hold every outgoing frame this long, for this long.
-    Delay { hold: Duration, lasting: Duration },
+    /// The transport's fault layer: cut the link, or delay its frames.
+    Fault(LinkFault),
     /// The peer restarted and listens here now.
     Redirect(String),
     /// The run is ending: a peer hanging up is now expected, not a fault to repair.
@@ -72,7 +70,6 @@ pub struct Refusals {
     pub auth_failures: AtomicU64,
 }
 
-/// A connection that passed the acceptor's first checks, waiting for its link to finish it.
 /// An authenticated connection, handed to its link to finish.
 pub struct Accepted {
     reader: Reader,
@@ -85,8 +82,8 @@ pub struct Accepted {
 }
 
 pub struct LinkSpec {
-    pub me: u32,
-    pub peer: u32,
+    pub me: PlayerId,
+    pub peer: PlayerId,
     /// The lower id dials.
     pub peer_addr: String,
     pub secret: Arc<[u8]>,
@@ -114,58 +111,10 @@ impl LinkSpec {
     }
 }
 
-/// Frames produced so far and the newest `cap` of them.
-struct Outbox {
-    history: VecDeque<OutFrame>,
-    produced: u64,
-    latest: Option<Arc<Resync>>,
-    cap: usize,
-    /// A refresh the peer has not been given yet: its decoder state cannot follow from frames.
-    refresh_pending: bool,
-}
-
-enum Plan {
-    Nothing,
-    Replay(u64),
-    Resync(Resync),
-}
-
-impl Outbox {
-    fn push(&mut self, f: OutFrame) {
-        self.produced = f.next_k;
-        self.latest = Some(f.state.clone());
-        if f.refresh() {
-            // Frames before a refresh cannot rebuild the refreshed state: only a resync can.
-            self.history.clear();
-            self.refresh_pending = true;
-            return;
-        }
-        self.history.push_back(f);
-        while self.history.len() > self.cap {
-            self.history.pop_front();
-        }
-    }
-
-    fn plan(&self, resume: u64) -> Result<Plan, String> {
-        if resume > self.produced {
-            return Err(format!("peer resumes at k = {resume}, but only {} frames exist", self.produced));
-        }
-        if self.refresh_pending {
-            return Ok(Plan::Resync(self.latest.as_deref().expect("a refresh follows a frame").clone()));
-        }
-        if resume == self.produced {
-            return Ok(Plan::Nothing);
-        }
-        if self.history.front().is_some_and(|f| f.k <= resume) {
-            return Ok(Plan::Replay(resume));
-        }
-        Ok(Plan::Resync(self.latest.as_deref().expect("frames were produced").clone()))
-    }
-}
-
-fn ids(me: u32, peer: u32, dialer: bool) -> ([u8; 4], [u8; 4]) {
+/// (dialer, acceptor) ids as MAC input.
+fn ids(me: PlayerId, peer: PlayerId, dialer: bool) -> ([u8; 4], [u8; 4]) {
     let (from, to) = if dialer { (me, peer) } else { (peer, me) };
-    (from.to_be_bytes(), to.to_be_bytes())
+    (proto::id_bytes(from), proto::id_bytes(to))
 }
 
 enum Attempt {
@@ -189,7 +138,7 @@ pub struct Link {
     accepted: mpsc::Receiver<Accepted>,
     cmds: mpsc::UnboundedReceiver<LinkCmd>,
     events: mpsc::UnboundedSender<LinkEvent>,
-    report: Arc<Mutex<LinkReport>>,
+    report: Arc<Mutex<LinkStats>>,
     refusals: Arc<Refusals>,
     outbox: Outbox,
     /// The next k this end expects from the peer: its resume point (shared with the acceptor).
@@ -208,7 +157,7 @@ pub struct LinkHandles {
     pub accepted: mpsc::Sender<Accepted>,
     pub recv_next: Arc<AtomicU64>,
     pub cmds: mpsc::UnboundedSender<LinkCmd>,
-    pub report: Arc<Mutex<LinkReport>>,
+    pub report: Arc<Mutex<LinkStats>>,
 }
 
 impl Link {
@@ -216,14 +165,8 @@ impl Link {
         let (out_tx, out) = mpsc::unbounded_channel();
         let (acc_tx, accepted) = mpsc::channel(8);
         let (cmd_tx, cmds) = mpsc::unbounded_channel();
-        let report = Arc::new(Mutex::new(LinkReport { peer: spec.peer, ..Default::default() }));
-        let outbox = Outbox {
-            history: VecDeque::new(),
-            produced: spec.start.produced,
-            latest: spec.start.latest.clone().map(Arc::new),
-            cap: spec.history,
-            refresh_pending: false,
-        };
+        let report = Arc::new(Mutex::new(LinkStats::default()));
+        let outbox = Outbox::new(spec.history, spec.start.produced, spec.start.latest.clone());
         let recv_next = spec.start.recv_next;
         let shared_next = Arc::new(AtomicU64::new(recv_next));
         let link = Self {
@@ -290,18 +233,18 @@ impl Link {
     fn command(&mut self, cmd: LinkCmd) -> bool {
         match cmd {
             LinkCmd::Reset => true,
-            LinkCmd::Cut(d) => {
-                tracing::warn!(peer = self.spec.peer, ?d, "fault layer: link cut");
-                self.cut_until = Some(Instant::now() + d);
+            LinkCmd::Fault(LinkFault::Cut { lasting }) => {
+                tracing::warn!(peer = %self.spec.peer, ?lasting, "fault layer: link cut");
+                self.cut_until = Some(Instant::now() + lasting);
                 true
             }
-            LinkCmd::Delay { hold, lasting } => {
-                tracing::warn!(peer = self.spec.peer, ?hold, ?lasting, "fault layer: delaying every frame");
+            LinkCmd::Fault(LinkFault::Delay { hold, lasting }) => {
+                tracing::warn!(peer = %self.spec.peer, ?hold, ?lasting, "fault layer: delaying every frame");
                 self.delay = Some((hold, Instant::now() + lasting));
                 false
             }
             LinkCmd::Redirect(addr) => {
-                tracing::info!(peer = self.spec.peer, %addr, "peer moved");
+                tracing::info!(peer = %self.spec.peer, %addr, "peer moved");
                 self.spec.peer_addr = addr;
                 false
             }
@@ -318,7 +261,7 @@ impl Link {
         while let Some(until) = self.cut_until {
             if Instant::now() >= until {
                 self.cut_until = None;
-                tracing::info!(peer = self.spec.peer, "fault layer: link repaired");
+                tracing::info!(peer = %self.spec.peer, "fault layer: link repaired");
                 break;
             }
             tokio::select! {
@@ -339,7 +282,7 @@ impl Link {
     async fn dial(&mut self, attempt: &mut u32) -> Attempt {
         loop {
             if *attempt > 0 {
-                let until = Instant::now() + Duration::from_millis((10u64 << (*attempt).min(6)).min(500));
+                let until = Instant::now() + timeouts::redial_backoff(*attempt);
                 loop {
                     tokio::select! {
                         f = self.out.recv() => match f { Some(f) => self.push(f), None => return Attempt::Over },
@@ -361,7 +304,7 @@ impl Link {
             let Ok((reader, writer)) = transport::connect(&self.spec.peer_addr).await else { continue };
             match self.dialer_handshake(reader, writer).await {
                 Ok(c) => return Attempt::Connected(c),
-                Err(e) => tracing::warn!(peer = self.spec.peer, "link handshake failed: {e}"),
+                Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
             }
         }
     }
@@ -375,7 +318,7 @@ impl Link {
                     let Some(a) = a else { return Attempt::Over };
                     match self.acceptor_handshake(a).await {
                         Ok(c) => return Attempt::Connected(c),
-                        Err(e) => tracing::warn!(peer = self.spec.peer, "link handshake failed: {e}"),
+                        Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
                     }
                 }
             }

@@ -1,0 +1,152 @@
+//! A player's first steps: finding the coordinator, registering with it (HMAC both ways), and
+//! building the sans-IO player from the Welcome, rebuilt from its neighbours after a restart.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Duration;
+
+use tokio::time::Instant;
+
+use super::{NodeArgs, NodeError};
+use crate::core::id::PlayerId;
+use crate::net::link::LinkStart;
+use crate::net::proto::{self, Checkpoint, ClockMode, Nonce, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION};
+use crate::net::transport::{self, Reader, Writer};
+use crate::net::{random_bytes, timeouts};
+use crate::player::{Player, Rebuild};
+use crate::scenario::{Mode, Scenario, Setup};
+
+/// The id from `--id`, else from Slurm's rank (rank 0 is the coordinator, rank r player r).
+pub fn resolve_id(id: Option<u32>) -> Result<PlayerId, String> {
+    let n = match id {
+        Some(i) => i,
+        None => {
+            let rank = std::env::var("SLURM_PROCID").map_err(|_| "no --id and no SLURM_PROCID".to_string())?;
+            rank.parse().map_err(|_| format!("SLURM_PROCID = {rank:?} is not a number"))?
+        }
+    };
+    PlayerId::from_number(n).ok_or_else(|| "player ids start at 1 (rank 0 is the coordinator)".to_string())
+}
+
+/// `--coordinator ADDR`, or the address the coordinator writes to `--coordinator-file` (waited for).
+pub async fn coordinator_address(addr: Option<String>, file: Option<&Path>) -> Result<String, String> {
+    if let Some(a) = addr {
+        return Ok(a);
+    }
+    let f = file.ok_or("give --coordinator ADDR or --coordinator-file FILE")?;
+    let deadline = Instant::now() + timeouts::ADDR_FILE;
+    loop {
+        if let Ok(s) = std::fs::read_to_string(f) {
+            if !s.trim().is_empty() {
+                return Ok(s.trim().to_string());
+            }
+        }
+        if Instant::now() >= deadline {
+            return Err(format!("coordinator file {} did not appear within {:?}", f.display(), timeouts::ADDR_FILE));
+        }
+        tokio::time::sleep(timeouts::ADDR_FILE_POLL).await;
+    }
+}
+
+async fn connect_retry(addr: &str, limit: Duration) -> Result<(Reader, Writer), std::io::Error> {
+    let start = Instant::now();
+    loop {
+        match transport::connect(addr).await {
+            Ok(c) => return Ok(c),
+            Err(e) if start.elapsed() > limit => return Err(e),
+            Err(_) => tokio::time::sleep(timeouts::COORDINATOR_REDIAL).await,
+        }
+    }
+}
+
+/// Dials the coordinator, answers its Challenge and checks its Welcome.
+pub(super) async fn register(args: &NodeArgs, listen: &str) -> Result<(Reader, Writer, Welcome), NodeError> {
+    let id = args.id;
+    let setup = |msg: String| NodeError::Setup { id, msg };
+    let ctl_err = |source| NodeError::Control { id, source };
+    let (mut cr, mut cw) = connect_retry(&args.coordinator, args.connect_timeout)
+        .await
+        .map_err(|e| setup(format!("coordinator {}: {e}", args.coordinator)))?;
+    let nonce_c = match cr.recv_timeout::<ToPlayer>(timeouts::CHALLENGE).await.map_err(ctl_err)? {
+        ToPlayer::Challenge { version, nonce } if version == PROTOCOL_VERSION => nonce,
+        ToPlayer::Challenge { version, .. } => {
+            return Err(setup(format!("coordinator speaks protocol {version}, this player {PROTOCOL_VERSION}")))
+        }
+        other => return Err(setup(format!("expected Challenge, got {other:?}"))),
+    };
+    let nonce_p: Nonce = random_bytes();
+    let mac = proto::mac(&args.secret, "register", &[&nonce_c, &proto::id_bytes(id), listen.as_bytes()]);
+    let reg =
+        ToCoordinator::Register { version: PROTOCOL_VERSION, id, listen: listen.into(), pid: std::process::id(), nonce: nonce_p, mac };
+    cw.send(&reg).await.map_err(ctl_err)?;
+    let welcome = match cr.recv().await.map_err(ctl_err)? {
+        ToPlayer::Welcome(w) => *w,
+        ToPlayer::Refused { reason } => return Err(setup(format!("coordinator refused registration: {reason}"))),
+        other => return Err(setup(format!("expected Welcome, got {other:?}"))),
+    };
+    if !proto::verify(&args.secret, "welcome", &[&nonce_p, &proto::id_bytes(id)], &welcome.mac) {
+        return Err(setup("the coordinator failed HMAC authentication".into()));
+    }
+    Ok((cr, cw, welcome))
+}
+
+/// The player and where each of its links' streams stand.
+pub(super) struct Built {
+    pub(super) player: Player,
+    pub(super) starts: HashMap<PlayerId, LinkStart>,
+}
+
+/// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
+pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, NodeError> {
+    let id = args.id;
+    let setup_err = |msg: String| NodeError::Setup { id, msg };
+    let sc = Scenario::from_str(&welcome.scenario, &welcome.source, &[]).map_err(|e| setup_err(e.to_string()))?;
+    if sc.digest() != welcome.digest {
+        return Err(setup_err("scenario text does not match its digest".into()));
+    }
+    if sc.mode == Mode::Continuous {
+        return Err(setup_err("mode = continuous has no messages to send; use qnash sim".into()));
+    }
+    if id.index() >= sc.graph.players() {
+        return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
+    }
+    let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
+    let mut cfg = setup.player_config(id);
+    if welcome.clock == ClockMode::Realtime {
+        cfg.refresh_after = Some(welcome.refresh_after);
+    }
+    let mut player = Player::new(cfg, setup.scenario.init[id.index()].clone());
+    let mut starts = HashMap::new();
+    if let Some(r) = &welcome.recovery {
+        for (peer, s) in &r.peers {
+            starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
+        }
+        let checkpoint = args.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).filter(|c| c.own == r.own).map(|c| c.x);
+        if checkpoint.is_some() {
+            tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint");
+        }
+        let rebuild = Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time };
+        player.rebuild(rebuild).map_err(|e| setup_err(e.to_string()))?;
+        tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
+    }
+    Ok(Built { player, starts })
+}
+
+pub(super) fn checkpoint_path(dir: &Path, id: PlayerId) -> std::path::PathBuf {
+    dir.join(format!("player-{id}.ckpt"))
+}
+
+fn read_checkpoint(dir: &Path, id: PlayerId) -> Option<Checkpoint> {
+    let bytes = std::fs::read(checkpoint_path(dir, id)).ok()?;
+    proto::decode_prefixed::<Checkpoint>(&bytes).ok().filter(|c| c.id == id)
+}
+
+/// Written after the tick's frame left, atomically (rename), not fsynced: it survives the
+/// process, not the machine.
+pub(super) fn write_checkpoint(dir: &Path, c: &Checkpoint) {
+    let path = checkpoint_path(dir, c.id);
+    let tmp = path.with_extension("tmp");
+    if let Err(e) = std::fs::write(&tmp, proto::encode(c)).and_then(|_| std::fs::rename(&tmp, &path)) {
+        tracing::error!("checkpoint {}: {e}", path.display());
+    }
+}

@@ -1,0 +1,48 @@
+//! Every bound on a wait in the networked layer, by name. A wait that passes its bound ends with
+//! an error that names what it waited for; none waits forever.
+
+use std::time::Duration;
+
+/// One link handshake message, and a frame a reconnect promised to replay.
+pub const HANDSHAKE: Duration = Duration::from_secs(5);
+/// A registration on the coordinator's port, from Challenge to Register.
+pub const REGISTER: Duration = Duration::from_secs(10);
+/// A player waiting for the coordinator's Challenge.
+pub const CHALLENGE: Duration = Duration::from_secs(30);
+/// How long a player keeps dialing the coordinator (it may start after the players under Slurm).
+pub const COORDINATOR_CONNECT: Duration = Duration::from_secs(60);
+/// Between two dials of the coordinator.
+pub const COORDINATOR_REDIAL: Duration = Duration::from_millis(50);
+/// Polling for the coordinator's address file, and how long to wait for it.
+pub const ADDR_FILE_POLL: Duration = Duration::from_millis(100);
+pub const ADDR_FILE: Duration = Duration::from_secs(120);
+/// Every player registering at the start of a run.
+pub const REGISTRATIONS: Duration = Duration::from_secs(120);
+/// Every player's links coming up once it is welcomed.
+pub const LINKS_UP: Duration = Duration::from_secs(60);
+/// Real time, after the last tick: a restarted player rejoining before the end.
+pub const REJOIN_AT_END: Duration = Duration::from_secs(30);
+/// Garbage floods finishing before the run ends (their refusals must be in the reports).
+pub const FLOODS: Duration = Duration::from_secs(120);
+/// Final reports, once Finish is sent.
+pub const FINAL_REPORTS: Duration = Duration::from_secs(60);
+/// A player applying the last frames still in flight before it reports.
+pub const DRAIN: Duration = Duration::from_secs(5);
+/// A link task finishing once the run is over.
+pub const LINK_CLOSE: Duration = Duration::from_secs(2);
+/// A player waiting for the coordinator to hang up after its final report.
+pub const HANG_UP: Duration = Duration::from_secs(10);
+/// The launcher waiting for a dead player's exit status, and for players to exit at the end.
+pub const EXIT_STATUS: Duration = Duration::from_secs(2);
+pub const PLAYERS_EXIT: Duration = Duration::from_secs(10);
+/// Polling intervals while the coordinator waits on something that sends no message.
+pub const POLL_REJOIN: Duration = Duration::from_millis(50);
+pub const POLL_FLOODS: Duration = Duration::from_millis(20);
+/// A garbage connection: waiting for a reply, and the whole attempt.
+pub const GARBAGE_REPLY: Duration = Duration::from_secs(2);
+pub const GARBAGE_ATTEMPT: Duration = Duration::from_secs(5);
+
+/// The dialer's backoff before attempt `n` (n >= 1): 10 ms doubling to at most 500 ms.
+pub fn redial_backoff(attempt: u32) -> Duration {
+    Duration::from_millis((10u64 << attempt.min(6)).min(500))
+}

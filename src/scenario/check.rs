@@ -1,0 +1,156 @@
+//! Checking a parsed scenario, section by section, with errors that name the file, the key and
+//! the line; and the `--set` overrides.
+
+use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
+use super::ScenarioError;
+
+/// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
+pub fn key_line(text: &str, key: &str) -> Option<usize> {
+    let (table, leaf) = key.rsplit_once('.').unwrap_or(("", key));
+    let mut current = String::new();
+    for (idx, line) in text.lines().enumerate() {
+        let t = line.trim();
+        if let Some(h) = t.strip_prefix('[') {
+            current = h.trim_start_matches('[').split(']').next().unwrap_or("").trim().to_string();
+            continue;
+        }
+        if current == table {
+            if let Some((k, _)) = t.split_once('=') {
+                if k.trim().trim_matches('"') == leaf {
+                    return Some(idx + 1);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Where errors point: the file as the user wrote it.
+pub(super) struct Ctx<'a> {
+    pub(super) file: &'a str,
+    pub(super) text: &'a str,
+}
+
+impl Ctx<'_> {
+    pub(super) fn err(&self, key: &str, msg: impl Into<String>) -> ScenarioError {
+        ScenarioError::Invalid { file: self.file.into(), key: key.into(), line: key_line(self.text, key), msg: msg.into() }
+    }
+
+    pub(super) fn finite(&self, key: &str, v: f64) -> Result<f64, ScenarioError> {
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("must be a finite number, got {v}")))
+        }
+    }
+
+    pub(super) fn positive(&self, key: &str, v: f64) -> Result<f64, ScenarioError> {
+        if self.finite(key, v)? > 0.0 {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("must be > 0, got {v}")))
+        }
+    }
+
+    pub(super) fn all_finite<'v>(&self, key: &str, vs: impl IntoIterator<Item = &'v f64>) -> Result<(), ScenarioError> {
+        for v in vs {
+            self.finite(key, *v)?;
+        }
+        Ok(())
+    }
+}
+
+/// Applies one `table.key=value` override; the value is parsed as TOML, else taken as a string.
+pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), ScenarioError> {
+    let bad = |msg: &str| ScenarioError::Override { arg: arg.into(), msg: msg.into() };
+    let (path, raw) = arg.split_once('=').ok_or_else(|| bad("expected key.path=value"))?;
+    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed table has v"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = path.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(bad("empty key segment"));
+    }
+    let mut cur = table;
+    for p in &parts[..parts.len() - 1] {
+        let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default()));
+        cur = entry.as_table_mut().ok_or_else(|| bad(&format!("`{p}` is not a table")))?;
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+/// x^i(0) for each player: N rows of n, given whole or as actions plus a per-player offset.
+pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Vec<Vec<f64>>, ScenarioError> {
+    let init = match (raw.estimates, raw.actions) {
+        (Some(_), Some(_)) => return Err(cx.err("init.actions", "give either init.estimates or init.actions, not both")),
+        (None, None) => return Err(cx.err("init", "needs init.estimates (N rows of n) or init.actions (n values)")),
+        (Some(rows), None) => {
+            if raw.offset_step.is_some() {
+                return Err(cx.err("init.offset_step", "only applies with init.actions"));
+            }
+            if rows.len() != big_n {
+                return Err(cx.err("init.estimates", format!("needs N = {big_n} rows, got {}", rows.len())));
+            }
+            if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != n) {
+                return Err(cx.err("init.estimates", format!("row {} has {} values, expected n = {n}", i + 1, r.len())));
+            }
+            rows
+        }
+        (None, Some(actions)) => {
+            if actions.len() != n {
+                return Err(cx.err("init.actions", format!("needs n = {n} values, got {}", actions.len())));
+            }
+            let step = cx.finite("init.offset_step", raw.offset_step.unwrap_or(0.0))?;
+            (0..big_n).map(|i| actions.iter().map(|a| a + step * i as f64).collect()).collect()
+        }
+    };
+    for row in &init {
+        cx.all_finite("init", row)?;
+    }
+    Ok(init)
+}
+
+/// (alpha, epsilon, explicit substeps).
+pub(super) fn dynamics(d: &RawDynamics, cx: &Ctx) -> Result<(f64, f64, Option<usize>), ScenarioError> {
+    let alpha = cx.positive("dynamics.alpha", d.alpha)?;
+    let epsilon = cx.positive("dynamics.epsilon", d.epsilon)?;
+    if d.substeps == Some(0) {
+        return Err(cx.err("dynamics.substeps", "must be >= 1"));
+    }
+    Ok((alpha, epsilon, d.substeps))
+}
+
+/// The quantizer's checked values.
+pub(super) struct Quantizer {
+    pub(super) period: f64,
+    pub(super) levels: u32,
+    pub(super) initial_levels: Option<u32>,
+    pub(super) scale0: f64,
+    pub(super) decay: f64,
+}
+
+pub(super) const MAX_LEVELS: i64 = 1 << 20;
+
+pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx) -> Result<Quantizer, ScenarioError> {
+    let period = cx.positive("quantizer.period", q.period)?;
+    if q.levels < 1 || q.levels > MAX_LEVELS {
+        return Err(cx.err("quantizer.levels", format!("L must be in 1..={MAX_LEVELS}, got {}", q.levels)));
+    }
+    let initial_levels = match &q.initial_levels {
+        None => None,
+        Some(LevelsSpec::Word(w)) if w == "auto" => None,
+        Some(LevelsSpec::Word(w)) => {
+            return Err(cx.err("quantizer.initial_levels", format!("must be an integer >= 1 or \"auto\", got \"{w}\"")))
+        }
+        Some(LevelsSpec::Fixed(l)) if (1..=MAX_LEVELS).contains(l) => Some(*l as u32),
+        Some(LevelsSpec::Fixed(l)) => return Err(cx.err("quantizer.initial_levels", format!("L0 must be in 1..={MAX_LEVELS}, got {l}"))),
+    };
+    let scale0 = cx.positive("quantizer.scale0", q.scale0)?;
+    let decay = cx.finite("quantizer.decay", q.decay)?;
+    if decay < 0.0 {
+        return Err(cx.err("quantizer.decay", format!("gamma must be >= 0, got {decay}")));
+    }
+    Ok(Quantizer { period, levels: q.levels as u32, initial_levels, scale0, decay })
+}

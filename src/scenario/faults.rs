@@ -1,0 +1,252 @@
+//! The `[[faults]]` schedule of a scenario: what to break, when, and for how long. Parsed and
+//! checked once here into [`Fault`], one variant per kind with typed durations, so the code that
+//! carries faults out never meets a wrong target or a unit to convert.
+//!
+//! ```toml
+//! [[faults]]
+//! at = 100            # an integer is a tick; a float is a simulated time in seconds
+//! kind = "partition"  # kill | pause | partition | delay | garbage | os-partition
+//! target = [1, 2]     # a player id, or a link [i, j] for partition, delay and os-partition
+//! duration = 0.5      # simulated seconds of the fault (wall = duration / time-scale); not for garbage
+//! ms = 20             # delay only: how long each message is held, simulated milliseconds
+//! connections = 30    # garbage only: how many bad connections to open (default 30)
+//! seed = 7            # garbage only: the logged seed of the random bytes (default: from `at`)
+//! ```
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::core::graph::Graph;
+use crate::core::id::PlayerId;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub(crate) enum RawKind {
+    Kill,
+    Pause,
+    Partition,
+    Delay,
+    Garbage,
+    OsPartition,
+}
+
+impl RawKind {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Kill => "kill",
+            Self::Pause => "pause",
+            Self::Partition => "partition",
+            Self::Delay => "delay",
+            Self::Garbage => "garbage",
+            Self::OsPartition => "os-partition",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub(crate) enum RawAt {
+    Tick(i64),
+    Time(f64),
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub(crate) enum RawTarget {
+    Player(i64),
+    Link([i64; 2]),
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct RawFault {
+    at: RawAt,
+    kind: RawKind,
+    target: RawTarget,
+    duration: Option<f64>,
+    ms: Option<f64>,
+    connections: Option<u32>,
+    seed: Option<u64>,
+}
+
+/// A graph edge, the lower id first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Edge(pub PlayerId, pub PlayerId);
+
+/// What a fault hits, as reports show it: a player id, or a link `[i, j]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(untagged)]
+pub enum Target {
+    Player(PlayerId),
+    Link(PlayerId, PlayerId),
+}
+
+impl std::fmt::Display for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Player(p) => write!(f, "{p}"),
+            Self::Link(i, j) => write!(f, "{i}-{j}"),
+        }
+    }
+}
+
+/// One scheduled fault. Durations are simulated time; the wall time is that over the time-scale.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Fault {
+    /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours.
+    Kill { at: u64, player: PlayerId, down: Duration },
+    /// SIGSTOP, then SIGCONT after `lasting`.
+    Pause { at: u64, player: PlayerId, lasting: Duration },
+    /// Cut one link in the transport's fault layer (refuse and close), repaired after `lasting`.
+    Partition { at: u64, link: Edge, lasting: Duration },
+    /// Hold every message on one link for `hold`, for `lasting`.
+    Delay { at: u64, link: Edge, lasting: Duration, hold: Duration },
+    /// Open connections to the player's port and send random bytes, bad handshakes, wrong MACs.
+    Garbage { at: u64, player: PlayerId, connections: u32, seed: u64 },
+    /// Cut one link with an nft drop rule between network namespaces (root, `ip netns`, `nft`).
+    OsPartition { at: u64, link: Edge, lasting: Duration },
+}
+
+impl Fault {
+    /// The tick it starts at.
+    pub fn at(&self) -> u64 {
+        match *self {
+            Self::Kill { at, .. }
+            | Self::Pause { at, .. }
+            | Self::Partition { at, .. }
+            | Self::Delay { at, .. }
+            | Self::Garbage { at, .. }
+            | Self::OsPartition { at, .. } => at,
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Kill { .. } => "kill",
+            Self::Pause { .. } => "pause",
+            Self::Partition { .. } => "partition",
+            Self::Delay { .. } => "delay",
+            Self::Garbage { .. } => "garbage",
+            Self::OsPartition { .. } => "os-partition",
+        }
+    }
+
+    pub fn target(&self) -> Target {
+        match *self {
+            Self::Kill { player, .. } | Self::Pause { player, .. } | Self::Garbage { player, .. } => Target::Player(player),
+            Self::Partition { link, .. } | Self::Delay { link, .. } | Self::OsPartition { link, .. } => Target::Link(link.0, link.1),
+        }
+    }
+
+    /// The players a fault touches directly.
+    pub fn players(&self) -> Vec<PlayerId> {
+        match self.target() {
+            Target::Player(i) => vec![i],
+            Target::Link(i, j) => vec![i, j],
+        }
+    }
+
+    /// How long it lasts in simulated time (zero for garbage, which is instantaneous).
+    pub fn lasting(&self) -> Duration {
+        match *self {
+            Self::Kill { down, .. } => down,
+            Self::Pause { lasting, .. }
+            | Self::Partition { lasting, .. }
+            | Self::Delay { lasting, .. }
+            | Self::OsPartition { lasting, .. } => lasting,
+            Self::Garbage { .. } => Duration::ZERO,
+        }
+    }
+
+    /// Whether it needs the launcher (processes, sockets from outside, namespaces).
+    pub fn needs_launcher(&self) -> bool {
+        !matches!(self, Self::Partition { .. } | Self::Delay { .. })
+    }
+}
+
+fn seconds(key: &str, what: &str, v: f64) -> Result<Duration, (String, String)> {
+    match Duration::try_from_secs_f64(v) {
+        Ok(d) if v.is_finite() && v > 0.0 => Ok(d),
+        _ => Err((key.to_string(), format!("{what} must be a finite number of seconds > 0, got {v}"))),
+    }
+}
+
+fn player(key: &str, i: i64, players: usize) -> Result<PlayerId, (String, String)> {
+    u32::try_from(i)
+        .ok()
+        .and_then(|n| PlayerId::checked(n, players))
+        .ok_or_else(|| (key.to_string(), format!("player {i} is outside 1..={players}")))
+}
+
+fn edge(key: &str, [i, j]: [i64; 2], graph: &Graph) -> Result<Edge, (String, String)> {
+    let not_edge = || (key.to_string(), format!("[{i}, {j}] is not an edge of the graph"));
+    let (a, b) = (player(key, i, graph.players()).map_err(|_| not_edge())?, player(key, j, graph.players()).map_err(|_| not_edge())?);
+    if !graph.neighbors(a.index()).iter().any(|&(k, _)| k == b.index()) {
+        return Err(not_edge());
+    }
+    Ok(Edge(a.min(b), a.max(b)))
+}
+
+fn at_tick(key: &str, at: &RawAt, period: f64, ticks: u64) -> Result<u64, (String, String)> {
+    let tick = match *at {
+        RawAt::Tick(t) if t >= 0 => t as u64,
+        RawAt::Time(s) if s.is_finite() && s >= 0.0 && s / period < 1e18 => (s / period).round() as u64,
+        _ => return Err((key.into(), "must be a tick (integer >= 0) or a time in seconds (float >= 0)".into())),
+    };
+    if tick >= ticks {
+        return Err((key.into(), format!("tick {tick} is past the run's last tick {}", ticks.saturating_sub(1))));
+    }
+    Ok(tick)
+}
+
+/// Checks one entry; errors are (key, message) for the scenario loader to place.
+fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Result<Fault, (String, String)> {
+    let key = |k: &str| format!("faults[{idx}].{k}");
+    let at = at_tick(&key("at"), &f.at, period, ticks)?;
+    let name = f.kind.name();
+    let on_player = || match f.target {
+        RawTarget::Player(i) => player(&key("target"), i, graph.players()),
+        RawTarget::Link(_) => Err((key("target"), format!("{name} needs a player id"))),
+    };
+    let on_link = || match f.target {
+        RawTarget::Link(l) => edge(&key("target"), l, graph),
+        RawTarget::Player(_) => Err((key("target"), format!("{name} needs a link [i, j]"))),
+    };
+    let lasting = || match f.duration {
+        Some(d) => seconds(&key("duration"), "duration", d),
+        None => Err((key("duration"), format!("{name} needs a duration > 0 (seconds)"))),
+    };
+    if f.kind != RawKind::Garbage && (f.connections.is_some() || f.seed.is_some()) {
+        return Err((key("connections"), "connections and seed apply only to kind = \"garbage\"".into()));
+    }
+    if f.kind != RawKind::Delay && f.ms.is_some() {
+        return Err((key("ms"), "ms applies only to kind = \"delay\"".into()));
+    }
+    Ok(match f.kind {
+        RawKind::Kill => Fault::Kill { at, player: on_player()?, down: lasting()? },
+        RawKind::Pause => Fault::Pause { at, player: on_player()?, lasting: lasting()? },
+        RawKind::Partition => Fault::Partition { at, link: on_link()?, lasting: lasting()? },
+        RawKind::OsPartition => Fault::OsPartition { at, link: on_link()?, lasting: lasting()? },
+        RawKind::Delay => {
+            let (link, lasting) = (on_link()?, lasting()?);
+            let bad_ms = || (key("ms"), "delay needs ms > 0".to_string());
+            let hold = f.ms.ok_or_else(bad_ms).and_then(|ms| seconds(&key("ms"), "ms", ms / 1e3).map_err(|_| bad_ms()))?;
+            Fault::Delay { at, link, lasting, hold }
+        }
+        RawKind::Garbage => {
+            let player = on_player()?;
+            if f.duration.is_some() {
+                return Err((key("duration"), "garbage is instantaneous; it takes no duration".into()));
+            }
+            Fault::Garbage { at, player, connections: f.connections.unwrap_or(30), seed: f.seed.unwrap_or(0x9a7ba9e ^ at) }
+        }
+    })
+}
+
+/// Validates the schedule and sorts it by tick.
+pub(crate) fn validate(raw: Vec<RawFault>, graph: &Graph, period: f64, ticks: u64) -> Result<Vec<Fault>, (String, String)> {
+    let mut out = raw.into_iter().enumerate().map(|(i, f)| one(i, f, graph, period, ticks)).collect::<Result<Vec<_>, _>>()?;
+    out.sort_by_key(Fault::at);
+    Ok(out)
+}

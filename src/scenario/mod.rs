@@ -1,0 +1,213 @@
+//! Scenario files: TOML in, a validated [`Scenario`] out. Every error names the file, the key and,
+//! where one can be found, the line. `raw` holds the TOML shapes, `check` the checks section by
+//! section, `faults` the fault schedule, `setup` what a run builds from a scenario.
+
+mod check;
+pub mod faults;
+mod raw;
+mod setup;
+
+pub use check::{apply_override, key_line};
+pub use setup::Setup;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use thiserror::Error;
+
+use self::check::Ctx;
+use self::faults::Fault;
+use self::raw::RawScenario;
+use crate::core::codec::Packer;
+use crate::core::dynamics::default_substeps;
+use crate::core::game::{constants, AffineGame, Game};
+use crate::core::graph::Graph;
+use crate::core::quantizer::Schedule;
+use crate::core::sampling::{tick_count, Sampling};
+
+/// The paper scenario, embedded so `qnash sim` and `qnash run` work with no file at hand.
+pub const PAPER_ENERGY: &str = include_str!("../../scenarios/paper-energy.toml");
+pub const EMBEDDED_NAME: &str = "scenarios/paper-energy.toml (embedded)";
+
+#[derive(Debug, Error)]
+pub enum ScenarioError {
+    #[error("{file}: cannot read: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: {msg}")]
+    Parse { file: String, msg: String },
+    #[error("{file}: key `{key}`{}: {msg}", line.map(|l| format!(" (line {l})")).unwrap_or_default())]
+    Invalid { file: String, key: String, line: Option<usize>, msg: String },
+    #[error("--set {arg}: {msg}")]
+    Override { arg: String, msg: String },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    Quantized,
+    SampledF64,
+    Continuous,
+}
+
+impl Mode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Quantized => "quantized",
+            Mode::SampledF64 => "sampled-f64",
+            Mode::Continuous => "continuous",
+        }
+    }
+}
+
+/// A validated scenario.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    pub name: String,
+    pub description: Option<String>,
+    /// Where it came from, for messages.
+    pub source: String,
+    /// The effective TOML (after overrides); its digest identifies the run to every process.
+    pub text: String,
+    pub game: Arc<AffineGame>,
+    pub graph: Graph,
+    /// x^i(0) for each player, N rows of n.
+    pub init: Vec<Vec<f64>>,
+    pub alpha: f64,
+    pub epsilon: f64,
+    /// RK4 sub-steps per period: `dynamics.substeps`, else [`default_substeps`] from the flow's
+    /// largest rate, resolved once here.
+    pub substeps: usize,
+    pub period: f64,
+    pub levels: u32,
+    /// None means "auto" (computed from the initial states).
+    pub initial_levels: Option<u32>,
+    pub scale0: f64,
+    pub decay: f64,
+    pub duration: f64,
+    pub mode: Mode,
+    /// The `[[faults]]` schedule, sorted by tick; executed by `qnash run`, ignored by `qnash sim`.
+    pub faults: Vec<Fault>,
+    /// Every random seed the scenario uses (graph draw, garbage faults), for the logs and summary.
+    pub seeds: Vec<(String, u64)>,
+}
+
+impl Scenario {
+    /// Loads a file, or the embedded paper scenario when `path` is None.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self, ScenarioError> {
+        match path {
+            None => Self::from_str(PAPER_ENERGY, EMBEDDED_NAME, overrides),
+            Some(p) => {
+                let file = p.display().to_string();
+                let text = std::fs::read_to_string(p).map_err(|source| ScenarioError::Io { file: file.clone(), source })?;
+                Self::from_str(&text, &file, overrides)
+            }
+        }
+    }
+
+    pub fn from_str(text: &str, file: &str, overrides: &[String]) -> Result<Self, ScenarioError> {
+        let parse_err = |e: toml::de::Error, note: &str| ScenarioError::Parse { file: file.into(), msg: format!("{note}{e}") };
+        let (effective, note) = if overrides.is_empty() {
+            (text.to_string(), "")
+        } else {
+            let mut table: toml::Table = toml::from_str(text).map_err(|e| parse_err(e, ""))?;
+            for o in overrides {
+                apply_override(&mut table, o)?;
+            }
+            (toml::to_string(&table).expect("a table always serialises"), "after --set overrides: ")
+        };
+        let raw: RawScenario = toml::from_str(&effective).map_err(|e| parse_err(e, note))?;
+        // Line numbers refer to the file as the user wrote it.
+        Self::validate(raw, &Ctx { file, text }, effective)
+    }
+
+    fn validate(raw: RawScenario, cx: &Ctx, text: String) -> Result<Self, ScenarioError> {
+        let game = raw::build_game(raw.game, cx)?;
+        let (big_n, n) = (game.players(), game.dim());
+        let graph = raw::build_graph(&raw.graph, big_n).map_err(|e| cx.err(raw::graph_key(&raw.graph), e.to_string()))?;
+        let init = check::init(raw.init, big_n, n, cx)?;
+        let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx)?;
+        let q = check::quantizer(&raw.quantizer, cx)?;
+        let duration = cx.positive("run.duration", raw.run.duration)?;
+        if duration / q.period > 1e8 {
+            return Err(cx.err("run.duration", format!("{} ticks of T = {} is more than 1e8", duration / q.period, q.period)));
+        }
+        let ticks = tick_count(duration, q.period);
+        // Continuous couples all players, so the bound covers consensus and gradient together.
+        let substeps = substeps.unwrap_or_else(|| {
+            let k = constants(&game, &init[0], 1.0);
+            let (_, lambda_n) = graph.lambda2_lambda_n();
+            default_substeps(q.period, alpha * lambda_n + epsilon * k.theta_f)
+        });
+        let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
+        let mut seeds: Vec<(String, u64)> =
+            raw.graph.seed.filter(|_| raw.graph.kind.as_deref() == Some("random")).map(|s| ("graph".to_string(), s)).into_iter().collect();
+        for (i, f) in faults.iter().enumerate() {
+            if let Fault::Garbage { seed, .. } = f {
+                seeds.push((format!("faults[{i}] garbage"), *seed));
+            }
+        }
+        Ok(Self {
+            name: raw.name,
+            description: raw.description,
+            source: cx.file.to_string(),
+            text,
+            game: Arc::new(game),
+            graph,
+            init,
+            alpha,
+            epsilon,
+            substeps,
+            period: q.period,
+            levels: q.levels,
+            initial_levels: q.initial_levels,
+            scale0: q.scale0,
+            decay: q.decay,
+            duration,
+            mode: raw.run.mode,
+            faults,
+            seeds,
+        })
+    }
+
+    /// Ticks in the run: messages k = 0..ticks-1, then the final state at ticks * T.
+    pub fn ticks(&self) -> u64 {
+        tick_count(self.duration, self.period)
+    }
+
+    /// When ticks happen and the bandwidth bound, for a run in `mode`.
+    pub fn sampling(&self, mode: Mode) -> Sampling {
+        let n = self.game.dim();
+        let message_bits = match mode {
+            Mode::Quantized => Packer::new(n, self.levels).theoretical_bits(),
+            Mode::SampledF64 => 64.0 * n as f64,
+            Mode::Continuous => 0.0,
+        };
+        Sampling { period: self.period, ticks: self.ticks(), message_bits }
+    }
+
+    /// L0, resolving "auto".
+    pub fn resolved_initial_levels(&self) -> u32 {
+        self.initial_levels.unwrap_or_else(|| Schedule::auto_initial_levels(self.scale0, &self.init))
+    }
+
+    pub fn schedule(&self) -> Schedule {
+        Schedule {
+            scale0: self.scale0,
+            decay: self.decay,
+            period: self.period,
+            levels: self.levels,
+            initial_levels: self.resolved_initial_levels(),
+        }
+    }
+
+    /// SHA-256 of the effective TOML, hex; every process of a run must agree on it.
+    pub fn digest(&self) -> String {
+        Sha256::digest(self.text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    pub fn game(&self) -> &dyn Game {
+        self.game.as_ref()
+    }
+}

@@ -1,0 +1,194 @@
+//! The raw TOML shapes of a scenario file, and building the game and graph from them.
+
+use serde::Deserialize;
+
+use super::check::Ctx;
+use super::{Mode, ScenarioError};
+use crate::core::game::{AffineGame, GameError};
+use crate::core::graph::{Graph, GraphError};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawScenario {
+    pub(super) name: String,
+    #[serde(default)]
+    pub(super) description: Option<String>,
+    pub(super) game: RawGame,
+    pub(super) graph: RawGraph,
+    pub(super) init: RawInit,
+    pub(super) dynamics: RawDynamics,
+    pub(super) quantizer: RawQuantizer,
+    pub(super) run: RawRun,
+    #[serde(default)]
+    pub(super) faults: Vec<super::faults::RawFault>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub(super) enum RawGame {
+    #[serde(rename = "energy")]
+    Energy(RawEnergy),
+    #[serde(rename = "quadratic")]
+    Quadratic(RawQuadratic),
+    #[serde(rename = "cournot")]
+    Cournot(RawCournot),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawEnergy {
+    pub(super) a: Vec<f64>,
+    pub(super) b: Vec<Vec<f64>>,
+    pub(super) c: f64,
+    pub(super) d: Vec<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawQuadratic {
+    pub(super) blocks: Vec<usize>,
+    #[serde(rename = "H")]
+    pub(super) h_mat: Vec<Vec<f64>>,
+    pub(super) h: Vec<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawCournot {
+    pub(super) players: usize,
+    pub(super) intercept: f64,
+    pub(super) slope: f64,
+    pub(super) marginal_cost: Vec<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawGraph {
+    pub(super) kind: Option<String>,
+    pub(super) edges: Option<Vec<[usize; 2]>>,
+    pub(super) weights: Option<Vec<f64>>,
+    pub(super) seed: Option<u64>,
+    pub(super) p: Option<f64>,
+    pub(super) rows: Option<usize>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawInit {
+    pub(super) estimates: Option<Vec<Vec<f64>>>,
+    pub(super) actions: Option<Vec<f64>>,
+    pub(super) offset_step: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawDynamics {
+    pub(super) alpha: f64,
+    pub(super) epsilon: f64,
+    pub(super) substeps: Option<usize>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+pub(super) enum LevelsSpec {
+    Fixed(i64),
+    Word(String),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawQuantizer {
+    pub(super) period: f64,
+    pub(super) levels: i64,
+    #[serde(default)]
+    pub(super) initial_levels: Option<LevelsSpec>,
+    pub(super) scale0: f64,
+    pub(super) decay: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawRun {
+    pub(super) duration: f64,
+    #[serde(default = "default_mode")]
+    pub(super) mode: Mode,
+}
+
+fn default_mode() -> Mode {
+    Mode::Quantized
+}
+
+pub(super) fn graph_key(g: &RawGraph) -> &'static str {
+    if g.edges.is_some() {
+        "graph.edges"
+    } else {
+        "graph.kind"
+    }
+}
+
+pub(super) fn build_graph(g: &RawGraph, big_n: usize) -> Result<Graph, GraphError> {
+    if let Some(edges) = &g.edges {
+        if g.kind.is_some() {
+            return Err(GraphError::Spec("give either graph.kind or graph.edges, not both".into()));
+        }
+        let mut zero = Vec::with_capacity(edges.len());
+        for &[i, j] in edges {
+            if i == 0 || j == 0 {
+                return Err(GraphError::Spec(format!("edge [{i}, {j}]: player ids start at 1")));
+            }
+            zero.push((i - 1, j - 1));
+        }
+        return Graph::from_edges(big_n, &zero, g.weights.as_deref());
+    }
+    if g.weights.is_some() {
+        return Err(GraphError::Spec("graph.weights needs graph.edges".into()));
+    }
+    let kind = g.kind.as_deref().ok_or_else(|| GraphError::Spec("needs graph.kind or graph.edges".into()))?;
+    if kind != "random" && (g.seed.is_some() || g.p.is_some()) {
+        return Err(GraphError::Spec(format!("graph.seed and graph.p apply only to kind = \"random\", not \"{kind}\"")));
+    }
+    if kind != "grid" && g.rows.is_some() {
+        return Err(GraphError::Spec("graph.rows applies only to kind = \"grid\"".into()));
+    }
+    match kind {
+        "ring" => Graph::ring(big_n),
+        "path" => Graph::path(big_n),
+        "star" => Graph::star(big_n),
+        "complete" => Graph::complete(big_n),
+        "grid" => Graph::grid(big_n, g.rows),
+        "random" => {
+            let seed = g.seed.ok_or_else(|| GraphError::Spec("kind = \"random\" needs graph.seed".into()))?;
+            let p = g.p.ok_or_else(|| GraphError::Spec("kind = \"random\" needs graph.p".into()))?;
+            tracing::info!(seed, p, "random graph seed");
+            Graph::random(big_n, p, seed)
+        }
+        other => Err(GraphError::Spec(format!("unknown graph.kind \"{other}\" (ring, path, star, complete, grid, random)"))),
+    }
+}
+
+pub(super) fn build_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
+    let map = |e: GameError| match e {
+        GameError::Shape { key, msg } => cx.err(&key, msg),
+        e @ GameError::NotStronglyMonotone { .. } => cx.err("game", e.to_string()),
+    };
+    match g {
+        RawGame::Energy(e) => {
+            cx.all_finite("game.a", &e.a)?;
+            cx.all_finite("game.b", e.b.iter().flatten())?;
+            cx.finite("game.c", e.c)?;
+            cx.all_finite("game.d", &e.d)?;
+            AffineGame::energy(e.a, e.b, e.c, e.d).map_err(map)
+        }
+        RawGame::Quadratic(q) => {
+            cx.all_finite("game.H", q.h_mat.iter().flatten())?;
+            cx.all_finite("game.h", &q.h)?;
+            AffineGame::quadratic(q.blocks, q.h_mat, q.h).map_err(map)
+        }
+        RawGame::Cournot(c) => {
+            cx.finite("game.intercept", c.intercept)?;
+            cx.finite("game.slope", c.slope)?;
+            cx.all_finite("game.marginal_cost", &c.marginal_cost)?;
+            AffineGame::cournot(c.players, c.intercept, c.slope, c.marginal_cost).map_err(map)
+        }
+    }
+}

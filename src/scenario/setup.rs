@@ -1,0 +1,69 @@
+//! What every run builds from a scenario: the equilibrium it is measured against, the mode it runs
+//! in, and each player's configuration. The simulator, the player processes and the reports all
+//! start from one [`Setup`], so they agree on every number.
+
+use std::sync::Arc;
+
+use super::{Mode, Scenario};
+use crate::core::game::Game;
+use crate::core::id::PlayerId;
+use crate::core::ne::{self, NeError};
+use crate::core::sampling::Sampling;
+use crate::player::{LinkCodec, Player, PlayerConfig};
+
+#[derive(Debug, Clone)]
+pub struct Setup {
+    pub scenario: Scenario,
+    /// x*, which errors are measured against.
+    pub ne: Vec<f64>,
+    pub mode: Mode,
+}
+
+impl Setup {
+    /// Solves the equilibrium; the mode is the scenario's own.
+    pub fn new(scenario: Scenario) -> Result<Self, NeError> {
+        let ne = ne::solve(scenario.game(), &scenario.init[0])?.ne;
+        let mode = scenario.mode;
+        Ok(Self { scenario, ne, mode })
+    }
+
+    /// The same problem in another mode (for `qnash sim --compare`).
+    pub fn in_mode(&self, mode: Mode) -> Self {
+        Self { mode, ..self.clone() }
+    }
+
+    pub fn sampling(&self) -> Sampling {
+        self.scenario.sampling(self.mode)
+    }
+
+    pub fn codec(&self) -> LinkCodec {
+        let n = self.scenario.game.dim();
+        match self.mode {
+            Mode::SampledF64 => LinkCodec::Float64 { n },
+            _ => LinkCodec::quantized(self.scenario.schedule(), n),
+        }
+    }
+
+    pub fn player_config(&self, id: PlayerId) -> PlayerConfig {
+        let sc = &self.scenario;
+        PlayerConfig {
+            id,
+            game: sc.game.clone() as Arc<dyn Game>,
+            neighbors: sc.graph.neighbors(id.index()).iter().map(|&(j, w)| (PlayerId::from_index(j), w)).collect(),
+            alpha: sc.alpha,
+            epsilon: sc.epsilon,
+            sampling: self.sampling(),
+            substeps: sc.substeps,
+            codec: self.codec(),
+            ne: self.ne.clone(),
+            refresh_after: None,
+        }
+    }
+
+    /// Every player at its initial state.
+    pub fn players(&self) -> Vec<Player> {
+        PlayerId::all(self.scenario.graph.players())
+            .map(|id| Player::new(self.player_config(id), self.scenario.init[id.index()].clone()))
+            .collect()
+    }
+}
