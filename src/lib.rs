@@ -4,17 +4,22 @@
 //! # Layout
 //! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches.
 //! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`], [`core::graph`],
+//!   [`core::id`] (player ids), [`core::sampling`] (time(k) and the bandwidth bound),
 //!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
 //!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows),
-//!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`].
+//!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`], [`core::rng`] (seeded SplitMix64).
 //! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out;
 //!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).
+//! - [`scenario`]: TOML loading, `--set` overrides and validation, the fault schedule
+//!   ([`scenario::faults`]), and [`scenario::Setup`], what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
-//! - [`net`]: the networked system: players as processes over TCP, the coordinator, `qnash run`;
-//!   [`net::transport`] alone owns sockets.
-//! - [`scenario`]: TOML loading, `--set` overrides and validation; [`faults`]: the fault schedule.
-//! - [`record`]: the shape of a run's results; [`report`]: summary.json, CSVs and plots.
-//! - [`bench`](mod@bench): `qnash bench net`, networked against in-process ticks per second.
+//! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
+//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
+//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec.
+//! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
+//!   ([`report::network`]), CSVs and plots.
+//! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
+//!   `qnash bench clock` (the bare sleep loop under real-time jitter).
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
 
 // Numeric kernels index several arrays with one loop variable; iterator chains would hide that.

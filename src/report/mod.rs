@@ -23,7 +23,7 @@ pub enum ReportError {
     Plot { path: String, msg: String },
 }
 
-/// results/<scenario name>/, where a run writes when no --out is given.
+/// `results/<scenario name>/`, where a run writes when no `--out` is given.
 pub fn default_out(sc: &Scenario) -> PathBuf {
     PathBuf::from("results").join(&sc.name)
 }

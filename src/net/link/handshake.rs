@@ -37,6 +37,32 @@ pub async fn accept_loop(
 
 type Refusal = (Writer, String, bool);
 
+/// The acceptor's checks of a Hello before any MAC: protocol, run, addressee, neighbour, and
+/// that the lower id dials.
+fn check_hello(
+    version: u32,
+    digest: &str,
+    from: PlayerId,
+    to: PlayerId,
+    me: PlayerId,
+    ours: &str,
+    neighbour: impl Fn(PlayerId) -> bool,
+) -> Result<(), String> {
+    if version != PROTOCOL_VERSION {
+        Err(format!("protocol version {version}, this player speaks {PROTOCOL_VERSION}"))
+    } else if digest != ours {
+        Err(format!("scenario digest {digest} is not this run's {ours}"))
+    } else if to != me {
+        Err(format!("hello addressed to player {to}, this is player {me}"))
+    } else if !neighbour(from) {
+        Err(format!("player {from} is not a neighbour of player {me}"))
+    } else if from > me {
+        Err(format!("player {from} has the higher id and must accept, not dial, player {me}"))
+    } else {
+        Ok(())
+    }
+}
+
 async fn authenticate(
     mut r: Reader,
     mut w: Writer,
@@ -47,21 +73,7 @@ async fn authenticate(
 ) -> Result<(), Refusal> {
     let (from, nonce, resume) = match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
-            let bad = |why: String| Err::<(), String>(why);
-            let check = if version != PROTOCOL_VERSION {
-                bad(format!("protocol version {version}, this player speaks {PROTOCOL_VERSION}"))
-            } else if d != digest {
-                bad(format!("scenario digest {d} is not this run's {digest}"))
-            } else if to != me {
-                bad(format!("hello addressed to player {to}, this is player {me}"))
-            } else if !routes.contains_key(&from) {
-                bad(format!("player {from} is not a neighbour of player {me}"))
-            } else if from > me {
-                bad(format!("player {from} has the higher id and must accept, not dial, player {me}"))
-            } else {
-                Ok(())
-            };
-            if let Err(why) = check {
+            if let Err(why) = check_hello(version, &d, from, to, me, digest, |p| routes.contains_key(&p)) {
                 return Err((w, why, false));
             }
             (from, nonce, resume)
@@ -196,5 +208,23 @@ impl Link {
         }
         let _ = self.events.send(LinkEvent::Up { peer: self.spec.peer });
         Ok(Conn { reader, base: self.tcp_total, writer })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hello_is_checked_before_any_mac() {
+        let id = |n| PlayerId::from_number(n).unwrap();
+        let ring5 = |p: PlayerId| p == id(2) || p == id(4);
+        let ok = |v, d: &str, from, to| check_hello(v, d, id(from), id(to), id(3), "run", ring5);
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 2, 3), Ok(()));
+        assert!(ok(PROTOCOL_VERSION + 1, "run", 2, 3).unwrap_err().contains("protocol version"));
+        assert!(ok(PROTOCOL_VERSION, "other", 2, 3).unwrap_err().contains("digest"));
+        assert!(ok(PROTOCOL_VERSION, "run", 2, 4).unwrap_err().contains("addressed to player 4"));
+        assert!(ok(PROTOCOL_VERSION, "run", 1, 3).unwrap_err().contains("not a neighbour"));
+        assert!(ok(PROTOCOL_VERSION, "run", 4, 3).unwrap_err().contains("must accept"));
     }
 }

@@ -199,15 +199,18 @@ impl Node {
     fn on_frame(&mut self, peer: PlayerId, k: u64, bytes: &[u8]) {
         let Some(&i) = self.index.get(&peer) else { return };
         let expected = self.player.peer_next_k(peer).unwrap_or(0);
-        if k < expected {
-            self.recv[i].frames_duplicated += 1;
-            tracing::error!(%peer, k, expected, "duplicate frame dropped");
-            return;
-        }
-        if k > expected {
-            self.recv[i].frames_out_of_order += 1;
-            tracing::error!(%peer, k, expected, "frame beyond the expected k: frames were lost");
-            return;
+        match order(k, expected) {
+            Order::Next => {}
+            Order::Duplicate => {
+                self.recv[i].frames_duplicated += 1;
+                tracing::error!(%peer, k, expected, "duplicate frame dropped");
+                return;
+            }
+            Order::Gap => {
+                self.recv[i].frames_out_of_order += 1;
+                tracing::error!(%peer, k, expected, "frame beyond the expected k: frames were lost");
+                return;
+            }
         }
         let at = self.arrival();
         match self.player.on_frame(peer, bytes, at) {
@@ -227,5 +230,35 @@ impl Node {
                 tracing::error!("{e}");
             }
         }
+    }
+}
+
+/// Where a frame at stream position k stands against the next one a copy expects.
+#[derive(Debug, PartialEq)]
+enum Order {
+    Next,
+    /// Already applied: a second delivery.
+    Duplicate,
+    /// Past the next: frames in between were lost.
+    Gap,
+}
+
+fn order(k: u64, expected: u64) -> Order {
+    match k.cmp(&expected) {
+        std::cmp::Ordering::Equal => Order::Next,
+        std::cmp::Ordering::Less => Order::Duplicate,
+        std::cmp::Ordering::Greater => Order::Gap,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_are_applied_only_in_stream_order() {
+        assert_eq!(order(5, 5), Order::Next);
+        assert_eq!(order(4, 5), Order::Duplicate);
+        assert_eq!(order(6, 5), Order::Gap);
     }
 }
