@@ -10,7 +10,7 @@ use qnash::core::id::PlayerId;
 use qnash::net::coordinator::LinkReset;
 use qnash::net::launch::{CoordinatorOptions, NetOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
-use qnash::net::proto::ClockMode;
+use qnash::net::proto::{ClockMode, RunParams};
 use qnash::net::timeouts;
 use qnash::sweep::SweepConfig;
 
@@ -48,16 +48,23 @@ struct Theory {
 
 impl NetFlags {
     fn options(self, common: Common) -> NetOptions {
-        NetOptions {
-            scenario: common.scenario,
-            overrides: common.set,
-            clock: self.clock,
-            time_scale: self.time_scale,
-            out: self.out,
-            telemetry_every: self.telemetry_every,
-            history: self.history,
-            refresh_after: self.refresh_after,
-        }
+        let mut params = RunParams::defaults(self.clock, self.time_scale);
+        params.telemetry_every = self.telemetry_every;
+        params.audit_every = self.audit_every;
+        params.batch = self.batch;
+        params.history = self.history;
+        params.refresh_after = self.refresh_after;
+        params.tag_bytes = self.auth_tag;
+        params.tag_every = self.tag_every;
+        NetOptions { scenario: common.scenario, overrides: common.set, out: self.out, params, window: self.window, max_lag: self.max_lag }
+    }
+}
+
+/// `--auth-tag off` or a number of bytes (1 to 32).
+fn parse_tag(s: &str) -> Result<u8, String> {
+    match s {
+        "off" | "0" => Ok(0),
+        n => n.parse::<u8>().ok().filter(|b| (1..=32).contains(b)).ok_or_else(|| format!("{s}: expected off or 1..=32 bytes")),
     }
 }
 
@@ -90,6 +97,25 @@ struct NetFlags {
     /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
     #[arg(long, default_value_t = 3)]
     refresh_after: u32,
+    /// Report copy digests for the audit at stream positions that are multiples of this.
+    #[arg(long, default_value_t = 1)]
+    audit_every: u64,
+    /// Send telemetry after at most this many ticks.
+    #[arg(long, default_value_t = 32)]
+    batch: u64,
+    /// Lockstep: grant ticks up to this many past the slowest player.
+    #[arg(long, default_value_t = 256)]
+    window: u64,
+    /// Real time: stretch the clock while any player is more than K ticks behind (default: the
+    /// paper's fixed clock, never stretched).
+    #[arg(long, value_name = "K")]
+    max_lag: Option<u64>,
+    /// Stream integrity: bytes of truncated HMAC in each tag, or off (a trusted cluster).
+    #[arg(long, default_value = "4", value_parser = parse_tag)]
+    auth_tag: u8,
+    /// Stream positions between two tags (the detection delay in ticks).
+    #[arg(long, default_value_t = 64)]
+    tag_every: u32,
 }
 
 #[derive(Subcommand)]
@@ -271,6 +297,11 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
 }
 
+/// A player is one event loop: its tasks share one thread, so no wake-up crosses a core.
+fn player_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match &cli.cmd {
@@ -285,7 +316,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint } => {
             let id = node::resolve_id(id).map_err(anyhow::Error::msg)?;
             let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
-            let rt = runtime()?;
+            let rt = player_runtime()?;
             let coordinator =
                 rt.block_on(node::coordinator_address(coordinator, coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
             let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: timeouts::COORDINATOR_CONNECT, checkpoint };

@@ -92,7 +92,7 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
 /// The summary of a networked run with its network figures, and every output written.
 pub fn net_outputs(l: &Launched) -> Result<Summary, AppError> {
     let mut summary = summarize(&l.setup, &l.net.record);
-    summary.net = Some(network::figures(&l.setup, &l.net, l.clock, l.time_scale));
+    summary.net = Some(network::figures(&l.setup, &l.net));
     write_run(&l.out, &l.setup, &l.net.record, &summary)?;
     figures::fig4(&l.out, &[(l.setup.mode.as_str(), &l.net.record)])?;
     if l.setup.mode == Mode::Quantized {

@@ -57,23 +57,14 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
         let rec = simulate(&setup, false);
         let sim_tps = rec.ticks as f64 / t0.elapsed().as_secs_f64();
         let opts = RunOptions {
-            net: NetOptions {
-                scenario: Some(path),
-                overrides: Vec::new(),
-                clock: ClockMode::Lockstep,
-                time_scale: 1.0,
-                out: Some(dir.join(format!("run-{players}"))),
-                telemetry_every: 1,
-                history: 256,
-                refresh_after: 3,
-            },
+            net: NetOptions { out: Some(dir.join(format!("run-{players}"))), ..NetOptions::new(Some(path), ClockMode::Lockstep, 1.0) },
             resets: Vec::new(),
             progress: false,
             netns: false,
             checkpoint: false,
         };
         let l = launch::run(opts).await?;
-        let x = network::figures(&l.setup, &l.net, l.clock, l.time_scale);
+        let x = network::figures(&l.setup, &l.net);
         let net_tps = x.ticks_per_wall_second;
         let rss: Vec<u64> = x.peak_rss_kb.iter().map(|p| p.1).collect();
         rows.push(NetBenchRow {

@@ -77,10 +77,12 @@ fn link_resets_replay_or_resync_and_change_nothing() {
     assert!(r["messages_replayed"].as_u64().unwrap() > 0, "frames were in flight at some of 39 resets");
     assert_eq!(r["resyncs"], 0);
     assert!(r["overhead_bits"]["replay"].as_u64().unwrap() > 0);
-    // Frames a reconnect carried twice are read past at the link, never applied twice.
-    assert!(r["per_edge"].as_array().unwrap().iter().all(|e| e["received_twice"].is_u64()));
+    // The acceptor says where it resumes only once its link owns the new connection, so no frame
+    // can come twice; and every position of every stream is accounted for.
     assert_eq!(r["messages_lost"], 0);
     assert_eq!(r["messages_duplicated"], 0);
+    assert_eq!(r["accounts_close"], true);
+    assert_eq!(r["verdict"], "clean");
     // With no history every gap is resynchronised at full precision: still bit-identical.
     a.extend(["--history", "0"]);
     let z = net(&d.join("resync"), &a);
@@ -89,6 +91,8 @@ fn link_resets_replay_or_resync_and_change_nothing() {
     assert_eq!(z["messages_replayed"], 0);
     assert!(z["overhead_bits"]["resync"].as_u64().unwrap() >= 8 * 8 * 15);
     assert_eq!(z["messages_lost"], 0);
+    assert!(z["messages_superseded"].as_u64().unwrap() > 0, "resynced positions are superseded, not lost");
+    assert_eq!(z["accounts_close"], true);
 }
 
 #[test]
@@ -166,7 +170,7 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
         send_raw(addr, &junk);
         let hello = |version, digest: &str, from: u32, to: u32| {
             let (from, to) = (PlayerId::from_number(from).unwrap(), PlayerId::from_number(to).unwrap());
-            proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [1; 32], resume: 0 })
+            proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [1; 32], resume: proto::Resume::at(0, 0) })
         };
         // Links are dialed by the lower id; player 1 has none below it, so its impostor dials the
         // wrong way and is refused before any MAC.
@@ -182,7 +186,7 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
             if sck.read_exact(&mut len).is_ok() {
                 let mut body = vec![0u8; proto::body_len(len).unwrap()];
                 sck.read_exact(&mut body).unwrap();
-                let _ = sck.write_all(&proto::encode(&LinkMsg::Response { mac: [0; 32], resync: None }));
+                let _ = sck.write_all(&proto::encode(&LinkMsg::Response { mac: [0; 32] }));
                 let _ = sck.read(&mut body);
             }
         }

@@ -81,6 +81,31 @@ impl Packer {
         self.n as f64 * (self.base as f64).log2()
     }
 
+    /// How many values the first chunk can hold that the encoder never produces:
+    /// 2^bits - B^m, at least one because B^m is odd. They are the data plane's escape codes.
+    pub fn spare_codes(&self) -> u128 {
+        let (_, bits, range) = self.chunks[0];
+        let cap = if bits == 128 { u128::MAX } else { (1u128 << bits) - 1 };
+        cap - range + 1
+    }
+
+    /// The value in the first chunk of a frame (which must hold at least `frame_len` bytes);
+    /// a value at or above the chunk's range is an escape.
+    pub fn first_chunk(&self, frame: &[u8]) -> (u128, u128) {
+        let (_, bits, range) = self.chunks[0];
+        (frame.view_bits::<Msb0>()[..bits].load_be::<u128>(), range)
+    }
+
+    /// A frame-sized header whose first chunk holds spare code `c` (range + c) and every other
+    /// bit zero: the first bytes of a control frame.
+    pub fn escape_header(&self, c: u128) -> Vec<u8> {
+        assert!(c < self.spare_codes(), "escape code {c} outside the {} spare values", self.spare_codes());
+        let (_, bits, range) = self.chunks[0];
+        let mut v: BitVec<u8, Msb0> = BitVec::repeat(false, self.frame_len() * 8);
+        v[..bits].store_be::<u128>(range + c);
+        v.into_vec()
+    }
+
     /// Symbols in -L..=L are packed; a symbol outside that range is a caller bug.
     pub fn encode(&self, symbols: &[i32]) -> Vec<u8> {
         assert_eq!(symbols.len(), self.n, "one symbol per component");
@@ -133,10 +158,15 @@ impl Packer {
     }
 }
 
-/// The sampled-f64 baseline's wire form: each element as 64 big-endian bits.
+/// The sampled-f64 baseline's wire form: each element as 64 big-endian bits. Every NaN is sent as
+/// the one quiet NaN, so the signalling NaNs of [`F64_ESCAPE`] are never data.
 pub fn encode_f64(values: &[f64]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_be_bytes()).collect()
+    values.iter().flat_map(|v| if v.is_nan() { f64::NAN.to_bits() } else { v.to_bits() }.to_be_bytes()).collect()
 }
+
+/// The f64 stream's escape: a first element with these high 32 bits (a signalling NaN) and the
+/// control code in the low 32.
+pub const F64_ESCAPE: u64 = 0x7FF4_0000_0000_0000;
 
 pub fn decode_f64(frame: &[u8], n: usize) -> Result<Vec<f64>, DecodeError> {
     let need = 8 * n;
@@ -172,6 +202,19 @@ mod tests {
         assert_eq!(decode_f64(&[0; 7], 1), Err(DecodeError::Short { need: 8, got: 7 }));
     }
 
+    #[test]
+    fn spare_values_are_escapes_the_encoder_never_makes() {
+        let p = Packer::new(15, 1);
+        assert_eq!(p.spare_codes(), (1 << 24) - 3u128.pow(15)); // 2,428,309 for the paper
+        let h = p.escape_header(7);
+        assert_eq!(h.len(), 3);
+        assert_eq!(p.first_chunk(&h), (3u128.pow(15) + 7, 3u128.pow(15)));
+        // One spare value at least, even when the chunk is tiny: base 3, one digit, 2 bits.
+        assert_eq!(Packer::new(1, 1).spare_codes(), 1);
+        assert!(matches!(p.decode(&h), Err(DecodeError::OutOfRange { .. })), "data decoding refuses it");
+        assert_ne!(encode_f64(&[f64::from_bits(F64_ESCAPE | 3)])[..8], (F64_ESCAPE | 3).to_be_bytes());
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(400))]
         #[test]
@@ -181,6 +224,7 @@ mod tests {
             let syms: Vec<i32> = (0..n).map(|_| (rng.next_u64() % (2 * levels as u64 + 1)) as i32 - levels as i32).collect();
             let frame = p.encode(&syms);
             prop_assert_eq!(frame.len(), p.frame_len());
+            prop_assert!(p.first_chunk(&frame).0 < p.first_chunk(&frame).1, "data is never an escape");
             prop_assert_eq!(p.decode(&frame).unwrap(), syms);
             let theory = p.theoretical_bits();
             if theory.ceil() <= 64.0 {

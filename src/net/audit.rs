@@ -1,17 +1,18 @@
-//! The audit of a networked run, after the fact: do all copies of every x_hat agree with their
-//! owner (digests at equal stream positions), and when did agreement come back after each fault.
+//! The audit, online and with no I/O: every copy of every x_hat is checked against its owner's
+//! digest at the same stream position. Each check is agreed, diverged or unverifiable (no owner
+//! digest at that position exists), and a divergence asks for a repair. `recovery` follows the
+//! faults until every copy touching them agrees again.
 
 use std::collections::HashMap;
 
 use serde::Serialize;
 
-use super::proto::{FinalReport, Sample};
-use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
-use crate::scenario::faults::{Fault, Target};
+use crate::net::proto::{CopyDigest, FinalReport};
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Divergence {
+    /// The tick at which it was seen (None: at the end).
     pub tick: Option<u64>,
     /// The player holding the copy, and the player it is a copy of.
     pub holder: PlayerId,
@@ -19,176 +20,182 @@ pub struct Divergence {
     pub next_k: u64,
 }
 
+/// A divergence, and whether a later check of the same copy agreed.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Seen {
+    #[serde(flatten)]
+    pub divergence: Divergence,
+    /// The tick of the first agreeing check after it.
+    pub repaired_at: Option<u64>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Agreement {
     pub checks: u64,
     pub agreed: u64,
+    pub diverged: u64,
+    pub unverifiable: u64,
+    /// agreed / checks.
     pub decoder_agreement: f64,
-    /// Checks at the end, after every frame was drained.
+    /// Checks at the end, after every stream ended: each copy against its owner's final state.
     pub final_checks: u64,
     pub final_agreed: u64,
     pub first_divergence: Option<Divergence>,
+    pub divergences: Vec<Seen>,
 }
 
-/// What the coordinator knows of one executed fault.
-#[derive(Debug, Clone)]
-pub struct FaultRecord {
-    pub fault: Fault,
-    /// Wall seconds since the run began.
-    pub start_s: f64,
-    pub end_s: f64,
-    /// Bytes of state moved to rebuild a killed player.
-    pub state_bytes: u64,
+/// The outcome of one check.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Agreed,
+    Diverged,
 }
 
-#[derive(Debug, Clone, Serialize)]
-pub struct FaultReport {
-    pub kind: &'static str,
-    pub target: Target,
-    pub at_tick: u64,
-    pub start_s: f64,
-    pub end_s: f64,
-    pub end_tick: u64,
-    /// Ticks from the fault's end until every copy touching its players agreed again.
-    pub recovered_after_ticks: Option<u64>,
-    /// Wall seconds from the fault's end to the release of that tick.
-    pub recovered_after_s: Option<f64>,
-    /// Handshake, replay and resync bits on the links touching the fault, from its start until
-    /// recovery, plus any state moved to rebuild a killed player.
-    pub recovery_bits: u64,
+/// A check the auditor resolved, for the coordinator to act on (repairs, fault recovery).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Checked {
+    pub holder: PlayerId,
+    pub owner: PlayerId,
+    pub next_k: u64,
+    pub tick: u64,
+    pub outcome: Outcome,
 }
 
-type Owners = HashMap<(PlayerId, u64), u64>;
+/// Copy digests waiting for their owner's: (owner, position) -> (holder, digest, tick).
+type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>>;
 
-fn owners(samples: &[Vec<Option<Sample>>], finals: &[FinalReport]) -> Owners {
-    let mut m = HashMap::new();
-    for s in samples.iter().flatten().flatten() {
-        m.insert((s.id, s.own.next_k), s.own.digest);
-    }
-    for f in finals {
-        m.insert((f.id, f.own.next_k), f.own.digest);
-    }
-    m
+#[derive(Debug, Default)]
+pub struct Auditor {
+    /// Owner digests by (owner, position).
+    owners: HashMap<(PlayerId, u64), u64>,
+    pending: Pending,
+    agreed: u64,
+    diverged: u64,
+    first: Option<Divergence>,
+    seen: Vec<Seen>,
+    finals: Option<(u64, u64)>,
 }
 
-/// Checks every copy reported every `every` ticks, and the final copies.
-pub fn agreement(samples: &[Vec<Option<Sample>>], finals: &[FinalReport], every: u64) -> Agreement {
-    let own = owners(samples, finals);
-    let (mut checks, mut agreed) = (0u64, 0u64);
-    let mut first: Option<Divergence> = None;
-    let check =
-        |tick: Option<u64>, holder: PlayerId, owner: PlayerId, next_k: u64, digest: u64, first: &mut Option<Divergence>| -> Option<bool> {
-            let want = own.get(&(owner, next_k))?;
-            let ok = *want == digest;
-            if !ok && first.as_ref().is_none_or(|f| f.tick > tick) {
-                *first = Some(Divergence { tick, holder, owner, next_k });
+impl Auditor {
+    fn check(&mut self, holder: PlayerId, owner: PlayerId, next_k: u64, digest: u64, want: u64, tick: u64) -> Checked {
+        let outcome = if digest == want { Outcome::Agreed } else { Outcome::Diverged };
+        match outcome {
+            Outcome::Agreed => {
+                self.agreed += 1;
+                for s in
+                    self.seen.iter_mut().filter(|s| s.divergence.holder == holder && s.divergence.owner == owner && s.repaired_at.is_none())
+                {
+                    if next_k >= s.divergence.next_k {
+                        s.repaired_at = Some(tick);
+                    }
+                }
             }
-            Some(ok)
-        };
-    for s in samples.iter().flatten().flatten().filter(|s| s.k % every.max(1) == 0) {
-        for (owner, c) in &s.copies {
-            if let Some(ok) = check(Some(s.k), s.id, *owner, c.next_k, c.digest, &mut first) {
+            Outcome::Diverged => {
+                self.diverged += 1;
+                let d = Divergence { tick: Some(tick), holder, owner, next_k };
+                // The first one seen stays the first one: nothing later overwrites it.
+                self.first.get_or_insert(d);
+                self.seen.push(Seen { divergence: d, repaired_at: None });
+            }
+        }
+        Checked { holder, owner, next_k, tick, outcome }
+    }
+
+    /// `owner`'s own digest at a position; resolves the copies that waited for it.
+    pub fn owner(&mut self, owner: PlayerId, at: CopyDigest) -> Vec<Checked> {
+        self.owners.insert((owner, at.next_k), at.digest);
+        let waiting = self.pending.remove(&(owner, at.next_k)).unwrap_or_default();
+        waiting.into_iter().map(|(holder, digest, tick)| self.check(holder, owner, at.next_k, digest, at.digest, tick)).collect()
+    }
+
+    /// `holder`'s copy of `owner` at a position, reported with tick `tick`.
+    pub fn copy(&mut self, holder: PlayerId, owner: PlayerId, at: CopyDigest, tick: u64) -> Option<Checked> {
+        match self.owners.get(&(owner, at.next_k)).copied() {
+            Some(want) => Some(self.check(holder, owner, at.next_k, at.digest, want, tick)),
+            None => {
+                self.pending.entry((owner, at.next_k)).or_default().push((holder, at.digest, tick));
+                None
+            }
+        }
+    }
+
+    /// The end: each copy must agree with its owner's final state and have caught up with it.
+    pub fn finish(&mut self, finals: &[FinalReport]) {
+        let (mut checks, mut agreed) = (0u64, 0u64);
+        for f in finals {
+            for (owner, c) in &f.copies {
                 checks += 1;
+                let ok = finals.iter().find(|g| g.id == *owner).is_some_and(|g| g.own == *c);
                 agreed += ok as u64;
+                if !ok {
+                    let d = Divergence { tick: None, holder: f.id, owner: *owner, next_k: c.next_k };
+                    self.first.get_or_insert(d);
+                    self.seen.push(Seen { divergence: d, repaired_at: None });
+                }
             }
         }
+        self.finals = Some((checks, agreed));
     }
-    let (mut fchecks, mut fagreed) = (0u64, 0u64);
-    for f in finals {
-        for (owner, c) in &f.copies {
-            let ok = check(None, f.id, *owner, c.next_k, c.digest, &mut first).unwrap_or(false);
-            // At the end a copy must also have caught up with its owner's stream.
-            let caught_up = finals.iter().find(|g| g.id == *owner).is_some_and(|g| g.own.next_k == c.next_k);
-            fchecks += 1;
-            fagreed += (ok && caught_up) as u64;
-            if !caught_up && first.is_none() {
-                first = Some(Divergence { tick: None, holder: f.id, owner: *owner, next_k: c.next_k });
-            }
+
+    pub fn report(&self) -> Agreement {
+        let unverifiable: u64 = self.pending.values().map(|v| v.len() as u64).sum();
+        let (final_checks, final_agreed) = self.finals.unwrap_or((0, 0));
+        let checks = self.agreed + self.diverged + unverifiable + final_checks;
+        let agreed = self.agreed + final_agreed;
+        Agreement {
+            checks,
+            agreed,
+            diverged: self.diverged + (final_checks - final_agreed),
+            unverifiable,
+            decoder_agreement: if checks == 0 { 1.0 } else { agreed as f64 / checks as f64 },
+            final_checks,
+            final_agreed,
+            first_divergence: self.first,
+            divergences: self.seen.clone(),
         }
     }
-    let total = checks + fchecks;
-    Agreement {
-        checks: total,
-        agreed: agreed + fagreed,
-        decoder_agreement: if total == 0 { 1.0 } else { (agreed + fagreed) as f64 / total as f64 },
-        final_checks: fchecks,
-        final_agreed: fagreed,
-        first_divergence: first,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn id(n: u32) -> PlayerId {
+        PlayerId::from_number(n).unwrap()
     }
-}
 
-/// Every directed link (holder, owner) with an end among `players`.
-fn links(graph: &Graph, players: &[PlayerId]) -> Vec<(PlayerId, PlayerId)> {
-    let mut out = Vec::new();
-    for h in PlayerId::all(graph.players()) {
-        for &(o, _) in graph.neighbors(h.index()) {
-            let o = PlayerId::from_index(o);
-            if players.contains(&h) || players.contains(&o) {
-                out.push((h, o));
-            }
-        }
+    fn at(next_k: u64, digest: u64) -> CopyDigest {
+        CopyDigest { next_k, digest }
     }
-    out
-}
 
-fn restored(samples: &[Vec<Option<Sample>>], own: &Owners, pairs: &[(PlayerId, PlayerId)], k: usize) -> bool {
-    pairs.iter().all(|&(h, o)| {
-        let (Some(Some(hs)), Some(Some(os))) = (samples[h.index()].get(k), samples[o.index()].get(k)) else { return false };
-        let Some((_, c)) = hs.copies.iter().find(|(p, _)| *p == o) else { return false };
-        c.next_k + 1 >= os.own.next_k && own.get(&(o, c.next_k)) == Some(&c.digest)
-    })
-}
+    #[test]
+    fn a_check_is_agreed_diverged_or_unverifiable_never_skipped() {
+        let mut a = Auditor::default();
+        a.owner(id(1), at(4, 40));
+        assert_eq!(a.copy(id(2), id(1), at(4, 40), 4).unwrap().outcome, Outcome::Agreed);
+        assert_eq!(a.copy(id(3), id(1), at(4, 41), 4).unwrap().outcome, Outcome::Diverged);
+        // No owner digest yet: it waits, and counts as unverifiable if none ever comes.
+        assert!(a.copy(id(2), id(1), at(5, 50), 5).is_none());
+        assert!(a.copy(id(2), id(1), at(6, 60), 6).is_none());
+        let r = a.owner(id(1), at(5, 50));
+        assert_eq!(r.len(), 1);
+        let rep = a.report();
+        assert_eq!((rep.checks, rep.agreed, rep.diverged, rep.unverifiable), (4, 2, 1, 1));
+        assert_eq!(rep.decoder_agreement, 0.5);
+    }
 
-fn overhead_at(graph: &Graph, samples: &[Vec<Option<Sample>>], h: PlayerId, o: PlayerId, k: usize) -> Option<u64> {
-    let slot = graph.neighbors(h.index()).iter().position(|&(j, _)| j == o.index())?;
-    let mine = &samples[h.index()];
-    mine.get(..=k.min(mine.len().saturating_sub(1)))?.iter().rev().flatten().next()?.overhead_bytes.get(slot).copied()
-}
-
-pub fn faults(
-    graph: &Graph,
-    samples: &[Vec<Option<Sample>>],
-    finals: &[FinalReport],
-    tick_wall: &[f64],
-    records: &[FaultRecord],
-) -> Vec<FaultReport> {
-    let own = owners(samples, finals);
-    let ticks = samples.first().map_or(0, Vec::len);
-    records
-        .iter()
-        .map(|r| {
-            let end_tick = tick_wall.iter().position(|&w| w >= r.end_s).unwrap_or(tick_wall.len()).max(r.fault.at() as usize);
-            let players = r.fault.players();
-            let pairs = links(graph, &players);
-            let back = (end_tick..ticks).find(|&k| restored(samples, &own, &pairs, k));
-            let recovery_bits = back.map_or(0, |k| {
-                let start = r.fault.at().saturating_sub(1) as usize;
-                let moved: u64 = pairs
-                    .iter()
-                    .map(|&(h, o)| {
-                        let after = overhead_at(graph, samples, h, o, k).unwrap_or(0);
-                        let before = overhead_at(graph, samples, h, o, start).unwrap_or(0);
-                        // A restarted process counts from zero again.
-                        if after >= before {
-                            after - before
-                        } else {
-                            after
-                        }
-                    })
-                    .sum();
-                8 * (moved + r.state_bytes)
-            });
-            FaultReport {
-                kind: r.fault.name(),
-                target: r.fault.target(),
-                at_tick: r.fault.at(),
-                start_s: r.start_s,
-                end_s: r.end_s,
-                end_tick: end_tick as u64,
-                recovered_after_ticks: back.map(|k| (k - end_tick) as u64),
-                recovered_after_s: back.map(|k| (tick_wall.get(k).copied().unwrap_or(r.end_s) - r.end_s).max(0.0)),
-                recovery_bits,
-            }
-        })
-        .collect()
+    #[test]
+    fn the_first_divergence_is_never_overwritten_and_repairs_are_seen() {
+        let mut a = Auditor::default();
+        a.owner(id(1), at(4, 40));
+        a.owner(id(1), at(8, 80));
+        a.copy(id(2), id(1), at(4, 1), 4);
+        a.copy(id(3), id(1), at(8, 2), 8);
+        assert_eq!(a.report().first_divergence.unwrap().holder, id(2));
+        a.copy(id(2), id(1), at(8, 80), 9);
+        let rep = a.report();
+        assert_eq!(rep.first_divergence.unwrap().holder, id(2));
+        assert_eq!(rep.divergences[0].repaired_at, Some(9));
+        assert_eq!(rep.divergences[1].repaired_at, None);
+    }
 }

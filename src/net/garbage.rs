@@ -4,7 +4,7 @@
 
 use tokio::task::JoinSet;
 
-use super::proto::{self, LinkMsg, PROTOCOL_VERSION};
+use super::proto::{self, LinkMsg, Resume, PROTOCOL_VERSION};
 use super::{timeouts, transport};
 use crate::core::id::PlayerId;
 use crate::core::rng::SplitMix64;
@@ -12,7 +12,7 @@ use crate::core::rng::SplitMix64;
 /// What one connection tries.
 fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: PlayerId, neighbour: PlayerId) -> Vec<Vec<u8>> {
     let hello = |version, digest: &str, from, to| {
-        proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [7; 32], resume: 0 })
+        proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [7; 32], resume: Resume::at(0, 0) })
     };
     match i % 6 {
         0 => {
@@ -30,7 +30,7 @@ fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: PlayerId, neighbo
         _ => {
             let mut mac = [0u8; 32];
             rng.fill_bytes(&mut mac);
-            vec![hello(PROTOCOL_VERSION, digest, neighbour, target), proto::encode(&LinkMsg::Response { mac, resync: None })]
+            vec![hello(PROTOCOL_VERSION, digest, neighbour, target), proto::encode(&LinkMsg::Response { mac })]
         }
     }
 }

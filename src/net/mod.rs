@@ -3,6 +3,7 @@
 //!
 //! - [`proto`]: message types, framing and HMACs (pure bytes);
 //! - [`transport`]: the only owner of sockets;
+//! - [`wire`]: the data plane's stream format (data frames, escape-coded control frames), pure;
 //! - [`link`]: one graph edge's connection life: handshake, replay, resync, reconnects;
 //! - [`node`]: a player process around the sans-IO [`crate::player::Player`];
 //! - [`coordinator`]: registration, the clock, faults, rejoins, telemetry, results;
@@ -21,6 +22,7 @@ pub mod node;
 pub mod proto;
 pub mod timeouts;
 pub mod transport;
+pub mod wire;
 
 use std::path::Path;
 

@@ -100,6 +100,24 @@ impl Reader {
         Ok(self.take(len))
     }
 
+    /// Whatever bytes come next, at most `max`, appended to `out`: the raw stream after a
+    /// handshake (bytes already buffered by `recv` come first). Cancel-safe.
+    pub async fn read_some(&mut self, out: &mut Vec<u8>, max: usize) -> Result<usize, TransportError> {
+        if !self.buf.is_empty() {
+            let n = self.buf.len().min(max);
+            out.extend(self.buf.drain(..n));
+            return Ok(n);
+        }
+        let mut tmp = [0u8; 4096];
+        let n = self.rd.read(&mut tmp[..max.clamp(1, 4096)]).await?;
+        if n == 0 {
+            return Err(TransportError::Closed);
+        }
+        self.read += n as u64;
+        out.extend_from_slice(&tmp[..n]);
+        Ok(n)
+    }
+
     pub fn bytes_read(&self) -> u64 {
         self.read
     }
@@ -172,7 +190,7 @@ mod tests {
             (r.bytes_read(), w.tcp_counters())
         });
         let (mut r, mut w) = connect(&addr).await.unwrap();
-        let m = LinkMsg::Refused { reason: "x".into() };
+        let m = LinkMsg::Refused { code: crate::net::proto::Refusal::Busy };
         let n = w.send(&m).await.unwrap();
         w.raw(&[1, 2, 3]).await.unwrap();
         assert_eq!(r.recv::<LinkMsg>().await.unwrap(), m);

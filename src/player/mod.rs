@@ -144,6 +144,9 @@ pub struct Outgoing {
     /// After this frame the encoder refreshed x_hat := x at full precision and zoomed out (see
     /// [`PlayerConfig::refresh_after`]); every neighbour's decoder must be resynchronised to it.
     pub refresh: Option<StreamState>,
+    /// With a refresh: the stream state after the frame and before the refresh (the state at
+    /// position stream_k + 1, which decoders pass through too).
+    pub before_refresh: Option<StreamState>,
 }
 
 #[derive(Debug, Clone)]
@@ -248,6 +251,11 @@ impl Player {
         self.cfg.neighbors.iter().position(|&(id, _)| id == j)
     }
 
+    /// Tick t can run: it is the next one, and every neighbour's frame t-1 was applied.
+    pub fn ready_for(&self, t: u64) -> bool {
+        self.next_tick == t && (t == 0 || self.peers.iter().all(|p| p.next_k() >= t))
+    }
+
     /// Tick k is complete once frame k went out and every neighbour's frame k was applied.
     pub fn tick_complete(&self, k: u64) -> bool {
         self.next_tick > k && self.peers.iter().all(|p| p.next_k() > k)
@@ -293,9 +301,15 @@ impl Player {
             _ => unreachable!("own copy and codec are built together"),
         };
         self.sat_streak = if saturations > 0 { self.sat_streak + 1 } else { 0 };
-        let refresh = match self.cfg.refresh_after {
-            Some(r) if r > 0 && self.sat_streak >= r => self.refresh(),
-            _ => None,
+        let (refresh, before_refresh) = match self.cfg.refresh_after {
+            Some(r) if r > 0 && self.sat_streak >= r => {
+                let before = self.own_state();
+                match self.refresh() {
+                    Some(after) => (Some(after), Some(before)),
+                    None => (None, None),
+                }
+            }
+            _ => (None, None),
         };
         if self.cfg.refresh_after.is_some() {
             self.last_sample.clone_from(&self.x);
@@ -305,7 +319,7 @@ impl Player {
         self.stats.frames_sent += 1;
         self.stats.payload_bits_sent += payload_bits as u64;
         self.stats.saturations += saturations as u64;
-        Ok(Outgoing { k, stream_k, next_stream_k: self.own_next_k(), frame, payload_bits, saturations, refresh })
+        Ok(Outgoing { k, stream_k, next_stream_k: self.own_next_k(), frame, payload_bits, saturations, refresh, before_refresh })
     }
 
     /// Applies the next frame of neighbour `from`'s stream; returns its k.

@@ -151,6 +151,15 @@ impl Player {
         self.cfg.neighbors.iter().filter_map(|&(j, _)| self.peer_state(j).map(|s| (j, s.next_k, xhat_digest(&s)))).collect()
     }
 
+    /// Test hook: nudges this player's copy of `j`'s x_hat, as a fault in memory would.
+    #[cfg(test)]
+    pub(crate) fn corrupt_copy(&mut self, j: PlayerId, by: f64) {
+        let p = self.peer_index(j).expect("a neighbour");
+        let mut s = self.peer_state(j).expect("a neighbour");
+        s.xhat[0] += by;
+        self.peers[p] = self.copy_from(s);
+    }
+
     /// Restarts neighbour `from`'s decoder at full precision. In lockstep (`Arrival::Sampled`)
     /// it takes effect at the sampling instant of the frame before next_k.
     pub fn resync_peer(&mut self, from: PlayerId, s: StreamState, at: Arrival) -> Result<(), PlayerError> {

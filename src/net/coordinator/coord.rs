@@ -1,9 +1,8 @@
-//! The coordinator's loop: registrations, player messages and the clock, with the roster and
-//! the telemetry it keeps.
+//! The coordinator's loop state and its events: registrations, player messages, faults and
+//! resets at their tick, the audit's verdicts (repairs, recoveries) and the end of the run.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
 
 use indicatif::ProgressBar;
 use serde::Serialize;
@@ -12,12 +11,13 @@ use tokio::time::Instant;
 
 use super::faults::{self, Step};
 use super::intake::{forward, Inbound, Registered};
+use super::recovery::{self, FaultRecord};
 use super::roster::{self, Phase, Refusal, Rejoin, Roster, Share};
-use super::telemetry::Telemetry;
-use super::{CoordError, CoordinatorConfig};
+use super::telemetry::{Repair, Telemetry};
+use super::{CoordError, CoordinatorConfig, NetRun};
 use crate::core::id::PlayerId;
-use crate::net::audit::FaultRecord;
-use crate::net::proto::{self, ClockMode, Nonce, PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
+use crate::net::audit::{Checked, Outcome};
+use crate::net::proto::{self, Nonce, PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
 use crate::net::timeouts;
 use crate::net::transport::TransportError;
 use crate::scenario::faults::{Fault, Target};
@@ -39,7 +39,7 @@ struct PlayerInfo<'a> {
     listen: &'a str,
 }
 
-enum Event {
+pub(super) enum Event {
     Msg(Inbound),
     Reg(Registered),
 }
@@ -51,26 +51,61 @@ fn lost(id: PlayerId, tick: u64, e: impl std::fmt::Display) -> CoordError {
 /// The coordinator's loop state.
 pub(super) struct Coord<'a> {
     pub(super) cfg: &'a CoordinatorConfig,
-    pub(super) secret: Arc<[u8]>,
+    secret: Arc<[u8]>,
     pub(super) roster: Roster,
     pub(super) telemetry: Telemetry,
-    pub(super) inbox: mpsc::UnboundedReceiver<Inbound>,
-    pub(super) in_tx: mpsc::UnboundedSender<Inbound>,
-    pub(super) reg_rx: mpsc::Receiver<Registered>,
-    /// Lockstep: the last tick each player reported done.
-    pub(super) done: Vec<Option<u64>>,
+    inbox: mpsc::UnboundedReceiver<Inbound>,
+    in_tx: mpsc::UnboundedSender<Inbound>,
+    reg_rx: mpsc::Receiver<Registered>,
+    /// The tick the clock is at: released (real time) or reached by every player (lockstep).
     pub(super) next_tick: u64,
-    pub(super) started: Instant,
+    /// Faults and resets are carried out at their tick, once: the next tick still to visit.
+    pub(super) events_done_to: u64,
+    started: Instant,
     pub(super) bar: ProgressBar,
-    pub(super) refused: Arc<AtomicU64>,
+    refused: Arc<AtomicU64>,
+    /// Copies (holder, owner) with a repair ordered and no agreeing check since.
+    repairing: Vec<(PlayerId, PlayerId)>,
+    pub(super) achieved_period_s: Option<f64>,
 }
 
-impl Coord<'_> {
-    fn sc(&self) -> &Scenario {
+impl<'a> Coord<'a> {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn new(
+        cfg: &'a CoordinatorConfig,
+        secret: Arc<[u8]>,
+        roster: Roster,
+        telemetry: Telemetry,
+        inbox: mpsc::UnboundedReceiver<Inbound>,
+        in_tx: mpsc::UnboundedSender<Inbound>,
+        reg_rx: mpsc::Receiver<Registered>,
+        started: Instant,
+        bar: ProgressBar,
+        refused: Arc<AtomicU64>,
+    ) -> Self {
+        Self {
+            cfg,
+            secret,
+            roster,
+            telemetry,
+            inbox,
+            in_tx,
+            reg_rx,
+            next_tick: 0,
+            events_done_to: 0,
+            started,
+            bar,
+            refused,
+            repairing: Vec::new(),
+            achieved_period_s: None,
+        }
+    }
+
+    pub(super) fn sc(&self) -> &Scenario {
         &self.cfg.setup.scenario
     }
 
-    fn now_s(&self) -> f64 {
+    pub(super) fn now_s(&self) -> f64 {
         self.started.elapsed().as_secs_f64()
     }
 
@@ -99,16 +134,12 @@ impl Coord<'_> {
             source: self.sc().source.clone(),
             digest: self.sc().digest(),
             peers,
-            clock: self.cfg.clock,
-            time_scale: self.cfg.time_scale,
-            telemetry_every: self.cfg.telemetry_every,
-            history: self.cfg.history,
+            params: self.cfg.params,
             recovery,
-            refresh_after: self.cfg.refresh_after,
         }
     }
 
-    async fn send(&mut self, id: PlayerId, msg: &ToPlayer) -> Result<(), CoordError> {
+    pub(super) async fn send(&mut self, id: PlayerId, msg: &ToPlayer) -> Result<(), CoordError> {
         let tick = self.next_tick;
         let slot = self.roster.slot_mut(id);
         if let Some(w) = slot.writer.as_mut() {
@@ -122,7 +153,7 @@ impl Coord<'_> {
         Ok(())
     }
 
-    async fn broadcast(&mut self, msg: &ToPlayer) -> Result<(), CoordError> {
+    pub(super) async fn broadcast(&mut self, msg: &ToPlayer) -> Result<(), CoordError> {
         for id in self.roster.ids().collect::<Vec<_>>() {
             if self.roster.is_live(id) {
                 self.send(id, msg).await?;
@@ -136,14 +167,14 @@ impl Coord<'_> {
         tokio::spawn(forward(r.id, gen, r.reader, self.in_tx.clone()));
     }
 
-    async fn next_event(&mut self) -> Result<Event, CoordError> {
+    pub(super) async fn next_event(&mut self) -> Result<Event, CoordError> {
         tokio::select! {
             m = self.inbox.recv() => m.map(Event::Msg).ok_or_else(|| CoordError::Timeout { what: "players".into() }),
             r = self.reg_rx.recv() => r.map(Event::Reg).ok_or_else(|| CoordError::Timeout { what: "registrations".into() }),
         }
     }
 
-    fn show(&self, k: u64) {
+    pub(super) fn show(&self, k: u64) {
         if self.bar.is_hidden() {
             return;
         }
@@ -191,7 +222,7 @@ impl Coord<'_> {
         Ok(())
     }
 
-    async fn handle(&mut self, ev: Event) -> Result<(), CoordError> {
+    pub(super) async fn handle(&mut self, ev: Event) -> Result<(), CoordError> {
         match ev {
             Event::Reg(r) => self.reregistered(r).await,
             Event::Msg((id, gen, m)) => {
@@ -247,21 +278,60 @@ impl Coord<'_> {
 
     async fn message(&mut self, id: PlayerId, m: ToCoordinator) -> Result<(), CoordError> {
         match m {
-            ToCoordinator::Sample(s) => self.telemetry.sample(id, *s),
-            ToCoordinator::Done { k } => self.done[id.index()] = Some(k),
+            ToCoordinator::Batch(b) => {
+                let checks = self.telemetry.batch(id, *b);
+                self.checked(checks).await?;
+            }
             ToCoordinator::Ready { .. } => {
                 if let Phase::Welcomed = self.roster.slot(id).phase {
                     self.roster.slot_mut(id).phase = Phase::Live;
-                    let now = self.now_s();
-                    if let Some(r) = self.telemetry.kill_record(id) {
-                        r.end_s = now;
-                    }
+                    self.rejoined(id);
                 }
             }
             ToCoordinator::StateShare { of, copy, own } => self.share(id, of, copy, own).await?,
             ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
             ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason }),
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
+        }
+        Ok(())
+    }
+
+    /// A restarted player is back: its kill is over.
+    fn rejoined(&mut self, id: PlayerId) {
+        let (now, tick) = (self.now_s(), self.next_tick);
+        let pairs = self.recovery_pairs(&[id]);
+        if let Some(r) = self.telemetry.kill_record(id) {
+            r.end(tick, now, pairs);
+        }
+    }
+
+    /// The copies touching `players`, each with the position its owner's stream is at now.
+    fn recovery_pairs(&self, players: &[PlayerId]) -> Vec<(PlayerId, PlayerId, u64)> {
+        let g = &self.sc().graph;
+        recovery::touching(g, players).into_iter().map(|(h, o)| (h, o, self.telemetry.done[o.index()])).collect()
+    }
+
+    /// The audit's resolved checks: order a repair for a diverged copy, follow recoveries.
+    async fn checked(&mut self, checks: Vec<Checked>) -> Result<(), CoordError> {
+        let now = self.now_s();
+        for c in checks {
+            let pair = (c.holder, c.owner);
+            match c.outcome {
+                Outcome::Agreed => self.repairing.retain(|p| *p != pair),
+                Outcome::Diverged if !self.repairing.contains(&pair) => {
+                    tracing::warn!(holder = %c.holder, owner = %c.owner, next_k = c.next_k, "copy diverged from its owner: ordering a repair");
+                    self.repairing.push(pair);
+                    self.telemetry.repairs.push(Repair { tick: c.tick, holder: c.holder, owner: c.owner });
+                    self.send(c.owner, &ToPlayer::Repair { peer: c.holder }).await?;
+                }
+                Outcome::Diverged => {}
+            }
+            let g = &self.cfg.setup.scenario.graph;
+            for i in 0..self.telemetry.faults.len() {
+                let pairs = recovery::touching(g, &self.telemetry.faults[i].fault.players());
+                let overhead = self.telemetry.overhead_on(g, &pairs);
+                self.telemetry.faults[i].checked(&c, now, overhead);
+            }
         }
         Ok(())
     }
@@ -274,7 +344,7 @@ impl Coord<'_> {
         }
         let bytes = proto::encode(&ToCoordinator::StateShare { of, copy: copy.clone(), own: own.clone() }).len() as u64;
         let Some(rejoin) = self.roster.add_share(of, Share { from, copy, own }) else { return Ok(()) };
-        let recovery = roster::recovery(&rejoin.shares, self.cfg.clock, self.next_tick, &self.cfg.setup.sampling());
+        let recovery = roster::recovery(&rejoin.shares, self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
         let recovery_bytes = recovery.as_ref().map_or(0, |r| proto::encode(r).len() as u64);
         let shares = rejoin.shares.len() as u64;
         if let Some(r) = self.telemetry.kill_record(of) {
@@ -288,6 +358,20 @@ impl Coord<'_> {
         Ok(())
     }
 
+    /// Faults and test resets scheduled at tick k, each once.
+    pub(super) async fn tick_events(&mut self, k: u64) -> Result<(), CoordError> {
+        while self.events_done_to <= k {
+            let at = self.events_done_to;
+            self.events_done_to += 1;
+            self.start_faults(at).await?;
+            for r in self.cfg.resets.iter().filter(|r| r.at == at).copied().collect::<Vec<_>>() {
+                tracing::info!(player = %r.player, peer = %r.peer, at, "resetting link");
+                self.send(r.player, &ToPlayer::ResetLink { peer: r.peer }).await?;
+            }
+        }
+        Ok(())
+    }
+
     async fn start_faults(&mut self, k: u64) -> Result<(), CoordError> {
         let due: Vec<_> = self.sc().faults.iter().filter(|f| f.at() == k).cloned().collect();
         for f in due {
@@ -296,7 +380,7 @@ impl Coord<'_> {
             let player = f.players()[0];
             let neighbour = PlayerId::from_index(self.sc().graph.neighbors(player.index())[0].0);
             let listen = self.roster.slot(player).listen.clone();
-            for step in faults::steps(&f, self.cfg.time_scale, &listen, neighbour, &self.sc().digest()) {
+            for step in faults::steps(&f, self.cfg.params.time_scale, &listen, neighbour, &self.sc().digest()) {
                 match step {
                     Step::Dying(id) => self.roster.slot_mut(id).phase = Phase::Dying,
                     Step::Process(p) => {
@@ -307,77 +391,23 @@ impl Coord<'_> {
                     Step::Link { to, peer, fault } => self.send(to, &ToPlayer::LinkFault { peer, fault }).await?,
                 }
             }
-            let lasting = faults::wall(f.lasting(), self.cfg.time_scale).as_secs_f64();
+            let lasting = faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64();
             let end_s = if matches!(f, Fault::Kill { .. }) { f64::INFINITY } else { start_s + lasting };
-            self.telemetry.faults.push(FaultRecord { fault: f, start_s, end_s, state_bytes: 0 });
+            let pairs: Vec<_> = recovery::touching(&self.sc().graph, &f.players());
+            let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
+            self.telemetry.faults.push(FaultRecord::new(f, start_s, end_s, overhead));
         }
         Ok(())
     }
 
-    async fn resets(&mut self, k: u64) -> Result<(), CoordError> {
-        for r in self.cfg.resets.iter().filter(|r| r.at == k).copied().collect::<Vec<_>>() {
-            tracing::info!(player = %r.player, peer = %r.peer, k, "resetting link");
-            self.send(r.player, &ToPlayer::ResetLink { peer: r.peer }).await?;
-        }
-        Ok(())
-    }
-
-    pub(super) async fn ticks(&mut self) -> Result<(), CoordError> {
-        let ticks = self.cfg.setup.sampling().ticks;
-        let start = Instant::now();
-        let wall_period = self.sc().period / self.cfg.time_scale;
-        for k in 0..ticks {
-            self.next_tick = k;
-            match self.cfg.clock {
-                ClockMode::Lockstep => self.lockstep_tick(k).await?,
-                ClockMode::Realtime => {
-                    let due = start + Duration::from_secs_f64(k as f64 * wall_period);
-                    self.wait_until(due).await?;
-                    self.telemetry.coordinator_lateness_us.push((Instant::now() - due).as_micros() as i64);
-                    self.start_faults(k).await?;
-                    self.telemetry.tick_wall.push(self.now_s());
-                    self.broadcast(&ToPlayer::Tick { k }).await?;
-                    self.resets(k).await?;
-                }
-            }
-            self.show(k);
-        }
-        self.next_tick = ticks;
-        if self.cfg.clock == ClockMode::Realtime {
-            // Let the last period run out, and any restarted player come back, before the end.
-            self.wait_until(start + Duration::from_secs_f64(ticks as f64 * wall_period)).await?;
-            let deadline = Instant::now() + timeouts::REJOIN_AT_END;
-            while !self.roster.all_live() && Instant::now() < deadline {
-                self.wait_until((Instant::now() + timeouts::POLL_REJOIN).min(deadline)).await?;
-            }
-        }
-        self.bar.finish_and_clear();
-        Ok(())
-    }
-
-    /// Lockstep: hold the clock while a player is down or rejoining, release tick k, and wait
-    /// until every player applied all frames of k.
-    async fn lockstep_tick(&mut self, k: u64) -> Result<(), CoordError> {
-        self.start_faults(k).await?;
-        while !self.roster.all_live() {
-            let ev = self.next_event().await?;
-            self.handle(ev).await?;
-        }
-        self.telemetry.tick_wall.push(self.now_s());
-        self.broadcast(&ToPlayer::Tick { k }).await?;
-        self.resets(k).await?;
-        while self.done.iter().any(|d| *d != Some(k)) {
-            let ev = self.next_event().await?;
-            self.handle(ev).await?;
-        }
-        Ok(())
-    }
-
-    async fn wait_until(&mut self, due: Instant) -> Result<(), CoordError> {
-        loop {
-            tokio::select! {
-                _ = tokio::time::sleep_until(due) => return Ok(()),
-                ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
+    /// Time-bound faults whose wall time is over end now.
+    pub(super) fn end_faults(&mut self) {
+        let (now, tick) = (self.now_s(), self.next_tick);
+        for i in 0..self.telemetry.faults.len() {
+            let r = &self.telemetry.faults[i];
+            if r.ongoing() && now >= r.end_s {
+                let pairs = self.recovery_pairs(&r.fault.players());
+                self.telemetry.faults[i].end(tick, now, pairs);
             }
         }
     }
@@ -407,4 +437,47 @@ impl Coord<'_> {
         }
         Ok(())
     }
+
+    pub(super) fn into_run(mut self, startup_seconds: f64, tick_wall_seconds: f64, refused_registrations: u64) -> NetRun {
+        let sampling = self.cfg.setup.sampling();
+        let finals: Vec<_> = self.telemetry.finals.drain(..).map(|f| f.expect("all reported")).collect();
+        self.telemetry.auditor.finish(&finals);
+        let agreement = self.telemetry.auditor.report();
+        let all_agreed = agreement.final_agreed == agreement.final_checks;
+        let (now, g) = (self.now_s(), &self.cfg.setup.scenario.graph);
+        for r in &mut self.telemetry.faults {
+            let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players()));
+            r.at_end(all_agreed, sampling.ticks, now, overhead);
+        }
+        let record = self.telemetry.record(&sampling, self.cfg.params.telemetry_every, &finals, self.started.elapsed().as_secs_f64());
+        let t = self.telemetry;
+        NetRun {
+            params: self.cfg.params,
+            record,
+            missing_samples: t.missing_samples(),
+            finals,
+            rows: t.rows,
+            lateness_us: t.lateness_us,
+            coordinator_lateness_us: t.coordinator_lateness_us,
+            refused_registrations,
+            startup_seconds,
+            tick_wall_seconds,
+            faults: t.faults.iter().map(FaultRecord::report).collect(),
+            repairs: t.repairs,
+            agreement,
+            pids: self.roster.pids(),
+            achieved_period_s: self.achieved_period_s,
+        }
+    }
+}
+
+/// Handshake, replay and control bytes on the links (holder side) of `pairs`, from the finals.
+fn overhead_at_end(finals: &[crate::net::proto::FinalReport], pairs: &[(PlayerId, PlayerId)]) -> u64 {
+    pairs
+        .iter()
+        .filter_map(|&(h, o)| {
+            let l = finals.iter().find(|f| f.id == h)?.links.iter().find(|l| l.peer == o)?;
+            Some(l.stats.handshake_bytes + l.stats.replay_bytes + l.stats.control_bytes.total())
+        })
+        .sum()
 }

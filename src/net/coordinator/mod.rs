@@ -1,14 +1,21 @@
 //! The coordinator: registers N authenticated players, tells each only its neighbours'
-//! addresses, keeps the sampling clock (lockstep or real time), executes the fault schedule,
-//! rebuilds killed players from their neighbours, collects telemetry and the final reports.
-//! `coord` is the loop; `intake` owns the port (authentication, forwarding), `roster` who is
-//! live or rejoining, `telemetry` what was measured, `faults` what a fault turns into.
+//! addresses, keeps the sampling clock (lockstep grants or real time), executes the fault
+//! schedule, rebuilds killed players from their neighbours, audits every copy online and orders
+//! repairs, and collects telemetry and the final reports. `coord` is the loop and its events,
+//! `clock` the two clocks, `intake` owns the port (authentication, forwarding), `roster` who is
+//! live or rejoining, `telemetry` what was measured, `recovery` the faults' recoveries, `faults`
+//! what a fault turns into.
 
+mod clock;
 mod coord;
 mod faults;
 mod intake;
+mod recovery;
 mod roster;
 mod telemetry;
+
+pub use recovery::{FaultRecord, FaultReport};
+pub use telemetry::Repair;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -24,8 +31,8 @@ use self::coord::Coord;
 use self::intake::{accept_registrations, Registered};
 use self::roster::Roster;
 use self::telemetry::Telemetry;
-use super::audit::FaultRecord;
-use super::proto::{ClockMode, FinalReport, Sample};
+use super::audit::Agreement;
+use super::proto::{FinalReport, Row, RunParams};
 use super::transport::Listener;
 use crate::core::id::PlayerId;
 use crate::record::RunRecord;
@@ -46,7 +53,7 @@ pub enum CoordError {
     Fault { kind: &'static str, target: Target, why: String },
 }
 
-/// Close one link mid-run (test hook): right after releasing tick `at`, `player` drops its link to `peer`.
+/// Close one link mid-run (test hook): once tick `at` is reached, `player` drops its link to `peer`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LinkReset {
     pub at: u64,
@@ -65,11 +72,11 @@ pub enum ProcFault {
 
 pub struct CoordinatorConfig {
     pub setup: Setup,
-    pub clock: ClockMode,
-    pub time_scale: f64,
-    pub telemetry_every: u64,
-    pub history: u32,
-    pub refresh_after: u32,
+    pub params: RunParams,
+    /// Lockstep: how many ticks past the slowest player a grant reaches.
+    pub window: u64,
+    /// Real time: stretch the clock while a player is more than this many ticks behind.
+    pub max_lag: Option<u64>,
     pub secret: Vec<u8>,
     pub resets: Vec<LinkReset>,
     pub progress: bool,
@@ -86,19 +93,22 @@ pub struct CoordinatorConfig {
 
 /// Everything a networked run measured.
 pub struct NetRun {
+    pub params: RunParams,
     pub record: RunRecord,
     pub finals: Vec<FinalReport>,
-    pub samples: Vec<Vec<Option<Sample>>>,
+    pub rows: Vec<Vec<Option<Row>>>,
     pub lateness_us: Vec<i64>,
     pub coordinator_lateness_us: Vec<i64>,
     pub refused_registrations: u64,
     pub startup_seconds: f64,
     pub tick_wall_seconds: f64,
-    pub tick_wall: Vec<f64>,
-    pub faults: Vec<FaultRecord>,
+    pub faults: Vec<FaultReport>,
+    pub repairs: Vec<Repair>,
+    pub agreement: Agreement,
     pub missing_samples: u64,
-    pub telemetry_every: u64,
     pub pids: Vec<u32>,
+    /// Real time: the wall period the clock actually kept (stretched by --max-lag).
+    pub achieved_period_s: Option<f64>,
 }
 
 pub struct Coordinator {
@@ -122,29 +132,27 @@ impl Coordinator {
         }
         let started = Instant::now();
         let own_addr = self.listener.local_addr()?.to_string();
-        let players = cfg.setup.scenario.graph.players();
+        let graph = &cfg.setup.scenario.graph;
         let secret: Arc<[u8]> = cfg.secret.clone().into();
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
-        let acceptor = tokio::spawn(accept_registrations(self.listener, players, secret.clone(), reg_tx, refused.clone()));
+        let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret.clone(), reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();
         let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };
         bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
-        let mut c = Coord {
-            cfg: &cfg,
+        let mut c = Coord::new(
+            &cfg,
             secret,
-            roster: Roster::new(players),
-            telemetry: Telemetry::new(players, sampling.ticks),
+            Roster::new(graph.players()),
+            Telemetry::new(graph, sampling.ticks),
             inbox,
             in_tx,
             reg_rx,
-            done: vec![None; players],
-            next_tick: 0,
             started,
             bar,
-            refused: refused.clone(),
-        };
+            refused.clone(),
+        );
         c.register_all().await?;
         let startup_seconds = cfg.launched.unwrap_or(started).elapsed().as_secs_f64();
         if let Some(path) = &cfg.run_file {
@@ -152,27 +160,10 @@ impl Coordinator {
         }
         tracing::info!(startup_seconds, "all players ready");
         let tick_started = Instant::now();
-        c.ticks().await?;
+        c.run_clock().await?;
         c.finish().await?;
         let tick_wall_seconds = tick_started.elapsed().as_secs_f64();
         acceptor.abort();
-        let Coord { telemetry: mut t, roster, .. } = c;
-        let finals: Vec<FinalReport> = t.finals.drain(..).map(|f| f.expect("all reported")).collect();
-        let record = t.record(&sampling, cfg.telemetry_every, &finals, started.elapsed().as_secs_f64());
-        Ok(NetRun {
-            record,
-            finals,
-            missing_samples: t.missing_samples(),
-            samples: t.samples,
-            lateness_us: t.lateness_us,
-            coordinator_lateness_us: t.coordinator_lateness_us,
-            refused_registrations: refused.load(Ordering::Relaxed),
-            startup_seconds,
-            tick_wall_seconds,
-            tick_wall: t.tick_wall,
-            faults: t.faults,
-            telemetry_every: cfg.telemetry_every,
-            pids: roster.pids(),
-        })
+        Ok(c.into_run(startup_seconds, tick_wall_seconds, refused.load(Ordering::Relaxed)))
     }
 }

@@ -1,47 +1,89 @@
-//! What the coordinator learns as the run goes: every player's samples, tick lateness, the
-//! release time of every tick, the executed faults, and the final reports; and the run record
-//! built from them.
+//! What the coordinator learns as the run goes: every player's rows, tick lateness, progress and
+//! link overhead, the audit's checks, the executed faults and repairs, and the final reports;
+//! and the run record built from them.
 
+use serde::Serialize;
+
+use super::recovery::FaultRecord;
+use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 use crate::core::sampling::Sampling;
-use crate::net::audit::FaultRecord;
-use crate::net::proto::{FinalReport, Sample};
+use crate::net::audit::{Auditor, Checked};
+use crate::net::proto::{Batch, FinalReport, Row};
 use crate::record::{total_error, EdgeCount, RunRecord, Trajectory};
 use crate::scenario::faults::Fault;
 
+/// A repair the coordinator ordered: `owner` sent `holder` its state at full precision.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Repair {
+    pub tick: u64,
+    pub holder: PlayerId,
+    pub owner: PlayerId,
+}
+
 pub(super) struct Telemetry {
-    /// samples[i][k]: player i's telemetry for tick k.
-    pub(super) samples: Vec<Vec<Option<Sample>>>,
+    /// rows[i][k]: player i's telemetry for tick k.
+    pub(super) rows: Vec<Vec<Option<Row>>>,
     pub(super) lateness_us: Vec<i64>,
     pub(super) coordinator_lateness_us: Vec<i64>,
-    /// Wall seconds since the run began at which each tick was released.
+    /// Wall seconds since the run began at which each tick was done (lockstep) or released.
     pub(super) tick_wall: Vec<f64>,
+    /// Each player's progress, and its latest cumulative overhead bytes per link.
+    pub(super) done: Vec<u64>,
+    overhead: Vec<Vec<u64>>,
     pub(super) finals: Vec<Option<FinalReport>>,
     pub(super) faults: Vec<FaultRecord>,
+    pub(super) auditor: Auditor,
+    pub(super) repairs: Vec<Repair>,
+    /// Batches refused for rows of ticks outside the run.
+    pub(super) refused_rows: u64,
 }
 
 impl Telemetry {
-    pub(super) fn new(players: usize, ticks: u64) -> Self {
+    pub(super) fn new(graph: &Graph, ticks: u64) -> Self {
+        let players = graph.players();
         Self {
-            samples: vec![vec![None; ticks as usize]; players],
+            rows: vec![vec![None; ticks as usize]; players],
             lateness_us: Vec::new(),
             coordinator_lateness_us: Vec::new(),
             tick_wall: Vec::new(),
+            done: vec![0; players],
+            overhead: (0..players).map(|i| vec![0; graph.degree(i)]).collect(),
             finals: (0..players).map(|_| None).collect(),
             faults: Vec::new(),
+            auditor: Auditor::default(),
+            repairs: Vec::new(),
+            refused_rows: 0,
         }
     }
 
-    /// A sample from the connection registered as `from`; the connection, not the message, says
-    /// whose it is.
-    pub(super) fn sample(&mut self, from: PlayerId, mut s: Sample) {
-        s.id = from;
-        if let Some(l) = s.lateness_us {
-            self.lateness_us.push(l);
+    /// A batch from the connection registered as `from`; the connection, not the message, says
+    /// whose it is. Returns the checks it resolved.
+    pub(super) fn batch(&mut self, from: PlayerId, b: Batch) -> Vec<Checked> {
+        let i = from.index();
+        self.done[i] = self.done[i].max(b.done);
+        if b.overhead_bytes.len() == self.overhead[i].len() {
+            self.overhead[i] = b.overhead_bytes;
         }
-        if let Some(slot) = self.samples.get_mut(from.index()).and_then(|v| v.get_mut(s.k as usize)) {
-            *slot = Some(s);
+        let tick = b.rows.last().map_or(b.done, |r| r.k);
+        for r in b.rows {
+            if let Some(l) = r.lateness_us {
+                self.lateness_us.push(l);
+            }
+            match self.rows[i].get_mut(r.k as usize) {
+                Some(slot) => *slot = Some(r),
+                None => self.refused_rows += 1,
+            }
         }
+        let mut checks = Vec::new();
+        for d in b.digests {
+            if d.owner == from {
+                checks.extend(self.auditor.owner(from, d.at));
+            } else {
+                checks.extend(self.auditor.copy(from, d.owner, d.at, tick));
+            }
+        }
+        checks
     }
 
     pub(super) fn final_report(&mut self, from: PlayerId, mut f: FinalReport) {
@@ -53,9 +95,24 @@ impl Telemetry {
         self.finals.iter().all(Option::is_some)
     }
 
+    pub(super) fn min_done(&self) -> u64 {
+        self.done.iter().copied().min().unwrap_or(0)
+    }
+
+    /// Cumulative overhead bytes on the links (holder side) of `pairs`.
+    pub(super) fn overhead_on(&self, graph: &Graph, pairs: &[(PlayerId, PlayerId)]) -> u64 {
+        pairs
+            .iter()
+            .filter_map(|&(h, o)| {
+                let slot = graph.neighbors(h.index()).iter().position(|&(j, _)| j == o.index())?;
+                self.overhead[h.index()].get(slot).copied()
+            })
+            .sum()
+    }
+
     /// Total error and wire bit rate at tick k, once every player reported it.
     pub(super) fn progress(&self, k: u64, sampling: &Sampling) -> Option<(f64, f64)> {
-        let row: Option<Vec<&Sample>> = self.samples.iter().map(|v| v.get(k as usize).and_then(Option::as_ref)).collect();
+        let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v.get(k as usize).and_then(Option::as_ref)).collect();
         let row = row?;
         let errors: Vec<f64> = row.iter().map(|s| s.error).collect();
         let bits: u64 = row.iter().flat_map(|s| s.wire_bytes.iter()).sum();
@@ -68,7 +125,7 @@ impl Telemetry {
     }
 
     pub(super) fn missing_samples(&self) -> u64 {
-        self.samples.iter().flatten().filter(|s| s.is_none()).count() as u64
+        self.rows.iter().flatten().filter(|s| s.is_none()).count() as u64
     }
 
     /// The trajectory (every `every` ticks where all players reported a state, then the finals),
@@ -76,7 +133,7 @@ impl Telemetry {
     pub(super) fn record(&self, sampling: &Sampling, every: u64, finals: &[FinalReport], wall: f64) -> RunRecord {
         let mut traj = Trajectory::default();
         for k in (0..sampling.ticks).step_by(every.max(1) as usize) {
-            let row: Option<Vec<&Sample>> = self.samples.iter().map(|v| v[k as usize].as_ref()).collect();
+            let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v[k as usize].as_ref()).collect();
             let Some(row) = row else { continue };
             let Some(states) = row.iter().map(|s| s.state.clone()).collect::<Option<Vec<_>>>() else { continue };
             traj.push(sampling.time(k), row.iter().map(|s| s.error).collect(), states.concat());
@@ -95,9 +152,9 @@ impl Telemetry {
                 })
             })
             .collect();
-        // Saturations are cumulative per process; a restarted player's earlier count is in its samples.
+        // Saturations are cumulative per process; a restarted player's earlier count is in its rows.
         let saturations = self
-            .samples
+            .rows
             .iter()
             .zip(finals)
             .map(|(v, f)| v.iter().flatten().map(|s| s.saturations).max().unwrap_or(0).max(f.stats.saturations))

@@ -16,7 +16,7 @@ use tokio::sync::mpsc;
 use self::flock::{io, kill_all, Exit, Flock};
 use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun};
 use super::netns::Netns;
-use super::proto::ClockMode;
+use super::proto::{ClockMode, RunParams};
 use super::timeouts;
 use crate::core::id::PlayerId;
 use crate::core::ne::NeError;
@@ -47,28 +47,34 @@ pub enum LaunchError {
 pub struct NetOptions {
     pub scenario: Option<PathBuf>,
     pub overrides: Vec<String>,
-    pub clock: ClockMode,
-    pub time_scale: f64,
     pub out: Option<PathBuf>,
-    pub telemetry_every: u64,
-    pub history: u32,
-    pub refresh_after: u32,
+    /// The clock, telemetry, audit, replay, refresh and tag settings every player gets.
+    pub params: RunParams,
+    /// Lockstep: ticks a grant reaches past the slowest player.
+    pub window: u64,
+    /// Real time: stretch the clock while a player is more than this many ticks behind.
+    pub max_lag: Option<u64>,
+}
+
+impl NetOptions {
+    /// The defaults of `qnash run`, for a scenario and clock.
+    pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
+        Self { scenario, overrides: Vec::new(), out: None, params: RunParams::defaults(clock, time_scale), window: 256, max_lag: None }
+    }
 }
 
 /// A finished networked run: what it ran, where its outputs go, and what it measured.
 pub struct Launched {
     pub setup: Setup,
     pub out: PathBuf,
-    pub clock: ClockMode,
-    pub time_scale: f64,
     pub net: NetRun,
 }
 
 impl NetOptions {
     /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
     fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
-        if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
-            return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.time_scale)));
+        if !(self.params.time_scale.is_finite() && self.params.time_scale > 0.0) {
+            return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.params.time_scale)));
         }
         let sc = Scenario::load(self.scenario.as_deref(), &self.overrides)?;
         if sc.mode == Mode::Continuous {
@@ -83,11 +89,9 @@ impl NetOptions {
     fn coordinator(&self, setup: &Setup, secret: Vec<u8>, out: &Path, progress: bool) -> CoordinatorConfig {
         CoordinatorConfig {
             setup: setup.clone(),
-            clock: self.clock,
-            time_scale: self.time_scale,
-            telemetry_every: self.telemetry_every,
-            history: self.history,
-            refresh_after: self.refresh_after,
+            params: self.params,
+            window: self.window,
+            max_lag: self.max_lag,
             secret,
             resets: Vec::new(),
             progress,
@@ -99,7 +103,7 @@ impl NetOptions {
     }
 
     fn launched(&self, setup: Setup, out: PathBuf, net: NetRun) -> Launched {
-        Launched { setup, out, clock: self.clock, time_scale: self.time_scale, net }
+        Launched { setup, out, net }
     }
 }
 

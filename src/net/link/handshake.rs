@@ -1,17 +1,42 @@
-//! The link handshake: Hello, Challenge, Response, Accept, with HMAC-SHA256 both ways and the
-//! resume points (and any resync) agreed on the way.
+//! The link handshake on both sides. The acceptor's port checks a Hello and both proofs before
+//! a connection reaches its link, so nothing unauthenticated can stall or reset a live link;
+//! the link then takes the connection, and only then says where it resumes (Accept, under the
+//! session key), so no frame of an old connection can arrive twice.
 
-use super::*;
+use std::collections::HashMap;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 
-/// Where the acceptor routes an authenticated connection, and the resume point it announces.
+use tokio::sync::mpsc;
+
+use super::{Conn, Link, Refusals};
+use crate::core::id::PlayerId;
+use crate::net::proto::{LinkMsg, LinkSession, Nonce, Refusal, Resume, PROTOCOL_VERSION};
+use crate::net::transport::{self, Listener, Reader, Writer};
+use crate::net::{random_bytes, timeouts};
+
+/// A connection that passed both proofs, handed to its link to finish.
+pub struct Accepted {
+    reader: Reader,
+    writer: Writer,
+    session: LinkSession,
+    /// Where the dialer resumes this end's stream.
+    resume: Resume,
+}
+
+impl Accepted {
+    pub(super) async fn refuse(mut self, code: Refusal) {
+        let _ = self.writer.send(&LinkMsg::Refused { code }).await;
+    }
+}
+
+/// Where the acceptor routes an authenticated connection.
 pub struct Route {
     pub tx: mpsc::Sender<Accepted>,
-    pub recv_next: Arc<AtomicU64>,
 }
 
 /// Accepts data connections and runs the acceptor's side of the handshake up to and including
-/// the MAC check, so that nothing unauthenticated ever reaches (or stalls) a link: version,
-/// digest, ids and the dialer's HMAC are checked here, and failures are refused and counted.
+/// the dialer's proof; failures are refused with a code and counted.
 pub async fn accept_loop(
     listener: Listener,
     me: PlayerId,
@@ -25,17 +50,15 @@ pub async fn accept_loop(
         let Ok((r, w, addr)) = listener.accept().await else { continue };
         let (routes, digest, refusals, secret) = (routes.clone(), digest.clone(), refusals.clone(), secret.clone());
         tokio::spawn(async move {
-            if let Err((mut w, reason, auth)) = authenticate(r, w, me, &digest, &secret, &routes).await {
-                let counter = if auth { &refusals.auth_failures } else { &refusals.bad_handshakes };
+            if let Err((mut w, code)) = authenticate(r, w, me, &digest, &secret, &routes).await {
+                let counter = if code == Refusal::Auth { &refusals.auth_failures } else { &refusals.bad_handshakes };
                 counter.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(%addr, %reason, "refused data connection");
-                let _ = w.send(&LinkMsg::Refused { reason }).await;
+                tracing::warn!(%addr, reason = %code, "refused data connection");
+                let _ = w.send(&LinkMsg::Refused { code }).await;
             }
         });
     }
 }
-
-type Refusal = (Writer, String, bool);
 
 /// The acceptor's checks of a Hello before any MAC: protocol, run, addressee, neighbour, and
 /// that the lower id dials.
@@ -47,17 +70,17 @@ fn check_hello(
     me: PlayerId,
     ours: &str,
     neighbour: impl Fn(PlayerId) -> bool,
-) -> Result<(), String> {
+) -> Result<(), Refusal> {
     if version != PROTOCOL_VERSION {
-        Err(format!("protocol version {version}, this player speaks {PROTOCOL_VERSION}"))
+        Err(Refusal::Version)
     } else if digest != ours {
-        Err(format!("scenario digest {digest} is not this run's {ours}"))
+        Err(Refusal::Digest)
     } else if to != me {
-        Err(format!("hello addressed to player {to}, this is player {me}"))
+        Err(Refusal::Addressee)
     } else if !neighbour(from) {
-        Err(format!("player {from} is not a neighbour of player {me}"))
+        Err(Refusal::NotNeighbour)
     } else if from > me {
-        Err(format!("player {from} has the higher id and must accept, not dial, player {me}"))
+        Err(Refusal::Direction)
     } else {
         Ok(())
     }
@@ -70,144 +93,74 @@ async fn authenticate(
     digest: &str,
     secret: &[u8],
     routes: &HashMap<PlayerId, Route>,
-) -> Result<(), Refusal> {
-    let (from, nonce, resume) = match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
+) -> Result<(), (Writer, Refusal)> {
+    let (from, nonce_d, resume) = match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
-            if let Err(why) = check_hello(version, &d, from, to, me, digest, |p| routes.contains_key(&p)) {
-                return Err((w, why, false));
+            if let Err(code) = check_hello(version, &d, from, to, me, digest, |p| routes.contains_key(&p)) {
+                return Err((w, code));
             }
             (from, nonce, resume)
         }
-        Ok(other) => return Err((w, format!("expected Hello, got {other:?}"), false)),
-        Err(e) => return Err((w, format!("bad handshake: {e}"), false)),
+        Ok(_) => return Err((w, Refusal::Malformed)),
+        Err(crate::net::transport::TransportError::Timeout(_)) => return Err((w, Refusal::Timeout)),
+        Err(_) => return Err((w, Refusal::Malformed)),
     };
-    let route = &routes[&from];
-    let (f, t) = ids(me, from, false);
     let nonce_a: Nonce = random_bytes();
-    let mac = proto::mac(secret, "acceptor", &proto::link_fields(&nonce, digest, &f, &t));
-    let announced = route.recv_next.load(Ordering::SeqCst);
-    if w.send(&LinkMsg::Challenge { nonce: nonce_a, mac, resume: announced }).await.is_err() {
+    let session = LinkSession::new(secret, digest, from, me, &nonce_d, &resume, &nonce_a);
+    if w.send(&LinkMsg::Challenge { nonce: nonce_a, mac: session.proof(secret, false) }).await.is_err() {
         return Ok(());
     }
     match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
-        Ok(LinkMsg::Response { mac, resync }) => {
-            if !proto::verify(secret, "dialer", &proto::link_fields(&nonce_a, digest, &f, &t), &mac) {
-                return Err((w, format!("connection claiming to be player {from} failed HMAC authentication"), true));
-            }
-            let _ = route.tx.send(Accepted { reader: r, writer: w, resume, announced, incoming: resync }).await;
+        Ok(LinkMsg::Response { mac }) if session.check_proof(secret, true, &mac) => {
+            let _ = routes[&from].tx.send(Accepted { reader: r, writer: w, session, resume }).await;
             Ok(())
         }
-        Ok(other) => Err((w, format!("expected Response, got {other:?}"), false)),
-        Err(e) => Err((w, format!("bad handshake: {e}"), false)),
+        Ok(LinkMsg::Response { .. }) => Err((w, Refusal::Auth)),
+        Ok(_) | Err(_) => Err((w, Refusal::Malformed)),
     }
 }
 
 impl Link {
-    pub(super) fn auth_failed(&self, what: &str) -> String {
+    fn auth_failed(&self) -> String {
         self.refusals.auth_failures.fetch_add(1, Ordering::Relaxed);
-        format!("{what} failed HMAC authentication")
+        format!("player {} failed HMAC authentication", self.spec.peer)
     }
 
-    pub(super) async fn dialer_handshake(&mut self, mut reader: Reader, mut writer: Writer) -> Result<Conn, String> {
+    pub(super) async fn dialer_handshake(&mut self) -> Result<Conn, String> {
+        let (mut reader, mut writer) =
+            transport::connect(&self.spec.peer_addr).await.map_err(|e| format!("connect {}: {e}", self.spec.peer_addr))?;
         let s = &self.spec;
         let nonce: Nonce = random_bytes();
-        let hello =
-            LinkMsg::Hello { version: PROTOCOL_VERSION, digest: s.digest.clone(), from: s.me, to: s.peer, nonce, resume: self.recv_next };
+        let resume = self.resume();
+        let hello = LinkMsg::Hello { version: PROTOCOL_VERSION, digest: s.digest.clone(), from: s.me, to: s.peer, nonce, resume };
         writer.send(&hello).await.map_err(|e| e.to_string())?;
-        let (nonce_a, peer_resume) = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
-            LinkMsg::Challenge { nonce: na, mac, resume } => {
-                let (from, to) = ids(s.me, s.peer, true);
-                if !proto::verify(&s.secret, "acceptor", &proto::link_fields(&nonce, &s.digest, &from, &to), &mac) {
-                    return Err(self.auth_failed(&format!("player {}", s.peer)));
+        let session = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
+            LinkMsg::Challenge { nonce: nonce_a, mac } => {
+                let session = LinkSession::new(&s.secret, &s.digest, s.me, s.peer, &nonce, &resume, &nonce_a);
+                if !session.check_proof(&s.secret, false, &mac) {
+                    return Err(self.auth_failed());
                 }
-                (na, resume)
+                session
             }
-            LinkMsg::Refused { reason } => return Err(format!("refused by player {}: {reason}", s.peer)),
-            other => return Err(format!("expected Challenge, got {other:?}")),
+            LinkMsg::Refused { code } => return Err(format!("refused by player {}: {code}", s.peer)),
+            _ => return Err("expected Challenge".into()),
         };
-        let (from, to) = ids(s.me, s.peer, true);
-        let mac = proto::mac(&s.secret, "dialer", &proto::link_fields(&nonce_a, &s.digest, &from, &to));
-        let (resync, replay) = self.resync_for(peer_resume)?;
-        let sent_resync = resync.as_ref().map(|r| r.xhat.len());
-        writer.send(&LinkMsg::Response { mac, resync }).await.map_err(|e| e.to_string())?;
-        let incoming = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
-            LinkMsg::Accept { resync } => resync,
-            LinkMsg::Refused { reason } => return Err(format!("refused by player {}: {reason}", self.spec.peer)),
-            other => return Err(format!("expected Accept, got {other:?}")),
+        writer.send(&LinkMsg::Response { mac: session.proof(&s.secret, true) }).await.map_err(|e| e.to_string())?;
+        let peer_resume = match reader.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await.map_err(|e| e.to_string())? {
+            LinkMsg::Accept { resume, mac } if session.check_accept(&resume, &mac) => resume,
+            LinkMsg::Accept { .. } => return Err(self.auth_failed()),
+            LinkMsg::Refused { code } => return Err(format!("refused by player {}: {code}", self.spec.peer)),
+            _ => return Err("expected Accept".into()),
         };
-        self.established(reader, writer, incoming, replay, sent_resync).await
+        self.established(reader, writer, session, peer_resume).await
     }
 
+    /// Finishes an authenticated connection: this link now owns it, so where it resumes is final.
     pub(super) async fn acceptor_handshake(&mut self, a: Accepted) -> Result<Conn, String> {
-        let Accepted { reader, mut writer, resume, announced, incoming } = a;
-        let (resync, replay) = self.resync_for(resume)?;
-        let sent_resync = resync.as_ref().map(|r| r.xhat.len());
-        writer.send(&LinkMsg::Accept { resync }).await.map_err(|e| e.to_string())?;
-        // Frames read from the old connection after the Challenge went out start the new stream
-        // too: read past them, so each frame is applied once.
-        let dup = if incoming.is_none() { self.recv_next.saturating_sub(announced) } else { 0 };
-        let mut c = self.established(reader, writer, incoming, replay, sent_resync).await?;
-        for i in 0..dup {
-            let len = self.spec.codec.frame_len(announced + i);
-            tokio::time::timeout(timeouts::HANDSHAKE, c.reader.frame(len))
-                .await
-                .map_err(|_| "replayed frame did not come".to_string())?
-                .map_err(|e| e.to_string())?;
-        }
-        self.report.lock().expect("report lock").frames_received_twice += dup;
-        Ok(c)
-    }
-
-    /// After a successful handshake: apply an incoming resync, replay what the peer missed.
-    pub(super) async fn established(
-        &mut self,
-        reader: Reader,
-        mut writer: Writer,
-        incoming: Option<Resync>,
-        replay: Option<u64>,
-        sent_resync: Option<usize>,
-    ) -> Result<Conn, String> {
-        let handshake = writer.bytes_written();
-        if let Some(r) = incoming {
-            if r.next_k < self.recv_next || r.xhat.len() != self.expected_len() {
-                return Err(format!(
-                    "resync to k = {} with {} values is not valid here (expecting k >= {})",
-                    r.next_k,
-                    r.xhat.len(),
-                    self.recv_next
-                ));
-            }
-            self.recv_next = r.next_k;
-            self.shared_next.store(r.next_k, Ordering::SeqCst);
-            self.report.lock().expect("report lock").resyncs_received += 1;
-            let _ = self.events.send(LinkEvent::Resync { peer: self.spec.peer, resync: r });
-        }
-        let mut replayed = (0u64, 0u64);
-        if let Some(from) = replay {
-            let frames: Vec<Arc<[u8]>> = self.outbox.replay_from(from).map(|f| f.bytes.clone()).collect();
-            for b in frames {
-                writer.raw(&b).await.map_err(|e| e.to_string())?;
-                replayed = (replayed.0 + 1, replayed.1 + b.len() as u64);
-            }
-        }
-        {
-            let mut rep = self.report.lock().expect("report lock");
-            rep.connections += 1;
-            rep.frames_replayed += replayed.0;
-            rep.replay_bytes += replayed.1;
-            match sent_resync {
-                // A resync travels inside the handshake: count its values as resync, the rest as handshake.
-                Some(n) => {
-                    self.outbox.resync_sent();
-                    rep.resyncs_sent += 1;
-                    rep.resync_bytes += 8 * n as u64 + 10;
-                    rep.handshake_bytes += handshake.saturating_sub(8 * n as u64 + 10);
-                }
-                None => rep.handshake_bytes += handshake,
-            }
-        }
-        let _ = self.events.send(LinkEvent::Up { peer: self.spec.peer });
-        Ok(Conn { reader, base: self.tcp_total, writer })
+        let Accepted { reader, mut writer, session, resume: peer_resume } = a;
+        let resume = self.resume();
+        writer.send(&LinkMsg::Accept { resume, mac: session.accept_mac(&resume) }).await.map_err(|e| e.to_string())?;
+        self.established(reader, writer, session, peer_resume).await
     }
 }
 
@@ -221,10 +174,10 @@ mod tests {
         let ring5 = |p: PlayerId| p == id(2) || p == id(4);
         let ok = |v, d: &str, from, to| check_hello(v, d, id(from), id(to), id(3), "run", ring5);
         assert_eq!(ok(PROTOCOL_VERSION, "run", 2, 3), Ok(()));
-        assert!(ok(PROTOCOL_VERSION + 1, "run", 2, 3).unwrap_err().contains("protocol version"));
-        assert!(ok(PROTOCOL_VERSION, "other", 2, 3).unwrap_err().contains("digest"));
-        assert!(ok(PROTOCOL_VERSION, "run", 2, 4).unwrap_err().contains("addressed to player 4"));
-        assert!(ok(PROTOCOL_VERSION, "run", 1, 3).unwrap_err().contains("not a neighbour"));
-        assert!(ok(PROTOCOL_VERSION, "run", 4, 3).unwrap_err().contains("must accept"));
+        assert_eq!(ok(PROTOCOL_VERSION + 1, "run", 2, 3), Err(Refusal::Version));
+        assert_eq!(ok(PROTOCOL_VERSION, "other", 2, 3), Err(Refusal::Digest));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 2, 4), Err(Refusal::Addressee));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 1, 3), Err(Refusal::NotNeighbour));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 4, 3), Err(Refusal::Direction));
     }
 }

@@ -1,13 +1,17 @@
-//! One graph edge, seen from one end: connect or accept, authenticate, agree on resume points,
-//! replay what the peer missed (or resync it at full precision when the history is too short),
-//! then stream headerless frames both ways until the connection breaks, and start over.
-//! `handshake` holds the authentication on both sides.
+//! One graph edge, seen from one end: connect or accept, authenticate (a session bound to the
+//! whole handshake), agree on where each side resumes, replay what the peer missed (or resync it
+//! at full precision), then stream items both ways: data frames, in-band controls, and tags
+//! that prove the stream was not changed on the way. A link closes only when its socket fails,
+//! a tag fails, or a fault cuts it; then it starts over. `outbox` is the replay decision,
+//! `handshake` the authentication on both sides, `stream` the connected phase.
 
 mod handshake;
 mod outbox;
+mod stream;
+
 pub use handshake::{accept_loop, Route};
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -15,52 +19,69 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-use self::outbox::{Outbox, Plan};
-use super::proto::{self, LinkFault, LinkMsg, LinkStats, Nonce, Resync, PROTOCOL_VERSION};
-use super::transport::{self, Listener, Reader, TcpCounters, TransportError, Writer};
-use super::{random_bytes, timeouts};
+use self::handshake::Accepted;
+use self::outbox::Outbox;
+use super::proto::{LinkFault, LinkStats, Resume, Resync};
+use super::timeouts;
+use super::transport::{Reader, TcpCounters, Writer};
+use super::wire::{Control, Item, Wire};
 use crate::core::id::PlayerId;
-use crate::player::LinkCodec;
 
-/// A frame handed to every link, with the sender's x_hat after it (for a resync).
-#[derive(Debug, Clone)]
-pub struct OutFrame {
-    /// Stream position of this frame.
-    pub k: u64,
-    /// Stream position after it: k + 1, or k + 2 when the sender refreshed x_hat at full
-    /// precision after it (the peer must then be resynchronised).
-    pub next_k: u64,
-    pub bytes: Arc<[u8]>,
-    pub payload_bits: u64,
-    /// The sender's stream state after this frame, for resyncing a peer.
-    pub state: Arc<Resync>,
+/// What an outgoing item is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OutKind {
+    Data { payload_bits: u64 },
+    State(Control),
 }
 
-impl OutFrame {
-    fn refresh(&self) -> bool {
-        self.next_k > self.k + 1
-    }
+/// An item handed to a link, with the sender's stream state after it (for resyncs).
+#[derive(Debug, Clone)]
+pub struct OutItem {
+    /// Stream position at which the item is sent (a data frame's own k).
+    pub k: u64,
+    pub kind: OutKind,
+    pub bytes: Arc<[u8]>,
+    pub state: Arc<Resync>,
 }
 
 #[derive(Debug)]
 pub enum LinkEvent {
-    Frame { peer: PlayerId, k: u64, bytes: Vec<u8> },
-    Resync { peer: PlayerId, resync: Resync },
-    Up { peer: PlayerId },
-    Down { peer: PlayerId, reason: String },
+    /// A data frame or a stream state from the peer, in stream order.
+    Item {
+        peer: PlayerId,
+        item: Item,
+    },
+    /// The peer's stream ended: everything it will ever send has arrived.
+    Ended {
+        peer: PlayerId,
+    },
+    Up {
+        peer: PlayerId,
+    },
+    Down {
+        peer: PlayerId,
+        reason: String,
+    },
+    /// A tag did not verify at stream position k: the link was dropped and the copy will be
+    /// resynchronised.
+    Tampered {
+        peer: PlayerId,
+        k: u64,
+    },
 }
 
-/// Commands from the node, including the transport's fault layer.
+/// Commands from the node, in one queue so items and the end keep their order.
 #[derive(Debug, Clone)]
 pub enum LinkCmd {
+    Send(OutItem),
     /// Close the current connection (the dialer reconnects).
     Reset,
     /// The transport's fault layer: cut the link, or delay its frames.
     Fault(LinkFault),
     /// The peer restarted and listens here now.
     Redirect(String),
-    /// The run is ending: a peer hanging up is now expected, not a fault to repair.
-    Finishing,
+    /// The run is over: end the stream; a peer hanging up is now expected.
+    Finish,
 }
 
 /// Counters that refused connections feed, shared by a node's links and acceptor.
@@ -70,17 +91,6 @@ pub struct Refusals {
     pub auth_failures: AtomicU64,
 }
 
-/// An authenticated connection, handed to its link to finish.
-pub struct Accepted {
-    reader: Reader,
-    writer: Writer,
-    /// The next k the dialer expects from us.
-    resume: u64,
-    /// The resume point we announced in the Challenge.
-    announced: u64,
-    incoming: Option<Resync>,
-}
-
 pub struct LinkSpec {
     pub me: PlayerId,
     pub peer: PlayerId,
@@ -88,20 +98,23 @@ pub struct LinkSpec {
     pub peer_addr: String,
     pub secret: Arc<[u8]>,
     pub digest: String,
-    pub codec: LinkCodec,
+    pub wire: Wire,
     pub history: usize,
-    /// Where the streams stand when the link starts: zero for a fresh run, the neighbours'
-    /// state for a player restarted after a kill.
+    /// A tag every this many stream positions (0: no tags).
+    pub tag_every: u64,
+    /// Where the streams stand when the link starts.
     pub start: LinkStart,
+    /// The node's next tick, which a lockstep resync aims at (u64::MAX in real time).
+    pub need: Arc<AtomicU64>,
 }
 
 #[derive(Debug, Clone, Default)]
 pub struct LinkStart {
-    /// The next k this end expects from the peer.
+    /// The next stream position this end expects from the peer.
     pub recv_next: u64,
-    /// Frames this end's stream already holds (sent by an earlier incarnation).
+    /// Positions this end's stream already holds (sent by an earlier incarnation).
     pub produced: u64,
-    /// The stream state after frame produced - 1, for resyncing a peer that lags.
+    /// The stream state at `produced`, for resyncing a peer that lags.
     pub latest: Option<Resync>,
 }
 
@@ -111,97 +124,104 @@ impl LinkSpec {
     }
 }
 
-/// (dialer, acceptor) ids as MAC input.
-fn ids(me: PlayerId, peer: PlayerId, dialer: bool) -> ([u8; 4], [u8; 4]) {
-    let (from, to) = if dialer { (me, peer) } else { (peer, me) };
-    (proto::id_bytes(from), proto::id_bytes(to))
-}
-
 enum Attempt {
-    Connected(Conn),
+    Connected(Box<Conn>),
     /// A command (reset, cut) ended the attempt; go round again.
     Interrupted,
     /// The run is over.
     Over,
 }
 
+/// One authenticated connection.
 struct Conn {
     reader: Reader,
     writer: Writer,
     /// TCP_INFO already counted for this link's earlier connections.
     base: TcpCounters,
+    tags: stream::Tags,
 }
 
 pub struct Link {
     spec: LinkSpec,
-    out: mpsc::UnboundedReceiver<OutFrame>,
-    accepted: mpsc::Receiver<Accepted>,
     cmds: mpsc::UnboundedReceiver<LinkCmd>,
+    accepted: mpsc::Receiver<Accepted>,
     events: mpsc::UnboundedSender<LinkEvent>,
     report: Arc<Mutex<LinkStats>>,
     refusals: Arc<Refusals>,
     outbox: Outbox,
-    /// The next k this end expects from the peer: its resume point (shared with the acceptor).
+    /// The next stream position expected from the peer: every item before it was delivered.
     recv_next: u64,
-    shared_next: Arc<AtomicU64>,
+    /// The copy cannot be trusted (a tag failed): the next connection asks for a resync.
+    resync_needed: bool,
     tcp_total: TcpCounters,
     finishing: bool,
     cut_until: Option<Instant>,
     delay: Option<(Duration, Instant)>,
-    /// Frames held by the delay fault: (due, bytes), in order.
+    /// Bytes held by the delay fault: (due, bytes), in order.
     held: VecDeque<(Instant, Arc<[u8]>)>,
 }
 
 pub struct LinkHandles {
-    pub out: mpsc::UnboundedSender<OutFrame>,
-    pub accepted: mpsc::Sender<Accepted>,
-    pub recv_next: Arc<AtomicU64>,
     pub cmds: mpsc::UnboundedSender<LinkCmd>,
+    pub accepted: mpsc::Sender<Accepted>,
     pub report: Arc<Mutex<LinkStats>>,
 }
 
 impl Link {
     pub fn new(spec: LinkSpec, events: mpsc::UnboundedSender<LinkEvent>, refusals: Arc<Refusals>) -> (Self, LinkHandles) {
-        let (out_tx, out) = mpsc::unbounded_channel();
-        let (acc_tx, accepted) = mpsc::channel(8);
         let (cmd_tx, cmds) = mpsc::unbounded_channel();
-        let report = Arc::new(Mutex::new(LinkStats::default()));
-        let outbox = Outbox::new(spec.history, spec.start.produced, spec.start.latest.clone());
-        let recv_next = spec.start.recv_next;
-        let shared_next = Arc::new(AtomicU64::new(recv_next));
+        let (acc_tx, accepted) = mpsc::channel(4);
+        let start = spec.start.clone();
+        let report = Arc::new(Mutex::new(LinkStats { start_position: start.recv_next, ..Default::default() }));
         let link = Self {
+            outbox: Outbox::new(spec.history, start.produced, start.latest),
+            recv_next: start.recv_next,
             spec,
-            out,
-            accepted,
             cmds,
+            accepted,
             events,
             report: report.clone(),
             refusals,
-            outbox,
-            recv_next,
-            shared_next: shared_next.clone(),
+            resync_needed: false,
             tcp_total: TcpCounters::default(),
             finishing: false,
             cut_until: None,
             delay: None,
             held: VecDeque::new(),
         };
-        (link, LinkHandles { out: out_tx, accepted: acc_tx, recv_next: shared_next, cmds: cmd_tx, report })
+        (link, LinkHandles { cmds: cmd_tx, accepted: acc_tx, report })
     }
 
-    fn push(&mut self, f: OutFrame) {
-        let mut r = self.report.lock().expect("report lock");
-        r.frames_queued += 1;
-        r.payload_bits += f.payload_bits;
-        if f.k > 0 {
-            r.steady_frames += 1;
-            r.steady_payload_bits += f.payload_bits;
+    fn stats(&self) -> std::sync::MutexGuard<'_, LinkStats> {
+        self.report.lock().expect("link stats lock")
+    }
+
+    /// Where this end resumes the peer's stream.
+    fn resume(&self) -> Resume {
+        Resume { next_k: self.recv_next, need: self.spec.need.load(Ordering::Relaxed), resync: self.resync_needed }
+    }
+
+    fn queue(&mut self, item: OutItem) {
+        let mut r = self.stats();
+        match item.kind {
+            OutKind::Data { payload_bits } => {
+                r.frames_queued += 1;
+                r.payload_bits += payload_bits;
+                if item.k > 0 {
+                    r.steady_frames += 1;
+                    r.steady_payload_bits += payload_bits;
+                }
+            }
+            OutKind::State(kind) => {
+                *r.controls_sent.of(kind) += 1;
+                *r.control_bytes.of(kind) += item.bytes.len() as u64;
+            }
         }
         drop(r);
-        self.outbox.push(f);
+        self.outbox.push(item);
     }
 
-    /// Runs until the node drops its sender (end of run).
+    /// Runs until the node drops its command sender (end of run).
     pub async fn run(mut self) {
         let mut attempt = 0u32;
         loop {
@@ -210,13 +230,12 @@ impl Link {
             }
             let conn = if self.spec.dialer() { self.dial(&mut attempt).await } else { self.wait_accept().await };
             let conn = match conn {
-                Attempt::Connected(c) => c,
+                Attempt::Connected(c) => *c,
                 Attempt::Interrupted => continue,
                 Attempt::Over => break,
             };
             attempt = 0;
-            let end = self.stream(conn).await;
-            match end {
+            match self.stream(conn).await {
                 Ok(()) => break,
                 Err(_) if self.finishing => break,
                 Err(reason) => {
@@ -224,14 +243,30 @@ impl Link {
                 }
             }
         }
-        let mut r = self.report.lock().expect("report lock");
+        let mut r = self.stats();
         r.tcp_bytes_sent = self.tcp_total.bytes_sent;
         r.tcp_segs_out = self.tcp_total.segs_out;
     }
 
-    /// Applies a command; true when it interrupts the current connection or attempt.
+    /// Applies a command while no connection is up; true when it interrupts the attempt.
+    fn offline(&mut self, cmd: LinkCmd) -> bool {
+        match cmd {
+            LinkCmd::Send(item) => {
+                self.queue(item);
+                false
+            }
+            LinkCmd::Finish => {
+                self.finishing = true;
+                false
+            }
+            other => self.command(other),
+        }
+    }
+
+    /// Applies a command that is not an item; true when it interrupts the connection or attempt.
     fn command(&mut self, cmd: LinkCmd) -> bool {
         match cmd {
+            LinkCmd::Send(_) | LinkCmd::Finish => unreachable!("items and the end are streamed or queued by the caller"),
             LinkCmd::Reset => true,
             LinkCmd::Fault(LinkFault::Cut { lasting }) => {
                 tracing::warn!(peer = %self.spec.peer, ?lasting, "fault layer: link cut");
@@ -246,16 +281,14 @@ impl Link {
             LinkCmd::Redirect(addr) => {
                 tracing::info!(peer = %self.spec.peer, %addr, "peer moved");
                 self.spec.peer_addr = addr;
-                false
-            }
-            LinkCmd::Finishing => {
-                self.finishing = true;
-                false
+                // The peer restarted: a dialer's connection is dead to it; an acceptor waits
+                // for the peer's new one.
+                self.spec.dialer()
             }
         }
     }
 
-    /// While the link is cut: keep collecting frames, refuse the peer, obey commands. False when
+    /// While the link is cut: keep collecting items, refuse the peer, obey commands. False when
     /// the run ended meanwhile.
     async fn sit_out_cut(&mut self) -> bool {
         while let Some(until) = self.cut_until {
@@ -265,19 +298,16 @@ impl Link {
                 break;
             }
             tokio::select! {
-                f = self.out.recv() => match f { Some(f) => self.push(f), None => return false },
-                c = self.cmds.recv() => if let Some(c) = c { self.command(c); },
-                a = self.accepted.recv() => if let Some(mut a) = a {
-                    let _ = a.writer.send(&LinkMsg::Refused { reason: "link partitioned (fault layer)".into() }).await;
-                },
+                c = self.cmds.recv() => match c { Some(c) => { self.offline(c); } None => return false },
+                a = self.accepted.recv() => if let Some(a) = a { a.refuse(crate::net::proto::Refusal::Partitioned).await; },
                 _ = tokio::time::sleep_until(until) => {}
             }
         }
         true
     }
 
-    /// Dials with backoff until a handshake succeeds. Frames and commands that arrive while it
-    /// waits are handled without restarting the wait (frames come every tick, faster than the
+    /// Dials with backoff until a handshake succeeds. Items and commands that arrive while it
+    /// waits are handled without restarting the wait (items come every tick, faster than the
     /// backoff, and must not postpone the dial forever).
     async fn dial(&mut self, attempt: &mut u32) -> Attempt {
         loop {
@@ -285,15 +315,17 @@ impl Link {
                 let until = Instant::now() + timeouts::redial_backoff(*attempt);
                 loop {
                     tokio::select! {
-                        f = self.out.recv() => match f { Some(f) => self.push(f), None => return Attempt::Over },
-                        c = self.cmds.recv() => if let Some(c) = c {
-                            let redirect = matches!(c, LinkCmd::Redirect(_));
-                            if self.command(c) {
-                                return Attempt::Interrupted;
-                            }
-                            // The peer is back at a new address: dial it now.
-                            if redirect {
-                                break;
+                        c = self.cmds.recv() => match c {
+                            None => return Attempt::Over,
+                            Some(c) => {
+                                let redirect = matches!(c, LinkCmd::Redirect(_));
+                                if self.offline(c) && !redirect {
+                                    return Attempt::Interrupted;
+                                }
+                                // The peer is back at a new address: dial it now.
+                                if redirect {
+                                    break;
+                                }
                             }
                         },
                         _ = tokio::time::sleep_until(until) => break,
@@ -301,9 +333,8 @@ impl Link {
                 }
             }
             *attempt += 1;
-            let Ok((reader, writer)) = transport::connect(&self.spec.peer_addr).await else { continue };
-            match self.dialer_handshake(reader, writer).await {
-                Ok(c) => return Attempt::Connected(c),
+            match self.dialer_handshake().await {
+                Ok(c) => return Attempt::Connected(Box::new(c)),
                 Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
             }
         }
@@ -312,12 +343,14 @@ impl Link {
     async fn wait_accept(&mut self) -> Attempt {
         loop {
             tokio::select! {
-                f = self.out.recv() => match f { Some(f) => self.push(f), None => return Attempt::Over },
-                c = self.cmds.recv() => if let Some(c) = c { if self.command(c) { return Attempt::Interrupted; } },
+                c = self.cmds.recv() => match c {
+                    None => return Attempt::Over,
+                    Some(c) => if self.offline(c) { return Attempt::Interrupted; },
+                },
                 a = self.accepted.recv() => {
                     let Some(a) = a else { return Attempt::Over };
                     match self.acceptor_handshake(a).await {
-                        Ok(c) => return Attempt::Connected(c),
+                        Ok(c) => return Attempt::Connected(Box::new(c)),
                         Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
                     }
                 }
@@ -325,106 +358,14 @@ impl Link {
         }
     }
 
-    fn drain(&mut self) {
-        while let Ok(f) = self.out.try_recv() {
-            self.push(f);
+    /// Delivers an item from the peer to the node.
+    fn deliver(&mut self, item: Item) {
+        let peer = self.spec.peer;
+        match &item {
+            Item::Data { .. } => self.stats().frames_received += 1,
+            Item::State { kind: Control::Resync, .. } => self.resync_needed = false,
+            _ => {}
         }
-    }
-
-    fn resync_for(&mut self, resume: u64) -> Result<(Option<Resync>, Option<u64>), String> {
-        self.drain();
-        Ok(match self.outbox.plan(resume)? {
-            Plan::Nothing => (None, None),
-            Plan::Replay(from) => (None, Some(from)),
-            Plan::Resync(r) => (Some(r), None),
-        })
-    }
-
-    fn expected_len(&self) -> usize {
-        match &self.spec.codec {
-            LinkCodec::Quantized { first, .. } => first.symbols(),
-            LinkCodec::Float64 { n } => *n,
-        }
-    }
-
-    /// Streams until the run ends (Ok) or the connection breaks (Err with the reason).
-    async fn stream(&mut self, mut c: Conn) -> Result<(), String> {
-        // Frames still held by a delay belong to the old connection; replay covers them.
-        self.held.clear();
-        let result = loop {
-            let next_due = self.held.front().map(|h| h.0);
-            tokio::select! {
-                cmd = self.cmds.recv() => {
-                    if let Some(cmd) = cmd {
-                        if self.command(cmd) {
-                            break Err("closed by command or fault layer".to_string());
-                        }
-                    }
-                }
-                a = self.accepted.recv(), if !self.spec.dialer() => {
-                    // The dialer came back on a new connection: the old one is dead to it.
-                    let Some(a) = a else { continue };
-                    self.fold_tcp(&c);
-                    self.held.clear();
-                    match self.acceptor_handshake(a).await {
-                        Ok(next) => c = next,
-                        Err(e) => break Err(format!("reconnection failed: {e}")),
-                    }
-                }
-                _ = tokio::time::sleep_until(next_due.unwrap_or_else(Instant::now)), if next_due.is_some() => {
-                    let (_, bytes) = self.held.pop_front().expect("a held frame is due");
-                    if let Err(e) = self.write_frame(&mut c, &bytes).await {
-                        break Err(e);
-                    }
-                }
-                f = self.out.recv() => {
-                    let Some(f) = f else { break Ok(()) };
-                    let bytes = f.bytes.clone();
-                    let refresh = f.refresh();
-                    self.push(f);
-                    if refresh {
-                        // Reconnect so the handshake carries the full-precision state.
-                        break Err("refreshing the peer's decoder at full precision".to_string());
-                    }
-                    let now = Instant::now();
-                    match self.delay {
-                        Some((hold, until)) if now < until => self.held.push_back((now + hold, bytes)),
-                        // Order is kept: nothing overtakes a frame still held.
-                        _ if !self.held.is_empty() => self.held.push_back((now, bytes)),
-                        _ => {
-                            if let Err(e) = self.write_frame(&mut c, &bytes).await {
-                                break Err(e);
-                            }
-                        }
-                    }
-                }
-                r = c.reader.frame(self.spec.codec.frame_len(self.recv_next)) => match r {
-                    Ok(bytes) => {
-                        let k = self.recv_next;
-                        self.recv_next += 1;
-                        self.shared_next.store(self.recv_next, Ordering::SeqCst);
-                        self.report.lock().expect("report lock").frames_received += 1;
-                        let _ = self.events.send(LinkEvent::Frame { peer: self.spec.peer, k, bytes });
-                    }
-                    Err(TransportError::Closed) => break Err("closed by peer".to_string()),
-                    Err(e) => break Err(format!("read: {e}")),
-                },
-            }
-        };
-        self.fold_tcp(&c);
-        c.writer.shutdown().await;
-        result
-    }
-
-    async fn write_frame(&mut self, c: &mut Conn, bytes: &[u8]) -> Result<(), String> {
-        c.writer.raw(bytes).await.map_err(|e| format!("write: {e}"))?;
-        self.report.lock().expect("report lock").wire_frame_bytes += bytes.len() as u64;
-        Ok(())
-    }
-
-    fn fold_tcp(&mut self, c: &Conn) {
-        if let Some(t) = c.writer.tcp_counters() {
-            self.tcp_total = TcpCounters { bytes_sent: c.base.bytes_sent + t.bytes_sent, segs_out: c.base.segs_out + t.segs_out };
-        }
+        let _ = self.events.send(LinkEvent::Item { peer, item });
     }
 }

@@ -1,148 +1,182 @@
-//! The sender's side of a link's stream, with no I/O: every frame produced so far, the newest
-//! `cap` of them kept for replay, and the decision a reconnect needs (nothing, replay from k, or
-//! a full-precision resync).
+//! The sender's side of a link's stream, with no I/O: every item produced so far (data frames
+//! and stream-state controls), the newest `cap` of them kept for replay, the stream states of
+//! the last few positions, and the decision a reconnect needs: nothing, a replay from where the
+//! peer stands, or full-precision resyncs.
 
 use std::collections::VecDeque;
-use std::sync::Arc;
 
-use super::OutFrame;
-use crate::net::proto::Resync;
+use super::OutItem;
+use crate::net::proto::{Resume, Resync};
+
+/// Stream states kept whatever the history: enough to resync a lockstep peer to exactly the
+/// position it needs and then each position after it (a peer is at most one tick behind).
+const STATES: usize = 4;
 
 #[derive(Debug)]
 pub(super) struct Outbox {
-    pub(super) history: VecDeque<OutFrame>,
+    items: VecDeque<OutItem>,
+    states: VecDeque<std::sync::Arc<Resync>>,
+    /// The next stream position.
     produced: u64,
-    latest: Option<Arc<Resync>>,
     cap: usize,
-    /// A refresh the peer has not been given yet: its decoder state cannot follow from frames.
-    refresh_pending: bool,
 }
 
 /// What a reconnect sends the peer, given where the peer says it stands.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) enum Plan {
     Nothing,
-    /// Every kept frame from this stream position on.
-    Replay(u64),
-    Resync(Resync),
+    /// Every kept item from this index of the history on.
+    Replay(usize),
+    /// These states, in order, each a full-precision resync.
+    Resync(Vec<Resync>),
 }
 
 impl Outbox {
-    /// `produced` frames exist already (by an earlier incarnation), `latest` is the stream state
-    /// after the last of them.
+    /// `produced` positions exist already (by an earlier incarnation), `latest` is the stream
+    /// state there.
     pub(super) fn new(cap: usize, produced: u64, latest: Option<Resync>) -> Self {
-        Self { history: VecDeque::new(), produced, latest: latest.map(Arc::new), cap, refresh_pending: false }
+        Self { items: VecDeque::new(), states: latest.map(std::sync::Arc::new).into_iter().collect(), produced, cap }
     }
 
-    pub(super) fn push(&mut self, f: OutFrame) {
-        self.produced = f.next_k;
-        self.latest = Some(f.state.clone());
-        if f.refresh() {
-            // Frames before a refresh cannot rebuild the refreshed state: only a resync can.
-            self.history.clear();
-            self.refresh_pending = true;
-            return;
+    pub(super) fn produced(&self) -> u64 {
+        self.produced
+    }
+
+    pub(super) fn push(&mut self, item: OutItem) {
+        self.produced = item.state.next_k;
+        if self.states.back().is_some_and(|s| s.next_k == item.state.next_k) {
+            self.states.pop_back();
         }
-        self.history.push_back(f);
-        while self.history.len() > self.cap {
-            self.history.pop_front();
+        self.states.push_back(item.state.clone());
+        while self.states.len() > STATES {
+            self.states.pop_front();
+        }
+        self.items.push_back(item);
+        while self.items.len() > self.cap {
+            self.items.pop_front();
         }
     }
 
-    pub(super) fn plan(&self, resume: u64) -> Result<Plan, String> {
-        if resume > self.produced {
-            return Err(format!("peer resumes at k = {resume}, but only {} frames exist", self.produced));
+    pub(super) fn plan(&self, resume: &Resume) -> Result<Plan, String> {
+        if resume.next_k > self.produced {
+            return Err(format!("peer resumes at k = {}, but only {} positions exist", resume.next_k, self.produced));
         }
-        if self.refresh_pending {
-            return Ok(Plan::Resync(self.latest.as_deref().expect("a refresh follows a frame").clone()));
+        if !resume.resync {
+            if resume.next_k == self.produced {
+                return Ok(Plan::Nothing);
+            }
+            // Replay from the first kept item at the peer's position: the stream from there on
+            // is exactly what it missed.
+            if let Some(i) = self.items.iter().position(|it| it.k >= resume.next_k) {
+                if self.items[i].k == resume.next_k {
+                    return Ok(Plan::Replay(i));
+                }
+            }
         }
-        if resume == self.produced {
-            return Ok(Plan::Nothing);
-        }
-        if self.history.front().is_some_and(|f| f.k <= resume) {
-            return Ok(Plan::Replay(resume));
-        }
-        Ok(Plan::Resync(self.latest.as_deref().expect("frames were produced").clone()))
+        Ok(Plan::Resync(self.resyncs(resume)))
     }
 
-    /// The peer now holds the newest state.
-    pub(super) fn resync_sent(&mut self) {
-        self.refresh_pending = false;
+    /// The kept states that bring the peer forward: from the one at the position it needs (or
+    /// the oldest past it) to the newest; just the newest when it needs no particular one.
+    fn resyncs(&self, resume: &Resume) -> Vec<Resync> {
+        let newest = self.states.back().expect("a position was produced, so its state is kept");
+        if resume.need == u64::MAX || resume.need >= newest.next_k {
+            return vec![(**newest).clone()];
+        }
+        let floor = resume.need.max(resume.next_k + if resume.resync { 0 } else { 1 });
+        let from = self.states.iter().position(|s| s.next_k >= floor).unwrap_or(self.states.len() - 1);
+        self.states.iter().skip(from).map(|s| (**s).clone()).collect()
     }
 
-    /// The kept frames from stream position `from` on.
-    pub(super) fn replay_from(&self, from: u64) -> impl Iterator<Item = &OutFrame> {
-        self.history.iter().filter(move |f| f.k >= from)
+    /// The kept items from history index `from` on.
+    pub(super) fn replay_from(&self, from: usize) -> impl Iterator<Item = &OutItem> {
+        self.items.iter().skip(from)
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use std::sync::Arc;
+
     use super::*;
     use crate::core::quantizer::Epoch;
+    use crate::net::link::OutKind;
+    use crate::net::wire::Control;
 
-    fn frame(k: u64, refresh: bool) -> OutFrame {
-        let next_k = if refresh { k + 2 } else { k + 1 };
-        let state = Resync { next_k, xhat: vec![k as f64], epoch: Epoch { k0: 0, scale: 1.0 } };
-        OutFrame { k, next_k, bytes: vec![k as u8].into(), payload_bits: 8, state: Arc::new(state) }
+    fn state(next_k: u64) -> Resync {
+        Resync { next_k, xhat: vec![next_k as f64], epoch: Epoch { k0: 0, scale: 1.0 } }
+    }
+
+    fn data(k: u64) -> OutItem {
+        OutItem { k, kind: OutKind::Data { payload_bits: 8 }, bytes: vec![k as u8].into(), state: Arc::new(state(k + 1)) }
+    }
+
+    fn refresh(k: u64) -> OutItem {
+        OutItem { k, kind: OutKind::State(Control::Refresh), bytes: vec![0xff].into(), state: Arc::new(state(k + 1)) }
     }
 
     fn outbox(cap: usize, frames: u64) -> Outbox {
         let mut o = Outbox::new(cap, 0, None);
-        (0..frames).for_each(|k| o.push(frame(k, false)));
+        (0..frames).for_each(|k| o.push(data(k)));
         o
+    }
+
+    fn realtime(k: u64) -> Resume {
+        Resume::at(k, u64::MAX)
     }
 
     #[test]
     fn a_peer_that_is_caught_up_needs_nothing() {
-        assert_eq!(outbox(4, 10).plan(10), Ok(Plan::Nothing));
-        assert_eq!(outbox(4, 0).plan(0), Ok(Plan::Nothing));
+        assert_eq!(outbox(4, 10).plan(&realtime(10)), Ok(Plan::Nothing));
+        assert_eq!(outbox(4, 0).plan(&realtime(0)), Ok(Plan::Nothing));
     }
 
     #[test]
     fn a_gap_inside_the_history_is_replayed_exactly() {
         let o = outbox(4, 10);
-        assert_eq!(o.plan(6), Ok(Plan::Replay(6)));
-        assert_eq!(o.replay_from(6).map(|f| f.k).collect::<Vec<_>>(), vec![6, 7, 8, 9]);
-        assert_eq!(o.plan(9), Ok(Plan::Replay(9)));
+        assert_eq!(o.plan(&realtime(6)), Ok(Plan::Replay(0)));
+        assert_eq!(o.replay_from(0).map(|f| f.k).collect::<Vec<_>>(), vec![6, 7, 8, 9]);
+        assert_eq!(o.plan(&realtime(9)), Ok(Plan::Replay(3)));
     }
 
     #[test]
-    fn a_gap_older_than_the_history_is_resynchronised_to_the_newest_state() {
+    fn a_gap_older_than_the_history_is_resynchronised() {
         let o = outbox(4, 10);
-        match o.plan(5) {
-            Ok(Plan::Resync(r)) => assert_eq!(r.next_k, 10),
-            other => panic!("{other:?}"),
-        }
-        // With no history at all every gap is a resync.
-        assert!(matches!(outbox(0, 3).plan(1), Ok(Plan::Resync(_))));
+        assert_eq!(o.plan(&realtime(5)), Ok(Plan::Resync(vec![state(10)])), "real time: the newest state");
+        // Lockstep: exactly the position the peer needs, then each one after.
+        assert_eq!(o.plan(&Resume::at(5, 9)), Ok(Plan::Resync(vec![state(9), state(10)])));
+        // With no history at all every gap is a resync, still exact.
+        let z = outbox(0, 3);
+        assert_eq!(z.plan(&Resume::at(1, 2)), Ok(Plan::Resync(vec![state(2), state(3)])));
+        assert_eq!(z.plan(&Resume::at(2, 2)), Ok(Plan::Resync(vec![state(3)])));
     }
 
     #[test]
     fn a_peer_ahead_of_the_stream_is_an_error() {
-        assert!(outbox(4, 3).plan(4).is_err());
+        assert!(outbox(4, 3).plan(&realtime(4)).is_err());
     }
 
     #[test]
-    fn a_refresh_clears_the_history_and_forces_one_resync() {
+    fn a_refresh_in_the_history_is_replayed_in_place() {
         let mut o = outbox(8, 3);
-        o.push(frame(3, true));
-        assert!(o.history.is_empty());
-        match o.plan(5) {
-            Ok(Plan::Resync(r)) => assert_eq!(r.next_k, 5),
-            other => panic!("{other:?}"),
-        }
-        o.resync_sent();
-        assert_eq!(o.plan(5), Ok(Plan::Nothing));
-        o.push(frame(5, false));
-        assert_eq!(o.plan(5), Ok(Plan::Replay(5)));
+        o.push(refresh(3));
+        o.push(data(4));
+        assert_eq!(o.produced(), 5);
+        assert_eq!(o.plan(&realtime(2)), Ok(Plan::Replay(2)));
+        assert_eq!(o.replay_from(2).map(|f| f.k).collect::<Vec<_>>(), vec![2, 3, 4]);
+    }
+
+    #[test]
+    fn a_copy_that_cannot_be_trusted_is_resynchronised_even_when_caught_up() {
+        let o = outbox(4, 10);
+        let resume = Resume { next_k: 10, need: u64::MAX, resync: true };
+        assert_eq!(o.plan(&resume), Ok(Plan::Resync(vec![state(10)])));
     }
 
     #[test]
     fn a_restarted_sender_continues_its_stream_position() {
-        let latest = Resync { next_k: 7, xhat: vec![1.0], epoch: Epoch { k0: 0, scale: 1.0 } };
-        let o = Outbox::new(4, 7, Some(latest));
-        assert_eq!(o.plan(7), Ok(Plan::Nothing));
-        assert!(matches!(o.plan(3), Ok(Plan::Resync(r)) if r.next_k == 7));
+        let o = Outbox::new(4, 7, Some(state(7)));
+        assert_eq!(o.plan(&realtime(7)), Ok(Plan::Nothing));
+        assert_eq!(o.plan(&realtime(3)), Ok(Plan::Resync(vec![state(7)])));
     }
 }

@@ -1,17 +1,22 @@
-//! A player process: registers with the coordinator, opens one link per graph edge and drives the
-//! sans-IO [`Player`] from ticks and frames. Everything the player computes comes from those two
-//! inputs and their times, so in lockstep the result is the simulator's, bit for bit.
-//! `register` finds the coordinator and builds the player; `serve` is the event loop.
+//! A player process: registers with the coordinator, opens one link per graph edge and drives
+//! the sans-IO [`NodeCore`] with control messages, link items and the time they arrive.
+//! `register` finds the coordinator and builds the player; `machine` is the logic, `telemetry` its
+//! rows and digests; `serve` is the event loop that moves bytes for it.
 
+#[cfg(test)]
+mod harness;
+mod machine;
 mod register;
 mod serve;
+mod telemetry;
 
+pub use self::machine::{lateness_bucket, NodeCore, Output};
 pub use register::{coordinator_address, resolve_id};
 
 use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use thiserror::Error;
@@ -20,8 +25,9 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
 use super::link::{accept_loop, Link, LinkEvent, LinkHandles, LinkSpec, LinkStart, Refusals, Route};
-use super::proto::{CopyDigest, FinalReport, LinkReport, LinkStats, ToCoordinator, ToPlayer, Welcome};
-use super::transport::{Listener, TransportError, Writer};
+use super::proto::{ClockMode, FinalReport, LinkReport, ToCoordinator, ToPlayer, Welcome};
+use super::transport::{Listener, Reader, TransportError};
+use super::wire::Wire;
 use super::{peak_rss_kb, timeouts};
 use crate::core::id::PlayerId;
 use crate::player::Player;
@@ -45,33 +51,15 @@ pub struct NodeArgs {
     pub checkpoint: Option<PathBuf>,
 }
 
-/// The running player: its state machine, its control connection and its links.
-struct Node {
-    id: PlayerId,
-    player: Player,
-    welcome: Welcome,
-    ctl: Writer,
-    /// Neighbours in the player's (sorted) order, with their link handles.
-    links: Vec<(PlayerId, LinkHandles)>,
-    index: HashMap<PlayerId, usize>,
-    /// Receive-side audit per link, merged into the link's report at the end.
-    recv: Vec<LinkStats>,
-    decode_errors: u64,
-    current: Option<u64>,
-    done_sent: Option<u64>,
-    tick_at: Option<Instant>,
-    schedule_start: Option<Instant>,
-    checkpoint: Option<PathBuf>,
-    /// The tick at which each link's previous frame was applied.
-    last_arrival: Vec<Option<u64>>,
-}
-
 /// The tasks that run a node's links, and what they report through.
 struct Links {
+    handles: Vec<(PlayerId, LinkHandles)>,
     joins: Vec<JoinHandle<()>>,
     acceptor: JoinHandle<()>,
     refusals: Arc<Refusals>,
     events: mpsc::UnboundedReceiver<LinkEvent>,
+    /// The node's next tick, for lockstep resyncs.
+    need: Arc<AtomicU64>,
 }
 
 pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
@@ -79,25 +67,45 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let setup = |msg: String| NodeError::Setup { id, msg };
     let listener = Listener::bind(&args.listen).await.map_err(|e| setup(format!("bind {}: {e}", args.listen)))?;
     let listen = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
-    let (mut cr, cw, welcome) = register::register(&args, &listen).await?;
+    let (cr, mut cw, welcome) = register::register(&args, &listen).await?;
     let built = register::build_player(&args, &welcome)?;
     tracing::info!(%id, listen, digest = %welcome.digest, "registered");
-    let (handles, mut links) = open_links(&args, &welcome, &built.player, built.starts, listener)?;
-    let early = links_up(id, &handles, &mut links.events).await?;
-    let mut node = Node::new(id, built.player, welcome, cw, handles, args.checkpoint.clone());
-    node.send(&ToCoordinator::Ready { peers: node.links.len() as u32 }).await?;
-    tracing::info!(%id, peers = node.links.len(), "all links up");
+    let wire = Wire::new(built.player.config().codec.clone(), welcome.params.tag_bytes as usize);
+    let mut links = open_links(&args, &welcome, &built.player, &wire, built.starts, listener)?;
+    let early = links_up(id, &links.handles, &mut links.events).await?;
+    let restarted = welcome.recovery.is_some();
+    let mut core = NodeCore::new(built.player, welcome.params, wire, restarted, Instant::now());
+    cw.send(&ToCoordinator::Ready { peers: links.handles.len() as u32 }).await.map_err(|source| NodeError::Control { id, source })?;
+    tracing::info!(%id, peers = links.handles.len(), "all links up");
+    let ctl = spawn_control_reader(cr);
+    let mut shell = serve::Shell { id, ctl_out: cw, links, checkpoint: args.checkpoint.clone(), params: welcome.params };
     for ev in early {
-        node.on_link(ev);
+        shell.on_link(&mut core, ev).map_err(|e| setup(e.to_string()))?;
     }
-    let finish = node.serve(&mut cr, &mut links.events).await?;
-    node.drain(finish, &mut links.events).await;
-    let report = node.close(links).await;
-    node.send(&ToCoordinator::Final(Box::new(report))).await?;
+    let mut ctl = ctl;
+    shell.serve(&mut core, &mut ctl).await?;
+    let (report, mut cw) = shell.close(&mut core).await?;
+    cw.send(&ToCoordinator::Final(Box::new(report))).await.map_err(|source| NodeError::Control { id, source })?;
     // Wait for the coordinator to hang up, so our Final is read before the socket closes.
-    let _ = tokio::time::timeout(timeouts::HANG_UP, cr.recv::<ToPlayer>()).await;
+    let _ = tokio::time::timeout(timeouts::HANG_UP, ctl.recv()).await;
     tracing::info!(%id, "finished");
     Ok(())
+}
+
+/// Reads the coordinator's messages into a channel, so the event loop can wait on them with
+/// everything else; the channel closes with the connection's error.
+fn spawn_control_reader(mut r: Reader) -> mpsc::UnboundedReceiver<Result<ToPlayer, TransportError>> {
+    let (tx, rx) = mpsc::unbounded_channel();
+    tokio::spawn(async move {
+        loop {
+            let m = r.recv::<ToPlayer>().await;
+            let end = m.is_err();
+            if tx.send(m).is_err() || end {
+                return;
+            }
+        }
+    });
+    rx
 }
 
 /// One link task per neighbour, and the acceptor that routes authenticated connections to them.
@@ -105,13 +113,18 @@ fn open_links(
     args: &NodeArgs,
     welcome: &Welcome,
     player: &Player,
+    wire: &Wire,
     mut starts: HashMap<PlayerId, LinkStart>,
     listener: Listener,
-) -> Result<(Vec<(PlayerId, LinkHandles)>, Links), NodeError> {
+) -> Result<Links, NodeError> {
     let id = args.id;
     let (ev_tx, events) = mpsc::unbounded_channel();
     let refusals = Arc::new(Refusals::default());
     let secret: Arc<[u8]> = args.secret.clone().into();
+    let need = Arc::new(AtomicU64::new(match welcome.params.clock {
+        ClockMode::Lockstep => player.next_tick(),
+        ClockMode::Realtime => u64::MAX,
+    }));
     let (mut handles, mut joins, mut routes) = (Vec::new(), Vec::new(), HashMap::new());
     for &(peer, _) in &player.config().neighbors {
         let addr = welcome
@@ -126,20 +139,22 @@ fn open_links(
             peer_addr: addr,
             secret: secret.clone(),
             digest: welcome.digest.clone(),
-            codec: player.config().codec.clone(),
-            history: welcome.history as usize,
+            wire: wire.clone(),
+            history: welcome.params.history as usize,
+            tag_every: if welcome.params.tag_bytes == 0 { 0 } else { welcome.params.tag_every as u64 },
             start: starts.remove(&peer).unwrap_or_default(),
+            need: need.clone(),
         };
         let (link, h) = Link::new(spec, ev_tx.clone(), refusals.clone());
-        routes.insert(peer, Route { tx: h.accepted.clone(), recv_next: h.recv_next.clone() });
+        routes.insert(peer, Route { tx: h.accepted.clone() });
         handles.push((peer, h));
         joins.push(tokio::spawn(link.run()));
     }
     let acceptor = tokio::spawn(accept_loop(listener, id, welcome.digest.clone(), secret, routes, refusals.clone()));
-    Ok((handles, Links { joins, acceptor, refusals, events }))
+    Ok(Links { handles, joins, acceptor, refusals, events, need })
 }
 
-/// Waits until every link is up; frames that come first (a restarted player in real time) are kept.
+/// Waits until every link is up; items that come first (a restarted player in real time) are kept.
 async fn links_up(
     id: PlayerId,
     handles: &[(PlayerId, LinkHandles)],
@@ -166,98 +181,57 @@ async fn links_up(
     Ok(early)
 }
 
-impl Node {
-    fn new(
-        id: PlayerId,
-        player: Player,
-        welcome: Welcome,
-        ctl: Writer,
-        links: Vec<(PlayerId, LinkHandles)>,
-        checkpoint: Option<PathBuf>,
-    ) -> Self {
-        let index = links.iter().enumerate().map(|(i, l)| (l.0, i)).collect();
-        let n = links.len();
-        Self {
-            id,
-            player,
-            welcome,
-            ctl,
-            links,
-            index,
-            recv: vec![LinkStats::default(); n],
-            decode_errors: 0,
-            current: None,
-            done_sent: None,
-            tick_at: None,
-            schedule_start: None,
-            checkpoint,
-            last_arrival: vec![None; n],
-        }
-    }
-
-    async fn send(&mut self, msg: &ToCoordinator) -> Result<(), NodeError> {
-        self.ctl.send(msg).await.map(|_| ()).map_err(|source| NodeError::Control { id: self.id, source })
-    }
-
-    fn own_digest(&self) -> CopyDigest {
-        let (next_k, digest) = self.player.own_digest();
-        CopyDigest { next_k, digest }
-    }
-
-    fn copy_digests(&self) -> Vec<(PlayerId, CopyDigest)> {
-        self.player.copy_digests().into_iter().map(|(j, next_k, digest)| (j, CopyDigest { next_k, digest })).collect()
-    }
-
-    fn all_received(&self, ticks: u64) -> bool {
-        self.links.iter().all(|(p, _)| self.player.peer_next_k(*p).is_some_and(|k| k >= ticks))
-    }
-
-    /// Real time: frames of the last ticks may still be in flight; apply them before reporting.
-    async fn drain(&mut self, finish: u64, events: &mut mpsc::UnboundedReceiver<LinkEvent>) {
-        let until = Instant::now() + timeouts::DRAIN;
-        while !self.all_received(finish) && Instant::now() < until {
-            match tokio::time::timeout_at(until, events.recv()).await {
-                Ok(Some(ev)) => self.on_link(ev),
-                _ => break,
-            }
-        }
-        self.player.advance_to(self.player.config().sampling.time(finish));
-    }
-
-    /// Ends the links and gathers the final report.
-    async fn close(&mut self, links: Links) -> FinalReport {
-        let reports: Vec<(PlayerId, Arc<Mutex<LinkStats>>)> = self.links.iter().map(|l| (l.0, l.1.report.clone())).collect();
-        self.links.clear();
-        for j in links.joins {
+impl Links {
+    /// Ends every link task and merges their send-side counters with the core's receive side.
+    async fn close(self, recv: Vec<crate::net::proto::LinkStats>) -> (Vec<LinkReport>, Arc<Refusals>) {
+        let reports: Vec<(PlayerId, _)> = self.handles.iter().map(|(p, h)| (*p, h.report.clone())).collect();
+        drop(self.handles);
+        for j in self.joins {
             let _ = tokio::time::timeout(timeouts::LINK_CLOSE, j).await;
         }
-        links.acceptor.abort();
+        self.acceptor.abort();
         let merged = reports
-            .iter()
-            .zip(&self.recv)
+            .into_iter()
+            .zip(recv)
             .map(|((peer, r), recv)| {
-                let mut l = r.lock().expect("report lock").clone();
+                let mut l = r.lock().expect("link stats lock").clone();
                 l.frames_applied = recv.frames_applied;
+                l.states_applied = recv.states_applied;
                 l.frames_duplicated = recv.frames_duplicated;
                 l.frames_out_of_order = recv.frames_out_of_order;
-                l.late_frames = recv.late_frames;
-                l.frames_skipped_by_resync = recv.frames_skipped_by_resync;
-                LinkReport { peer: *peer, stats: l }
+                l.superseded_by_resync = recv.superseded_by_resync;
+                l.lateness_ticks = recv.lateness_ticks;
+                LinkReport { peer, stats: l }
             })
             .collect();
-        FinalReport {
-            id: self.id,
-            state: self.player.state().to_vec(),
-            error: self.player.error(),
-            stats: self.player.stats().clone(),
-            links: merged,
-            peak_rss_kb: peak_rss_kb(),
-            bad_handshakes: links.refusals.bad_handshakes.load(Ordering::Relaxed),
-            auth_failures: links.refusals.auth_failures.load(Ordering::Relaxed),
-            decode_errors: self.decode_errors,
-            telemetry_bytes: self.ctl.bytes_written(),
-            own: self.own_digest(),
-            copies: self.copy_digests(),
-        }
+        (merged, self.refusals)
+    }
+}
+
+/// The final report, from the core's counts and the links'.
+fn final_report(
+    id: PlayerId,
+    core: &NodeCore,
+    closing: machine::Closing,
+    links: Vec<LinkReport>,
+    refusals: &Refusals,
+    telemetry_bytes: u64,
+) -> FinalReport {
+    FinalReport {
+        id,
+        state: core.player().state().to_vec(),
+        error: core.player().error(),
+        stats: core.player().stats().clone(),
+        links,
+        peak_rss_kb: peak_rss_kb(),
+        bad_handshakes: refusals.bad_handshakes.load(Ordering::Relaxed),
+        auth_failures: refusals.auth_failures.load(Ordering::Relaxed),
+        decode_errors: core.decode_errors,
+        telemetry_bytes,
+        own: closing.own,
+        copies: closing.copies,
+        overruns: closing.overruns,
+        tick_span_s: closing.tick_span_s,
+        ticks_processed: closing.ticks_processed,
     }
 }

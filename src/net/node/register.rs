@@ -112,8 +112,8 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
     }
     let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
     let mut cfg = setup.player_config(id);
-    if welcome.clock == ClockMode::Realtime {
-        cfg.refresh_after = Some(welcome.refresh_after);
+    if welcome.params.clock == ClockMode::Realtime {
+        cfg.refresh_after = Some(welcome.params.refresh_after);
     }
     let mut player = Player::new(cfg, setup.scenario.init[id.index()].clone());
     let mut starts = HashMap::new();

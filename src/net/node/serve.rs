@@ -1,264 +1,159 @@
-//! A player's event loop: ticks and commands from the coordinator, frames and resyncs from the
-//! links, telemetry back.
+//! The player's event loop: it feeds the core control messages, link events and the time, and
+//! carries out what the core asks: items to the links, telemetry to the coordinator.
 
-use std::sync::Arc;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-use super::{register, Node, NodeError};
+use super::machine::{NodeCore, Output};
+use super::{final_report, register, Links, NodeError};
 use crate::core::id::PlayerId;
-use crate::net::link::{LinkCmd, LinkEvent, OutFrame};
-use crate::net::proto::{Checkpoint, ClockMode, Sample, ToCoordinator, ToPlayer};
-use crate::net::transport::Reader;
-use crate::player::Arrival;
+use crate::net::link::{LinkCmd, LinkEvent};
+use crate::net::proto::{Checkpoint, ClockMode, FinalReport, RunParams, ToCoordinator, ToPlayer};
+use crate::net::timeouts;
+use crate::net::transport::{TransportError, Writer};
+use crate::player::PlayerError;
 
-impl Node {
-    /// Runs until the coordinator says Finish; returns the run's tick count.
-    pub(super) async fn serve(&mut self, cr: &mut Reader, events: &mut mpsc::UnboundedReceiver<LinkEvent>) -> Result<u64, NodeError> {
+/// Real time: wake the core this often when nothing happens, so telemetry goes out on time.
+const IDLE_WAKE: Duration = Duration::from_millis(20);
+
+pub(super) struct Shell {
+    pub(super) id: PlayerId,
+    pub(super) ctl_out: Writer,
+    pub(super) links: Links,
+    pub(super) checkpoint: Option<PathBuf>,
+    pub(super) params: RunParams,
+}
+
+impl Shell {
+    fn setup(&self, e: impl std::fmt::Display) -> NodeError {
+        NodeError::Setup { id: self.id, msg: e.to_string() }
+    }
+
+    /// Runs until the core has ended its links and applied everything its neighbours sent.
+    pub(super) async fn serve(
+        &mut self,
+        core: &mut NodeCore,
+        ctl: &mut mpsc::UnboundedReceiver<Result<ToPlayer, TransportError>>,
+    ) -> Result<(), NodeError> {
         let id = self.id;
+        let mut drain_until: Option<Instant> = None;
         loop {
+            self.flush(core).await?;
+            if core.finished() {
+                return Ok(());
+            }
+            if drain_until.is_none() && core.ending() {
+                drain_until = Some(Instant::now() + timeouts::DRAIN);
+            }
+            core.idle(Instant::now());
+            let wake = (self.params.clock == ClockMode::Realtime || drain_until.is_some()).then(|| Instant::now() + IDLE_WAKE);
             tokio::select! {
-                msg = cr.recv::<ToPlayer>() => {
-                    let msg = msg.map_err(|source| NodeError::Control { id, source })?;
-                    if let Some(ticks) = self.on_control(msg).await? {
-                        return Ok(ticks);
-                    }
+                m = ctl.recv() => {
+                    let m = m.unwrap_or(Err(TransportError::Closed)).map_err(|source| NodeError::Control { id, source })?;
+                    core.control(m, Instant::now()).map_err(|e| self.setup(e))?;
                 }
-                ev = events.recv() => match ev {
-                    Some(ev) => self.on_link(ev),
-                    None => return Err(NodeError::Setup { id, msg: "all links ended".into() }),
+                ev = self.links.events.recv() => match ev {
+                    Some(ev) => self.on_link(core, ev).map_err(|e| self.setup(e))?,
+                    None => return Err(self.setup("all links ended")),
                 },
-            }
-            self.maybe_done().await?;
-        }
-    }
-
-    /// One coordinator message; Some(ticks) when it is Finish.
-    async fn on_control(&mut self, msg: ToPlayer) -> Result<Option<u64>, NodeError> {
-        match msg {
-            ToPlayer::Tick { k } => self.on_tick(k).await?,
-            ToPlayer::Finish { ticks } => {
-                for (_, h) in &self.links {
-                    let _ = h.cmds.send(LinkCmd::Finishing);
+                _ = tokio::time::sleep_until(wake.unwrap_or_else(Instant::now)), if wake.is_some() => {
+                    core.wake(Instant::now()).map_err(|e| self.setup(e))?;
                 }
-                return Ok(Some(ticks));
             }
-            ToPlayer::ResetLink { peer } => {
-                tracing::info!(%peer, "resetting link on request");
-                self.command(peer, LinkCmd::Reset);
+            if drain_until.is_some_and(|d| Instant::now() > d) {
+                return Err(self.setup(format!("neighbours' streams did not end within {:?} of the run's end", timeouts::DRAIN)));
             }
-            ToPlayer::LinkFault { peer, fault } => self.command(peer, LinkCmd::Fault(fault)),
-            ToPlayer::ShareState { of } => {
-                let Some(copy) = self.player.peer_state(of) else {
-                    tracing::warn!(%of, "asked to share the state of a non-neighbour");
-                    return Ok(None);
-                };
-                let own = self.player.own_state();
-                self.send(&ToCoordinator::StateShare { of, copy, own }).await?;
-            }
-            ToPlayer::PeerMoved { peer, addr } => self.command(peer, LinkCmd::Redirect(addr)),
-            other => tracing::warn!(?other, "unexpected control message"),
-        }
-        Ok(None)
-    }
-
-    fn command(&self, peer: PlayerId, cmd: LinkCmd) {
-        match self.index.get(&peer) {
-            Some(&i) => {
-                let _ = self.links[i].1.cmds.send(cmd);
-            }
-            None => tracing::warn!(%peer, ?cmd, "command for a link this player does not have"),
         }
     }
 
-    fn period(&self) -> f64 {
-        self.player.config().sampling.period
-    }
-
-    /// Simulated time now: the sampling instant of the last tick plus the wall time since,
-    /// scaled, and never past the next sampling instant (whose tick has not been processed).
-    fn sim_now(&self) -> f64 {
-        let sampling = self.player.config().sampling;
-        match (self.current, self.tick_at) {
-            (Some(k), Some(at)) => (sampling.time(k) + at.elapsed().as_secs_f64() * self.welcome.time_scale).min(sampling.time(k + 1)),
-            _ => 0.0,
-        }
-    }
-
-    /// Real time: how late tick k is processed against this player's own schedule, in µs.
-    fn lateness_us(&mut self, k: u64, now: Instant) -> Option<i64> {
-        if self.welcome.clock != ClockMode::Realtime {
-            return None;
-        }
-        let start = *self.schedule_start.get_or_insert(now);
-        let due = start + Duration::from_secs_f64(k as f64 * self.period() / self.welcome.time_scale);
-        Some(if now >= due { (now - due).as_micros() as i64 } else { -((due - now).as_micros() as i64) })
-    }
-
-    async fn on_tick(&mut self, k: u64) -> Result<(), NodeError> {
+    pub(super) fn on_link(&mut self, core: &mut NodeCore, ev: LinkEvent) -> Result<(), PlayerError> {
         let now = Instant::now();
-        let lateness_us = self.lateness_us(k, now);
-        if self.welcome.clock == ClockMode::Realtime && k > self.player.next_tick() && self.welcome.recovery.is_some() {
-            tracing::warn!(k, expected = self.player.next_tick(), "restarted in real time: skipping the ticks missed while down");
-            self.player.skip_to(k);
-        }
-        let t = self.player.config().sampling.time(k);
-        let out = self.player.on_tick(k, t).map_err(|e| NodeError::Setup { id: self.id, msg: e.to_string() })?;
-        self.current = Some(k);
-        self.tick_at = Some(now);
-        if out.refresh.is_some() {
-            tracing::warn!(k, "sustained saturation: refreshing every decoder at full precision");
-        }
-        // Snapshot before this tick's frame is handed over, so the count is every frame before k
-        // (in lockstep all of them are written by now) and does not race the link's write of k.
-        let wire_bytes: Vec<u64> = self.links.iter().map(|(_, h)| h.report.lock().expect("report lock").wire_frame_bytes).collect();
-        let frame = OutFrame {
-            k: out.stream_k,
-            next_k: out.next_stream_k,
-            bytes: out.frame.into(),
-            payload_bits: out.payload_bits as u64,
-            state: Arc::new(self.player.own_state()),
-        };
-        for (_, h) in &self.links {
-            let _ = h.out.send(frame.clone());
-        }
-        let sample = self.sample(k, wire_bytes, lateness_us);
-        self.send(&ToCoordinator::Sample(Box::new(sample))).await?;
-        if let Some(dir) = &self.checkpoint {
-            let c = Checkpoint { id: self.id, x: self.player.state().to_vec(), time: self.player.time(), own: self.player.own_state() };
-            register::write_checkpoint(dir, &c);
-        }
-        Ok(())
-    }
-
-    fn sample(&self, k: u64, wire_bytes: Vec<u64>, lateness_us: Option<i64>) -> Sample {
-        let every = self.welcome.telemetry_every.max(1);
-        Sample {
-            id: self.id,
-            k,
-            error: self.player.error(),
-            state: (k % every == 0).then(|| self.player.state().to_vec()),
-            saturations: self.player.stats().saturations,
-            wire_bytes,
-            lateness_us,
-            own: self.own_digest(),
-            copies: self.copy_digests(),
-            overhead_bytes: self
-                .links
-                .iter()
-                .map(|(_, h)| {
-                    let r = h.report.lock().expect("report lock");
-                    r.handshake_bytes + r.replay_bytes + r.resync_bytes
-                })
-                .collect(),
-        }
-    }
-
-    async fn maybe_done(&mut self) -> Result<(), NodeError> {
-        if self.welcome.clock != ClockMode::Lockstep {
-            return Ok(());
-        }
-        if let Some(k) = self.current {
-            if self.done_sent != Some(k) && self.player.tick_complete(k) {
-                self.done_sent = Some(k);
-                self.send(&ToCoordinator::Done { k }).await?;
-            }
-        }
-        Ok(())
-    }
-
-    fn arrival(&self) -> Arrival {
-        match self.welcome.clock {
-            ClockMode::Lockstep => Arrival::Sampled,
-            ClockMode::Realtime => Arrival::At(self.sim_now()),
-        }
-    }
-
-    pub(super) fn on_link(&mut self, ev: LinkEvent) {
         match ev {
-            LinkEvent::Frame { peer, k, bytes } => self.on_frame(peer, k, &bytes),
-            LinkEvent::Resync { peer, resync } => {
-                let at = self.arrival();
-                if let Some(&i) = self.index.get(&peer) {
-                    let expected = self.player.peer_next_k(peer).unwrap_or(0);
-                    self.recv[i].frames_skipped_by_resync += resync.next_k.saturating_sub(expected);
-                }
-                let next_k = resync.next_k;
-                match self.player.resync_peer(peer, resync, at) {
-                    Ok(()) => tracing::info!(%peer, next_k, "decoder resynchronised at full precision"),
-                    Err(e) => tracing::error!("{e}"),
-                }
-            }
+            LinkEvent::Item { peer, item } => core.item(peer, item, now)?,
+            LinkEvent::Ended { peer } => core.ended(peer, now)?,
             LinkEvent::Up { peer } => tracing::info!(%peer, "link up"),
             LinkEvent::Down { peer, reason } => tracing::warn!(%peer, %reason, "link down"),
+            LinkEvent::Tampered { peer, k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
         }
+        Ok(())
     }
 
-    fn on_frame(&mut self, peer: PlayerId, k: u64, bytes: &[u8]) {
-        let Some(&i) = self.index.get(&peer) else { return };
-        let expected = self.player.peer_next_k(peer).unwrap_or(0);
-        match order(k, expected) {
-            Order::Next => {}
-            Order::Duplicate => {
-                self.recv[i].frames_duplicated += 1;
-                tracing::error!(%peer, k, expected, "duplicate frame dropped");
-                return;
-            }
-            Order::Gap => {
-                self.recv[i].frames_out_of_order += 1;
-                tracing::error!(%peer, k, expected, "frame beyond the expected k: frames were lost");
-                return;
-            }
-        }
-        let at = self.arrival();
-        match self.player.on_frame(peer, bytes, at) {
-            Ok(_) => {
-                self.recv[i].frames_applied += 1;
-                // One frame per peer per tick: a frame that comes more than a tick after the
-                // previous one was late (stream positions may be offset from ticks after a
-                // restart or refresh, so compare arrivals, not k).
-                let tick = self.player.next_tick();
-                if self.last_arrival[i].is_some_and(|t| tick > t + 1) {
-                    self.recv[i].late_frames += 1;
+    fn link(&self, peer: PlayerId) -> Option<&crate::net::link::LinkHandles> {
+        self.links.handles.iter().find(|(p, _)| *p == peer).map(|(_, h)| h)
+    }
+
+    /// Carries out everything the core asked for.
+    async fn flush(&mut self, core: &mut NodeCore) -> Result<(), NodeError> {
+        self.links.need.store(core.next_tick(), Ordering::Relaxed);
+        while let Some(o) = core.pop() {
+            match o {
+                Output::Send { to: None, item } => {
+                    for (_, h) in &self.links.handles {
+                        let _ = h.cmds.send(LinkCmd::Send(item.clone()));
+                    }
                 }
-                self.last_arrival[i] = Some(tick);
-            }
-            Err(e) => {
-                self.decode_errors += 1;
-                tracing::error!("{e}");
+                Output::Send { to: Some(peer), item } => {
+                    if let Some(h) = self.link(peer) {
+                        let _ = h.cmds.send(LinkCmd::Send(item));
+                    }
+                }
+                Output::Link { peer, cmd } => {
+                    if let Some(h) = self.link(peer) {
+                        let _ = h.cmds.send(cmd);
+                    }
+                }
+                Output::EndLinks => {
+                    for (_, h) in &self.links.handles {
+                        let _ = h.cmds.send(LinkCmd::Finish);
+                    }
+                }
+                Output::Ticked => self.checkpoint(core),
+                Output::Report(mut msg) => {
+                    if let ToCoordinator::Batch(b) = &mut msg {
+                        b.overhead_bytes = self.overhead();
+                    }
+                    self.ctl_out.send(&msg).await.map_err(|source| NodeError::Control { id: self.id, source })?;
+                }
             }
         }
+        Ok(())
     }
-}
 
-/// Where a frame at stream position k stands against the next one a copy expects.
-#[derive(Debug, PartialEq)]
-enum Order {
-    Next,
-    /// Already applied: a second delivery.
-    Duplicate,
-    /// Past the next: frames in between were lost.
-    Gap,
-}
-
-fn order(k: u64, expected: u64) -> Order {
-    match k.cmp(&expected) {
-        std::cmp::Ordering::Equal => Order::Next,
-        std::cmp::Ordering::Less => Order::Duplicate,
-        std::cmp::Ordering::Greater => Order::Gap,
+    /// Handshake, replay and control bytes per link so far.
+    fn overhead(&self) -> Vec<u64> {
+        self.links
+            .handles
+            .iter()
+            .map(|(_, h)| {
+                let r = h.report.lock().expect("link stats lock");
+                r.handshake_bytes + r.replay_bytes + r.control_bytes.total()
+            })
+            .collect()
     }
-}
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+    fn checkpoint(&self, core: &NodeCore) {
+        if let Some(dir) = &self.checkpoint {
+            let p = core.player();
+            let c = Checkpoint { id: self.id, x: p.state().to_vec(), time: p.time(), own: p.own_state() };
+            register::write_checkpoint(dir, &c);
+        }
+    }
 
-    #[test]
-    fn frames_are_applied_only_in_stream_order() {
-        assert_eq!(order(5, 5), Order::Next);
-        assert_eq!(order(4, 5), Order::Duplicate);
-        assert_eq!(order(6, 5), Order::Gap);
+    /// The last telemetry, then the links end, and the final report.
+    pub(super) async fn close(mut self, core: &mut NodeCore) -> Result<(FinalReport, Writer), NodeError> {
+        let closing = core.close(Instant::now());
+        if let Some(b) = closing.batch.clone() {
+            let mut b = b;
+            b.overhead_bytes = self.overhead();
+            self.ctl_out.send(&ToCoordinator::Batch(Box::new(b))).await.map_err(|source| NodeError::Control { id: self.id, source })?;
+        }
+        let telemetry_bytes = self.ctl_out.bytes_written();
+        let recv = closing.recv.clone();
+        let (links, refusals) = self.links.close(recv).await;
+        Ok((final_report(self.id, core, closing, links, &refusals, telemetry_bytes), self.ctl_out))
     }
 }

@@ -1,0 +1,111 @@
+//! The two clocks. Lockstep grants windows of ticks and holds them at every fault's tick and
+//! while a player is down; real time releases tick k at start + k T / time-scale, stretched
+//! only when --max-lag asks.
+
+use std::time::Duration;
+
+use tokio::time::Instant;
+
+use super::coord::Coord;
+use super::CoordError;
+use crate::net::proto::{ClockMode, ToPlayer};
+use crate::net::timeouts;
+
+impl Coord<'_> {
+    pub(super) async fn run_clock(&mut self) -> Result<(), CoordError> {
+        match self.cfg.params.clock {
+            ClockMode::Lockstep => self.lockstep().await?,
+            ClockMode::Realtime => self.realtime().await?,
+        }
+        self.bar.finish_and_clear();
+        Ok(())
+    }
+
+    /// The next tick with a fault or a reset not yet carried out, if any.
+    fn next_event_tick(&self) -> Option<u64> {
+        let faults = self.sc().faults.iter().map(|f| f.at());
+        let resets = self.cfg.resets.iter().map(|r| r.at);
+        faults.chain(resets).filter(|&t| t >= self.events_done_to).min()
+    }
+
+    /// Grants up to `window` ticks past the slowest player, never past the next fault (which is
+    /// started once every player reached it) and never while a player is down or rejoining.
+    async fn lockstep(&mut self) -> Result<(), CoordError> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        let mut granted = 0u64;
+        loop {
+            let done = self.telemetry.min_done();
+            while self.next_tick < done {
+                self.telemetry.tick_wall.push(self.now_s());
+                self.show(self.next_tick);
+                self.next_tick += 1;
+            }
+            if done >= ticks {
+                return Ok(());
+            }
+            if self.next_event_tick().is_some_and(|t| t <= done) {
+                self.tick_events(done).await?;
+            }
+            self.end_faults();
+            if self.roster.all_live() {
+                let mut until = (done + self.cfg.window.max(1)).min(ticks);
+                if let Some(t) = self.next_event_tick() {
+                    until = until.min(t);
+                }
+                // Grants are sent when they move by a good part of the window, not every batch.
+                if until > granted && (until >= granted + self.cfg.window / 4 || until == ticks || Some(until) == self.next_event_tick()) {
+                    granted = until;
+                    self.broadcast(&ToPlayer::Grant { until }).await?;
+                }
+            }
+            let ev = self.next_event().await?;
+            self.handle(ev).await?;
+        }
+    }
+
+    async fn realtime(&mut self) -> Result<(), CoordError> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        let wall_period = Duration::from_secs_f64(self.sc().period / self.cfg.params.time_scale);
+        let mut start = Instant::now();
+        let first = start;
+        for k in 0..ticks {
+            self.next_tick = k;
+            if let Some(lag) = self.cfg.max_lag {
+                // Stretch the clock: wait until the slowest player is within `lag` ticks.
+                let held = Instant::now();
+                while k.saturating_sub(self.telemetry.min_done()) > lag {
+                    let ev = self.next_event().await?;
+                    self.handle(ev).await?;
+                }
+                start += held.elapsed();
+            }
+            let due = start + wall_period.mul_f64(k as f64);
+            self.wait_until(due).await?;
+            self.telemetry.coordinator_lateness_us.push(Instant::now().saturating_duration_since(due).as_micros() as i64);
+            self.tick_events(k).await?;
+            self.end_faults();
+            self.telemetry.tick_wall.push(self.now_s());
+            self.broadcast(&ToPlayer::Tick { k }).await?;
+            self.show(k);
+        }
+        self.next_tick = ticks;
+        self.achieved_period_s = Some(first.elapsed().as_secs_f64() / ticks.max(1) as f64);
+        // Let the last period run out, and any restarted player come back, before the end.
+        self.wait_until(start + wall_period.mul_f64(ticks as f64)).await?;
+        let deadline = Instant::now() + timeouts::REJOIN_AT_END;
+        while !self.roster.all_live() && Instant::now() < deadline {
+            self.wait_until((Instant::now() + timeouts::POLL_REJOIN).min(deadline)).await?;
+        }
+        self.end_faults();
+        Ok(())
+    }
+
+    pub(super) async fn wait_until(&mut self, due: Instant) -> Result<(), CoordError> {
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep_until(due) => return Ok(()),
+                ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
+            }
+        }
+    }
+}

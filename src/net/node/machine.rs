@@ -1,0 +1,406 @@
+//! A player process's logic with no I/O and no clock of its own: control messages, link items
+//! and the wall time they happen at go in; items to send, link commands and telemetry come out.
+//! The shell (`serve`) moves bytes; an in-memory harness can drive N of these with a virtual
+//! clock (`harness`).
+//!
+//! Lockstep is neighbour-synchronous: tick t runs once it is granted and every neighbour's frame
+//! t-1 is applied, and a frame k is applied only after this player's own tick k ran, so every
+//! integration step sees exactly the decoded estimates the simulator's does.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use tokio::time::Instant;
+
+use super::telemetry::Telemetry;
+use crate::core::id::PlayerId;
+use crate::net::link::{LinkCmd, OutItem, OutKind};
+use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkStats, RunParams, ToCoordinator, ToPlayer};
+use crate::net::wire::{Control, Item, Wire};
+use crate::player::{Arrival, Player, PlayerError, StreamState};
+
+/// What the core asks its shell to do.
+#[derive(Debug)]
+pub enum Output {
+    /// To one neighbour's link, or to every link.
+    Send {
+        to: Option<PlayerId>,
+        item: OutItem,
+    },
+    Link {
+        peer: PlayerId,
+        cmd: LinkCmd,
+    },
+    Report(ToCoordinator),
+    /// End every link's stream: this player sends nothing more.
+    EndLinks,
+    /// A tick ran (the shell writes a checkpoint if it keeps them).
+    Ticked,
+}
+
+/// The receive side of one link, as the core sees it.
+#[derive(Debug, Default)]
+struct Inbound {
+    /// Delivered and not yet applied (lockstep holds a frame until its tick).
+    queue: VecDeque<Item>,
+    ended: bool,
+    stats: LinkStats,
+}
+
+pub struct NodeCore {
+    id: PlayerId,
+    player: Player,
+    params: RunParams,
+    wire: Wire,
+    peers: Vec<PlayerId>,
+    inbound: Vec<Inbound>,
+    /// Lockstep: ticks below this may run.
+    grant: u64,
+    /// Real time: ticks that came, in order.
+    due: VecDeque<u64>,
+    finish: Option<u64>,
+    ended_links: bool,
+    /// Restarted in real time: the first tick may skip the ones missed while down.
+    restarted: bool,
+    telemetry: Telemetry,
+    out: VecDeque<Output>,
+    pub(super) decode_errors: u64,
+}
+
+impl NodeCore {
+    pub fn new(player: Player, params: RunParams, wire: Wire, restarted: bool, now: Instant) -> Self {
+        let id = player.id();
+        let peers: Vec<PlayerId> = player.config().neighbors.iter().map(|p| p.0).collect();
+        let inbound = peers
+            .iter()
+            .map(|&j| Inbound {
+                stats: LinkStats { start_position: player.peer_next_k(j).unwrap_or(0), ..Default::default() },
+                ..Default::default()
+            })
+            .collect();
+        let telemetry = Telemetry::new(params, now);
+        Self {
+            id,
+            player,
+            params,
+            wire,
+            peers,
+            inbound,
+            grant: 0,
+            due: VecDeque::new(),
+            finish: None,
+            ended_links: false,
+            restarted,
+            telemetry,
+            out: VecDeque::new(),
+            decode_errors: 0,
+        }
+    }
+
+    pub fn player(&self) -> &Player {
+        &self.player
+    }
+
+    #[cfg(test)]
+    pub(crate) fn player_mut(&mut self) -> &mut Player {
+        &mut self.player
+    }
+
+    pub fn peers(&self) -> &[PlayerId] {
+        &self.peers
+    }
+
+    /// The next tick this player runs: what a lockstep resync aims at.
+    pub fn next_tick(&self) -> u64 {
+        self.player.next_tick()
+    }
+
+    pub fn pop(&mut self) -> Option<Output> {
+        self.out.pop_front()
+    }
+
+    fn slot(&self, peer: PlayerId) -> Option<usize> {
+        self.peers.iter().position(|&p| p == peer)
+    }
+
+    pub fn control(&mut self, msg: ToPlayer, now: Instant) -> Result<(), PlayerError> {
+        match msg {
+            ToPlayer::Grant { until } => self.grant = self.grant.max(until),
+            ToPlayer::Tick { k } => self.due.push_back(k),
+            ToPlayer::Finish { ticks } => self.finish = Some(ticks),
+            ToPlayer::ShareState { of } => match self.player.peer_state(of) {
+                Some(copy) => self.out.push_back(Output::Report(ToCoordinator::StateShare { of, copy, own: self.player.own_state() })),
+                None => tracing::warn!(%of, "asked to share the state of a non-neighbour"),
+            },
+            ToPlayer::Repair { peer } if self.slot(peer).is_some() => {
+                let s = self.player.own_state();
+                tracing::warn!(%peer, next_k = s.next_k, "ordered to repair a neighbour's copy at full precision");
+                let item = self.state_item(s.next_k, Control::Repair, s);
+                self.out.push_back(Output::Send { to: Some(peer), item });
+            }
+            ToPlayer::ResetLink { peer } => self.link(peer, LinkCmd::Reset),
+            ToPlayer::LinkFault { peer, fault } => self.link(peer, LinkCmd::Fault(fault)),
+            ToPlayer::PeerMoved { peer, addr } => self.link(peer, LinkCmd::Redirect(addr)),
+            other => tracing::warn!(?other, "unexpected control message"),
+        }
+        self.advance(now)
+    }
+
+    fn link(&mut self, peer: PlayerId, cmd: LinkCmd) {
+        match self.slot(peer) {
+            Some(_) => self.out.push_back(Output::Link { peer, cmd }),
+            None => tracing::warn!(%peer, ?cmd, "command for a link this player does not have"),
+        }
+    }
+
+    pub fn item(&mut self, peer: PlayerId, item: Item, now: Instant) -> Result<(), PlayerError> {
+        if let Some(i) = self.slot(peer) {
+            self.inbound[i].queue.push_back(item);
+        }
+        self.advance(now)
+    }
+
+    pub fn ended(&mut self, peer: PlayerId, now: Instant) -> Result<(), PlayerError> {
+        if let Some(i) = self.slot(peer) {
+            self.inbound[i].ended = true;
+        }
+        self.advance(now)
+    }
+
+    /// Time passes: real-time telemetry goes out on time even when nothing else happens.
+    pub fn wake(&mut self, now: Instant) -> Result<(), PlayerError> {
+        self.advance(now)
+    }
+
+    /// The shell sent everything the core asked for and waits for the next event.
+    pub fn idle(&mut self, now: Instant) {
+        self.telemetry.idle(now);
+    }
+
+    /// This player ran its last tick and ended its links; it waits for its neighbours' ends.
+    pub fn ending(&self) -> bool {
+        self.ended_links
+    }
+
+    /// Every neighbour's stream ended and every item it sent is applied.
+    pub fn finished(&self) -> bool {
+        self.ended_links && self.inbound.iter().all(|l| l.ended && l.queue.is_empty())
+    }
+
+    fn state_item(&self, k: u64, kind: Control, s: StreamState) -> OutItem {
+        let bytes = self.wire.encode_state(k, kind, &s).into();
+        OutItem { k, kind: OutKind::State(kind), bytes, state: Arc::new(s) }
+    }
+
+    fn run_ticks(&self) -> u64 {
+        self.player.config().sampling.ticks
+    }
+
+    /// Runs everything that can run now: items the clock allows, then ticks, until nothing moves.
+    fn advance(&mut self, now: Instant) -> Result<(), PlayerError> {
+        loop {
+            let mut moved = false;
+            for i in 0..self.inbound.len() {
+                while self.inbound[i].queue.front().is_some_and(|item| self.allowed(item)) {
+                    let item = self.inbound[i].queue.pop_front().expect("front exists");
+                    self.apply(i, item, now);
+                    moved = true;
+                }
+            }
+            if let Some(k) = self.runnable(now) {
+                self.tick(k, now)?;
+                moved = true;
+            }
+            if !moved {
+                break;
+            }
+        }
+        self.maybe_end();
+        let stalled = self.params.clock == ClockMode::Lockstep && self.done() >= self.grant.min(self.run_ticks());
+        if let Some(b) = self.telemetry.flush_if_due(now, self.done(), stalled || self.finish.is_some()) {
+            self.out.push_back(Output::Report(ToCoordinator::Batch(Box::new(b))));
+        }
+        Ok(())
+    }
+
+    /// Lockstep holds an item until this player's own tick of it ran; real time applies on arrival.
+    fn allowed(&self, item: &Item) -> bool {
+        if self.params.clock == ClockMode::Realtime {
+            return true;
+        }
+        let t = self.player.next_tick();
+        match item {
+            Item::Data { k, .. } => *k < t,
+            Item::State { state, .. } => state.next_k <= t,
+            Item::Tag { .. } | Item::End { .. } => true,
+        }
+    }
+
+    /// Lockstep: every tick below `done` ran and every frame below it was applied.
+    fn done(&self) -> u64 {
+        let t = self.player.next_tick();
+        match self.params.clock {
+            ClockMode::Lockstep => self.peers.iter().filter_map(|&j| self.player.peer_next_k(j)).fold(t, u64::min),
+            ClockMode::Realtime => t,
+        }
+    }
+
+    fn runnable(&mut self, now: Instant) -> Option<u64> {
+        match self.params.clock {
+            ClockMode::Lockstep => {
+                let t = self.player.next_tick();
+                let limit = self.grant.min(self.run_ticks());
+                (t < limit && self.player.ready_for(t)).then_some(t)
+            }
+            ClockMode::Realtime => {
+                let k = self.due.pop_front()?;
+                self.telemetry.tick_started(k, now, self.player.config().sampling.period / self.params.time_scale);
+                Some(k)
+            }
+        }
+    }
+
+    fn arrival(&self, now: Instant) -> Arrival {
+        match self.params.clock {
+            ClockMode::Lockstep => Arrival::Sampled,
+            ClockMode::Realtime => Arrival::At(self.telemetry.sim_now(now, &self.player.config().sampling, self.params.time_scale)),
+        }
+    }
+
+    fn apply(&mut self, i: usize, item: Item, now: Instant) {
+        let peer = self.peers[i];
+        let at = self.arrival(now);
+        let expected = self.player.peer_next_k(peer).unwrap_or(0);
+        let tick = self.player.next_tick();
+        match item {
+            Item::Data { k, bytes } => {
+                let st = &mut self.inbound[i].stats;
+                if k != expected {
+                    if k < expected {
+                        st.frames_duplicated += 1
+                    } else {
+                        st.frames_out_of_order += 1
+                    }
+                    tracing::error!(%peer, k, expected, "frame out of stream order dropped");
+                    return;
+                }
+                if let Err(e) = self.player.on_frame(peer, &bytes, at) {
+                    self.decode_errors += 1;
+                    tracing::error!("{e}");
+                    return;
+                }
+                let st = &mut self.inbound[i].stats;
+                st.frames_applied += 1;
+                st.lateness_ticks[lateness_bucket(tick.saturating_sub(1).saturating_sub(k))] += 1;
+            }
+            Item::State { kind, state } => {
+                let next_k = state.next_k;
+                if let Err(e) = self.player.resync_peer(peer, state, at) {
+                    tracing::error!("{e}");
+                    return;
+                }
+                let st = &mut self.inbound[i].stats;
+                *st.states_applied.of(kind) += 1;
+                if kind == Control::Resync {
+                    st.superseded_by_resync += next_k.saturating_sub(expected);
+                }
+                tracing::info!(%peer, next_k, kind = kind.name(), "decoder set at full precision");
+            }
+            Item::Tag { .. } | Item::End { .. } => return,
+        }
+        if let Some(s) = self.player.peer_state(peer) {
+            self.telemetry.copy_moved(peer, &s);
+        }
+    }
+
+    fn tick(&mut self, k: u64, now: Instant) -> Result<(), PlayerError> {
+        if self.restarted && self.params.clock == ClockMode::Realtime && k > self.player.next_tick() {
+            tracing::warn!(k, expected = self.player.next_tick(), "restarted in real time: skipping the ticks missed while down");
+            self.player.skip_to(k);
+        }
+        self.restarted = false;
+        let t = self.player.config().sampling.time(k);
+        let out = self.player.on_tick(k, t)?;
+        let data = OutItem {
+            k: out.stream_k,
+            kind: OutKind::Data { payload_bits: out.payload_bits as u64 },
+            bytes: out.frame.into(),
+            state: Arc::new(out.before_refresh.clone().unwrap_or_else(|| self.player.own_state())),
+        };
+        let frame_len = data.bytes.len() as u64;
+        self.telemetry.own_moved(self.id, &data.state);
+        let refresh = out.refresh.map(|after| {
+            tracing::warn!(k, "sustained saturation: refreshing every decoder at full precision");
+            self.telemetry.own_moved(self.id, &after);
+            self.state_item(out.stream_k + 1, Control::Refresh, after)
+        });
+        self.telemetry.row(k, &self.player, frame_len, now);
+        if self.params.clock == ClockMode::Realtime {
+            // The owner's digests go out before its frames: a frame that reached a neighbour has
+            // its owner's digest in the kernel's buffers even if this process dies right after,
+            // so no check of it is left unverifiable.
+            if let Some(b) = self.telemetry.flush(now, self.done()) {
+                self.out.push_back(Output::Report(ToCoordinator::Batch(Box::new(b))));
+            }
+        }
+        self.out.push_back(Output::Send { to: None, item: data });
+        if let Some(item) = refresh {
+            self.out.push_back(Output::Send { to: None, item });
+        }
+        self.out.push_back(Output::Ticked);
+        Ok(())
+    }
+
+    /// Once the last tick ran, end every link's stream.
+    fn maybe_end(&mut self) {
+        let Some(ticks) = self.finish else { return };
+        let all_ran = match self.params.clock {
+            ClockMode::Lockstep => self.player.next_tick() >= ticks,
+            ClockMode::Realtime => self.due.is_empty(),
+        };
+        if all_ran && !self.ended_links {
+            self.ended_links = true;
+            self.out.push_back(Output::EndLinks);
+        }
+    }
+
+    /// The last telemetry, the final state at the end of the run, and what the core counted.
+    pub fn close(&mut self, now: Instant) -> Closing {
+        let ticks = self.finish.unwrap_or_else(|| self.player.next_tick());
+        self.player.advance_to(self.player.config().sampling.time(ticks));
+        let batch = self.telemetry.flush(now, self.done());
+        let own = self.player.own_digest();
+        let copies = self.player.copy_digests().into_iter().map(|(j, next_k, digest)| (j, CopyDigest { next_k, digest })).collect();
+        Closing {
+            batch,
+            own: CopyDigest { next_k: own.0, digest: own.1 },
+            copies,
+            recv: self.inbound.iter().map(|l| l.stats.clone()).collect(),
+            overruns: self.telemetry.overruns,
+            tick_span_s: self.telemetry.tick_span().as_secs_f64(),
+            ticks_processed: self.telemetry.ticks_processed,
+        }
+    }
+}
+
+/// What the core knows at the end, for the final report.
+pub struct Closing {
+    pub batch: Option<Batch>,
+    pub own: CopyDigest,
+    pub copies: Vec<(PlayerId, CopyDigest)>,
+    /// Receive-side counters per link, in neighbour order.
+    pub recv: Vec<LinkStats>,
+    pub overruns: u64,
+    pub tick_span_s: f64,
+    pub ticks_processed: u64,
+}
+
+/// [0 or early, 1, 2, 3, 4-7, 8-15, 16+] ticks late.
+pub fn lateness_bucket(late: u64) -> usize {
+    match late {
+        0..=3 => late as usize,
+        4..=7 => 4,
+        8..=15 => 5,
+        _ => 6,
+    }
+}

@@ -1,0 +1,296 @@
+//! The control plane: what the coordinator and a player say to each other.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::{ClockMode, Nonce, Tag};
+use crate::core::id::PlayerId;
+use crate::net::wire::Control;
+use crate::player::{PlayerStats, StreamState};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PeerInfo {
+    pub id: PlayerId,
+    pub addr: String,
+}
+
+/// Coordinator -> player.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ToPlayer {
+    Challenge {
+        version: u32,
+        nonce: Nonce,
+    },
+    Welcome(Box<Welcome>),
+    Refused {
+        reason: String,
+    },
+    /// Lockstep: ticks below `until` may run, each once the neighbours' frames of the tick before
+    /// are in.
+    Grant {
+        until: u64,
+    },
+    /// Real time: tick k is due now.
+    Tick {
+        k: u64,
+    },
+    /// The run is over after `ticks` ticks: drain the links, then send the final report.
+    Finish {
+        ticks: u64,
+    },
+    /// Close the link to `peer` now; the dialer reconnects and replays.
+    ResetLink {
+        peer: PlayerId,
+    },
+    /// The transport's fault layer, on the link to `peer`.
+    LinkFault {
+        peer: PlayerId,
+        fault: LinkFault,
+    },
+    /// Report your own x_hat and your copy of player `of`'s, so `of` can be rebuilt.
+    ShareState {
+        of: PlayerId,
+    },
+    /// `peer` restarted and now listens at `addr`.
+    PeerMoved {
+        peer: PlayerId,
+        addr: String,
+    },
+    /// `peer`'s copy of your stream diverged: send it your state at full precision.
+    Repair {
+        peer: PlayerId,
+    },
+}
+
+/// The transport's fault layer on one link; durations are wall time.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum LinkFault {
+    /// Close the link and refuse it for `lasting`, then repair it.
+    Cut { lasting: Duration },
+    /// Hold every outgoing frame for `hold`, during `lasting`.
+    Delay { hold: Duration, lasting: Duration },
+}
+
+/// A restarted player's state, gathered from its neighbours.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recovery {
+    pub own: StreamState,
+    /// (neighbour id, its own stream).
+    pub peers: Vec<(PlayerId, StreamState)>,
+    pub next_tick: u64,
+    pub time: f64,
+}
+
+/// How a run's links and telemetry are set up; the same for every player.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RunParams {
+    pub clock: ClockMode,
+    pub time_scale: f64,
+    /// Send x^i(kT) every this many ticks (errors go every tick).
+    pub telemetry_every: u64,
+    /// Report copy digests at stream positions that are multiples of this.
+    pub audit_every: u64,
+    /// Send telemetry after at most this many ticks.
+    pub batch: u64,
+    /// Items each link keeps for replay after a reconnect.
+    pub history: u32,
+    /// Real time: consecutive saturated messages before a full-precision refresh (0: never).
+    pub refresh_after: u32,
+    /// Stream tags: bytes of truncated MAC, and positions between tags (0 bytes: off).
+    pub tag_bytes: u8,
+    pub tag_every: u32,
+}
+
+impl RunParams {
+    /// `qnash run`'s defaults: telemetry and digests every tick, in batches of 32, 256 items of
+    /// replay history, a real-time refresh after 3 saturated messages, and a 4-byte tag every
+    /// 64 positions (7 bytes every 64 x 24 bits: 3.6% of the paper's payload).
+    pub fn defaults(clock: ClockMode, time_scale: f64) -> Self {
+        Self {
+            clock,
+            time_scale,
+            telemetry_every: 1,
+            audit_every: 1,
+            batch: 32,
+            history: 256,
+            refresh_after: 3,
+            tag_bytes: 4,
+            tag_every: 64,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Welcome {
+    /// The coordinator's proof of the secret, over the player's nonce.
+    pub mac: Tag,
+    pub scenario: String,
+    pub source: String,
+    pub digest: String,
+    pub peers: Vec<PeerInfo>,
+    pub params: RunParams,
+    /// Present when this player restarts after a kill.
+    pub recovery: Option<Recovery>,
+}
+
+/// Player -> coordinator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ToCoordinator {
+    Register {
+        version: u32,
+        id: PlayerId,
+        listen: String,
+        pid: u32,
+        nonce: Nonce,
+        mac: Tag,
+    },
+    Ready {
+        peers: u32,
+    },
+    Batch(Box<Batch>),
+    Final(Box<FinalReport>),
+    Failed {
+        reason: String,
+    },
+    /// Reply to ShareState.
+    StateShare {
+        of: PlayerId,
+        copy: StreamState,
+        own: StreamState,
+    },
+}
+
+/// A digest of one x_hat copy at a stream position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CopyDigest {
+    pub next_k: u64,
+    pub digest: u64,
+}
+
+/// A digest of `owner`'s stream as the reporting player holds it at a position (its own stream
+/// when `owner` is the reporter).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PositionDigest {
+    pub owner: PlayerId,
+    pub at: CopyDigest,
+}
+
+/// Telemetry of one tick, taken right after the player sampled x(kT).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub k: u64,
+    pub error: f64,
+    /// x^i(kT), every `telemetry_every` ticks.
+    pub state: Option<Vec<f64>>,
+    pub saturations: u64,
+    /// Cumulative frame bytes written per link, in neighbour order, before this tick's frame.
+    pub wire_bytes: Vec<u64>,
+    /// Real time only: how late this tick was processed against the player's own schedule, µs.
+    pub lateness_us: Option<i64>,
+}
+
+/// Telemetry since the last batch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Batch {
+    /// Lockstep: every tick below `done` ran and every frame below it was applied. Real time:
+    /// the ticks processed.
+    pub done: u64,
+    pub rows: Vec<Row>,
+    pub digests: Vec<PositionDigest>,
+    /// Cumulative handshake + replay + control bytes per link, in neighbour order.
+    pub overhead_bytes: Vec<u64>,
+}
+
+/// Per directed link i -> peer, from i's side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkReport {
+    pub peer: PlayerId,
+    pub stats: LinkStats,
+}
+
+/// Bytes and counts of control frames, by kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ControlCounts {
+    pub refresh: u64,
+    pub resync: u64,
+    pub repair: u64,
+    pub tag: u64,
+    pub end: u64,
+}
+
+impl ControlCounts {
+    pub fn total(&self) -> u64 {
+        self.refresh + self.resync + self.repair + self.tag + self.end
+    }
+
+    /// The counter of one kind.
+    pub fn of(&mut self, kind: Control) -> &mut u64 {
+        match kind {
+            Control::Refresh => &mut self.refresh,
+            Control::Resync => &mut self.resync,
+            Control::Repair => &mut self.repair,
+            Control::Tag => &mut self.tag,
+            Control::End => &mut self.end,
+        }
+    }
+}
+
+/// A link's counters, send side (i -> peer) and receive side (peer -> i).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LinkStats {
+    pub frames_queued: u64,
+    pub payload_bits: u64,
+    pub steady_frames: u64,
+    pub steady_payload_bits: u64,
+    /// Data frame bytes written the first time.
+    pub wire_frame_bytes: u64,
+    pub frames_replayed: u64,
+    /// Bytes of every item written again after a reconnect.
+    pub replay_bytes: u64,
+    /// Control frames sent, and their bytes, by kind (first sending).
+    pub controls_sent: ControlCounts,
+    pub control_bytes: ControlCounts,
+    pub handshake_bytes: u64,
+    pub connections: u64,
+    /// From the kernel's TCP_INFO, summed over this link's connections.
+    pub tcp_bytes_sent: u64,
+    pub tcp_segs_out: u64,
+    /// Receive side of peer -> i.
+    pub frames_received: u64,
+    pub frames_applied: u64,
+    /// Stream states applied, by kind.
+    pub states_applied: ControlCounts,
+    pub frames_duplicated: u64,
+    pub frames_out_of_order: u64,
+    /// Stream positions a resync jumped past (their frames were superseded, not lost).
+    pub superseded_by_resync: u64,
+    /// The copy's stream position when this process started (0, or where a rebuild put it).
+    pub start_position: u64,
+    pub tags_verified: u64,
+    /// Tags that did not verify: the stream was tampered with, and the link was dropped.
+    pub tampered: u64,
+    /// Frames applied this many ticks after their own tick: [0 or early, 1, 2, 3, 4-7, 8-15, 16+].
+    pub lateness_ticks: [u64; 7],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinalReport {
+    pub id: PlayerId,
+    pub state: Vec<f64>,
+    pub error: f64,
+    pub stats: PlayerStats,
+    pub links: Vec<LinkReport>,
+    pub peak_rss_kb: u64,
+    pub bad_handshakes: u64,
+    pub auth_failures: u64,
+    pub decode_errors: u64,
+    pub telemetry_bytes: u64,
+    pub own: CopyDigest,
+    pub copies: Vec<(PlayerId, CopyDigest)>,
+    /// Real time: ticks that came before the previous tick's work was done.
+    pub overruns: u64,
+    /// Wall seconds between processing the first and the last tick.
+    pub tick_span_s: f64,
+    pub ticks_processed: u64,
+}

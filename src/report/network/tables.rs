@@ -1,0 +1,79 @@
+//! What `qnash run` prints besides the summary, and the bit-rate plot.
+
+use super::{NetFigures, Verdict};
+use crate::net::coordinator::{FaultReport, NetRun};
+use crate::report::plots::{color, write, Panel, Series};
+use crate::report::ReportError;
+use crate::scenario::Setup;
+
+/// The fault table.
+pub fn fault_table(faults: &[FaultReport]) -> String {
+    if faults.is_empty() {
+        return String::new();
+    }
+    let mut s = format!(
+        "{:>12} {:>8} {:>6} {:>18} {:>16} {:>14}\n",
+        "fault", "target", "tick", "window [wall s]", "recovered after", "recovery bits"
+    );
+    for f in faults {
+        let rec = match (f.recovered_after_ticks, f.recovered_after_s) {
+            (Some(t), Some(w)) => format!("{t} ticks, {w:.3} s"),
+            _ => "NOT RECOVERED".into(),
+        };
+        let lost = if f.state_lost { " (state lost)" } else { "" };
+        s += &format!(
+            "{:>12} {:>8} {:>6} {:>8.3} - {:>7.3} {:>16} {:>14}{lost}\n",
+            f.kind,
+            f.target.to_string(),
+            f.at_tick,
+            f.start_s,
+            f.end_s.min(1e9),
+            rec,
+            f.recovery_bits
+        );
+    }
+    s
+}
+
+/// The summary's last line.
+pub fn verdict_line(x: &NetFigures) -> String {
+    let mut s = format!("verdict: {}", x.verdict.as_str());
+    if x.verdict != Verdict::Clean {
+        s += &format!(" ({})", x.verdict_reasons.join("; "));
+    }
+    s
+}
+
+/// Bit rate on the wire per player over time (window of `window` ticks) against the bound: every
+/// link of a player carries the same frames.
+pub fn bitrate_plot(dir: &std::path::Path, setup: &Setup, net: &NetRun, window: usize) -> Result<(), ReportError> {
+    let sampling = setup.sampling();
+    let bound = sampling.bound_bps();
+    let mut series = Vec::new();
+    for (p, rows) in net.rows.iter().enumerate() {
+        let bytes = |k: usize| rows.get(k).and_then(|s| s.as_ref()).and_then(|s| s.wire_bytes.first().copied());
+        // A restarted player counts from zero again: the difference saturates rather than wrap.
+        let pts: Vec<(f64, f64)> = (window..rows.len())
+            .filter_map(|k| {
+                let bits = 8.0 * bytes(k)?.saturating_sub(bytes(k - window)?) as f64;
+                Some((sampling.time(k as u64), sampling.per_second(bits / window as f64)))
+            })
+            .collect();
+        series.push(Series {
+            label: (p == 0).then(|| "wire bit rate, one line per player's links".into()),
+            points: pts,
+            color: color(p),
+            dashed: false,
+            width: 1,
+        });
+    }
+    series.push(Series {
+        label: Some(format!("bound n log2(2L+1)/T = {bound:.1} bit/s")),
+        points: vec![(0.0, bound), (sampling.end(), bound)],
+        color: color(3),
+        dashed: true,
+        width: 2,
+    });
+    let title = format!("Bit rate per edge ({window}-tick window, simulated seconds)");
+    write(dir, "bitrate", &[Panel { title, x_label: "t [s]".into(), y_label: "bit/s".into(), log_y: false, legend_low: true, series }])
+}
