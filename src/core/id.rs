@@ -42,7 +42,9 @@ impl PlayerId {
 
 impl fmt::Display for PlayerId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}", self.number())
+        // Forward to the number's own Display so width and alignment (the edge tables' `{:>5}`)
+        // apply; write! would drop them.
+        fmt::Display::fmt(&self.number(), f)
     }
 }
 
@@ -73,6 +75,7 @@ mod tests {
         assert_eq!(serde_json::to_string(&p).unwrap(), "5");
         assert_eq!(serde_json::from_str::<PlayerId>("5").unwrap(), p);
         assert!(serde_json::from_str::<PlayerId>("0").is_err());
+        assert_eq!(format!("[{p:>3}]"), "[  5]", "tables pad ids");
         let bytes = postcard::to_stdvec(&p).unwrap();
         assert_eq!(postcard::from_bytes::<PlayerId>(&bytes).unwrap(), p);
     }
