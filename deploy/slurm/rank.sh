@@ -4,6 +4,8 @@
 # RUN_DIR must be visible to every node (the coordinator writes its address there).
 # Environment: QNASH (binary, default qnash on PATH), QNASH_SECRET_FILE (hex secret, mode 0600),
 # QNASH_CLOCK (lockstep | realtime, default lockstep), QNASH_TIME_SCALE (real time only),
+# QNASH_PORT_BASE (fixed ports for a firewall: the coordinator on BASE, player r on BASE + r;
+# default 0, an ephemeral port each),
 # and for the address to bind and advertise (see deploy/slurm/README.md), first that is set:
 #   QNASH_LISTEN_HOST  this address, as given;
 #   QNASH_ROUTE_TO     the source address this node uses to reach that address;
@@ -48,16 +50,22 @@ case "$host" in
             exit 2
         fi ;;
 esac
+port=0
+if [ -n "${QNASH_PORT_BASE:-}" ] && [ "$QNASH_PORT_BASE" != 0 ]; then
+    case "$QNASH_PORT_BASE" in *[!0-9]*) echo "rank.sh: QNASH_PORT_BASE=$QNASH_PORT_BASE is not a number" >&2; exit 2 ;; esac
+    port=$((QNASH_PORT_BASE + SLURM_PROCID))
+    [ "$port" -le 65535 ] || { echo "rank.sh: port $port (QNASH_PORT_BASE + rank) is above 65535" >&2; exit 2; }
+fi
 # One line per rank in the job output, so an operator (and the multi-node self-test) can see
 # which node each rank ran on and which address it chose.
-echo "rank.sh: rank $SLURM_PROCID on node ${SLURMD_NODENAME:-?} listens on $host ($how)" >&2
+echo "rank.sh: rank $SLURM_PROCID on node ${SLURMD_NODENAME:-?} listens on $host:$port ($how)" >&2
 
 if [ "$SLURM_PROCID" = 0 ]; then
     exec "$qnash" coordinator "$@" --clock "${QNASH_CLOCK:-lockstep}" \
-        ${QNASH_TIME_SCALE:+--time-scale "$QNASH_TIME_SCALE"} --listen "$host:0" \
+        ${QNASH_TIME_SCALE:+--time-scale "$QNASH_TIME_SCALE"} --listen "$host:$port" \
         --addr-file "$run_dir/coordinator.addr" --out "$run_dir"
 else
     mkdir -p "$run_dir/logs"
-    exec "$qnash" player --coordinator-file "$run_dir/coordinator.addr" --listen "$host:0" \
+    exec "$qnash" player --coordinator-file "$run_dir/coordinator.addr" --listen "$host:$port" \
         --log-file "$run_dir/logs/player-$SLURM_PROCID.log"
 fi
