@@ -192,7 +192,8 @@ say "$nodes nodes idle after $((SECONDS - started)) s"
 # The ranks must find their own namespace's address by themselves: no QNASH_LISTEN_HOST. The
 # lockstep job leaves rank.sh its default, the source address of the route towards srun's node
 # (SLURM_LAUNCH_NODE_IPADDR); the partition job sets QNASH_ROUTE_TO to the controller's bridge
-# address. Inside a node's namespace both give that node's address; check_layout verifies it.
+# address and fixed ports. Inside a node's namespace both give that node's address;
+# check_layout verifies it.
 unset QNASH_LISTEN_HOST QNASH_ROUTE_TO
 export QNASH=$qnash
 # sbatch --wait polls at growing intervals (seconds late here): submit, then poll scontrol.
@@ -226,17 +227,22 @@ job_failed() { # name, what went wrong
 }
 
 # The layout: rank.sh's lines say where each rank ran; run.json says where it listened.
-check_layout() { # run folder, job output
-    python3 - "$1/run.json" "$2" $(for i in $(seq 1 $nodes); do echo "node$i=$(node_ip "$i")"; done) <<'PY'
+check_layout() { # run folder, job output, port base (0: ephemeral ports)
+    python3 - "$1/run.json" "$2" "$3" $(for i in $(seq 1 $nodes); do echo "node$i=$(node_ip "$i")"; done) <<'PY'
 import json, re, sys
 run = json.load(open(sys.argv[1]))
 out = open(sys.argv[2]).read()
-node_ip = dict(a.split("=") for a in sys.argv[3:])
+base = int(sys.argv[3])
+node_ip = dict(a.split("=") for a in sys.argv[4:])
 host = lambda addr: addr.rsplit(":", 1)[0]
-ranks = {int(r): (n, h) for r, n, h in re.findall(r"rank\.sh: rank (\d+) on node (\S+) listens on (\S+)", out)}
+port = lambda addr: int(addr.rsplit(":", 1)[1])
+ranks = {int(r): (n, h) for r, n, h in re.findall(r"rank\.sh: rank (\d+) on node (\S+) listens on (\S+):\d+ ", out)}
 assert len(ranks) == 6, f"expected 6 rank lines in the job output, got {ranks}"
 for r, (n, h) in ranks.items():
     assert node_ip.get(n) == h, f"rank {r} on {n} chose {h}, not its node's address {node_ip.get(n)}"
+if base:
+    got = [port(run["coordinator"])] + [port(p["listen"]) for p in sorted(run["players"], key=lambda p: p["id"])]
+    assert got == [base + r for r in range(6)], f"ports {got}, asked for {base}+rank"
 assert host(run["coordinator"]) == node_ip["node1"] == ranks[0][1], f"coordinator at {run['coordinator']}"
 at = {p["id"]: host(p["listen"]) for p in run["players"]}
 for p in run["players"]:
@@ -258,7 +264,7 @@ id=$(submit lockstep) || die "sbatch refused the lockstep job"
 wait_job "$id" 60 || job_failed lockstep "it did not complete"
 show_job lockstep
 say "lockstep job done after $((SECONDS - started)) s"
-check_layout "$L/lockstep" "$L/lockstep.out" || job_failed lockstep "the layout is not what was asked for"
+check_layout "$L/lockstep" "$L/lockstep.out" 0 || job_failed lockstep "the layout is not what was asked for"
 "$qnash" sim "$scenario" --out "$L/sim" >/dev/null || die "qnash sim failed"
 python3 - "$L/lockstep/summary.json" "$L/sim/summary.json" <<'PY' || die "check 1: the multi-node run is not the simulator's"
 import json, sys
@@ -274,7 +280,9 @@ say "trajectory.csv identical to qnash sim"
 # coordinator is on node 1, so the rule (in node 2's namespace, matching only node 3's address)
 # cuts the player links 1-2, 4-5 and 5-1 and nothing of the control plane.
 scale=10
-id=$(QNASH_CLOCK=realtime QNASH_TIME_SCALE=$scale QNASH_ROUTE_TO=$bridge_ip submit partition) || die "sbatch refused the partition job"
+# Fixed ports (rank.sh's QNASH_PORT_BASE, for firewalls) are safe here: the namespaces are ours.
+port_base=7100
+id=$(QNASH_CLOCK=realtime QNASH_TIME_SCALE=$scale QNASH_ROUTE_TO=$bridge_ip QNASH_PORT_BASE=$port_base submit partition) || die "sbatch refused the partition job"
 until=$((SECONDS + 30))
 while [ ! -s "$L/partition/run.json" ]; do
     [ $SECONDS -lt $until ] || job_failed partition "no run.json (all players ready) within 30 s"
@@ -302,7 +310,7 @@ nsenter --net="/run/netns/$cut_ns" nft delete table inet qnash_cut
 say "repaired node2 <-> node3 after $((($(date +%s%N) - cut_at) / 1000000)) ms; the rule dropped $dropped packets"
 wait_job "$id" 60 || job_failed partition "it did not complete after the partition"
 show_job partition
-check_layout "$L/partition" "$L/partition.out" || job_failed partition "the layout is not what was asked for"
+check_layout "$L/partition" "$L/partition.out" "$port_base" || job_failed partition "the layout is not what was asked for"
 python3 - "$L/partition/summary.json" "$L/partition/run.json" "$(node_ip 2)" "$(node_ip 3)" <<'PY' || die "check 2: the partition was not recovered"
 import json, sys
 s = json.load(open(sys.argv[1]))
@@ -335,11 +343,22 @@ multi, local = (json.load(open(p)) for p in sys.argv[1:3])
 key = lambda s: {(e["from"], e["to"]): e for e in s["per_edge"]}
 m, l = key(multi), key(local)
 assert m.keys() == l.keys() and len(m) == 10, (sorted(m), sorted(l))
-# tcp_bytes_sent is TCP_INFO's count of bytes handed to the network, so it is the frames plus the
-# handshake, exact in lockstep; only a retransmission (none expected on a veth) could add to it.
-fields = ["messages", "payload_bits", "payload_bps", "wire_bytes", "wire_bps", "tcp_bytes_sent", "overhead_bits"]
+fields = ["messages", "payload_bits", "payload_bps", "wire_bytes", "wire_bps", "overhead_bits"]
 diff = [(k, f, m[k][f], l[k][f]) for k in sorted(m) for f in fields if m[k][f] != l[k][f]]
 assert not diff, f"multi-node figures differ from one machine: {diff}"
+# tcp_bytes_sent is TCP_INFO's bytes_sent: every byte handed to the network, the frames plus the
+# handshake (overhead_bits / 8) and also every retransmitted byte. The first part must be equal;
+# a retransmission (a tail-loss probe when an ACK is late on a loaded machine; seen on loopback
+# too) adds a few bytes to one run and not the other, so allow RETRANS_MAX bytes an edge.
+RETRANS_MAX = 32  # about 10 frames of 3 bytes out of 400, 2.4 % of an edge's 1346 bytes
+def retrans(e):
+    extra = e["tcp_bytes_sent"] - e["wire_bytes"] - e["overhead_bits"] // 8
+    assert 0 <= extra <= RETRANS_MAX, f"edge {e['from']}->{e['to']}: tcp_bytes_sent {e['tcp_bytes_sent']} is not wire + handshake + <= {RETRANS_MAX}"
+    return extra
+exact = sum(m[k]["tcp_bytes_sent"] == l[k]["tcp_bytes_sent"] for k in m)
+rm, rl = sum(retrans(e) for e in m.values()), sum(retrans(e) for e in l.values())
 print(f"multinode: per-edge {', '.join(fields)} equal a single-machine qnash run on all {len(m)} directed edges")
+print(f"multinode: tcp_bytes_sent equal on {exact} of {len(m)} edges; retransmitted bytes "
+      f"(tcp_bytes_sent - wire - handshake, at most {RETRANS_MAX} an edge) multi-node {rm}, one machine {rl}")
 PY
 say "passed in $((SECONDS - started)) s"
