@@ -36,7 +36,7 @@ fn stdout_of(args: &[&str]) -> String {
 #[test]
 fn slurm_selftest_runs_the_paper_scenario_through_srun() {
     if let Some(m) = missing(&["slurmctld", "slurmd", "munged"]) {
-        eprintln!("SKIP slurm selftest: needs {m} (root, apt-get install slurm-wlm munge)");
+        eprintln!("SKIP slurm selftest: needs {m} (it runs as root with slurm-wlm and munge installed)");
         return;
     }
     let (ok, text) = script("selftest.sh");
@@ -47,7 +47,7 @@ fn slurm_selftest_runs_the_paper_scenario_through_srun() {
 #[test]
 fn slurm_multinode_selftest_spreads_the_ring_over_three_namespaced_nodes() {
     if let Some(m) = missing(&["slurmctld", "slurmd", "munged", "ip", "nft", "nsenter"]) {
-        eprintln!("SKIP slurm multi-node selftest: needs {m} (root, apt-get install slurm-wlm munge iproute2 nftables)");
+        eprintln!("SKIP slurm multi-node selftest: needs {m} (it runs as root with slurm-wlm, munge, iproute2 and nftables installed)");
         return;
     }
     let (ok, text) = script("multinode-selftest.sh");
