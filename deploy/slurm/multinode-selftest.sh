@@ -3,6 +3,7 @@
 # each in its own network namespace with its own address on a bridge made for this run. It runs
 # the paper scenario through sbatch/srun with the coordinator on node 1 and the players spread
 # cyclically, so that ring neighbours sit on different nodes, and checks:
+#   0. every rank listened on its own node's address (run.json), no two neighbours on one node;
 #   1. the lockstep run equals `qnash sim` bit for bit (final_states, trajectory.csv);
 #   2. a real-time run survives an nft drop rule between two nodes with nothing lost;
 #   3. every directed edge's payload and wire figures equal a single-machine `qnash run`.
