@@ -344,16 +344,16 @@ multi, local = (json.load(open(p)) for p in sys.argv[1:3])
 key = lambda s: {(e["from"], e["to"]): e for e in s["per_edge"]}
 m, l = key(multi), key(local)
 assert m.keys() == l.keys() and len(m) == 10, (sorted(m), sorted(l))
-fields = ["messages", "payload_bits", "payload_bps", "wire_bytes", "wire_bps", "overhead_bits"]
+fields = ["messages", "payload_bits", "payload_bps", "wire_bytes", "wire_bps", "overhead_bits", "auth_bits"]
 diff = [(k, f, m[k][f], l[k][f]) for k in sorted(m) for f in fields if m[k][f] != l[k][f]]
 assert not diff, f"multi-node figures differ from one machine: {diff}"
 # tcp_bytes_sent is TCP_INFO's bytes_sent: every byte handed to the network, the frames plus the
-# handshake (overhead_bits / 8) and also every retransmitted byte. The first part must be equal;
+# handshake and control frames ((overhead_bits + auth_bits) / 8) and also every retransmitted byte. The first part must be equal;
 # a retransmission (a tail-loss probe when an ACK is late on a loaded machine; seen on loopback
 # too) adds a few bytes to one run and not the other, so allow RETRANS_MAX bytes an edge.
 RETRANS_MAX = 32  # about 10 frames of 3 bytes out of 400, 2.4 % of an edge's 1346 bytes
 def retrans(e):
-    extra = e["tcp_bytes_sent"] - e["wire_bytes"] - e["overhead_bits"] // 8
+    extra = e["tcp_bytes_sent"] - e["wire_bytes"] - (e["overhead_bits"] + e["auth_bits"]) // 8
     assert 0 <= extra <= RETRANS_MAX, f"edge {e['from']}->{e['to']}: tcp_bytes_sent {e['tcp_bytes_sent']} is not wire + handshake + <= {RETRANS_MAX}"
     return extra
 exact = sum(m[k]["tcp_bytes_sent"] == l[k]["tcp_bytes_sent"] for k in m)
