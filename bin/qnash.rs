@@ -133,6 +133,10 @@ enum BenchCmd {
         players: Vec<usize>,
         #[arg(long, default_value_t = 2000)]
         ticks: u64,
+        /// realtime: find the highest time-scale at which the paper scenario holds its clock and
+        /// converges to 1e-4, next to its lockstep ticks/s.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        clock: ClockMode,
         /// Where the generated scenarios and run outputs go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -330,7 +334,16 @@ fn main() -> anyhow::Result<()> {
             let j = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks));
             println!("sleep loop, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
         }
-        Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json } } => {
+        Cmd::Bench { which: BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } } => {
+            let dir = qnash::bench::bench_dir(out)?;
+            let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir)).context("qnash bench net --clock realtime")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", qnash::bench::realtime::table(&r));
+            }
+        }
+        Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json, .. } } => {
             let dir = qnash::bench::bench_dir(out)?;
             let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
             if json {

@@ -28,6 +28,8 @@ pub enum AppError {
     Ne(#[from] NeError),
     #[error(transparent)]
     Launch(#[from] LaunchError),
+    #[error("the run's verdict is {verdict}: {reasons} (outputs in {out})")]
+    Verdict { verdict: &'static str, reasons: String, out: String },
     #[error("{0}")]
     Usage(String),
 }
@@ -101,7 +103,17 @@ pub fn net_outputs(l: &Launched) -> Result<Summary, AppError> {
     Ok(summary)
 }
 
-/// The lines `qnash run` prints under the summary.
+/// The warning a real-time run that did not hold its clock starts with.
+pub fn pace_warning(x: &NetFigures) -> Option<String> {
+    let p = x.pace.as_ref().filter(|p| !p.held)?;
+    let overruns: u64 = p.overruns.iter().map(|o| o.1).sum();
+    Some(format!(
+        "WARNING: the clock was not held: requested {:.0} ticks/s, achieved {:.0} ticks/s, {overruns} overruns (ticks due before the previous tick's work was done)",
+        p.requested_ticks_per_s, p.achieved_ticks_per_s
+    ))
+}
+
+/// The lines `qnash run` prints under the summary; the verdict is the last.
 pub fn net_human(x: &NetFigures) -> String {
     let clock = x.clock.as_str();
     let mut s = format!(
@@ -111,18 +123,49 @@ pub fn net_human(x: &NetFigures) -> String {
     if let Some(j) = &x.tick_jitter {
         s += &format!("  tick jitter p50 {} ms, p99 {} ms, max {} ms; late messages {}\n", j.p50_ms, j.p99_ms, j.max_ms, x.late_messages);
     }
+    if let Some(p) = &x.pace {
+        let overruns: u64 = p.overruns.iter().map(|o| o.1).sum();
+        s += &format!(
+            "  pace: requested {:.0} ticks/s, achieved {:.0} ticks/s, overruns {overruns}; frames late by 0/1/2/3/4-7/8-15/16+ ticks: {:?}\n",
+            p.requested_ticks_per_s, p.achieved_ticks_per_s, x.lateness_ticks
+        );
+    }
     s += &network::table(&x.per_edge);
     s += &network::fault_table(&x.faults);
-    s += &format!("  decoder agreement {}, lost {}, duplicated {}\n", x.decoder_agreement, x.messages_lost, x.messages_duplicated);
-    s
+    s += &format!(
+        "  decoder agreement {}, lost {}, duplicated {}, superseded {}, reconnects {}, resyncs {}, refreshes {}, repairs {}\n",
+        x.decoder_agreement,
+        x.messages_lost,
+        x.messages_duplicated,
+        x.messages_superseded,
+        x.reconnects,
+        x.resyncs,
+        x.refreshes,
+        x.repairs.len()
+    );
+    s += &network::verdict_line(x);
+    s + "\n"
 }
 
 fn print_net(summary: &Summary, out: &Path) {
+    if let Some(w) = summary.net.as_ref().and_then(pace_warning) {
+        println!("{w}");
+    }
     println!("{}", summary.human());
+    println!("wrote {}", out.display());
     if let Some(x) = &summary.net {
         print!("{}", net_human(x));
     }
-    println!("wrote {}", out.display());
+}
+
+/// A verdict scripts and CI can rely on: diverged and incomplete runs fail (after writing).
+fn checked(summary: Summary, out: &Path) -> Result<Summary, AppError> {
+    match &summary.net {
+        Some(x) if !x.verdict.ok() => {
+            Err(AppError::Verdict { verdict: x.verdict.as_str(), reasons: x.verdict_reasons.join("; "), out: out.display().to_string() })
+        }
+        _ => Ok(summary),
+    }
 }
 
 /// `qnash run`.
@@ -133,7 +176,7 @@ pub async fn run(o: RunOptions) -> Result<Summary, AppError> {
     if print {
         print_net(&summary, &l.out);
     }
-    Ok(summary)
+    checked(summary, &l.out)
 }
 
 /// `qnash coordinator`.
@@ -141,7 +184,7 @@ pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, AppError> {
     let l = launch::coordinate(o).await?;
     let summary = net_outputs(&l)?;
     print_net(&summary, &l.out);
-    Ok(summary)
+    checked(summary, &l.out)
 }
 
 /// `qnash ne`.

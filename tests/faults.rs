@@ -27,6 +27,9 @@ fn survived(s: &Value, kinds: &[&str]) {
     assert!(s["audit"]["first_divergence"].is_null());
     assert_eq!(s["messages_lost"], 0);
     assert_eq!(s["messages_duplicated"], 0);
+    // Every position of every stream is accounted for: sent = applied + refreshed + superseded + lost.
+    assert_eq!(s["accounts_close"], true, "{}", s["per_edge"]);
+    assert!(s["verdict"] == "clean" || s["verdict"] == "repaired", "verdict {} {}", s["verdict"], s["verdict_reasons"]);
     let faults = s["faults"].as_array().unwrap();
     assert_eq!(faults.len(), kinds.len());
     for (f, k) in faults.iter().zip(kinds) {

@@ -115,6 +115,35 @@ fn realtime_meets_the_bound_and_reports_jitter() {
     assert_eq!(r["messages_lost"], 0);
 }
 
+#[test]
+fn realtime_at_any_speed_is_late_never_lost() {
+    let d = tmpdir("net-realtime-speeds");
+    // From a tenth of the wall clock to a clock far faster than this machine can hold.
+    for ts in ["10", "100", "200", "1000"] {
+        let r = net(&d.join(ts), &["--clock", "realtime", "--time-scale", ts]);
+        let why = format!("time-scale {ts}: {}", r["verdict_reasons"]);
+        assert_eq!(r["reconnects"], 0, "{why}");
+        assert_eq!(r["resyncs"], 0, "{why}");
+        assert_eq!(r["messages_lost"], 0, "{why}");
+        assert_eq!(r["messages_duplicated"], 0, "{why}");
+        assert_eq!(r["decoder_agreement"], 1.0, "{why}: {}", r["audit"]);
+        assert_eq!(r["audit"]["unverifiable"], 0, "{why}");
+        assert_eq!(r["accounts_close"], true, "{why}");
+        assert_eq!(r["verdict"], "clean", "{why}");
+        assert!(r["per_edge"].as_array().unwrap().iter().all(|e| e["out_of_order"] == 0), "frames applied in stream order");
+        let pace = &r["pace"];
+        assert!(pace["overruns"].as_array().unwrap().len() == 5 && pace["achieved_ticks_per_s"].is_number(), "{pace}");
+        assert_eq!(r["lateness_ticks"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum::<u64>(), r["messages_applied"]);
+        // A refresh is an in-band control frame now: it costs its bits, never a handshake.
+        if r["refreshes"].as_u64().unwrap() > 0 {
+            assert!(r["overhead_bits"]["refresh"].as_u64().unwrap() > 0, "{why}");
+        }
+        if pace["held"] == true {
+            assert!(r["final_error"].as_f64().unwrap() <= 1e-4, "{why}: held the clock but final error {}", r["final_error"]);
+        }
+    }
+}
+
 /// Starts `qnash run` in the background and waits for its run.json.
 #[allow(clippy::zombie_processes)] // the child is returned, and every caller waits on it
 fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {

@@ -217,10 +217,13 @@ fn pace(setup: &Setup, net: &NetRun) -> Pace {
         .map(|f| if f.tick_span_s > 0.0 { (f.ticks_processed.saturating_sub(1)) as f64 / f.tick_span_s } else { f64::INFINITY })
         .fold(f64::INFINITY, f64::min);
     let achieved = if achieved.is_finite() { achieved } else { requested };
+    // Held: the players ran the ticks at the rate asked, and (nearly) never had a tick come
+    // before the previous one's work was done.
+    let worst_overruns = net.finals.iter().map(|f| f.overruns as f64 / f.ticks_processed.max(1) as f64).fold(0.0, f64::max);
     Pace {
         requested_ticks_per_s: requested,
         achieved_ticks_per_s: achieved,
-        held: achieved >= 0.95 * requested,
+        held: achieved >= 0.95 * requested && worst_overruns <= 0.05,
         achieved_period_s: net.achieved_period_s,
         overruns: net.finals.iter().map(|f| (f.id, f.overruns)).collect(),
     }

@@ -1,5 +1,8 @@
 //! `qnash bench net`: lockstep ticks per second of N player processes against the in-process
-//! simulation of the same scenario, in one run, with start-up time and per-player peak RSS.
+//! simulation of the same scenario, in one run, with start-up time and per-player peak RSS;
+//! `realtime` finds the highest real-time rate that holds; `clock` is the bare timer's floor.
+
+pub mod realtime;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
