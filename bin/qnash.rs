@@ -120,7 +120,10 @@ struct NetFlags {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// Wake-up lateness of a bare sleep loop: the machine's floor under real-time tick jitter.
+    /// One process of the TCP floor (started by `qnash bench net`).
+    #[command(hide = true)]
+    FloorNode { args: Vec<String> },
+    /// Wake-up lateness of tokio's sleep, the timerfd deadline and a bare clock_nanosleep loop.
     Clock {
         #[arg(long, default_value_t = 10.0)]
         period_ms: f64,
@@ -324,15 +327,20 @@ fn main() -> anyhow::Result<()> {
             let coordinator =
                 rt.block_on(node::coordinator_address(coordinator, coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
             let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: timeouts::COORDINATOR_CONNECT, checkpoint };
-            if let Err(e) = rt.block_on(node::run(args)) {
+            if let Err(e) = rt.block_on(tokio::task::LocalSet::new().run_until(node::run(args))) {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");
             }
         }
+        Cmd::Bench { which: BenchCmd::FloorNode { args } } => {
+            qnash::bench::floor::node(&qnash::bench::floor::FloorNode::parse(&args).map_err(anyhow::Error::msg)?)?;
+        }
         Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
             anyhow::ensure!(period_ms > 0.0 && period_ms.is_finite(), "--period-ms must be > 0");
-            let j = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks));
-            println!("sleep loop, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
+            let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
+            for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
+                println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
+            }
         }
         Cmd::Bench { which: BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } } => {
             let dir = qnash::bench::bench_dir(out)?;

@@ -10,7 +10,7 @@
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
-//! - [`timeouts`]: every bound on a wait, by name.
+//! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision.
 
 pub mod audit;
 pub mod coordinator;
@@ -21,6 +21,7 @@ pub mod netns;
 pub mod node;
 pub mod proto;
 pub mod timeouts;
+pub mod timer;
 pub mod transport;
 pub mod wire;
 

@@ -150,6 +150,12 @@ impl Writer {
         Ok(())
     }
 
+    /// The same socket, for writers that take turns on one thread without waiting on each
+    /// other: every write is non-blocking.
+    pub fn shared(self) -> SharedWriter {
+        SharedWriter { written: std::cell::Cell::new(self.written), wr: self.wr }
+    }
+
     pub fn bytes_written(&self) -> u64 {
         self.written
     }
@@ -160,15 +166,65 @@ impl Writer {
 
     /// TCP_INFO's bytes_sent and segs_out for this connection (Linux).
     pub fn tcp_counters(&self) -> Option<TcpCounters> {
-        let fd = self.wr.as_ref().as_raw_fd();
-        // SAFETY: tcp_info is plain old data; getsockopt writes at most `len` bytes into it and
-        // the fd stays open for the duration of the call because `self` owns the stream.
-        unsafe {
-            let mut info: libc::tcp_info = std::mem::zeroed();
-            let mut len = std::mem::size_of::<libc::tcp_info>() as libc::socklen_t;
-            let rc = libc::getsockopt(fd, libc::IPPROTO_TCP, libc::TCP_INFO, &mut info as *mut _ as *mut libc::c_void, &mut len);
-            (rc == 0).then_some(TcpCounters { bytes_sent: info.tcpi_bytes_sent, segs_out: info.tcpi_segs_out as u64 })
+        tcp_info(self.wr.as_ref().as_raw_fd())
+    }
+}
+
+/// A connection's write half shared on one thread (`Rc`): non-blocking writes by whoever has
+/// bytes, and a wait for room by whoever holds a backlog.
+pub struct SharedWriter {
+    wr: OwnedWriteHalf,
+    written: std::cell::Cell<u64>,
+}
+
+impl SharedWriter {
+    /// Writes what the socket takes now: the bytes written (fewer than given, or 0, when full).
+    pub fn try_raw(&self, bytes: &[u8]) -> Result<usize, TransportError> {
+        match self.wr.try_write(bytes) {
+            Ok(n) => {
+                self.written.set(self.written.get() + n as u64);
+                Ok(n)
+            }
+            Err(e) if e.kind() == io::ErrorKind::WouldBlock => Ok(0),
+            Err(e) => Err(e.into()),
         }
+    }
+
+    /// Waits until the socket can take bytes again.
+    pub async fn writable(&self) -> Result<(), TransportError> {
+        Ok(self.wr.writable().await?)
+    }
+
+    /// Writes all of `bytes`, waiting for room as needed.
+    pub async fn write_all(&self, mut bytes: &[u8]) -> Result<(), TransportError> {
+        while !bytes.is_empty() {
+            let n = self.try_raw(bytes)?;
+            bytes = &bytes[n..];
+            if !bytes.is_empty() {
+                self.writable().await?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn bytes_written(&self) -> u64 {
+        self.written.get()
+    }
+
+    pub fn tcp_counters(&self) -> Option<TcpCounters> {
+        tcp_info(self.wr.as_ref().as_raw_fd())
+    }
+}
+
+/// TCP_INFO's bytes_sent and segs_out for a socket (Linux).
+fn tcp_info(fd: std::os::fd::RawFd) -> Option<TcpCounters> {
+    // SAFETY: tcp_info is plain old data; getsockopt writes at most `len` bytes into it and the
+    // fd stays open for the duration of the call because the caller owns the stream.
+    unsafe {
+        let mut info: libc::tcp_info = std::mem::zeroed();
+        let mut len = std::mem::size_of::<libc::tcp_info>() as libc::socklen_t;
+        let rc = libc::getsockopt(fd, libc::IPPROTO_TCP, libc::TCP_INFO, &mut info as *mut _ as *mut libc::c_void, &mut len);
+        (rc == 0).then_some(TcpCounters { bytes_sent: info.tcpi_bytes_sent, segs_out: info.tcpi_segs_out as u64 })
     }
 }
 

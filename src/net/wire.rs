@@ -268,14 +268,16 @@ impl Wire {
 pub struct StreamReader {
     wire: Wire,
     k: u64,
+    /// Bytes read, of which the first `start` are consumed (compacted only when it pays).
     buf: Vec<u8>,
+    start: usize,
 }
 
 impl StreamReader {
     /// A reader for a stream whose next item is at position `k`.
     pub fn new(wire: Wire, k: u64) -> Self {
-        let cap = wire.max_item();
-        Self { wire, k, buf: Vec::with_capacity(cap) }
+        let cap = 2 * wire.max_item();
+        Self { wire, k, buf: Vec::with_capacity(cap), start: 0 }
     }
 
     pub fn position(&self) -> u64 {
@@ -284,10 +286,17 @@ impl StreamReader {
 
     /// How many more bytes it may take now: reads never grow the buffer past one item.
     pub fn room(&self) -> usize {
-        self.wire.max_item().saturating_sub(self.buf.len()).max(1)
+        self.wire.max_item().saturating_sub(self.buf.len() - self.start).max(1)
     }
 
     pub fn push(&mut self, bytes: &[u8]) {
+        if self.start > 0 && self.start == self.buf.len() {
+            self.buf.clear();
+            self.start = 0;
+        } else if self.start > self.wire.max_item() {
+            self.buf.drain(..self.start);
+            self.start = 0;
+        }
         self.buf.extend_from_slice(bytes);
     }
 
@@ -296,22 +305,23 @@ impl StreamReader {
     pub fn next(&mut self, mut covered: impl FnMut(&[u8])) -> Result<Option<Item>, WireError> {
         let k = self.k;
         let len = self.wire.frame_len(k);
-        if self.buf.len() < len {
+        let buf = &self.buf[self.start..];
+        if buf.len() < len {
             return Ok(None);
         }
-        let (item, used) = match self.wire.classify(k, &self.buf) {
+        let (item, used) = match self.wire.classify(k, buf) {
             Err(WireError::Truncated { .. }) => return Ok(None),
             Err(e) => return Err(e),
             Ok(None) => {
                 self.k += 1;
-                (Item::Data { k, bytes: self.buf[..len].to_vec() }, len)
+                (Item::Data { k, bytes: buf[..len].to_vec() }, len)
             }
             Ok(Some((kind, header))) => {
                 let need = header + self.wire.body_len(kind);
-                if self.buf.len() < need {
+                if buf.len() < need {
                     return Ok(None);
                 }
-                let body = &self.buf[header..need];
+                let body = &buf[header..need];
                 let item = match kind {
                     Control::Tag => Item::Tag { k, tag: body.to_vec() },
                     Control::End => Item::End { k },
@@ -325,18 +335,24 @@ impl StreamReader {
             }
         };
         if !matches!(item, Item::Tag { .. } | Item::End { .. }) {
-            covered(&self.buf[..used]);
+            covered(&buf[..used]);
         }
-        self.buf.drain(..used);
+        self.start += used;
         Ok(Some(item))
+    }
+
+    /// Bytes held that are not a whole item yet.
+    pub fn pending(&self) -> usize {
+        self.buf.len() - self.start
     }
 
     /// At the end of the stream: a partial item left over is a truncation.
     pub fn finish(&self) -> Result<(), WireError> {
-        if self.buf.is_empty() {
+        let got = self.pending();
+        if got == 0 {
             Ok(())
         } else {
-            Err(WireError::Truncated { k: self.k, need: self.wire.frame_len(self.k).max(self.buf.len() + 1), got: self.buf.len() })
+            Err(WireError::Truncated { k: self.k, need: self.wire.frame_len(self.k).max(got + 1), got })
         }
     }
 }

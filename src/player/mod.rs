@@ -14,7 +14,7 @@ use crate::core::quantizer::{Decoder, Encoder, Schedule};
 use crate::core::sampling::Sampling;
 
 mod recovery;
-pub use recovery::{xhat_digest, Rebuild, StreamState};
+pub use recovery::{state_digest, xhat_digest, Rebuild, StreamState};
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum PlayerError {

@@ -30,17 +30,26 @@ pub struct Rebuild {
     pub time: f64,
 }
 
-/// A 64-bit digest of a stream state: SHA-256 of the position, the epoch and the f64 bits.
-pub fn xhat_digest(s: &StreamState) -> u64 {
-    use sha2::{Digest, Sha256};
-    let mut h = Sha256::new();
-    h.update(s.next_k.to_le_bytes());
-    h.update(s.epoch.k0.to_le_bytes());
-    h.update(s.epoch.scale.to_bits().to_le_bytes());
-    for v in &s.xhat {
-        h.update(v.to_bits().to_le_bytes());
+/// A 64-bit digest of a stream state: its position, epoch and every f64's bits, each word
+/// folded in by xor and a multiply by an odd constant (a bijection, so two states that differ
+/// in one word always differ in the digest), then mixed. The audit needs to see accidental
+/// divergence cheaply at every position; it is not a MAC (the links' tags are).
+pub fn state_digest(next_k: u64, epoch: &Epoch, xhat: &[f64]) -> u64 {
+    const P: u64 = 0x0000_0100_0000_01b3; // the 64-bit FNV prime
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let words = [next_k, epoch.k0, epoch.scale.to_bits()].into_iter().chain(xhat.iter().map(|v| v.to_bits()));
+    for w in words {
+        h = (h ^ w).wrapping_mul(P);
     }
-    u64::from_le_bytes(h.finalize()[..8].try_into().expect("8 bytes"))
+    // SplitMix64's finaliser: every input bit reaches every output bit.
+    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^ (h >> 31)
+}
+
+/// [`state_digest`] of a stream state.
+pub fn xhat_digest(s: &StreamState) -> u64 {
+    state_digest(s.next_k, &s.epoch, &s.xhat)
 }
 
 impl Player {
@@ -144,6 +153,21 @@ impl Player {
     pub fn own_digest(&self) -> (u64, u64) {
         let s = self.own_state();
         (s.next_k, xhat_digest(&s))
+    }
+
+    /// This player's copy of `j`'s stream: its position, and its digest computed only when
+    /// `want(position)` says so (no state is cloned).
+    pub fn peer_digest(&self, j: PlayerId, want: impl Fn(u64) -> bool) -> Option<(u64, Option<u64>)> {
+        let p = &self.peers[self.peer_index(j)?];
+        let k = p.next_k();
+        if !want(k) {
+            return Some((k, None));
+        }
+        let epoch = match (p, &self.cfg.codec) {
+            (PeerCopy::Quantized(d), LinkCodec::Quantized { schedule, .. }) => d.epoch(schedule),
+            _ => self.origin(),
+        };
+        Some((k, Some(state_digest(k, &epoch, p.xhat()))))
     }
 
     /// Digests of every neighbour copy: (neighbour, next k, digest).

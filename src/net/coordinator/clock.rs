@@ -2,6 +2,8 @@
 //! while a player is down; real time releases tick k at start + k T / time-scale, stretched
 //! only when --max-lag asks.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::time::Instant;
@@ -68,6 +70,9 @@ impl Coord<'_> {
         let wall_period = Duration::from_secs_f64(self.sc().period / self.cfg.params.time_scale);
         let mut start = Instant::now();
         let first = start;
+        // The OS floor, measured beside the ticks on this same machine and load.
+        let stop = Arc::new(AtomicBool::new(false));
+        let floor = crate::net::timer::os_floor(wall_period, stop.clone(), ticks as usize);
         for k in 0..ticks {
             self.next_tick = k;
             if let Some(lag) = self.cfg.max_lag {
@@ -90,6 +95,8 @@ impl Coord<'_> {
         }
         self.next_tick = ticks;
         self.achieved_period_s = Some(first.elapsed().as_secs_f64() / ticks.max(1) as f64);
+        stop.store(true, Ordering::Relaxed);
+        self.telemetry.clock_floor_us = floor.join().unwrap_or_default();
         // Let the last period run out, and any restarted player come back, before the end.
         self.wait_until(start + wall_period.mul_f64(ticks as f64)).await?;
         let deadline = Instant::now() + timeouts::REJOIN_AT_END;
@@ -100,10 +107,12 @@ impl Coord<'_> {
         Ok(())
     }
 
+    /// Serves events until `due`, which the timerfd meets to the OS's precision.
     pub(super) async fn wait_until(&mut self, due: Instant) -> Result<(), CoordError> {
+        let timer = self.timer.clone();
         loop {
             tokio::select! {
-                _ = tokio::time::sleep_until(due) => return Ok(()),
+                r = timer.sleep_until(due) => return r.map_err(CoordError::Io),
                 ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
             }
         }

@@ -67,6 +67,7 @@ pub(super) struct Coord<'a> {
     /// Copies (holder, owner) with a repair ordered and no agreeing check since.
     repairing: Vec<(PlayerId, PlayerId)>,
     pub(super) achieved_period_s: Option<f64>,
+    pub(super) timer: std::rc::Rc<crate::net::timer::Deadline>,
 }
 
 impl<'a> Coord<'a> {
@@ -98,6 +99,7 @@ impl<'a> Coord<'a> {
             refused,
             repairing: Vec::new(),
             achieved_period_s: None,
+            timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
         }
     }
 
@@ -459,6 +461,7 @@ impl<'a> Coord<'a> {
             rows: t.rows,
             lateness_us: t.lateness_us,
             coordinator_lateness_us: t.coordinator_lateness_us,
+            clock_floor_us: t.clock_floor_us,
             refused_registrations,
             startup_seconds,
             tick_wall_seconds,

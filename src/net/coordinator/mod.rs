@@ -99,6 +99,7 @@ pub struct NetRun {
     pub rows: Vec<Vec<Option<Row>>>,
     pub lateness_us: Vec<i64>,
     pub coordinator_lateness_us: Vec<i64>,
+    pub clock_floor_us: Vec<i64>,
     pub refused_registrations: u64,
     pub startup_seconds: f64,
     pub tick_wall_seconds: f64,

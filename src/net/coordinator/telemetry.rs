@@ -26,6 +26,8 @@ pub(super) struct Telemetry {
     pub(super) rows: Vec<Vec<Option<Row>>>,
     pub(super) lateness_us: Vec<i64>,
     pub(super) coordinator_lateness_us: Vec<i64>,
+    /// The OS floor measured during the ticks: a bare clock_nanosleep loop's lateness.
+    pub(super) clock_floor_us: Vec<i64>,
     /// Wall seconds since the run began at which each tick was done (lockstep) or released.
     pub(super) tick_wall: Vec<f64>,
     /// Each player's progress, and its latest cumulative overhead bytes per link.
@@ -46,6 +48,7 @@ impl Telemetry {
             rows: vec![vec![None; ticks as usize]; players],
             lateness_us: Vec::new(),
             coordinator_lateness_us: Vec::new(),
+            clock_floor_us: Vec::new(),
             tick_wall: Vec::new(),
             done: vec![0; players],
             overhead: (0..players).map(|i| vec![0; graph.degree(i)]).collect(),
@@ -115,7 +118,7 @@ impl Telemetry {
         let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v.get(k as usize).and_then(Option::as_ref)).collect();
         let row = row?;
         let errors: Vec<f64> = row.iter().map(|s| s.error).collect();
-        let bits: u64 = row.iter().flat_map(|s| s.wire_bytes.iter()).sum();
+        let bits: u64 = row.iter().map(|s| s.frame_bytes).sum();
         Some((total_error(&errors), bits as f64 * 8.0 / sampling.time(k + 1)))
     }
 

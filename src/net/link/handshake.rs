@@ -9,7 +9,8 @@ use std::sync::Arc;
 
 use tokio::sync::mpsc;
 
-use super::{Conn, Link, Refusals};
+use super::stream::Conn;
+use super::{Host, Link, Refusals};
 use crate::core::id::PlayerId;
 use crate::net::proto::{LinkMsg, LinkSession, Nonce, Refusal, Resume, PROTOCOL_VERSION};
 use crate::net::transport::{self, Listener, Reader, Writer};
@@ -120,7 +121,7 @@ async fn authenticate(
     }
 }
 
-impl Link {
+impl<H: Host + 'static> Link<H> {
     fn auth_failed(&self) -> String {
         self.refusals.auth_failures.fetch_add(1, Ordering::Relaxed);
         format!("player {} failed HMAC authentication", self.spec.peer)

@@ -2,28 +2,31 @@
 //! whole handshake), agree on where each side resumes, replay what the peer missed (or resync it
 //! at full precision), then stream items both ways: data frames, in-band controls, and tags
 //! that prove the stream was not changed on the way. A link closes only when its socket fails,
-//! a tag fails, or a fault cuts it; then it starts over. `outbox` is the replay decision,
-//! `handshake` the authentication on both sides, `stream` the connected phase.
+//! a tag fails, or a fault cuts it; then it starts over.
+//!
+//! The node and its links share one thread. Sending is synchronous ([`SendSide`], a
+//! non-blocking write straight from the node); receiving hands each item to the node's
+//! [`Host::deliver`] from the link's task. No channel sits between a frame and the socket.
+//! `outbox` is the replay decision, `handshake` the authentication, `stream` the connected phase.
 
 mod handshake;
 mod outbox;
+mod send;
 mod stream;
 
-pub use handshake::{accept_loop, Route};
+pub use handshake::{accept_loop, Accepted, Route};
+pub use send::SendSide;
 
-use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::sync::atomic::AtomicU64;
+use std::sync::Arc;
 
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-use self::handshake::Accepted;
-use self::outbox::Outbox;
-use super::proto::{LinkFault, LinkStats, Resume, Resync};
+use super::proto::{LinkFault, Resume, Resync};
 use super::timeouts;
-use super::transport::{Reader, TcpCounters, Writer};
 use super::wire::{Control, Item, Wire};
 use crate::core::id::PlayerId;
 
@@ -46,42 +49,39 @@ pub struct OutItem {
 
 #[derive(Debug)]
 pub enum LinkEvent {
-    /// A data frame or a stream state from the peer, in stream order.
-    Item {
-        peer: PlayerId,
-        item: Item,
-    },
     /// The peer's stream ended: everything it will ever send has arrived.
-    Ended {
-        peer: PlayerId,
-    },
-    Up {
-        peer: PlayerId,
-    },
+    Ended,
+    Up,
     Down {
-        peer: PlayerId,
         reason: String,
     },
     /// A tag did not verify at stream position k: the link was dropped and the copy will be
     /// resynchronised.
     Tampered {
-        peer: PlayerId,
         k: u64,
     },
 }
 
-/// Commands from the node, in one queue so items and the end keep their order.
+/// Commands from the node that change a link's connection.
 #[derive(Debug, Clone)]
 pub enum LinkCmd {
-    Send(OutItem),
     /// Close the current connection (the dialer reconnects).
     Reset,
     /// The transport's fault layer: cut the link, or delay its frames.
     Fault(LinkFault),
     /// The peer restarted and listens here now.
     Redirect(String),
-    /// The run is over: end the stream; a peer hanging up is now expected.
-    Finish,
+}
+
+/// The node, as its links see it.
+pub trait Host {
+    /// The send side of link `slot`.
+    fn side(&mut self, slot: usize) -> &mut SendSide;
+    /// An item from link `slot`'s peer: apply it, and do what follows (sends, reports).
+    fn deliver(&mut self, slot: usize, item: Item);
+    fn event(&mut self, slot: usize, ev: LinkEvent);
+    /// The position a lockstep resync aims at (u64::MAX in real time).
+    fn need(&self) -> u64;
 }
 
 /// Counters that refused connections feed, shared by a node's links and acceptor.
@@ -104,8 +104,6 @@ pub struct LinkSpec {
     pub tag_every: u64,
     /// Where the streams stand when the link starts.
     pub start: LinkStart,
-    /// The node's next tick, which a lockstep resync aims at (u64::MAX in real time).
-    pub need: Arc<AtomicU64>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -122,103 +120,62 @@ impl LinkSpec {
     fn dialer(&self) -> bool {
         self.me < self.peer
     }
+
+    /// The send side this link starts with.
+    pub fn send_side(&self) -> SendSide {
+        let s = &self.start;
+        SendSide::new(self.wire.clone(), self.history, self.tag_every, s.produced, s.latest.clone(), s.recv_next)
+    }
 }
 
 enum Attempt {
-    Connected(Box<Conn>),
+    Connected(Box<stream::Conn>),
     /// A command (reset, cut) ended the attempt; go round again.
     Interrupted,
-    /// The run is over.
-    Over,
 }
 
-/// One authenticated connection.
-struct Conn {
-    reader: Reader,
-    writer: Writer,
-    /// TCP_INFO already counted for this link's earlier connections.
-    base: TcpCounters,
-    tags: stream::Tags,
-}
-
-pub struct Link {
+/// A link's task: its connection's life, and the receive side.
+pub struct Link<H: Host> {
+    host: Rc<RefCell<H>>,
+    slot: usize,
     spec: LinkSpec,
     cmds: mpsc::UnboundedReceiver<LinkCmd>,
     accepted: mpsc::Receiver<Accepted>,
-    events: mpsc::UnboundedSender<LinkEvent>,
-    report: Arc<Mutex<LinkStats>>,
     refusals: Arc<Refusals>,
-    outbox: Outbox,
     /// The next stream position expected from the peer: every item before it was delivered.
     recv_next: u64,
     /// The copy cannot be trusted (a tag failed): the next connection asks for a resync.
     resync_needed: bool,
-    tcp_total: TcpCounters,
-    finishing: bool,
+    /// The peer's stream ended: once ours did too, a hang-up is the run's end.
+    peer_ended: bool,
     cut_until: Option<Instant>,
-    delay: Option<(Duration, Instant)>,
-    /// Bytes held by the delay fault: (due, bytes), in order.
-    held: VecDeque<(Instant, Arc<[u8]>)>,
 }
 
 pub struct LinkHandles {
     pub cmds: mpsc::UnboundedSender<LinkCmd>,
     pub accepted: mpsc::Sender<Accepted>,
-    pub report: Arc<Mutex<LinkStats>>,
 }
 
-impl Link {
-    pub fn new(spec: LinkSpec, events: mpsc::UnboundedSender<LinkEvent>, refusals: Arc<Refusals>) -> (Self, LinkHandles) {
+impl<H: Host + 'static> Link<H> {
+    pub fn new(host: Rc<RefCell<H>>, slot: usize, spec: LinkSpec, refusals: Arc<Refusals>) -> (Self, LinkHandles) {
         let (cmd_tx, cmds) = mpsc::unbounded_channel();
         let (acc_tx, accepted) = mpsc::channel(4);
-        let start = spec.start.clone();
-        let report = Arc::new(Mutex::new(LinkStats { start_position: start.recv_next, ..Default::default() }));
-        let link = Self {
-            outbox: Outbox::new(spec.history, start.produced, start.latest),
-            recv_next: start.recv_next,
-            spec,
-            cmds,
-            accepted,
-            events,
-            report: report.clone(),
-            refusals,
-            resync_needed: false,
-            tcp_total: TcpCounters::default(),
-            finishing: false,
-            cut_until: None,
-            delay: None,
-            held: VecDeque::new(),
-        };
-        (link, LinkHandles { cmds: cmd_tx, accepted: acc_tx, report })
-    }
-
-    fn stats(&self) -> std::sync::MutexGuard<'_, LinkStats> {
-        self.report.lock().expect("link stats lock")
+        let recv_next = spec.start.recv_next;
+        let link = Self { host, slot, spec, cmds, accepted, refusals, recv_next, resync_needed: false, peer_ended: false, cut_until: None };
+        (link, LinkHandles { cmds: cmd_tx, accepted: acc_tx })
     }
 
     /// Where this end resumes the peer's stream.
     fn resume(&self) -> Resume {
-        Resume { next_k: self.recv_next, need: self.spec.need.load(Ordering::Relaxed), resync: self.resync_needed }
+        Resume { next_k: self.recv_next, need: self.host.borrow().need(), resync: self.resync_needed }
     }
 
-    fn queue(&mut self, item: OutItem) {
-        let mut r = self.stats();
-        match item.kind {
-            OutKind::Data { payload_bits } => {
-                r.frames_queued += 1;
-                r.payload_bits += payload_bits;
-                if item.k > 0 {
-                    r.steady_frames += 1;
-                    r.steady_payload_bits += payload_bits;
-                }
-            }
-            OutKind::State(kind) => {
-                *r.controls_sent.of(kind) += 1;
-                *r.control_bytes.of(kind) += item.bytes.len() as u64;
-            }
-        }
-        drop(r);
-        self.outbox.push(item);
+    fn ended(&self) -> bool {
+        self.host.borrow_mut().side(self.slot).ended
+    }
+
+    fn event(&self, ev: LinkEvent) {
+        self.host.borrow_mut().event(self.slot, ev);
     }
 
     /// Runs until the node drops its command sender (end of run).
@@ -230,43 +187,22 @@ impl Link {
             }
             let conn = if self.spec.dialer() { self.dial(&mut attempt).await } else { self.wait_accept().await };
             let conn = match conn {
-                Attempt::Connected(c) => *c,
-                Attempt::Interrupted => continue,
-                Attempt::Over => break,
+                Some(Attempt::Connected(c)) => *c,
+                Some(Attempt::Interrupted) => continue,
+                None => break,
             };
             attempt = 0;
             match self.stream(conn).await {
                 Ok(()) => break,
-                Err(_) if self.finishing => break,
-                Err(reason) => {
-                    let _ = self.events.send(LinkEvent::Down { peer: self.spec.peer, reason });
-                }
+                Err(_) if self.ended() && self.peer_ended => break,
+                Err(reason) => self.event(LinkEvent::Down { reason }),
             }
-        }
-        let mut r = self.stats();
-        r.tcp_bytes_sent = self.tcp_total.bytes_sent;
-        r.tcp_segs_out = self.tcp_total.segs_out;
-    }
-
-    /// Applies a command while no connection is up; true when it interrupts the attempt.
-    fn offline(&mut self, cmd: LinkCmd) -> bool {
-        match cmd {
-            LinkCmd::Send(item) => {
-                self.queue(item);
-                false
-            }
-            LinkCmd::Finish => {
-                self.finishing = true;
-                false
-            }
-            other => self.command(other),
         }
     }
 
-    /// Applies a command that is not an item; true when it interrupts the connection or attempt.
+    /// Applies a command; true when it interrupts the current connection or attempt.
     fn command(&mut self, cmd: LinkCmd) -> bool {
         match cmd {
-            LinkCmd::Send(_) | LinkCmd::Finish => unreachable!("items and the end are streamed or queued by the caller"),
             LinkCmd::Reset => true,
             LinkCmd::Fault(LinkFault::Cut { lasting }) => {
                 tracing::warn!(peer = %self.spec.peer, ?lasting, "fault layer: link cut");
@@ -275,7 +211,7 @@ impl Link {
             }
             LinkCmd::Fault(LinkFault::Delay { hold, lasting }) => {
                 tracing::warn!(peer = %self.spec.peer, ?hold, ?lasting, "fault layer: delaying every frame");
-                self.delay = Some((hold, Instant::now() + lasting));
+                self.host.borrow_mut().side(self.slot).delay(hold, lasting);
                 false
             }
             LinkCmd::Redirect(addr) => {
@@ -288,8 +224,7 @@ impl Link {
         }
     }
 
-    /// While the link is cut: keep collecting items, refuse the peer, obey commands. False when
-    /// the run ended meanwhile.
+    /// While the link is cut: refuse the peer, obey commands. False when the run ended meanwhile.
     async fn sit_out_cut(&mut self) -> bool {
         while let Some(until) = self.cut_until {
             if Instant::now() >= until {
@@ -298,7 +233,7 @@ impl Link {
                 break;
             }
             tokio::select! {
-                c = self.cmds.recv() => match c { Some(c) => { self.offline(c); } None => return false },
+                c = self.cmds.recv() => match c { Some(c) => { self.command(c); } None => return false },
                 a = self.accepted.recv() => if let Some(a) = a { a.refuse(crate::net::proto::Refusal::Partitioned).await; },
                 _ = tokio::time::sleep_until(until) => {}
             }
@@ -306,26 +241,22 @@ impl Link {
         true
     }
 
-    /// Dials with backoff until a handshake succeeds. Items and commands that arrive while it
-    /// waits are handled without restarting the wait (items come every tick, faster than the
-    /// backoff, and must not postpone the dial forever).
-    async fn dial(&mut self, attempt: &mut u32) -> Attempt {
+    /// Dials with backoff until a handshake succeeds; None when the run is over.
+    async fn dial(&mut self, attempt: &mut u32) -> Option<Attempt> {
         loop {
             if *attempt > 0 {
                 let until = Instant::now() + timeouts::redial_backoff(*attempt);
                 loop {
                     tokio::select! {
-                        c = self.cmds.recv() => match c {
-                            None => return Attempt::Over,
-                            Some(c) => {
-                                let redirect = matches!(c, LinkCmd::Redirect(_));
-                                if self.offline(c) && !redirect {
-                                    return Attempt::Interrupted;
-                                }
-                                // The peer is back at a new address: dial it now.
-                                if redirect {
-                                    break;
-                                }
+                        c = self.cmds.recv() => {
+                            let c = c?;
+                            let redirect = matches!(c, LinkCmd::Redirect(_));
+                            if self.command(c) && !redirect {
+                                return Some(Attempt::Interrupted);
+                            }
+                            // The peer is back at a new address: dial it now.
+                            if redirect {
+                                break;
                             }
                         },
                         _ = tokio::time::sleep_until(until) => break,
@@ -334,38 +265,21 @@ impl Link {
             }
             *attempt += 1;
             match self.dialer_handshake().await {
-                Ok(c) => return Attempt::Connected(Box::new(c)),
+                Ok(c) => return Some(Attempt::Connected(Box::new(c))),
                 Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
             }
         }
     }
 
-    async fn wait_accept(&mut self) -> Attempt {
+    async fn wait_accept(&mut self) -> Option<Attempt> {
         loop {
             tokio::select! {
-                c = self.cmds.recv() => match c {
-                    None => return Attempt::Over,
-                    Some(c) => if self.offline(c) { return Attempt::Interrupted; },
+                c = self.cmds.recv() => if self.command(c?) { return Some(Attempt::Interrupted); },
+                a = self.accepted.recv() => match self.acceptor_handshake(a?).await {
+                    Ok(c) => return Some(Attempt::Connected(Box::new(c))),
+                    Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
                 },
-                a = self.accepted.recv() => {
-                    let Some(a) = a else { return Attempt::Over };
-                    match self.acceptor_handshake(a).await {
-                        Ok(c) => return Attempt::Connected(Box::new(c)),
-                        Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
-                    }
-                }
             }
         }
-    }
-
-    /// Delivers an item from the peer to the node.
-    fn deliver(&mut self, item: Item) {
-        let peer = self.spec.peer;
-        match &item {
-            Item::Data { .. } => self.stats().frames_received += 1,
-            Item::State { kind: Control::Resync, .. } => self.resync_needed = false,
-            _ => {}
-        }
-        let _ = self.events.send(LinkEvent::Item { peer, item });
     }
 }

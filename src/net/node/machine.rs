@@ -106,6 +106,10 @@ impl NodeCore {
         &mut self.player
     }
 
+    pub fn clock(&self) -> ClockMode {
+        self.params.clock
+    }
+
     pub fn peers(&self) -> &[PlayerId] {
         &self.peers
     }
@@ -308,8 +312,9 @@ impl NodeCore {
             }
             Item::Tag { .. } | Item::End { .. } => return,
         }
-        if let Some(s) = self.player.peer_state(peer) {
-            self.telemetry.copy_moved(peer, &s);
+        let telemetry = &self.telemetry;
+        if let Some((k, Some(d))) = self.player.peer_digest(peer, |k| telemetry.audits(k)) {
+            self.telemetry.copy_moved(peer, k, d);
         }
     }
 

@@ -1,159 +1,211 @@
-//! The player's event loop: it feeds the core control messages, link events and the time, and
-//! carries out what the core asks: items to the links, telemetry to the coordinator.
+//! The player's shell around its [`NodeCore`], on one thread: the link tasks and the control
+//! reader call into it (it is their [`Host`]); it carries out what the core asks at once: items
+//! onto the links' sockets, telemetry onto the control connection, all non-blocking. Only what
+//! must wait (a full socket) goes to a task.
 
+use std::collections::{HashSet, VecDeque};
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::time::Duration;
+use std::rc::Rc;
 
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, Notify};
 use tokio::time::Instant;
 
 use super::machine::{NodeCore, Output};
-use super::{final_report, register, Links, NodeError};
+use super::register;
 use crate::core::id::PlayerId;
-use crate::net::link::{LinkCmd, LinkEvent};
-use crate::net::proto::{Checkpoint, ClockMode, FinalReport, RunParams, ToCoordinator, ToPlayer};
-use crate::net::timeouts;
-use crate::net::transport::{TransportError, Writer};
+use crate::net::link::{Host, LinkCmd, LinkEvent, SendSide};
+use crate::net::proto::{self, Checkpoint, ClockMode, ToCoordinator, ToPlayer};
+use crate::net::transport::SharedWriter;
+use crate::net::wire::Item;
 use crate::player::PlayerError;
-
-/// Real time: wake the core this often when nothing happens, so telemetry goes out on time.
-const IDLE_WAKE: Duration = Duration::from_millis(20);
 
 pub(super) struct Shell {
     pub(super) id: PlayerId,
-    pub(super) ctl_out: Writer,
-    pub(super) links: Links,
-    pub(super) checkpoint: Option<PathBuf>,
-    pub(super) params: RunParams,
+    pub(super) core: NodeCore,
+    pub(super) sides: Vec<SendSide>,
+    pub(super) links: Vec<mpsc::UnboundedSender<LinkCmd>>,
+    ctl: Rc<SharedWriter>,
+    /// Control bytes the socket did not take yet; `ctl_busy` while the writer task drains them.
+    ctl_backlog: VecDeque<u8>,
+    pub(super) ctl_busy: bool,
+    pub(super) ctl_wake: Rc<Notify>,
+    checkpoint: Option<PathBuf>,
+    /// Links that came up at least once.
+    pub(super) up: HashSet<usize>,
+    /// A fatal error inside a callback, for the main task to return.
+    pub(super) fatal: Option<String>,
+    /// Wakes the main task: links up, finished, fatal.
+    pub(super) news: Rc<Notify>,
 }
 
 impl Shell {
-    fn setup(&self, e: impl std::fmt::Display) -> NodeError {
-        NodeError::Setup { id: self.id, msg: e.to_string() }
-    }
-
-    /// Runs until the core has ended its links and applied everything its neighbours sent.
-    pub(super) async fn serve(
-        &mut self,
-        core: &mut NodeCore,
-        ctl: &mut mpsc::UnboundedReceiver<Result<ToPlayer, TransportError>>,
-    ) -> Result<(), NodeError> {
-        let id = self.id;
-        let mut drain_until: Option<Instant> = None;
-        loop {
-            self.flush(core).await?;
-            if core.finished() {
-                return Ok(());
-            }
-            if drain_until.is_none() && core.ending() {
-                drain_until = Some(Instant::now() + timeouts::DRAIN);
-            }
-            core.idle(Instant::now());
-            let wake = (self.params.clock == ClockMode::Realtime || drain_until.is_some()).then(|| Instant::now() + IDLE_WAKE);
-            tokio::select! {
-                m = ctl.recv() => {
-                    let m = m.unwrap_or(Err(TransportError::Closed)).map_err(|source| NodeError::Control { id, source })?;
-                    core.control(m, Instant::now()).map_err(|e| self.setup(e))?;
-                }
-                ev = self.links.events.recv() => match ev {
-                    Some(ev) => self.on_link(core, ev).map_err(|e| self.setup(e))?,
-                    None => return Err(self.setup("all links ended")),
-                },
-                _ = tokio::time::sleep_until(wake.unwrap_or_else(Instant::now)), if wake.is_some() => {
-                    core.wake(Instant::now()).map_err(|e| self.setup(e))?;
-                }
-            }
-            if drain_until.is_some_and(|d| Instant::now() > d) {
-                return Err(self.setup(format!("neighbours' streams did not end within {:?} of the run's end", timeouts::DRAIN)));
-            }
+    pub(super) fn new(id: PlayerId, core: NodeCore, sides: Vec<SendSide>, ctl: Rc<SharedWriter>, checkpoint: Option<PathBuf>) -> Self {
+        Self {
+            id,
+            core,
+            sides,
+            links: Vec::new(),
+            ctl,
+            ctl_backlog: VecDeque::new(),
+            ctl_busy: false,
+            ctl_wake: Rc::new(Notify::new()),
+            checkpoint,
+            up: HashSet::new(),
+            fatal: None,
+            news: Rc::new(Notify::new()),
         }
     }
 
-    pub(super) fn on_link(&mut self, core: &mut NodeCore, ev: LinkEvent) -> Result<(), PlayerError> {
-        let now = Instant::now();
-        match ev {
-            LinkEvent::Item { peer, item } => core.item(peer, item, now)?,
-            LinkEvent::Ended { peer } => core.ended(peer, now)?,
-            LinkEvent::Up { peer } => tracing::info!(%peer, "link up"),
-            LinkEvent::Down { peer, reason } => tracing::warn!(%peer, %reason, "link down"),
-            LinkEvent::Tampered { peer, k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
+    fn fail(&mut self, e: PlayerError) {
+        tracing::error!("{e}");
+        self.fatal.get_or_insert(e.to_string());
+        self.news.notify_one();
+    }
+
+    pub(super) fn control(&mut self, msg: ToPlayer) {
+        let r = self.core.control(msg, Instant::now());
+        self.after(r);
+    }
+
+    pub(super) fn wake(&mut self) {
+        let r = self.core.wake(Instant::now());
+        self.after(r);
+    }
+
+    fn after(&mut self, r: Result<(), PlayerError>) {
+        if let Err(e) = r {
+            self.fail(e);
         }
-        Ok(())
+        self.flush();
+        self.core.idle(Instant::now());
+        if self.core.finished() {
+            self.news.notify_one();
+        }
     }
 
-    fn link(&self, peer: PlayerId) -> Option<&crate::net::link::LinkHandles> {
-        self.links.handles.iter().find(|(p, _)| *p == peer).map(|(_, h)| h)
-    }
-
-    /// Carries out everything the core asked for.
-    async fn flush(&mut self, core: &mut NodeCore) -> Result<(), NodeError> {
-        self.links.need.store(core.next_tick(), Ordering::Relaxed);
-        while let Some(o) = core.pop() {
+    /// Carries out everything the core asked for, without waiting.
+    fn flush(&mut self) {
+        while let Some(o) = self.core.pop() {
             match o {
                 Output::Send { to: None, item } => {
-                    for (_, h) in &self.links.handles {
-                        let _ = h.cmds.send(LinkCmd::Send(item.clone()));
+                    for side in &mut self.sides {
+                        side.send(item.clone());
                     }
                 }
                 Output::Send { to: Some(peer), item } => {
-                    if let Some(h) = self.link(peer) {
-                        let _ = h.cmds.send(LinkCmd::Send(item));
+                    if let Some(i) = self.slot(peer) {
+                        self.sides[i].send(item);
                     }
                 }
                 Output::Link { peer, cmd } => {
-                    if let Some(h) = self.link(peer) {
-                        let _ = h.cmds.send(cmd);
+                    if let Some(i) = self.slot(peer) {
+                        let _ = self.links[i].send(cmd);
                     }
                 }
-                Output::EndLinks => {
-                    for (_, h) in &self.links.handles {
-                        let _ = h.cmds.send(LinkCmd::Finish);
-                    }
-                }
-                Output::Ticked => self.checkpoint(core),
+                Output::EndLinks => self.sides.iter_mut().for_each(SendSide::end),
+                Output::Ticked => self.checkpoint(),
                 Output::Report(mut msg) => {
                     if let ToCoordinator::Batch(b) = &mut msg {
                         b.overhead_bytes = self.overhead();
                     }
-                    self.ctl_out.send(&msg).await.map_err(|source| NodeError::Control { id: self.id, source })?;
+                    self.report(&msg);
                 }
             }
         }
-        Ok(())
+    }
+
+    fn slot(&self, peer: PlayerId) -> Option<usize> {
+        self.core.peers().iter().position(|&p| p == peer)
+    }
+
+    /// A control message: written now, or queued behind what the socket has not taken.
+    pub(super) fn report(&mut self, msg: &ToCoordinator) {
+        let bytes = proto::encode(msg);
+        if self.ctl_backlog.is_empty() && !self.ctl_busy {
+            match self.ctl.try_raw(&bytes) {
+                Ok(n) if n == bytes.len() => return,
+                Ok(n) => self.ctl_backlog.extend(&bytes[n..]),
+                Err(e) => {
+                    self.fatal.get_or_insert(format!("control connection: {e}"));
+                    self.news.notify_one();
+                    return;
+                }
+            }
+        } else {
+            self.ctl_backlog.extend(&bytes);
+        }
+        self.ctl_wake.notify_one();
+    }
+
+    /// The control bytes waiting, for the writer task (which marks itself busy meanwhile).
+    pub(super) fn take_backlog(&mut self) -> Option<(Vec<u8>, Rc<SharedWriter>)> {
+        if self.ctl_backlog.is_empty() {
+            self.ctl_busy = false;
+            return None;
+        }
+        self.ctl_busy = true;
+        Some((self.ctl_backlog.drain(..).collect(), self.ctl.clone()))
+    }
+
+    /// Control bytes not yet on the socket.
+    pub(super) fn ctl_pending(&self) -> bool {
+        self.ctl_busy || !self.ctl_backlog.is_empty()
+    }
+
+    pub(super) fn ctl_bytes(&self) -> u64 {
+        self.ctl.bytes_written()
     }
 
     /// Handshake, replay and control bytes per link so far.
     fn overhead(&self) -> Vec<u64> {
-        self.links
-            .handles
-            .iter()
-            .map(|(_, h)| {
-                let r = h.report.lock().expect("link stats lock");
-                r.handshake_bytes + r.replay_bytes + r.control_bytes.total()
-            })
-            .collect()
+        self.sides.iter().map(|s| s.stats.handshake_bytes + s.stats.replay_bytes + s.stats.control_bytes.total()).collect()
     }
 
-    fn checkpoint(&self, core: &NodeCore) {
+    fn checkpoint(&self) {
         if let Some(dir) = &self.checkpoint {
-            let p = core.player();
+            let p = self.core.player();
             let c = Checkpoint { id: self.id, x: p.state().to_vec(), time: p.time(), own: p.own_state() };
             register::write_checkpoint(dir, &c);
         }
     }
 
-    /// The last telemetry, then the links end, and the final report.
-    pub(super) async fn close(mut self, core: &mut NodeCore) -> Result<(FinalReport, Writer), NodeError> {
-        let closing = core.close(Instant::now());
-        if let Some(b) = closing.batch.clone() {
-            let mut b = b;
-            b.overhead_bytes = self.overhead();
-            self.ctl_out.send(&ToCoordinator::Batch(Box::new(b))).await.map_err(|source| NodeError::Control { id: self.id, source })?;
+    pub(super) fn realtime(&self) -> bool {
+        self.core.clock() == ClockMode::Realtime
+    }
+}
+
+impl Host for Shell {
+    fn side(&mut self, slot: usize) -> &mut SendSide {
+        &mut self.sides[slot]
+    }
+
+    fn deliver(&mut self, slot: usize, item: Item) {
+        let peer = self.core.peers()[slot];
+        let r = self.core.item(peer, item, Instant::now());
+        self.after(r);
+    }
+
+    fn event(&mut self, slot: usize, ev: LinkEvent) {
+        let peer = self.core.peers()[slot];
+        match ev {
+            LinkEvent::Ended => {
+                let r = self.core.ended(peer, Instant::now());
+                self.after(r);
+            }
+            LinkEvent::Up => {
+                tracing::info!(%peer, "link up");
+                self.up.insert(slot);
+                self.news.notify_one();
+            }
+            LinkEvent::Down { reason } => tracing::warn!(%peer, %reason, "link down"),
+            LinkEvent::Tampered { k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
         }
-        let telemetry_bytes = self.ctl_out.bytes_written();
-        let recv = closing.recv.clone();
-        let (links, refusals) = self.links.close(recv).await;
-        Ok((final_report(self.id, core, closing, links, &refusals, telemetry_bytes), self.ctl_out))
+    }
+
+    fn need(&self) -> u64 {
+        match self.core.clock() {
+            ClockMode::Lockstep => self.core.next_tick(),
+            ClockMode::Realtime => u64::MAX,
+        }
     }
 }

@@ -101,7 +101,7 @@ impl Telemetry {
             error: player.error(),
             state: (k % every == 0).then(|| player.state().to_vec()),
             saturations: player.stats().saturations,
-            wire_bytes: vec![self.frame_bytes],
+            frame_bytes: self.frame_bytes,
             lateness_us,
         });
         self.frame_bytes += frame_len;
@@ -111,20 +111,21 @@ impl Telemetry {
         self.ticked = true;
     }
 
-    fn digest(&mut self, owner: PlayerId, s: &StreamState) {
-        if s.next_k % self.params.audit_every.max(1) == 0 {
-            self.digests.push(PositionDigest { owner, at: CopyDigest { next_k: s.next_k, digest: xhat_digest(s) } });
-        }
+    /// Whether the audit checks stream position k.
+    pub(super) fn audits(&self, k: u64) -> bool {
+        k % self.params.audit_every.max(1) == 0
     }
 
     /// This player's own stream reached a position.
     pub(super) fn own_moved(&mut self, me: PlayerId, s: &StreamState) {
-        self.digest(me, s);
+        if self.audits(s.next_k) {
+            self.digests.push(PositionDigest { owner: me, at: CopyDigest { next_k: s.next_k, digest: xhat_digest(s) } });
+        }
     }
 
-    /// Its copy of `owner`'s stream reached a position.
-    pub(super) fn copy_moved(&mut self, owner: PlayerId, s: &StreamState) {
-        self.digest(owner, s);
+    /// Its copy of `owner`'s stream reached position k, with this digest.
+    pub(super) fn copy_moved(&mut self, owner: PlayerId, next_k: u64, digest: u64) {
+        self.digests.push(PositionDigest { owner, at: CopyDigest { next_k, digest } });
     }
 
     /// A batch when enough rows wait, when the coordinator must hear of progress (`urgent`, and

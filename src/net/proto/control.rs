@@ -184,8 +184,8 @@ pub struct Row {
     /// x^i(kT), every `telemetry_every` ticks.
     pub state: Option<Vec<f64>>,
     pub saturations: u64,
-    /// Cumulative frame bytes written per link, in neighbour order, before this tick's frame.
-    pub wire_bytes: Vec<u64>,
+    /// Data frame bytes handed to each link (they all carry the same frames) before this tick's.
+    pub frame_bytes: u64,
     /// Real time only: how late this tick was processed against the player's own schedule, µs.
     pub lateness_us: Option<i64>,
 }

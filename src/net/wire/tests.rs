@@ -108,7 +108,7 @@ proptest! {
         prop_assert!(got.len() < items.len() || cut == bytes.len());
         prop_assert_eq!(&items[..got.len()], &got[..]);
         // The bytes of the cut item are held, and reported as a truncation at the end.
-        let boundary = got.len() < items.len() && r.buf.is_empty();
+        let boundary = got.len() < items.len() && r.pending() == 0;
         let truncated = matches!(r.finish(), Err(WireError::Truncated { .. }));
         prop_assert!(boundary || truncated, "a cut inside an item is reported");
     }
@@ -127,7 +127,7 @@ proptest! {
                     Err(_) => break 'feed,
                 }
             }
-            prop_assert!(r.buf.len() < wire.max_item() + 13, "buffer grew past one item");
+            prop_assert!(r.pending() < wire.max_item() + 13, "buffer grew past one item");
         }
     }
 }

@@ -159,6 +159,9 @@ pub struct NetFigures {
     pub tick_jitter: Option<Jitter>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coordinator_tick_jitter: Option<Jitter>,
+    /// The OS floor in the same run: a bare absolute-deadline sleep loop at the same period.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub clock_floor: Option<Jitter>,
     pub startup_seconds: f64,
     pub tick_wall_seconds: f64,
     pub ticks_per_wall_second: f64,
@@ -295,6 +298,7 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
         pace: realtime.then(|| pace(setup, net)),
         tick_jitter: realtime.then(|| Jitter::of(&net.lateness_us)),
         coordinator_tick_jitter: realtime.then(|| Jitter::of(&net.coordinator_lateness_us)),
+        clock_floor: realtime.then(|| Jitter::of(&net.clock_floor_us)),
         startup_seconds: net.startup_seconds,
         tick_wall_seconds: net.tick_wall_seconds,
         ticks_per_wall_second: net.record.ticks as f64 / net.tick_wall_seconds.max(1e-9),

@@ -51,7 +51,7 @@ pub fn bitrate_plot(dir: &std::path::Path, setup: &Setup, net: &NetRun, window: 
     let bound = sampling.bound_bps();
     let mut series = Vec::new();
     for (p, rows) in net.rows.iter().enumerate() {
-        let bytes = |k: usize| rows.get(k).and_then(|s| s.as_ref()).and_then(|s| s.wire_bytes.first().copied());
+        let bytes = |k: usize| rows.get(k).and_then(|s| s.as_ref()).map(|s| s.frame_bytes);
         // A restarted player counts from zero again: the difference saturates rather than wrap.
         let pts: Vec<(f64, f64)> = (window..rows.len())
             .filter_map(|k| {
