@@ -98,13 +98,13 @@ struct NetFlags {
     #[arg(long, default_value_t = 3)]
     refresh_after: u32,
     /// Report copy digests for the audit at stream positions that are multiples of this.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 4)]
     audit_every: u64,
     /// Send telemetry after at most this many ticks.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 64)]
     batch: u64,
     /// Lockstep: grant ticks up to this many past the slowest player.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 1024)]
     window: u64,
     /// Real time: stretch the clock while any player is more than K ticks behind (default: the
     /// paper's fixed clock, never stretched).
@@ -300,8 +300,10 @@ fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Re
     Ok(())
 }
 
+/// The launcher and coordinator are one event loop too: on two cores shared with N players,
+/// a wake-up that crosses threads costs more than it buys.
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }
 
 /// A player is one event loop: its tasks share one thread, so no wake-up crosses a core.

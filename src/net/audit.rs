@@ -61,13 +61,40 @@ pub struct Checked {
     pub outcome: Outcome,
 }
 
+/// A multiply-rotate hasher for the audit's small integer keys: the maps are hit for every
+/// digest of every player, and SipHash's resistance to chosen keys is not needed here.
+#[derive(Default, Clone, Copy)]
+pub struct FastHash(u64);
+
+impl std::hash::Hasher for FastHash {
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+
+    fn write_u32(&mut self, v: u32) {
+        self.write_u64(v as u64);
+    }
+
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type Fast = std::hash::BuildHasherDefault<FastHash>;
+
 /// Copy digests waiting for their owner's: (owner, position) -> (holder, digest, tick).
-type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>>;
+type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>, Fast>;
 
 #[derive(Debug, Default)]
 pub struct Auditor {
     /// Owner digests by (owner, position).
-    owners: HashMap<(PlayerId, u64), u64>,
+    owners: HashMap<(PlayerId, u64), u64, Fast>,
     pending: Pending,
     agreed: u64,
     diverged: u64,

@@ -59,7 +59,7 @@ pub struct NetOptions {
 impl NetOptions {
     /// The defaults of `qnash run`, for a scenario and clock.
     pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
-        Self { scenario, overrides: Vec::new(), out: None, params: RunParams::defaults(clock, time_scale), window: 256, max_lag: None }
+        Self { scenario, overrides: Vec::new(), out: None, params: RunParams::defaults(clock, time_scale), window: 1024, max_lag: None }
     }
 }
 

@@ -45,6 +45,8 @@ pub struct SendSide {
     pub(super) ended: bool,
     /// TCP_INFO of this link's closed connections.
     tcp_base: TcpCounters,
+    /// A time already past, for held bytes due at once.
+    held_epoch: Instant,
 }
 
 impl SendSide {
@@ -60,6 +62,7 @@ impl SendSide {
             wake: Rc::new(Notify::new()),
             ended: false,
             tcp_base: TcpCounters::default(),
+            held_epoch: Instant::now(),
         }
     }
 
@@ -167,14 +170,18 @@ impl SendSide {
 
     /// Writes now if nothing waits ahead and no delay holds; else queues for the link's task.
     fn emit(&mut self, bytes: Arc<[u8]>) {
-        let now = Instant::now();
         let Some(live) = &mut self.live else { return };
+        // The clock is read only when something waits: the common path is one write.
+        let now = if self.delay.is_some() || !self.held.is_empty() { Instant::now() } else { self.held_epoch };
+        if self.delay.is_some_and(|(_, until)| now >= until) {
+            self.delay = None;
+        }
         match self.delay {
-            Some((hold, until)) if now < until => self.held.push_back((now + hold, bytes)),
+            Some((hold, _)) => self.held.push_back((now + hold, bytes)),
             _ if !self.held.is_empty() => self.held.push_back((now, bytes)),
             _ => match live.writer.try_raw(&bytes) {
                 Ok(n) if n == bytes.len() => return,
-                Ok(n) => self.held.push_back((now, bytes[n..].into())),
+                Ok(n) => self.held.push_back((Instant::now(), bytes[n..].into())),
                 Err(e) => live.broken = Some(format!("write: {e}")),
             },
         }

@@ -40,7 +40,8 @@ impl Harness {
     pub(super) fn new(overrides: &[&str], seed: u64) -> Self {
         let ov: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
         let setup = Setup::new(Scenario::load(None, &ov).unwrap()).unwrap();
-        let params = RunParams::defaults(ClockMode::Lockstep, 1.0);
+        // Small batches, so the audit sees a divergence while the run still has ticks to go.
+        let params = RunParams { batch: 8, ..RunParams::defaults(ClockMode::Lockstep, 1.0) };
         let now = Instant::now();
         let cores: Vec<NodeCore> = setup
             .players()
@@ -196,7 +197,7 @@ mod tests {
 
     #[test]
     fn a_corrupted_copy_is_seen_diverging_and_is_repaired_in_band() {
-        let mut h = Harness::new(&["run.duration=3"], 7);
+        let mut h = Harness::new(&["run.duration=10"], 7);
         let mut corrupted = false;
         h.run(|h| {
             if !corrupted && h.cores[1].next_tick() >= 10 {

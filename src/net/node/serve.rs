@@ -63,21 +63,25 @@ impl Shell {
     }
 
     pub(super) fn control(&mut self, msg: ToPlayer) {
-        let r = self.core.control(msg, Instant::now());
-        self.after(r);
+        let now = Instant::now();
+        let r = self.core.control(msg, now);
+        self.after(r, now);
     }
 
     pub(super) fn wake(&mut self) {
-        let r = self.core.wake(Instant::now());
-        self.after(r);
+        let now = Instant::now();
+        let r = self.core.wake(now);
+        self.after(r, now);
     }
 
-    fn after(&mut self, r: Result<(), PlayerError>) {
+    /// Carries out what the core asked; `now` is when the event came. The core is told it is idle
+    /// at the time its work was done, which only real time reads (overruns).
+    fn after(&mut self, r: Result<(), PlayerError>, now: Instant) {
         if let Err(e) = r {
             self.fail(e);
         }
         self.flush();
-        self.core.idle(Instant::now());
+        self.core.idle(if self.realtime() { Instant::now() } else { now });
         if self.core.finished() {
             self.news.notify_one();
         }
@@ -180,17 +184,18 @@ impl Host for Shell {
     }
 
     fn deliver(&mut self, slot: usize, item: Item) {
-        let peer = self.core.peers()[slot];
-        let r = self.core.item(peer, item, Instant::now());
-        self.after(r);
+        let (peer, now) = (self.core.peers()[slot], Instant::now());
+        let r = self.core.item(peer, item, now);
+        self.after(r, now);
     }
 
     fn event(&mut self, slot: usize, ev: LinkEvent) {
         let peer = self.core.peers()[slot];
         match ev {
             LinkEvent::Ended => {
-                let r = self.core.ended(peer, Instant::now());
-                self.after(r);
+                let now = Instant::now();
+                let r = self.core.ended(peer, now);
+                self.after(r, now);
             }
             LinkEvent::Up => {
                 tracing::info!(%peer, "link up");

@@ -103,16 +103,17 @@ pub struct RunParams {
 }
 
 impl RunParams {
-    /// `qnash run`'s defaults: telemetry and digests every tick, in batches of 32, 256 items of
-    /// replay history, a real-time refresh after 3 saturated messages, and a 4-byte tag every
-    /// 64 positions (7 bytes every 64 x 24 bits: 3.6% of the paper's payload).
+    /// `qnash run`'s defaults: telemetry every tick and a digest every 4 stream positions, in
+    /// batches of 64 ticks, 256 items of replay history, a real-time refresh after 3 saturated
+    /// messages, and a 4-byte tag every 64 positions (7 bytes every 64 x 24 bits: 3.6% of the
+    /// paper's payload).
     pub fn defaults(clock: ClockMode, time_scale: f64) -> Self {
         Self {
             clock,
             time_scale,
             telemetry_every: 1,
-            audit_every: 1,
-            batch: 32,
+            audit_every: 4,
+            batch: 64,
             history: 256,
             refresh_after: 3,
             tag_bytes: 4,
