@@ -56,7 +56,15 @@ impl NetFlags {
         params.refresh_after = self.refresh_after;
         params.tag_bytes = self.auth_tag;
         params.tag_every = self.tag_every;
-        NetOptions { scenario: common.scenario, overrides: common.set, out: self.out, params, window: self.window, max_lag: self.max_lag }
+        NetOptions {
+            scenario: common.scenario,
+            overrides: common.set,
+            out: self.out,
+            params,
+            window: self.window,
+            max_lag: self.max_lag,
+            wait_bound: std::time::Duration::from_secs_f64(self.wait_bound),
+        }
     }
 }
 
@@ -116,6 +124,17 @@ struct NetFlags {
     /// Stream positions between two tags (the detection delay in ticks).
     #[arg(long, default_value_t = 64)]
     tag_every: u32,
+    /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
+    /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
+    #[arg(long, default_value_t = 30.0, value_parser = parse_wait)]
+    wait_bound: f64,
+}
+
+fn parse_wait(s: &str) -> Result<f64, String> {
+    s.parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite() && *v > 0.0 && *v <= 86400.0)
+        .ok_or_else(|| format!("{s}: expected seconds in (0, 86400]"))
 }
 
 #[derive(Subcommand)]

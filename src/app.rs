@@ -168,10 +168,26 @@ fn checked(summary: Summary, out: &Path) -> Result<Summary, AppError> {
     }
 }
 
+/// A run that ended early still writes what it has: summary.json (verdict incomplete) and the
+/// trajectory of the ticks every player reported; the logs are already in place.
+fn write_incomplete(e: LaunchError) -> AppError {
+    if let LaunchError::Incomplete(i) = &e {
+        let reason = i.reason.clone();
+        let s = network::incomplete(&i.setup, &reason, &i.partial);
+        let blocks = i.setup.scenario.game().blocks();
+        let written = crate::report::write_json(&i.out.join("summary.json"), &s)
+            .and_then(|_| crate::report::write_trajectory(&i.out.join("trajectory.csv"), &i.partial.record, blocks));
+        if let Err(w) = written {
+            tracing::error!("writing what the incomplete run measured: {w}");
+        }
+    }
+    AppError::Launch(e)
+}
+
 /// `qnash run`.
 pub async fn run(o: RunOptions) -> Result<Summary, AppError> {
     let print = o.progress;
-    let l = launch::run(o).await?;
+    let l = launch::run(o).await.map_err(write_incomplete)?;
     let summary = net_outputs(&l)?;
     if print {
         print_net(&summary, &l.out);
@@ -181,7 +197,7 @@ pub async fn run(o: RunOptions) -> Result<Summary, AppError> {
 
 /// `qnash coordinator`.
 pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, AppError> {
-    let l = launch::coordinate(o).await?;
+    let l = launch::coordinate(o).await.map_err(write_incomplete)?;
     let summary = net_outputs(&l)?;
     print_net(&summary, &l.out);
     checked(summary, &l.out)

@@ -237,6 +237,7 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
             pid: 1,
             nonce: [0; 32],
             mac: [0; 32],
+            checkpoint: None,
         };
         sck.write_all(&proto::encode(&reg)).unwrap();
         let _ = sck.read(&mut body);

@@ -146,6 +146,13 @@ impl Auditor {
         }
     }
 
+    /// `owner`'s stream starts again at `from`: what was said about its positions from there on
+    /// belonged to a stream that no longer exists.
+    pub fn forget(&mut self, owner: PlayerId, from: u64) {
+        self.owners.retain(|&(o, k), _| o != owner || k < from);
+        self.pending.retain(|&(o, k), _| o != owner || k < from);
+    }
+
     /// The end: each copy must agree with its owner's final state and have caught up with it.
     pub fn finish(&mut self, finals: &[FinalReport]) {
         let (mut checks, mut agreed) = (0u64, 0u64);

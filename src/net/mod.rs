@@ -85,3 +85,14 @@ pub fn peak_rss_kb() -> u64 {
         .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
         .unwrap_or(0)
 }
+
+/// A string from elsewhere, safe to log: at most `max` characters, control characters escaped,
+/// and a mark when it was cut.
+pub fn printable(s: &str, max: usize) -> String {
+    let mut out: String =
+        s.chars().take(max).flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect();
+    if s.chars().count() > max {
+        out.push('…');
+    }
+    out
+}

@@ -22,6 +22,13 @@ pub const REGISTRATIONS: Duration = Duration::from_secs(120);
 pub const LINKS_UP: Duration = Duration::from_secs(60);
 /// Real time, after the last tick: a restarted player rejoining before the end.
 pub const REJOIN_AT_END: Duration = Duration::from_secs(30);
+/// The default of --wait-bound: how long a run waits on a player beyond what its faults explain.
+pub const WAIT_BOUND: Duration = Duration::from_secs(30);
+/// How often the coordinator looks at its bounds and at rejoins waiting on a checkpoint.
+pub const WATCH: Duration = Duration::from_millis(50);
+/// A rejoin waiting for a down owner that may come back with its checkpoint, before its
+/// stream is called lost.
+pub const REJOIN_WAIT: Duration = Duration::from_secs(30);
 /// Garbage floods finishing before the run ends (their refusals must be in the reports).
 pub const FLOODS: Duration = Duration::from_secs(120);
 /// Final reports, once Finish is sent.

@@ -28,6 +28,8 @@ pub struct Rebuild {
     pub peers: Vec<(PlayerId, StreamState)>,
     pub next_tick: u64,
     pub time: f64,
+    /// The own stream was lost everywhere and starts again: x^i keeps its initial estimate.
+    pub reinit: bool,
 }
 
 /// A 64-bit digest of a stream state: its position, epoch and every f64's bits, each word
@@ -123,6 +125,7 @@ impl Player {
         }
         self.x = match r.checkpoint {
             Some(x) if x.len() == n => x,
+            _ if r.reinit => std::mem::take(&mut self.x),
             _ => r.own.xhat.clone(),
         };
         let own_next_k = r.own.next_k;

@@ -9,6 +9,7 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use super::coord::Coord;
+use super::watch::Progress;
 use super::CoordError;
 use crate::net::proto::{ClockMode, ToPlayer};
 use crate::net::timeouts;
@@ -35,6 +36,7 @@ impl Coord<'_> {
     async fn lockstep(&mut self) -> Result<(), CoordError> {
         let ticks = self.cfg.setup.sampling().ticks;
         let mut granted = 0u64;
+        let (mut watch, mut progress) = (watcher(), Progress::new());
         loop {
             let done = self.telemetry.min_done();
             while self.next_tick < done {
@@ -60,9 +62,18 @@ impl Coord<'_> {
                     self.broadcast(&ToPlayer::Grant { until }).await?;
                 }
             }
-            let ev = self.next_event().await?;
-            self.handle(ev).await?;
+            self.next_watched(&mut watch, Some(&mut progress)).await?;
         }
+    }
+
+    /// Serves the next event, or wakes after `timeouts::WATCH` without one, and looks at the
+    /// bounds at most every `timeouts::WATCH`.
+    async fn next_watched(&mut self, watch: &mut tokio::time::Interval, progress: Option<&mut Progress>) -> Result<(), CoordError> {
+        tokio::select! {
+            ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
+            _ = watch.tick() => self.watch(progress).await?,
+        }
+        Ok(())
     }
 
     async fn realtime(&mut self) -> Result<(), CoordError> {
@@ -70,6 +81,8 @@ impl Coord<'_> {
         let wall_period = Duration::from_secs_f64(self.sc().period / self.cfg.params.time_scale);
         let mut start = Instant::now();
         let first = start;
+        let mut watch = watcher();
+        self.heard.start(start);
         // The OS floor, measured beside the ticks on this same machine and load.
         let stop = Arc::new(AtomicBool::new(false));
         let floor = crate::net::timer::os_floor(wall_period, stop.clone(), ticks as usize);
@@ -78,9 +91,9 @@ impl Coord<'_> {
             if let Some(lag) = self.cfg.max_lag {
                 // Stretch the clock: wait until the slowest player is within `lag` ticks.
                 let held = Instant::now();
+                let mut progress = Progress::new();
                 while k.saturating_sub(self.telemetry.min_done()) > lag {
-                    let ev = self.next_event().await?;
-                    self.handle(ev).await?;
+                    self.next_watched(&mut watch, Some(&mut progress)).await?;
                 }
                 start += held.elapsed();
             }
@@ -89,6 +102,9 @@ impl Coord<'_> {
             self.telemetry.coordinator_lateness_us.push(Instant::now().saturating_duration_since(due).as_micros() as i64);
             self.tick_events(k).await?;
             self.end_faults();
+            if k % 16 == 0 {
+                self.watch(None).await?;
+            }
             self.telemetry.tick_wall.push(self.now_s());
             self.broadcast(&ToPlayer::Tick { k }).await?;
             self.show(k);
@@ -101,7 +117,8 @@ impl Coord<'_> {
         self.wait_until(start + wall_period.mul_f64(ticks as f64)).await?;
         let deadline = Instant::now() + timeouts::REJOIN_AT_END;
         while !self.roster.all_live() && Instant::now() < deadline {
-            self.wait_until((Instant::now() + timeouts::POLL_REJOIN).min(deadline)).await?;
+            self.wait_until((Instant::now() + timeouts::WATCH).min(deadline)).await?;
+            self.watch(None).await?;
         }
         self.end_faults();
         Ok(())
@@ -117,4 +134,10 @@ impl Coord<'_> {
             }
         }
     }
+}
+
+fn watcher() -> tokio::time::Interval {
+    let mut i = tokio::time::interval(timeouts::WATCH);
+    i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    i
 }

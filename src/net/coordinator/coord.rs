@@ -1,6 +1,7 @@
 //! The coordinator's loop state and its events: registrations, player messages, faults and
 //! resets at their tick, the audit's verdicts (repairs, recoveries) and the end of the run.
 
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
@@ -12,15 +13,17 @@ use tokio::time::Instant;
 use super::faults::{self, Step};
 use super::intake::{forward, Inbound, Registered};
 use super::recovery::{self, FaultRecord};
-use super::roster::{self, Phase, Refusal, Rejoin, Roster, Share};
+use super::roster::{Phase, Roster};
 use super::telemetry::{Repair, Telemetry};
-use super::{CoordError, CoordinatorConfig, NetRun};
+use super::watch::Heard;
+use super::{CoordError, CoordinatorConfig};
 use crate::core::id::PlayerId;
 use crate::net::audit::{Checked, Outcome};
 use crate::net::proto::{self, Nonce, PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
 use crate::net::timeouts;
 use crate::net::transport::TransportError;
-use crate::scenario::faults::{Fault, Target};
+use crate::player::StreamState;
+use crate::scenario::faults::Fault;
 use crate::scenario::Scenario;
 
 /// run.json: where everything listens, for tests and operators.
@@ -54,20 +57,32 @@ pub(super) struct Coord<'a> {
     secret: Arc<[u8]>,
     pub(super) roster: Roster,
     pub(super) telemetry: Telemetry,
-    inbox: mpsc::UnboundedReceiver<Inbound>,
-    in_tx: mpsc::UnboundedSender<Inbound>,
-    reg_rx: mpsc::Receiver<Registered>,
+    ch: Channels,
     /// The tick the clock is at: released (real time) or reached by every player (lockstep).
     pub(super) next_tick: u64,
     /// Faults and resets are carried out at their tick, once: the next tick still to visit.
     pub(super) events_done_to: u64,
-    started: Instant,
+    pub(super) started: Instant,
     pub(super) bar: ProgressBar,
-    refused: Arc<AtomicU64>,
+    pub(super) refused: Arc<AtomicU64>,
+    /// Control bytes of state shares since the last welcome, charged to the next kill record.
+    pub(super) share_bytes: u64,
+    /// Streams lost everywhere and started again, by owner: every rejoin gets the same state.
+    pub(super) restarted: HashMap<PlayerId, StreamState>,
+    pub(super) heard: Heard,
     /// Copies (holder, owner) with a repair ordered and no agreeing check since.
     repairing: Vec<(PlayerId, PlayerId)>,
     pub(super) achieved_period_s: Option<f64>,
     pub(super) timer: std::rc::Rc<crate::net::timer::Deadline>,
+}
+
+/// Where the coordinator's events come from.
+pub(super) struct Channels {
+    pub(super) inbox: mpsc::UnboundedReceiver<Inbound>,
+    pub(super) in_tx: mpsc::UnboundedSender<Inbound>,
+    pub(super) reg_rx: mpsc::Receiver<Registered>,
+    /// The launcher asking the run to end (a child died, a signal came).
+    pub(super) abort: Option<mpsc::UnboundedReceiver<String>>,
 }
 
 impl<'a> Coord<'a> {
@@ -77,9 +92,7 @@ impl<'a> Coord<'a> {
         secret: Arc<[u8]>,
         roster: Roster,
         telemetry: Telemetry,
-        inbox: mpsc::UnboundedReceiver<Inbound>,
-        in_tx: mpsc::UnboundedSender<Inbound>,
-        reg_rx: mpsc::Receiver<Registered>,
+        ch: Channels,
         started: Instant,
         bar: ProgressBar,
         refused: Arc<AtomicU64>,
@@ -89,15 +102,16 @@ impl<'a> Coord<'a> {
             secret,
             roster,
             telemetry,
-            inbox,
-            in_tx,
-            reg_rx,
+            ch,
             next_tick: 0,
             events_done_to: 0,
             started,
             bar,
             refused,
             repairing: Vec::new(),
+            share_bytes: 0,
+            restarted: HashMap::new(),
+            heard: Heard::new(cfg.setup.scenario.graph.players()),
             achieved_period_s: None,
             timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
         }
@@ -119,7 +133,7 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
-    fn welcome(&self, id: PlayerId, nonce: &Nonce, recovery: Option<Recovery>) -> Welcome {
+    pub(super) fn welcome(&self, id: PlayerId, nonce: &Nonce, recovery: Option<Recovery>) -> Welcome {
         let peers = self
             .sc()
             .graph
@@ -164,15 +178,22 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
-    fn attach(&mut self, r: Registered) {
+    pub(super) fn attach(&mut self, r: Registered) {
         let gen = self.roster.attach(r.id, r.writer, r.listen, r.pid);
-        tokio::spawn(forward(r.id, gen, r.reader, self.in_tx.clone()));
+        tokio::spawn(forward(r.id, gen, r.reader, self.ch.in_tx.clone()));
     }
 
     pub(super) async fn next_event(&mut self) -> Result<Event, CoordError> {
+        let abort = async {
+            match self.ch.abort.as_mut() {
+                Some(rx) => rx.recv().await,
+                None => std::future::pending().await,
+            }
+        };
         tokio::select! {
-            m = self.inbox.recv() => m.map(Event::Msg).ok_or_else(|| CoordError::Timeout { what: "players".into() }),
-            r = self.reg_rx.recv() => r.map(Event::Reg).ok_or_else(|| CoordError::Timeout { what: "registrations".into() }),
+            m = self.ch.inbox.recv() => m.map(Event::Msg).ok_or_else(|| CoordError::Timeout { what: "players".into() }),
+            r = self.ch.reg_rx.recv() => r.map(Event::Reg).ok_or_else(|| CoordError::Timeout { what: "registrations".into() }),
+            Some(why) = abort => Err(CoordError::Aborted(why)),
         }
     }
 
@@ -194,7 +215,7 @@ impl<'a> Coord<'a> {
         while nonces.iter().any(Option::is_none) {
             let missing =
                 || nonces.iter().enumerate().filter(|s| s.1.is_none()).map(|s| (s.0 + 1).to_string()).collect::<Vec<_>>().join(", ");
-            let r = tokio::time::timeout_at(deadline, self.reg_rx.recv())
+            let r = tokio::time::timeout_at(deadline, self.ch.reg_rx.recv())
                 .await
                 .map_err(|_| CoordError::Timeout { what: format!("players {} to register", missing()) })?;
             let Some(mut r) = r else { break };
@@ -216,9 +237,10 @@ impl<'a> Coord<'a> {
         }
         let deadline = Instant::now() + timeouts::LINKS_UP;
         while !self.roster.all_live() {
-            let ev = tokio::time::timeout_at(deadline, self.next_event())
-                .await
-                .map_err(|_| CoordError::Timeout { what: "every player's links to come up".into() })??;
+            let ev = tokio::time::timeout_at(deadline, self.next_event()).await.map_err(|_| {
+                let missing: Vec<String> = self.roster.not_live().iter().map(|i| i.to_string()).collect();
+                CoordError::Timeout { what: format!("the links of players {} to come up", missing.join(", ")) }
+            })??;
             self.handle(ev).await?;
         }
         Ok(())
@@ -233,49 +255,33 @@ impl<'a> Coord<'a> {
                 }
                 match m {
                     Err(e) => self.connection_closed(id, e),
-                    Ok(m) => self.message(id, m).await,
+                    Ok(m) => {
+                        self.heard.from(id, Instant::now());
+                        self.message(id, m).await
+                    }
                 }
             }
         }
     }
 
-    /// A killed player registers again: ask its live neighbours for its state.
-    async fn reregistered(&mut self, mut r: Registered) -> Result<(), CoordError> {
-        let asked = match self.roster.rejoin_holders(r.id, &self.sc().graph) {
-            Ok(asked) => asked,
-            Err(Refusal::NotDown) => {
-                self.refused.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(id = %r.id, "registration for a player that is not down refused");
-                let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
-                return Ok(());
-            }
-            Err(Refusal::NoHolder) => {
-                return Err(CoordError::Fault {
-                    kind: "kill",
-                    target: Target::Player(r.id),
-                    why: "no neighbour is alive to rebuild it from".into(),
-                })
-            }
-        };
-        tracing::info!(id = %r.id, pid = r.pid, "player re-registered after a kill");
-        let (id, nonce, listen) = (r.id, r.nonce, r.listen.clone());
-        self.attach(r);
-        for &j in &asked {
-            self.send(j, &ToPlayer::ShareState { of: id }).await?;
-        }
-        self.roster.slot_mut(id).phase = Phase::Rejoining(Rejoin { nonce, asked, shares: Vec::new(), listen });
-        Ok(())
-    }
-
+    /// A player's connection closed: expected after a kill; otherwise it is down until it comes
+    /// back (a restart, or the same process re-registering) within --wait-bound.
     fn connection_closed(&mut self, id: PlayerId, e: TransportError) -> Result<(), CoordError> {
+        if self.telemetry.finals[id.index()].is_some() {
+            return Ok(());
+        }
+        let (tick, bound) = (self.next_tick, self.cfg.wait_bound);
         let slot = self.roster.slot_mut(id);
         if matches!(slot.phase, Phase::Dying) {
             tracing::info!(%id, "killed player connection closed, as expected");
-            slot.phase = Phase::Down;
-            slot.writer = None;
-            return Ok(());
+        } else {
+            tracing::warn!(%id, tick, ?bound, "player connection closed unexpectedly ({e}): waiting for it to come back");
+            slot.due_back = Some((Instant::now() + bound, format!("player {id}'s connection closed unexpectedly at tick {tick} ({e})")));
         }
-        Err(lost(id, self.next_tick, e))
+        slot.phase = Phase::Down;
+        slot.writer = None;
+        self.roster.holder_gone(id);
+        Ok(())
     }
 
     async fn message(&mut self, id: PlayerId, m: ToCoordinator) -> Result<(), CoordError> {
@@ -287,23 +293,26 @@ impl<'a> Coord<'a> {
             ToCoordinator::Ready { .. } => {
                 if let Phase::Welcomed = self.roster.slot(id).phase {
                     self.roster.slot_mut(id).phase = Phase::Live;
+                    self.roster.slot_mut(id).due_back = None;
                     self.rejoined(id);
+                    self.advance_rejoins().await?;
                 }
             }
-            ToCoordinator::StateShare { of, copy, own } => self.share(id, of, copy, own).await?,
+            ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state).await?,
             ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
             ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason }),
+            ToCoordinator::Alive { seq, done, waiting_on } => self.heard.alive(id, seq, done, waiting_on),
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }
         Ok(())
     }
 
-    /// A restarted player is back: its kill is over.
-    fn rejoined(&mut self, id: PlayerId) {
+    /// A restarted player is back: its kills (with any coalesced into them) are over.
+    pub(super) fn rejoined(&mut self, id: PlayerId) {
         let (now, tick) = (self.now_s(), self.next_tick);
         let pairs = self.recovery_pairs(&[id]);
-        if let Some(r) = self.telemetry.kill_record(id) {
-            r.end(tick, now, pairs);
+        for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::Kill { player, .. } if player == id)) {
+            r.end(tick, now, pairs.clone());
         }
     }
 
@@ -338,28 +347,6 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
-    /// A neighbour's state for a rejoining player; once all asked have answered, welcome it.
-    async fn share(&mut self, from: PlayerId, of: PlayerId, copy: proto::Resync, own: proto::Resync) -> Result<(), CoordError> {
-        if of.index() >= self.sc().graph.players() {
-            tracing::warn!(%from, %of, "state share for a player outside the run ignored");
-            return Ok(());
-        }
-        let bytes = proto::encode(&ToCoordinator::StateShare { of, copy: copy.clone(), own: own.clone() }).len() as u64;
-        let Some(rejoin) = self.roster.add_share(of, Share { from, copy, own }) else { return Ok(()) };
-        let recovery = roster::recovery(&rejoin.shares, self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
-        let recovery_bytes = recovery.as_ref().map_or(0, |r| proto::encode(r).len() as u64);
-        let shares = rejoin.shares.len() as u64;
-        if let Some(r) = self.telemetry.kill_record(of) {
-            r.state_bytes += bytes * shares + recovery_bytes;
-        }
-        let w = self.welcome(of, &rejoin.nonce, recovery);
-        self.send(of, &ToPlayer::Welcome(Box::new(w))).await?;
-        for &(j, _) in self.sc().graph.neighbors(of.index()).to_vec().iter() {
-            self.send(PlayerId::from_index(j), &ToPlayer::PeerMoved { peer: of, addr: rejoin.listen.clone() }).await?;
-        }
-        Ok(())
-    }
-
     /// Faults and test resets scheduled at tick k, each once.
     pub(super) async fn tick_events(&mut self, k: u64) -> Result<(), CoordError> {
         while self.events_done_to <= k {
@@ -382,9 +369,18 @@ impl<'a> Coord<'a> {
             let player = f.players()[0];
             let neighbour = PlayerId::from_index(self.sc().graph.neighbors(player.index())[0].0);
             let listen = self.roster.slot(player).listen.clone();
+            let mut coalesced = false;
             for step in faults::steps(&f, self.cfg.params.time_scale, &listen, neighbour, &self.sc().digest()) {
                 match step {
-                    Step::Dying(id) => self.roster.slot_mut(id).phase = Phase::Dying,
+                    Step::Dying(id) => {
+                        coalesced = !self.dying(id);
+                        if let (false, Fault::Kill { down, .. }) = (coalesced, &f) {
+                            let due = Instant::now() + faults::wall(*down, self.cfg.params.time_scale) + self.cfg.wait_bound;
+                            self.roster.slot_mut(id).due_back = Some((due, format!("player {id} was killed at tick {k}")));
+                        }
+                    }
+                    // A kill of a player already down has no process to kill: nothing to do.
+                    Step::Process(_) if coalesced => {}
                     Step::Process(p) => {
                         if let Some(tx) = &self.cfg.proc_faults {
                             let _ = tx.send(p);
@@ -397,9 +393,24 @@ impl<'a> Coord<'a> {
             let end_s = if matches!(f, Fault::Kill { .. }) { f64::INFINITY } else { start_s + lasting };
             let pairs: Vec<_> = recovery::touching(&self.sc().graph, &f.players());
             let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
-            self.telemetry.faults.push(FaultRecord::new(f, start_s, end_s, overhead));
+            let mut record = FaultRecord::new(f, start_s, end_s, overhead);
+            record.coalesced = coalesced;
+            self.telemetry.faults.push(record);
         }
         Ok(())
+    }
+
+    /// A kill: a player with a process (live, or still rejoining) is about to lose it; a player
+    /// already down or dying stays so, and the kill is coalesced into the earlier one (false).
+    fn dying(&mut self, id: PlayerId) -> bool {
+        let slot = self.roster.slot_mut(id);
+        if matches!(slot.phase, Phase::Down | Phase::Dying) {
+            tracing::warn!(%id, "kill of a player that is already down: coalesced into the earlier kill");
+            return false;
+        }
+        slot.phase = Phase::Dying;
+        self.roster.holder_gone(id);
+        true
     }
 
     /// Time-bound faults whose wall time is over end now.
@@ -413,74 +424,4 @@ impl<'a> Coord<'a> {
             }
         }
     }
-
-    pub(super) async fn finish(&mut self) -> Result<(), CoordError> {
-        let deadline = Instant::now() + timeouts::FLOODS;
-        while self.cfg.pending_floods.load(Ordering::SeqCst) > 0 {
-            if Instant::now() > deadline {
-                return Err(CoordError::Timeout { what: "garbage floods to finish".into() });
-            }
-            self.wait_until(Instant::now() + timeouts::POLL_FLOODS).await?;
-        }
-        if !self.roster.all_live() {
-            return Err(CoordError::Timeout { what: "a restarted player to rejoin before the end".into() });
-        }
-        let ticks = self.cfg.setup.sampling().ticks;
-        self.broadcast(&ToPlayer::Finish { ticks }).await?;
-        let deadline = Instant::now() + timeouts::FINAL_REPORTS;
-        while !self.telemetry.all_final() {
-            let ev = tokio::time::timeout_at(deadline, self.next_event())
-                .await
-                .map_err(|_| CoordError::Timeout { what: "final reports".into() })??;
-            self.handle(ev).await?;
-        }
-        for id in self.roster.ids().collect::<Vec<_>>() {
-            self.roster.slot_mut(id).writer = None;
-        }
-        Ok(())
-    }
-
-    pub(super) fn into_run(mut self, startup_seconds: f64, tick_wall_seconds: f64, refused_registrations: u64) -> NetRun {
-        let sampling = self.cfg.setup.sampling();
-        let finals: Vec<_> = self.telemetry.finals.drain(..).map(|f| f.expect("all reported")).collect();
-        self.telemetry.auditor.finish(&finals);
-        let agreement = self.telemetry.auditor.report();
-        let all_agreed = agreement.final_agreed == agreement.final_checks;
-        let (now, g) = (self.now_s(), &self.cfg.setup.scenario.graph);
-        for r in &mut self.telemetry.faults {
-            let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players()));
-            r.at_end(all_agreed, sampling.ticks, now, overhead);
-        }
-        let record = self.telemetry.record(&sampling, self.cfg.params.telemetry_every, &finals, self.started.elapsed().as_secs_f64());
-        let t = self.telemetry;
-        NetRun {
-            params: self.cfg.params,
-            record,
-            missing_samples: t.missing_samples(),
-            finals,
-            rows: t.rows,
-            lateness_us: t.lateness_us,
-            coordinator_lateness_us: t.coordinator_lateness_us,
-            clock_floor_us: t.clock_floor_us,
-            refused_registrations,
-            startup_seconds,
-            tick_wall_seconds,
-            faults: t.faults.iter().map(FaultRecord::report).collect(),
-            repairs: t.repairs,
-            agreement,
-            pids: self.roster.pids(),
-            achieved_period_s: self.achieved_period_s,
-        }
-    }
-}
-
-/// Handshake, replay and control bytes on the links (holder side) of `pairs`, from the finals.
-fn overhead_at_end(finals: &[crate::net::proto::FinalReport], pairs: &[(PlayerId, PlayerId)]) -> u64 {
-    pairs
-        .iter()
-        .filter_map(|&(h, o)| {
-            let l = finals.iter().find(|f| f.id == h)?.links.iter().find(|l| l.peer == o)?;
-            Some(l.stats.handshake_bytes + l.stats.replay_bytes + l.stats.control_bytes.total())
-        })
-        .sum()
 }

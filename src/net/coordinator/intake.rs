@@ -20,6 +20,7 @@ pub(super) struct Registered {
     pub(super) nonce: Nonce,
     pub(super) reader: Reader,
     pub(super) writer: Writer,
+    pub(super) checkpoint: Option<crate::player::StreamState>,
 }
 
 /// A message from player `id`'s connection of generation `gen`.
@@ -67,7 +68,7 @@ async fn challenge(
         return Ok(());
     }
     let reason = match reader.recv_timeout::<ToCoordinator>(timeouts::REGISTER).await {
-        Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac }) => {
+        Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac, checkpoint }) => {
             if version != PROTOCOL_VERSION {
                 format!("protocol version {version}, the coordinator speaks {PROTOCOL_VERSION}")
             } else if !proto::verify(secret, "register", &[&nonce, &proto::id_bytes(id), listen.as_bytes()], &mac) {
@@ -75,7 +76,7 @@ async fn challenge(
             } else if id.index() >= players {
                 format!("player id {id} is outside 1..={players}")
             } else {
-                let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer }).await;
+                let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer, checkpoint }).await;
                 return Ok(());
             }
         }

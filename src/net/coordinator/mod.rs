@@ -8,11 +8,14 @@
 
 mod clock;
 mod coord;
+mod ending;
 mod faults;
 mod intake;
 mod recovery;
+mod rejoin;
 mod roster;
 mod telemetry;
+mod watch;
 
 pub use recovery::{FaultRecord, FaultReport};
 pub use telemetry::Repair;
@@ -51,6 +54,10 @@ pub enum CoordError {
     Timeout { what: String },
     #[error("fault {kind} on {target} cannot run here: {why}")]
     Fault { kind: &'static str, target: Target, why: String },
+    #[error("lockstep made no progress for {waited:?} at tick {tick}: {waiting}")]
+    Stalled { waited: Duration, tick: u64, waiting: String },
+    #[error("aborted: {0}")]
+    Aborted(String),
 }
 
 /// Close one link mid-run (test hook): once tick `at` is reached, `player` drops its link to `peer`.
@@ -89,6 +96,11 @@ pub struct CoordinatorConfig {
     /// Garbage floods still running; the run does not end before they do, so their refusals
     /// are all in the final reports.
     pub pending_floods: Arc<AtomicUsize>,
+    /// Players keep on-disk checkpoints: a stream whose holders are all down may come back
+    /// with its owner, so a rejoin waits for it (bounded) before calling it lost.
+    pub checkpoints: bool,
+    /// How long the run waits on a player beyond what its faults explain, then ends incomplete.
+    pub wait_bound: Duration,
 }
 
 /// Everything a networked run measured.
@@ -125,46 +137,66 @@ impl Coordinator {
         self.listener.local_addr()
     }
 
-    pub async fn run(self, cfg: CoordinatorConfig) -> Result<NetRun, CoordError> {
-        if cfg.proc_faults.is_none() {
-            if let Some(f) = cfg.setup.scenario.faults.iter().find(|f| f.needs_launcher()) {
-                return Err(CoordError::Fault { kind: f.name(), target: f.target(), why: "it needs the launcher; use qnash run".into() });
-            }
-        }
+    /// Runs to the end. Any failure, or an abort request on `abort` (the launcher saw a child
+    /// die, or a signal came), ends the run with what it measured so far.
+    pub async fn run(self, cfg: CoordinatorConfig, abort: Option<mpsc::UnboundedReceiver<String>>) -> Result<NetRun, Box<Aborted>> {
         let started = Instant::now();
-        let own_addr = self.listener.local_addr()?.to_string();
         let graph = &cfg.setup.scenario.graph;
         let secret: Arc<[u8]> = cfg.secret.clone().into();
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
+        let own_addr = self.listener.local_addr().map(|a| a.to_string());
         let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret.clone(), reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();
         let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };
         bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
+        let channels = coord::Channels { inbox, in_tx, reg_rx, abort };
         let mut c = Coord::new(
             &cfg,
             secret,
             Roster::new(graph.players()),
             Telemetry::new(graph, sampling.ticks),
-            inbox,
-            in_tx,
-            reg_rx,
+            channels,
             started,
             bar,
             refused.clone(),
         );
-        c.register_all().await?;
-        let startup_seconds = cfg.launched.unwrap_or(started).elapsed().as_secs_f64();
-        if let Some(path) = &cfg.run_file {
-            c.write_run_info(path, &own_addr)?;
-        }
-        tracing::info!(startup_seconds, "all players ready");
-        let tick_started = Instant::now();
-        c.run_clock().await?;
-        c.finish().await?;
-        let tick_wall_seconds = tick_started.elapsed().as_secs_f64();
+        let driven = match own_addr {
+            Ok(addr) => c.drive(&addr).await,
+            Err(e) => Err(CoordError::Io(e)),
+        };
         acceptor.abort();
-        Ok(c.into_run(startup_seconds, tick_wall_seconds, refused.load(Ordering::Relaxed)))
+        match driven {
+            Ok((startup_seconds, tick_wall_seconds)) => Ok(c.into_run(startup_seconds, tick_wall_seconds, refused.load(Ordering::Relaxed))),
+            Err(error) => {
+                c.bar.abandon();
+                tracing::error!("run aborted: {error}");
+                c.abort_players(&error.to_string()).await;
+                Err(Box::new(Aborted { partial: c.partial(refused.load(Ordering::Relaxed)), error }))
+            }
+        }
     }
+}
+
+/// A run that ended early, with what it measured until then.
+#[derive(Debug)]
+pub struct Aborted {
+    pub error: CoordError,
+    pub partial: Partial,
+}
+
+/// What an aborted run measured.
+#[derive(Debug)]
+pub struct Partial {
+    /// The tick each player reported reaching.
+    pub reached: Vec<u64>,
+    /// Players that were down, rejoining or never registered when the run ended.
+    pub not_live: Vec<PlayerId>,
+    pub faults: Vec<FaultReport>,
+    pub repairs: Vec<Repair>,
+    pub agreement: Agreement,
+    /// The ticks every player reported.
+    pub record: RunRecord,
+    pub refused_registrations: u64,
 }

@@ -28,6 +28,8 @@ pub struct FaultRecord {
     overhead_end: u64,
     /// The fault found a player's state lost everywhere, and it was re-initialised.
     pub state_lost: bool,
+    /// A kill of a player already down, merged into the kill that took it down.
+    pub coalesced: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -46,6 +48,7 @@ pub struct FaultReport {
     /// recovery, plus any state moved to rebuild a killed player.
     pub recovery_bits: u64,
     pub state_lost: bool,
+    pub coalesced: bool,
 }
 
 /// Every directed link (holder, owner) with an end among `players`.
@@ -75,6 +78,7 @@ impl FaultRecord {
             overhead_start,
             overhead_end: 0,
             state_lost: false,
+            coalesced: false,
         }
     }
 
@@ -129,6 +133,7 @@ impl FaultRecord {
             recovered_after_s: self.recovered.map(|(_, w)| (w - self.end_s).max(0.0)),
             recovery_bits: self.recovered.map_or(0, |_| 8 * (moved + self.state_bytes)),
             state_lost: self.state_lost,
+            coalesced: self.coalesced,
         }
     }
 }

@@ -32,6 +32,8 @@ pub(super) struct Telemetry {
     pub(super) tick_wall: Vec<f64>,
     /// Each player's progress, and its latest cumulative overhead bytes per link.
     pub(super) done: Vec<u64>,
+    /// The furthest position of each player's own stream any digest reported.
+    pub(super) positions: Vec<u64>,
     overhead: Vec<Vec<u64>>,
     pub(super) finals: Vec<Option<FinalReport>>,
     pub(super) faults: Vec<FaultRecord>,
@@ -51,6 +53,7 @@ impl Telemetry {
             clock_floor_us: Vec::new(),
             tick_wall: Vec::new(),
             done: vec![0; players],
+            positions: vec![0; players],
             overhead: (0..players).map(|i| vec![0; graph.degree(i)]).collect(),
             finals: (0..players).map(|_| None).collect(),
             faults: Vec::new(),
@@ -80,6 +83,9 @@ impl Telemetry {
         }
         let mut checks = Vec::new();
         for d in b.digests {
+            if let Some(p) = self.positions.get_mut(d.owner.index()) {
+                *p = (*p).max(d.at.next_k);
+            }
             if d.owner == from {
                 checks.extend(self.auditor.owner(from, d.at));
             } else {
@@ -96,6 +102,13 @@ impl Telemetry {
 
     pub(super) fn all_final(&self) -> bool {
         self.finals.iter().all(Option::is_some)
+    }
+
+    /// The players whose final report is not in, as "1, 4".
+    pub(super) fn without_final(&self) -> String {
+        let ids: Vec<String> =
+            self.finals.iter().enumerate().filter(|f| f.1.is_none()).map(|f| PlayerId::from_index(f.0).to_string()).collect();
+        ids.join(", ")
     }
 
     pub(super) fn min_done(&self) -> u64 {
@@ -124,16 +137,15 @@ impl Telemetry {
 
     /// The open kill record of `id`, closed when the restarted player is back.
     pub(super) fn kill_record(&mut self, id: PlayerId) -> Option<&mut FaultRecord> {
-        self.faults.iter_mut().rev().find(|r| matches!(r.fault, Fault::Kill { player, .. } if player == id))
+        self.faults.iter_mut().rev().find(|r| !r.coalesced && matches!(r.fault, Fault::Kill { player, .. } if player == id))
     }
 
     pub(super) fn missing_samples(&self) -> u64 {
         self.rows.iter().flatten().filter(|s| s.is_none()).count() as u64
     }
 
-    /// The trajectory (every `every` ticks where all players reported a state, then the finals),
-    /// the edges' payload counts and the saturations.
-    pub(super) fn record(&self, sampling: &Sampling, every: u64, finals: &[FinalReport], wall: f64) -> RunRecord {
+    /// Every `every` ticks where all players reported a state.
+    pub(super) fn trajectory(&self, sampling: &Sampling, every: u64) -> Trajectory {
         let mut traj = Trajectory::default();
         for k in (0..sampling.ticks).step_by(every.max(1) as usize) {
             let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v[k as usize].as_ref()).collect();
@@ -141,6 +153,13 @@ impl Telemetry {
             let Some(states) = row.iter().map(|s| s.state.clone()).collect::<Option<Vec<_>>>() else { continue };
             traj.push(sampling.time(k), row.iter().map(|s| s.error).collect(), states.concat());
         }
+        traj
+    }
+
+    /// The trajectory (every `every` ticks where all players reported a state, then the finals),
+    /// the edges' payload counts and the saturations.
+    pub(super) fn record(&self, sampling: &Sampling, every: u64, finals: &[FinalReport], wall: f64) -> RunRecord {
+        let mut traj = self.trajectory(sampling, every);
         traj.push(sampling.end(), finals.iter().map(|f| f.error).collect(), finals.iter().flat_map(|f| f.state.iter().cloned()).collect());
         let edges = finals
             .iter()

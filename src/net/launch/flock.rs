@@ -7,9 +7,11 @@ use std::path::{Path, PathBuf};
 use std::process::{ExitStatus, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use tokio::sync::mpsc;
 
+use super::process::Proc;
 use super::LaunchError;
 use crate::core::id::PlayerId;
 use crate::net::coordinator::ProcFault;
@@ -21,15 +23,6 @@ pub(super) type Exit = (PlayerId, u32, std::io::Result<ExitStatus>);
 pub(super) fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
     let what = what.into();
     move |source| LaunchError::Io { what, source }
-}
-
-pub(super) fn kill_all(pids: &[u32]) {
-    for &pid in pids {
-        // SAFETY: kill(2) with a pid we spawned; a stale pid at worst yields ESRCH.
-        unsafe {
-            libc::kill(pid as libc::pid_t, libc::SIGKILL);
-        }
-    }
 }
 
 /// Where a player runs: on loopback, or inside its network namespace at its own address.
@@ -85,12 +78,17 @@ pub(super) struct Flock {
     pub(super) addr: String,
     pub(super) secret_file: PathBuf,
     pub(super) logs: PathBuf,
-    pub(super) pids: HashMap<PlayerId, u32>,
+    pub(super) procs: HashMap<PlayerId, Proc>,
     pub(super) expected: HashSet<u32>,
+    /// Killed players not yet restarted, with when their restart is due: a kill while down
+    /// moves the restart later, never spawns a second process.
+    pub(super) down: HashMap<PlayerId, tokio::time::Instant>,
     pub(super) exit_tx: mpsc::UnboundedSender<Exit>,
     pub(super) floods: Arc<AtomicUsize>,
     pub(super) netns: Option<Arc<Netns>>,
     pub(super) checkpoint: Option<PathBuf>,
+    /// Pauses that are over: (player, pid) to SIGCONT, through its pidfd, from the launcher loop.
+    pub(super) resume: mpsc::UnboundedSender<(PlayerId, u32)>,
 }
 
 impl Flock {
@@ -105,7 +103,7 @@ impl Flock {
     pub(super) fn spawn(&mut self, id: PlayerId) -> Result<(), LaunchError> {
         let mut child = spawn_player(&self.exe, id, &self.addr, &self.secret_file, &self.logs, &self.place(id))?;
         let pid = child.id().unwrap_or(0);
-        self.pids.insert(id, pid);
+        self.procs.insert(id, Proc::new(pid));
         let tx = self.exit_tx.clone();
         tokio::spawn(async move {
             let st = child.wait().await;
@@ -114,44 +112,85 @@ impl Flock {
         Ok(())
     }
 
-    fn signal(&self, id: PlayerId, sig: libc::c_int) -> Option<u32> {
-        let pid = *self.pids.get(&id)?;
-        // SAFETY: kill(2) on a child we spawned and still track.
-        unsafe {
-            libc::kill(pid as libc::pid_t, sig);
+    /// The launcher saw `pid` exit: it is never signalled again.
+    pub(super) fn reaped(&mut self, id: PlayerId, pid: u32) {
+        if let Some(p) = self.procs.get_mut(&id).filter(|p| p.pid == pid) {
+            p.reaped = true;
         }
-        Some(pid)
     }
 
+    /// The running process of `id`, if it has one.
+    fn running(&self, id: PlayerId) -> Option<&Proc> {
+        self.procs.get(&id).filter(|p| !p.reaped && !self.down.contains_key(&id))
+    }
+
+    /// The restart of `id` is due (its latest kill's delay has passed): spawn it.
+    pub(super) fn restart_due(&mut self, id: PlayerId) -> Result<(), LaunchError> {
+        match self.down.get(&id) {
+            Some(&at) if at <= tokio::time::Instant::now() => {
+                self.down.remove(&id);
+                tracing::info!(%id, "fault: restarting player");
+                self.spawn(id)
+            }
+            // A later kill moved the restart; its own timer will come.
+            _ => Ok(()),
+        }
+    }
+
+    /// Pids not yet seen exiting.
     pub(super) fn all(&self) -> Vec<u32> {
-        self.pids.values().copied().collect()
+        self.procs.values().filter(|p| !p.reaped).map(|p| p.pid).collect()
+    }
+
+    pub(super) fn kill_all(&self) {
+        for p in self.procs.values() {
+            p.signal(libc::SIGKILL);
+        }
+    }
+
+    fn kill(&mut self, id: PlayerId, restart_after: Duration, respawn: &mpsc::UnboundedSender<PlayerId>) {
+        let due = tokio::time::Instant::now() + restart_after;
+        if let Some(pid) = self.running(id).map(|p| p.pid) {
+            self.procs[&id].signal(libc::SIGKILL);
+            self.expected.insert(pid);
+            tracing::info!(%id, pid, ?restart_after, "fault: SIGKILL, restart scheduled");
+            self.down.insert(id, due);
+        } else {
+            let at = self.down.entry(id).or_insert(due);
+            *at = (*at).max(due);
+            tracing::warn!(%id, ?restart_after, "fault: kill of a player that is already down: coalesced, restart moved");
+        }
+        let tx = respawn.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep_until(due).await;
+            let _ = tx.send(id);
+        });
+    }
+
+    /// A pause is over: continue that same process, if it still runs.
+    pub(super) fn unpause(&self, id: PlayerId, pid: u32) {
+        if let Some(p) = self.procs.get(&id).filter(|p| p.pid == pid) {
+            p.signal(libc::SIGCONT);
+        }
     }
 
     /// Carries out a process fault; a kill schedules its restart on `respawn`.
     pub(super) fn execute(&mut self, f: ProcFault, respawn: &mpsc::UnboundedSender<PlayerId>) -> Result<(), LaunchError> {
         match f {
-            ProcFault::Kill { id, restart_after } => {
-                if let Some(pid) = self.signal(id, libc::SIGKILL) {
-                    self.expected.insert(pid);
-                    tracing::info!(%id, pid, ?restart_after, "fault: SIGKILL, restart scheduled");
-                }
-                let tx = respawn.clone();
-                tokio::spawn(async move {
-                    tokio::time::sleep(restart_after).await;
-                    let _ = tx.send(id);
-                });
-            }
+            ProcFault::Kill { id, restart_after } => self.kill(id, restart_after, respawn),
             ProcFault::Pause { id, lasting } => {
-                if let Some(pid) = self.signal(id, libc::SIGSTOP) {
-                    tracing::info!(%id, pid, ?lasting, "fault: SIGSTOP");
-                    tokio::spawn(async move {
-                        tokio::time::sleep(lasting).await;
-                        // SAFETY: SIGCONT to the child we stopped; ESRCH at worst.
-                        unsafe {
-                            libc::kill(pid as libc::pid_t, libc::SIGCONT);
-                        }
-                    });
-                }
+                let Some(p) = self.running(id) else {
+                    tracing::warn!(%id, "fault: pause of a player that is down: nothing to pause");
+                    return Ok(());
+                };
+                p.signal(libc::SIGSTOP);
+                tracing::info!(%id, pid = p.pid, ?lasting, "fault: SIGSTOP");
+                let resume = self.resume.clone();
+                let pid = p.pid;
+                tokio::spawn(async move {
+                    tokio::time::sleep(lasting).await;
+                    let _ = resume.send((id, pid));
+                });
             }
             ProcFault::Garbage { id, addr, digest, connections, seed, neighbour } => {
                 let floods = self.floods.clone();

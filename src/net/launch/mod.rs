@@ -5,6 +5,8 @@
 //! report's job. `flock` owns the child processes.
 
 mod flock;
+mod process;
+mod supervise;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicUsize;
@@ -13,8 +15,8 @@ use std::sync::Arc;
 use thiserror::Error;
 use tokio::sync::mpsc;
 
-use self::flock::{io, kill_all, Exit, Flock};
-use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun};
+use self::flock::{io, Exit, Flock};
+use super::coordinator::{Aborted, CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
 use super::netns::Netns;
 use super::proto::{ClockMode, RunParams};
 use super::timeouts;
@@ -40,6 +42,27 @@ pub enum LaunchError {
     Interrupted(&'static str),
     #[error("{0}")]
     Usage(String),
+    #[error("{0}")]
+    Incomplete(Box<Incomplete>),
+}
+
+/// A run that ended early: why, and what it measured until then.
+#[derive(Debug)]
+pub struct Incomplete {
+    pub reason: String,
+    pub setup: Setup,
+    pub out: PathBuf,
+    pub partial: Partial,
+}
+
+impl std::fmt::Display for Incomplete {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} (the run is incomplete; what it measured is in {})", self.reason, self.out.display())
+    }
+}
+
+fn incomplete(setup: &Setup, out: &Path, reason: String, partial: Partial) -> LaunchError {
+    LaunchError::Incomplete(Box::new(Incomplete { reason, setup: setup.clone(), out: out.to_path_buf(), partial }))
 }
 
 /// What `qnash run` and `qnash coordinator` share: the scenario, the clock and the run's knobs.
@@ -54,12 +77,22 @@ pub struct NetOptions {
     pub window: u64,
     /// Real time: stretch the clock while a player is more than this many ticks behind.
     pub max_lag: Option<u64>,
+    /// How long the run waits on a player beyond what its faults explain.
+    pub wait_bound: std::time::Duration,
 }
 
 impl NetOptions {
     /// The defaults of `qnash run`, for a scenario and clock.
     pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
-        Self { scenario, overrides: Vec::new(), out: None, params: RunParams::defaults(clock, time_scale), window: 1024, max_lag: None }
+        Self {
+            scenario,
+            overrides: Vec::new(),
+            out: None,
+            params: RunParams::defaults(clock, time_scale),
+            window: 1024,
+            max_lag: None,
+            wait_bound: timeouts::WAIT_BOUND,
+        }
     }
 }
 
@@ -99,6 +132,8 @@ impl NetOptions {
             launched: None,
             proc_faults: None,
             pending_floods: Default::default(),
+            checkpoints: false,
+            wait_bound: self.wait_bound,
         }
     }
 
@@ -144,22 +179,25 @@ pub async fn run(o: RunOptions) -> Result<Launched, LaunchError> {
     if let Some(dir) = &checkpoint {
         std::fs::create_dir_all(dir).map_err(io("checkpoint folder"))?;
     }
+    let (resume_tx, resume_rx) = mpsc::unbounded_channel();
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
     let mut flock = Flock {
         exe,
         addr: addr.clone(),
         secret_file,
         logs,
-        pids: Default::default(),
+        procs: Default::default(),
         expected: Default::default(),
+        down: Default::default(),
         exit_tx,
         floods: floods.clone(),
         netns,
         checkpoint,
+        resume: resume_tx,
     };
     for id in PlayerId::all(setup.scenario.graph.players()) {
         if let Err(e) = flock.spawn(id) {
-            kill_all(&flock.all());
+            flock.kill_all();
             return Err(e);
         }
     }
@@ -170,81 +208,16 @@ pub async fn run(o: RunOptions) -> Result<Launched, LaunchError> {
         launched: Some(launched),
         proc_faults: Some(proc_tx),
         pending_floods: floods,
+        checkpoints: o.checkpoint,
         ..o.net.coordinator(&setup, secret, &out, o.progress)
     };
-    let net = supervise(coord.run(cfg), &mut flock, proc_rx, exits).await?;
-    Ok(o.net.launched(setup, out, net))
-}
-
-/// Runs the coordinator while carrying out process faults and watching the children; at the
-/// end every child has exited or is killed.
-async fn supervise(
-    coordinated: impl std::future::Future<Output = Result<NetRun, CoordError>>,
-    flock: &mut Flock,
-    mut proc_rx: mpsc::UnboundedReceiver<super::coordinator::ProcFault>,
-    mut exits: mpsc::UnboundedReceiver<Exit>,
-) -> Result<NetRun, LaunchError> {
-    let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<PlayerId>();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
-    tokio::pin!(coordinated);
-    let result = loop {
-        tokio::select! {
-            r = &mut coordinated => break r.map_err(LaunchError::from),
-            f = proc_rx.recv() => if let Some(f) = f {
-                if let Err(e) = flock.execute(f, &respawn_tx) { break Err(e); }
-            },
-            id = respawn_rx.recv() => if let Some(id) = id {
-                tracing::info!(%id, "fault: restarting player");
-                if let Err(e) = flock.spawn(id) { break Err(e); }
-            },
-            e = exits.recv() => match e {
-                Some((_, pid, _)) if flock.expected.remove(&pid) => {}
-                Some((id, pid, Ok(st))) if !st.success() => break Err(LaunchError::PlayerDied { id, pid, status: st.to_string() }),
-                Some((id, pid, Err(err))) => break Err(LaunchError::PlayerDied { id, pid, status: err.to_string() }),
-                // A clean exit is a player that already sent its final report.
-                Some(_) | None => {}
-            },
-            _ = tokio::signal::ctrl_c() => break Err(LaunchError::Interrupted("SIGINT")),
-            _ = term.recv() => break Err(LaunchError::Interrupted("SIGTERM")),
-        }
-    };
-    let result = match result {
-        Err(LaunchError::Coordinator(CoordError::PlayerLost { id, tick, reason })) => {
-            Err(exit_status(flock, &mut exits, id, tick, reason).await)
-        }
-        other => other,
-    };
-    let net = match result {
-        Ok(net) => net,
-        Err(e) => {
-            kill_all(&flock.all());
-            tracing::error!("{e}");
-            return Err(e);
-        }
-    };
-    // Players exit once the coordinator hangs up; give them a moment, then make sure.
-    let deadline = tokio::time::Instant::now() + timeouts::PLAYERS_EXIT;
-    let mut running = flock.all();
-    while !running.is_empty() {
-        match tokio::time::timeout_at(deadline, exits.recv()).await {
-            Ok(Some((_, pid, _))) => running.retain(|p| *p != pid),
-            _ => break,
-        }
+    let (abort_tx, abort_rx) = mpsc::unbounded_channel();
+    let ends = supervise::Ends { proc_rx, exits, resumes: resume_rx, abort: abort_tx };
+    match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends).await {
+        Ok(net) => Ok(o.net.launched(setup, out, net)),
+        Err(supervise::Failed::Early(e)) => Err(e),
+        Err(supervise::Failed::Run { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
     }
-    kill_all(&running);
-    Ok(net)
-}
-
-/// The coordinator often sees a dead player's socket close before its exit status is in: wait a
-/// moment for the status, which says more (signal, exit code).
-async fn exit_status(flock: &Flock, exits: &mut mpsc::UnboundedReceiver<Exit>, id: PlayerId, tick: u64, reason: String) -> LaunchError {
-    let deadline = tokio::time::Instant::now() + timeouts::EXIT_STATUS;
-    while let Ok(Some((eid, pid, st))) = tokio::time::timeout_at(deadline, exits.recv()).await {
-        if eid == id && !flock.expected.contains(&pid) {
-            return LaunchError::PlayerDied { id, pid, status: st.map_or_else(|e| e.to_string(), |s| s.to_string()) };
-        }
-    }
-    LaunchError::Coordinator(CoordError::PlayerLost { id, tick, reason })
 }
 
 pub struct CoordinatorOptions {
@@ -268,6 +241,11 @@ pub async fn coordinate(o: CoordinatorOptions) -> Result<Launched, LaunchError> 
         std::fs::write(&tmp, &addr).map_err(io(format!("write {}", tmp.display())))?;
         std::fs::rename(&tmp, f).map_err(io(format!("rename to {}", f.display())))?;
     }
-    let net = coord.run(o.net.coordinator(&setup, secret, &out, true)).await?;
-    Ok(o.net.launched(setup, out, net))
+    match coord.run(o.net.coordinator(&setup, secret, &out, true), None).await {
+        Ok(net) => Ok(o.net.launched(setup, out, net)),
+        Err(a) => {
+            let Aborted { error, partial } = *a;
+            Err(incomplete(&setup, &out, error.to_string(), partial))
+        }
+    }
 }

@@ -132,15 +132,23 @@ impl NodeCore {
             ToPlayer::Grant { until } => self.grant = self.grant.max(until),
             ToPlayer::Tick { k } => self.due.push_back(k),
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
-            ToPlayer::ShareState { of } => match self.player.peer_state(of) {
-                Some(copy) => self.out.push_back(Output::Report(ToCoordinator::StateShare { of, copy, own: self.player.own_state() })),
-                None => tracing::warn!(%of, "asked to share the state of a non-neighbour"),
-            },
+            ToPlayer::ShareState { stream } => {
+                let state = if stream == self.id { Some(self.player.own_state()) } else { self.player.peer_state(stream) };
+                match state {
+                    Some(state) => self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state })),
+                    None => tracing::warn!(%stream, "asked to share the state of a stream this player does not hold"),
+                }
+            }
             ToPlayer::Repair { peer } if self.slot(peer).is_some() => {
                 let s = self.player.own_state();
                 tracing::warn!(%peer, next_k = s.next_k, "ordered to repair a neighbour's copy at full precision");
                 let item = self.state_item(s.next_k, Control::Repair, s);
                 self.out.push_back(Output::Send { to: Some(peer), item });
+            }
+            ToPlayer::Probe { seq } => {
+                let t = self.player.next_tick();
+                let waiting_on = self.peers.iter().copied().filter(|&j| self.player.peer_next_k(j).is_some_and(|n| n < t)).collect();
+                self.out.push_back(Output::Report(ToCoordinator::Alive { seq, done: self.done(), waiting_on }));
             }
             ToPlayer::ResetLink { peer } => self.link(peer, LinkCmd::Reset),
             ToPlayer::LinkFault { peer, fault } => self.link(peer, LinkCmd::Fault(fault)),

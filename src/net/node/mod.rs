@@ -77,11 +77,13 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let refusals = Arc::new(Refusals::default());
     let (joins, acceptor) = spawn_links(&shell, specs, listener, &args, &welcome.digest, &refusals);
     let writer = tokio::task::spawn_local(control_writer(shell.clone()));
+    // Read control from the start: while our links come up, a neighbour may move (PeerMoved)
+    // and a rejoining player may need our copies (ShareState).
+    let reader = tokio::task::spawn_local(control_reader(shell.clone(), cr));
     wait_links_up(&shell, id).await?;
     let peers = shell.borrow().sides.len() as u32;
     shell.borrow_mut().report(&ToCoordinator::Ready { peers });
     tracing::info!(%id, peers, "all links up");
-    let reader = tokio::task::spawn_local(control_reader(shell.clone(), cr));
     let served = serve(&shell, id).await;
     let report = close(&shell, joins, acceptor, &refusals);
     if let Err(e) = served {
@@ -159,6 +161,9 @@ async fn wait_links_up(shell: &Shared, id: PlayerId) -> Result<(), NodeError> {
     loop {
         let missing: Vec<String> = {
             let s = shell.borrow();
+            if let Some(msg) = &s.fatal {
+                return Err(NodeError::Setup { id, msg: msg.clone() });
+            }
             (0..s.sides.len()).filter(|i| !s.up.contains(i)).map(|i| s.core.peers()[i].to_string()).collect()
         };
         if missing.is_empty() {

@@ -76,8 +76,17 @@ pub(super) async fn register(args: &NodeArgs, listen: &str) -> Result<(Reader, W
     };
     let nonce_p: Nonce = random_bytes();
     let mac = proto::mac(&args.secret, "register", &[&nonce_c, &proto::id_bytes(id), listen.as_bytes()]);
-    let reg =
-        ToCoordinator::Register { version: PROTOCOL_VERSION, id, listen: listen.into(), pid: std::process::id(), nonce: nonce_p, mac };
+    // A restarted player's checkpoint is a source of its own stream when no copy survives.
+    let checkpoint = args.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).map(|c| c.own);
+    let reg = ToCoordinator::Register {
+        version: PROTOCOL_VERSION,
+        id,
+        listen: listen.into(),
+        pid: std::process::id(),
+        nonce: nonce_p,
+        mac,
+        checkpoint,
+    };
     cw.send(&reg).await.map_err(ctl_err)?;
     let welcome = match cr.recv().await.map_err(ctl_err)? {
         ToPlayer::Welcome(w) => *w,
@@ -125,9 +134,14 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
         if checkpoint.is_some() {
             tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint");
         }
-        let rebuild = Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time };
+        let rebuild =
+            Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time, reinit: r.reinit };
         player.rebuild(rebuild).map_err(|e| setup_err(e.to_string()))?;
-        tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
+        if r.reinit {
+            tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: no copy of this player's state survived; starting again from its initial estimate");
+        } else {
+            tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
+        }
     }
     Ok(Built { player, starts })
 }

@@ -63,6 +63,11 @@ impl Shell {
     }
 
     pub(super) fn control(&mut self, msg: ToPlayer) {
+        if let ToPlayer::Abort { reason } = &msg {
+            self.fatal.get_or_insert(format!("the coordinator aborted the run: {}", crate::net::printable(reason, 300)));
+            self.news.notify_one();
+            return;
+        }
         let now = Instant::now();
         let r = self.core.control(msg, now);
         self.after(r, now);

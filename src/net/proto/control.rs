@@ -48,9 +48,10 @@ pub enum ToPlayer {
         peer: PlayerId,
         fault: LinkFault,
     },
-    /// Report your own x_hat and your copy of player `of`'s, so `of` can be rebuilt.
+    /// Report your state of `stream`'s stream (your own, or your copy of a neighbour's), so a
+    /// restarted player can be rebuilt.
     ShareState {
-        of: PlayerId,
+        stream: PlayerId,
     },
     /// `peer` restarted and now listens at `addr`.
     PeerMoved {
@@ -60,6 +61,14 @@ pub enum ToPlayer {
     /// `peer`'s copy of your stream diverged: send it your state at full precision.
     Repair {
         peer: PlayerId,
+    },
+    /// Are you there? Answer with Alive.
+    Probe {
+        seq: u32,
+    },
+    /// The run ended early (the coordinator's reason): exit now, do not wait for it.
+    Abort {
+        reason: String,
     },
 }
 
@@ -80,6 +89,8 @@ pub struct Recovery {
     pub peers: Vec<(PlayerId, StreamState)>,
     pub next_tick: u64,
     pub time: f64,
+    /// Its own stream was lost everywhere and starts again: x^i stays at its initial estimate.
+    pub reinit: bool,
 }
 
 /// How a run's links and telemetry are set up; the same for every player.
@@ -145,6 +156,8 @@ pub enum ToCoordinator {
         pid: u32,
         nonce: Nonce,
         mac: Tag,
+        /// A restarted player's own stream as its on-disk checkpoint holds it.
+        checkpoint: Option<StreamState>,
     },
     Ready {
         peers: u32,
@@ -156,9 +169,16 @@ pub enum ToCoordinator {
     },
     /// Reply to ShareState.
     StateShare {
-        of: PlayerId,
-        copy: StreamState,
-        own: StreamState,
+        stream: PlayerId,
+        state: StreamState,
+    },
+    /// Reply to Probe: where this player is and what it waits for.
+    Alive {
+        seq: u32,
+        /// Ticks run (and, in lockstep, neighbours' frames applied) below this.
+        done: u64,
+        /// Lockstep: the neighbours whose frame for the tick before the next is not in.
+        waiting_on: Vec<PlayerId>,
     },
 }
 

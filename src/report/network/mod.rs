@@ -3,9 +3,11 @@
 //! overruns; the tables and the bit-rate plot (`tables`).
 
 mod edges;
+mod incomplete;
 mod tables;
 
 pub use edges::{edges, table, EdgeFigures};
+pub use incomplete::{incomplete, IncompleteSummary};
 pub use tables::{bitrate_plot, fault_table, verdict_line};
 
 use serde::Serialize;

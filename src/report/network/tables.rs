@@ -20,7 +20,11 @@ pub fn fault_table(faults: &[FaultReport]) -> String {
             (Some(t), Some(w)) => format!("{t} ticks, {w:.3} s"),
             _ => "NOT RECOVERED".into(),
         };
-        let lost = if f.state_lost { " (state lost)" } else { "" };
+        let lost = match (f.state_lost, f.coalesced) {
+            (true, _) => " (state lost)",
+            (false, true) => " (coalesced: already down)",
+            _ => "",
+        };
         s += &format!(
             "{:>12} {:>8} {:>6} {:>8.3} - {:>7.3} {:>16} {:>14}{lost}\n",
             f.kind,

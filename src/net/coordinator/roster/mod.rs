@@ -1,0 +1,227 @@
+//! Who is registered, live, down or rejoining, and the decisions restarts need, with no I/O.
+//!
+//! A restarted player needs its own stream and each neighbour's. Any live holder will do: the
+//! stream's owner, or any of the owner's neighbours (each keeps a copy). Where no live holder is
+//! left, the owner's own on-disk checkpoint will do; where that may still come (the owner is down
+//! and checkpoints are kept), the rejoin waits for it; where nothing survives anywhere, the
+//! stream is lost and starts again at full precision. Kills can come in any number and order:
+//! the plan is made again whenever anyone's phase changes.
+
+use std::collections::HashMap;
+
+use tokio::time::Instant;
+
+use crate::core::graph::Graph;
+use crate::core::id::PlayerId;
+use crate::core::quantizer::Epoch;
+use crate::core::sampling::Sampling;
+use crate::net::proto::{ClockMode, Nonce, Recovery};
+use crate::net::transport::Writer;
+use crate::player::StreamState;
+
+#[derive(Debug)]
+pub(super) enum Phase {
+    Live,
+    /// Killed on purpose: its connection is expected to drop.
+    Dying,
+    Down,
+    /// Re-registered; gathering the streams it needs, then its Welcome.
+    Rejoining(Box<Rejoin>),
+    /// Sent its Welcome (so it holds its streams again); waiting for Ready.
+    Welcomed,
+}
+
+/// A restarted player's rejoin: where each stream it needs comes from.
+#[derive(Debug)]
+pub(super) struct Rejoin {
+    pub(super) nonce: Nonce,
+    pub(super) listen: String,
+    /// Its own stream as its checkpoint on disk holds it, if it kept one.
+    pub(super) checkpoint: Option<StreamState>,
+    /// Streams asked for: stream -> holders asked and not answered yet.
+    pub(super) asked: HashMap<PlayerId, Vec<PlayerId>>,
+    /// Streams gathered (the answer furthest along wins), and those found lost.
+    pub(super) got: HashMap<PlayerId, StreamState>,
+    pub(super) lost: Vec<PlayerId>,
+    pub(super) since: Instant,
+}
+
+impl Rejoin {
+    pub(super) fn new(nonce: Nonce, listen: String, checkpoint: Option<StreamState>, now: Instant) -> Self {
+        Self { nonce, listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now }
+    }
+}
+
+pub(super) struct Slot {
+    pub(super) writer: Option<Writer>,
+    /// Bumped at every registration, so messages of a dead connection are told apart.
+    pub(super) gen: u32,
+    pub(super) phase: Phase,
+    pub(super) listen: String,
+    pub(super) pid: u32,
+    /// Down or rejoining: when it must be live again, and why it is gone.
+    pub(super) due_back: Option<(Instant, String)>,
+}
+
+pub(super) struct Roster {
+    slots: Vec<Slot>,
+}
+
+/// Where a rejoining player's copy of one stream comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Source {
+    /// Ask these players (the owner, or else its neighbours that hold a copy).
+    Ask(Vec<PlayerId>),
+    /// The owner is rejoining with a checkpoint of its own stream.
+    Checkpoint(StreamState),
+    /// The owner is down and may come back with a checkpoint: wait for it.
+    Wait,
+    /// No copy survives anywhere.
+    Lost,
+}
+
+impl Roster {
+    pub(super) fn new(players: usize) -> Self {
+        Self {
+            slots: (0..players)
+                .map(|_| Slot { writer: None, gen: 0, phase: Phase::Down, listen: String::new(), pid: 0, due_back: None })
+                .collect(),
+        }
+    }
+
+    pub(super) fn slot(&self, id: PlayerId) -> &Slot {
+        &self.slots[id.index()]
+    }
+
+    pub(super) fn slot_mut(&mut self, id: PlayerId) -> &mut Slot {
+        &mut self.slots[id.index()]
+    }
+
+    pub(super) fn ids(&self) -> impl Iterator<Item = PlayerId> {
+        PlayerId::all(self.slots.len())
+    }
+
+    pub(super) fn all_live(&self) -> bool {
+        self.slots.iter().all(|s| matches!(s.phase, Phase::Live))
+    }
+
+    pub(super) fn is_live(&self, id: PlayerId) -> bool {
+        matches!(self.slot(id).phase, Phase::Live)
+    }
+
+    /// Live or welcomed: it holds its own stream and its copies, and answers for them.
+    pub(super) fn holds(&self, id: PlayerId) -> bool {
+        matches!(self.slot(id).phase, Phase::Live | Phase::Welcomed)
+    }
+
+    pub(super) fn pids(&self) -> Vec<u32> {
+        self.slots.iter().map(|s| s.pid).collect()
+    }
+
+    pub(super) fn not_live(&self) -> Vec<PlayerId> {
+        self.ids().filter(|&i| !self.is_live(i)).collect()
+    }
+
+    /// A new connection for `id`; returns its generation.
+    pub(super) fn attach(&mut self, id: PlayerId, writer: Writer, listen: String, pid: u32) -> u32 {
+        let slot = self.slot_mut(id);
+        slot.gen += 1;
+        slot.writer = Some(writer);
+        slot.listen = listen;
+        slot.pid = pid;
+        slot.gen
+    }
+
+    /// Whether a registration for `id` may start a rejoin: only a player that is down, or that
+    /// is dying (its new process may register before its old connection is seen closing).
+    pub(super) fn may_rejoin(&self, id: PlayerId) -> bool {
+        matches!(self.slot(id).phase, Phase::Down | Phase::Dying)
+    }
+
+    /// Where stream `s` can come from now; `checkpoints` says whether players keep them.
+    pub(super) fn source(&self, graph: &Graph, s: PlayerId, checkpoints: bool) -> Source {
+        if self.holds(s) {
+            return Source::Ask(vec![s]);
+        }
+        let holders: Vec<PlayerId> =
+            graph.neighbors(s.index()).iter().map(|&(j, _)| PlayerId::from_index(j)).filter(|&j| self.holds(j)).collect();
+        if !holders.is_empty() {
+            return Source::Ask(holders);
+        }
+        match &self.slot(s).phase {
+            Phase::Rejoining(r) => match &r.checkpoint {
+                Some(c) => Source::Checkpoint(c.clone()),
+                None => Source::Lost,
+            },
+            Phase::Down | Phase::Dying if checkpoints => Source::Wait,
+            _ => Source::Lost,
+        }
+    }
+
+    /// The rejoining players, in id order.
+    pub(super) fn rejoining(&self) -> Vec<PlayerId> {
+        self.ids().filter(|&i| matches!(self.slot(i).phase, Phase::Rejoining(_))).collect()
+    }
+
+    pub(super) fn rejoin_mut(&mut self, id: PlayerId) -> Option<&mut Rejoin> {
+        match &mut self.slot_mut(id).phase {
+            Phase::Rejoining(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    /// A holder answered for `stream`: every rejoin that asked it takes the answer (the one
+    /// furthest along wins).
+    pub(super) fn answer(&mut self, from: PlayerId, stream: PlayerId, state: &StreamState) {
+        for slot in &mut self.slots {
+            let Phase::Rejoining(r) = &mut slot.phase else { continue };
+            let Some(asked) = r.asked.get_mut(&stream) else { continue };
+            let Some(at) = asked.iter().position(|&h| h == from) else { continue };
+            asked.remove(at);
+            let better = r.got.get(&stream).is_none_or(|g| state.next_k > g.next_k);
+            if better {
+                r.got.insert(stream, state.clone());
+            }
+        }
+    }
+
+    /// A holder is gone: nobody waits for its answers any more.
+    pub(super) fn holder_gone(&mut self, h: PlayerId) {
+        for slot in &mut self.slots {
+            if let Phase::Rejoining(r) = &mut slot.phase {
+                for asked in r.asked.values_mut() {
+                    asked.retain(|&x| x != h);
+                }
+            }
+        }
+    }
+}
+
+/// A stream started again at full precision after it was lost everywhere: its owner's initial
+/// estimate, at a position past any it held, with the zoom-in restarted at s0.
+pub(super) fn restarted_stream(init: &[f64], position: u64, scale0: f64) -> StreamState {
+    StreamState { next_k: position, xhat: init.to_vec(), epoch: Epoch { k0: position, scale: scale0 } }
+}
+
+/// The recovery a restarted player is welcomed with.
+pub(super) fn recovery(
+    me: PlayerId,
+    got: &HashMap<PlayerId, StreamState>,
+    lost: bool,
+    clock: ClockMode,
+    next_tick: u64,
+    sampling: &Sampling,
+) -> Recovery {
+    let own = got[&me].clone();
+    let time = match clock {
+        ClockMode::Lockstep => sampling.time(own.next_k.saturating_sub(1).min(next_tick.saturating_sub(1))),
+        // The clock went on while it was down; it resumes at the tick to come.
+        ClockMode::Realtime => sampling.time(next_tick),
+    };
+    let mut peers: Vec<(PlayerId, StreamState)> = got.iter().filter(|(s, _)| **s != me).map(|(s, st)| (*s, st.clone())).collect();
+    peers.sort_by_key(|p| p.0);
+    Recovery { own, peers, next_tick, time, reinit: lost }
+}
+
+#[cfg(test)]
+mod tests;
