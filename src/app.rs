@@ -153,7 +153,12 @@ pub fn ne(scenario: Option<&Path>, overrides: &[String]) -> Result<crate::core::
 /// `qnash design`.
 pub fn design(scenario: Option<&Path>, overrides: &[String], inputs: &DesignInputs) -> Result<Design, AppError> {
     let setup = load(scenario, overrides, DesignChoice::Scenario, inputs)?;
-    Ok(theory::design_for(&setup, inputs))
+    let mut d = theory::design_for(&setup, inputs);
+    // Placeholders are no parameters to check; an empty list says so (see design_human).
+    if !setup.scenario.is_complete() {
+        d.conditions.clear();
+    }
+    Ok(d)
 }
 
 pub fn design_human(d: &Design) -> String {
@@ -184,6 +189,9 @@ pub fn design_human(d: &Design) -> String {
     );
     row(&mut s, "rate-distortion gamma log2 e", format!("{:.6e} bit/s", d.rate_distortion_bound_bps));
     s += "the scenario's own parameters\n";
+    if d.conditions.is_empty() {
+        s += "  auto: `qnash tune` chooses them (`qnash sim` and `qnash run` tune first)\n";
+    }
     for c in &d.conditions {
         s += &format!("  [{}] {:<14} {}\n", if c.holds { "holds" } else { "FAILS" }, c.name, c.detail);
     }

@@ -77,6 +77,19 @@ fn bad_override_is_refused() {
 }
 
 #[test]
+fn a_tunable_key_takes_a_number_or_auto_and_nothing_else() {
+    let text = base().replace("alpha = 3.0", "alpha = \"fast\"");
+    let line = text.lines().position(|l| l.starts_with("alpha")).unwrap() + 1;
+    let (err, file) = refused("auto-word", &text);
+    assert!(err.contains(&file) && err.contains("dynamics.alpha") && err.contains(&format!("line {line}")), "{err}");
+    assert!(err.contains("\"auto\""), "{err}");
+    let (err, _) = refused("levels-frac", &base().replace("levels = 1\n", "levels = 1.5\n"));
+    assert!(err.contains("quantizer.levels") && err.contains("integer"), "{err}");
+    let (err, _) = refused("auto-bool", &base().replace("scale0 = 10.0", "scale0 = true"));
+    assert!(err.contains("a number or \"auto\""), "{err}");
+}
+
+#[test]
 fn syntax_error_gives_a_line() {
     let (err, file) = refused("syntax", "name = \"x\"\n[game\nkind = 1\n");
     assert!(err.contains(&file) && err.contains("line 2"), "{err}");

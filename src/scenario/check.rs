@@ -1,6 +1,7 @@
 //! Checking a parsed scenario, section by section, with errors that name the file, the key and
 //! the line; and the `--set` overrides.
 
+use super::auto::{Param, Tunable};
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
 
@@ -52,6 +53,19 @@ impl Ctx<'_> {
         }
     }
 
+    /// A tunable number: the value written, else (absent or "auto") its placeholder, recorded
+    /// in `auto`. Any other word is refused.
+    pub(super) fn param(&self, which: Tunable, p: Option<&Param>, auto: &mut Vec<Tunable>) -> Result<Option<f64>, ScenarioError> {
+        match p {
+            Some(Param::Num(v)) => Ok(Some(*v)),
+            Some(Param::Word(w)) if w != "auto" => Err(self.err(which.key(), format!("must be a number or \"auto\", got \"{w}\""))),
+            _ => {
+                auto.push(which);
+                Ok(None)
+            }
+        }
+    }
+
     pub(super) fn all_finite<'v>(&self, key: &str, vs: impl IntoIterator<Item = &'v f64>) -> Result<(), ScenarioError> {
         for v in vs {
             self.finite(key, *v)?;
@@ -85,7 +99,9 @@ pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), Scenario
 pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Vec<Vec<f64>>, ScenarioError> {
     let init = match (raw.estimates, raw.actions) {
         (Some(_), Some(_)) => return Err(cx.err("init.actions", "give either init.estimates or init.actions, not both")),
-        (None, None) => return Err(cx.err("init", "needs init.estimates (N rows of n) or init.actions (n values)")),
+        (None, None) if raw.offset_step.is_some() => return Err(cx.err("init.offset_step", "only applies with init.actions")),
+        // A new user's first file: every estimate starts at zero.
+        (None, None) => vec![vec![0.0; n]; big_n],
         (Some(rows), None) => {
             if raw.offset_step.is_some() {
                 return Err(cx.err("init.offset_step", "only applies with init.actions"));
@@ -112,10 +128,18 @@ pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Vec
     Ok(init)
 }
 
+/// A positive tunable number, or its placeholder when auto.
+fn positive_param(cx: &Ctx, which: Tunable, p: Option<&Param>, auto: &mut Vec<Tunable>) -> Result<f64, ScenarioError> {
+    match cx.param(which, p, auto)? {
+        Some(v) => cx.positive(which.key(), v),
+        None => Ok(which.placeholder()),
+    }
+}
+
 /// (alpha, epsilon, explicit substeps).
-pub(super) fn dynamics(d: &RawDynamics, cx: &Ctx) -> Result<(f64, f64, Option<usize>), ScenarioError> {
-    let alpha = cx.positive("dynamics.alpha", d.alpha)?;
-    let epsilon = cx.positive("dynamics.epsilon", d.epsilon)?;
+pub(super) fn dynamics(d: &RawDynamics, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<(f64, f64, Option<usize>), ScenarioError> {
+    let alpha = positive_param(cx, Tunable::Alpha, d.alpha.as_ref(), auto)?;
+    let epsilon = positive_param(cx, Tunable::Epsilon, d.epsilon.as_ref(), auto)?;
     if d.substeps == Some(0) {
         return Err(cx.err("dynamics.substeps", "must be >= 1"));
     }
@@ -133,11 +157,15 @@ pub(super) struct Quantizer {
 
 pub(super) const MAX_LEVELS: i64 = 1 << 20;
 
-pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx) -> Result<Quantizer, ScenarioError> {
-    let period = cx.positive("quantizer.period", q.period)?;
-    if q.levels < 1 || q.levels > MAX_LEVELS {
-        return Err(cx.err("quantizer.levels", format!("L must be in 1..={MAX_LEVELS}, got {}", q.levels)));
-    }
+pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<Quantizer, ScenarioError> {
+    let period = positive_param(cx, Tunable::Period, q.period.as_ref(), auto)?;
+    let levels = match cx.param(Tunable::Levels, q.levels.as_ref(), auto)? {
+        None => Tunable::Levels.placeholder(),
+        Some(l) if l.fract() != 0.0 || !(1.0..=MAX_LEVELS as f64).contains(&l) => {
+            return Err(cx.err("quantizer.levels", format!("L must be an integer in 1..={MAX_LEVELS}, got {l}")))
+        }
+        Some(l) => l,
+    };
     let initial_levels = match &q.initial_levels {
         None => None,
         Some(LevelsSpec::Word(w)) if w == "auto" => None,
@@ -147,10 +175,18 @@ pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx) -> Result<Quantizer, Scenari
         Some(LevelsSpec::Fixed(l)) if (1..=MAX_LEVELS).contains(l) => Some(*l as u32),
         Some(LevelsSpec::Fixed(l)) => return Err(cx.err("quantizer.initial_levels", format!("L0 must be in 1..={MAX_LEVELS}, got {l}"))),
     };
-    let scale0 = cx.positive("quantizer.scale0", q.scale0)?;
-    let decay = cx.finite("quantizer.decay", q.decay)?;
+    let scale0 = positive_param(cx, Tunable::Scale0, q.scale0.as_ref(), auto)?;
+    let decay = match cx.param(Tunable::Decay, q.decay.as_ref(), auto)? {
+        None => Tunable::Decay.placeholder(),
+        Some(v) => cx.finite("quantizer.decay", v)?,
+    };
     if decay < 0.0 {
         return Err(cx.err("quantizer.decay", format!("gamma must be >= 0, got {decay}")));
     }
-    Ok(Quantizer { period, levels: q.levels as u32, initial_levels, scale0, decay })
+    Ok(Quantizer { period, levels: levels as u32, initial_levels, scale0, decay })
+}
+
+/// run.duration, or its placeholder when auto.
+pub(super) fn duration(p: Option<&Param>, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<f64, ScenarioError> {
+    positive_param(cx, Tunable::Duration, p, auto)
 }

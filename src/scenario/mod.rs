@@ -2,11 +2,13 @@
 //! where one can be found, the line. `raw` holds the TOML shapes, `check` the checks section by
 //! section, `faults` the fault schedule, `setup` what a run builds from a scenario.
 
+pub mod auto;
 mod check;
 pub mod faults;
 mod raw;
 mod setup;
 
+pub use auto::Tunable;
 pub use check::{apply_override, key_line};
 pub use setup::Setup;
 
@@ -91,6 +93,14 @@ pub struct Scenario {
     pub faults: Vec<Fault>,
     /// Every random seed the scenario uses (graph draw, garbage faults), for the logs and summary.
     pub seeds: Vec<(String, u64)>,
+    /// Keys the file left to `qnash tune` (absent or "auto"), in [`Tunable::ALL`] order; their
+    /// fields hold placeholders (see [`auto`]).
+    pub auto: Vec<Tunable>,
+}
+
+/// A scenario without `name` is called after its file.
+fn default_name(file: &str) -> String {
+    Path::new(file).file_stem().map_or_else(|| "scenario".into(), |s| s.to_string_lossy().into_owned())
 }
 
 impl Scenario {
@@ -127,9 +137,11 @@ impl Scenario {
         let (big_n, n) = (game.players(), game.dim());
         let graph = raw::build_graph(&raw.graph, big_n).map_err(|e| cx.err(raw::graph_key(&raw.graph), e.to_string()))?;
         let init = check::init(raw.init, big_n, n, cx)?;
-        let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx)?;
-        let q = check::quantizer(&raw.quantizer, cx)?;
-        let duration = cx.positive("run.duration", raw.run.duration)?;
+        let mut auto = Vec::new();
+        let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx, &mut auto)?;
+        let q = check::quantizer(&raw.quantizer, cx, &mut auto)?;
+        let duration = check::duration(raw.run.duration.as_ref(), cx, &mut auto)?;
+        auto.sort();
         if duration / q.period > 1e8 {
             return Err(cx.err("run.duration", format!("{} ticks of T = {} is more than 1e8", duration / q.period, q.period)));
         }
@@ -148,8 +160,9 @@ impl Scenario {
                 seeds.push((format!("faults[{i}] garbage"), *seed));
             }
         }
+        let name = raw.name.unwrap_or_else(|| default_name(cx.file));
         Ok(Self {
-            name: raw.name,
+            name,
             description: raw.description,
             source: cx.file.to_string(),
             text,
@@ -168,7 +181,13 @@ impl Scenario {
             mode: raw.run.mode,
             faults,
             seeds,
+            auto,
         })
+    }
+
+    /// Every tunable key was given: the scenario can run as it is.
+    pub fn is_complete(&self) -> bool {
+        self.auto.is_empty()
     }
 
     /// Ticks in the run: messages k = 0..ticks-1, then the final state at ticks * T.

@@ -2,6 +2,7 @@
 
 use serde::Deserialize;
 
+use super::auto::Param;
 use super::check::Ctx;
 use super::{Mode, ScenarioError};
 use crate::core::game::{AffineGame, GameError};
@@ -10,14 +11,21 @@ use crate::core::graph::{Graph, GraphError};
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct RawScenario {
-    pub(super) name: String,
+    /// Defaults to the file's stem.
+    #[serde(default)]
+    pub(super) name: Option<String>,
     #[serde(default)]
     pub(super) description: Option<String>,
     pub(super) game: RawGame,
     pub(super) graph: RawGraph,
+    // Only the game and the graph are required: the rest defaults (init to zeros) or is auto.
+    #[serde(default)]
     pub(super) init: RawInit,
+    #[serde(default)]
     pub(super) dynamics: RawDynamics,
+    #[serde(default)]
     pub(super) quantizer: RawQuantizer,
+    #[serde(default)]
     pub(super) run: RawRun,
     #[serde(default)]
     pub(super) faults: Vec<super::faults::RawFault>,
@@ -72,7 +80,7 @@ pub(super) struct RawGraph {
     pub(super) rows: Option<usize>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct RawInit {
     pub(super) estimates: Option<Vec<Vec<f64>>>,
@@ -80,11 +88,11 @@ pub(super) struct RawInit {
     pub(super) offset_step: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct RawDynamics {
-    pub(super) alpha: f64,
-    pub(super) epsilon: f64,
+    pub(super) alpha: Option<Param>,
+    pub(super) epsilon: Option<Param>,
     pub(super) substeps: Option<usize>,
 }
 
@@ -95,23 +103,29 @@ pub(super) enum LevelsSpec {
     Word(String),
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct RawQuantizer {
-    pub(super) period: f64,
-    pub(super) levels: i64,
+    pub(super) period: Option<Param>,
+    pub(super) levels: Option<Param>,
     #[serde(default)]
     pub(super) initial_levels: Option<LevelsSpec>,
-    pub(super) scale0: f64,
-    pub(super) decay: f64,
+    pub(super) scale0: Option<Param>,
+    pub(super) decay: Option<Param>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct RawRun {
-    pub(super) duration: f64,
+    pub(super) duration: Option<Param>,
     #[serde(default = "default_mode")]
     pub(super) mode: Mode,
+}
+
+impl Default for RawRun {
+    fn default() -> Self {
+        Self { duration: None, mode: default_mode() }
+    }
 }
 
 fn default_mode() -> Mode {
