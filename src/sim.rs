@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::core::dynamics::Continuous;
 use crate::core::id::PlayerId;
-use crate::player::{Arrival, Player};
+use crate::player::{Arrival, Outgoing, Player};
 use crate::record::{EdgeCount, RunRecord, Trajectory};
 use crate::scenario::{Mode, Setup};
 
@@ -29,15 +29,40 @@ fn sample(players: &[Player], t: f64, traj: &mut Trajectory) {
     traj.push(t, players.iter().map(Player::error).collect(), players.iter().flat_map(|p| p.state().iter().cloned()).collect());
 }
 
+/// When a frame takes effect in the simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Delivery {
+    /// At its own sampling instant kT: the zero-delay model, bit-identical to lockstep.
+    #[default]
+    OnTime,
+    /// Frame k is applied after tick k+1, at (k+1)T: real time under load, where frames miss
+    /// their tick. A player's own estimate is current; its neighbours' are one message behind.
+    OneTickLate,
+}
+
 /// Runs the scenario in memory in the setup's mode.
 pub fn simulate(setup: &Setup, show_progress: bool) -> RunRecord {
+    simulate_with(setup, Delivery::OnTime, show_progress)
+}
+
+/// [`simulate`] with a choice of frame delivery (continuous mode exchanges no frames).
+pub fn simulate_with(setup: &Setup, delivery: Delivery, show_progress: bool) -> RunRecord {
     match setup.mode {
         Mode::Continuous => simulate_continuous(setup, show_progress),
-        _ => simulate_sampled(setup, show_progress),
+        _ => simulate_sampled(setup, delivery, show_progress),
     }
 }
 
-fn simulate_sampled(setup: &Setup, show_progress: bool) -> RunRecord {
+/// Hands every player's frame to each of its neighbours, in player then neighbour order.
+fn deliver(players: &mut [Player], sc: &crate::scenario::Scenario, out: &[Outgoing], at: Arrival) {
+    for (i, msg) in out.iter().enumerate() {
+        for &(j, _) in sc.graph.neighbors(i) {
+            players[j].on_frame(PlayerId::from_index(i), &msg.frame, at).expect("frames made by the same codec decode");
+        }
+    }
+}
+
+fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool) -> RunRecord {
     let started = Instant::now();
     let sc = &setup.scenario;
     let sampling = setup.sampling();
@@ -55,6 +80,7 @@ fn simulate_sampled(setup: &Setup, show_progress: bool) -> RunRecord {
     }
     let mut bar = None;
     let mut rk4_check = None;
+    let mut late: Vec<Outgoing> = Vec::new();
     for k in 0..ticks {
         let now = sampling.time(k);
         let mut out = Vec::with_capacity(big_n);
@@ -62,9 +88,12 @@ fn simulate_sampled(setup: &Setup, show_progress: bool) -> RunRecord {
             out.push(p.on_tick(k, now).expect("ticks are issued in order"));
         }
         sample(&players, now, &mut traj);
+        match delivery {
+            Delivery::OnTime => deliver(&mut players, sc, &out, Arrival::Sampled),
+            Delivery::OneTickLate => deliver(&mut players, sc, &std::mem::replace(&mut late, out.clone()), Arrival::At(now)),
+        }
         for (i, msg) in out.iter().enumerate() {
-            for (slot, &(j, _)) in sc.graph.neighbors(i).iter().enumerate() {
-                players[j].on_frame(PlayerId::from_index(i), &msg.frame, Arrival::Sampled).expect("frames made by the same codec decode");
+            for slot in 0..sc.graph.neighbors(i).len() {
                 let e = &mut edges[edge_index[i][slot]];
                 e.messages += 1;
                 e.payload_bits += msg.payload_bits as u64;
@@ -83,6 +112,8 @@ fn simulate_sampled(setup: &Setup, show_progress: bool) -> RunRecord {
     for p in players.iter_mut() {
         p.advance_to(end);
     }
+    // The last late frames land at the end, where they no longer move anything.
+    deliver(&mut players, sc, &late, Arrival::At(end));
     sample(&players, end, &mut traj);
     if let Some(pb) = bar {
         pb.finish_and_clear();
@@ -160,5 +191,24 @@ fn simulate_continuous(setup: &Setup, show_progress: bool) -> RunRecord {
         ticks,
         wall_seconds: started.elapsed().as_secs_f64(),
         rk4_step_check: check,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::{Scenario, PAPER_ENERGY};
+
+    #[test]
+    fn one_tick_late_frames_change_the_run_from_the_first_period_on() {
+        let sc = Scenario::from_str(PAPER_ENERGY, "paper", &["run.duration=4.0".into()]).unwrap();
+        let setup = Setup::new(sc).unwrap();
+        let (on, late) = (simulate(&setup, false), simulate_with(&setup, Delivery::OneTickLate, false));
+        let (a, b) = (on.trajectory.total_errors(), late.trajectory.total_errors());
+        assert_eq!(a.len(), b.len());
+        assert_eq!(a[0], b[0]);
+        // On time, frame 0 drives [0, T); late, nobody has heard a neighbour before T.
+        assert_ne!(a[1], b[1]);
+        assert_eq!(on.edges, late.edges, "lateness changes when frames apply, not what is sent");
     }
 }
