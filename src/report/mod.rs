@@ -1,5 +1,6 @@
 //! Reporting: summary.json, the CSVs and the plots, from a [`crate::record::RunRecord`].
 
+pub mod bits;
 pub mod figures;
 pub mod network;
 pub mod plots;

@@ -2,6 +2,7 @@
 
 use serde::Serialize;
 
+use super::bits::BitsTo;
 use super::network::NetFigures;
 use crate::core::codec::Packer;
 use crate::record::{fit_rate, RunRecord};
@@ -45,6 +46,8 @@ pub struct Summary {
     /// Max over directed edges of steady-state (k >= 1) payload bits per simulated second.
     pub measured_bandwidth_bps: Option<f64>,
     pub saturations: u64,
+    /// Payload bits per edge until error/error(0) fell below 1e-3, 1e-6, 1e-9 and stayed there.
+    pub bits_per_edge_to: BitsTo,
     pub final_states: Vec<Vec<f64>>,
     pub wall_seconds: f64,
     /// Every random seed the run used, by what it seeded.
@@ -102,6 +105,7 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         bandwidth_bound_bps: bound,
         measured_bandwidth_bps: measured,
         saturations: rec.saturations,
+        bits_per_edge_to: BitsTo::of(rec, sc.period),
         final_states: rec.final_states.clone(),
         wall_seconds: rec.wall_seconds,
         seeds: sc.seeds.clone(),
@@ -140,6 +144,9 @@ impl Summary {
             );
         }
         s += &format!("  saturations {}, wall {:.3} s\n", self.saturations, self.wall_seconds);
+        let b = &self.bits_per_edge_to;
+        let f = |v: Option<u64>| v.map_or_else(|| "never".to_string(), |v| v.to_string());
+        s += &format!("  bits per edge to error/error(0) 1e-3 / 1e-6 / 1e-9: {} / {} / {}\n", f(b.e3), f(b.e6), f(b.e9));
         for (what, seed) in &self.seeds {
             s += &format!("  seed {what}: {seed}\n");
         }
