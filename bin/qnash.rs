@@ -223,6 +223,30 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The fewest payload bits per edge to reach and keep an accuracy: searches alpha, epsilon,
+    /// T, L, s0, gamma and L0, and checks the choice for robustness.
+    Tune {
+        #[command(flatten)]
+        common: Common,
+        /// error/error(0) to reach and keep to the end of the run.
+        #[arg(long, default_value_t = 1e-6)]
+        target: f64,
+        /// Simulations in all: the search, the robustness checks and the L0 scan.
+        #[arg(long, default_value_t = qnash::tune::DEFAULT_BUDGET)]
+        budget: usize,
+        /// Output folder (default results/<name>/tune/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Seeds of the redrawn initial estimates: SEED, SEED + 1, SEED + 2.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Drop the one-tick-late requirement (search and checks): cheaper where delay-tolerant
+        /// consensus is the bottleneck, at the price of that robustness.
+        #[arg(long)]
+        no_late_check: bool,
+    },
     /// Least bandwidth per convergence rate (Fig. 5).
     Sweep {
         #[command(flatten)]
@@ -339,6 +363,11 @@ fn main() -> anyhow::Result<()> {
             } else {
                 println!("x* = {:?}\nresidual |F(x*)| = {:e} ({})", eq.ne, eq.residual, eq.method);
             }
+        }
+        Cmd::Tune { common, target, budget, out, threads, seed, no_late_check } => {
+            let mut o = qnash::tune::TuneOptions { target, budget, seed, late_frames: !no_late_check, ..Default::default() };
+            o.threads = threads.unwrap_or(o.threads);
+            app::tune(common.scenario.as_deref(), &common.set, out, &o).context("qnash tune")?;
         }
         Cmd::Sweep { common, gamma, periods, max_levels, tol, max_duration, rate_slack, fixed_gains, threads, out, theory } => {
             let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

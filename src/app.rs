@@ -13,10 +13,12 @@ use crate::report::figures::{self, SweepPoint};
 use crate::report::network::{self, NetFigures};
 use crate::report::summary::{summarize, Summary};
 use crate::report::{default_out, io_err, write_json, write_run, ReportError};
-use crate::scenario::{Mode, Scenario, ScenarioError, Setup};
+use crate::scenario::{Mode, Scenario, ScenarioError, Setup, Tunable};
 use crate::sim::simulate;
 use crate::sweep::{self, SweepConfig};
 use crate::theory;
+use crate::tune::outputs::{self, TuneReport};
+use crate::tune::{self, TuneError, TuneOptions};
 
 #[derive(Debug, Error)]
 pub enum AppError {
@@ -28,6 +30,8 @@ pub enum AppError {
     Ne(#[from] NeError),
     #[error(transparent)]
     Launch(#[from] LaunchError),
+    #[error(transparent)]
+    Tune(#[from] TuneError),
     #[error("{0}")]
     Usage(String),
 }
@@ -42,14 +46,20 @@ pub enum DesignChoice {
 }
 
 /// Loads the scenario, applying the theory design on top when asked, and solves its equilibrium.
+/// A scenario with auto keys is tuned first (see [`tune::ready`]).
 pub fn load(path: Option<&Path>, overrides: &[String], design: DesignChoice, inputs: &DesignInputs) -> Result<Setup, AppError> {
-    let setup = Setup::new(Scenario::load(path, overrides)?)?;
+    let sc = Scenario::load(path, overrides)?;
     if design == DesignChoice::Scenario {
-        return Ok(setup);
+        return Ok(Setup::new(tune::ready(sc)?)?);
     }
+    let setup = Setup::new(sc)?;
     let d = theory::design_for(&setup, inputs);
     let mut ov = overrides.to_vec();
     ov.extend(theory::theory_overrides(&d));
+    if setup.scenario.auto.contains(&Tunable::Duration) {
+        // Long enough for the theory's guaranteed rate to bring the error down by 1e6.
+        ov.push(format!("run.duration={:?}", sweep::duration_for(0.0, 1.0, 1e-6, d.gamma, f64::INFINITY)));
+    }
     tracing::info!(?ov, "theory design overrides");
     Ok(Setup { scenario: Scenario::load(path, &ov)?, ..setup })
 }
@@ -150,9 +160,9 @@ pub fn ne(scenario: Option<&Path>, overrides: &[String]) -> Result<crate::core::
     Ok(crate::core::ne::solve(sc.game(), &sc.init[0])?)
 }
 
-/// `qnash design`.
+/// `qnash design`: needs only the game and the graph, so a bare file is not tuned first.
 pub fn design(scenario: Option<&Path>, overrides: &[String], inputs: &DesignInputs) -> Result<Design, AppError> {
-    let setup = load(scenario, overrides, DesignChoice::Scenario, inputs)?;
+    let setup = Setup::new(Scenario::load(scenario, overrides)?)?;
     let mut d = theory::design_for(&setup, inputs);
     // Placeholders are no parameters to check; an empty list says so (see design_human).
     if !setup.scenario.is_complete() {
@@ -229,4 +239,22 @@ pub fn run_sweep(scenario: Option<&Path>, cfg: &SweepConfig, out: Option<PathBuf
     }
     println!("wrote {}", out.display());
     Ok(pts)
+}
+
+/// `qnash tune`: writes tuned.toml, pareto.csv, bits.png/svg and tune.json and returns the report.
+pub fn tune(scenario: Option<&Path>, overrides: &[String], out: Option<PathBuf>, o: &TuneOptions) -> Result<TuneReport, AppError> {
+    let setup = Setup::new(Scenario::load(scenario, overrides)?)?;
+    let out = out.unwrap_or_else(|| default_out(&setup.scenario).join("tune"));
+    let n = setup.scenario.game().dim();
+    if o.progress {
+        eprintln!("tune {}: target {:e}, budget {} runs on {} threads", setup.scenario.name, o.target, o.budget, o.threads);
+    }
+    let t = tune::tune(&setup, o)?;
+    let cmp = outputs::compare(&setup, &t)?;
+    let rows = outputs::pareto(&t, &cmp, n);
+    let report = outputs::report(&setup, &t, rows, o.threads, o.budget, o.seed);
+    outputs::write(&out, &report, &t, &cmp, n)?;
+    println!("{}", report.human());
+    println!("wrote {}", out.display());
+    Ok(report)
 }

@@ -36,3 +36,4 @@ pub mod scenario;
 pub mod sim;
 pub mod sweep;
 pub mod theory;
+pub mod tune;

@@ -119,3 +119,62 @@ pub fn fig5(dir: &Path, pts: &[SweepPoint]) -> Result<(), ReportError> {
         }],
     )
 }
+
+/// A run's relative error error(kT)/error(0) against the payload bits per edge sent before kT
+/// (the most over edges); sample 0 is left out, no bits having been sent.
+pub fn error_by_bits(rec: &RunRecord, period: f64) -> Vec<(f64, f64)> {
+    let errors = rec.trajectory.total_errors();
+    let e0 = errors.first().cloned().unwrap_or(f64::NAN);
+    rec.trajectory
+        .times
+        .iter()
+        .zip(&errors)
+        .skip(1)
+        .map(|(t, e)| {
+            let m = (t / period).round();
+            (rec.edges.iter().map(|edge| super::bits::edge_bits(edge, m)).fold(0.0, f64::max), e / e0)
+        })
+        .collect()
+}
+
+/// Relative error against cumulative payload bits per edge, log-log, one line per run, with the
+/// rate-distortion floor error/error(0) = 2^(-bits/n) (n real numbers, each to a relative
+/// accuracy r, need at least n log2(1/r) bits).
+pub fn fig_bits(dir: &Path, runs: &[(&str, &RunRecord, f64)], n: usize) -> Result<(), ReportError> {
+    let mut series: Vec<Series> = runs
+        .iter()
+        .enumerate()
+        .map(|(idx, (label, rec, period))| Series {
+            label: Some(label.to_string()),
+            points: error_by_bits(rec, *period),
+            color: color(idx),
+            dashed: false,
+            width: 2,
+        })
+        .collect();
+    let most = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).fold(1.0, f64::max);
+    // Down to 1e-16, the double-precision round-off every run ends at.
+    let floor = (0..=200)
+        .map(|i| n as f64 * (most / n as f64).powf(i as f64 / 200.0))
+        .map(|b| (b, (-b / n as f64).exp2()))
+        .take_while(|&(_, r)| r >= 1e-16)
+        .collect();
+    series.push(Series {
+        label: Some(format!("rate-distortion floor 2^(-bits/{n})")),
+        points: floor,
+        color: BLACK_RGB,
+        dashed: true,
+        width: 1,
+    });
+    let panel = Panel {
+        title: "error against payload bits per edge".into(),
+        x_label: "cumulative payload bits per edge".into(),
+        y_label: "error(t) / error(0)".into(),
+        log_y: true,
+        legend_low: false,
+        series,
+    };
+    super::plots::write_log_log(dir, "bits", &panel)
+}
+
+const BLACK_RGB: plotters::style::RGBColor = plotters::style::RGBColor(0, 0, 0);

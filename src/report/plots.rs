@@ -172,3 +172,48 @@ pub fn write(dir: &Path, stem: &str, panels: &[Panel]) -> Result<(), ReportError
     draw_all(SVGBackend::new(&svg, (900, h)).into_drawing_area(), panels).map_err(|e| fail(&svg, e))?;
     Ok(())
 }
+
+/// One panel with both axes on a log scale (points with x or y <= 0 are left out).
+fn draw_log_log<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, p: &Panel) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    // Below 1e-300 plotters' log axis stops terminating; nothing real lives there.
+    let pos = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && x > 0.0 && y > 1e-300;
+    let pts: Vec<(f64, f64)> = p.series.iter().flat_map(|s| s.points.iter().cloned()).filter(pos).collect();
+    let (x0, x1) = pts.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &(x, _)| (a.min(x), b.max(x)));
+    let (y0, y1) = pts.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &(_, y)| (a.min(y), b.max(y)));
+    let (x0, x1, y0, y1) = if pts.is_empty() { (1.0, 10.0, 0.1, 1.0) } else { (x0 / 1.5, x1 * 1.5, y0 / 3.0, y1 * 3.0) };
+    let mut chart = ChartBuilder::on(&root)
+        .caption(&p.title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(42)
+        .y_label_area_size(70)
+        .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc(&p.x_label)
+        .y_desc(&p.y_label)
+        .label_style(("sans-serif", 14))
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .draw()?;
+    for s in &p.series {
+        add_series(&mut chart, s, s.points.iter().cloned().filter(pos))?;
+    }
+    draw_legend(&mut chart, p.series.iter().any(|s| s.label.is_some()), p.legend_low)?;
+    root.present()?;
+    Ok(())
+}
+
+/// Writes `stem.png` and `stem.svg` of one panel with log x and log y (`log_y` is ignored).
+pub fn write_log_log(dir: &Path, stem: &str, panel: &Panel) -> Result<(), ReportError> {
+    register();
+    let png = dir.join(format!("{stem}.png"));
+    let svg = dir.join(format!("{stem}.svg"));
+    let fail = |path: &Path, e: Box<dyn std::error::Error>| ReportError::Plot { path: path.display().to_string(), msg: e.to_string() };
+    draw_log_log(BitMapBackend::new(&png, (900, 540)).into_drawing_area(), panel).map_err(|e| fail(&png, e))?;
+    draw_log_log(SVGBackend::new(&svg, (900, 540)).into_drawing_area(), panel).map_err(|e| fail(&svg, e))?;
+    Ok(())
+}

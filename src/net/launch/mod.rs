@@ -70,7 +70,8 @@ impl NetOptions {
         if !(self.time_scale.is_finite() && self.time_scale > 0.0) {
             return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.time_scale)));
         }
-        let sc = Scenario::load(self.scenario.as_deref(), &self.overrides)?;
+        // A file with auto keys is tuned first; players get the tuned text (issue 12).
+        let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
