@@ -206,6 +206,9 @@ enum Cmd {
         design: DesignChoice,
         #[command(flatten)]
         theory: Theory,
+        /// Apply every frame one tick late, at (k+1)T, as in real time under load.
+        #[arg(long)]
+        one_tick_late: bool,
     },
     /// Theory of Section 3 and Theorems 1-3 for the scenario.
     Design {
@@ -336,7 +339,7 @@ fn main() -> anyhow::Result<()> {
             let opts = CoordinatorOptions { net: net.options(common), listen, addr_file, secret_file };
             runtime()?.block_on(app::coordinate(opts)).context("qnash coordinator")?;
         }
-        Cmd::Sim { common, out, compare, design, theory } => {
+        Cmd::Sim { common, out, compare, design, theory, one_tick_late } => {
             let opts = app::SimOptions {
                 scenario: common.scenario.as_deref(),
                 overrides: &common.set,
@@ -345,6 +348,7 @@ fn main() -> anyhow::Result<()> {
                 design,
                 design_inputs: theory.inputs()?,
                 progress: true,
+                delivery: if one_tick_late { qnash::sim::Delivery::OneTickLate } else { qnash::sim::Delivery::OnTime },
             };
             app::sim(&opts).context("qnash sim")?;
         }

@@ -14,7 +14,7 @@ use crate::report::network::{self, NetFigures};
 use crate::report::summary::{summarize, Summary};
 use crate::report::{default_out, io_err, write_json, write_run, ReportError};
 use crate::scenario::{Mode, Scenario, ScenarioError, Setup, Tunable};
-use crate::sim::simulate;
+use crate::sim::{simulate_with, Delivery};
 use crate::sweep::{self, SweepConfig};
 use crate::theory;
 use crate::tune::outputs::{self, TuneReport};
@@ -72,13 +72,15 @@ pub struct SimOptions<'a> {
     pub design: DesignChoice,
     pub design_inputs: DesignInputs,
     pub progress: bool,
+    /// When frames take effect (every baseline of --compare too).
+    pub delivery: Delivery,
 }
 
 /// `qnash sim`: returns the summary of the scenario's own mode.
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let setup = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
     let out = o.out.clone().unwrap_or_else(|| default_out(&setup.scenario));
-    let rec = simulate(&setup, o.progress);
+    let rec = simulate_with(&setup, o.delivery, o.progress);
     let summary = summarize(&setup, &rec);
     write_run(&out, &setup, &rec, &summary)?;
     let mut runs = vec![(setup.mode, rec)];
@@ -86,7 +88,7 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
         for m in [Mode::Quantized, Mode::SampledF64, Mode::Continuous] {
             if m != setup.mode {
                 let other = setup.in_mode(m);
-                let r = simulate(&other, o.progress);
+                let r = simulate_with(&other, o.delivery, o.progress);
                 write_json(&out.join(format!("summary-{}.json", m.as_str())), &summarize(&other, &r))?;
                 runs.push((m, r));
             }

@@ -21,6 +21,10 @@
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
 //!   `qnash bench clock` (the bare sleep loop under real-time jitter).
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
+//! - [`tune`]: `qnash tune`, the fewest payload bits per edge to a target accuracy ([`tune::space`]
+//!   what is searched, [`tune::objective`] what a point is worth, [`tune::search`] the parallel
+//!   Nelder-Mead, [`tune::robust`] the checks, [`tune::outputs`] what it writes), and the
+//!   tune-first step of `qnash sim` and `qnash run` on a file with auto keys ([`tune::ready`]).
 
 // Numeric kernels index several arrays with one loop variable; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]

@@ -93,11 +93,12 @@ fn tune_a_bare_cournot_game_on_a_path_and_the_result_reaches_its_target_in_sim()
 fn sim_on_a_bare_file_tunes_first_and_says_so() {
     let dir = tmpdir("bare-sim");
     let p = write(&dir, "quad.toml", &format!("{BARE_QUADRATIC}[quantizer]\nlevels = 2\n"));
-    let out = run_ok(qnash().arg("sim").arg(&p).arg("--out").arg(dir.join("sim")));
+    let out = run_ok(qnash().env("QNASH_TUNE_BUDGET", "300").arg("sim").arg(&p).arg("--out").arg(dir.join("sim")));
     let err = String::from_utf8_lossy(&out.stderr);
     let said: Vec<&str> = err.lines().filter(|l| l.contains("tuned first")).collect();
     assert_eq!(said.len(), 1, "one line says it tuned first:\n{err}");
     assert!(said[0].contains("dynamics.alpha") && !said[0].contains("quantizer.levels"), "{}", said[0]);
+    assert!(said[0].contains("runs") && !said[0].contains("NOT robust"), "{}", said[0]);
     let s = json(&dir.join("sim/summary.json"));
     assert_eq!(s["levels"], 2, "a key the file gives is kept");
     assert!(s["source"].as_str().unwrap().ends_with("(tuned)"));
@@ -108,7 +109,7 @@ fn sim_on_a_bare_file_tunes_first_and_says_so() {
 fn run_on_a_bare_file_tunes_first_and_the_players_get_the_tuned_text() {
     let dir = tmpdir("bare-run");
     let p = write(&dir, "quad.toml", BARE_QUADRATIC);
-    let out = run_ok(qnash().arg("run").arg(&p).arg("--quiet").arg("--out").arg(dir.join("run")));
+    let out = run_ok(qnash().env("QNASH_TUNE_BUDGET", "300").arg("run").arg(&p).arg("--quiet").arg("--out").arg(dir.join("run")));
     assert!(String::from_utf8_lossy(&out.stderr).contains("tuned first"));
     let s = json(&dir.join("run/summary.json"));
     assert!(s["source"].as_str().unwrap().ends_with("(tuned)"));

@@ -53,8 +53,10 @@ impl From<TuneError> for crate::net::launch::LaunchError {
     }
 }
 
-/// The default budget: enough for the paper game to go under 2,000 bits per edge to 1e-6.
-pub const DEFAULT_BUDGET: usize = 1200;
+/// The default budget: about 1.5 minutes for the paper game on two cores (README, Tuning).
+pub const DEFAULT_BUDGET: usize = 3000;
+/// Environment variable with the budget of the tune-first step (default [`DEFAULT_BUDGET`]).
+pub const BUDGET_VAR: &str = "QNASH_TUNE_BUDGET";
 /// The share of the budget the search gets; the rest is for the checks and the L0 scan.
 const SEARCH_SHARE: f64 = 0.8;
 
@@ -229,7 +231,12 @@ pub fn ready(sc: Scenario) -> Result<Scenario, TuneError> {
     let source = sc.source.clone();
     let keys: Vec<&str> = sc.auto.iter().map(|t| t.key()).collect();
     let setup = Setup::new(sc)?;
-    let t = tune(&setup, &TuneOptions::default())?;
+    let mut o = TuneOptions::default();
+    // The one knob of the tune-first step, since sim and run have no tune flags.
+    if let Ok(v) = std::env::var(BUDGET_VAR) {
+        o.budget = v.trim().parse().map_err(|_| TuneError::Usage(format!("{BUDGET_VAR}={v}: expected a number of runs")))?;
+    }
+    let t = tune(&setup, &o)?;
     let p = &t.params;
     eprintln!(
         "{source}: {} auto, tuned first ({} runs, {:.1} s): alpha {}, epsilon {}, T {}, L {}, s0 {}, gamma {}, {} bits per edge to 1e-6{}",
