@@ -276,24 +276,30 @@ impl TuneReport {
                 if c.passed { "pass" } else { "FAIL" }
             );
         }
-        s += "  bits per edge to error/error(0) <= target (Pareto front):\n";
-        s += &format!(
-            "    {:>6} {:>8} {:>10} {:>8} {:>14} {:>14} {:>7}\n",
-            "target", "tuned", "best seen", "given", "f64 tuned", "f64 given", "floor"
-        );
-        let o = |v: Option<u64>| v.map_or("-".into(), |v| v.to_string());
-        for r in &self.pareto {
-            s += &format!(
-                "    {:>6.0e} {:>8} {:>10} {:>8} {:>14} {:>14} {:>7.0}\n",
-                r.target,
-                o(r.tuned),
-                o(r.best_seen),
-                o(r.given),
-                o(r.sampled_f64),
-                o(r.given_sampled_f64),
-                r.floor
-            );
-        }
-        s
+        s + &pareto_table(&self.pareto)
     }
+}
+
+/// The Pareto front as `qnash tune` prints it.
+pub fn pareto_table(rows: &[ParetoRow]) -> String {
+    let mut s = String::new();
+    s += "  bits per edge to error/error(0) <= target (Pareto front):\n";
+    s += &format!(
+        "    {:>6} {:>8} {:>10} {:>8} {:>14} {:>14} {:>7}\n",
+        "target", "tuned", "best seen", "given", "f64 tuned", "f64 given", "floor"
+    );
+    let o = |v: Option<u64>| v.map_or("-".into(), |v| v.to_string());
+    for r in rows {
+        s += &format!(
+            "    {:>6.0e} {:>8} {:>10} {:>8} {:>14} {:>14} {:>7.0}\n",
+            r.target,
+            o(r.tuned),
+            o(r.best_seen),
+            o(r.given),
+            o(r.sampled_f64),
+            o(r.given_sampled_f64),
+            r.floor
+        );
+    }
+    s
 }
