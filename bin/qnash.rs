@@ -8,7 +8,7 @@ use qnash::app::{self, DesignChoice};
 use qnash::core::design::DesignInputs;
 use qnash::core::id::PlayerId;
 use qnash::net::coordinator::LinkReset;
-use qnash::net::launch::{CoordinatorOptions, NetOptions, RunOptions};
+use qnash::net::launch::{CoordinatorOptions, NetOptions, ResumeOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
 use qnash::net::proto::{ClockMode, RunParams};
 use qnash::net::timeouts;
@@ -130,6 +130,13 @@ struct NetFlags {
     wait_bound: f64,
 }
 
+fn parse_grace(s: &str) -> Result<f64, String> {
+    s.parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite() && *v >= 0.0 && *v <= 86400.0)
+        .ok_or_else(|| format!("{s}: expected seconds in [0, 86400]"))
+}
+
 fn parse_wait(s: &str) -> Result<f64, String> {
     s.parse::<f64>()
         .ok()
@@ -223,6 +230,10 @@ enum Cmd {
         /// Checkpoint folder (see `qnash run --checkpoint`).
         #[arg(long)]
         checkpoint: Option<PathBuf>,
+        /// Seconds to keep the state and wait for a coordinator at the same address after the
+        /// control connection drops (0: end at once).
+        #[arg(long, default_value_t = 30.0, value_parser = parse_grace)]
+        coordinator_grace: f64,
     },
     /// Benchmarks.
     Bench {
@@ -242,6 +253,19 @@ enum Cmd {
         addr_file: Option<PathBuf>,
         #[arg(long)]
         secret_file: Option<PathBuf>,
+        /// Go on with the run in DIR whose coordinator died, from DIR/record, at the address it
+        /// had (the scenario and flags come from the record).
+        #[arg(long, value_name = "DIR")]
+        resume: Option<PathBuf>,
+        /// Print nothing but errors.
+        #[arg(long)]
+        quiet: bool,
+        /// The players keep checkpoints (as under `qnash run --checkpoint`).
+        #[arg(long)]
+        checkpoint_players: bool,
+        /// The launcher's socket, when `qnash run` started this coordinator as its child.
+        #[arg(long, hide = true)]
+        launcher_fd: Option<i32>,
     },
     /// Deterministic in-process run of N sans-IO players.
     Sim {
@@ -368,13 +392,21 @@ fn main() -> anyhow::Result<()> {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
             runtime()?.block_on(app::run(opts)).context("qnash run")?;
         }
-        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint } => {
+        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint, coordinator_grace } => {
             let id = node::resolve_id(id).map_err(anyhow::Error::msg)?;
             let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
             let rt = player_runtime()?;
             let coordinator =
                 rt.block_on(node::coordinator_address(coordinator, coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
-            let args = NodeArgs { id, coordinator, listen, secret, connect_timeout: timeouts::COORDINATOR_CONNECT, checkpoint };
+            let args = NodeArgs {
+                id,
+                coordinator,
+                listen,
+                secret,
+                connect_timeout: timeouts::COORDINATOR_CONNECT,
+                checkpoint,
+                coordinator_grace: std::time::Duration::from_secs_f64(coordinator_grace),
+            };
             if let Err(e) = rt.block_on(tokio::task::LocalSet::new().run_until(node::run(args))) {
                 tracing::error!("{e}");
                 return Err(e).context("qnash player");
@@ -408,9 +440,18 @@ fn main() -> anyhow::Result<()> {
                 print!("{}", qnash::bench::table(&rows));
             }
         }
-        Cmd::Coordinator { common, net, listen, addr_file, secret_file } => {
-            let opts = CoordinatorOptions { net: net.options(common), listen, addr_file, secret_file };
-            runtime()?.block_on(app::coordinate(opts)).context("qnash coordinator")?;
+        Cmd::Coordinator { common, net, listen, addr_file, secret_file, resume, quiet, checkpoint_players, launcher_fd } => {
+            let resume = resume.map(|dir| ResumeOptions { dir, secret_file: secret_file.clone(), progress: !quiet, launcher_fd });
+            let opts = CoordinatorOptions {
+                net: net.options(common),
+                listen,
+                addr_file,
+                secret_file,
+                progress: !quiet,
+                checkpoints: checkpoint_players,
+                launcher_fd,
+            };
+            runtime()?.block_on(app::coordinate(opts, resume)).context("qnash coordinator")?;
         }
         Cmd::Sim { common, out, compare, design, theory, one_tick_late } => {
             let opts = app::SimOptions {

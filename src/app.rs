@@ -7,7 +7,7 @@ use thiserror::Error;
 
 use crate::core::design::{Design, DesignInputs};
 use crate::core::ne::NeError;
-use crate::net::launch::{self, CoordinatorOptions, LaunchError, Launched, RunOptions};
+use crate::net::launch::{self, CoordinatorOptions, LaunchError, Launched, Ran, ResumeOptions, RunOptions};
 use crate::record::RunRecord;
 use crate::report::figures::{self, SweepPoint};
 use crate::report::network::{self, NetFigures};
@@ -197,21 +197,51 @@ fn write_incomplete(e: LaunchError) -> AppError {
 }
 
 /// `qnash run`.
-pub async fn run(o: RunOptions) -> Result<Summary, AppError> {
+pub async fn run(o: RunOptions) -> Result<(), AppError> {
     let print = o.progress;
-    let l = launch::run(o).await.map_err(write_incomplete)?;
+    match launch::run(o).await.map_err(write_incomplete)? {
+        Ran::Here(l) => {
+            let summary = net_outputs(&l)?;
+            if print {
+                print_net(&summary, &l.out);
+            }
+            checked(summary, &l.out).map(|_| ())
+        }
+        Ran::Child { out, status } => child_verdict(&out, status),
+    }
+}
+
+/// A coordinator in its own process wrote (and printed) the outputs; its verdict is the run's.
+fn child_verdict(out: &Path, status: std::process::ExitStatus) -> Result<(), AppError> {
+    if status.success() {
+        return Ok(());
+    }
+    let summary: Option<serde_json::Value> =
+        std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let reasons = summary.as_ref().and_then(|s| s["verdict_reasons"].as_array().cloned()).unwrap_or_default();
+    let reasons: Vec<String> = reasons.iter().filter_map(|r| r.as_str().map(String::from)).collect();
+    match summary.as_ref().and_then(|s| s["verdict"].as_str()) {
+        Some(v) if v == "diverged" || v == "incomplete" => Err(AppError::Verdict {
+            verdict: if v == "diverged" { "diverged" } else { "incomplete" },
+            reasons: reasons.join("; "),
+            out: out.display().to_string(),
+        }),
+        _ => Err(AppError::Usage(format!("the coordinator exited with {status} (see {}/logs/coordinator.log)", out.display()))),
+    }
+}
+
+/// `qnash coordinator`, and `qnash coordinator --resume DIR`.
+pub async fn coordinate(o: CoordinatorOptions, resume: Option<ResumeOptions>) -> Result<Summary, AppError> {
+    let print = o.progress;
+    let l = match resume {
+        Some(r) => launch::resume(r).await,
+        None => launch::coordinate(o).await,
+    }
+    .map_err(write_incomplete)?;
     let summary = net_outputs(&l)?;
     if print {
         print_net(&summary, &l.out);
     }
-    checked(summary, &l.out)
-}
-
-/// `qnash coordinator`.
-pub async fn coordinate(o: CoordinatorOptions) -> Result<Summary, AppError> {
-    let l = launch::coordinate(o).await.map_err(write_incomplete)?;
-    let summary = net_outputs(&l)?;
-    print_net(&summary, &l.out);
     checked(summary, &l.out)
 }
 

@@ -231,13 +231,17 @@ fn garbage_and_impostors_are_refused_and_the_run_is_unchanged() {
         sck.read_exact(&mut body).unwrap();
         assert!(matches!(proto::decode::<ToPlayer>(&body).unwrap(), ToPlayer::Challenge { .. }));
         let reg = ToCoordinator::Register {
-            version: PROTOCOL_VERSION,
-            id: PlayerId::from_number(1).unwrap(),
-            listen: "127.0.0.1:1".into(),
-            pid: 1,
-            nonce: [0; 32],
+            reg: Box::new(proto::Registration {
+                version: PROTOCOL_VERSION,
+                id: PlayerId::from_number(1).unwrap(),
+                listen: "127.0.0.1:1".into(),
+                pid: 1,
+                nonce: [0; 32],
+                incarnation: 1,
+                checkpoint: None,
+                continuing: None,
+            }),
             mac: [0; 32],
-            checkpoint: None,
         };
         sck.write_all(&proto::encode(&reg)).unwrap();
         let _ = sck.read(&mut body);

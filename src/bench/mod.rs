@@ -80,7 +80,7 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
             netns: false,
             checkpoint: false,
         };
-        let l = launch::run(opts).await?;
+        let l = launch::run(opts).await?.into_here()?;
         let x = network::figures(&l.setup, &l.net);
         let net_tps = x.ticks_per_wall_second;
         let rss: Vec<u64> = x.peak_rss_kb.iter().map(|p| p.1).collect();

@@ -41,7 +41,7 @@ async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, 
         netns: false,
         checkpoint: false,
     };
-    let l = launch::run(opts).await?;
+    let l = launch::run(opts).await?.into_here()?;
     let x = network::figures(&l.setup, &l.net);
     let final_error = l.net.record.trajectory.total_errors().last().copied().unwrap_or(f64::INFINITY);
     let pace = x.pace.clone();

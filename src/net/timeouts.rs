@@ -29,6 +29,8 @@ pub const WATCH: Duration = Duration::from_millis(50);
 /// A rejoin waiting for a down owner that may come back with its checkpoint, before its
 /// stream is called lost.
 pub const REJOIN_WAIT: Duration = Duration::from_secs(30);
+/// A coordinator that asked the launcher for its own kill, waiting for it.
+pub const BE_KILLED: Duration = Duration::from_secs(10);
 /// Garbage floods finishing before the run ends (their refusals must be in the reports).
 pub const FLOODS: Duration = Duration::from_secs(120);
 /// Final reports, once Finish is sent.

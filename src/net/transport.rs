@@ -90,6 +90,26 @@ impl Reader {
         Ok(proto::decode(&whole[4..])?)
     }
 
+    /// One length-prefixed message sealed by the peer's [`proto::Sealer`]. Cancel-safe.
+    pub async fn recv_sealed<T: DeserializeOwned>(&mut self, o: &mut proto::Opener) -> Result<T, TransportError> {
+        let body = self.recv_body().await?;
+        Ok(o.open(&body)?)
+    }
+
+    /// One length-prefixed message's body, undecoded. Cancel-safe.
+    pub async fn recv_body(&mut self) -> Result<Vec<u8>, TransportError> {
+        self.fill(4).await?;
+        let len = proto::body_len(self.buf[..4].try_into().expect("4 bytes buffered"))?;
+        self.fill(4 + len).await?;
+        let mut whole = self.take(4 + len);
+        whole.drain(..4);
+        Ok(whole)
+    }
+
+    pub async fn recv_timeout_body(&mut self, limit: Duration) -> Result<Vec<u8>, TransportError> {
+        tokio::time::timeout(limit, self.recv_body()).await.map_err(|_| TransportError::Timeout(limit))?
+    }
+
     pub async fn recv_timeout<T: DeserializeOwned>(&mut self, limit: Duration) -> Result<T, TransportError> {
         tokio::time::timeout(limit, self.recv()).await.map_err(|_| TransportError::Timeout(limit))?
     }
@@ -139,6 +159,13 @@ impl Writer {
     /// Writes one length-prefixed message; returns the bytes written.
     pub async fn send<T: Serialize>(&mut self, msg: &T) -> Result<usize, TransportError> {
         let buf = proto::encode(msg);
+        self.raw(&buf).await?;
+        Ok(buf.len())
+    }
+
+    /// Writes one message sealed for the control plane; returns the bytes written.
+    pub async fn send_sealed<T: Serialize>(&mut self, s: &mut proto::Sealer, msg: &T) -> Result<usize, TransportError> {
+        let buf = s.seal(msg);
         self.raw(&buf).await?;
         Ok(buf.len())
     }

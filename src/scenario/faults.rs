@@ -6,7 +6,8 @@
 //! [[faults]]
 //! at = 100            # an integer is a tick; a float is a simulated time in seconds
 //! kind = "partition"  # kill | pause | partition | delay | garbage | os-partition
-//! target = [1, 2]     # a player id, or a link [i, j] for partition, delay and os-partition
+//! target = [1, 2]     # a player id, or a link [i, j] for partition, delay and os-partition,
+//!                     # or "coordinator" for a kill
 //! duration = 0.5      # simulated seconds of the fault (wall = duration / time-scale); not for garbage
 //! ms = 20             # delay only: how long each message is held, simulated milliseconds
 //! connections = 30    # garbage only: how many bad connections to open (default 30)
@@ -56,6 +57,8 @@ pub(crate) enum RawAt {
 pub(crate) enum RawTarget {
     Player(i64),
     Link([i64; 2]),
+    /// "coordinator", for a kill.
+    Name(String),
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -75,11 +78,21 @@ pub(crate) struct RawFault {
 pub struct Edge(pub PlayerId, pub PlayerId);
 
 /// What a fault hits, as reports show it: a player id, or a link `[i, j]`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(untagged)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Target {
     Player(PlayerId),
     Link(PlayerId, PlayerId),
+    Coordinator,
+}
+
+impl Serialize for Target {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match *self {
+            Self::Player(p) => p.serialize(s),
+            Self::Link(i, j) => [i, j].serialize(s),
+            Self::Coordinator => s.serialize_str("coordinator"),
+        }
+    }
 }
 
 impl std::fmt::Display for Target {
@@ -87,6 +100,7 @@ impl std::fmt::Display for Target {
         match self {
             Self::Player(p) => write!(f, "{p}"),
             Self::Link(i, j) => write!(f, "{i}-{j}"),
+            Self::Coordinator => write!(f, "coordinator"),
         }
     }
 }
@@ -96,6 +110,9 @@ impl std::fmt::Display for Target {
 pub enum Fault {
     /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours.
     Kill { at: u64, player: PlayerId, down: Duration },
+    /// SIGKILL the coordinator, start it again after `down` from its record (`--resume`); the
+    /// players keep their state and register again.
+    KillCoordinator { at: u64, down: Duration },
     /// SIGSTOP, then SIGCONT after `lasting`.
     Pause { at: u64, player: PlayerId, lasting: Duration },
     /// Cut one link in the transport's fault layer (refuse and close), repaired after `lasting`.
@@ -113,6 +130,7 @@ impl Fault {
     pub fn at(&self) -> u64 {
         match *self {
             Self::Kill { at, .. }
+            | Self::KillCoordinator { at, .. }
             | Self::Pause { at, .. }
             | Self::Partition { at, .. }
             | Self::Delay { at, .. }
@@ -123,7 +141,7 @@ impl Fault {
 
     pub fn name(&self) -> &'static str {
         match self {
-            Self::Kill { .. } => "kill",
+            Self::Kill { .. } | Self::KillCoordinator { .. } => "kill",
             Self::Pause { .. } => "pause",
             Self::Partition { .. } => "partition",
             Self::Delay { .. } => "delay",
@@ -136,21 +154,24 @@ impl Fault {
         match *self {
             Self::Kill { player, .. } | Self::Pause { player, .. } | Self::Garbage { player, .. } => Target::Player(player),
             Self::Partition { link, .. } | Self::Delay { link, .. } | Self::OsPartition { link, .. } => Target::Link(link.0, link.1),
+            Self::KillCoordinator { .. } => Target::Coordinator,
         }
     }
 
-    /// The players a fault touches directly.
-    pub fn players(&self) -> Vec<PlayerId> {
+    /// The players a fault touches directly; a coordinator's kill touches every one of the
+    /// `players`.
+    pub fn players(&self, players: usize) -> Vec<PlayerId> {
         match self.target() {
             Target::Player(i) => vec![i],
             Target::Link(i, j) => vec![i, j],
+            Target::Coordinator => PlayerId::all(players).collect(),
         }
     }
 
     /// How long it lasts in simulated time (zero for garbage, which is instantaneous).
     pub fn lasting(&self) -> Duration {
         match *self {
-            Self::Kill { down, .. } => down,
+            Self::Kill { down, .. } | Self::KillCoordinator { down, .. } => down,
             Self::Pause { lasting, .. }
             | Self::Partition { lasting, .. }
             | Self::Delay { lasting, .. }
@@ -205,13 +226,13 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
     let key = |k: &str| format!("faults[{idx}].{k}");
     let at = at_tick(&key("at"), &f.at, period, ticks)?;
     let name = f.kind.name();
-    let on_player = || match f.target {
-        RawTarget::Player(i) => player(&key("target"), i, graph.players()),
-        RawTarget::Link(_) => Err((key("target"), format!("{name} needs a player id"))),
+    let on_player = || match &f.target {
+        RawTarget::Player(i) => player(&key("target"), *i, graph.players()),
+        _ => Err((key("target"), format!("{name} needs a player id"))),
     };
-    let on_link = || match f.target {
-        RawTarget::Link(l) => edge(&key("target"), l, graph),
-        RawTarget::Player(_) => Err((key("target"), format!("{name} needs a link [i, j]"))),
+    let on_link = || match &f.target {
+        RawTarget::Link(l) => edge(&key("target"), *l, graph),
+        _ => Err((key("target"), format!("{name} needs a link [i, j]"))),
     };
     let lasting = || match f.duration {
         Some(d) => seconds(&key("duration"), "duration", d),
@@ -224,7 +245,14 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
         return Err((key("ms"), "ms applies only to kind = \"delay\"".into()));
     }
     Ok(match f.kind {
-        RawKind::Kill => Fault::Kill { at, player: on_player()?, down: lasting()? },
+        RawKind::Kill => match &f.target {
+            RawTarget::Name(n) if n == "coordinator" => Fault::KillCoordinator { at, down: lasting()? },
+            RawTarget::Name(n) => {
+                let n = crate::net::printable(n, 40);
+                return Err((key("target"), format!("\"{n}\" names nothing: a kill takes a player id or \"coordinator\"")));
+            }
+            _ => Fault::Kill { at, player: on_player()?, down: lasting()? },
+        },
         RawKind::Pause => Fault::Pause { at, player: on_player()?, lasting: lasting()? },
         RawKind::Partition => Fault::Partition { at, link: on_link()?, lasting: lasting()? },
         RawKind::OsPartition => Fault::OsPartition { at, link: on_link()?, lasting: lasting()? },

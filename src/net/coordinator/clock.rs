@@ -35,7 +35,6 @@ impl Coord<'_> {
     /// started once every player reached it) and never while a player is down or rejoining.
     async fn lockstep(&mut self) -> Result<(), CoordError> {
         let ticks = self.cfg.setup.sampling().ticks;
-        let mut granted = 0u64;
         let (mut watch, mut progress) = (watcher(), Progress::new());
         loop {
             let done = self.telemetry.min_done();
@@ -57,8 +56,9 @@ impl Coord<'_> {
                     until = until.min(t);
                 }
                 // Grants are sent when they move by a good part of the window, not every batch.
+                let granted = self.granted;
                 if until > granted && (until >= granted + self.cfg.window / 4 || until == ticks || Some(until) == self.next_event_tick()) {
-                    granted = until;
+                    self.granted = until;
                     self.broadcast(&ToPlayer::Grant { until }).await?;
                 }
             }
@@ -68,7 +68,11 @@ impl Coord<'_> {
 
     /// Serves the next event, or wakes after `timeouts::WATCH` without one, and looks at the
     /// bounds at most every `timeouts::WATCH`.
-    async fn next_watched(&mut self, watch: &mut tokio::time::Interval, progress: Option<&mut Progress>) -> Result<(), CoordError> {
+    pub(super) async fn next_watched(
+        &mut self,
+        watch: &mut tokio::time::Interval,
+        progress: Option<&mut Progress>,
+    ) -> Result<(), CoordError> {
         tokio::select! {
             ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
             _ = watch.tick() => self.watch(progress).await?,
@@ -79,14 +83,17 @@ impl Coord<'_> {
     async fn realtime(&mut self) -> Result<(), CoordError> {
         let ticks = self.cfg.setup.sampling().ticks;
         let wall_period = Duration::from_secs_f64(self.sc().period / self.cfg.params.time_scale);
-        let mut start = Instant::now();
-        let first = start;
+        // A resumed coordinator goes on from the tick it was at, as if that tick were due now.
+        let k0 = self.next_tick;
+        let mut start = Instant::now() - wall_period.mul_f64(k0 as f64);
+        let first = Instant::now();
         let mut watch = watcher();
-        self.heard.start(start);
+        let mut last_watch = start;
+        self.heard.start(Instant::now());
         // The OS floor, measured beside the ticks on this same machine and load.
         let stop = Arc::new(AtomicBool::new(false));
         let floor = crate::net::timer::os_floor(wall_period, stop.clone(), ticks as usize);
-        for k in 0..ticks {
+        for k in k0..ticks {
             self.next_tick = k;
             if let Some(lag) = self.cfg.max_lag {
                 // Stretch the clock: wait until the slowest player is within `lag` ticks.
@@ -102,7 +109,8 @@ impl Coord<'_> {
             self.telemetry.coordinator_lateness_us.push(Instant::now().saturating_duration_since(due).as_micros() as i64);
             self.tick_events(k).await?;
             self.end_faults();
-            if k % 16 == 0 {
+            if last_watch.elapsed() >= timeouts::WATCH {
+                last_watch = Instant::now();
                 self.watch(None).await?;
             }
             self.telemetry.tick_wall.push(self.now_s());
@@ -110,7 +118,7 @@ impl Coord<'_> {
             self.show(k);
         }
         self.next_tick = ticks;
-        self.achieved_period_s = Some(first.elapsed().as_secs_f64() / ticks.max(1) as f64);
+        self.achieved_period_s = Some(first.elapsed().as_secs_f64() / (ticks - k0.min(ticks)).max(1) as f64);
         stop.store(true, Ordering::Relaxed);
         self.telemetry.clock_floor_us = floor.join().unwrap_or_default();
         // Let the last period run out, and any restarted player come back, before the end.
@@ -127,17 +135,21 @@ impl Coord<'_> {
     /// Serves events until `due`, which the timerfd meets to the OS's precision.
     pub(super) async fn wait_until(&mut self, due: Instant) -> Result<(), CoordError> {
         let timer = self.timer.clone();
+        let mut flush = watcher();
         loop {
             tokio::select! {
                 r = timer.sleep_until(due) => return r.map_err(CoordError::Io),
                 ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
+                // A long wait still hands the record to the kernel on time.
+                _ = flush.tick() => self.flush_record().await?,
             }
         }
     }
 }
 
-fn watcher() -> tokio::time::Interval {
-    let mut i = tokio::time::interval(timeouts::WATCH);
+pub(super) fn watcher() -> tokio::time::Interval {
+    // Not at once: the first look is one period away.
+    let mut i = tokio::time::interval_at(Instant::now() + timeouts::WATCH, timeouts::WATCH);
     i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     i
 }

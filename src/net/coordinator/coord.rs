@@ -12,18 +12,19 @@ use tokio::time::Instant;
 
 use super::faults::{self, Step};
 use super::intake::{forward, Inbound, Registered};
+use super::record::{Entry, RecordWriter};
 use super::recovery::{self, FaultRecord};
-use super::roster::{Phase, Roster};
+use super::roster::{Conn, Phase, Roster};
 use super::telemetry::{Repair, Telemetry};
 use super::watch::Heard;
-use super::{CoordError, CoordinatorConfig};
+use super::{CoordError, CoordinatorConfig, ProcFault};
 use crate::core::id::PlayerId;
 use crate::net::audit::{Checked, Outcome};
-use crate::net::proto::{self, Nonce, PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
+use crate::net::proto::{PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
 use crate::net::timeouts;
 use crate::net::transport::TransportError;
 use crate::player::StreamState;
-use crate::scenario::faults::Fault;
+use crate::scenario::faults::{Fault, Target};
 use crate::scenario::Scenario;
 
 /// run.json: where everything listens, for tests and operators.
@@ -44,7 +45,7 @@ struct PlayerInfo<'a> {
 
 pub(super) enum Event {
     Msg(Inbound),
-    Reg(Registered),
+    Reg(Box<Registered>),
 }
 
 fn lost(id: PlayerId, tick: u64, e: impl std::fmt::Display) -> CoordError {
@@ -54,7 +55,6 @@ fn lost(id: PlayerId, tick: u64, e: impl std::fmt::Display) -> CoordError {
 /// The coordinator's loop state.
 pub(super) struct Coord<'a> {
     pub(super) cfg: &'a CoordinatorConfig,
-    secret: Arc<[u8]>,
     pub(super) roster: Roster,
     pub(super) telemetry: Telemetry,
     ch: Channels,
@@ -70,6 +70,13 @@ pub(super) struct Coord<'a> {
     /// Streams lost everywhere and started again, by owner: every rejoin gets the same state.
     pub(super) restarted: HashMap<PlayerId, StreamState>,
     pub(super) heard: Heard,
+    /// The append-only record of the run, and whether it is being replayed (a resumed
+    /// coordinator): then nothing is recorded or sent, and the clock reads the entries' times.
+    pub(super) record: Option<RecordWriter>,
+    pub(super) replaying: bool,
+    pub(super) replay_now: f64,
+    /// Lockstep: the highest grant sent.
+    pub(super) granted: u64,
     /// Copies (holder, owner) with a repair ordered and no agreeing check since.
     repairing: Vec<(PlayerId, PlayerId)>,
     pub(super) achieved_period_s: Option<f64>,
@@ -89,7 +96,6 @@ impl<'a> Coord<'a> {
     #[allow(clippy::too_many_arguments)]
     pub(super) fn new(
         cfg: &'a CoordinatorConfig,
-        secret: Arc<[u8]>,
         roster: Roster,
         telemetry: Telemetry,
         ch: Channels,
@@ -99,7 +105,6 @@ impl<'a> Coord<'a> {
     ) -> Self {
         Self {
             cfg,
-            secret,
             roster,
             telemetry,
             ch,
@@ -112,6 +117,10 @@ impl<'a> Coord<'a> {
             share_bytes: 0,
             restarted: HashMap::new(),
             heard: Heard::new(cfg.setup.scenario.graph.players()),
+            record: None,
+            replaying: false,
+            replay_now: 0.0,
+            granted: 0,
             achieved_period_s: None,
             timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
         }
@@ -122,6 +131,9 @@ impl<'a> Coord<'a> {
     }
 
     pub(super) fn now_s(&self) -> f64 {
+        if self.replaying {
+            return self.replay_now;
+        }
         self.started.elapsed().as_secs_f64()
     }
 
@@ -133,7 +145,7 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
-    pub(super) fn welcome(&self, id: PlayerId, nonce: &Nonce, recovery: Option<Recovery>) -> Welcome {
+    pub(super) fn welcome(&self, id: PlayerId, recovery: Option<Recovery>) -> Welcome {
         let peers = self
             .sc()
             .graph
@@ -145,7 +157,6 @@ impl<'a> Coord<'a> {
             })
             .collect();
         Welcome {
-            mac: proto::mac(&self.secret, "welcome", &[nonce, &proto::id_bytes(id)]),
             scenario: self.sc().text.clone(),
             source: self.sc().source.clone(),
             digest: self.sc().digest(),
@@ -156,9 +167,12 @@ impl<'a> Coord<'a> {
     }
 
     pub(super) async fn send(&mut self, id: PlayerId, msg: &ToPlayer) -> Result<(), CoordError> {
+        if self.replaying {
+            return Ok(());
+        }
         let tick = self.next_tick;
         let slot = self.roster.slot_mut(id);
-        if let Some(w) = slot.writer.as_mut() {
+        if let Some(w) = slot.conn.as_mut() {
             if let Err(e) = w.send(msg).await {
                 if matches!(slot.phase, Phase::Dying) {
                     return Ok(());
@@ -179,8 +193,9 @@ impl<'a> Coord<'a> {
     }
 
     pub(super) fn attach(&mut self, r: Registered) {
-        let gen = self.roster.attach(r.id, r.writer, r.listen, r.pid);
-        tokio::spawn(forward(r.id, gen, r.reader, self.ch.in_tx.clone()));
+        let conn = Conn { writer: r.writer, sealer: r.sealer };
+        let gen = self.roster.attach(r.id, conn, r.reg.listen, r.reg.pid, r.reg.incarnation);
+        tokio::spawn(forward(r.id, gen, r.reader, r.opener, self.ch.in_tx.clone()));
     }
 
     pub(super) async fn next_event(&mut self) -> Result<Event, CoordError> {
@@ -192,7 +207,7 @@ impl<'a> Coord<'a> {
         };
         tokio::select! {
             m = self.ch.inbox.recv() => m.map(Event::Msg).ok_or_else(|| CoordError::Timeout { what: "players".into() }),
-            r = self.ch.reg_rx.recv() => r.map(Event::Reg).ok_or_else(|| CoordError::Timeout { what: "registrations".into() }),
+            r = self.ch.reg_rx.recv() => r.map(|r| Event::Reg(Box::new(r))).ok_or_else(|| CoordError::Timeout { what: "registrations".into() }),
             Some(why) = abort => Err(CoordError::Aborted(why)),
         }
     }
@@ -210,7 +225,7 @@ impl<'a> Coord<'a> {
     /// First registration of every player, Welcome, and Ready from all.
     pub(super) async fn register_all(&mut self) -> Result<(), CoordError> {
         let players = self.sc().graph.players();
-        let mut nonces: Vec<Option<Nonce>> = vec![None; players];
+        let mut nonces: Vec<Option<()>> = vec![None; players];
         let deadline = Instant::now() + timeouts::REGISTRATIONS;
         while nonces.iter().any(Option::is_none) {
             let missing =
@@ -222,16 +237,18 @@ impl<'a> Coord<'a> {
             if nonces[r.id.index()].is_some() {
                 self.refused.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(id = %r.id, "second registration for the same id refused");
-                let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
+                let _ = r
+                    .writer
+                    .send_sealed(&mut r.sealer, &ToPlayer::Refused { reason: format!("player {} is already registered", r.id) })
+                    .await;
                 continue;
             }
-            tracing::info!(id = %r.id, listen = %r.listen, pid = r.pid, "player registered");
-            nonces[r.id.index()] = Some(r.nonce);
+            tracing::info!(id = %r.id, listen = %r.reg.listen, pid = r.reg.pid, "player registered");
+            nonces[r.id.index()] = Some(());
             self.attach(r);
         }
-        for (i, nonce) in nonces.iter().enumerate() {
-            let id = PlayerId::from_index(i);
-            let w = self.welcome(id, nonce.as_ref().expect("registered"), None);
+        for id in self.roster.ids().collect::<Vec<_>>() {
+            let w = self.welcome(id, None);
             self.send(id, &ToPlayer::Welcome(Box::new(w))).await?;
             self.roster.slot_mut(id).phase = Phase::Welcomed;
         }
@@ -248,7 +265,7 @@ impl<'a> Coord<'a> {
 
     pub(super) async fn handle(&mut self, ev: Event) -> Result<(), CoordError> {
         match ev {
-            Event::Reg(r) => self.reregistered(r).await,
+            Event::Reg(r) => self.reregistered(*r).await,
             Event::Msg((id, gen, m)) => {
                 if gen != self.roster.slot(id).gen {
                     return Ok(());
@@ -279,22 +296,19 @@ impl<'a> Coord<'a> {
             slot.due_back = Some((Instant::now() + bound, format!("player {id}'s connection closed unexpectedly at tick {tick} ({e})")));
         }
         slot.phase = Phase::Down;
-        slot.writer = None;
+        slot.conn = None;
         self.roster.holder_gone(id);
         Ok(())
     }
 
     async fn message(&mut self, id: PlayerId, m: ToCoordinator) -> Result<(), CoordError> {
         match m {
-            ToCoordinator::Batch(b) => {
-                let checks = self.telemetry.batch(id, *b);
-                self.checked(checks).await?;
-            }
+            ToCoordinator::Batch(b) => self.batch(id, b).await?,
             ToCoordinator::Ready { .. } => {
                 if let Phase::Welcomed = self.roster.slot(id).phase {
                     self.roster.slot_mut(id).phase = Phase::Live;
                     self.roster.slot_mut(id).due_back = None;
-                    self.rejoined(id);
+                    self.rejoined(id)?;
                     self.advance_rejoins().await?;
                 }
             }
@@ -307,12 +321,41 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
+    /// A batch from `id`'s process: once (a batch sent again after a restart is known by its
+    /// number), into the record, then into the telemetry and the audit.
+    pub(super) async fn batch(&mut self, id: PlayerId, b: Box<crate::net::proto::Batch>) -> Result<(), CoordError> {
+        let slot = self.roster.slot_mut(id);
+        if b.seq != 0 && b.seq <= slot.batches_seen {
+            return Ok(());
+        }
+        slot.batches_seen = slot.batches_seen.max(b.seq);
+        let incarnation = slot.incarnation;
+        let t = self.now_s();
+        if let Some(r) = self.record.as_mut().filter(|_| !self.replaying) {
+            r.batch(id, incarnation, t, &b)?;
+        }
+        let checks = self.telemetry.batch(id, *b);
+        self.checked(checks).await
+    }
+
     /// A restarted player is back: its kills (with any coalesced into them) are over.
-    pub(super) fn rejoined(&mut self, id: PlayerId) {
+    pub(super) fn rejoined(&mut self, id: PlayerId) -> Result<(), CoordError> {
         let (now, tick) = (self.now_s(), self.next_tick);
+        let slot = self.roster.slot(id);
+        let entry = Entry::Rejoined { id, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: now };
+        self.log(&entry)?;
         let pairs = self.recovery_pairs(&[id]);
         for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::Kill { player, .. } if player == id)) {
             r.end(tick, now, pairs.clone());
+        }
+        Ok(())
+    }
+
+    /// Into the record, unless this is the record being replayed.
+    pub(super) fn log(&mut self, e: &Entry) -> Result<(), CoordError> {
+        match self.record.as_mut().filter(|_| !self.replaying) {
+            Some(r) => Ok(r.append(e)?),
+            None => Ok(()),
         }
     }
 
@@ -339,7 +382,7 @@ impl<'a> Coord<'a> {
             }
             let g = &self.cfg.setup.scenario.graph;
             for i in 0..self.telemetry.faults.len() {
-                let pairs = recovery::touching(g, &self.telemetry.faults[i].fault.players());
+                let pairs = recovery::touching(g, &self.telemetry.faults[i].fault.players(g.players()));
                 let overhead = self.telemetry.overhead_on(g, &pairs);
                 self.telemetry.faults[i].checked(&c, now, overhead);
             }
@@ -362,11 +405,13 @@ impl<'a> Coord<'a> {
     }
 
     async fn start_faults(&mut self, k: u64) -> Result<(), CoordError> {
-        let due: Vec<_> = self.sc().faults.iter().filter(|f| f.at() == k).cloned().collect();
-        for f in due {
+        let mut due: Vec<(usize, Fault)> = self.sc().faults.iter().cloned().enumerate().filter(|(_, f)| f.at() == k).collect();
+        // The coordinator's own kill comes last: the others of its tick are carried out first.
+        due.sort_by_key(|(_, f)| matches!(f, Fault::KillCoordinator { .. }));
+        for (index, f) in due.clone() {
             let start_s = self.now_s();
             tracing::info!(kind = f.name(), target = %f.target(), k, "fault starts");
-            let player = f.players()[0];
+            let player = f.players(self.sc().graph.players())[0];
             let neighbour = PlayerId::from_index(self.sc().graph.neighbors(player.index())[0].0);
             let listen = self.roster.slot(player).listen.clone();
             let mut coalesced = false;
@@ -381,23 +426,58 @@ impl<'a> Coord<'a> {
                     }
                     // A kill of a player already down has no process to kill: nothing to do.
                     Step::Process(_) if coalesced => {}
+                    Step::Process(ProcFault::KillCoordinator { restart_after }) => {
+                        // Recorded first, so the coordinator that resumes knows it happened;
+                        // another kill of the coordinator at this tick is coalesced into it.
+                        self.push_fault(index, f.clone(), start_s, false)?;
+                        for (j, g) in due.iter().filter(|(j, g)| *j != index && matches!(g, Fault::KillCoordinator { .. })) {
+                            self.push_fault(*j, g.clone(), start_s, true)?;
+                        }
+                        self.flush_record().await?;
+                        return self.be_killed(restart_after).await;
+                    }
                     Step::Process(p) => {
                         if let Some(tx) = &self.cfg.proc_faults {
+                            if matches!(p, ProcFault::Garbage { .. }) {
+                                // Counted down by the launcher when the flood is over.
+                                self.cfg.pending_floods.fetch_add(1, Ordering::SeqCst);
+                            }
                             let _ = tx.send(p);
                         }
                     }
                     Step::Link { to, peer, fault } => self.send(to, &ToPlayer::LinkFault { peer, fault }).await?,
                 }
             }
-            let lasting = faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64();
-            let end_s = if matches!(f, Fault::Kill { .. }) { f64::INFINITY } else { start_s + lasting };
-            let pairs: Vec<_> = recovery::touching(&self.sc().graph, &f.players());
-            let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
-            let mut record = FaultRecord::new(f, start_s, end_s, overhead);
-            record.coalesced = coalesced;
-            self.telemetry.faults.push(record);
+            self.push_fault(index, f, start_s, coalesced)?;
         }
         Ok(())
+    }
+
+    /// The fault record of the scenario's fault `index`, into the telemetry and the record.
+    fn push_fault(&mut self, index: usize, f: Fault, start_s: f64, coalesced: bool) -> Result<(), CoordError> {
+        let lasting = faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64();
+        let end_s = if matches!(f, Fault::Kill { .. } | Fault::KillCoordinator { .. }) { f64::INFINITY } else { start_s + lasting };
+        let pairs: Vec<_> = recovery::touching(&self.sc().graph, &f.players(self.sc().graph.players()));
+        let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
+        let mut record = FaultRecord::new(f, start_s, end_s, overhead);
+        record.coalesced = coalesced;
+        self.telemetry.faults.push(record);
+        self.log(&Entry::Fault { index: index as u32, t: start_s, coalesced })
+    }
+
+    /// Asks the launcher for this process's own SIGKILL and holds the clock until it comes.
+    async fn be_killed(&mut self, restart_after: std::time::Duration) -> Result<(), CoordError> {
+        let Some(tx) = &self.cfg.proc_faults else {
+            return Err(CoordError::Fault {
+                kind: "kill",
+                target: Target::Coordinator,
+                why: "it needs the launcher; use qnash run".into(),
+            });
+        };
+        tracing::warn!(?restart_after, tick = self.next_tick, "fault: the coordinator asks to be killed");
+        let _ = tx.send(ProcFault::KillCoordinator { restart_after });
+        self.wait_until(Instant::now() + timeouts::BE_KILLED).await?;
+        Err(CoordError::Timeout { what: "the launcher to kill the coordinator".into() })
     }
 
     /// A kill: a player with a process (live, or still rejoining) is about to lose it; a player
@@ -419,7 +499,7 @@ impl<'a> Coord<'a> {
         for i in 0..self.telemetry.faults.len() {
             let r = &self.telemetry.faults[i];
             if r.ongoing() && now >= r.end_s {
-                let pairs = self.recovery_pairs(&r.fault.players());
+                let pairs = self.recovery_pairs(&r.fault.players(self.sc().graph.players()));
                 self.telemetry.faults[i].end(tick, now, pairs);
             }
         }

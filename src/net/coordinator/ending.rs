@@ -7,6 +7,7 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use super::coord::Coord;
+use super::record::{Header, RecordWriter, RECORD_VERSION};
 use super::recovery::{self, FaultRecord};
 use super::{CoordError, NetRun, Partial};
 use crate::core::id::PlayerId;
@@ -23,6 +24,7 @@ impl Coord<'_> {
         }
         self.register_all().await?;
         let startup_seconds = self.cfg.launched.unwrap_or(self.started).elapsed().as_secs_f64();
+        self.open_record(own_addr, startup_seconds)?;
         if let Some(path) = &self.cfg.run_file {
             self.write_run_info(path, own_addr)?;
         }
@@ -33,14 +35,78 @@ impl Coord<'_> {
         Ok((startup_seconds, tick_started.elapsed().as_secs_f64()))
     }
 
+    /// A coordinator that died, going on: the record replayed, every running player back,
+    /// then the clock from where it was.
+    pub(super) async fn drive_resumed(
+        &mut self,
+        header: Header,
+        entries: Vec<crate::net::coordinator::Entry>,
+    ) -> Result<(f64, f64), CoordError> {
+        self.replay(&header, entries).await?;
+        if let Some(path) = &self.cfg.record {
+            let mut w = RecordWriter::open(path)?;
+            w.append(&crate::net::coordinator::Entry::Resumed { t: self.now_s() })?;
+            w.flush()?;
+            self.record = Some(w);
+        }
+        let tick_started = Instant::now();
+        self.await_resumed().await?;
+        self.run_clock().await?;
+        self.finish().await?;
+        Ok((header.startup_seconds, tick_started.elapsed().as_secs_f64()))
+    }
+
+    /// Starts the record with everything a resumed coordinator needs to set the run up again.
+    fn open_record(&mut self, addr: &str, startup_seconds: f64) -> Result<(), CoordError> {
+        let Some(path) = &self.cfg.record else { return Ok(()) };
+        let _ = std::fs::remove_file(path);
+        let mut w = RecordWriter::open(path)?;
+        let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        let sc = self.sc();
+        let header = Header {
+            version: RECORD_VERSION,
+            scenario: sc.text.clone(),
+            source: sc.source.clone(),
+            digest: sc.digest(),
+            params: self.cfg.params,
+            window: self.cfg.window,
+            max_lag: self.cfg.max_lag,
+            wait_bound_ms: self.cfg.wait_bound.as_millis() as u64,
+            checkpoints: self.cfg.checkpoints,
+            addr: addr.to_string(),
+            started_unix: unix - self.started.elapsed().as_secs_f64(),
+            startup_seconds,
+            players: self.roster.ids().map(|i| self.roster.slot(i)).map(|s| (s.listen.clone(), s.pid, s.incarnation)).collect(),
+        };
+        w.header(&header)?;
+        w.flush()?;
+        self.record = Some(w);
+        Ok(())
+    }
+
+    /// Hands the record to the kernel, then tells each player which of its batches are in it.
+    pub(super) async fn flush_record(&mut self) -> Result<(), CoordError> {
+        let Some(r) = self.record.as_mut() else { return Ok(()) };
+        r.flush()?;
+        for id in self.roster.ids().collect::<Vec<_>>() {
+            let slot = self.roster.slot(id);
+            if slot.batches_seen > slot.acked_sent && slot.conn.is_some() {
+                let through = slot.batches_seen;
+                self.roster.slot_mut(id).acked_sent = through;
+                self.send(id, &ToPlayer::Ack { through }).await?;
+            }
+        }
+        Ok(())
+    }
+
     /// Tells every player with a connection that the run is over, each send bounded.
     pub(super) async fn abort_players(&mut self, reason: &str) {
         let msg = ToPlayer::Abort { reason: reason.to_string() };
         for id in self.roster.ids().collect::<Vec<_>>() {
-            if let Some(w) = self.roster.slot_mut(id).writer.as_mut() {
+            if let Some(w) = self.roster.slot_mut(id).conn.as_mut() {
                 let _ = tokio::time::timeout(Duration::from_secs(1), w.send(&msg)).await;
             }
-            self.roster.slot_mut(id).writer = None;
+            self.roster.slot_mut(id).conn = None;
         }
     }
 
@@ -88,8 +154,9 @@ impl Coord<'_> {
                 .map_err(|_| CoordError::Timeout { what: format!("final reports from players {}", self.telemetry.without_final()) })??;
             self.handle(ev).await?;
         }
+        self.flush_record().await?;
         for id in self.roster.ids().collect::<Vec<_>>() {
-            self.roster.slot_mut(id).writer = None;
+            self.roster.slot_mut(id).conn = None;
         }
         Ok(())
     }
@@ -102,7 +169,7 @@ impl Coord<'_> {
         let all_agreed = agreement.final_agreed == agreement.final_checks;
         let (now, g) = (self.now_s(), &self.cfg.setup.scenario.graph);
         for r in &mut self.telemetry.faults {
-            let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players()));
+            let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players(g.players())));
             r.at_end(all_agreed, sampling.ticks, now, overhead);
         }
         let record = self.telemetry.record(&sampling, self.cfg.params.telemetry_every, &finals, self.started.elapsed().as_secs_f64());

@@ -33,6 +33,7 @@ pub(super) fn steps(f: &Fault, time_scale: f64, listen: &str, neighbour: PlayerI
         Fault::Kill { player, down, .. } => {
             vec![Step::Dying(player), Step::Process(ProcFault::Kill { id: player, restart_after: wall(down, time_scale) })]
         }
+        Fault::KillCoordinator { down, .. } => vec![Step::Process(ProcFault::KillCoordinator { restart_after: wall(down, time_scale) })],
         Fault::Pause { player, lasting, .. } => vec![Step::Process(ProcFault::Pause { id: player, lasting: wall(lasting, time_scale) })],
         Fault::Garbage { player, connections, seed, .. } => vec![Step::Process(ProcFault::Garbage {
             id: player,

@@ -8,27 +8,26 @@ use std::sync::Arc;
 use tokio::sync::mpsc;
 
 use crate::core::id::PlayerId;
-use crate::net::proto::{self, Nonce, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
+use crate::net::proto::{self, ControlKeys, Nonce, Opener, Registration, Sealer, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
 use crate::net::transport::{Listener, Reader, TransportError, Writer};
 use crate::net::{random_bytes, timeouts};
 
-/// An authenticated registration, with its connection.
+/// An authenticated registration, with its connection and the connection's control keys.
 pub(super) struct Registered {
     pub(super) id: PlayerId,
-    pub(super) listen: String,
-    pub(super) pid: u32,
-    pub(super) nonce: Nonce,
+    pub(super) reg: Registration,
     pub(super) reader: Reader,
     pub(super) writer: Writer,
-    pub(super) checkpoint: Option<crate::player::StreamState>,
+    pub(super) sealer: Sealer,
+    pub(super) opener: Opener,
 }
 
 /// A message from player `id`'s connection of generation `gen`.
 pub(super) type Inbound = (PlayerId, u32, Result<ToCoordinator, TransportError>);
 
-pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, tx: mpsc::UnboundedSender<Inbound>) {
+pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, mut o: Opener, tx: mpsc::UnboundedSender<Inbound>) {
     loop {
-        let m = r.recv::<ToCoordinator>().await;
+        let m = r.recv_sealed::<ToCoordinator>(&mut o).await;
         let end = m.is_err();
         if tx.send((id, gen, m)).is_err() || end {
             return;
@@ -68,19 +67,23 @@ async fn challenge(
         return Ok(());
     }
     let reason = match reader.recv_timeout::<ToCoordinator>(timeouts::REGISTER).await {
-        Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac, checkpoint }) => {
-            if version != PROTOCOL_VERSION {
-                format!("protocol version {version}, the coordinator speaks {PROTOCOL_VERSION}")
-            } else if !proto::verify(secret, "register", &[&nonce, &proto::id_bytes(id), listen.as_bytes()], &mac) {
+        Ok(ToCoordinator::Register { reg, mac }) => {
+            let body = postcard::to_stdvec(&*reg).expect("registrations serialise");
+            let id = reg.id;
+            if reg.version != PROTOCOL_VERSION {
+                format!("protocol version {}, the coordinator speaks {PROTOCOL_VERSION}", reg.version)
+            } else if !proto::verify(secret, "register", &[&nonce, &body], &mac) {
                 format!("registration as player {id} failed HMAC authentication")
             } else if id.index() >= players {
                 format!("player id {id} is outside 1..={players}")
             } else {
-                let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer, checkpoint }).await;
+                let keys = ControlKeys::derive(secret, &[&nonce[..], &body].concat());
+                let (sealer, opener) = keys.coordinator();
+                let _ = tx.send(Registered { id, reg: *reg, reader, writer, sealer, opener }).await;
                 return Ok(());
             }
         }
-        Ok(other) => format!("expected Register, got {other:?}"),
+        Ok(_) => "expected Register".to_string(),
         Err(e) => format!("bad registration: {e}"),
     };
     Err((writer, reason))

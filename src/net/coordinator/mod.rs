@@ -11,12 +11,15 @@ mod coord;
 mod ending;
 mod faults;
 mod intake;
+pub mod record;
 mod recovery;
 mod rejoin;
+mod resume;
 mod roster;
 mod telemetry;
 mod watch;
 
+pub use record::{Entry, Header, RecordError};
 pub use recovery::{FaultRecord, FaultReport};
 pub use telemetry::Repair;
 
@@ -58,6 +61,8 @@ pub enum CoordError {
     Stalled { waited: Duration, tick: u64, waiting: String },
     #[error("aborted: {0}")]
     Aborted(String),
+    #[error(transparent)]
+    Record(#[from] record::RecordError),
 }
 
 /// Close one link mid-run (test hook): once tick `at` is reached, `player` drops its link to `peer`.
@@ -69,12 +74,33 @@ pub struct LinkReset {
 }
 
 /// Faults the launcher carries out, since it owns the processes. Durations are wall time.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum ProcFault {
-    Kill { id: PlayerId, restart_after: Duration },
-    Pause { id: PlayerId, lasting: Duration },
-    Garbage { id: PlayerId, addr: String, digest: String, connections: u32, seed: u64, neighbour: PlayerId },
-    OsCut { i: PlayerId, j: PlayerId, lasting: Duration },
+    Kill {
+        id: PlayerId,
+        restart_after: Duration,
+    },
+    /// Kill this coordinator and start it again from its record after `restart_after`.
+    KillCoordinator {
+        restart_after: Duration,
+    },
+    Pause {
+        id: PlayerId,
+        lasting: Duration,
+    },
+    Garbage {
+        id: PlayerId,
+        addr: String,
+        digest: String,
+        connections: u32,
+        seed: u64,
+        neighbour: PlayerId,
+    },
+    OsCut {
+        i: PlayerId,
+        j: PlayerId,
+        lasting: Duration,
+    },
 }
 
 pub struct CoordinatorConfig {
@@ -101,6 +127,8 @@ pub struct CoordinatorConfig {
     pub checkpoints: bool,
     /// How long the run waits on a player beyond what its faults explain, then ends incomplete.
     pub wait_bound: Duration,
+    /// The append-only record of the run (`<out>/record`), for a coordinator that must resume.
+    pub record: Option<PathBuf>,
 }
 
 /// Everything a networked run measured.
@@ -140,31 +168,51 @@ impl Coordinator {
     /// Runs to the end. Any failure, or an abort request on `abort` (the launcher saw a child
     /// die, or a signal came), ends the run with what it measured so far.
     pub async fn run(self, cfg: CoordinatorConfig, abort: Option<mpsc::UnboundedReceiver<String>>) -> Result<NetRun, Box<Aborted>> {
-        let started = Instant::now();
+        self.go(cfg, abort, None).await
+    }
+
+    /// Goes on with a run whose coordinator died, from its record (`header`, `entries`).
+    pub async fn resume(
+        self,
+        cfg: CoordinatorConfig,
+        abort: Option<mpsc::UnboundedReceiver<String>>,
+        header: Header,
+        entries: Vec<Entry>,
+    ) -> Result<NetRun, Box<Aborted>> {
+        self.go(cfg, abort, Some((header, entries))).await
+    }
+
+    async fn go(
+        self,
+        cfg: CoordinatorConfig,
+        abort: Option<mpsc::UnboundedReceiver<String>>,
+        resume: Option<(Header, Vec<Entry>)>,
+    ) -> Result<NetRun, Box<Aborted>> {
+        // Times in the record count from the first coordinator's start.
+        let started = match &resume {
+            Some((h, _)) => {
+                let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+                Instant::now().checked_sub(Duration::from_secs_f64((unix - h.started_unix).clamp(0.0, 1e9))).unwrap_or_else(Instant::now)
+            }
+            None => Instant::now(),
+        };
         let graph = &cfg.setup.scenario.graph;
         let secret: Arc<[u8]> = cfg.secret.clone().into();
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
         let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret.clone(), reg_tx, refused.clone()));
+        let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret, reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();
         let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };
         bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
         let channels = coord::Channels { inbox, in_tx, reg_rx, abort };
-        let mut c = Coord::new(
-            &cfg,
-            secret,
-            Roster::new(graph.players()),
-            Telemetry::new(graph, sampling.ticks),
-            channels,
-            started,
-            bar,
-            refused.clone(),
-        );
-        let driven = match own_addr {
-            Ok(addr) => c.drive(&addr).await,
-            Err(e) => Err(CoordError::Io(e)),
+        let mut c =
+            Coord::new(&cfg, Roster::new(graph.players()), Telemetry::new(graph, sampling.ticks), channels, started, bar, refused.clone());
+        let driven = match (own_addr, resume) {
+            (Ok(addr), None) => c.drive(&addr).await,
+            (Ok(_), Some((h, entries))) => c.drive_resumed(h, entries).await,
+            (Err(e), _) => Err(CoordError::Io(e)),
         };
         acceptor.abort();
         match driven {

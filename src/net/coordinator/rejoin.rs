@@ -8,6 +8,7 @@ use tokio::time::Instant;
 
 use super::coord::Coord;
 use super::intake::Registered;
+use super::record::Entry;
 use super::roster::{self, Phase, Rejoin, Source};
 use super::CoordError;
 use crate::core::game::Game;
@@ -19,18 +20,22 @@ use crate::player::StreamState;
 impl Coord<'_> {
     /// A restarted player registers: it starts gathering its streams.
     pub(super) async fn reregistered(&mut self, mut r: Registered) -> Result<(), CoordError> {
+        if let Some(c) = r.reg.continuing {
+            return self.continued(r, c).await;
+        }
         if !self.roster.may_rejoin(r.id) {
             self.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(id = %r.id, "registration for a player that is not down refused");
-            let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
+            let _ =
+                r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
             return Ok(());
         }
         // Its new process may register before its old connection is seen closing.
         self.roster.holder_gone(r.id);
-        tracing::info!(id = %r.id, pid = r.pid, checkpoint = r.checkpoint.is_some(), "player re-registered after a kill");
-        let (id, nonce, listen, checkpoint) = (r.id, r.nonce, r.listen.clone(), r.checkpoint.take());
+        tracing::info!(id = %r.id, pid = r.reg.pid, checkpoint = r.reg.checkpoint.is_some(), "player re-registered after a kill");
+        let (id, listen, checkpoint) = (r.id, r.reg.listen.clone(), r.reg.checkpoint.take());
         self.attach(r);
-        self.roster.slot_mut(id).phase = Phase::Rejoining(Box::new(Rejoin::new(nonce, listen, checkpoint, Instant::now())));
+        self.roster.slot_mut(id).phase = Phase::Rejoining(Box::new(Rejoin::new(listen, checkpoint, Instant::now())));
         self.advance_rejoins().await
     }
 
@@ -123,6 +128,7 @@ impl Coord<'_> {
             r.state_lost = true;
         }
         self.restarted.insert(s, state.clone());
+        let _ = self.log(&Entry::Lost { stream: s, position });
         state
     }
 
@@ -136,7 +142,7 @@ impl Coord<'_> {
             f.state_bytes += moved;
         }
         tracing::info!(id = %i, lost = ?r.lost, "welcoming a restarted player");
-        let w = self.welcome(i, &r.nonce, Some(recovery));
+        let w = self.welcome(i, Some(recovery));
         self.send(i, &ToPlayer::Welcome(Box::new(w))).await?;
         // Its neighbours with a process learn where it listens; those still rejoining will find
         // it in their own Welcome.

@@ -61,6 +61,7 @@ impl Progress {
 impl Coord<'_> {
     /// Checks every bound; `progress` is Some in lockstep.
     pub(super) async fn watch(&mut self, progress: Option<&mut Progress>) -> Result<(), CoordError> {
+        self.flush_record().await?;
         if !self.roster.rejoining().is_empty() {
             self.advance_rejoins().await?;
         }
@@ -157,6 +158,7 @@ impl Coord<'_> {
             Phase::Dying | Phase::Down => "down".into(),
             Phase::Rejoining(r) => format!("rejoining, gathered {} of its streams", r.got.len()),
             Phase::Welcomed => "welcomed back, its links are not up".into(),
+            Phase::Resuming => "not back since the coordinator restarted".into(),
         }
     }
 }

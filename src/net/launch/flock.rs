@@ -5,7 +5,6 @@
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::process::{ExitStatus, Stdio};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -84,7 +83,8 @@ pub(super) struct Flock {
     /// moves the restart later, never spawns a second process.
     pub(super) down: HashMap<PlayerId, tokio::time::Instant>,
     pub(super) exit_tx: mpsc::UnboundedSender<Exit>,
-    pub(super) floods: Arc<AtomicUsize>,
+    /// One message per garbage flood that finished (the coordinator counts them down).
+    pub(super) flood_done: mpsc::UnboundedSender<()>,
     pub(super) netns: Option<Arc<Netns>>,
     pub(super) checkpoint: Option<PathBuf>,
     /// Pauses that are over: (player, pid) to SIGCONT, through its pidfd, from the launcher loop.
@@ -109,6 +109,17 @@ impl Flock {
             let st = child.wait().await;
             let _ = tx.send((id, pid, st));
         });
+        Ok(())
+    }
+
+    /// Every player's first process; on a failure the ones started are killed.
+    pub(super) fn spawn_all(&mut self, players: usize) -> Result<(), LaunchError> {
+        for id in PlayerId::all(players) {
+            if let Err(e) = self.spawn(id) {
+                self.kill_all();
+                return Err(e);
+            }
+        }
         Ok(())
     }
 
@@ -178,6 +189,10 @@ impl Flock {
     pub(super) fn execute(&mut self, f: ProcFault, respawn: &mpsc::UnboundedSender<PlayerId>) -> Result<(), LaunchError> {
         match f {
             ProcFault::Kill { id, restart_after } => self.kill(id, restart_after, respawn),
+            // The launcher of a coordinator in its own process carries this one out.
+            ProcFault::KillCoordinator { .. } => {
+                return Err(LaunchError::Usage("a coordinator kill needs the coordinator in its own process".into()))
+            }
             ProcFault::Pause { id, lasting } => {
                 let Some(p) = self.running(id) else {
                     tracing::warn!(%id, "fault: pause of a player that is down: nothing to pause");
@@ -193,12 +208,11 @@ impl Flock {
                 });
             }
             ProcFault::Garbage { id, addr, digest, connections, seed, neighbour } => {
-                let floods = self.floods.clone();
-                floods.fetch_add(1, Ordering::SeqCst);
+                let done = self.flood_done.clone();
                 tokio::spawn(async move {
                     let made = crate::net::garbage::flood(addr, digest, id, neighbour, connections, seed).await;
                     tracing::info!(%id, made, "garbage flood done");
-                    floods.fetch_sub(1, Ordering::SeqCst);
+                    let _ = done.send(());
                 });
             }
             ProcFault::OsCut { i, j, lasting } => {

@@ -4,19 +4,23 @@
 //! is the coordinator alone. Both return what was measured; writing and printing it is the
 //! report's job. `flock` owns the child processes.
 
+mod alone;
+mod child;
 mod flock;
 mod process;
+mod side;
 mod supervise;
 
+pub use alone::{coordinate, resume, CoordinatorOptions, ResumeOptions};
+
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 
 use thiserror::Error;
 use tokio::sync::mpsc;
 
 use self::flock::{io, Exit, Flock};
-use super::coordinator::{Aborted, CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
+use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
 use super::netns::Netns;
 use super::proto::{ClockMode, RunParams};
 use super::timeouts;
@@ -44,6 +48,8 @@ pub enum LaunchError {
     Usage(String),
     #[error("{0}")]
     Incomplete(Box<Incomplete>),
+    #[error(transparent)]
+    Record(#[from] crate::net::coordinator::RecordError),
 }
 
 /// A run that ended early: why, and what it measured until then.
@@ -82,6 +88,39 @@ pub struct NetOptions {
 }
 
 impl NetOptions {
+    /// The same options as `qnash coordinator` flags (for a coordinator in its own process).
+    fn flags(&self) -> Vec<String> {
+        let p = &self.params;
+        let mut f: Vec<String> = vec![
+            "--clock".into(),
+            p.clock.as_str().into(),
+            "--time-scale".into(),
+            format!("{:?}", p.time_scale),
+            "--telemetry-every".into(),
+            p.telemetry_every.to_string(),
+            "--history".into(),
+            p.history.to_string(),
+            "--refresh-after".into(),
+            p.refresh_after.to_string(),
+            "--audit-every".into(),
+            p.audit_every.to_string(),
+            "--batch".into(),
+            p.batch.to_string(),
+            "--window".into(),
+            self.window.to_string(),
+            "--auth-tag".into(),
+            if p.tag_bytes == 0 { "off".into() } else { p.tag_bytes.to_string() },
+            "--tag-every".into(),
+            p.tag_every.to_string(),
+            "--wait-bound".into(),
+            format!("{:?}", self.wait_bound.as_secs_f64()),
+        ];
+        if let Some(l) = self.max_lag {
+            f.extend(["--max-lag".into(), l.to_string()]);
+        }
+        f
+    }
+
     /// The defaults of `qnash run`, for a scenario and clock.
     pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
         Self {
@@ -135,6 +174,7 @@ impl NetOptions {
             pending_floods: Default::default(),
             checkpoints: false,
             wait_bound: self.wait_bound,
+            record: Some(out.join("record")),
         }
     }
 
@@ -163,7 +203,26 @@ fn namespaces(o: &RunOptions, sc: &Scenario) -> Result<Option<Arc<Netns>>, Launc
     Ok(Some(Arc::new(ns)))
 }
 
-pub async fn run(o: RunOptions) -> Result<Launched, LaunchError> {
+/// What `qnash run` ran: the coordinator in this process (its measurements here), or in its
+/// own child process (which wrote and printed the outputs itself, and exited with `status`).
+pub enum Ran {
+    Here(Box<Launched>),
+    Child { out: PathBuf, status: std::process::ExitStatus },
+}
+
+impl Ran {
+    /// The measurements, for callers that need them in this process (benchmarks).
+    pub fn into_here(self) -> Result<Launched, LaunchError> {
+        match self {
+            Self::Here(l) => Ok(*l),
+            Self::Child { out, .. } => {
+                Err(LaunchError::Usage(format!("the coordinator ran in its own process; its outputs are in {}", out.display())))
+            }
+        }
+    }
+}
+
+pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("create {}", logs.display())))?;
@@ -172,81 +231,49 @@ pub async fn run(o: RunOptions) -> Result<Launched, LaunchError> {
     let launched = tokio::time::Instant::now();
     let netns = namespaces(&o, &setup.scenario)?;
     let bind = netns.as_ref().map_or_else(|| "127.0.0.1:0".to_string(), |ns| format!("{}:0", ns.coordinator_ip()));
-    let coord = Coordinator::bind(&bind).await.map_err(io("bind coordinator"))?;
-    let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
     let (exit_tx, exits) = mpsc::unbounded_channel::<Exit>();
-    let floods = Arc::new(AtomicUsize::new(0));
     let checkpoint = o.checkpoint.then(|| out.join("checkpoints"));
     if let Some(dir) = &checkpoint {
         std::fs::create_dir_all(dir).map_err(io("checkpoint folder"))?;
     }
-    let (resume_tx, resume_rx) = mpsc::unbounded_channel();
+    let (resume_tx, resumes) = mpsc::unbounded_channel();
+    let (flood_tx, floods_done) = mpsc::unbounded_channel();
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
     let mut flock = Flock {
         exe,
-        addr: addr.clone(),
+        addr: String::new(),
         secret_file,
         logs,
         procs: Default::default(),
         expected: Default::default(),
         down: Default::default(),
         exit_tx,
-        floods: floods.clone(),
+        flood_done: flood_tx,
         netns,
         checkpoint,
         resume: resume_tx,
     };
-    for id in PlayerId::all(setup.scenario.graph.players()) {
-        if let Err(e) = flock.spawn(id) {
-            flock.kill_all();
-            return Err(e);
-        }
-    }
-    tracing::info!(%addr, pids = ?flock.all(), "coordinator up, players spawned");
     let (proc_tx, proc_rx) = mpsc::unbounded_channel();
+    let (abort_tx, abort_rx) = mpsc::unbounded_channel();
+    let ends = supervise::Ends { proc_rx, exits, resumes, floods_done, abort: abort_tx, pending: Default::default() };
+    if setup.scenario.faults.iter().any(|f| matches!(f, Fault::KillCoordinator { .. })) {
+        return child::run(&o, &setup, &out, flock, &bind, ends).await;
+    }
+    let coord = Coordinator::bind(&bind).await.map_err(io("bind coordinator"))?;
+    flock.addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
+    flock.spawn_all(setup.scenario.graph.players())?;
+    tracing::info!(addr = %flock.addr, pids = ?flock.all(), "coordinator up, players spawned");
     let cfg = CoordinatorConfig {
         resets: o.resets.clone(),
         launched: Some(launched),
         proc_faults: Some(proc_tx),
-        pending_floods: floods,
+        pending_floods: ends.pending.clone(),
         checkpoints: o.checkpoint,
         ..o.net.coordinator(&setup, secret, &out, o.progress)
     };
-    let (abort_tx, abort_rx) = mpsc::unbounded_channel();
-    let ends = supervise::Ends { proc_rx, exits, resumes: resume_rx, abort: abort_tx };
     match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends).await {
-        Ok(net) => Ok(o.net.launched(setup, out, net)),
+        Ok(net) => Ok(Ran::Here(Box::new(o.net.launched(setup, out, net)))),
         Err(supervise::Failed::Early(e)) => Err(e),
         Err(supervise::Failed::Run { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
-    }
-}
-
-pub struct CoordinatorOptions {
-    pub net: NetOptions,
-    pub listen: String,
-    pub addr_file: Option<PathBuf>,
-    pub secret_file: Option<PathBuf>,
-}
-
-/// `qnash coordinator`: the coordinator alone, for players launched by hand, on other hosts or by
-/// srun. It prints its address and, with `addr_file`, writes it there (atomically) for players
-/// started with `--coordinator-file`.
-pub async fn coordinate(o: CoordinatorOptions) -> Result<Launched, LaunchError> {
-    let (setup, out) = o.net.prepare()?;
-    let secret = super::load_secret(o.secret_file.as_deref()).map_err(LaunchError::Usage)?;
-    let coord = Coordinator::bind(&o.listen).await.map_err(io(format!("bind {}", o.listen)))?;
-    let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
-    println!("coordinator listening on {addr} for {} players", setup.scenario.graph.players());
-    if let Some(f) = &o.addr_file {
-        let tmp = f.with_extension("tmp");
-        std::fs::write(&tmp, &addr).map_err(io(format!("write {}", tmp.display())))?;
-        std::fs::rename(&tmp, f).map_err(io(format!("rename to {}", f.display())))?;
-    }
-    match coord.run(o.net.coordinator(&setup, secret, &out, true), None).await {
-        Ok(net) => Ok(o.net.launched(setup, out, net)),
-        Err(a) => {
-            let Aborted { error, partial } = *a;
-            Err(incomplete(&setup, &out, error.to_string(), partial))
-        }
     }
 }

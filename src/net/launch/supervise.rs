@@ -2,6 +2,9 @@
 //! children. A child that dies unexpectedly, or a signal, asks the coordinator to end the run,
 //! which then hands back what it measured; at the end every child has exited or is killed.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
 use tokio::sync::mpsc;
 
 use super::flock::{Exit, Flock};
@@ -15,7 +18,10 @@ pub(super) struct Ends {
     pub(super) proc_rx: mpsc::UnboundedReceiver<ProcFault>,
     pub(super) exits: mpsc::UnboundedReceiver<Exit>,
     pub(super) resumes: mpsc::UnboundedReceiver<(PlayerId, u32)>,
+    pub(super) floods_done: mpsc::UnboundedReceiver<()>,
     pub(super) abort: mpsc::UnboundedSender<String>,
+    /// The coordinator's count of garbage floods still running (it counts them up).
+    pub(super) pending: Arc<AtomicUsize>,
 }
 
 pub(super) enum Failed {
@@ -23,6 +29,12 @@ pub(super) enum Failed {
     Early(LaunchError),
     /// The run ended early, with what it measured.
     Run { reason: String, partial: Box<Partial> },
+}
+
+/// What a child's exit means: expected (a kill fault, a clean finish) or the reason to end the
+/// run. Shared with the launcher of a coordinator in its own process.
+pub(super) fn exit_meaning(flock: &mut Flock, e: Option<Exit>) -> Option<LaunchError> {
+    unexpected_exit(flock, e)
 }
 
 pub(super) async fn supervise(
@@ -45,6 +57,10 @@ pub(super) async fn supervise(
             },
             id = respawn_rx.recv() => id.and_then(|id| flock.restart_due(id).err()),
             r = ends.resumes.recv() => { if let Some((id, pid)) = r { flock.unpause(id, pid) } None }
+            Some(()) = ends.floods_done.recv() => {
+                let _ = ends.pending.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1));
+                None
+            }
             e = ends.exits.recv() => unexpected_exit(flock, e),
             _ = tokio::signal::ctrl_c() => Some(LaunchError::Interrupted("SIGINT")),
             _ = term.recv() => Some(LaunchError::Interrupted("SIGTERM")),

@@ -130,7 +130,9 @@ impl NodeCore {
     pub fn control(&mut self, msg: ToPlayer, now: Instant) -> Result<(), PlayerError> {
         match msg {
             ToPlayer::Grant { until } => self.grant = self.grant.max(until),
-            ToPlayer::Tick { k } => self.due.push_back(k),
+            // A tick already run (sent again by a coordinator that resumed) is ignored.
+            ToPlayer::Tick { k } if k >= self.player.next_tick() => self.due.push_back(k),
+            ToPlayer::Tick { .. } => {}
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
             ToPlayer::ShareState { stream } => {
                 let state = if stream == self.id { Some(self.player.own_state()) } else { self.player.peer_state(stream) };
@@ -248,8 +250,13 @@ impl NodeCore {
         }
     }
 
+    /// The highest lockstep grant this player holds.
+    pub fn grant(&self) -> u64 {
+        self.grant
+    }
+
     /// Lockstep: every tick below `done` ran and every frame below it was applied.
-    fn done(&self) -> u64 {
+    pub fn done(&self) -> u64 {
         let t = self.player.next_tick();
         match self.params.clock {
             ClockMode::Lockstep => self.peers.iter().filter_map(|&j| self.player.peer_next_k(j)).fold(t, u64::min),
@@ -265,7 +272,8 @@ impl NodeCore {
                 (t < limit && self.player.ready_for(t)).then_some(t)
             }
             ClockMode::Realtime => {
-                let k = self.due.pop_front()?;
+                let next = self.player.next_tick();
+                let k = std::iter::from_fn(|| self.due.pop_front()).find(|&k| k >= next)?;
                 self.telemetry.tick_started(k, now, self.player.config().sampling.period / self.params.time_scale);
                 Some(k)
             }
@@ -327,8 +335,10 @@ impl NodeCore {
     }
 
     fn tick(&mut self, k: u64, now: Instant) -> Result<(), PlayerError> {
-        if self.restarted && self.params.clock == ClockMode::Realtime && k > self.player.next_tick() {
-            tracing::warn!(k, expected = self.player.next_tick(), "restarted in real time: skipping the ticks missed while down");
+        // Real time goes on while this player is down, or while its coordinator restarts: the
+        // ticks it missed are skipped.
+        if self.params.clock == ClockMode::Realtime && k > self.player.next_tick() {
+            tracing::warn!(k, expected = self.player.next_tick(), restarted = self.restarted, "real time: skipping the ticks missed");
             self.player.skip_to(k);
         }
         self.restarted = false;

@@ -4,6 +4,7 @@
 //! its rows and digests; `serve` is the shell that moves bytes for it. Everything runs on one
 //! thread: the shell sits in a `RefCell` that the link tasks and the control reader call into.
 
+mod control;
 #[cfg(test)]
 mod harness;
 mod machine;
@@ -26,10 +27,12 @@ use thiserror::Error;
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
+use self::control::CtlLink;
+use self::register::{RegArgs, Reply};
 use self::serve::Shell;
 use super::link::{accept_loop, Link, LinkSpec, LinkStart, Refusals, Route};
-use super::proto::{FinalReport, LinkReport, ToCoordinator, ToPlayer, Welcome};
-use super::transport::{Listener, Reader, TransportError};
+use super::proto::{FinalReport, LinkReport, ToCoordinator, Welcome};
+use super::transport::{Listener, TransportError};
 use super::wire::Wire;
 use super::{peak_rss_kb, timeouts};
 use crate::core::id::PlayerId;
@@ -52,6 +55,9 @@ pub struct NodeArgs {
     pub connect_timeout: Duration,
     /// Write a checkpoint here after every tick, and restore x^i from it after a restart.
     pub checkpoint: Option<PathBuf>,
+    /// How long to keep the state and wait for a coordinator at the same address after the
+    /// control connection dropped (zero: end at once).
+    pub coordinator_grace: Duration,
 }
 
 /// Real time (and while draining): wake the core this often when nothing happens, so
@@ -66,23 +72,34 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let setup = |msg: String| NodeError::Setup { id, msg };
     let listener = Listener::bind(&args.listen).await.map_err(|e| setup(format!("bind {}: {e}", args.listen)))?;
     let listen = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
-    let (cr, cw, welcome) = register::register(&args, &listen).await?;
+    let incarnation = u64::from_le_bytes(super::random_bytes());
+    let reg_args = Rc::new(RegArgs {
+        id,
+        coordinator: args.coordinator.clone(),
+        secret: args.secret.clone(),
+        listen: listen.clone(),
+        checkpoint: args.checkpoint.clone(),
+        incarnation,
+    });
+    let reg = register::register(&reg_args, None, args.connect_timeout).await?;
+    let Reply::Welcome(welcome) = reg.reply else { return Err(setup("the coordinator resumed a player it never welcomed".into())) };
     let built = register::build_player(&args, &welcome)?;
-    tracing::info!(%id, listen, digest = %welcome.digest, "registered");
+    tracing::info!(%id, listen, incarnation, digest = %welcome.digest, "registered");
     let wire = Wire::new(built.player.config().codec.clone(), welcome.params.tag_bytes as usize);
     let specs = link_specs(&args, &welcome, &built.player, &wire, built.starts)?;
     let sides = specs.iter().map(LinkSpec::send_side).collect();
     let core = NodeCore::new(built.player, welcome.params, wire, welcome.recovery.is_some(), Instant::now());
-    let shell: Shared = Rc::new(RefCell::new(Shell::new(id, core, sides, Rc::new(cw.shared()), args.checkpoint.clone())));
+    let ctl = CtlLink::new(reg.writer.shared(), reg.sealer);
+    let shell: Shared = Rc::new(RefCell::new(Shell::new(core, sides, ctl, args.coordinator_grace, reg_args)));
     let refusals = Arc::new(Refusals::default());
     let (joins, acceptor) = spawn_links(&shell, specs, listener, &args, &welcome.digest, &refusals);
-    let writer = tokio::task::spawn_local(control_writer(shell.clone()));
+    let writer = tokio::task::spawn_local(control::writer(shell.clone()));
     // Read control from the start: while our links come up, a neighbour may move (PeerMoved)
     // and a rejoining player may need our copies (ShareState).
-    let reader = tokio::task::spawn_local(control_reader(shell.clone(), cr));
+    let reader = tokio::task::spawn_local(control::reader(shell.clone(), reg.reader, reg.opener, 0));
     wait_links_up(&shell, id).await?;
     let peers = shell.borrow().sides.len() as u32;
-    shell.borrow_mut().report(&ToCoordinator::Ready { peers });
+    shell.borrow_mut().report(ToCoordinator::Ready { peers });
     tracing::info!(%id, peers, "all links up");
     let served = serve(&shell, id).await;
     let report = close(&shell, joins, acceptor, &refusals);
@@ -91,8 +108,8 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         writer.abort();
         return Err(e);
     }
-    shell.borrow_mut().report(&ToCoordinator::Final(Box::new(report)));
-    let flushed = drained(&shell).await;
+    shell.borrow_mut().report(ToCoordinator::Final(Box::new(report)));
+    let flushed = control::drained(&shell, timeouts::HANG_UP).await;
     // Wait for the coordinator to hang up, so our Final is read before the socket closes.
     let _ = tokio::time::timeout(timeouts::HANG_UP, reader).await;
     writer.abort();
@@ -210,50 +227,6 @@ async fn serve(shell: &Shared, id: PlayerId) -> Result<(), NodeError> {
     }
 }
 
-/// Reads the coordinator's messages into the core; a closed connection is fatal.
-async fn control_reader(shell: Shared, mut r: Reader) {
-    loop {
-        match r.recv::<ToPlayer>().await {
-            Ok(m) => shell.borrow_mut().control(m),
-            Err(e) => {
-                let mut s = shell.borrow_mut();
-                s.fatal.get_or_insert(format!("control connection: {e}"));
-                s.news.notify_one();
-                return;
-            }
-        }
-    }
-}
-
-/// Writes the control bytes the socket did not take at once, in order.
-async fn control_writer(shell: Shared) {
-    let wake = shell.borrow().ctl_wake.clone();
-    loop {
-        wake.notified().await;
-        loop {
-            let Some((bytes, w)) = shell.borrow_mut().take_backlog() else { break };
-            if let Err(e) = w.write_all(&bytes).await {
-                let mut s = shell.borrow_mut();
-                s.fatal.get_or_insert(format!("control connection: {e}"));
-                s.news.notify_one();
-                return;
-            }
-        }
-    }
-}
-
-/// Waits (bounded) until every control byte went out.
-async fn drained(shell: &Shared) -> Result<(), String> {
-    let deadline = Instant::now() + timeouts::HANG_UP;
-    while shell.borrow().ctl_pending() {
-        if Instant::now() > deadline {
-            return Err("the final report did not go out".into());
-        }
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
-    Ok(())
-}
-
 /// Ends the links and gathers the final report from the core's counts and the links'.
 fn close(shell: &Shared, joins: Vec<JoinHandle<()>>, acceptor: JoinHandle<()>, refusals: &Refusals) -> FinalReport {
     for j in &joins {
@@ -264,7 +237,7 @@ fn close(shell: &Shared, joins: Vec<JoinHandle<()>>, acceptor: JoinHandle<()>, r
     let closing = s.core.close(Instant::now());
     if let Some(mut b) = closing.batch.clone() {
         b.overhead_bytes = s.sides.iter().map(|x| x.stats.handshake_bytes + x.stats.replay_bytes + x.stats.control_bytes.total()).collect();
-        s.report(&ToCoordinator::Batch(Box::new(b)));
+        s.report(ToCoordinator::Batch(Box::new(b)));
     }
     let peers = s.core.peers().to_vec();
     let links = s
@@ -294,7 +267,7 @@ fn close(shell: &Shared, joins: Vec<JoinHandle<()>>, acceptor: JoinHandle<()>, r
         bad_handshakes: refusals.bad_handshakes.load(Ordering::Relaxed),
         auth_failures: refusals.auth_failures.load(Ordering::Relaxed),
         decode_errors: s.core.decode_errors,
-        telemetry_bytes: s.ctl_bytes(),
+        telemetry_bytes: s.ctl.bytes(),
         own: closing.own,
         copies: closing.copies,
         overruns: closing.overruns,

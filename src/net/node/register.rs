@@ -10,9 +10,11 @@ use tokio::time::Instant;
 use super::{NodeArgs, NodeError};
 use crate::core::id::PlayerId;
 use crate::net::link::LinkStart;
-use crate::net::proto::{self, Checkpoint, ClockMode, Nonce, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION};
+use crate::net::proto::{
+    self, Checkpoint, ClockMode, Continuing, ControlKeys, Opener, Registration, Sealer, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
+};
 use crate::net::transport::{self, Reader, Writer};
-use crate::net::{random_bytes, timeouts};
+use crate::net::{printable, random_bytes, timeouts};
 use crate::player::{Player, Rebuild};
 use crate::scenario::{Mode, Scenario, Setup};
 
@@ -59,44 +61,81 @@ async fn connect_retry(addr: &str, limit: Duration) -> Result<(Reader, Writer), 
     }
 }
 
-/// Dials the coordinator, answers its Challenge and checks its Welcome.
-pub(super) async fn register(args: &NodeArgs, listen: &str) -> Result<(Reader, Writer, Welcome), NodeError> {
-    let id = args.id;
+/// What a player registers with, the first time and every time after.
+pub(super) struct RegArgs {
+    pub(super) id: PlayerId,
+    pub(super) coordinator: String,
+    pub(super) secret: Vec<u8>,
+    /// Where this player accepts links (its bound address).
+    pub(super) listen: String,
+    pub(super) checkpoint: Option<std::path::PathBuf>,
+    /// Random per process.
+    pub(super) incarnation: u64,
+}
+
+/// The coordinator's answer to a registration.
+pub(super) enum Reply {
+    Welcome(Box<Welcome>),
+    /// A continuing player is taken back; the coordinator holds its batches up to `have`.
+    Resumed {
+        have: u64,
+    },
+}
+
+/// An accepted registration: the connection, its control keys and the answer.
+pub(super) struct Registered {
+    pub(super) reader: Reader,
+    pub(super) writer: Writer,
+    pub(super) sealer: Sealer,
+    pub(super) opener: Opener,
+    pub(super) reply: Reply,
+}
+
+/// Dials the coordinator (for at most `within`), answers its Challenge with an authenticated
+/// registration, and opens its sealed answer.
+pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within: Duration) -> Result<Registered, NodeError> {
+    let id = a.id;
     let setup = |msg: String| NodeError::Setup { id, msg };
     let ctl_err = |source| NodeError::Control { id, source };
-    let (mut cr, mut cw) = connect_retry(&args.coordinator, args.connect_timeout)
-        .await
-        .map_err(|e| setup(format!("coordinator {}: {e}", args.coordinator)))?;
+    let (mut cr, mut cw) = connect_retry(&a.coordinator, within).await.map_err(|e| setup(format!("coordinator {}: {e}", a.coordinator)))?;
     let nonce_c = match cr.recv_timeout::<ToPlayer>(timeouts::CHALLENGE).await.map_err(ctl_err)? {
         ToPlayer::Challenge { version, nonce } if version == PROTOCOL_VERSION => nonce,
         ToPlayer::Challenge { version, .. } => {
             return Err(setup(format!("coordinator speaks protocol {version}, this player {PROTOCOL_VERSION}")))
         }
-        other => return Err(setup(format!("expected Challenge, got {other:?}"))),
+        _ => return Err(setup("expected a Challenge from the coordinator".into())),
     };
-    let nonce_p: Nonce = random_bytes();
-    let mac = proto::mac(&args.secret, "register", &[&nonce_c, &proto::id_bytes(id), listen.as_bytes()]);
     // A restarted player's checkpoint is a source of its own stream when no copy survives.
-    let checkpoint = args.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).map(|c| c.own);
-    let reg = ToCoordinator::Register {
+    let checkpoint = a.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).map(|c| c.own);
+    let reg = Registration {
         version: PROTOCOL_VERSION,
         id,
-        listen: listen.into(),
+        listen: a.listen.clone(),
         pid: std::process::id(),
-        nonce: nonce_p,
-        mac,
+        nonce: random_bytes(),
+        incarnation: a.incarnation,
         checkpoint,
+        continuing,
     };
-    cw.send(&reg).await.map_err(ctl_err)?;
-    let welcome = match cr.recv().await.map_err(ctl_err)? {
-        ToPlayer::Welcome(w) => *w,
-        ToPlayer::Refused { reason } => return Err(setup(format!("coordinator refused registration: {reason}"))),
-        other => return Err(setup(format!("expected Welcome, got {other:?}"))),
+    let body = postcard::to_stdvec(&reg).expect("registrations serialise");
+    let mac = proto::mac(&a.secret, "register", &[&nonce_c, &body]);
+    cw.send(&ToCoordinator::Register { reg: Box::new(reg), mac }).await.map_err(ctl_err)?;
+    let (sealer, mut opener) = ControlKeys::derive(&a.secret, &[&nonce_c[..], &body].concat()).player();
+    let answer = cr.recv_timeout_body(timeouts::CHALLENGE).await.map_err(ctl_err)?;
+    let reply = match opener.open::<ToPlayer>(&answer) {
+        Ok(ToPlayer::Welcome(w)) => Reply::Welcome(w),
+        Ok(ToPlayer::Resumed { have }) => Reply::Resumed { have },
+        Ok(ToPlayer::Refused { reason }) => return Err(setup(format!("coordinator refused registration: {}", printable(&reason, 200)))),
+        Ok(_) => return Err(setup("expected a Welcome from the coordinator".into())),
+        // Only a refusal comes unsealed (the coordinator did not accept our MAC).
+        Err(_) => match proto::decode::<ToPlayer>(&answer) {
+            Ok(ToPlayer::Refused { reason }) => {
+                return Err(setup(format!("coordinator refused registration (unauthenticated): {}", printable(&reason, 200))))
+            }
+            _ => return Err(setup("the coordinator's answer failed authentication".into())),
+        },
     };
-    if !proto::verify(&args.secret, "welcome", &[&nonce_p, &proto::id_bytes(id)], &welcome.mac) {
-        return Err(setup("the coordinator failed HMAC authentication".into()));
-    }
-    Ok((cr, cw, welcome))
+    Ok(Registered { reader: cr, writer: cw, sealer, opener, reply })
 }
 
 /// The player and where each of its links' streams stand.

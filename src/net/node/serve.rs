@@ -3,19 +3,20 @@
 //! onto the links' sockets, telemetry onto the control connection, all non-blocking. Only what
 //! must wait (a full socket) goes to a task.
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::HashSet;
 use std::path::PathBuf;
 use std::rc::Rc;
+use std::time::Duration;
 
 use tokio::sync::{mpsc, Notify};
 use tokio::time::Instant;
 
+use super::control::{self, CtlLink};
 use super::machine::{NodeCore, Output};
-use super::register;
+use super::register::{self, RegArgs};
 use crate::core::id::PlayerId;
 use crate::net::link::{Host, LinkCmd, LinkEvent, SendSide};
-use crate::net::proto::{self, Checkpoint, ClockMode, ToCoordinator, ToPlayer};
-use crate::net::transport::SharedWriter;
+use crate::net::proto::{Checkpoint, ClockMode, Continuing, ToCoordinator, ToPlayer};
 use crate::net::wire::Item;
 use crate::player::PlayerError;
 
@@ -24,11 +25,13 @@ pub(super) struct Shell {
     pub(super) core: NodeCore,
     pub(super) sides: Vec<SendSide>,
     pub(super) links: Vec<mpsc::UnboundedSender<LinkCmd>>,
-    ctl: Rc<SharedWriter>,
-    /// Control bytes the socket did not take yet; `ctl_busy` while the writer task drains them.
-    ctl_backlog: VecDeque<u8>,
-    pub(super) ctl_busy: bool,
-    pub(super) ctl_wake: Rc<Notify>,
+    pub(super) ctl: CtlLink,
+    /// A write to the control connection failed inside a callback: the writer task, which can
+    /// reconnect, takes it from here.
+    pub(super) ctl_error: Option<String>,
+    /// How long to wait for a coordinator after the connection dropped, and how to register.
+    pub(super) grace: Duration,
+    pub(super) reg_args: Rc<RegArgs>,
     checkpoint: Option<PathBuf>,
     /// Links that came up at least once.
     pub(super) up: HashSet<usize>,
@@ -39,21 +42,26 @@ pub(super) struct Shell {
 }
 
 impl Shell {
-    pub(super) fn new(id: PlayerId, core: NodeCore, sides: Vec<SendSide>, ctl: Rc<SharedWriter>, checkpoint: Option<PathBuf>) -> Self {
+    pub(super) fn new(core: NodeCore, sides: Vec<SendSide>, ctl: CtlLink, grace: Duration, reg_args: Rc<RegArgs>) -> Self {
         Self {
-            id,
+            id: reg_args.id,
             core,
             sides,
             links: Vec::new(),
             ctl,
-            ctl_backlog: VecDeque::new(),
-            ctl_busy: false,
-            ctl_wake: Rc::new(Notify::new()),
-            checkpoint,
+            ctl_error: None,
+            grace,
+            checkpoint: reg_args.checkpoint.clone(),
+            reg_args,
             up: HashSet::new(),
             fatal: None,
             news: Rc::new(Notify::new()),
         }
+    }
+
+    /// Where this player stands, to register again as a continuing player.
+    pub(super) fn continuing(&self) -> Continuing {
+        control::continuing(&self.core, &self.ctl)
     }
 
     fn fail(&mut self, e: PlayerError) {
@@ -63,10 +71,15 @@ impl Shell {
     }
 
     pub(super) fn control(&mut self, msg: ToPlayer) {
-        if let ToPlayer::Abort { reason } = &msg {
-            self.fatal.get_or_insert(format!("the coordinator aborted the run: {}", crate::net::printable(reason, 300)));
-            self.news.notify_one();
-            return;
+        match &msg {
+            ToPlayer::Abort { reason } => {
+                self.fatal.get_or_insert(format!("the coordinator aborted the run: {}", crate::net::printable(reason, 300)));
+                self.news.notify_one();
+                return;
+            }
+            ToPlayer::Ack { through } => return self.ctl.ack(*through),
+            ToPlayer::Finish { .. } => self.ctl.finishing = true,
+            _ => {}
         }
         let now = Instant::now();
         let r = self.core.control(msg, now);
@@ -117,7 +130,7 @@ impl Shell {
                     if let ToCoordinator::Batch(b) = &mut msg {
                         b.overhead_bytes = self.overhead();
                     }
-                    self.report(&msg);
+                    self.report(msg);
                 }
             }
         }
@@ -127,42 +140,12 @@ impl Shell {
         self.core.peers().iter().position(|&p| p == peer)
     }
 
-    /// A control message: written now, or queued behind what the socket has not taken.
-    pub(super) fn report(&mut self, msg: &ToCoordinator) {
-        let bytes = proto::encode(msg);
-        if self.ctl_backlog.is_empty() && !self.ctl_busy {
-            match self.ctl.try_raw(&bytes) {
-                Ok(n) if n == bytes.len() => return,
-                Ok(n) => self.ctl_backlog.extend(&bytes[n..]),
-                Err(e) => {
-                    self.fatal.get_or_insert(format!("control connection: {e}"));
-                    self.news.notify_one();
-                    return;
-                }
-            }
-        } else {
-            self.ctl_backlog.extend(&bytes);
+    /// A message to the coordinator; a failed write is handed to the writer task.
+    pub(super) fn report(&mut self, msg: ToCoordinator) {
+        if let Err(e) = self.ctl.report(msg) {
+            self.ctl_error.get_or_insert(e);
+            self.ctl.wake.notify_one();
         }
-        self.ctl_wake.notify_one();
-    }
-
-    /// The control bytes waiting, for the writer task (which marks itself busy meanwhile).
-    pub(super) fn take_backlog(&mut self) -> Option<(Vec<u8>, Rc<SharedWriter>)> {
-        if self.ctl_backlog.is_empty() {
-            self.ctl_busy = false;
-            return None;
-        }
-        self.ctl_busy = true;
-        Some((self.ctl_backlog.drain(..).collect(), self.ctl.clone()))
-    }
-
-    /// Control bytes not yet on the socket.
-    pub(super) fn ctl_pending(&self) -> bool {
-        self.ctl_busy || !self.ctl_backlog.is_empty()
-    }
-
-    pub(super) fn ctl_bytes(&self) -> u64 {
-        self.ctl.bytes_written()
     }
 
     /// Handshake, replay and control bytes per link so far.

@@ -147,7 +147,13 @@ impl Telemetry {
         }
         self.last_flush = now;
         self.reported_done = done;
-        Some(Batch { done, rows: std::mem::take(&mut self.rows), digests: std::mem::take(&mut self.digests), overhead_bytes: Vec::new() })
+        Some(Batch {
+            seq: 0,
+            done,
+            rows: std::mem::take(&mut self.rows),
+            digests: std::mem::take(&mut self.digests),
+            overhead_bytes: Vec::new(),
+        })
     }
 
     /// Wall time from the first tick this process ran to the last.

@@ -62,6 +62,15 @@ pub enum ToPlayer {
     Repair {
         peer: PlayerId,
     },
+    /// Your batches up to `through` are on the coordinator's disk: forget them.
+    Ack {
+        through: u64,
+    },
+    /// A continuing player is registered again: the coordinator holds its batches up to
+    /// `have`; send the ones after it that you still hold.
+    Resumed {
+        have: u64,
+    },
     /// Are you there? Answer with Alive.
     Probe {
         seq: u32,
@@ -135,8 +144,6 @@ impl RunParams {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Welcome {
-    /// The coordinator's proof of the secret, over the player's nonce.
-    pub mac: Tag,
     pub scenario: String,
     pub source: String,
     pub digest: String,
@@ -146,18 +153,44 @@ pub struct Welcome {
     pub recovery: Option<Recovery>,
 }
 
+/// What a player registers with: all of it is under the registration's MAC, and salts the
+/// control connection's keys.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Registration {
+    pub version: u32,
+    pub id: PlayerId,
+    pub listen: String,
+    pub pid: u32,
+    pub nonce: Nonce,
+    /// Random per process: batches are numbered within it.
+    pub incarnation: u64,
+    /// A restarted player's own stream as its on-disk checkpoint holds it.
+    pub checkpoint: Option<StreamState>,
+    /// A running player re-registering with its state (its coordinator died, or its control
+    /// connection dropped).
+    pub continuing: Option<Continuing>,
+}
+
+/// Where a running player stands when it registers again.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Continuing {
+    /// Ticks done (lockstep: with the neighbours' frames applied) below this.
+    pub done: u64,
+    /// The highest grant it holds (lockstep).
+    pub grant: u64,
+    /// Its own stream's next position.
+    pub own_next_k: u64,
+    /// Batches it sent that no coordinator acknowledged yet begin after this one.
+    pub acked: u64,
+}
+
 /// Player -> coordinator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToCoordinator {
+    /// Authenticated by `mac` = HMAC(secret, challenge nonce, the encoded registration).
     Register {
-        version: u32,
-        id: PlayerId,
-        listen: String,
-        pid: u32,
-        nonce: Nonce,
+        reg: Box<Registration>,
         mac: Tag,
-        /// A restarted player's own stream as its on-disk checkpoint holds it.
-        checkpoint: Option<StreamState>,
     },
     Ready {
         peers: u32,
@@ -214,6 +247,9 @@ pub struct Row {
 /// Telemetry since the last batch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Batch {
+    /// Numbered from 1 within the sender's process (its incarnation): a batch sent again after
+    /// the coordinator restarted is recognised.
+    pub seq: u64,
     /// Lockstep: every tick below `done` ran and every frame below it was applied. Real time:
     /// the ticks processed.
     pub done: u64,

@@ -5,10 +5,12 @@
 pub mod auth;
 mod control;
 mod link;
+mod seal;
 
 pub use auth::{id_bytes, mac, verify, Tag};
 pub use control::*;
 pub use link::*;
+pub use seal::{ControlKeys, Opener, Sealer};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use thiserror::Error;
@@ -29,6 +31,8 @@ pub enum ProtoError {
     TooLong(usize),
     #[error("malformed message: {0}")]
     Malformed(String),
+    #[error("control message {0} failed authentication")]
+    Unauthenticated(u64),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

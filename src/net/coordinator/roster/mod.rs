@@ -15,8 +15,8 @@ use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 use crate::core::quantizer::Epoch;
 use crate::core::sampling::Sampling;
-use crate::net::proto::{ClockMode, Nonce, Recovery};
-use crate::net::transport::Writer;
+use crate::net::proto::{ClockMode, Recovery, Sealer, ToPlayer};
+use crate::net::transport::{TransportError, Writer};
 use crate::player::StreamState;
 
 #[derive(Debug)]
@@ -29,12 +29,13 @@ pub(super) enum Phase {
     Rejoining(Box<Rejoin>),
     /// Sent its Welcome (so it holds its streams again); waiting for Ready.
     Welcomed,
+    /// A resumed coordinator expects it back with its state (a continuing registration).
+    Resuming,
 }
 
 /// A restarted player's rejoin: where each stream it needs comes from.
 #[derive(Debug)]
 pub(super) struct Rejoin {
-    pub(super) nonce: Nonce,
     pub(super) listen: String,
     /// Its own stream as its checkpoint on disk holds it, if it kept one.
     pub(super) checkpoint: Option<StreamState>,
@@ -47,13 +48,25 @@ pub(super) struct Rejoin {
 }
 
 impl Rejoin {
-    pub(super) fn new(nonce: Nonce, listen: String, checkpoint: Option<StreamState>, now: Instant) -> Self {
-        Self { nonce, listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now }
+    pub(super) fn new(listen: String, checkpoint: Option<StreamState>, now: Instant) -> Self {
+        Self { listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now }
+    }
+}
+
+/// A registered player's control connection: its write half and the key that seals for it.
+pub(super) struct Conn {
+    pub(super) writer: Writer,
+    pub(super) sealer: Sealer,
+}
+
+impl Conn {
+    pub(super) async fn send(&mut self, msg: &ToPlayer) -> Result<usize, TransportError> {
+        self.writer.send_sealed(&mut self.sealer, msg).await
     }
 }
 
 pub(super) struct Slot {
-    pub(super) writer: Option<Writer>,
+    pub(super) conn: Option<Conn>,
     /// Bumped at every registration, so messages of a dead connection are told apart.
     pub(super) gen: u32,
     pub(super) phase: Phase,
@@ -61,6 +74,11 @@ pub(super) struct Slot {
     pub(super) pid: u32,
     /// Down or rejoining: when it must be live again, and why it is gone.
     pub(super) due_back: Option<(Instant, String)>,
+    /// The player's process (random per process), and the last of its batches taken and
+    /// acknowledged: a batch sent again after a coordinator restart is recognised.
+    pub(super) incarnation: u64,
+    pub(super) batches_seen: u64,
+    pub(super) acked_sent: u64,
 }
 
 pub(super) struct Roster {
@@ -84,7 +102,17 @@ impl Roster {
     pub(super) fn new(players: usize) -> Self {
         Self {
             slots: (0..players)
-                .map(|_| Slot { writer: None, gen: 0, phase: Phase::Down, listen: String::new(), pid: 0, due_back: None })
+                .map(|_| Slot {
+                    conn: None,
+                    gen: 0,
+                    phase: Phase::Down,
+                    listen: String::new(),
+                    pid: 0,
+                    due_back: None,
+                    incarnation: 0,
+                    batches_seen: 0,
+                    acked_sent: 0,
+                })
                 .collect(),
         }
     }
@@ -123,19 +151,35 @@ impl Roster {
     }
 
     /// A new connection for `id`; returns its generation.
-    pub(super) fn attach(&mut self, id: PlayerId, writer: Writer, listen: String, pid: u32) -> u32 {
+    pub(super) fn attach(&mut self, id: PlayerId, conn: Conn, listen: String, pid: u32, incarnation: u64) -> u32 {
         let slot = self.slot_mut(id);
         slot.gen += 1;
-        slot.writer = Some(writer);
+        slot.conn = Some(conn);
+        if slot.incarnation != incarnation {
+            (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
+        }
         slot.listen = listen;
         slot.pid = pid;
         slot.gen
     }
 
     /// Whether a registration for `id` may start a rejoin: only a player that is down, or that
-    /// is dying (its new process may register before its old connection is seen closing).
+    /// is dying (its new process may register before its old connection is seen closing), or
+    /// one a resumed coordinator waited for that comes back as a new process.
     pub(super) fn may_rejoin(&self, id: PlayerId) -> bool {
-        matches!(self.slot(id).phase, Phase::Down | Phase::Dying)
+        matches!(self.slot(id).phase, Phase::Down | Phase::Dying | Phase::Resuming)
+    }
+
+    /// Whether a continuing registration (same process, state kept) may take `id` back: after
+    /// its connection dropped, or a coordinator restart; or at once, over a connection the
+    /// coordinator has not yet seen close.
+    pub(super) fn may_continue(&self, id: PlayerId, incarnation: u64) -> bool {
+        let slot = self.slot(id);
+        slot.incarnation == incarnation && matches!(slot.phase, Phase::Down | Phase::Resuming | Phase::Live)
+    }
+
+    pub(super) fn resuming(&self) -> Vec<PlayerId> {
+        self.ids().filter(|&i| matches!(self.slot(i).phase, Phase::Resuming)).collect()
     }
 
     /// Where stream `s` can come from now; `checkpoints` says whether players keep them.
@@ -147,6 +191,11 @@ impl Roster {
             graph.neighbors(s.index()).iter().map(|&(j, _)| PlayerId::from_index(j)).filter(|&j| self.holds(j)).collect();
         if !holders.is_empty() {
             return Source::Ask(holders);
+        }
+        let resuming = |i: PlayerId| matches!(self.slot(i).phase, Phase::Resuming);
+        if resuming(s) || graph.neighbors(s.index()).iter().any(|&(j, _)| resuming(PlayerId::from_index(j))) {
+            // A holder is coming back with its state after the coordinator restarted.
+            return Source::Wait;
         }
         match &self.slot(s).phase {
             Phase::Rejoining(r) => match &r.checkpoint {

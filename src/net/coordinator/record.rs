@@ -1,0 +1,199 @@
+//! The coordinator's append-only record, `<out>/record`: what it learnt as the run went, so a
+//! coordinator that died can be rebuilt (`qnash coordinator --resume DIR`). Entries are
+//! length-prefixed postcard, written as they happen and handed to the kernel at least every
+//! `timeouts::WATCH`; players keep every batch until it is acknowledged as written, so a crash
+//! loses nothing they sent. A torn last entry (the crash came mid-write) is ignored.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::core::id::PlayerId;
+use crate::net::proto::{Batch, RunParams};
+
+pub const RECORD_VERSION: u32 = 1;
+
+#[derive(Debug, Error)]
+pub enum RecordError {
+    #[error("record {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("record {path}: {why}")]
+    Bad { path: String, why: String },
+}
+
+/// Everything a resumed coordinator needs besides the entries: the run as it was set up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub version: u32,
+    pub scenario: String,
+    pub source: String,
+    pub digest: String,
+    pub params: RunParams,
+    pub window: u64,
+    pub max_lag: Option<u64>,
+    pub wait_bound_ms: u64,
+    pub checkpoints: bool,
+    /// Where the coordinator listened (players come back to the same address).
+    pub addr: String,
+    /// Unix time in seconds of the coordinator's start: the origin of every entry's `t`.
+    pub started_unix: f64,
+    pub startup_seconds: f64,
+    /// Per player: where it listens, its pid and its process's incarnation at registration.
+    pub players: Vec<(String, u32, u64)>,
+}
+
+/// One thing the coordinator learnt; `t` is seconds since its start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Entry {
+    Header(Box<Header>),
+    Batch {
+        from: PlayerId,
+        incarnation: u64,
+        t: f64,
+        batch: Box<Batch>,
+    },
+    /// The scenario's fault number `index` started (or was coalesced into an earlier kill).
+    Fault {
+        index: u32,
+        t: f64,
+        coalesced: bool,
+    },
+    /// A restarted player is back, now with this incarnation.
+    Rejoined {
+        id: PlayerId,
+        incarnation: u64,
+        listen: String,
+        pid: u32,
+        t: f64,
+    },
+    /// A stream lost everywhere started again at `position`.
+    Lost {
+        stream: PlayerId,
+        position: u64,
+    },
+    /// A coordinator resumed from this record.
+    Resumed {
+        t: f64,
+    },
+}
+
+/// The same entries, borrowed, for writing without a copy (postcard encodes both alike).
+#[derive(Serialize)]
+enum EntryRef<'a> {
+    Header(&'a Header),
+    Batch { from: PlayerId, incarnation: u64, t: f64, batch: &'a Batch },
+}
+
+pub struct RecordWriter {
+    path: PathBuf,
+    w: BufWriter<File>,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
+    move |source| RecordError::Io { path: path.display().to_string(), source }
+}
+
+impl RecordWriter {
+    /// Appends to `path` (a resumed coordinator goes on with the same file).
+    pub fn open(path: &Path) -> Result<Self, RecordError> {
+        let f = OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
+        Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f) })
+    }
+
+    fn put(&mut self, bytes: &[u8]) -> Result<(), RecordError> {
+        self.w.write_all(&(bytes.len() as u32).to_be_bytes()).and_then(|_| self.w.write_all(bytes)).map_err(io(&self.path))
+    }
+
+    pub fn append(&mut self, e: &Entry) -> Result<(), RecordError> {
+        self.put(&postcard::to_stdvec(e).expect("entries serialise"))
+    }
+
+    pub fn header(&mut self, h: &Header) -> Result<(), RecordError> {
+        self.put(&postcard::to_stdvec(&EntryRef::Header(h)).expect("entries serialise"))
+    }
+
+    pub fn batch(&mut self, from: PlayerId, incarnation: u64, t: f64, batch: &Batch) -> Result<(), RecordError> {
+        self.put(&postcard::to_stdvec(&EntryRef::Batch { from, incarnation, t, batch }).expect("entries serialise"))
+    }
+
+    /// Hands what is buffered to the kernel: a killed process loses none of it from here.
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        self.w.flush().map_err(io(&self.path))
+    }
+}
+
+/// Reads a record: its header (the first entry) and everything after it. Bounded by the file:
+/// an entry longer than what is left is a torn tail, and reading stops there.
+pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
+    let bad = |why: String| RecordError::Bad { path: path.display().to_string(), why };
+    let mut bytes = Vec::new();
+    File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(path))?;
+    let mut entries = Vec::new();
+    let mut at = 0usize;
+    while at + 4 <= bytes.len() {
+        let len = u32::from_be_bytes(bytes[at..at + 4].try_into().expect("4 bytes")) as usize;
+        let Some(body) = bytes.get(at + 4..at + 4 + len) else {
+            tracing::warn!(at, len, "record ends in a torn entry (the coordinator died mid-write): ignored");
+            break;
+        };
+        entries.push(postcard::from_bytes::<Entry>(body).map_err(|e| bad(format!("entry at byte {at}: {e}")))?);
+        at += 4 + len;
+    }
+    let mut it = entries.into_iter();
+    match it.next() {
+        Some(Entry::Header(h)) if h.version == RECORD_VERSION => Ok((*h, it.collect())),
+        Some(Entry::Header(h)) => Err(bad(format!("version {}, this qnash reads {RECORD_VERSION}", h.version))),
+        _ => Err(bad("no header: the coordinator died before every player registered".into())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::proto::ClockMode;
+
+    fn header() -> Header {
+        Header {
+            version: RECORD_VERSION,
+            scenario: "s".into(),
+            source: "f".into(),
+            digest: "d".into(),
+            params: RunParams::defaults(ClockMode::Lockstep, 1.0),
+            window: 8,
+            max_lag: None,
+            wait_bound_ms: 1000,
+            checkpoints: false,
+            addr: "127.0.0.1:1".into(),
+            started_unix: 1.5,
+            startup_seconds: 0.1,
+            players: vec![("a".into(), 7, 9)],
+        }
+    }
+
+    #[test]
+    fn borrowed_and_owned_entries_read_back_alike_and_a_torn_tail_is_ignored() {
+        let dir = std::env::temp_dir().join(format!("qnash-record-{}", std::process::id()));
+        let _ = std::fs::remove_file(&dir);
+        let mut w = RecordWriter::open(&dir).unwrap();
+        w.header(&header()).unwrap();
+        let b = Batch { seq: 3, done: 5, rows: vec![], digests: vec![], overhead_bytes: vec![1, 2] };
+        let id = PlayerId::from_number(2).unwrap();
+        w.batch(id, 9, 0.5, &b).unwrap();
+        w.append(&Entry::Fault { index: 1, t: 0.6, coalesced: true }).unwrap();
+        w.flush().unwrap();
+        drop(w);
+        // A torn entry at the end: a length with half its bytes.
+        let mut f = OpenOptions::new().append(true).open(&dir).unwrap();
+        f.write_all(&[0, 0, 0, 9, 1, 2]).unwrap();
+        let (h, e) = read(&dir).unwrap();
+        assert_eq!(h, header());
+        assert_eq!(
+            e,
+            vec![Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b) }, Entry::Fault { index: 1, t: 0.6, coalesced: true }]
+        );
+        std::fs::remove_file(&dir).unwrap();
+    }
+}

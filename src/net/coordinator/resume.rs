@@ -1,0 +1,152 @@
+//! A coordinator that died, rebuilt: the record replayed through the same code that built the
+//! view the first time (batches into the telemetry and the audit, faults, rejoins, lost
+//! streams, with the entries' times and nothing sent), then every running player registering
+//! again with its state (a continuing registration). The players never lost anything, so a
+//! lockstep run goes on bit for bit.
+
+use std::sync::atomic::Ordering;
+
+use tokio::time::Instant;
+
+use super::coord::Coord;
+use super::intake::Registered;
+use super::record::{Entry, Header};
+use super::recovery::{self, FaultRecord};
+use super::roster::{self, Phase};
+use super::watch::Progress;
+use super::CoordError;
+use crate::core::id::PlayerId;
+use crate::net::proto::{ClockMode, Continuing, ToPlayer};
+use crate::scenario::faults::Fault;
+
+impl Coord<'_> {
+    /// A running player registers again with its state: after its connection dropped, or after
+    /// this coordinator resumed. It is taken back as it is, never rebuilt.
+    pub(super) async fn continued(&mut self, mut r: Registered, c: Continuing) -> Result<(), CoordError> {
+        let id = r.id;
+        if !self.roster.may_continue(id, r.reg.incarnation) {
+            self.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(%id, "continuing registration from a process this coordinator does not know: refused");
+            let reason = format!("player {id} cannot continue: not the process the coordinator knows, or not down");
+            let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { reason }).await;
+            return Ok(());
+        }
+        let was_resuming = matches!(self.roster.slot(id).phase, Phase::Resuming);
+        let i = id.index();
+        self.telemetry.done[i] = self.telemetry.done[i].max(c.done);
+        self.telemetry.positions[i] = self.telemetry.positions[i].max(c.own_next_k);
+        self.attach(r);
+        let slot = self.roster.slot_mut(id);
+        slot.phase = Phase::Live;
+        slot.due_back = None;
+        let have = slot.batches_seen;
+        slot.acked_sent = have;
+        tracing::info!(%id, done = c.done, have, "player continues with its state");
+        self.send(id, &ToPlayer::Resumed { have }).await?;
+        if self.granted > 0 {
+            let until = self.granted;
+            self.send(id, &ToPlayer::Grant { until }).await?;
+        }
+        if was_resuming && self.roster.resuming().is_empty() {
+            self.resumed_all();
+        }
+        self.advance_rejoins().await
+    }
+
+    /// Every player the record knew is back: the coordinator's kills are over.
+    fn resumed_all(&mut self) {
+        let (now, tick) = (self.now_s(), self.next_tick);
+        let all: Vec<PlayerId> = self.roster.ids().collect();
+        let pairs: Vec<_> =
+            recovery::touching(&self.sc().graph, &all).into_iter().map(|(h, o)| (h, o, self.telemetry.done[o.index()])).collect();
+        for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::KillCoordinator { .. })) {
+            r.end(tick, now, pairs.clone());
+        }
+        tracing::info!(tick, "every player is back with the resumed coordinator");
+    }
+
+    /// Rebuilds the view from the record, as it was when the coordinator died.
+    pub(super) async fn replay(&mut self, header: &Header, entries: Vec<Entry>) -> Result<(), CoordError> {
+        for (i, (listen, pid, incarnation)) in header.players.iter().enumerate() {
+            let slot = self.roster.slot_mut(PlayerId::from_index(i));
+            (slot.listen, slot.pid, slot.incarnation, slot.phase) = (listen.clone(), *pid, *incarnation, Phase::Resuming);
+        }
+        self.replaying = true;
+        let n = entries.len();
+        for e in entries {
+            self.apply(e).await?;
+        }
+        self.replaying = false;
+        let now = Instant::now();
+        for id in self.roster.ids().collect::<Vec<_>>() {
+            let why = match self.roster.slot(id).phase {
+                Phase::Resuming => format!("player {id} did not come back after the coordinator restarted"),
+                _ => format!("player {id} was down when the coordinator restarted"),
+            };
+            self.roster.slot_mut(id).due_back = Some((now + self.cfg.wait_bound, why));
+        }
+        self.next_tick = match self.cfg.params.clock {
+            ClockMode::Lockstep => self.telemetry.min_done(),
+            ClockMode::Realtime => self.telemetry.done.iter().copied().max().unwrap_or(0),
+        };
+        tracing::info!(entries = n, tick = self.next_tick, down = ?self.roster.not_live(), "record replayed");
+        Ok(())
+    }
+
+    async fn apply(&mut self, e: Entry) -> Result<(), CoordError> {
+        match e {
+            Entry::Header(_) | Entry::Resumed { .. } => {}
+            Entry::Batch { from, incarnation, t, batch } => {
+                self.replay_now = t;
+                if from.index() < self.sc().graph.players() {
+                    self.roster.slot_mut(from).incarnation = incarnation;
+                    self.batch(from, batch).await?;
+                }
+            }
+            Entry::Fault { index, t, coalesced } => {
+                self.replay_now = t;
+                let Some(f) = self.sc().faults.get(index as usize).cloned() else { return Ok(()) };
+                self.events_done_to = self.events_done_to.max(f.at() + 1);
+                if let (Fault::Kill { player, .. }, false) = (&f, coalesced) {
+                    self.roster.slot_mut(*player).phase = Phase::Down;
+                }
+                let end_s = if f.lasting().is_zero() || matches!(f, Fault::Kill { .. } | Fault::KillCoordinator { .. }) {
+                    f64::INFINITY
+                } else {
+                    t + super::faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64()
+                };
+                let mut r = FaultRecord::new(f, t, end_s, 0);
+                r.coalesced = coalesced;
+                self.telemetry.faults.push(r);
+            }
+            Entry::Rejoined { id, incarnation, listen, pid, t } => {
+                self.replay_now = t;
+                let slot = self.roster.slot_mut(id);
+                (slot.listen, slot.pid, slot.phase) = (listen, pid, Phase::Resuming);
+                if slot.incarnation != incarnation {
+                    (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
+                }
+                self.rejoined(id)?;
+            }
+            Entry::Lost { stream, position } => {
+                let sc = self.sc();
+                let state = roster::restarted_stream(&sc.init[stream.index()], position, sc.scale0);
+                self.telemetry.auditor.forget(stream, position);
+                if let Some(r) = self.telemetry.kill_record(stream) {
+                    r.state_lost = true;
+                }
+                self.restarted.insert(stream, state);
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits until every player the record knew as running is back (or a bound passes).
+    pub(super) async fn await_resumed(&mut self) -> Result<(), CoordError> {
+        let mut watch = super::clock::watcher();
+        while !self.roster.resuming().is_empty() {
+            self.next_watched(&mut watch, None::<&mut Progress>).await?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,205 @@
+//! `qnash run` with the coordinator in its own child process (`qnash coordinator`), so that the
+//! schedule can kill it: the launcher starts it with one end of a socket pair as its fd 3,
+//! spawns the players once it has an address, carries out the process faults it asks for, and
+//! after its kill starts it again with `--resume` at the same address. The child writes and
+//! prints the run's outputs itself.
+
+use std::os::fd::{AsRawFd, OwnedFd};
+use std::path::Path;
+use std::process::Stdio;
+
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+
+use super::flock::{io, Flock};
+use super::process::Proc;
+use super::side::{self, CoordinatorLink, Down, Up, CHILD_FD};
+use super::supervise::{exit_meaning, Ends};
+use super::{LaunchError, Ran, RunOptions};
+use crate::core::id::PlayerId;
+use crate::net::coordinator::ProcFault;
+use crate::net::timeouts;
+use crate::scenario::Setup;
+
+/// The coordinator's process, its pidfd and its end of the socket pair.
+struct ChildCoordinator {
+    child: tokio::process::Child,
+    proc: Proc,
+    link: CoordinatorLink,
+}
+
+impl ChildCoordinator {
+    fn start(flock: &Flock, args: &[String], log: &Path) -> Result<Self, LaunchError> {
+        let (mine, theirs) = side::pair()?;
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(log).map_err(io("coordinator log"))?;
+        let mut cmd = tokio::process::Command::new(&flock.exe);
+        cmd.arg("coordinator").args(args).stdin(Stdio::null()).stderr(log).kill_on_drop(true);
+        let fd = theirs.as_raw_fd();
+        // SAFETY: runs in the forked child before exec; dup2, fcntl and prctl are
+        // async-signal-safe. The pair's end becomes fd 3 (dup2 clears close-on-exec).
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::dup2(fd, CHILD_FD) < 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().map_err(io("spawn the coordinator"))?;
+        drop::<OwnedFd>(theirs);
+        let proc = Proc::new(child.id().unwrap_or(0));
+        Ok(Self { child, proc, link: CoordinatorLink::new(mine)? })
+    }
+}
+
+/// The flags of `qnash coordinator` for this run.
+fn coordinator_args(o: &RunOptions, out: &Path, secret: &Path, quiet: bool) -> Vec<String> {
+    let mut a = vec!["--out".into(), out.display().to_string(), "--secret-file".into(), secret.display().to_string()];
+    a.extend(["--launcher-fd".into(), CHILD_FD.to_string()]);
+    if quiet {
+        a.push("--quiet".into());
+    }
+    if o.checkpoint {
+        a.push("--checkpoint-players".into());
+    }
+    a
+}
+
+/// Waits (bounded) for the child to write its address, or to exit.
+async fn address(file: &Path, c: &mut ChildCoordinator) -> Result<String, LaunchError> {
+    let deadline = Instant::now() + timeouts::ADDR_FILE;
+    loop {
+        if let Ok(s) = std::fs::read_to_string(file) {
+            if !s.trim().is_empty() {
+                return Ok(s.trim().to_string());
+            }
+        }
+        if let Ok(Some(st)) = c.child.try_wait() {
+            return Err(LaunchError::Usage(format!("the coordinator exited before it listened: {st} (see logs/coordinator.log)")));
+        }
+        if Instant::now() > deadline {
+            return Err(LaunchError::Usage(format!("the coordinator did not write {} within {:?}", file.display(), timeouts::ADDR_FILE)));
+        }
+        tokio::time::sleep(timeouts::ADDR_FILE_POLL / 10).await;
+    }
+}
+
+pub(super) async fn run(
+    o: &RunOptions,
+    setup: &Setup,
+    out: &Path,
+    mut flock: Flock,
+    bind: &str,
+    mut ends: Ends,
+) -> Result<Ran, LaunchError> {
+    let scenario = out.join("scenario.toml");
+    std::fs::write(&scenario, &setup.scenario.text).map_err(io("write the run's scenario"))?;
+    let addr_file = out.join("coordinator.addr");
+    let _ = std::fs::remove_file(&addr_file);
+    let log = flock.logs.join("coordinator.log");
+    let mut first =
+        vec![scenario.display().to_string(), "--listen".into(), bind.into(), "--addr-file".into(), addr_file.display().to_string()];
+    first.extend(o.net.flags());
+    first.extend(coordinator_args(o, out, &flock.secret_file, !o.progress));
+    let mut coord = ChildCoordinator::start(&flock, &first, &log)?;
+    flock.addr = address(&addr_file, &mut coord).await?;
+    flock.spawn_all(setup.scenario.graph.players())?;
+    tracing::info!(addr = %flock.addr, coordinator = coord.proc.pid, pids = ?flock.all(), "coordinator process up, players spawned");
+    let resume: Vec<String> = ["--resume".to_string(), out.display().to_string()]
+        .into_iter()
+        .chain(coordinator_args(o, out, &flock.secret_file, !o.progress))
+        .collect();
+    let status = supervise(&mut flock, &mut ends, coord, &resume, &log).await;
+    // Players exit once the coordinator hangs up; give them a moment, then make sure.
+    let deadline = Instant::now() + timeouts::PLAYERS_EXIT;
+    while !flock.all().is_empty() {
+        match tokio::time::timeout_at(deadline, ends.exits.recv()).await {
+            Ok(Some((id, pid, _))) => flock.reaped(id, pid),
+            _ => break,
+        }
+    }
+    flock.kill_all();
+    Ok(Ran::Child { out: out.to_path_buf(), status: status? })
+}
+
+/// The launcher's loop with a coordinator process: until it exits other than by its own kill.
+async fn supervise(
+    flock: &mut Flock,
+    ends: &mut Ends,
+    first: ChildCoordinator,
+    resume: &[String],
+    log: &Path,
+) -> Result<std::process::ExitStatus, LaunchError> {
+    let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<PlayerId>();
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
+    let mut coord = Some(first);
+    let mut restart: Option<Instant> = None;
+    loop {
+        let restart_at = restart.unwrap_or_else(|| Instant::now() + timeouts::PLAYERS_EXIT * 1000);
+        let why: Option<LaunchError> = tokio::select! {
+            line = up(&mut coord) => match line {
+                Some(Up::Fault(ProcFault::KillCoordinator { restart_after })) => {
+                    let c = coord.take().expect("a coordinator sent it");
+                    c.proc.signal(libc::SIGKILL);
+                    let st = wait(c).await;
+                    tracing::warn!(?restart_after, %st, "fault: coordinator killed; it resumes from its record");
+                    restart = Some(Instant::now() + restart_after);
+                    None
+                }
+                Some(Up::Fault(f)) => flock.execute(f, &respawn_tx).err(),
+                // Its end closed: it is exiting; its status comes next.
+                None => { if let Some(c) = coord.take() { return Ok(wait(c).await) } None }
+            },
+            _ = tokio::time::sleep_until(restart_at), if restart.is_some() => {
+                restart = None;
+                coord = Some(ChildCoordinator::start(flock, resume, log)?);
+                None
+            }
+            id = respawn_rx.recv() => id.and_then(|id| flock.restart_due(id).err()),
+            r = ends.resumes.recv() => { if let Some((id, pid)) = r { flock.unpause(id, pid) } None }
+            Some(()) = ends.floods_done.recv() => { if let Some(c) = coord.as_mut() { c.link.send(&Down::FloodDone).await } None }
+            e = ends.exits.recv() => exit_meaning(flock, e),
+            _ = tokio::signal::ctrl_c() => Some(LaunchError::Interrupted("SIGINT")),
+            _ = term.recv() => Some(LaunchError::Interrupted("SIGTERM")),
+        };
+        if let Some(why) = why {
+            tracing::error!("{why}: ending the run");
+            match coord.as_mut() {
+                // The coordinator writes what it measured, then exits.
+                Some(c) => c.link.send(&Down::Abort(why.to_string())).await,
+                None => {
+                    flock.kill_all();
+                    return Err(why);
+                }
+            }
+        }
+    }
+}
+
+/// The next message from the coordinator, if there is one running.
+async fn up(coord: &mut Option<ChildCoordinator>) -> Option<Up> {
+    let Some(c) = coord.as_mut() else { return std::future::pending().await };
+    loop {
+        match c.link.up.next_line().await {
+            Ok(Some(l)) => match serde_json::from_str::<Up>(&l) {
+                Ok(m) => return Some(m),
+                Err(e) => tracing::warn!("coordinator socket: a line that is no message ({e})"),
+            },
+            _ => return None,
+        }
+    }
+}
+
+async fn wait(mut c: ChildCoordinator) -> std::process::ExitStatus {
+    match tokio::time::timeout(timeouts::PLAYERS_EXIT, c.child.wait()).await {
+        Ok(Ok(st)) => {
+            c.proc.reaped = true;
+            st
+        }
+        _ => {
+            c.proc.signal(libc::SIGKILL);
+            c.child.wait().await.unwrap_or_else(|_| std::os::unix::process::ExitStatusExt::from_raw(9))
+        }
+    }
+}

@@ -1,0 +1,87 @@
+//! The coordinator can die: killed by the schedule (`qnash run` then runs it as its own process)
+//! or by hand, it is resumed from its record, the players keep their state and register again,
+//! and the run goes on. In lockstep nothing changes by a bit.
+
+mod common;
+use common::faulted::*;
+use common::*;
+
+const KILL: &str = "{at=100,kind=\"kill\",target=\"coordinator\",duration=0.5}";
+
+#[test]
+fn a_coordinator_killed_in_lockstep_resumes_and_changes_no_bit() {
+    let d = tmpdir("coord-lockstep");
+    let base = sim(&d.join("sim"), &[]);
+    let s = run(&d.join("run"), &[], KILL);
+    survived(&s, &["kill"]);
+    assert_eq!(s["faults"][0]["target"], "coordinator");
+    assert_eq!(s["final_states"], base["final_states"]);
+    assert_eq!(s["missing_samples"], 0, "the batches in flight were sent again");
+    let a = std::fs::read(d.join("sim/trajectory.csv")).unwrap();
+    let b = std::fs::read(d.join("run/trajectory.csv")).unwrap();
+    assert!(a == b, "trajectory.csv is byte-identical to qnash sim's");
+    let info = json(&d.join("run/run.json"));
+    assert!(info["coordinator_pid"].as_u64().unwrap() != 0);
+    let log = std::fs::read_to_string(d.join("run/logs/player-3.log")).unwrap();
+    assert!(log.contains("registered again with the coordinator"));
+}
+
+#[test]
+fn a_coordinator_killed_in_real_time_resumes_with_players_and_kills_around_it() {
+    let d = tmpdir("coord-realtime");
+    let f = format!("{KILL},{{at=90,kind=\"kill\",target=2,duration=0.2}},{{at=100,kind=\"kill\",target=\"coordinator\",duration=0.2}}");
+    let s = run(&d.join("run"), &["--clock", "realtime", "--time-scale", "10"], &f);
+    survived(&s, &["kill", "kill", "kill"]);
+    let coalesced = s["faults"].as_array().unwrap().iter().filter(|f| f["coalesced"] == true).count();
+    assert_eq!(coalesced, 1, "two kills of the coordinator at one tick are one kill: {}", s["faults"]);
+}
+
+#[test]
+fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
+    let d = tmpdir("coord-manual");
+    let secret = write(&d, "secret", "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n");
+    let addr = d.join("addr");
+    let out = d.join("out");
+    let mut coord = qnash()
+        .args(["coordinator", "--quiet", "--listen", "127.0.0.1:0", "--clock", "realtime", "--time-scale", "4"])
+        .arg("--addr-file")
+        .arg(&addr)
+        .arg("--secret-file")
+        .arg(&secret)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let players: Vec<std::process::Child> = (1..=5)
+        .map(|i| {
+            qnash()
+                .args(["player", "--id", &i.to_string()])
+                .arg("--coordinator-file")
+                .arg(&addr)
+                .arg("--secret-file")
+                .arg(&secret)
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !out.join("run.json").exists() {
+        assert!(std::time::Instant::now() < deadline, "run.json did not appear");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    coord.kill().unwrap();
+    coord.wait().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    run_ok(qnash().args(["coordinator", "--quiet", "--resume"]).arg(&out).arg("--secret-file").arg(&secret));
+    for mut p in players {
+        assert!(p.wait().unwrap().success(), "every player finished with the resumed coordinator");
+    }
+    let s = json(&out.join("summary.json"));
+    assert_eq!(s["verdict"], "clean", "{}", s["verdict_reasons"]);
+    assert_eq!(s["messages_lost"], 0);
+    assert_eq!(s["missing_samples"], 0);
+    assert!(s["final_error"].as_f64().unwrap() < 1e-4);
+}
