@@ -16,6 +16,7 @@ mod recovery;
 mod rejoin;
 mod resume;
 mod roster;
+mod schedule;
 mod telemetry;
 mod watch;
 
