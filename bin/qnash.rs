@@ -144,6 +144,13 @@ fn parse_wait(s: &str) -> Result<f64, String> {
         .ok_or_else(|| format!("{s}: expected seconds in (0, 86400]"))
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ChaosClock {
+    Lockstep,
+    Realtime,
+    Both,
+}
+
 #[derive(Subcommand)]
 enum BenchCmd {
     /// One process of the TCP floor (started by `qnash bench net`).
@@ -266,6 +273,28 @@ enum Cmd {
         /// The launcher's socket, when `qnash run` started this coordinator as its child.
         #[arg(long, hide = true)]
         launcher_fd: Option<i32>,
+    },
+    /// A seeded campaign of random overlapping fault schedules, each run over the network and
+    /// checked: ends within a bound, no panic, nothing lost or duplicated, every copy agrees or
+    /// was repaired, every fault recovered, lockstep bit-identical to the fault-free run where no
+    /// state was lost. Prints the command that reproduces each failure.
+    Chaos {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value_t = 20)]
+        schedules: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "both")]
+        clock: ChaosClock,
+        /// Real-time runs go this many times faster than simulated time.
+        #[arg(long, default_value_t = 10.0)]
+        time_scale: f64,
+        /// Seconds after which a run that has not ended fails and is killed.
+        #[arg(long, default_value_t = 120.0)]
+        bound: f64,
+        #[arg(long, default_value = "results/chaos")]
+        out: PathBuf,
     },
     /// Deterministic in-process run of N sans-IO players.
     Sim {
@@ -438,6 +467,31 @@ fn main() -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
             } else {
                 print!("{}", qnash::bench::table(&rows));
+            }
+        }
+        Cmd::Chaos { common, schedules, seed, clock, time_scale, bound, out } => {
+            let clocks = match clock {
+                ChaosClock::Lockstep => vec![ClockMode::Lockstep],
+                ChaosClock::Realtime => vec![ClockMode::Realtime],
+                ChaosClock::Both => vec![ClockMode::Lockstep, ClockMode::Realtime],
+            };
+            let o = qnash::chaos::ChaosOptions {
+                scenario: common.scenario,
+                overrides: common.set,
+                schedules,
+                seed,
+                clocks,
+                time_scale,
+                out,
+                bound: std::time::Duration::from_secs_f64(bound.clamp(1.0, 86400.0)),
+                progress: true,
+            };
+            println!("seed {seed}: {schedules} schedules; outputs in {}", o.out.display());
+            let c = qnash::chaos::campaign(&o).context("qnash chaos")?;
+            print!("{}", c.report());
+            println!("wrote {}", o.out.join("chaos.json").display());
+            if c.failed > 0 {
+                anyhow::bail!("{} of {} chaos runs failed", c.failed, c.runs);
             }
         }
         Cmd::Coordinator { common, net, listen, addr_file, secret_file, resume, quiet, checkpoint_players, launcher_fd } => {

@@ -20,6 +20,8 @@
 //!   ([`report::network`]), CSVs and plots.
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
 //!   `qnash bench clock` (the bare sleep loop under real-time jitter).
+//! - [`chaos`]: `qnash chaos`, seeded campaigns of random overlapping fault schedules
+//!   ([`chaos::schedule`]) run over the network and checked against the system's invariants.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
 //! - [`tune`]: `qnash tune`, the fewest payload bits per edge to a target accuracy ([`tune::space`]
 //!   what is searched, [`tune::objective`] what a point is worth, [`tune::search`] the parallel
@@ -31,6 +33,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod chaos;
 pub mod core;
 pub mod net;
 pub mod player;

@@ -153,6 +153,17 @@ impl Auditor {
         self.pending.retain(|&(o, k), _| o != owner || k < from);
     }
 
+    /// `holder` set its copy of `owner` back to `from`: what it said about positions from there
+    /// on was about frames the owner's rebuilt stream does not have.
+    pub fn forget_copies(&mut self, holder: PlayerId, owner: PlayerId, from: u64) {
+        for ((o, k), waiting) in self.pending.iter_mut() {
+            if *o == owner && *k >= from {
+                waiting.retain(|(h, _, _)| *h != holder);
+            }
+        }
+        self.pending.retain(|_, w| !w.is_empty());
+    }
+
     /// The end: each copy must agree with its owner's final state and have caught up with it.
     pub fn finish(&mut self, finals: &[FinalReport]) {
         let (mut checks, mut agreed) = (0u64, 0u64);

@@ -145,6 +145,16 @@ impl Player {
 
     /// Real time, after a restart: the clock moved on while this player was down. Jump to tick k
     /// without integrating the time it was not running; its stream keeps its own position.
+    /// Turns the zoom-out refresh on mid-run (a lockstep run after a stream was lost
+    /// everywhere and started again far from where the others are: without it their encoders
+    /// saturate and never catch up).
+    pub fn enable_refresh(&mut self, after: u32) {
+        if self.cfg.refresh_after.is_none() && after > 0 {
+            self.cfg.refresh_after = Some(after);
+            self.last_sample.clone_from(&self.x);
+        }
+    }
+
     pub fn skip_to(&mut self, k: u64) {
         if k > self.next_tick {
             self.next_tick = k;

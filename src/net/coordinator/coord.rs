@@ -76,6 +76,8 @@ pub(super) struct Coord<'a> {
     pub(super) replay_now: f64,
     /// Lockstep: the highest grant sent.
     pub(super) granted: u64,
+    /// A stream was lost and started again: every player refreshes on saturation from now on.
+    pub(super) refreshing: bool,
     /// Copies (holder, owner) with a repair ordered and no agreeing check since.
     repairing: Vec<(PlayerId, PlayerId)>,
     pub(super) achieved_period_s: Option<f64>,
@@ -120,6 +122,7 @@ impl<'a> Coord<'a> {
             replaying: false,
             replay_now: 0.0,
             granted: 0,
+            refreshing: false,
             achieved_period_s: None,
             timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
         }
@@ -315,6 +318,7 @@ impl<'a> Coord<'a> {
             ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
             ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason }),
             ToCoordinator::Alive { seq, done, waiting_on } => self.heard.alive(id, seq, done, waiting_on),
+            ToCoordinator::CopyReset { owner, from } => self.telemetry.auditor.forget_copies(id, owner, from),
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }
         Ok(())
@@ -340,9 +344,7 @@ impl<'a> Coord<'a> {
     /// A restarted player is back: its kills (with any coalesced into them) are over.
     pub(super) fn rejoined(&mut self, id: PlayerId) -> Result<(), CoordError> {
         let (now, tick) = (self.now_s(), self.next_tick);
-        let slot = self.roster.slot(id);
-        let entry = Entry::Rejoined { id, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: now };
-        self.log(&entry)?;
+        self.log(&Entry::Rejoined { id, t: now })?;
         let pairs = self.recovery_pairs(&[id]);
         for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::Kill { player, .. } if player == id)) {
             r.end(tick, now, pairs.clone());
@@ -350,10 +352,15 @@ impl<'a> Coord<'a> {
         Ok(())
     }
 
-    /// Into the record, unless this is the record being replayed.
+    /// Into the record, unless this is the record being replayed. A decision goes to the kernel
+    /// before the coordinator acts on it (write-ahead): one killed right after a Welcome still
+    /// knows the process it welcomed, and where that process listens.
     pub(super) fn log(&mut self, e: &Entry) -> Result<(), CoordError> {
         match self.record.as_mut().filter(|_| !self.replaying) {
-            Some(r) => Ok(r.append(e)?),
+            Some(r) => {
+                r.append(e)?;
+                Ok(r.flush()?)
+            }
             None => Ok(()),
         }
     }

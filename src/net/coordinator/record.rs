@@ -61,12 +61,17 @@ pub enum Entry {
         t: f64,
         coalesced: bool,
     },
-    /// A restarted player is back, now with this incarnation.
-    Rejoined {
+    /// A restarted player was welcomed back: its new process, and where it listens.
+    Welcomed {
         id: PlayerId,
         incarnation: u64,
         listen: String,
         pid: u32,
+        t: f64,
+    },
+    /// A restarted player is back (its links are up): its kill is over.
+    Rejoined {
+        id: PlayerId,
         t: f64,
     },
     /// A stream lost everywhere started again at `position`.

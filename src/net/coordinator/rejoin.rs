@@ -95,6 +95,10 @@ impl Coord<'_> {
                     let r = self.roster.rejoin_mut(i).expect("rejoining");
                     r.lost.push(s);
                     r.got.insert(s, state);
+                    if self.refreshing && self.cfg.params.clock == ClockMode::Lockstep {
+                        let after = self.cfg.params.refresh_after;
+                        self.broadcast(&ToPlayer::RefreshAfter { after }).await?;
+                    }
                 }
             }
         }
@@ -129,7 +133,18 @@ impl Coord<'_> {
         }
         self.restarted.insert(s, state.clone());
         let _ = self.log(&Entry::Lost { stream: s, position });
+        self.refreshing = self.cfg.params.refresh_after > 0;
         state
+    }
+
+    /// After a stream was lost, each player (as it comes back) refreshes on saturation: the
+    /// restarted estimate is far from the others', and the zoom-in scale could not follow.
+    pub(super) async fn refresh_from_now(&mut self, id: PlayerId) -> Result<(), CoordError> {
+        if self.refreshing && self.cfg.params.clock == ClockMode::Lockstep {
+            let after = self.cfg.params.refresh_after;
+            self.send(id, &ToPlayer::RefreshAfter { after }).await?;
+        }
+        Ok(())
     }
 
     async fn welcome_rejoined(&mut self, i: PlayerId) -> Result<(), CoordError> {
@@ -142,8 +157,12 @@ impl Coord<'_> {
             f.state_bytes += moved;
         }
         tracing::info!(id = %i, lost = ?r.lost, "welcoming a restarted player");
+        let slot = self.roster.slot(i);
+        let entry = Entry::Welcomed { id: i, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: self.now_s() };
+        self.log(&entry)?;
         let w = self.welcome(i, Some(recovery));
         self.send(i, &ToPlayer::Welcome(Box::new(w))).await?;
+        self.refresh_from_now(i).await?;
         // Its neighbours with a process learn where it listens; those still rejoining will find
         // it in their own Welcome.
         for &(j, _) in self.sc().graph.neighbors(i.index()).to_vec().iter() {

@@ -43,6 +43,19 @@ impl Coord<'_> {
         slot.acked_sent = have;
         tracing::info!(%id, done = c.done, have, "player continues with its state");
         self.send(id, &ToPlayer::Resumed { have }).await?;
+        self.refresh_from_now(id).await?;
+        // Welcomed back just before this coordinator's restart, and never seen ready: it is now.
+        let open_kill = |r: &FaultRecord| r.ongoing() && !r.coalesced && matches!(r.fault, Fault::Kill { player, .. } if player == id);
+        if self.telemetry.faults.iter().any(open_kill) {
+            self.rejoined(id)?;
+        }
+        // A neighbour may have moved while no coordinator could tell it.
+        for &(j, _) in self.sc().graph.neighbors(id.index()).to_vec().iter() {
+            let addr = self.roster.slot(PlayerId::from_index(j)).listen.clone();
+            if !addr.is_empty() {
+                self.send(id, &ToPlayer::PeerMoved { peer: PlayerId::from_index(j), addr }).await?;
+            }
+        }
         if self.granted > 0 {
             let until = self.granted;
             self.send(id, &ToPlayer::Grant { until }).await?;
@@ -119,13 +132,17 @@ impl Coord<'_> {
                 r.coalesced = coalesced;
                 self.telemetry.faults.push(r);
             }
-            Entry::Rejoined { id, incarnation, listen, pid, t } => {
+            // Its new process holds its streams from its Welcome on: it comes back continuing.
+            Entry::Welcomed { id, incarnation, listen, pid, t } => {
                 self.replay_now = t;
                 let slot = self.roster.slot_mut(id);
                 (slot.listen, slot.pid, slot.phase) = (listen, pid, Phase::Resuming);
                 if slot.incarnation != incarnation {
                     (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
                 }
+            }
+            Entry::Rejoined { id, t } => {
+                self.replay_now = t;
                 self.rejoined(id)?;
             }
             Entry::Lost { stream, position } => {
@@ -136,6 +153,7 @@ impl Coord<'_> {
                     r.state_lost = true;
                 }
                 self.restarted.insert(stream, state);
+                self.refreshing = self.cfg.params.refresh_after > 0;
             }
         }
         Ok(())

@@ -82,6 +82,10 @@ pub trait Host {
     fn event(&mut self, slot: usize, ev: LinkEvent);
     /// The position a lockstep resync aims at (u64::MAX in real time).
     fn need(&self) -> u64;
+    /// Link `slot`'s peer is a new process, rebuilt from the copies as they were applied: what
+    /// its old process sent and this side has not applied yet is dropped. Returns the position
+    /// its stream goes on from.
+    fn peer_restarted(&mut self, slot: usize) -> u64;
 }
 
 /// Counters that refused connections feed, shared by a node's links and acceptor.
@@ -214,9 +218,12 @@ impl<H: Host + 'static> Link<H> {
                 self.host.borrow_mut().side(self.slot).delay(hold, lasting);
                 false
             }
+            // Told again where the peer already is (a resumed coordinator's reminder): nothing.
+            LinkCmd::Redirect(addr) if addr == self.spec.peer_addr => false,
             LinkCmd::Redirect(addr) => {
                 tracing::info!(peer = %self.spec.peer, %addr, "peer moved");
                 self.spec.peer_addr = addr;
+                self.recv_next = self.host.borrow_mut().peer_restarted(self.slot);
                 // The peer restarted: a dialer's connection is dead to it; an acceptor waits
                 // for the peer's new one.
                 self.spec.dialer()

@@ -59,7 +59,13 @@ impl Outbox {
 
     pub(super) fn plan(&self, resume: &Resume) -> Result<Plan, String> {
         if resume.next_k > self.produced {
-            return Err(format!("peer resumes at k = {}, but only {} positions exist", resume.next_k, self.produced));
+            // The peer applied frames this stream does not have: this player was rebuilt from
+            // copies taken before the last frames of its dead process arrived there. The peer
+            // is set back to this stream, at full precision.
+            return match self.states.back() {
+                Some(newest) => Ok(Plan::Resync(vec![(**newest).clone()])),
+                None => Err(format!("peer resumes at k = {}, but only {} positions exist", resume.next_k, self.produced)),
+            };
         }
         if !resume.resync {
             if resume.next_k == self.produced {
@@ -126,6 +132,15 @@ mod tests {
     }
 
     #[test]
+    fn a_peer_ahead_of_a_rebuilt_stream_is_set_back_to_it_and_a_fresh_one_is_refused() {
+        let mut o = Outbox::new(4, 7, Some(state(7)));
+        assert_eq!(o.plan(&realtime(9)), Ok(Plan::Resync(vec![state(7)])));
+        o.push(data(7));
+        assert_eq!(o.plan(&realtime(9)), Ok(Plan::Resync(vec![state(8)])));
+        assert!(outbox(4, 0).plan(&realtime(3)).is_err(), "nothing was produced: a lie, not a rebuild");
+    }
+
+    #[test]
     fn a_peer_that_is_caught_up_needs_nothing() {
         assert_eq!(outbox(4, 10).plan(&realtime(10)), Ok(Plan::Nothing));
         assert_eq!(outbox(4, 0).plan(&realtime(0)), Ok(Plan::Nothing));
@@ -149,11 +164,6 @@ mod tests {
         let z = outbox(0, 3);
         assert_eq!(z.plan(&Resume::at(1, 2)), Ok(Plan::Resync(vec![state(2), state(3)])));
         assert_eq!(z.plan(&Resume::at(2, 2)), Ok(Plan::Resync(vec![state(3)])));
-    }
-
-    #[test]
-    fn a_peer_ahead_of_the_stream_is_an_error() {
-        assert!(outbox(4, 3).plan(&realtime(4)).is_err());
     }
 
     #[test]

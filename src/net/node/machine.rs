@@ -45,6 +45,43 @@ struct Inbound {
     queue: VecDeque<Item>,
     ended: bool,
     stats: LinkStats,
+    /// The last items applied, with the position each filled, so a stream set back can undo
+    /// their counts.
+    applied: VecDeque<(u64, Applied)>,
+}
+
+/// What applying one item counted.
+#[derive(Debug, Clone, Copy)]
+enum Applied {
+    Frame,
+    State { kind: Control, jumped: u64 },
+}
+
+/// Items remembered for undoing; a stream is set back by at most what was in flight.
+const APPLIED_KEPT: usize = 1024;
+
+impl Inbound {
+    fn remember(&mut self, position: u64, a: Applied) {
+        if self.applied.len() == APPLIED_KEPT {
+            self.applied.pop_front();
+        }
+        self.applied.push_back((position, a));
+    }
+
+    /// The stream goes back to position `to`: what was applied from there on never counted.
+    fn set_back(&mut self, to: u64) {
+        while let Some(&(p, a)) = self.applied.back().filter(|(p, _)| *p >= to) {
+            let _ = p;
+            self.applied.pop_back();
+            match a {
+                Applied::Frame => self.stats.frames_applied -= 1,
+                Applied::State { kind, jumped } => {
+                    *self.stats.states_applied.of(kind) -= 1;
+                    self.stats.superseded_by_resync -= jumped;
+                }
+            }
+        }
+    }
 }
 
 pub struct NodeCore {
@@ -135,7 +172,7 @@ impl NodeCore {
             ToPlayer::Tick { .. } => {}
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
             ToPlayer::ShareState { stream } => {
-                let state = if stream == self.id { Some(self.player.own_state()) } else { self.player.peer_state(stream) };
+                let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
                 match state {
                     Some(state) => self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state })),
                     None => tracing::warn!(%stream, "asked to share the state of a stream this player does not hold"),
@@ -152,12 +189,42 @@ impl NodeCore {
                 let waiting_on = self.peers.iter().copied().filter(|&j| self.player.peer_next_k(j).is_some_and(|n| n < t)).collect();
                 self.out.push_back(Output::Report(ToCoordinator::Alive { seq, done: self.done(), waiting_on }));
             }
+            ToPlayer::RefreshAfter { after } => self.player.enable_refresh(after),
             ToPlayer::ResetLink { peer } => self.link(peer, LinkCmd::Reset),
             ToPlayer::LinkFault { peer, fault } => self.link(peer, LinkCmd::Fault(fault)),
             ToPlayer::PeerMoved { peer, addr } => self.link(peer, LinkCmd::Redirect(addr)),
             other => tracing::warn!(?other, "unexpected control message"),
         }
         self.advance(now)
+    }
+
+    /// This player's copy of `peer`'s stream, or the full-precision state waiting in its queue
+    /// when one is further along: lockstep holds a refresh or resync until its tick, but the
+    /// link already counts it as received, and a rebuilt owner must resume after it.
+    fn copy_with_queued(&self, peer: PlayerId) -> Option<StreamState> {
+        let copy = self.player.peer_state(peer)?;
+        let queued = self.slot(peer).and_then(|i| {
+            self.inbound[i].queue.iter().rev().find_map(|it| match it {
+                Item::State { state, .. } if state.next_k > copy.next_k => Some(state.clone()),
+                _ => None,
+            })
+        });
+        Some(queued.unwrap_or(copy))
+    }
+
+    /// `peer` restarted and was rebuilt from the copies as applied: items its dead process sent
+    /// that lockstep still held back are superseded. Returns where its stream goes on.
+    pub fn peer_restarted(&mut self, peer: PlayerId) -> u64 {
+        let next = self.player.peer_next_k(peer).unwrap_or(0);
+        if let Some(i) = self.slot(peer) {
+            let held = self.inbound[i].queue.drain(..).filter(|it| matches!(it, Item::Data { .. } | Item::State { .. })).count();
+            // Not counted: the accounts follow the stream's positions, and the rebuilt process
+            // sends these positions again.
+            if held > 0 {
+                tracing::warn!(%peer, held, next, "peer restarted: items of its old process not applied yet are dropped; it sends them again");
+            }
+        }
+        next
     }
 
     fn link(&mut self, peer: PlayerId, cmd: LinkCmd) {
@@ -243,6 +310,11 @@ impl NodeCore {
             return true;
         }
         let t = self.player.next_tick();
+        // Every tick ran: what is left only drains (after refreshes a stream's positions run
+        // ahead of the ticks, and its last frames are past the last tick).
+        if t >= self.run_ticks() {
+            return true;
+        }
         match item {
             Item::Data { k, .. } => *k < t,
             Item::State { state, .. } => state.next_k <= t,
@@ -312,6 +384,7 @@ impl NodeCore {
                 let st = &mut self.inbound[i].stats;
                 st.frames_applied += 1;
                 st.lateness_ticks[lateness_bucket(tick.saturating_sub(1).saturating_sub(k))] += 1;
+                self.inbound[i].remember(k, Applied::Frame);
             }
             Item::State { kind, state } => {
                 let next_k = state.next_k;
@@ -319,11 +392,16 @@ impl NodeCore {
                     tracing::error!("{e}");
                     return;
                 }
+                if next_k < expected {
+                    self.inbound[i].set_back(next_k);
+                    tracing::warn!(%peer, next_k, expected, "copy set back to the owner's rebuilt stream");
+                    self.out.push_back(Output::Report(ToCoordinator::CopyReset { owner: peer, from: next_k }));
+                }
+                let jumped = if kind == Control::Resync { next_k.saturating_sub(expected) } else { 0 };
                 let st = &mut self.inbound[i].stats;
                 *st.states_applied.of(kind) += 1;
-                if kind == Control::Resync {
-                    st.superseded_by_resync += next_k.saturating_sub(expected);
-                }
+                st.superseded_by_resync += jumped;
+                self.inbound[i].remember(expected, Applied::State { kind, jumped });
                 tracing::info!(%peer, next_k, kind = kind.name(), "decoder set at full precision");
             }
             Item::Tag { .. } | Item::End { .. } => return,

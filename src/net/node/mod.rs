@@ -64,6 +64,9 @@ pub struct NodeArgs {
 /// telemetry goes out on time.
 const IDLE_WAKE: Duration = Duration::from_millis(20);
 
+/// How long a registration cut off by the coordinator's death waits before it is tried again.
+const RETRY_REGISTER: Duration = Duration::from_millis(100);
+
 type Shared = Rc<RefCell<Shell>>;
 
 /// Runs a player to the end of the run; call it inside a `LocalSet` (its tasks share a thread).
@@ -81,7 +84,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         checkpoint: args.checkpoint.clone(),
         incarnation,
     });
-    let reg = register::register(&reg_args, None, args.connect_timeout).await?;
+    let reg = first_registration(&reg_args, args.connect_timeout, args.coordinator_grace).await?;
     let Reply::Welcome(welcome) = reg.reply else { return Err(setup("the coordinator resumed a player it never welcomed".into())) };
     let built = register::build_player(&args, &welcome)?;
     tracing::info!(%id, listen, incarnation, digest = %welcome.digest, "registered");
@@ -116,6 +119,23 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     flushed.map_err(setup)?;
     tracing::info!(%id, "finished");
     Ok(())
+}
+
+/// Registers this process. A registration that a dying coordinator cut off (a restarted player
+/// waits for its state while the coordinator gathers it) is tried again within the grace time:
+/// a resumed coordinator answers at the same address.
+async fn first_registration(a: &RegArgs, connect: Duration, grace: Duration) -> Result<register::Registered, NodeError> {
+    let deadline = Instant::now() + connect.max(grace);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match register::register(a, None, left).await {
+            Err(e @ NodeError::Control { .. }) if !grace.is_zero() && Instant::now() + RETRY_REGISTER < deadline => {
+                tracing::warn!("{e}: registering again");
+                tokio::time::sleep(RETRY_REGISTER).await;
+            }
+            r => return r,
+        }
+    }
 }
 
 /// One link's setup per neighbour.

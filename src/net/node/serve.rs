@@ -201,4 +201,9 @@ impl Host for Shell {
             ClockMode::Realtime => u64::MAX,
         }
     }
+
+    fn peer_restarted(&mut self, slot: usize) -> u64 {
+        let peer = self.core.peers()[slot];
+        self.core.peer_restarted(peer)
+    }
 }

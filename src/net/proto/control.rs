@@ -71,6 +71,11 @@ pub enum ToPlayer {
     Resumed {
         have: u64,
     },
+    /// From now on refresh at full precision after this many saturated messages in a row (a
+    /// stream started again far from the others; lockstep has it off until then).
+    RefreshAfter {
+        after: u32,
+    },
     /// Are you there? Answer with Alive.
     Probe {
         seq: u32,
@@ -204,6 +209,13 @@ pub enum ToCoordinator {
     StateShare {
         stream: PlayerId,
         state: StreamState,
+    },
+    /// This player set its copy of `owner` back to `from` (it had applied frames of the
+    /// owner's dead process that its rebuilt stream does not have): its digests of that copy at
+    /// `from` and after, sent before this, named a stream that no longer exists.
+    CopyReset {
+        owner: PlayerId,
+        from: u64,
     },
     /// Reply to Probe: where this player is and what it waits for.
     Alive {
