@@ -1,10 +1,15 @@
 //! The one module that owns sockets: TCP listeners and connections, length-prefixed messages,
 //! fixed-size frames, and the kernel's TCP_INFO. Every read here is cancel-safe (bytes go into a
 //! buffer the reader keeps), so callers can race reads against other events in `select!`.
+//!
+//! Memory follows what a peer actually sent, never what it announced: a length prefix is
+//! checked against the cap of what the reader expects ([`Reader::expect`], [`proto::caps`])
+//! before any of the body is buffered, and the buffer grows by at most [`READ_CHUNK`] per read.
 
 use std::io;
 use std::net::SocketAddr;
 use std::os::fd::AsRawFd;
+use std::sync::Arc;
 use std::time::Duration;
 
 use serde::{de::DeserializeOwned, Serialize};
@@ -12,8 +17,10 @@ use thiserror::Error;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
 use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::proto::{self, ProtoError};
+use super::timeouts;
 
 #[derive(Debug, Error)]
 pub enum TransportError {
@@ -29,6 +36,34 @@ pub enum TransportError {
 
 pub struct Listener(TcpListener);
 
+/// Connections a listening port holds at once before they authenticate; more are refused at
+/// once (`Busy`) until one authenticates, fails or passes its deadline.
+pub const UNAUTHENTICATED_SLOTS: usize = 64;
+
+/// The slots of one listening port for connections that have not authenticated yet.
+#[derive(Clone)]
+pub struct Gate(Arc<Semaphore>);
+
+impl Gate {
+    pub fn new(slots: usize) -> Self {
+        Self(Arc::new(Semaphore::new(slots)))
+    }
+}
+
+/// A connection from [`Listener::next`].
+pub enum Incoming {
+    /// It holds one of the port's slots until `pass` is dropped.
+    Admitted { reader: Reader, writer: Writer, addr: SocketAddr, pass: OwnedSemaphorePermit },
+    /// Every slot is taken: refuse it now.
+    Busy { writer: Writer, addr: SocketAddr },
+}
+
+/// Accept errors that say the process or the system is out of something (descriptors,
+/// buffers): the pending connection stays queued, so retrying at once would only spin.
+pub fn out_of_resources(e: &io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(libc::EMFILE | libc::ENFILE | libc::ENOBUFS | libc::ENOMEM))
+}
+
 impl Listener {
     pub async fn bind(addr: &str) -> io::Result<Self> {
         Ok(Self(TcpListener::bind(addr).await?))
@@ -43,30 +78,73 @@ impl Listener {
         let (r, w) = split(s)?;
         Ok((r, w, addr))
     }
+
+    /// The next connection, admitted through `gate` or marked busy. Out of descriptors, it
+    /// backs off [`timeouts::ACCEPT_BACKOFF`] between attempts (logged once per spell); other
+    /// accept errors concern one connection and are skipped.
+    pub async fn next(&self, gate: &Gate) -> Incoming {
+        let mut starved = false;
+        loop {
+            match self.accept().await {
+                Ok((reader, writer, addr)) => {
+                    if starved {
+                        tracing::info!("accepting connections again");
+                    }
+                    return match gate.0.clone().try_acquire_owned() {
+                        Ok(pass) => Incoming::Admitted { reader, writer, addr, pass },
+                        Err(_) => Incoming::Busy { writer, addr },
+                    };
+                }
+                Err(e) if out_of_resources(&e) => {
+                    if !starved {
+                        tracing::warn!("accept: {e}; backing off {:?} between attempts", timeouts::ACCEPT_BACKOFF);
+                        starved = true;
+                    }
+                    tokio::time::sleep(timeouts::ACCEPT_BACKOFF).await;
+                }
+                Err(e) => tracing::debug!("accept: {e}"),
+            }
+        }
+    }
 }
 
 fn split(s: TcpStream) -> io::Result<(Reader, Writer)> {
     // Frames are 3 bytes for the paper; Nagle would hold them back for an ACK.
     s.set_nodelay(true)?;
     let (r, w) = s.into_split();
-    Ok((Reader { rd: r, buf: Vec::with_capacity(256), read: 0 }, Writer { wr: w, written: 0 }))
+    let reader = Reader { rd: r, buf: Vec::with_capacity(256), read: 0, cap: proto::caps::HANDSHAKE };
+    Ok((reader, Writer { wr: w, written: 0 }))
 }
 
 pub async fn connect(addr: &str) -> io::Result<(Reader, Writer)> {
     split(TcpStream::connect(addr).await?)
 }
 
+/// The most a read adds to a reader's buffer at once.
+pub const READ_CHUNK: usize = 64 << 10;
+
 pub struct Reader {
     rd: OwnedReadHalf,
     buf: Vec<u8>,
     read: u64,
+    /// The longest message body accepted now; a new connection starts at the handshake's.
+    cap: usize,
 }
 
 impl Reader {
-    /// Buffers until at least `n` bytes are held. Cancel-safe.
+    /// The longest message body the next messages may have (one of [`proto::caps`]): the
+    /// owner raises it once the peer has authenticated, or for a message it knows is large.
+    pub fn expect(&mut self, cap: usize) {
+        self.cap = cap.min(proto::MAX_MESSAGE);
+    }
+
+    /// Buffers until at least `n` bytes are held, growing the buffer only as bytes arrive.
+    /// Cancel-safe.
     async fn fill(&mut self, n: usize) -> Result<(), TransportError> {
         while self.buf.len() < n {
-            self.buf.reserve(n - self.buf.len());
+            if self.buf.len() == self.buf.capacity() {
+                self.buf.reserve((n - self.buf.len()).min(READ_CHUNK));
+            }
             let got = self.rd.read_buf(&mut self.buf).await?;
             if got == 0 {
                 return Err(TransportError::Closed);
@@ -81,12 +159,18 @@ impl Reader {
         std::mem::replace(&mut self.buf, rest)
     }
 
+    /// The next length-prefixed message, prefix included, its length checked against the cap
+    /// before any of the body is buffered. Cancel-safe.
+    pub async fn prefixed(&mut self) -> Result<Vec<u8>, TransportError> {
+        self.fill(4).await?;
+        let len = proto::body_len_within(self.buf[..4].try_into().expect("4 bytes buffered"), self.cap)?;
+        self.fill(4 + len).await?;
+        Ok(self.take(4 + len))
+    }
+
     /// One length-prefixed message. Cancel-safe.
     pub async fn recv<T: DeserializeOwned>(&mut self) -> Result<T, TransportError> {
-        self.fill(4).await?;
-        let len = proto::body_len(self.buf[..4].try_into().expect("4 bytes buffered"))?;
-        self.fill(4 + len).await?;
-        let whole = self.take(4 + len);
+        let whole = self.prefixed().await?;
         Ok(proto::decode(&whole[4..])?)
     }
 
@@ -141,6 +225,19 @@ impl Writer {
         let buf = proto::encode(msg);
         self.raw(&buf).await?;
         Ok(buf.len())
+    }
+
+    /// Writes one message if the socket takes all of it now, else nothing: for refusals, which
+    /// must never wait on a peer that does not read.
+    pub fn try_send<T: Serialize>(&mut self, msg: &T) -> bool {
+        let buf = proto::encode(msg);
+        match self.wr.try_write(&buf) {
+            Ok(n) => {
+                self.written += n as u64;
+                n == buf.len()
+            }
+            Err(_) => false,
+        }
     }
 
     /// Writes bytes as they are (a frame, or deliberately malformed input in fault tests).
@@ -257,6 +354,29 @@ mod tests {
         w.shutdown().await;
     }
 
+    #[test]
+    fn running_out_of_descriptors_is_told_apart_from_a_failed_connection() {
+        for code in [libc::EMFILE, libc::ENFILE, libc::ENOBUFS, libc::ENOMEM] {
+            assert!(out_of_resources(&io::Error::from_raw_os_error(code)), "{code}");
+        }
+        for code in [libc::ECONNABORTED, libc::EPERM, libc::EPROTO] {
+            assert!(!out_of_resources(&io::Error::from_raw_os_error(code)), "{code}");
+        }
+    }
+
+    #[tokio::test]
+    async fn a_full_gate_marks_connections_busy_until_a_slot_frees() {
+        let l = Listener::bind("127.0.0.1:0").await.unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let gate = Gate::new(1);
+        let (_a, _b) = (connect(&addr).await.unwrap(), connect(&addr).await.unwrap());
+        let Incoming::Admitted { pass, .. } = l.next(&gate).await else { panic!("the first takes the slot") };
+        assert!(matches!(l.next(&gate).await, Incoming::Busy { .. }));
+        drop(pass);
+        let _c = connect(&addr).await.unwrap();
+        assert!(matches!(l.next(&gate).await, Incoming::Admitted { .. }));
+    }
+
     #[tokio::test]
     async fn a_lying_length_prefix_is_refused_without_allocating() {
         let l = Listener::bind("127.0.0.1:0").await.unwrap();
@@ -267,6 +387,36 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(200)).await;
         });
         let (mut r, _w, _) = l.accept().await.unwrap();
-        assert!(matches!(r.recv::<LinkMsg>().await, Err(TransportError::Proto(ProtoError::TooLong(_)))));
+        assert!(matches!(r.recv::<LinkMsg>().await, Err(TransportError::Proto(ProtoError::TooLong { .. }))));
+    }
+
+    #[tokio::test]
+    async fn the_cap_is_what_the_reader_expects_and_the_buffer_grows_with_the_bytes() {
+        let l = Listener::bind("127.0.0.1:0").await.unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let body = vec![7u8; 8 * READ_CHUNK];
+        let sent = body.clone();
+        tokio::spawn(async move {
+            let (_r, mut w) = connect(&addr).await.unwrap();
+            // Over the handshake cap: refused on the prefix alone.
+            w.raw(&(proto::caps::HANDSHAKE as u32 + 1).to_be_bytes()).await.unwrap();
+            let (_r2, mut w2) = connect(&addr).await.unwrap();
+            let mut m = (sent.len() as u32).to_be_bytes().to_vec();
+            m.extend(&sent);
+            w2.raw(&m[..4 + READ_CHUNK / 2]).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            w2.raw(&m[4 + READ_CHUNK / 2..]).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        });
+        let (mut r, _w, _) = l.accept().await.unwrap();
+        let e = r.prefixed().await.unwrap_err();
+        assert!(matches!(e, TransportError::Proto(ProtoError::TooLong { cap: proto::caps::HANDSHAKE, .. })), "{e}");
+        let (mut r2, _w2, _) = l.accept().await.unwrap();
+        r2.expect(proto::caps::AUTHENTICATED);
+        // Announced 8 chunks, half a chunk arrived: the buffer holds what came, not what was announced.
+        let half = tokio::time::timeout(Duration::from_millis(50), r2.prefixed());
+        assert!(half.await.is_err(), "the message is not complete yet");
+        assert!(r2.buf.capacity() < 2 * READ_CHUNK, "capacity {} before the bytes came", r2.buf.capacity());
+        assert_eq!(&r2.prefixed().await.unwrap()[4..], &body[..]);
     }
 }

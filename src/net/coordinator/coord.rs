@@ -19,9 +19,9 @@ use super::watch::Heard;
 use super::{CoordError, CoordinatorConfig};
 use crate::core::id::PlayerId;
 use crate::net::audit::{Checked, Outcome};
-use crate::net::proto::{self, Nonce, PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
-use crate::net::timeouts;
+use crate::net::proto::{self, Nonce, PeerInfo, Recovery, Refusal, ToCoordinator, ToPlayer, Welcome};
 use crate::net::transport::TransportError;
+use crate::net::{printable, timeouts};
 use crate::player::StreamState;
 use crate::scenario::faults::Fault;
 use crate::scenario::Scenario;
@@ -222,10 +222,10 @@ impl<'a> Coord<'a> {
             if nonces[r.id.index()].is_some() {
                 self.refused.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(id = %r.id, "second registration for the same id refused");
-                let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
+                r.writer.try_send(&ToPlayer::Refused { code: Refusal::Registered });
                 continue;
             }
-            tracing::info!(id = %r.id, listen = %r.listen, pid = r.pid, "player registered");
+            tracing::info!(id = %r.id, listen = %printable(&r.listen, 64), pid = r.pid, "player registered");
             nonces[r.id.index()] = Some(r.nonce);
             self.attach(r);
         }
@@ -300,7 +300,7 @@ impl<'a> Coord<'a> {
             }
             ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state).await?,
             ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
-            ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason }),
+            ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason: printable(&reason, 300) }),
             ToCoordinator::Alive { seq, done, waiting_on } => self.heard.alive(id, seq, done, waiting_on),
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }

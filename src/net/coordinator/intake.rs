@@ -1,6 +1,7 @@
 //! The coordinator's port: every connection is challenged, authenticated registrations go to the
-//! coordinator's loop, the rest are refused with a log line and counted; and each registered
-//! player's messages are forwarded to the loop, tagged with the connection they came on.
+//! coordinator's loop, the rest are refused with a code, a log line and a count; and each
+//! registered player's messages are forwarded to the loop, tagged with the connection they came
+//! on. Nothing a peer sent before it authenticated is logged or echoed.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -8,8 +9,8 @@ use std::sync::Arc;
 use tokio::sync::mpsc;
 
 use crate::core::id::PlayerId;
-use crate::net::proto::{self, Nonce, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
-use crate::net::transport::{Listener, Reader, TransportError, Writer};
+use crate::net::proto::{self, caps, Nonce, Refusal, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
+use crate::net::transport::{Gate, Incoming, Listener, Reader, TransportError, Writer, UNAUTHENTICATED_SLOTS};
 use crate::net::{random_bytes, timeouts};
 
 /// An authenticated registration, with its connection.
@@ -27,6 +28,8 @@ pub(super) struct Registered {
 pub(super) type Inbound = (PlayerId, u32, Result<ToCoordinator, TransportError>);
 
 pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, tx: mpsc::UnboundedSender<Inbound>) {
+    // The connection proved the secret: its messages may be as long as telemetry needs.
+    r.expect(caps::AUTHENTICATED);
     loop {
         let m = r.recv::<ToCoordinator>().await;
         let end = m.is_err();
@@ -36,52 +39,83 @@ pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, tx: mpsc::Unb
     }
 }
 
+/// Challenges every connection; at most `UNAUTHENTICATED_SLOTS` wait to register at once, each
+/// for at most `timeouts::UNAUTHENTICATED`. Refusals are codes, counted and logged.
 pub(super) async fn accept_registrations(
     listener: Listener,
-    players: usize,
+    run: RunShape,
     secret: Arc<[u8]>,
     tx: mpsc::Sender<Registered>,
     refused: Arc<AtomicU64>,
 ) {
+    let gate = Gate::new(UNAUTHENTICATED_SLOTS);
     loop {
-        let Ok((reader, writer, addr)) = listener.accept().await else { continue };
+        let (reader, writer, addr, pass) = match listener.next(&gate).await {
+            Incoming::Admitted { reader, writer, addr, pass } => (reader, writer, addr, pass),
+            Incoming::Busy { mut writer, addr } => {
+                refused.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(%addr, reason = %Refusal::Busy, "refused control connection");
+                writer.try_send(&ToPlayer::Refused { code: Refusal::Busy });
+                continue;
+            }
+        };
         let (secret, tx, refused) = (secret.clone(), tx.clone(), refused.clone());
         tokio::spawn(async move {
-            if let Err((mut writer, reason)) = challenge(reader, writer, players, &secret, &tx).await {
-                refused.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(%addr, %reason, "refused control connection");
-                let _ = writer.send(&ToPlayer::Refused { reason }).await;
-            }
+            let outcome = tokio::time::timeout(timeouts::UNAUTHENTICATED, challenge(reader, writer, run, &secret)).await;
+            drop(pass);
+            let (mut writer, code) = match outcome {
+                Ok(Ok(Some(r))) => {
+                    let _ = tx.send(r).await;
+                    return;
+                }
+                Ok(Ok(None)) => return,
+                Ok(Err(refusal)) => refusal,
+                Err(_) => {
+                    refused.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(%addr, reason = %Refusal::Timeout, "refused control connection");
+                    return;
+                }
+            };
+            refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(%addr, reason = %code, "refused control connection");
+            writer.try_send(&ToPlayer::Refused { code });
         });
     }
 }
 
-async fn challenge(
-    mut reader: Reader,
-    mut writer: Writer,
-    players: usize,
-    secret: &[u8],
-    tx: &mpsc::Sender<Registered>,
-) -> Result<(), (Writer, String)> {
+/// What the port checks a registration against: the number of players, and the dimension a
+/// checkpoint in a Register has.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct RunShape {
+    pub(super) players: usize,
+    pub(super) dim: usize,
+}
+
+async fn challenge(mut reader: Reader, mut writer: Writer, run: RunShape, secret: &[u8]) -> Result<Option<Registered>, (Writer, Refusal)> {
     let nonce: Nonce = random_bytes();
     if writer.send(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce }).await.is_err() {
-        return Ok(());
+        return Ok(None);
     }
-    let reason = match reader.recv_timeout::<ToCoordinator>(timeouts::REGISTER).await {
+    reader.expect(caps::register(run.dim));
+    let code = match reader.recv_timeout::<ToCoordinator>(timeouts::REGISTER).await {
         Ok(ToCoordinator::Register { version, id, listen, pid, nonce: pn, mac, checkpoint }) => {
             if version != PROTOCOL_VERSION {
-                format!("protocol version {version}, the coordinator speaks {PROTOCOL_VERSION}")
+                tracing::debug!(version, "registration in another protocol version");
+                Refusal::Version
             } else if !proto::verify(secret, "register", &[&nonce, &proto::id_bytes(id), listen.as_bytes()], &mac) {
-                format!("registration as player {id} failed HMAC authentication")
-            } else if id.index() >= players {
-                format!("player id {id} is outside 1..={players}")
+                Refusal::Auth
+            } else if id.index() >= run.players {
+                Refusal::UnknownId
+            } else if checkpoint.as_ref().is_some_and(|c| c.xhat.len() != run.dim) {
+                tracing::warn!(%id, "registration with a checkpoint of another dimension");
+                Refusal::Malformed
             } else {
-                let _ = tx.send(Registered { id, listen, pid, nonce: pn, reader, writer, checkpoint }).await;
-                return Ok(());
+                return Ok(Some(Registered { id, listen, pid, nonce: pn, reader, writer, checkpoint }));
             }
         }
-        Ok(other) => format!("expected Register, got {other:?}"),
-        Err(e) => format!("bad registration: {e}"),
+        Ok(_) => Refusal::Malformed,
+        Err(TransportError::Timeout(_)) => Refusal::Timeout,
+        Err(_) => Refusal::Malformed,
     };
-    Err((writer, reason))
+    Err((writer, code))
 }

@@ -31,7 +31,7 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use self::coord::Coord;
-use self::intake::{accept_registrations, Registered};
+use self::intake::{accept_registrations, Registered, RunShape};
 use self::roster::Roster;
 use self::telemetry::Telemetry;
 use super::audit::Agreement;
@@ -146,7 +146,8 @@ impl Coordinator {
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
         let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret.clone(), reg_tx, refused.clone()));
+        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim() };
+        let acceptor = tokio::spawn(accept_registrations(self.listener, shape, secret.clone(), reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();
         let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };

@@ -12,7 +12,7 @@ use super::roster::{self, Phase, Rejoin, Source};
 use super::CoordError;
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
-use crate::net::proto::{self, ClockMode, ToPlayer};
+use crate::net::proto::{self, ClockMode, Refusal, ToPlayer};
 use crate::net::timeouts;
 use crate::player::StreamState;
 
@@ -22,7 +22,7 @@ impl Coord<'_> {
         if !self.roster.may_rejoin(r.id) {
             self.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(id = %r.id, "registration for a player that is not down refused");
-            let _ = r.writer.send(&ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
+            r.writer.try_send(&ToPlayer::Refused { code: Refusal::Registered });
             return Ok(());
         }
         // Its new process may register before its old connection is seen closing.

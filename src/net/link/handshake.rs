@@ -13,7 +13,7 @@ use super::stream::Conn;
 use super::{Host, Link, Refusals};
 use crate::core::id::PlayerId;
 use crate::net::proto::{LinkMsg, LinkSession, Nonce, Refusal, Resume, PROTOCOL_VERSION};
-use crate::net::transport::{self, Listener, Reader, Writer};
+use crate::net::transport::{self, Gate, Incoming, Listener, Reader, Writer, UNAUTHENTICATED_SLOTS};
 use crate::net::{random_bytes, timeouts};
 
 /// A connection that passed both proofs, handed to its link to finish.
@@ -37,7 +37,9 @@ pub struct Route {
 }
 
 /// Accepts data connections and runs the acceptor's side of the handshake up to and including
-/// the dialer's proof; failures are refused with a code and counted.
+/// the dialer's proof; failures are refused with a code and counted. At most
+/// `UNAUTHENTICATED_SLOTS` connections are in the handshake at once, each for at most
+/// `timeouts::UNAUTHENTICATED`.
 pub async fn accept_loop(
     listener: Listener,
     me: PlayerId,
@@ -47,16 +49,38 @@ pub async fn accept_loop(
     refusals: Arc<Refusals>,
 ) {
     let routes = Arc::new(routes);
+    let gate = Gate::new(UNAUTHENTICATED_SLOTS);
     loop {
-        let Ok((r, w, addr)) = listener.accept().await else { continue };
+        let (r, w, addr, pass) = match listener.next(&gate).await {
+            Incoming::Admitted { reader, writer, addr, pass } => (reader, writer, addr, pass),
+            Incoming::Busy { mut writer, addr } => {
+                refusals.bad_handshakes.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(%addr, reason = %Refusal::Busy, "refused data connection");
+                writer.try_send(&LinkMsg::Refused { code: Refusal::Busy });
+                continue;
+            }
+        };
         let (routes, digest, refusals, secret) = (routes.clone(), digest.clone(), refusals.clone(), secret.clone());
         tokio::spawn(async move {
-            if let Err((mut w, code)) = authenticate(r, w, me, &digest, &secret, &routes).await {
-                let counter = if code == Refusal::Auth { &refusals.auth_failures } else { &refusals.bad_handshakes };
-                counter.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(%addr, reason = %code, "refused data connection");
-                let _ = w.send(&LinkMsg::Refused { code }).await;
-            }
+            let outcome = tokio::time::timeout(timeouts::UNAUTHENTICATED, authenticate(r, w, me, &digest, &secret, &routes)).await;
+            drop(pass);
+            let (mut w, code) = match outcome {
+                Ok(Ok(Some((from, a)))) => {
+                    let _ = routes[&from].tx.send(a).await;
+                    return;
+                }
+                Ok(Ok(None)) => return,
+                Ok(Err(refused)) => refused,
+                Err(_) => {
+                    refusals.bad_handshakes.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(%addr, reason = %Refusal::Timeout, "refused data connection");
+                    return;
+                }
+            };
+            let counter = if code == Refusal::Auth { &refusals.auth_failures } else { &refusals.bad_handshakes };
+            counter.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(%addr, reason = %code, "refused data connection");
+            w.try_send(&LinkMsg::Refused { code });
         });
     }
 }
@@ -87,6 +111,8 @@ fn check_hello(
     }
 }
 
+/// The acceptor's handshake up to the dialer's proof: the connection and who it is from, or
+/// None when the peer left before it was done.
 async fn authenticate(
     mut r: Reader,
     mut w: Writer,
@@ -94,7 +120,7 @@ async fn authenticate(
     digest: &str,
     secret: &[u8],
     routes: &HashMap<PlayerId, Route>,
-) -> Result<(), (Writer, Refusal)> {
+) -> Result<Option<(PlayerId, Accepted)>, (Writer, Refusal)> {
     let (from, nonce_d, resume) = match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Hello { version, digest: d, from, to, nonce, resume }) => {
             if let Err(code) = check_hello(version, &d, from, to, me, digest, |p| routes.contains_key(&p)) {
@@ -109,12 +135,11 @@ async fn authenticate(
     let nonce_a: Nonce = random_bytes();
     let session = LinkSession::new(secret, digest, from, me, &nonce_d, &resume, &nonce_a);
     if w.send(&LinkMsg::Challenge { nonce: nonce_a, mac: session.proof(secret, false) }).await.is_err() {
-        return Ok(());
+        return Ok(None);
     }
     match r.recv_timeout::<LinkMsg>(timeouts::HANDSHAKE).await {
         Ok(LinkMsg::Response { mac }) if session.check_proof(secret, true, &mac) => {
-            let _ = routes[&from].tx.send(Accepted { reader: r, writer: w, session, resume }).await;
-            Ok(())
+            Ok(Some((from, Accepted { reader: r, writer: w, session, resume })))
         }
         Ok(LinkMsg::Response { .. }) => Err((w, Refusal::Auth)),
         Ok(_) | Err(_) => Err((w, Refusal::Malformed)),

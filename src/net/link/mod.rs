@@ -215,7 +215,7 @@ impl<H: Host + 'static> Link<H> {
                 false
             }
             LinkCmd::Redirect(addr) => {
-                tracing::info!(peer = %self.spec.peer, %addr, "peer moved");
+                tracing::info!(peer = %self.spec.peer, addr = %crate::net::printable(&addr, 64), "peer moved");
                 self.spec.peer_addr = addr;
                 // The peer restarted: a dialer's connection is dead to it; an acceptor waits
                 // for the peer's new one.

@@ -72,7 +72,8 @@ pub(super) async fn register(args: &NodeArgs, listen: &str) -> Result<(Reader, W
         ToPlayer::Challenge { version, .. } => {
             return Err(setup(format!("coordinator speaks protocol {version}, this player {PROTOCOL_VERSION}")))
         }
-        other => return Err(setup(format!("expected Challenge, got {other:?}"))),
+        ToPlayer::Refused { code } => return Err(setup(format!("coordinator refused the connection: {code}"))),
+        _ => return Err(setup("expected the coordinator's Challenge, got another message".into())),
     };
     let nonce_p: Nonce = random_bytes();
     let mac = proto::mac(&args.secret, "register", &[&nonce_c, &proto::id_bytes(id), listen.as_bytes()]);
@@ -88,10 +89,13 @@ pub(super) async fn register(args: &NodeArgs, listen: &str) -> Result<(Reader, W
         checkpoint,
     };
     cw.send(&reg).await.map_err(ctl_err)?;
+    // The Welcome carries the scenario text; the coordinator proves the secret in it, and every
+    // message after it comes on this connection.
+    cr.expect(proto::caps::AUTHENTICATED);
     let welcome = match cr.recv().await.map_err(ctl_err)? {
         ToPlayer::Welcome(w) => *w,
-        ToPlayer::Refused { reason } => return Err(setup(format!("coordinator refused registration: {reason}"))),
-        other => return Err(setup(format!("expected Welcome, got {other:?}"))),
+        ToPlayer::Refused { code } => return Err(setup(format!("coordinator refused registration: {code}"))),
+        _ => return Err(setup("expected Welcome, got another message".into())),
     };
     if !proto::verify(&args.secret, "welcome", &[&nonce_p, &proto::id_bytes(id)], &welcome.mac) {
         return Err(setup("the coordinator failed HMAC authentication".into()));

@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::{ClockMode, Nonce, Tag};
+use super::{ClockMode, Nonce, Refusal, Tag};
 use crate::core::id::PlayerId;
 use crate::net::wire::Control;
 use crate::player::{PlayerStats, StreamState};
@@ -24,7 +24,7 @@ pub enum ToPlayer {
     },
     Welcome(Box<Welcome>),
     Refused {
-        reason: String,
+        code: Refusal,
     },
     /// Lockstep: ticks below `until` may run, each once the neighbours' frames of the tick before
     /// are in.

@@ -33,7 +33,8 @@ impl Resume {
     }
 }
 
-/// Why a connection is refused: a code, never an echo of what the peer sent.
+/// Why a connection is refused, on a player's port or the coordinator's: a code, never an echo
+/// of what the peer sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Refusal {
     Version,
@@ -48,6 +49,7 @@ pub enum Refusal {
     Busy,
     Registered,
     Closed,
+    UnknownId,
 }
 
 impl std::fmt::Display for Refusal {
@@ -65,6 +67,7 @@ impl std::fmt::Display for Refusal {
             Self::Busy => "too many connections waiting to authenticate",
             Self::Registered => "that player is registered and not down",
             Self::Closed => "registration is closed",
+            Self::UnknownId => "no player of this run has that id",
         })
     }
 }

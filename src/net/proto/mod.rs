@@ -15,9 +15,34 @@ use thiserror::Error;
 
 use crate::player::StreamState;
 
-pub const PROTOCOL_VERSION: u32 = 2;
-/// Largest control or handshake message accepted; anything longer is garbage or an attack.
+/// 3: refusals on the coordinator's port are codes ([`Refusal`]), not strings.
+pub const PROTOCOL_VERSION: u32 = 3;
+/// Largest message body of any kind; anything longer is garbage or an attack. What a reader
+/// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;
+
+/// The longest body a reader accepts, by what it expects next. The transport checks a length
+/// prefix against it before it buffers a byte of the body, so a peer that has not
+/// authenticated costs at most [`caps::HANDSHAKE`] bytes of buffer, whatever it announces.
+pub mod caps {
+    use super::MAX_MESSAGE;
+
+    /// Everything before authentication: the link handshake (Hello with the scenario digest,
+    /// Challenge, Response, Accept), the coordinator's Challenge, and refusals.
+    pub const HANDSHAKE: usize = 4 << 10;
+
+    /// A Register: a handshake message plus a restarted player's checkpoint of its stream,
+    /// n values of x_hat (postcard: at most 48 bytes of position, length and epoch, then 8 per
+    /// value).
+    pub fn register(n: usize) -> usize {
+        HANDSHAKE.saturating_add(64 + n.saturating_mul(8)).min(MAX_MESSAGE)
+    }
+
+    /// A Welcome (the scenario text, itself capped by the scenario loader, and a rejoin's
+    /// streams) and the control messages of a registered connection (telemetry batches, final
+    /// reports). Only a peer that proved the secret gets this far.
+    pub const AUTHENTICATED: usize = MAX_MESSAGE;
+}
 pub type Nonce = [u8; 32];
 
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
@@ -25,8 +50,8 @@ pub enum ProtoError {
     /// The one "ran out of bytes" error.
     #[error("message truncated: need {need} bytes, got {got}")]
     Short { need: usize, got: usize },
-    #[error("message length {0} exceeds the {MAX_MESSAGE}-byte limit")]
-    TooLong(usize),
+    #[error("message length {len} exceeds the {cap}-byte limit for what was expected")]
+    TooLong { len: usize, cap: usize },
     #[error("malformed message: {0}")]
     Malformed(String),
 }
@@ -62,11 +87,16 @@ pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     out
 }
 
-/// The body length a 4-byte prefix announces, checked against the limit.
+/// The body length a 4-byte prefix announces, checked against [`MAX_MESSAGE`].
 pub fn body_len(prefix: [u8; 4]) -> Result<usize, ProtoError> {
+    body_len_within(prefix, MAX_MESSAGE)
+}
+
+/// The body length a 4-byte prefix announces, checked against `cap` (one of [`caps`]).
+pub fn body_len_within(prefix: [u8; 4], cap: usize) -> Result<usize, ProtoError> {
     let len = u32::from_be_bytes(prefix) as usize;
-    if len > MAX_MESSAGE {
-        return Err(ProtoError::TooLong(len));
+    if len > cap.min(MAX_MESSAGE) {
+        return Err(ProtoError::TooLong { len, cap: cap.min(MAX_MESSAGE) });
     }
     Ok(len)
 }
@@ -122,7 +152,9 @@ mod tests {
         let mut long = buf.clone();
         long.push(0);
         assert!(matches!(decode_prefixed::<LinkMsg>(&long), Err(ProtoError::Malformed(_))));
-        assert!(matches!(body_len([0xff; 4]), Err(ProtoError::TooLong(_))));
+        assert!(matches!(body_len([0xff; 4]), Err(ProtoError::TooLong { .. })));
+        assert_eq!(body_len_within([0, 0, 0x10, 0x01], caps::HANDSHAKE), Err(ProtoError::TooLong { len: 4097, cap: caps::HANDSHAKE }));
+        assert_eq!(body_len_within([0, 0, 0x10, 0x00], caps::HANDSHAKE), Ok(4096));
     }
 
     proptest! {
