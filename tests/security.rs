@@ -132,3 +132,115 @@ fn length_prefix_floods_before_authentication_leave_every_process_under_100_mb()
     assert!(refused["coordinator_registrations"].as_u64().unwrap() >= 200, "{refused}");
     assert!(refused["bad_handshakes"].as_u64().unwrap() >= 5 * 200, "{refused}");
 }
+
+/// `qnash` with RLIMIT_NOFILE set to (soft, hard) before it starts; hard None keeps the hard limit.
+fn qnash_with_fd_limit(soft: u64, hard: Option<u64>) -> std::process::Command {
+    use std::os::unix::process::CommandExt;
+    let mut c = qnash();
+    // SAFETY: the closure runs in the forked child before exec and only calls setrlimit, which
+    // is async-signal-safe.
+    unsafe {
+        c.pre_exec(move || {
+            let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            libc::getrlimit(libc::RLIMIT_NOFILE, &mut r);
+            r.rlim_cur = soft;
+            r.rlim_max = hard.unwrap_or(r.rlim_max);
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &r) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    c
+}
+
+/// The soft "Max open files" of a process, from /proc/PID/limits.
+fn soft_fd_limit(pid: u32) -> u64 {
+    let limits = std::fs::read_to_string(format!("/proc/{pid}/limits")).unwrap();
+    let line = limits.lines().find(|l| l.starts_with("Max open files")).unwrap();
+    line.split_whitespace().nth(3).unwrap().parse().unwrap()
+}
+
+#[test]
+fn a_low_descriptor_limit_is_raised_for_kill_restarts_and_floods_or_refused_up_front() {
+    let d = tmpdir("sec-fds");
+    // 24 descriptors do not hold the launcher's 5 players, a restart and a 32-wide flood.
+    let faults = "faults=[{at=100,kind=\"kill\",target=5,duration=0.3},{at=150,kind=\"garbage\",target=4,connections=300}]";
+    let mut child = qnash_with_fd_limit(24, None)
+        .args(["run", "--quiet", "--set", faults, "--out"])
+        .arg(d.join("raised"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let info = loop {
+        if let Some(v) =
+            std::fs::read_to_string(d.join("raised/run.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        {
+            break v;
+        }
+        assert!(Instant::now() < deadline, "run.json never appeared");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let player = info["players"][0]["pid"].as_u64().unwrap() as u32;
+    let (launcher_soft, player_soft) = (soft_fd_limit(child.id()), soft_fd_limit(player));
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert!(status.success(), "{err}");
+    assert!(
+        launcher_soft > 24 && player_soft == launcher_soft,
+        "launcher {launcher_soft}, player {player_soft}: the players inherit the raised limit"
+    );
+    let s = json(&d.join("raised/summary.json"));
+    common::faulted::survived(&s, &["kill", "garbage"]);
+    // A hard limit that cannot hold the run is refused before anything starts, naming it.
+    let err = run_err(qnash_with_fd_limit(40, Some(40)).args(["run", "--quiet", "--out"]).arg(d.join("refused")));
+    assert!(err.contains("RLIMIT_NOFILE") && err.contains("hard limit is 40"), "{err}");
+    assert!(!d.join("refused/run.json").exists(), "nothing was started");
+}
+
+/// Sets the soft RLIMIT_NOFILE of a running process; returns the old limits.
+fn set_soft_fd_limit(pid: u32, soft: u64) -> libc::rlimit {
+    let mut old = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: prlimit reads and writes one rlimit each, both ours.
+    assert_eq!(unsafe { libc::prlimit(pid as i32, libc::RLIMIT_NOFILE, std::ptr::null(), &mut old) }, 0);
+    let new = libc::rlimit { rlim_cur: soft, rlim_max: old.rlim_max };
+    // SAFETY: as above; lowering or restoring the soft limit of our own child.
+    assert_eq!(unsafe { libc::prlimit(pid as i32, libc::RLIMIT_NOFILE, &new, std::ptr::null_mut()) }, 0);
+    old
+}
+
+#[test]
+fn connections_past_a_players_descriptor_limit_back_off_and_the_run_ends_clean() {
+    let d = tmpdir("sec-emfile");
+    // Player 5's pause holds the lockstep clock while player 2 is out of descriptors.
+    let set = ["--set", "faults=[{at=100,kind=\"pause\",target=5,duration=4}]"];
+    run_ok(qnash().arg("sim").args(set).arg("--out").arg(d.join("sim")));
+    let (child, info) = start(&d.join("run"), &set);
+    wait_stopped(info["players"][4]["pid"].as_u64().unwrap() as u32);
+    let (addr, pid) = (info["players"][1]["listen"].as_str().unwrap(), info["players"][1]["pid"].as_u64().unwrap() as u32);
+    let open = std::fs::read_dir(format!("/proc/{pid}/fd")).unwrap().count() as u64;
+    let old = set_soft_fd_limit(pid, open + 2);
+    let held: Vec<TcpStream> = (0..20).filter_map(|_| TcpStream::connect(addr).ok()).collect();
+    let log = d.join("run/logs/player-2.log");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let backed_off = loop {
+        if std::fs::read_to_string(&log).unwrap_or_default().contains("Too many open files (os error 24); backing off") {
+            break true;
+        }
+        if Instant::now() > deadline {
+            break false;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    set_soft_fd_limit(pid, old.rlim_cur);
+    drop(held);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(backed_off, "player 2 did not report backing off on EMFILE");
+    let r = json(&d.join("run/summary.json"));
+    assert_eq!(r["verdict"], "clean", "{}", r["verdict_reasons"]);
+    assert_eq!(json(&d.join("sim/summary.json"))["final_states"], r["final_states"]);
+}

@@ -10,10 +10,12 @@
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
-//! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision.
+//! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision;
+//! - [`fdlimit`]: the file descriptors a run needs, and the soft RLIMIT_NOFILE raised to them.
 
 pub mod audit;
 pub mod coordinator;
+pub mod fdlimit;
 pub mod garbage;
 pub mod launch;
 pub mod link;

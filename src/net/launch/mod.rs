@@ -42,6 +42,8 @@ pub enum LaunchError {
     Interrupted(&'static str),
     #[error("{0}")]
     Usage(String),
+    #[error(transparent)]
+    Fds(#[from] super::fdlimit::FdLimitError),
     #[error("{0}")]
     Incomplete(Box<Incomplete>),
 }
@@ -163,8 +165,18 @@ fn namespaces(o: &RunOptions, sc: &Scenario) -> Result<Option<Arc<Netns>>, Launc
     Ok(Some(Arc::new(ns)))
 }
 
+/// Raises the soft RLIMIT_NOFILE to what the launcher and every player of `g` need (players
+/// inherit it), or refuses the run before anything starts.
+fn fd_budget(g: &crate::core::graph::Graph) -> Result<(), LaunchError> {
+    use super::fdlimit::{coordinator_need, ensure, player_need};
+    let degree = (0..g.players()).map(|i| g.degree(i)).max().unwrap_or(0);
+    let need = coordinator_need(g.players()).max(player_need(degree));
+    Ok(ensure(need, &format!("{} players, degree up to {degree}", g.players()))?)
+}
+
 pub async fn run(o: RunOptions) -> Result<Launched, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    fd_budget(&setup.scenario.graph)?;
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("create {}", logs.display())))?;
     let secret_file = out.join(".secret");
@@ -233,6 +245,8 @@ pub struct CoordinatorOptions {
 /// started with `--coordinator-file`.
 pub async fn coordinate(o: CoordinatorOptions) -> Result<Launched, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    let players = setup.scenario.graph.players();
+    super::fdlimit::ensure(super::fdlimit::coordinator_need(players), &format!("a coordinator of {players} players"))?;
     let secret = super::load_secret(o.secret_file.as_deref()).map_err(LaunchError::Usage)?;
     let coord = Coordinator::bind(&o.listen).await.map_err(io(format!("bind {}", o.listen)))?;
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();

@@ -68,6 +68,9 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let listen = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
     let (cr, cw, welcome) = register::register(&args, &listen).await?;
     let built = register::build_player(&args, &welcome)?;
+    let degree = built.player.config().neighbors.len();
+    super::fdlimit::ensure(super::fdlimit::player_need(degree), &format!("a player with {degree} links"))
+        .map_err(|e| setup(e.to_string()))?;
     tracing::info!(%id, listen, digest = %welcome.digest, "registered");
     let wire = Wire::new(built.player.config().codec.clone(), welcome.params.tag_bytes as usize);
     let specs = link_specs(&args, &welcome, &built.player, &wire, built.starts)?;
