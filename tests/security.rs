@@ -244,3 +244,84 @@ fn connections_past_a_players_descriptor_limit_back_off_and_the_run_ends_clean()
     assert_eq!(r["verdict"], "clean", "{}", r["verdict_reasons"]);
     assert_eq!(json(&d.join("sim/summary.json"))["final_states"], r["final_states"]);
 }
+
+/// Sends one message and returns every byte the peer answered before it closed.
+fn exchange(addr: &str, bytes: &[u8]) -> Vec<u8> {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let _ = s.write_all(bytes);
+    let mut reply = Vec::new();
+    let _ = std::io::Read::read_to_end(&mut s, &mut reply);
+    reply
+}
+
+#[test]
+fn oversized_strings_from_peers_are_neither_logged_nor_echoed() {
+    use qnash::core::id::PlayerId;
+    use qnash::net::proto::{self, LinkMsg, Resume, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
+    let d = tmpdir("sec-echo");
+    let marker = "<script>\u{1b}[31m".repeat(300);
+    let (child, info) = start(&d.join("run"), &["--set", "faults=[{at=100,kind=\"pause\",target=5,duration=2}]"]);
+    let (p1, coord) = (info["players"][0]["listen"].as_str().unwrap(), info["coordinator"].as_str().unwrap());
+    let id = |n| PlayerId::from_number(n).unwrap();
+    let hello = |digest: String| {
+        proto::encode(&LinkMsg::Hello {
+            version: PROTOCOL_VERSION,
+            digest,
+            from: id(2),
+            to: id(1),
+            nonce: [0; 32],
+            resume: Resume::at(0, 0),
+        })
+    };
+    let register = |listen: String| {
+        let r = ToCoordinator::Register {
+            version: PROTOCOL_VERSION,
+            id: id(1),
+            listen,
+            pid: 1,
+            nonce: [0; 32],
+            mac: [0; 32],
+            checkpoint: None,
+        };
+        proto::encode(&r)
+    };
+    let replies = [
+        exchange(p1, &hello(marker.clone())),
+        exchange(p1, &hello(marker.repeat(1000))),
+        exchange(coord, &register(marker.clone())),
+        exchange(coord, &register(marker.repeat(1000))),
+    ];
+    // A player whose coordinator answers its registration with a 4 MiB reason to abort.
+    let fake = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let secret = d.join("secret");
+    std::fs::write(&secret, "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff").unwrap();
+    std::fs::set_permissions(&secret, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    let player = qnash()
+        .args(["player", "--id", "1", "--listen", "127.0.0.1:0", "--coordinator", &fake.local_addr().unwrap().to_string(), "--secret-file"])
+        .arg(&secret)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (mut s, _) = fake.accept().unwrap();
+    s.write_all(&proto::encode(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce: [0; 32] })).unwrap();
+    let mut len = [0u8; 4];
+    std::io::Read::read_exact(&mut s, &mut len).unwrap();
+    std::io::Read::read_exact(&mut s, &mut vec![0; proto::body_len(len).unwrap()]).unwrap();
+    let _ = s.write_all(&proto::encode(&ToPlayer::Abort { reason: marker.repeat(1000) }));
+    let fake_player = player.wait_with_output().unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!fake_player.status.success());
+    for (i, r) in replies.iter().enumerate() {
+        assert!(r.len() < 64, "reply {i} is {} bytes: an echo", r.len());
+    }
+    let mut logs = vec![String::from_utf8_lossy(&out.stderr).into_owned(), String::from_utf8_lossy(&fake_player.stderr).into_owned()];
+    for e in std::fs::read_dir(d.join("run/logs")).unwrap() {
+        logs.push(std::fs::read_to_string(e.unwrap().path()).unwrap());
+    }
+    for l in &logs {
+        assert!(!l.contains("<script>"), "a peer's string reached a log: {}", &l[..l.len().min(300)]);
+        assert!(l.len() < 256 << 10, "{} bytes of log", l.len());
+    }
+}
