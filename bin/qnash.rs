@@ -12,6 +12,7 @@ use qnash::net::launch::{CoordinatorOptions, NetOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
 use qnash::net::proto::{ClockMode, RunParams};
 use qnash::net::timeouts;
+use qnash::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS, TIME_SCALE};
 use qnash::sweep::SweepConfig;
 
 #[derive(Parser)]
@@ -90,7 +91,7 @@ struct NetFlags {
     #[arg(long, value_enum, default_value = "lockstep")]
     clock: ClockMode,
     /// Real time runs this many times faster than simulated time.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
     time_scale: f64,
     /// Output folder (default results/<name>/).
     #[arg(long)]
@@ -122,12 +123,23 @@ struct NetFlags {
     #[arg(long, default_value = "4", value_parser = parse_tag)]
     auth_tag: u8,
     /// Stream positions between two tags (the detection delay in ticks).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
     tag_every: u32,
     /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
     /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
     #[arg(long, default_value_t = 30.0, value_parser = parse_wait)]
     wait_bound: f64,
+}
+
+/// A finite number in [lo, hi], checked where it is parsed: durations, scales and fractions
+/// never reach a conversion or an allocation unchecked.
+fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |s: &str| {
+        s.parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite() && (lo..=hi).contains(v))
+            .ok_or_else(|| format!("{s}: expected a number in [{lo}, {hi}]"))
+    }
 }
 
 fn parse_wait(s: &str) -> Result<f64, String> {
@@ -144,16 +156,16 @@ enum BenchCmd {
     FloorNode { args: Vec<String> },
     /// Wake-up lateness of tokio's sleep, the timerfd deadline and a bare clock_nanosleep loop.
     Clock {
-        #[arg(long, default_value_t = 10.0)]
+        #[arg(long, default_value_t = 10.0, value_parser = within(0.01, 60_000.0))]
         period_ms: f64,
-        #[arg(long, default_value_t = 400)]
+        #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
         ticks: u64,
     },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
-        #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
-        players: Vec<usize>,
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, value_delimiter = ',', default_value = "5,20,50", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
+        players: Vec<u64>,
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
         ticks: u64,
         /// realtime: find the highest time-scale at which the paper scenario holds its clock and
         /// converges to 1e-4, next to its lockstep ticks/s.
@@ -284,7 +296,7 @@ enum Cmd {
         #[command(flatten)]
         common: Common,
         /// error/error(0) to reach and keep to the end of the run.
-        #[arg(long, default_value_t = 1e-6)]
+        #[arg(long, default_value_t = 1e-6, value_parser = within(1e-15, 0.5))]
         target: f64,
         /// Simulations in all: the search, the robustness checks and the L0 scan.
         #[arg(long, default_value_t = qnash::tune::DEFAULT_BUDGET)]
@@ -307,20 +319,20 @@ enum Cmd {
         #[command(flatten)]
         common: Common,
         /// Comma-separated gamma values.
-        #[arg(long, value_delimiter = ',', required = true)]
+        #[arg(long, value_delimiter = ',', required = true, value_parser = within(1e-6, 1e6))]
         gamma: Vec<f64>,
         /// Candidate periods T.
-        #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0")]
+        #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0", value_parser = within(1e-6, MAX_PERIOD))]
         periods: Vec<f64>,
         #[arg(long, default_value_t = 6)]
         max_levels: u32,
         /// Final error every accepted run must reach.
-        #[arg(long, default_value_t = 1e-4)]
+        #[arg(long, default_value_t = 1e-4, value_parser = within(f64::MIN_POSITIVE, f64::MAX))]
         tol: f64,
-        #[arg(long, default_value_t = 400.0)]
+        #[arg(long, default_value_t = 400.0, value_parser = within(1e-6, 1e7))]
         max_duration: f64,
         /// Accept fitted rates down to (1 - slack) gamma.
-        #[arg(long, default_value_t = 0.02)]
+        #[arg(long, default_value_t = 0.02, value_parser = within(0.0, 0.99))]
         rate_slack: f64,
         /// Keep the scenario's alpha and epsilon instead of scaling them with gamma.
         #[arg(long)]
@@ -384,7 +396,6 @@ fn main() -> anyhow::Result<()> {
             qnash::bench::floor::node(&qnash::bench::floor::FloorNode::parse(&args).map_err(anyhow::Error::msg)?)?;
         }
         Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
-            anyhow::ensure!(period_ms > 0.0 && period_ms.is_finite(), "--period-ms must be > 0");
             let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
             for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
                 println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
@@ -401,6 +412,7 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json, .. } } => {
             let dir = qnash::bench::bench_dir(out)?;
+            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
             let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);

@@ -95,6 +95,98 @@ fn syntax_error_gives_a_line() {
     assert!(err.contains(&file) && err.contains("line 2"), "{err}");
 }
 
+/// `qnash ARGS` under a 4 GB address-space limit (as the review ran it): a refusal must come
+/// before any large allocation. Returns stderr.
+fn refused_within_4gb(args: &[&str]) -> String {
+    use std::os::unix::process::CommandExt;
+    let mut c = qnash();
+    c.args(args);
+    // SAFETY: the closure runs in the forked child before exec and only calls setrlimit.
+    unsafe {
+        c.pre_exec(|| {
+            let r = libc::rlimit { rlim_cur: 4_000_000_000, rlim_max: 4_000_000_000 };
+            libc::setrlimit(libc::RLIMIT_AS, &r);
+            Ok(())
+        });
+    }
+    let out = c.output().unwrap();
+    assert!(!out.status.success(), "accepted: {args:?}");
+    assert!(out.status.code().is_some(), "{args:?} did not end with an error but {}", out.status);
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// A paper-scenario run with one fault, through `qnash run`, refused before any process starts.
+fn fault_refused(fault: &str, extra: &[&str]) -> String {
+    let set = format!("faults=[{fault}]");
+    let mut args = vec!["run", "--quiet", "--set", &set];
+    args.extend(extra);
+    refused_within_4gb(&args)
+}
+
+#[test]
+fn hostile_sizes_are_refused_naming_the_key_and_the_limit() {
+    let costs: String = (0..100_000).map(|_| "1.0").collect::<Vec<_>>().join(", ");
+    let cournot = format!("[game]\nkind = \"cournot\"\nplayers = 100000\nintercept = 10.0\nslope = 1.0\nmarginal_cost = [{costs}]\n[graph]\nkind = \"ring\"\n");
+    let dir = tmpdir("hostile-sizes");
+    let p = write(&dir, "cournot.toml", &cournot);
+    let err = refused_within_4gb(&["sim", p.to_str().unwrap()]);
+    assert!(err.contains("game.players") && err.contains("100000 players") && err.contains("limit of 1000"), "{err}");
+    let err = refused_within_4gb(&["sim", "--set", "run.duration=1e7"]);
+    assert!(err.contains("run.duration") && err.contains("limit of 10000000 ticks"), "{err}");
+    // 200 Cournot players for 1e5 ticks: 34 GB of telemetry.
+    let costs: String = (0..200).map(|_| "1.0").collect::<Vec<_>>().join(", ");
+    let long = format!("[game]\nkind = \"cournot\"\nplayers = 200\nintercept = 10.0\nslope = 1.0\nmarginal_cost = [{costs}]\n[graph]\nkind = \"ring\"\n[quantizer]\nperiod = 0.1\n[run]\nduration = 1e4\n");
+    let err = refused_within_4gb(&["sim", write(&dir, "long.toml", &long).to_str().unwrap()]);
+    assert!(err.contains("run.duration") && err.contains("GiB of telemetry") && err.contains("limit of 16.0 GiB"), "{err}");
+    let err = refused_within_4gb(&["sim", "--set", "game.d=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0, 16.0, 17.0, 18.0, 19.0, 20.0, 21.0, 22.0, 23.0, 24.0, 25.0, 26.0, 27.0, 28.0, 29.0, 30.0, 31.0, 32.0, 33.0, 34.0, 35.0, 36.0, 37.0, 38.0, 39.0, 40.0, 41.0, 42.0, 43.0, 44.0, 45.0, 46.0, 47.0, 48.0, 49.0, 50.0, 51.0, 52.0, 53.0, 54.0, 55.0, 56.0, 57.0, 58.0, 59.0, 60.0, 61.0, 62.0, 63.0, 64.0, 65.0, 66.0, 67.0, 68.0, 69.0, 70.0, 71.0, 72.0, 73.0, 74.0, 75.0, 76.0, 77.0, 78.0, 79.0, 80.0, 81.0, 82.0, 83.0, 84.0, 85.0, 86.0, 87.0, 88.0, 89.0, 90.0, 91.0, 92.0, 93.0, 94.0, 95.0, 96.0, 97.0, 98.0, 99.0, 100.0, 101.0, 102.0, 103.0, 104.0, 105.0, 106.0, 107.0, 108.0, 109.0, 110.0, 111.0, 112.0, 113.0, 114.0, 115.0, 116.0, 117.0, 118.0, 119.0, 120.0, 121.0, 122.0, 123.0, 124.0, 125.0, 126.0, 127.0, 128.0, 129.0, 130.0, 131.0, 132.0, 133.0, 134.0, 135.0, 136.0, 137.0, 138.0, 139.0, 140.0, 141.0, 142.0, 143.0, 144.0, 145.0, 146.0, 147.0, 148.0, 149.0, 150.0, 151.0, 152.0, 153.0, 154.0, 155.0, 156.0, 157.0, 158.0, 159.0, 160.0, 161.0, 162.0, 163.0, 164.0, 165.0, 166.0, 167.0, 168.0, 169.0, 170.0, 171.0, 172.0, 173.0, 174.0, 175.0, 176.0, 177.0, 178.0, 179.0, 180.0, 181.0, 182.0, 183.0, 184.0, 185.0, 186.0, 187.0, 188.0, 189.0, 190.0, 191.0, 192.0, 193.0, 194.0, 195.0, 196.0, 197.0, 198.0, 199.0, 200.0, 201.0, 202.0, 203.0, 204.0, 205.0, 206.0, 207.0, 208.0, 209.0, 210.0, 211.0, 212.0, 213.0, 214.0, 215.0, 216.0, 217.0, 218.0, 219.0, 220.0, 221.0, 222.0, 223.0, 224.0, 225.0, 226.0, 227.0, 228.0, 229.0, 230.0, 231.0, 232.0, 233.0, 234.0, 235.0, 236.0, 237.0, 238.0, 239.0, 240.0, 241.0, 242.0, 243.0, 244.0, 245.0, 246.0, 247.0, 248.0, 249.0, 250.0, 251.0, 252.0, 253.0, 254.0, 255.0, 256.0, 257.0, 258.0, 259.0, 260.0, 261.0, 262.0, 263.0, 264.0, 265.0, 266.0, 267.0, 268.0, 269.0, 270.0, 271.0, 272.0, 273.0, 274.0, 275.0, 276.0, 277.0, 278.0, 279.0, 280.0, 281.0, 282.0, 283.0, 284.0, 285.0, 286.0, 287.0, 288.0, 289.0, 290.0, 291.0, 292.0, 293.0, 294.0, 295.0, 296.0, 297.0, 298.0, 299.0, 300.0, 301.0, 302.0, 303.0, 304.0, 305.0, 306.0, 307.0, 308.0, 309.0, 310.0, 311.0, 312.0, 313.0, 314.0, 315.0, 316.0, 317.0, 318.0, 319.0, 320.0, 321.0, 322.0, 323.0, 324.0, 325.0, 326.0, 327.0, 328.0, 329.0, 330.0, 331.0, 332.0, 333.0, 334.0, 335.0, 336.0, 337.0, 338.0, 339.0, 340.0, 341.0, 342.0, 343.0, 344.0, 345.0, 346.0, 347.0, 348.0, 349.0, 350.0, 351.0, 352.0, 353.0, 354.0, 355.0, 356.0, 357.0, 358.0, 359.0, 360.0, 361.0, 362.0, 363.0, 364.0, 365.0, 366.0, 367.0, 368.0, 369.0, 370.0, 371.0, 372.0, 373.0, 374.0, 375.0, 376.0, 377.0, 378.0, 379.0, 380.0, 381.0, 382.0, 383.0, 384.0, 385.0, 386.0, 387.0, 388.0, 389.0, 390.0, 391.0, 392.0, 393.0, 394.0, 395.0, 396.0, 397.0, 398.0, 399.0, 400.0, 401.0]"]);
+    assert!(err.contains("game.d") && err.contains("n = 2005") && err.contains("limit of 2000"), "{err}");
+    let blocks = format!("[game]\nkind = \"quadratic\"\nblocks = [{0}, {0}, {0}]\nH = []\nh = []\n[graph]\nkind = \"ring\"\n", i64::MAX);
+    let err = refused_within_4gb(&["sim", write(&dir, "blocks.toml", &blocks).to_str().unwrap()]);
+    assert!(err.contains("game.blocks"), "{err}");
+    let big = format!("{}\n# {}\n", base(), "x".repeat(5 << 20));
+    let err = refused_within_4gb(&["sim", write(&dir, "big.toml", &big).to_str().unwrap()]);
+    assert!(err.contains("more than the limit of 4194304 bytes"), "{err}");
+    let err = refused_within_4gb(&["sim", "--set", "dynamics.alpha=1e12"]);
+    assert!(err.contains("dynamics.alpha") && err.contains("limit of 100000"), "{err}");
+    let err = refused_within_4gb(&["sim", "--set", "quantizer.period=1e300"]);
+    assert!(err.contains("quantizer.period") && err.contains("limit of 3600 s"), "{err}");
+}
+
+#[test]
+fn huge_initial_estimates_are_refused_before_the_automatic_l0_passes_its_limit() {
+    let err = refused_within_4gb(&[
+        "sim",
+        "--set",
+        "init.actions=[1e308, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]",
+        "--set",
+        "init.offset_step=0.0",
+    ]);
+    assert!(err.contains("`init`") && err.contains("L0") && err.contains("limit of 1048576"), "{err}");
+}
+
+#[test]
+fn hostile_fault_durations_are_refused_naming_the_fault_and_the_limit() {
+    let err = fault_refused("{at=10,kind=\"pause\",target=2,duration=1e300}", &[]);
+    assert!(err.contains("faults[0].duration") && err.contains("longer than the run (40 s)"), "{err}");
+    let err = fault_refused("{at=10,kind=\"delay\",target=[1,2],duration=1.0,ms=1e300}", &[]);
+    assert!(err.contains("faults[0].ms") && err.contains("longer than the run (40 s)"), "{err}");
+    let err = fault_refused("{at=10,kind=\"kill\",target=2,duration=1e9}", &[]);
+    assert!(err.contains("faults[0].duration") && err.contains("longer than the run"), "{err}");
+    let err = fault_refused("{at=390,kind=\"kill\",target=2,duration=2.0}", &[]);
+    assert!(err.contains("faults[0].duration") && err.contains("comes back after the run ends"), "{err}");
+    let err = fault_refused("{at=10,kind=\"garbage\",target=2,connections=4000000000}", &[]);
+    assert!(err.contains("faults[0].connections") && err.contains("limit of 100000"), "{err}");
+    let err = fault_refused("{at=10,kind=\"partition\",target=[1,2],duration=1.0}", &["--time-scale", "1e-300"]);
+    assert!(err.contains("--time-scale") && err.contains("[0.001, 1000000]"), "{err}");
+    for flag in [["--time-scale", "nan"], ["--time-scale=-1", ""], ["--wait-bound", "1e300"], ["--tag-every", "0"]] {
+        let args: Vec<&str> = ["run", "--quiet"].into_iter().chain(flag.into_iter().filter(|a| !a.is_empty())).collect();
+        let err = refused_within_4gb(&args);
+        assert!(err.contains(flag[0].split('=').next().unwrap()), "{err}");
+    }
+    let err = refused_within_4gb(&["bench", "clock", "--period-ms", "1e300"]);
+    assert!(err.contains("--period-ms") && err.contains("60000"), "{err}");
+}
+
 mod fuzzlike {
     //! Proptest equivalents of the cargo-fuzz scenario target, in the normal suite.
     use proptest::prelude::*;

@@ -2,8 +2,10 @@
 //! the line; and the `--set` overrides.
 
 use super::auto::{Param, Tunable};
+use super::limits::{MAX_LEVELS, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
+use crate::core::dynamics::default_substeps;
 
 /// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
 pub fn key_line(text: &str, key: &str) -> Option<usize> {
@@ -143,6 +145,9 @@ pub(super) fn dynamics(d: &RawDynamics, cx: &Ctx, auto: &mut Vec<Tunable>) -> Re
     if d.substeps == Some(0) {
         return Err(cx.err("dynamics.substeps", "must be >= 1"));
     }
+    if let Some(s) = d.substeps.filter(|&s| s > MAX_SUBSTEPS) {
+        return Err(cx.err("dynamics.substeps", format!("{s} is more than the limit of {MAX_SUBSTEPS} per period")));
+    }
     Ok((alpha, epsilon, d.substeps))
 }
 
@@ -155,10 +160,11 @@ pub(super) struct Quantizer {
     pub(super) decay: f64,
 }
 
-pub(super) const MAX_LEVELS: i64 = 1 << 20;
-
 pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<Quantizer, ScenarioError> {
     let period = positive_param(cx, Tunable::Period, q.period.as_ref(), auto)?;
+    if period > MAX_PERIOD {
+        return Err(cx.err("quantizer.period", format!("T = {period} s is more than the limit of {MAX_PERIOD} s")));
+    }
     let levels = match cx.param(Tunable::Levels, q.levels.as_ref(), auto)? {
         None => Tunable::Levels.placeholder(),
         Some(l) if l.fract() != 0.0 || !(1.0..=MAX_LEVELS as f64).contains(&l) => {
@@ -186,7 +192,34 @@ pub(super) fn quantizer(q: &RawQuantizer, cx: &Ctx, auto: &mut Vec<Tunable>) -> 
     Ok(Quantizer { period, levels: levels as u32, initial_levels, scale0, decay })
 }
 
-/// run.duration, or its placeholder when auto.
-pub(super) fn duration(p: Option<&Param>, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<f64, ScenarioError> {
-    positive_param(cx, Tunable::Duration, p, auto)
+/// run.duration, or its placeholder when auto; at most `MAX_TICKS` periods.
+pub(super) fn duration(p: Option<&Param>, period: f64, cx: &Ctx, auto: &mut Vec<Tunable>) -> Result<f64, ScenarioError> {
+    let d = positive_param(cx, Tunable::Duration, p, auto)?;
+    if d / period > MAX_TICKS as f64 {
+        let msg = format!("{:.3e} ticks of T = {period} s is more than the limit of {MAX_TICKS} ticks", d / period);
+        return Err(cx.err("run.duration", msg));
+    }
+    Ok(d)
+}
+
+/// The default RK4 sub-steps per period, from the flow's largest rate, which large gains can
+/// push past any bound.
+pub(super) fn substeps(period: f64, rate: f64, cx: &Ctx) -> Result<usize, ScenarioError> {
+    let s = period * rate / 0.05;
+    if !s.is_finite() || s > MAX_SUBSTEPS as f64 {
+        let msg = format!("alpha and epsilon need {s:.3e} RK4 sub-steps per period (T times the flow's rate / 0.05), more than the limit of {MAX_SUBSTEPS}: lower the gains or T");
+        return Err(cx.err("dynamics.alpha", msg));
+    }
+    Ok(default_substeps(period, rate))
+}
+
+/// The automatic L0 obeys the same limit as an explicit one: max |x^i(0)| / s0 bounds it.
+pub(super) fn auto_initial_levels(init: &[Vec<f64>], scale0: f64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = init.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+    let l0 = (m / scale0 - 0.5).ceil();
+    if !l0.is_finite() || l0 > MAX_LEVELS as f64 {
+        let msg = format!("initial estimates up to {m:.3e} at s0 = {scale0} need L0 = {l0:.3e} levels, more than the limit of {MAX_LEVELS}: scale them down, raise quantizer.scale0 or set quantizer.initial_levels");
+        return Err(cx.err("init", msg));
+    }
+    Ok(())
 }

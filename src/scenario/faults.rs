@@ -17,6 +17,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+use super::limits::MAX_GARBAGE;
 use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 
@@ -165,11 +166,16 @@ impl Fault {
     }
 }
 
-fn seconds(key: &str, what: &str, v: f64) -> Result<Duration, (String, String)> {
-    match Duration::try_from_secs_f64(v) {
-        Ok(d) if v.is_finite() && v > 0.0 => Ok(d),
-        _ => Err((key.to_string(), format!("{what} must be a finite number of seconds > 0, got {v}"))),
+/// Seconds in (0, `max`], checked before the conversion to a Duration (which panics on values
+/// too large for it).
+fn seconds(key: &str, what: &str, v: f64, max: f64) -> Result<Duration, (String, String)> {
+    if !(v.is_finite() && v > 0.0) {
+        return Err((key.to_string(), format!("{what} must be a finite number of seconds > 0, got {v:?}")));
     }
+    if v > max {
+        return Err((key.to_string(), format!("{what} of {v:?} s is longer than the run ({max} s)")));
+    }
+    Duration::try_from_secs_f64(v).map_err(|_| (key.to_string(), format!("{what} of {v:?} s does not fit a duration")))
 }
 
 fn player(key: &str, i: i64, players: usize) -> Result<PlayerId, (String, String)> {
@@ -213,8 +219,9 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
         RawTarget::Link(l) => edge(&key("target"), l, graph),
         RawTarget::Player(_) => Err((key("target"), format!("{name} needs a link [i, j]"))),
     };
+    let run_s = ticks as f64 * period;
     let lasting = || match f.duration {
-        Some(d) => seconds(&key("duration"), "duration", d),
+        Some(d) => seconds(&key("duration"), "duration", d, run_s),
         None => Err((key("duration"), format!("{name} needs a duration > 0 (seconds)"))),
     };
     if f.kind != RawKind::Garbage && (f.connections.is_some() || f.seed.is_some()) {
@@ -224,14 +231,31 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
         return Err((key("ms"), "ms applies only to kind = \"delay\"".into()));
     }
     Ok(match f.kind {
-        RawKind::Kill => Fault::Kill { at, player: on_player()?, down: lasting()? },
+        RawKind::Kill => {
+            let (player, down) = (on_player()?, lasting()?);
+            // A restart after the last tick would leave lockstep waiting for a player the run
+            // no longer needs.
+            let back = at as f64 * period + down.as_secs_f64();
+            if back >= run_s {
+                let msg = format!(
+                    "a kill at {:.3} s down for {} s comes back after the run ends ({run_s} s)",
+                    at as f64 * period,
+                    down.as_secs_f64()
+                );
+                return Err((key("duration"), msg));
+            }
+            Fault::Kill { at, player, down }
+        }
         RawKind::Pause => Fault::Pause { at, player: on_player()?, lasting: lasting()? },
         RawKind::Partition => Fault::Partition { at, link: on_link()?, lasting: lasting()? },
         RawKind::OsPartition => Fault::OsPartition { at, link: on_link()?, lasting: lasting()? },
         RawKind::Delay => {
             let (link, lasting) = (on_link()?, lasting()?);
-            let bad_ms = || (key("ms"), "delay needs ms > 0".to_string());
-            let hold = f.ms.ok_or_else(bad_ms).and_then(|ms| seconds(&key("ms"), "ms", ms / 1e3).map_err(|_| bad_ms()))?;
+            let ms = f.ms.filter(|ms| ms.is_finite() && *ms > 0.0).ok_or_else(|| (key("ms"), "delay needs a finite ms > 0".to_string()))?;
+            if ms / 1e3 > run_s {
+                return Err((key("ms"), format!("a hold of {ms:?} ms is longer than the run ({run_s} s)")));
+            }
+            let hold = seconds(&key("ms"), "the hold", ms / 1e3, run_s)?;
             Fault::Delay { at, link, lasting, hold }
         }
         RawKind::Garbage => {
@@ -239,7 +263,11 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
             if f.duration.is_some() {
                 return Err((key("duration"), "garbage is instantaneous; it takes no duration".into()));
             }
-            Fault::Garbage { at, player, connections: f.connections.unwrap_or(30), seed: f.seed.unwrap_or(0x9a7ba9e ^ at) }
+            let connections = f.connections.unwrap_or(30);
+            if connections > MAX_GARBAGE {
+                return Err((key("connections"), format!("{connections} is more than the limit of {MAX_GARBAGE}")));
+            }
+            Fault::Garbage { at, player, connections, seed: f.seed.unwrap_or(0x9a7ba9e ^ at) }
         }
     })
 }

@@ -5,6 +5,7 @@
 pub mod auto;
 mod check;
 pub mod faults;
+pub mod limits;
 mod raw;
 mod setup;
 
@@ -23,7 +24,6 @@ use self::check::Ctx;
 use self::faults::Fault;
 use self::raw::RawScenario;
 use crate::core::codec::Packer;
-use crate::core::dynamics::default_substeps;
 use crate::core::game::{constants, AffineGame, Game};
 use crate::core::graph::Graph;
 use crate::core::quantizer::Schedule;
@@ -98,6 +98,25 @@ pub struct Scenario {
     pub auto: Vec<Tunable>,
 }
 
+/// The run's memory estimate against [`limits::MAX_MEMORY`], charged to the key that drives
+/// its largest part.
+fn check_memory(graph: &Graph, n: usize, ticks: u64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = limits::memory(graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks);
+    if m.total() <= limits::MAX_MEMORY {
+        return Ok(());
+    }
+    let key = if m.telemetry >= m.game.max(m.copies) { "run.duration" } else { "game" };
+    let msg = format!(
+        "the run would need about {} ({} of telemetry for {ticks} ticks, {} of game matrices, {} of estimates), more than the limit of {}",
+        limits::gib(m.total()),
+        limits::gib(m.telemetry),
+        limits::gib(m.game),
+        limits::gib(m.copies),
+        limits::gib(limits::MAX_MEMORY)
+    );
+    Err(cx.err(key, msg))
+}
+
 /// A scenario without `name` is called after its file.
 fn default_name(file: &str) -> String {
     Path::new(file).file_stem().map_or_else(|| "scenario".into(), |s| s.to_string_lossy().into_owned())
@@ -117,6 +136,13 @@ impl Scenario {
     }
 
     pub fn from_str(text: &str, file: &str, overrides: &[String]) -> Result<Self, ScenarioError> {
+        let too_long = |len: usize| ScenarioError::Parse {
+            file: file.into(),
+            msg: format!("{len} bytes of scenario text is more than the limit of {} bytes", limits::MAX_SCENARIO_BYTES),
+        };
+        if text.len() > limits::MAX_SCENARIO_BYTES {
+            return Err(too_long(text.len()));
+        }
         let parse_err = |e: toml::de::Error, note: &str| ScenarioError::Parse { file: file.into(), msg: format!("{note}{e}") };
         let (effective, note) = if overrides.is_empty() {
             (text.to_string(), "")
@@ -127,6 +153,9 @@ impl Scenario {
             }
             (toml::to_string(&table).expect("a table always serialises"), "after --set overrides: ")
         };
+        if effective.len() > limits::MAX_SCENARIO_BYTES {
+            return Err(too_long(effective.len()));
+        }
         let raw: RawScenario = toml::from_str(&effective).map_err(|e| parse_err(e, note))?;
         // Line numbers refer to the file as the user wrote it.
         Self::validate(raw, &Ctx { file, text }, effective)
@@ -140,18 +169,23 @@ impl Scenario {
         let mut auto = Vec::new();
         let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx, &mut auto)?;
         let q = check::quantizer(&raw.quantizer, cx, &mut auto)?;
-        let duration = check::duration(raw.run.duration.as_ref(), cx, &mut auto)?;
+        let duration = check::duration(raw.run.duration.as_ref(), q.period, cx, &mut auto)?;
         auto.sort();
-        if duration / q.period > 1e8 {
-            return Err(cx.err("run.duration", format!("{} ticks of T = {} is more than 1e8", duration / q.period, q.period)));
-        }
         let ticks = tick_count(duration, q.period);
+        check_memory(&graph, n, ticks, cx)?;
+        if q.initial_levels.is_none() && !auto.contains(&Tunable::Scale0) {
+            check::auto_initial_levels(&init, q.scale0, cx)?;
+        }
         // Continuous couples all players, so the bound covers consensus and gradient together.
-        let substeps = substeps.unwrap_or_else(|| {
+        let rate = || {
             let k = constants(&game, &init[0], 1.0);
             let (_, lambda_n) = graph.lambda2_lambda_n();
-            default_substeps(q.period, alpha * lambda_n + epsilon * k.theta_f)
-        });
+            alpha * lambda_n + epsilon * k.theta_f
+        };
+        let substeps = match substeps {
+            Some(s) => s,
+            None => check::substeps(q.period, rate(), cx)?,
+        };
         let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
         let mut seeds: Vec<(String, u64)> =
             raw.graph.seed.filter(|_| raw.graph.kind.as_deref() == Some("random")).map(|s| ("graph".to_string(), s)).into_iter().collect();

@@ -4,6 +4,7 @@ use serde::Deserialize;
 
 use super::auto::Param;
 use super::check::Ctx;
+use super::limits::{MAX_DIM, MAX_PLAYERS};
 use super::{Mode, ScenarioError};
 use crate::core::game::{AffineGame, GameError};
 use crate::core::graph::{Graph, GraphError};
@@ -180,7 +181,32 @@ pub(super) fn build_graph(g: &RawGraph, big_n: usize) -> Result<Graph, GraphErro
     }
 }
 
+/// N and n as the file gives them, and the keys that set each; None where n overflows.
+fn shape(g: &RawGame) -> ((usize, &'static str), (Option<usize>, &'static str)) {
+    match g {
+        RawGame::Energy(e) => ((e.a.len(), "game.a"), (e.a.len().checked_mul(e.d.len()), "game.d")),
+        RawGame::Quadratic(q) => {
+            ((q.blocks.len(), "game.blocks"), (q.blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)), "game.blocks"))
+        }
+        RawGame::Cournot(c) => ((c.players, "game.players"), (Some(c.players), "game.players")),
+    }
+}
+
+/// The limits on N and n, before the n x n matrix is allocated.
+fn check_shape(g: &RawGame, cx: &Ctx) -> Result<(), ScenarioError> {
+    let ((big_n, n_key), (n, d_key)) = shape(g);
+    if big_n > MAX_PLAYERS {
+        return Err(cx.err(n_key, format!("{big_n} players is more than the limit of {MAX_PLAYERS}")));
+    }
+    match n {
+        Some(n) if n <= MAX_DIM => Ok(()),
+        Some(n) => Err(cx.err(d_key, format!("dimension n = {n} (all players' actions) is more than the limit of {MAX_DIM}"))),
+        None => Err(cx.err(d_key, format!("the dimension overflows; the limit is {MAX_DIM}"))),
+    }
+}
+
 pub(super) fn build_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
+    check_shape(&g, cx)?;
     let map = |e: GameError| match e {
         GameError::Shape { key, msg } => cx.err(&key, msg),
         e @ GameError::NotStronglyMonotone { .. } => cx.err("game", e.to_string()),

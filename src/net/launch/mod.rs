@@ -108,9 +108,7 @@ pub struct Launched {
 impl NetOptions {
     /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
     fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
-        if !(self.params.time_scale.is_finite() && self.params.time_scale > 0.0) {
-            return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.params.time_scale)));
-        }
+        crate::scenario::limits::time_scale("--time-scale", self.params.time_scale).map_err(LaunchError::Usage)?;
         // A file with auto keys is tuned first; players get the tuned text (issue 12).
         let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {

@@ -1,0 +1,100 @@
+//! The largest scenario and run qnash accepts. Each limit keeps one command's memory and time
+//! within what a 24 GiB machine has, and each is checked before anything is allocated or
+//! converted, so a hostile file is refused in milliseconds with the key and the limit.
+//!
+//! | what | limit |
+//! |---|---|
+//! | the scenario text | [`MAX_SCENARIO_BYTES`] (4 MiB) |
+//! | players N | [`MAX_PLAYERS`] (1,000) |
+//! | dimension n (all actions) | [`MAX_DIM`] (2,000: H is n x n in every process) |
+//! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
+//! | period T | [`MAX_PERIOD`] (3,600 s) |
+//! | RK4 sub-steps per period | [`MAX_SUBSTEPS`] (100,000) |
+//! | L and L0 | [`MAX_LEVELS`] (2^20), the automatic L0 too |
+//! | a fault's duration | the run's duration, and a kill must end before the run does |
+//! | a delay's ms | the run's duration |
+//! | a garbage fault's connections | [`MAX_GARBAGE`] (100,000) |
+//! | the run's estimated memory | [`MAX_MEMORY`] (16 GiB, see [`memory`]) |
+//! | `--time-scale` | [`TIME_SCALE`] (1e-3 to 1e6) |
+
+/// Bytes of scenario text: a file, or the text after `--set` overrides.
+pub const MAX_SCENARIO_BYTES: usize = 4 << 20;
+pub const MAX_PLAYERS: usize = 1000;
+pub const MAX_DIM: usize = 2000;
+pub const MAX_TICKS: u64 = 10_000_000;
+/// Seconds.
+pub const MAX_PERIOD: f64 = 3600.0;
+pub const MAX_SUBSTEPS: usize = 100_000;
+pub const MAX_LEVELS: i64 = 1 << 20;
+pub const MAX_GARBAGE: u32 = 100_000;
+/// Bytes, the estimate of [`memory`].
+pub const MAX_MEMORY: u64 = 16 << 30;
+/// The range of `--time-scale`: from a thousand times slower than simulated time to a million
+/// times faster.
+pub const TIME_SCALE: (f64, f64) = (1e-3, 1e6);
+
+/// Checks a time-scale against [`TIME_SCALE`] before anything divides by it.
+pub fn time_scale(what: &str, v: f64) -> Result<f64, String> {
+    let (lo, hi) = TIME_SCALE;
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{what} must be a number in [{lo}, {hi}], got {v}"))
+    }
+}
+
+/// The largest parts of a run's memory, in bytes, across its processes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Memory {
+    /// The dense n x n H (and the game around it) in each player process and the coordinator.
+    pub game: u64,
+    /// Each player's x, its integrator's stages and its copies of its neighbours' x_hat.
+    pub copies: u64,
+    /// The coordinator's rows (a state of n values per player per tick) or the simulator's
+    /// trajectory, and the CSV written from them.
+    pub telemetry: u64,
+    /// What each process costs whatever the scenario.
+    pub base: u64,
+}
+
+impl Memory {
+    pub fn total(&self) -> u64 {
+        self.game.saturating_add(self.copies).saturating_add(self.telemetry).saturating_add(self.base)
+    }
+}
+
+/// The memory estimate of a `qnash run` (the larger of run and sim) of `players` players with
+/// these degrees, dimension `n` and `ticks` ticks, every term saturating.
+pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64) -> Memory {
+    let (big_n, n) = (players as u64, n as u64);
+    let processes = big_n.saturating_add(1);
+    let copies: u64 = degrees.map(|d| (d as u64).saturating_add(8).saturating_mul(n).saturating_mul(8)).fold(0, u64::saturating_add);
+    Memory {
+        game: processes.saturating_mul(n.saturating_mul(n).saturating_mul(8)),
+        copies,
+        telemetry: ticks.saturating_mul(big_n).saturating_mul(n.saturating_mul(8).saturating_add(96)),
+        base: processes.saturating_mul(16 << 20),
+    }
+}
+
+/// Bytes in a human unit, for refusals.
+pub fn gib(bytes: u64) -> String {
+    format!("{:.1} GiB", bytes as f64 / (1u64 << 30) as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
+        let paper = memory(5, [2; 5].into_iter(), 15, 400);
+        assert!(paper.total() < 200 << 20, "{paper:?}");
+        // duration = 1e7 at T = 0.1: 1e8 ticks of telemetry.
+        assert!(memory(5, [2; 5].into_iter(), 15, 100_000_000).total() > MAX_MEMORY);
+        // 1,000 Cournot players on a complete graph: each holds 999 copies of 1,000 values.
+        assert!(memory(1000, [999; 1000].into_iter(), 1000, 400).total() > MAX_MEMORY);
+        assert!(memory(usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX).total() == u64::MAX);
+        assert!(time_scale("t", 1e-300).is_err() && time_scale("t", f64::NAN).is_err() && time_scale("t", 10.0).is_ok());
+    }
+}
