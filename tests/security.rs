@@ -37,8 +37,9 @@ fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value)
 
 /// A field of /proc/PID/status in KiB (VmHWM, VmRSS, VmPeak).
 fn status_kb(pid: u32, field: &str) -> u64 {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_else(|e| panic!("process {pid} is gone: {e}"));
-    let line = s.lines().find(|l| l.starts_with(field)).unwrap_or_else(|| panic!("no {field} for {pid}"));
+    let gone = || -> ! { panic!("process {pid} exited before it was measured: the pauses that hold the run ended before the flood did") };
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_else(|_| gone());
+    let line = s.lines().find(|l| l.starts_with(field)).unwrap_or_else(|| gone());
     line.split_whitespace().nth(1).unwrap().parse().unwrap()
 }
 
@@ -57,17 +58,24 @@ fn wait_stopped(pid: u32) {
 
 const MIB: usize = 1 << 20;
 
-/// 100 connections that announce 16 MiB and send 2 MiB of it, closed again; then 100 that send
+/// 100 connections that announce 16 MiB and send up to 2 MiB of it (ten at a time, each write
+/// bounded, so a port that refuses at once is flooded fast), closed again; then 100 that send
 /// only a 4-byte prefix (half announcing 16 MiB, half just under the handshake cap) and stay.
 fn flood(addr: &str) -> Vec<TcpStream> {
     let mut big = (16 * MIB as u32).to_be_bytes().to_vec();
     big.resize(4 + 2 * MIB, 0x5a);
-    for _ in 0..100 {
-        if let Ok(mut s) = TcpStream::connect(addr) {
-            s.set_write_timeout(Some(Duration::from_millis(200))).unwrap();
-            let _ = s.write_all(&big);
+    std::thread::scope(|s| {
+        for _ in 0..10 {
+            s.spawn(|| {
+                for _ in 0..10 {
+                    if let Ok(mut c) = TcpStream::connect(addr) {
+                        c.set_write_timeout(Some(Duration::from_millis(50))).unwrap();
+                        let _ = c.write_all(&big);
+                    }
+                }
+            });
         }
-    }
+    });
     let mut held = Vec::new();
     for i in 0..100u32 {
         if let Ok(mut s) = TcpStream::connect(addr) {
@@ -84,7 +92,7 @@ fn length_prefix_floods_before_authentication_leave_every_process_under_100_mb()
     let d = tmpdir("sec-flood");
     // Two pauses hold the lockstep clock while the flood runs: player 5's, while the coordinator
     // and players 1-4 are flooded, then player 1's, while player 5 is.
-    let faults = "faults=[{at=100,kind=\"pause\",target=5,duration=4},{at=101,kind=\"pause\",target=1,duration=4}]";
+    let faults = "faults=[{at=100,kind=\"pause\",target=5,duration=6},{at=101,kind=\"pause\",target=1,duration=6}]";
     let set = ["--set", faults];
     run_ok(qnash().arg("sim").args(set).arg("--out").arg(d.join("sim")));
     let (child, info) = start(&d.join("run"), &set);
