@@ -25,6 +25,13 @@ impl Sampling {
         self.time(self.ticks)
     }
 
+    /// The furthest stream position a run of these ticks can reach: a position per tick, one
+    /// more per refresh (at most one a tick) and per restart of a lost stream. A state beyond it
+    /// comes from a broken or hostile peer; taking it would push positions towards overflow.
+    pub fn max_position(&self) -> u64 {
+        self.ticks.saturating_mul(4).saturating_add(1024)
+    }
+
     /// A rate in bits per simulated second from bits per message.
     pub fn per_second(&self, bits_per_message: f64) -> f64 {
         bits_per_message / self.period

@@ -26,6 +26,10 @@ pub enum PlayerError {
     Resync { me: PlayerId, from: PlayerId, got: usize, need: usize },
     #[error("player {me}: tick {got} out of order (expected {expected})")]
     TickOrder { me: PlayerId, expected: u64, got: u64 },
+    #[error("player {me}: state from {from} at stream position {k}, past any this run reaches ({max})")]
+    Position { me: PlayerId, from: PlayerId, k: u64, max: u64 },
+    #[error("player {me}: control message refused: {what}")]
+    BadControl { me: PlayerId, what: String },
 }
 
 /// How a link's messages are formed.

@@ -123,6 +123,10 @@ impl Player {
         if r.own.xhat.len() != n {
             return Err(PlayerError::Resync { me, from: me, got: r.own.xhat.len(), need: n });
         }
+        self.plausible(me, r.own.next_k)?;
+        for (j, s) in &r.peers {
+            self.plausible(*j, s.next_k)?;
+        }
         self.x = match r.checkpoint {
             Some(x) if x.len() == n => x,
             _ if r.reinit => std::mem::take(&mut self.x),
@@ -140,6 +144,15 @@ impl Player {
         self.float_base = own_next_k.saturating_sub(self.stats.frames_sent);
         self.next_tick = r.next_tick;
         self.t = r.time;
+        Ok(())
+    }
+
+    /// A stream position past any this run reaches comes from a broken or hostile peer.
+    fn plausible(&self, from: PlayerId, k: u64) -> Result<(), PlayerError> {
+        let max = self.cfg.sampling.max_position();
+        if k > max {
+            return Err(PlayerError::Position { me: self.cfg.id, from, k, max });
+        }
         Ok(())
     }
 
@@ -195,6 +208,7 @@ impl Player {
         if s.xhat.len() != self.x.len() {
             return Err(PlayerError::Resync { me, from, got: s.xhat.len(), need: self.x.len() });
         }
+        self.plausible(from, s.next_k)?;
         let now = match at {
             Arrival::Sampled => self.cfg.sampling.time(s.next_k.saturating_sub(1)),
             Arrival::At(t) => t,

@@ -299,9 +299,18 @@ impl<'a> Coord<'a> {
                 }
             }
             ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state).await?,
-            ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
+            ToCoordinator::Final(f) => self
+                .telemetry
+                .final_report(id, *f)
+                .map_err(|reason| CoordError::PlayerFailed { id, reason: format!("bad final report: {reason}") })?,
             ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason: printable(&reason, 300) }),
-            ToCoordinator::Alive { seq, done, waiting_on } => self.heard.alive(id, seq, done, waiting_on),
+            ToCoordinator::Alive { seq, done, mut waiting_on } => {
+                // Only its neighbours can hold it up; anything else is not worth a log line.
+                let g = &self.sc().graph;
+                waiting_on.retain(|j| g.neighbors(id.index()).iter().any(|&(k, _)| k == j.index()));
+                waiting_on.truncate(g.degree(id.index()));
+                self.heard.alive(id, seq, done, waiting_on)
+            }
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }
         Ok(())

@@ -10,6 +10,8 @@ mod clock;
 mod coord;
 mod ending;
 mod faults;
+#[cfg(test)]
+mod hostile;
 mod intake;
 mod recovery;
 mod rejoin;
@@ -157,7 +159,7 @@ impl Coordinator {
             &cfg,
             secret,
             Roster::new(graph.players()),
-            Telemetry::new(graph, sampling.ticks),
+            Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim()),
             channels,
             started,
             bar,

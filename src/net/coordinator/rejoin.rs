@@ -36,7 +36,10 @@ impl Coord<'_> {
 
     /// A holder's answer for a stream some rejoin asked for.
     pub(super) async fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState) -> Result<(), CoordError> {
-        if stream.index() >= self.sc().graph.players() || state.xhat.len() != self.sc().game.dim() {
+        // A position past any the run reaches would win the "furthest along" choice and end the
+        // rejoin in the restarted player's refusal.
+        let max_position = self.cfg.setup.sampling().max_position();
+        if stream.index() >= self.sc().graph.players() || state.xhat.len() != self.sc().game.dim() || state.next_k > max_position {
             tracing::warn!(%from, %stream, "state share that fits no stream of this run ignored");
             return Ok(());
         }

@@ -39,13 +39,18 @@ pub(super) struct Telemetry {
     pub(super) faults: Vec<FaultRecord>,
     pub(super) auditor: Auditor,
     pub(super) repairs: Vec<Repair>,
-    /// Batches refused for rows of ticks outside the run.
+    /// Rows and digests refused: ticks outside the run, states of another dimension, digests of
+    /// streams the sender holds no copy of.
     pub(super) refused_rows: u64,
+    /// Each player's neighbours, and the dimension of a state: what a player's reports may name.
+    neighbours: Vec<Vec<PlayerId>>,
+    dim: usize,
 }
 
 impl Telemetry {
-    pub(super) fn new(graph: &Graph, ticks: u64) -> Self {
+    pub(super) fn new(graph: &Graph, ticks: u64, dim: usize) -> Self {
         let players = graph.players();
+        let neighbours = (0..players).map(|i| graph.neighbors(i).iter().map(|&(j, _)| PlayerId::from_index(j)).collect()).collect();
         Self {
             rows: vec![vec![None; ticks as usize]; players],
             lateness_us: Vec::new(),
@@ -60,29 +65,52 @@ impl Telemetry {
             auditor: Auditor::default(),
             repairs: Vec::new(),
             refused_rows: 0,
+            neighbours,
+            dim,
         }
+    }
+
+    fn ticks(&self) -> u64 {
+        self.rows.first().map_or(0, |r| r.len() as u64)
+    }
+
+    /// Whether `from` holds a copy of `owner`'s stream (its own, or a neighbour's).
+    fn holds(&self, from: PlayerId, owner: PlayerId) -> bool {
+        owner == from || self.neighbours[from.index()].contains(&owner)
     }
 
     /// A batch from the connection registered as `from`; the connection, not the message, says
     /// whose it is. Returns the checks it resolved.
     pub(super) fn batch(&mut self, from: PlayerId, b: Batch) -> Vec<Checked> {
-        let i = from.index();
-        self.done[i] = self.done[i].max(b.done);
+        let (i, ticks, dim) = (from.index(), self.ticks(), self.dim);
+        // Progress past the run's end would push the lockstep grant past any tick.
+        self.done[i] = self.done[i].max(b.done.min(ticks));
         if b.overhead_bytes.len() == self.overhead[i].len() {
             self.overhead[i] = b.overhead_bytes;
         }
-        let tick = b.rows.last().map_or(b.done, |r| r.k);
+        let tick = b.rows.last().map_or(b.done, |r| r.k).min(ticks);
+        let refused = self.refused_rows;
         for r in b.rows {
-            if let Some(l) = r.lateness_us {
+            if r.state.as_ref().is_some_and(|s| s.len() != dim) {
+                self.refused_rows += 1;
+                continue;
+            }
+            let Some(slot) = self.rows[i].get_mut(r.k as usize) else {
+                self.refused_rows += 1;
+                continue;
+            };
+            // One lateness per row the run has room for, however often a row is sent.
+            if let Some(l) = r.lateness_us.filter(|_| (self.lateness_us.len() as u64) < ticks.saturating_mul(self.done.len() as u64)) {
                 self.lateness_us.push(l);
             }
-            match self.rows[i].get_mut(r.k as usize) {
-                Some(slot) => *slot = Some(r),
-                None => self.refused_rows += 1,
-            }
+            *slot = Some(r);
         }
         let mut checks = Vec::new();
         for d in b.digests {
+            if !self.holds(from, d.owner) {
+                self.refused_rows += 1;
+                continue;
+            }
             if let Some(p) = self.positions.get_mut(d.owner.index()) {
                 *p = (*p).max(d.at.next_k);
             }
@@ -92,12 +120,33 @@ impl Telemetry {
                 checks.extend(self.auditor.copy(from, d.owner, d.at, tick));
             }
         }
+        if self.refused_rows > refused {
+            tracing::warn!(%from, refused = self.refused_rows - refused, "telemetry that fits no tick, dimension or stream of this run ignored");
+        }
         checks
     }
 
-    pub(super) fn final_report(&mut self, from: PlayerId, mut f: FinalReport) {
+    /// A final report from the connection registered as `from`; refused (with why) when its
+    /// state, links or copies fit no player of this run.
+    pub(super) fn final_report(&mut self, from: PlayerId, mut f: FinalReport) -> Result<(), String> {
+        let nb = &self.neighbours[from.index()];
+        let each_once = |ids: Vec<PlayerId>| {
+            ids.len() <= nb.len() && ids.iter().all(|j| nb.contains(j)) && {
+                let mut s = ids.clone();
+                s.sort();
+                s.dedup();
+                s.len() == ids.len()
+            }
+        };
+        if f.state.len() != self.dim {
+            return Err(format!("its final state has {} values, the run's dimension is {}", f.state.len(), self.dim));
+        }
+        if !each_once(f.links.iter().map(|l| l.peer).collect()) || !each_once(f.copies.iter().map(|c| c.0).collect()) {
+            return Err("its final report names links or copies of players that are not its neighbours".into());
+        }
         f.id = from;
         self.finals[from.index()] = Some(f);
+        Ok(())
     }
 
     pub(super) fn all_final(&self) -> bool {
@@ -131,8 +180,9 @@ impl Telemetry {
         let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v.get(k as usize).and_then(Option::as_ref)).collect();
         let row = row?;
         let errors: Vec<f64> = row.iter().map(|s| s.error).collect();
-        let bits: u64 = row.iter().map(|s| s.frame_bytes).sum();
-        Some((total_error(&errors), bits as f64 * 8.0 / sampling.time(k + 1)))
+        // Reported counters are the players' word: summed as floats, they cannot overflow.
+        let bytes: f64 = row.iter().map(|s| s.frame_bytes as f64).sum();
+        Some((total_error(&errors), bytes * 8.0 / sampling.time(k + 1)))
     }
 
     /// The open kill record of `id`, closed when the restarted player is back.

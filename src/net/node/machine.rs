@@ -15,9 +15,12 @@ use tokio::time::Instant;
 use super::telemetry::Telemetry;
 use crate::core::id::PlayerId;
 use crate::net::link::{LinkCmd, OutItem, OutKind};
-use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkStats, RunParams, ToCoordinator, ToPlayer};
+use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkFault, LinkStats, RunParams, ToCoordinator, ToPlayer};
 use crate::net::wire::{Control, Item, Wire};
 use crate::player::{Arrival, Player, PlayerError, StreamState};
+
+/// The longest peer address a PeerMoved may carry (a host name and a port).
+const MAX_ADDR: usize = 256;
 
 /// What the core asks its shell to do.
 #[derive(Debug)]
@@ -127,7 +130,33 @@ impl NodeCore {
         self.peers.iter().position(|&p| p == peer)
     }
 
+    /// A control message that no coordinator of this run sends: refused before it touches
+    /// anything (a tick or an end past the run would integrate for as long as it says, a wall
+    /// duration past the run would overflow a deadline).
+    fn check(&self, msg: &ToPlayer) -> Result<(), PlayerError> {
+        let ticks = self.run_ticks();
+        let wall_s = self.player.config().sampling.end() / self.params.time_scale;
+        let too_long = |d: &std::time::Duration| d.as_secs_f64() > wall_s + 1.0;
+        let what = match msg {
+            ToPlayer::Tick { k } if *k >= ticks => format!("tick {k} of a run of {ticks} ticks"),
+            ToPlayer::Finish { ticks: t } if *t != ticks => format!("finish after {t} ticks in a run of {ticks}"),
+            ToPlayer::LinkFault { fault: LinkFault::Cut { lasting }, .. }
+            | ToPlayer::LinkFault { fault: LinkFault::Delay { lasting, .. }, .. }
+                if too_long(lasting) =>
+            {
+                format!("a link fault of {lasting:?}, longer than the run's {wall_s:.3} wall seconds")
+            }
+            ToPlayer::LinkFault { fault: LinkFault::Delay { hold, .. }, .. } if too_long(hold) => {
+                format!("a delay of {hold:?}, longer than the run's {wall_s:.3} wall seconds")
+            }
+            ToPlayer::PeerMoved { addr, .. } if addr.len() > MAX_ADDR => format!("a peer address of {} bytes", addr.len()),
+            _ => return Ok(()),
+        };
+        Err(PlayerError::BadControl { me: self.id, what })
+    }
+
     pub fn control(&mut self, msg: ToPlayer, now: Instant) -> Result<(), PlayerError> {
+        self.check(&msg)?;
         match msg {
             ToPlayer::Grant { until } => self.grant = self.grant.max(until),
             ToPlayer::Tick { k } => self.due.push_back(k),
@@ -153,7 +182,8 @@ impl NodeCore {
             ToPlayer::ResetLink { peer } => self.link(peer, LinkCmd::Reset),
             ToPlayer::LinkFault { peer, fault } => self.link(peer, LinkCmd::Fault(fault)),
             ToPlayer::PeerMoved { peer, addr } => self.link(peer, LinkCmd::Redirect(addr)),
-            other => tracing::warn!(?other, "unexpected control message"),
+            // A second Welcome or Challenge, or a refusal: nothing to do now (never echoed).
+            _ => tracing::warn!("unexpected control message ignored"),
         }
         self.advance(now)
     }

@@ -6,6 +6,8 @@
 
 #[cfg(test)]
 mod harness;
+#[cfg(test)]
+mod hostile;
 mod machine;
 mod register;
 mod serve;

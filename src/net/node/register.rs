@@ -113,7 +113,9 @@ pub(super) struct Built {
 pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, NodeError> {
     let id = args.id;
     let setup_err = |msg: String| NodeError::Setup { id, msg };
-    let sc = Scenario::from_str(&welcome.scenario, &welcome.source, &[]).map_err(|e| setup_err(e.to_string()))?;
+    // The scenario's errors quote the coordinator's text: only a short escaped prefix of them.
+    let sc = Scenario::from_str(&welcome.scenario, &crate::net::printable(&welcome.source, 200), &[])
+        .map_err(|e| setup_err(crate::net::printable(&e.to_string(), 500)))?;
     if sc.digest() != welcome.digest {
         return Err(setup_err("scenario text does not match its digest".into()));
     }
@@ -123,6 +125,7 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
     if id.index() >= sc.graph.players() {
         return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
+    crate::scenario::limits::time_scale("the Welcome's time-scale", welcome.params.time_scale).map_err(setup_err)?;
     let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
     let mut cfg = setup.player_config(id);
     if welcome.params.clock == ClockMode::Realtime {

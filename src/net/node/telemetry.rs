@@ -55,17 +55,18 @@ impl Telemetry {
 
     fn due(&self, k: u64) -> Option<Instant> {
         let (k0, at, period) = self.schedule?;
-        Some(at + period.mul_f64(k.saturating_sub(k0) as f64))
+        // The period comes from the coordinator's parameters: never trust it to fit a Duration.
+        let since = Duration::try_from_secs_f64(period.as_secs_f64() * k.saturating_sub(k0) as f64).ok()?;
+        at.checked_add(since)
     }
 
     /// Real time: tick k starts now; it was due on this player's own schedule, which starts at
     /// its first tick.
     pub(super) fn tick_started(&mut self, k: u64, now: Instant, wall_period: f64) {
         if self.schedule.is_none() {
-            self.schedule = Some((k, now, Duration::from_secs_f64(wall_period)));
+            self.schedule = Some((k, now, Duration::try_from_secs_f64(wall_period).unwrap_or_default()));
         }
-        let due = self.due(k).expect("the schedule was just set");
-        if self.work_done.is_some_and(|w| w > due) {
+        if self.due(k).is_some_and(|due| self.work_done.is_some_and(|w| w > due)) {
             self.overruns += 1;
         }
         self.current = Some((k, now));
