@@ -1,391 +1,16 @@
 //! The one binary: parse arguments, set up tracing, call the library.
 
-use std::path::PathBuf;
-
 use anyhow::Context;
-use clap::{Args, Parser, Subcommand};
-use qnash::app::{self, DesignChoice};
-use qnash::core::design::DesignInputs;
-use qnash::core::id::PlayerId;
-use qnash::net::coordinator::LinkReset;
-use qnash::net::launch::{CoordinatorOptions, NetOptions, ResumeOptions, RunOptions};
+use clap::Parser;
+use qnash::app;
+use qnash::net::launch::{CoordinatorOptions, ResumeOptions, RunOptions};
 use qnash::net::node::{self, NodeArgs};
-use qnash::net::proto::{ClockMode, RunParams};
+use qnash::net::proto::ClockMode;
 use qnash::net::timeouts;
 use qnash::sweep::SweepConfig;
 
-#[derive(Parser)]
-#[command(name = "qnash", version, about = "Distributed Nash equilibrium seeking under quantized communication")]
-struct Cli {
-    #[command(subcommand)]
-    cmd: Cmd,
-}
-
-#[derive(Args, Clone)]
-struct Common {
-    /// Scenario TOML; the embedded scenarios/paper-energy.toml when omitted.
-    scenario: Option<PathBuf>,
-    /// Override a scenario key, e.g. --set quantizer.levels=2 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
-}
-
-#[derive(Args, Clone)]
-struct Theory {
-    /// alpha/epsilon for the theory (default: twice the least admissible ratio).
-    #[arg(long)]
-    ratio: Option<f64>,
-    #[arg(long, default_value_t = 0.5)]
-    beta: f64,
-    #[arg(long, default_value_t = 0.5)]
-    a1: f64,
-    #[arg(long, default_value_t = 0.25)]
-    a2: f64,
-    /// rho_0 > 1 in Theorem 3's construction.
-    #[arg(long, default_value_t = std::f64::consts::E)]
-    rho0: f64,
-}
-
-impl NetFlags {
-    fn options(self, common: Common) -> NetOptions {
-        let mut params = RunParams::defaults(self.clock, self.time_scale);
-        params.telemetry_every = self.telemetry_every;
-        params.audit_every = self.audit_every;
-        params.batch = self.batch;
-        params.history = self.history;
-        params.refresh_after = self.refresh_after;
-        params.tag_bytes = self.auth_tag;
-        params.tag_every = self.tag_every;
-        NetOptions {
-            scenario: common.scenario,
-            overrides: common.set,
-            out: self.out,
-            params,
-            window: self.window,
-            max_lag: self.max_lag,
-            wait_bound: std::time::Duration::from_secs_f64(self.wait_bound),
-        }
-    }
-}
-
-/// `--auth-tag off` or a number of bytes (1 to 32).
-fn parse_tag(s: &str) -> Result<u8, String> {
-    match s {
-        "off" | "0" => Ok(0),
-        n => n.parse::<u8>().ok().filter(|b| (1..=32).contains(b)).ok_or_else(|| format!("{s}: expected off or 1..=32 bytes")),
-    }
-}
-
-impl Theory {
-    fn inputs(&self) -> anyhow::Result<DesignInputs> {
-        DesignInputs { ratio: self.ratio, beta: self.beta, a1: self.a1, a2: self.a2, rho0: self.rho0 }
-            .validate()
-            .map_err(anyhow::Error::msg)
-    }
-}
-
-#[derive(Args, Clone)]
-struct NetFlags {
-    /// lockstep: bit-exact and as fast as possible; realtime: ticks at k T / time-scale.
-    #[arg(long, value_enum, default_value = "lockstep")]
-    clock: ClockMode,
-    /// Real time runs this many times faster than simulated time.
-    #[arg(long, default_value_t = 1.0)]
-    time_scale: f64,
-    /// Output folder (default results/<name>/).
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Send each player's full state every M ticks (errors go every tick).
-    #[arg(long, default_value_t = 1)]
-    telemetry_every: u64,
-    /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
-    #[arg(long, default_value_t = 256)]
-    history: u32,
-    /// Real time: refresh every decoder at full precision after this many consecutive saturated
-    /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
-    #[arg(long, default_value_t = 3)]
-    refresh_after: u32,
-    /// Report copy digests for the audit at stream positions that are multiples of this.
-    #[arg(long, default_value_t = 4)]
-    audit_every: u64,
-    /// Send telemetry after at most this many ticks.
-    #[arg(long, default_value_t = 64)]
-    batch: u64,
-    /// Lockstep: grant ticks up to this many past the slowest player.
-    #[arg(long, default_value_t = 1024)]
-    window: u64,
-    /// Real time: stretch the clock while any player is more than K ticks behind (default: the
-    /// paper's fixed clock, never stretched).
-    #[arg(long, value_name = "K")]
-    max_lag: Option<u64>,
-    /// Stream integrity: bytes of truncated HMAC in each tag, or off (a trusted cluster).
-    #[arg(long, default_value = "4", value_parser = parse_tag)]
-    auth_tag: u8,
-    /// Stream positions between two tags (the detection delay in ticks).
-    #[arg(long, default_value_t = 64)]
-    tag_every: u32,
-    /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
-    /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
-    #[arg(long, default_value_t = 30.0, value_parser = parse_wait)]
-    wait_bound: f64,
-}
-
-fn parse_grace(s: &str) -> Result<f64, String> {
-    s.parse::<f64>()
-        .ok()
-        .filter(|v| v.is_finite() && *v >= 0.0 && *v <= 86400.0)
-        .ok_or_else(|| format!("{s}: expected seconds in [0, 86400]"))
-}
-
-fn parse_wait(s: &str) -> Result<f64, String> {
-    s.parse::<f64>()
-        .ok()
-        .filter(|v| v.is_finite() && *v > 0.0 && *v <= 86400.0)
-        .ok_or_else(|| format!("{s}: expected seconds in (0, 86400]"))
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-enum ChaosClock {
-    Lockstep,
-    Realtime,
-    Both,
-}
-
-#[derive(Subcommand)]
-enum BenchCmd {
-    /// One process of the TCP floor (started by `qnash bench net`).
-    #[command(hide = true)]
-    FloorNode { args: Vec<String> },
-    /// Wake-up lateness of tokio's sleep, the timerfd deadline and a bare clock_nanosleep loop.
-    Clock {
-        #[arg(long, default_value_t = 10.0)]
-        period_ms: f64,
-        #[arg(long, default_value_t = 400)]
-        ticks: u64,
-    },
-    /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
-    Net {
-        #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
-        players: Vec<usize>,
-        #[arg(long, default_value_t = 2000)]
-        ticks: u64,
-        /// realtime: find the highest time-scale at which the paper scenario holds its clock and
-        /// converges to 1e-4, next to its lockstep ticks/s.
-        #[arg(long, value_enum, default_value = "lockstep")]
-        clock: ClockMode,
-        /// Where the generated scenarios and run outputs go (default: a temporary folder).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        #[arg(long)]
-        json: bool,
-    },
-}
-
-fn parse_reset(s: &str) -> Result<LinkReset, String> {
-    let bad = || format!("{s}: expected TICK:PLAYER:PEER with player ids from 1");
-    let p: Vec<&str> = s.split(':').collect();
-    let id = |v: &str| v.parse::<u32>().ok().and_then(PlayerId::from_number).ok_or_else(bad);
-    match p.as_slice() {
-        [k, i, j] => Ok(LinkReset { at: k.parse().map_err(|_| bad())?, player: id(i)?, peer: id(j)? }),
-        _ => Err(bad()),
-    }
-}
-
-#[derive(Subcommand)]
-enum Cmd {
-    /// Launch the coordinator and N player processes on 127.0.0.1 and run the scenario over TCP.
-    Run {
-        #[command(flatten)]
-        common: Common,
-        #[command(flatten)]
-        net: NetFlags,
-        /// Test hook: at tick K player I closes its link to J (repeatable), e.g. 100:1:2.
-        #[arg(long = "reset-link", value_name = "K:I:J", value_parser = parse_reset)]
-        reset_link: Vec<LinkReset>,
-        /// No progress bar or table.
-        #[arg(long)]
-        quiet: bool,
-        /// Run each player in its own network namespace (needs root, ip, nft); os-partition
-        /// faults turn this on.
-        #[arg(long)]
-        netns: bool,
-        /// Players write an on-disk checkpoint every tick and a killed player restores x^i from
-        /// it (exact) instead of from its neighbours' copies (off by the quantization error).
-        #[arg(long)]
-        checkpoint: bool,
-    },
-    /// One player process (started by `qnash run`, srun, or by hand).
-    Player {
-        /// 1-based player id; defaults to SLURM_PROCID (rank 0 is the coordinator).
-        #[arg(long)]
-        id: Option<u32>,
-        /// Coordinator address host:port.
-        #[arg(long, conflicts_with = "coordinator_file")]
-        coordinator: Option<String>,
-        /// A file the coordinator writes its address to (waited for).
-        #[arg(long)]
-        coordinator_file: Option<PathBuf>,
-        /// Where to accept neighbour links.
-        #[arg(long, default_value = "127.0.0.1:0")]
-        listen: String,
-        /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET).
-        #[arg(long)]
-        secret_file: Option<PathBuf>,
-        /// Log here instead of stderr.
-        #[arg(long)]
-        log_file: Option<PathBuf>,
-        /// Checkpoint folder (see `qnash run --checkpoint`).
-        #[arg(long)]
-        checkpoint: Option<PathBuf>,
-        /// Seconds to keep the state and wait for a coordinator at the same address after the
-        /// control connection drops (0: end at once).
-        #[arg(long, default_value_t = 30.0, value_parser = parse_grace)]
-        coordinator_grace: f64,
-    },
-    /// Benchmarks.
-    Bench {
-        #[command(subcommand)]
-        which: BenchCmd,
-    },
-    /// The coordinator alone, for players launched elsewhere.
-    Coordinator {
-        #[command(flatten)]
-        common: Common,
-        #[command(flatten)]
-        net: NetFlags,
-        #[arg(long, default_value = "127.0.0.1:0")]
-        listen: String,
-        /// Write the bound address here for `qnash player --coordinator-file`.
-        #[arg(long)]
-        addr_file: Option<PathBuf>,
-        #[arg(long)]
-        secret_file: Option<PathBuf>,
-        /// Go on with the run in DIR whose coordinator died, from DIR/record, at the address it
-        /// had (the scenario and flags come from the record).
-        #[arg(long, value_name = "DIR")]
-        resume: Option<PathBuf>,
-        /// Print nothing but errors.
-        #[arg(long)]
-        quiet: bool,
-        /// The players keep checkpoints (as under `qnash run --checkpoint`).
-        #[arg(long)]
-        checkpoint_players: bool,
-        /// The launcher's socket, when `qnash run` started this coordinator as its child.
-        #[arg(long, hide = true)]
-        launcher_fd: Option<i32>,
-    },
-    /// A seeded campaign of random overlapping fault schedules, each run over the network and
-    /// checked: ends within a bound, no panic, nothing lost or duplicated, every copy agrees or
-    /// was repaired, every fault recovered, lockstep bit-identical to the fault-free run where no
-    /// state was lost. Prints the command that reproduces each failure.
-    Chaos {
-        #[command(flatten)]
-        common: Common,
-        #[arg(long, default_value_t = 20)]
-        schedules: u64,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, value_enum, default_value = "both")]
-        clock: ChaosClock,
-        /// Real-time runs go this many times faster than simulated time.
-        #[arg(long, default_value_t = 10.0)]
-        time_scale: f64,
-        /// Seconds after which a run that has not ended fails and is killed.
-        #[arg(long, default_value_t = 120.0)]
-        bound: f64,
-        #[arg(long, default_value = "results/chaos")]
-        out: PathBuf,
-    },
-    /// Deterministic in-process run of N sans-IO players.
-    Sim {
-        #[command(flatten)]
-        common: Common,
-        /// Output folder (default results/<name>/).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Also run sampled-f64 and continuous, for Fig. 4.
-        #[arg(long)]
-        compare: bool,
-        /// Use the scenario's parameters or the theory design.
-        #[arg(long, value_enum, default_value = "scenario")]
-        design: DesignChoice,
-        #[command(flatten)]
-        theory: Theory,
-        /// Apply every frame one tick late, at (k+1)T, as in real time under load.
-        #[arg(long)]
-        one_tick_late: bool,
-    },
-    /// Theory of Section 3 and Theorems 1-3 for the scenario.
-    Design {
-        #[command(flatten)]
-        common: Common,
-        #[arg(long)]
-        json: bool,
-        #[command(flatten)]
-        theory: Theory,
-    },
-    /// The Nash equilibrium, computed centrally.
-    Ne {
-        #[command(flatten)]
-        common: Common,
-        #[arg(long)]
-        json: bool,
-    },
-    /// The fewest payload bits per edge to reach and keep an accuracy: searches alpha, epsilon,
-    /// T, L, s0, gamma and L0, and checks the choice for robustness.
-    Tune {
-        #[command(flatten)]
-        common: Common,
-        /// error/error(0) to reach and keep to the end of the run.
-        #[arg(long, default_value_t = 1e-6)]
-        target: f64,
-        /// Simulations in all: the search, the robustness checks and the L0 scan.
-        #[arg(long, default_value_t = qnash::tune::DEFAULT_BUDGET)]
-        budget: usize,
-        /// Output folder (default results/<name>/tune/).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Seeds of the redrawn initial estimates: SEED, SEED + 1, SEED + 2.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Drop the one-tick-late requirement (search and checks): cheaper where delay-tolerant
-        /// consensus is the bottleneck, at the price of that robustness.
-        #[arg(long)]
-        no_late_check: bool,
-    },
-    /// Least bandwidth per convergence rate (Fig. 5).
-    Sweep {
-        #[command(flatten)]
-        common: Common,
-        /// Comma-separated gamma values.
-        #[arg(long, value_delimiter = ',', required = true)]
-        gamma: Vec<f64>,
-        /// Candidate periods T.
-        #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0")]
-        periods: Vec<f64>,
-        #[arg(long, default_value_t = 6)]
-        max_levels: u32,
-        /// Final error every accepted run must reach.
-        #[arg(long, default_value_t = 1e-4)]
-        tol: f64,
-        #[arg(long, default_value_t = 400.0)]
-        max_duration: f64,
-        /// Accept fitted rates down to (1 - slack) gamma.
-        #[arg(long, default_value_t = 0.02)]
-        rate_slack: f64,
-        /// Keep the scenario's alpha and epsilon instead of scaling them with gamma.
-        #[arg(long)]
-        fixed_gains: bool,
-        #[arg(long)]
-        threads: Option<usize>,
-        #[arg(long)]
-        out: Option<PathBuf>,
-        #[command(flatten)]
-        theory: Theory,
-    },
-}
+mod cli;
+use cli::*;
 
 fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
@@ -421,7 +46,7 @@ fn main() -> anyhow::Result<()> {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
             runtime()?.block_on(app::run(opts)).context("qnash run")?;
         }
-        Cmd::Player { id, coordinator, coordinator_file, listen, secret_file, log_file: _, checkpoint, coordinator_grace } => {
+        Cmd::Player { id, coordinator, coordinator_file, listen, advertise, secret_file, log_file: _, checkpoint, coordinator_grace } => {
             let id = node::resolve_id(id).map_err(anyhow::Error::msg)?;
             let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
             let rt = player_runtime()?;
@@ -431,6 +56,7 @@ fn main() -> anyhow::Result<()> {
                 id,
                 coordinator,
                 listen,
+                advertise,
                 secret,
                 connect_timeout: timeouts::COORDINATOR_CONNECT,
                 checkpoint,
@@ -445,7 +71,6 @@ fn main() -> anyhow::Result<()> {
             qnash::bench::floor::node(&qnash::bench::floor::FloorNode::parse(&args).map_err(anyhow::Error::msg)?)?;
         }
         Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
-            anyhow::ensure!(period_ms > 0.0 && period_ms.is_finite(), "--period-ms must be > 0");
             let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
             for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
                 println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
@@ -462,6 +87,7 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json, .. } } => {
             let dir = qnash::bench::bench_dir(out)?;
+            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
             let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);

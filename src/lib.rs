@@ -10,12 +10,14 @@
 //!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`], [`core::rng`] (seeded SplitMix64).
 //! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out;
 //!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).
-//! - [`scenario`]: TOML loading, `--set` overrides and validation, the fault schedule
-//!   ([`scenario::faults`]), and [`scenario::Setup`], what every run builds from a scenario.
+//! - [`scenario`]: TOML loading, `--set` overrides and validation, the limits on hostile input
+//!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), and [`scenario::Setup`],
+//!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
 //! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
 //!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
-//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec.
+//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
+//!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
 //!   ([`report::network`]), CSVs and plots.
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and

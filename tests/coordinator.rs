@@ -39,7 +39,7 @@ fn a_coordinator_killed_in_real_time_resumes_with_players_and_kills_around_it() 
 #[test]
 fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
     let d = tmpdir("coord-manual");
-    let secret = write(&d, "secret", "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n");
+    let secret = secret_file(&d);
     let addr = d.join("addr");
     let out = d.join("out");
     let mut coord = qnash()

@@ -145,7 +145,7 @@ extern "C" {
 #[test]
 fn a_player_that_never_comes_back_ends_a_manual_run_within_its_bound() {
     let d = tmpdir("kills-manual");
-    let secret = write(&d, "secret", "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n");
+    let secret = secret_file(&d);
     let addr = d.join("addr");
     let coord = qnash()
         .args(["coordinator", "--listen", "127.0.0.1:0", "--wait-bound", "2", "--set", "run.duration=20000"])

@@ -47,8 +47,8 @@ fn lockstep_run_equals_the_simulation_bit_for_bit() {
     for f in ["bitrate.png", "bitrate.svg", "fig3_estimates.png", "fig4_error.png", "edges.csv", "logs/player-1.log"] {
         assert!(d.join("run").join(f).exists(), "missing {f}");
     }
-    let mode = std::fs::metadata(d.join("run/.secret")).unwrap();
-    assert_eq!(std::os::unix::fs::PermissionsExt::mode(&mode.permissions()) & 0o777, 0o600);
+    // The run's secret does not travel with its results.
+    assert!(!d.join("run/.secret").exists(), "the secret stayed in the results folder");
 }
 
 #[test]

@@ -10,10 +10,12 @@
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
-//! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision.
+//! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision;
+//! - [`fdlimit`]: the file descriptors a run needs, and the soft RLIMIT_NOFILE raised to them.
 
 pub mod audit;
 pub mod coordinator;
+pub mod fdlimit;
 pub mod garbage;
 pub mod launch;
 pub mod link;
@@ -43,17 +45,40 @@ pub fn random_bytes<const N: usize>() -> [u8; N] {
     out
 }
 
+/// The shortest run secret accepted: a MAC key of fewer bytes is guessable.
+pub const MIN_SECRET_BYTES: usize = 16;
+
 /// The run secret: from QNASH_SECRET_FILE (or `file`), else QNASH_SECRET as hex. Never argv.
+/// A secret shorter than [`MIN_SECRET_BYTES`], or a file that others may read, is refused with
+/// how to fix it.
 pub fn load_secret(file: Option<&Path>) -> Result<Vec<u8>, String> {
     let from_env = std::env::var_os("QNASH_SECRET_FILE").map(std::path::PathBuf::from);
-    if let Some(p) = file.map(Path::to_path_buf).or(from_env) {
+    let (secret, source) = if let Some(p) = file.map(Path::to_path_buf).or(from_env) {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&p).map_err(|e| format!("secret file {}: {e}", p.display()))?.permissions().mode();
+        if mode & 0o077 != 0 {
+            return Err(format!(
+                "secret file {} has mode {:o}: others may read it; make it private with chmod 600 {}",
+                p.display(),
+                mode & 0o777,
+                p.display()
+            ));
+        }
         let text = std::fs::read_to_string(&p).map_err(|e| format!("secret file {}: {e}", p.display()))?;
-        return hex_decode(text.trim()).ok_or_else(|| format!("secret file {}: not hex", p.display()));
+        (hex_decode(text.trim()).ok_or_else(|| format!("secret file {}: not hex", p.display()))?, format!("secret file {}", p.display()))
+    } else if let Ok(hex) = std::env::var("QNASH_SECRET") {
+        (hex_decode(hex.trim()).ok_or_else(|| "QNASH_SECRET: not hex".to_string())?, "QNASH_SECRET".to_string())
+    } else {
+        return Err("no run secret: set QNASH_SECRET_FILE (a file with the hex secret, mode 0600) or QNASH_SECRET".into());
+    };
+    if secret.len() < MIN_SECRET_BYTES {
+        return Err(format!(
+            "{source}: a secret of {} bytes is too short; use at least {MIN_SECRET_BYTES} random bytes, e.g. \
+             head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \\n'",
+            secret.len()
+        ));
     }
-    if let Ok(hex) = std::env::var("QNASH_SECRET") {
-        return hex_decode(hex.trim()).ok_or_else(|| "QNASH_SECRET: not hex".to_string());
-    }
-    Err("no run secret: set QNASH_SECRET_FILE (a file with the hex secret, mode 0600) or QNASH_SECRET".into())
+    Ok(secret)
 }
 
 pub fn hex(bytes: &[u8]) -> String {

@@ -53,3 +53,10 @@ pub fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     std::fs::write(&p, text).unwrap();
     p
 }
+
+/// A run secret file as qnash accepts it: 32 bytes of hex, mode 0600.
+pub fn secret_file(dir: &Path) -> PathBuf {
+    let p = write(dir, "secret", "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n");
+    std::fs::set_permissions(&p, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    p
+}

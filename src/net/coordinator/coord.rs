@@ -19,9 +19,9 @@ use super::watch::Heard;
 use super::{CoordError, CoordinatorConfig};
 use crate::core::id::PlayerId;
 use crate::net::audit::{Checked, Outcome};
-use crate::net::proto::{PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
-use crate::net::timeouts;
+use crate::net::proto::{PeerInfo, Recovery, Refusal, ToCoordinator, ToPlayer, Welcome};
 use crate::net::transport::TransportError;
+use crate::net::{printable, timeouts};
 use crate::player::StreamState;
 use crate::scenario::faults::Fault;
 use crate::scenario::Scenario;
@@ -239,13 +239,10 @@ impl<'a> Coord<'a> {
             if nonces[r.id.index()].is_some() {
                 self.refused.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(id = %r.id, "second registration for the same id refused");
-                let _ = r
-                    .writer
-                    .send_sealed(&mut r.sealer, &ToPlayer::Refused { reason: format!("player {} is already registered", r.id) })
-                    .await;
+                let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { code: Refusal::Registered }).await;
                 continue;
             }
-            tracing::info!(id = %r.id, listen = %r.reg.listen, pid = r.reg.pid, "player registered");
+            tracing::info!(id = %r.id, listen = %printable(&r.reg.listen, 64), pid = r.reg.pid, "player registered");
             nonces[r.id.index()] = Some(());
             self.attach(r);
         }
@@ -315,9 +312,18 @@ impl<'a> Coord<'a> {
                 }
             }
             ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state).await?,
-            ToCoordinator::Final(f) => self.telemetry.final_report(id, *f),
-            ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason }),
-            ToCoordinator::Alive { seq, done, waiting_on } => self.heard.alive(id, seq, done, waiting_on),
+            ToCoordinator::Final(f) => self
+                .telemetry
+                .final_report(id, *f)
+                .map_err(|reason| CoordError::PlayerFailed { id, reason: format!("bad final report: {reason}") })?,
+            ToCoordinator::Failed { reason } => return Err(CoordError::PlayerFailed { id, reason: printable(&reason, 300) }),
+            ToCoordinator::Alive { seq, done, mut waiting_on } => {
+                // Only its neighbours can hold it up; anything else is not worth a log line.
+                let g = &self.sc().graph;
+                waiting_on.retain(|j| g.neighbors(id.index()).iter().any(|&(k, _)| k == j.index()));
+                waiting_on.truncate(g.degree(id.index()));
+                self.heard.alive(id, seq, done, waiting_on)
+            }
             ToCoordinator::CopyReset { owner, from } => self.telemetry.auditor.forget_copies(id, owner, from),
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }

@@ -10,6 +10,8 @@ mod clock;
 mod coord;
 mod ending;
 mod faults;
+#[cfg(test)]
+mod hostile;
 mod intake;
 pub mod record;
 mod recovery;
@@ -35,7 +37,7 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use self::coord::Coord;
-use self::intake::{accept_registrations, Registered};
+use self::intake::{accept_registrations, Registered, RunShape};
 use self::roster::Roster;
 use self::telemetry::Telemetry;
 use super::audit::Agreement;
@@ -202,14 +204,15 @@ impl Coordinator {
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
         let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let acceptor = tokio::spawn(accept_registrations(self.listener, graph.players(), secret, reg_tx, refused.clone()));
+        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim() };
+        let acceptor = tokio::spawn(accept_registrations(self.listener, shape, secret, reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();
         let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };
         bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
         let channels = coord::Channels { inbox, in_tx, reg_rx, abort };
-        let mut c =
-            Coord::new(&cfg, Roster::new(graph.players()), Telemetry::new(graph, sampling.ticks), channels, started, bar, refused.clone());
+        let telemetry = Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim());
+        let mut c = Coord::new(&cfg, Roster::new(graph.players()), telemetry, channels, started, bar, refused.clone());
         let driven = match (own_addr, resume) {
             (Ok(addr), None) => c.drive(&addr).await,
             (Ok(_), Some((h, entries))) => c.drive_resumed(h, entries).await,

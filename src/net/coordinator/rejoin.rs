@@ -13,7 +13,7 @@ use super::roster::{self, Phase, Rejoin, Source};
 use super::CoordError;
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
-use crate::net::proto::{self, ClockMode, ToPlayer};
+use crate::net::proto::{self, ClockMode, Refusal, ToPlayer};
 use crate::net::timeouts;
 use crate::player::StreamState;
 
@@ -26,8 +26,7 @@ impl Coord<'_> {
         if !self.roster.may_rejoin(r.id) {
             self.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(id = %r.id, "registration for a player that is not down refused");
-            let _ =
-                r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { reason: format!("player {} is already registered", r.id) }).await;
+            let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { code: Refusal::Registered }).await;
             return Ok(());
         }
         // Its new process may register before its old connection is seen closing.
@@ -41,7 +40,10 @@ impl Coord<'_> {
 
     /// A holder's answer for a stream some rejoin asked for.
     pub(super) async fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState) -> Result<(), CoordError> {
-        if stream.index() >= self.sc().graph.players() || state.xhat.len() != self.sc().game.dim() {
+        // A position past any the run reaches would win the "furthest along" choice and end the
+        // rejoin in the restarted player's refusal.
+        let max_position = self.cfg.setup.sampling().max_position();
+        if stream.index() >= self.sc().graph.players() || state.xhat.len() != self.sc().game.dim() || state.next_k > max_position {
             tracing::warn!(%from, %stream, "state share that fits no stream of this run ignored");
             return Ok(());
         }

@@ -16,7 +16,7 @@ use super::roster::{self, Phase};
 use super::watch::Progress;
 use super::CoordError;
 use crate::core::id::PlayerId;
-use crate::net::proto::{ClockMode, Continuing, ToPlayer};
+use crate::net::proto::{ClockMode, Continuing, Refusal, ToPlayer};
 use crate::scenario::faults::Fault;
 
 impl Coord<'_> {
@@ -27,8 +27,7 @@ impl Coord<'_> {
         if !self.roster.may_continue(id, r.reg.incarnation) {
             self.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(%id, "continuing registration from a process this coordinator does not know: refused");
-            let reason = format!("player {id} cannot continue: not the process the coordinator knows, or not down");
-            let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { reason }).await;
+            let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { code: Refusal::NotContinuing }).await;
             return Ok(());
         }
         let was_resuming = matches!(self.roster.slot(id).phase, Phase::Resuming);

@@ -34,6 +34,8 @@ fn write_addr(f: &Path, addr: &str) -> Result<(), LaunchError> {
 /// `qnash coordinator`. It prints its address and, with `addr_file`, writes it there.
 pub async fn coordinate(o: CoordinatorOptions) -> Result<Launched, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    let players = setup.scenario.graph.players();
+    crate::net::fdlimit::ensure(crate::net::fdlimit::coordinator_need(players), &format!("a coordinator of {players} players"))?;
     let secret = crate::net::load_secret(o.secret_file.as_deref()).map_err(LaunchError::Usage)?;
     let coord = Coordinator::bind(&o.listen).await.map_err(io(format!("bind {}", o.listen)))?;
     let addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();

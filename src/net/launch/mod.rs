@@ -46,6 +46,8 @@ pub enum LaunchError {
     Interrupted(&'static str),
     #[error("{0}")]
     Usage(String),
+    #[error(transparent)]
+    Fds(#[from] super::fdlimit::FdLimitError),
     #[error("{0}")]
     Incomplete(Box<Incomplete>),
     #[error(transparent)]
@@ -145,9 +147,7 @@ pub struct Launched {
 impl NetOptions {
     /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
     fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
-        if !(self.params.time_scale.is_finite() && self.params.time_scale > 0.0) {
-            return Err(LaunchError::Usage(format!("--time-scale must be > 0, got {}", self.params.time_scale)));
-        }
+        crate::scenario::limits::time_scale("--time-scale", self.params.time_scale).map_err(LaunchError::Usage)?;
         // A file with auto keys is tuned first; players get the tuned text (issue 12).
         let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {
@@ -222,11 +222,29 @@ impl Ran {
     }
 }
 
+/// Raises the soft RLIMIT_NOFILE to what the launcher and every player of `g` need (players
+/// inherit it), or refuses the run before anything starts.
+fn fd_budget(g: &crate::core::graph::Graph) -> Result<(), LaunchError> {
+    use super::fdlimit::{coordinator_need, ensure, player_need};
+    let degree = (0..g.players()).map(|i| g.degree(i)).max().unwrap_or(0);
+    let need = coordinator_need(g.players()).max(player_need(degree));
+    Ok(ensure(need, &format!("{} players, degree up to {degree}", g.players()))?)
+}
+
 pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    fd_budget(&setup.scenario.graph)?;
+    let secret_file = out.join(".secret");
+    let ran = launch(o, setup, out, secret_file.clone()).await;
+    // The secret is this run's alone: nothing after it needs the file, and it must not travel
+    // with the results.
+    let _ = std::fs::remove_file(&secret_file);
+    ran
+}
+
+async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf) -> Result<Ran, LaunchError> {
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("create {}", logs.display())))?;
-    let secret_file = out.join(".secret");
     let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
     let launched = tokio::time::Instant::now();
     let netns = namespaces(&o, &setup.scenario)?;

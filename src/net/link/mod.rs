@@ -221,7 +221,7 @@ impl<H: Host + 'static> Link<H> {
             // Told again where the peer already is (a resumed coordinator's reminder): nothing.
             LinkCmd::Redirect(addr) if addr == self.spec.peer_addr => false,
             LinkCmd::Redirect(addr) => {
-                tracing::info!(peer = %self.spec.peer, %addr, "peer moved");
+                tracing::info!(peer = %self.spec.peer, addr = %crate::net::printable(&addr, 64), "peer moved");
                 self.spec.peer_addr = addr;
                 self.recv_next = self.host.borrow_mut().peer_restarted(self.slot);
                 // The peer restarted: a dialer's connection is dead to it; an acceptor waits

@@ -7,6 +7,8 @@
 mod control;
 #[cfg(test)]
 mod harness;
+#[cfg(test)]
+mod hostile;
 mod machine;
 mod register;
 mod serve;
@@ -44,12 +46,18 @@ pub enum NodeError {
     Setup { id: PlayerId, msg: String },
     #[error("player {id}: control connection: {source}")]
     Control { id: PlayerId, source: TransportError },
+    /// The coordinator's port had no room for one more connection waiting to authenticate (a
+    /// flood holds it): worth trying again.
+    #[error("player {id}: the coordinator's port is busy: {code}")]
+    Busy { id: PlayerId, code: super::proto::Refusal },
 }
 
 pub struct NodeArgs {
     pub id: PlayerId,
     pub coordinator: String,
     pub listen: String,
+    /// The address neighbours dial, if not the bound one.
+    pub advertise: Option<String>,
     pub secret: Vec<u8>,
     /// How long to keep trying the coordinator (it may start after us under Slurm).
     pub connect_timeout: Duration,
@@ -74,7 +82,14 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let id = args.id;
     let setup = |msg: String| NodeError::Setup { id, msg };
     let listener = Listener::bind(&args.listen).await.map_err(|e| setup(format!("bind {}: {e}", args.listen)))?;
-    let listen = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
+    let bound = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
+    let listen = match &args.advertise {
+        Some(a) if a.len() > machine::MAX_ADDR => {
+            return Err(setup(format!("--advertise of {} bytes: at most {}", a.len(), machine::MAX_ADDR)))
+        }
+        Some(a) => a.clone(),
+        None => bound,
+    };
     let incarnation = u64::from_le_bytes(super::random_bytes());
     let reg_args = Rc::new(RegArgs {
         id,
@@ -87,6 +102,9 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let reg = first_registration(&reg_args, args.connect_timeout, args.coordinator_grace).await?;
     let Reply::Welcome(welcome) = reg.reply else { return Err(setup("the coordinator resumed a player it never welcomed".into())) };
     let built = register::build_player(&args, &welcome)?;
+    let degree = built.player.config().neighbors.len();
+    super::fdlimit::ensure(super::fdlimit::player_need(degree), &format!("a player with {degree} links"))
+        .map_err(|e| setup(e.to_string()))?;
     tracing::info!(%id, listen, incarnation, digest = %welcome.digest, "registered");
     let wire = Wire::new(built.player.config().codec.clone(), welcome.params.tag_bytes as usize);
     let specs = link_specs(&args, &welcome, &built.player, &wire, built.starts)?;
@@ -129,7 +147,9 @@ async fn first_registration(a: &RegArgs, connect: Duration, grace: Duration) -> 
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         match register::register(a, None, left).await {
-            Err(e @ NodeError::Control { .. }) if !grace.is_zero() && Instant::now() + RETRY_REGISTER < deadline => {
+            Err(e @ (NodeError::Control { .. } | NodeError::Busy { .. }))
+                if !grace.is_zero() && Instant::now() + RETRY_REGISTER < deadline =>
+            {
                 tracing::warn!("{e}: registering again");
                 tokio::time::sleep(RETRY_REGISTER).await;
             }

@@ -11,10 +11,11 @@ use super::{NodeArgs, NodeError};
 use crate::core::id::PlayerId;
 use crate::net::link::LinkStart;
 use crate::net::proto::{
-    self, Checkpoint, ClockMode, Continuing, ControlKeys, Opener, Registration, Sealer, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
+    self, Checkpoint, ClockMode, Continuing, ControlKeys, Opener, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, Welcome,
+    PROTOCOL_VERSION,
 };
 use crate::net::transport::{self, Reader, Writer};
-use crate::net::{printable, random_bytes, timeouts};
+use crate::net::{random_bytes, timeouts};
 use crate::player::{Player, Rebuild};
 use crate::scenario::{Mode, Scenario, Setup};
 
@@ -103,7 +104,8 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
         ToPlayer::Challenge { version, .. } => {
             return Err(setup(format!("coordinator speaks protocol {version}, this player {PROTOCOL_VERSION}")))
         }
-        _ => return Err(setup("expected a Challenge from the coordinator".into())),
+        ToPlayer::Refused { code } => return Err(refused(id, code)),
+        _ => return Err(setup("expected the coordinator's Challenge, got another message".into())),
     };
     // A restarted player's checkpoint is a source of its own stream when no copy survives.
     let checkpoint = a.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).map(|c| c.own);
@@ -121,21 +123,28 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
     let mac = proto::mac(&a.secret, "register", &[&nonce_c, &body]);
     cw.send(&ToCoordinator::Register { reg: Box::new(reg), mac }).await.map_err(ctl_err)?;
     let (sealer, mut opener) = ControlKeys::derive(&a.secret, &[&nonce_c[..], &body].concat()).player();
+    // The Welcome carries the scenario text and a rejoin's streams.
+    cr.expect(proto::caps::AUTHENTICATED);
     let answer = cr.recv_timeout_body(timeouts::CHALLENGE).await.map_err(ctl_err)?;
     let reply = match opener.open::<ToPlayer>(&answer) {
         Ok(ToPlayer::Welcome(w)) => Reply::Welcome(w),
         Ok(ToPlayer::Resumed { have }) => Reply::Resumed { have },
-        Ok(ToPlayer::Refused { reason }) => return Err(setup(format!("coordinator refused registration: {}", printable(&reason, 200)))),
+        Ok(ToPlayer::Refused { code }) => return Err(refused(id, code)),
         Ok(_) => return Err(setup("expected a Welcome from the coordinator".into())),
         // Only a refusal comes unsealed (the coordinator did not accept our MAC).
         Err(_) => match proto::decode::<ToPlayer>(&answer) {
-            Ok(ToPlayer::Refused { reason }) => {
-                return Err(setup(format!("coordinator refused registration (unauthenticated): {}", printable(&reason, 200))))
-            }
+            Ok(ToPlayer::Refused { code }) => return Err(refused(id, code)),
             _ => return Err(setup("the coordinator's answer failed authentication".into())),
         },
     };
     Ok(Registered { reader: cr, writer: cw, sealer, opener, reply })
+}
+
+fn refused(id: PlayerId, code: Refusal) -> NodeError {
+    match code {
+        Refusal::Busy => NodeError::Busy { id, code },
+        _ => NodeError::Setup { id, msg: format!("coordinator refused registration: {code}") },
+    }
 }
 
 /// The player and where each of its links' streams stand.
@@ -148,7 +157,9 @@ pub(super) struct Built {
 pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, NodeError> {
     let id = args.id;
     let setup_err = |msg: String| NodeError::Setup { id, msg };
-    let sc = Scenario::from_str(&welcome.scenario, &welcome.source, &[]).map_err(|e| setup_err(e.to_string()))?;
+    // The scenario's errors quote the coordinator's text: only a short escaped prefix of them.
+    let sc = Scenario::from_str(&welcome.scenario, &crate::net::printable(&welcome.source, 200), &[])
+        .map_err(|e| setup_err(crate::net::printable(&e.to_string(), 500)))?;
     if sc.digest() != welcome.digest {
         return Err(setup_err("scenario text does not match its digest".into()));
     }
@@ -158,6 +169,7 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
     if id.index() >= sc.graph.players() {
         return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
+    crate::scenario::limits::time_scale("the Welcome's time-scale", welcome.params.time_scale).map_err(setup_err)?;
     let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
     let mut cfg = setup.player_config(id);
     if welcome.params.clock == ClockMode::Realtime {

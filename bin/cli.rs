@@ -1,0 +1,394 @@
+//! The command line: every subcommand and flag, with the range checks done where a value is
+//! parsed. `qnash.rs` dispatches.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use qnash::app::DesignChoice;
+use qnash::core::design::DesignInputs;
+use qnash::core::id::PlayerId;
+use qnash::net::coordinator::LinkReset;
+use qnash::net::launch::NetOptions;
+use qnash::net::proto::{ClockMode, RunParams};
+use qnash::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS, TIME_SCALE};
+
+#[derive(Parser)]
+#[command(name = "qnash", version, about = "Distributed Nash equilibrium seeking under quantized communication")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+#[derive(Args, Clone)]
+pub struct Common {
+    /// Scenario TOML; the embedded scenarios/paper-energy.toml when omitted.
+    pub scenario: Option<PathBuf>,
+    /// Override a scenario key, e.g. --set quantizer.levels=2 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+#[derive(Args, Clone)]
+pub struct Theory {
+    /// alpha/epsilon for the theory (default: twice the least admissible ratio).
+    #[arg(long)]
+    pub ratio: Option<f64>,
+    #[arg(long, default_value_t = 0.5)]
+    pub beta: f64,
+    #[arg(long, default_value_t = 0.5)]
+    a1: f64,
+    #[arg(long, default_value_t = 0.25)]
+    a2: f64,
+    /// rho_0 > 1 in Theorem 3's construction.
+    #[arg(long, default_value_t = std::f64::consts::E)]
+    rho0: f64,
+}
+
+impl NetFlags {
+    pub fn options(self, common: Common) -> NetOptions {
+        let mut params = RunParams::defaults(self.clock, self.time_scale);
+        params.telemetry_every = self.telemetry_every;
+        params.audit_every = self.audit_every;
+        params.batch = self.batch;
+        params.history = self.history;
+        params.refresh_after = self.refresh_after;
+        params.tag_bytes = self.auth_tag;
+        params.tag_every = self.tag_every;
+        NetOptions {
+            scenario: common.scenario,
+            overrides: common.set,
+            out: self.out,
+            params,
+            window: self.window,
+            max_lag: self.max_lag,
+            wait_bound: std::time::Duration::from_secs_f64(self.wait_bound),
+        }
+    }
+}
+
+/// `--auth-tag off` or a number of bytes (1 to 32).
+pub fn parse_tag(s: &str) -> Result<u8, String> {
+    match s {
+        "off" | "0" => Ok(0),
+        n => n.parse::<u8>().ok().filter(|b| (1..=32).contains(b)).ok_or_else(|| format!("{s}: expected off or 1..=32 bytes")),
+    }
+}
+
+impl Theory {
+    pub fn inputs(&self) -> anyhow::Result<DesignInputs> {
+        DesignInputs { ratio: self.ratio, beta: self.beta, a1: self.a1, a2: self.a2, rho0: self.rho0 }
+            .validate()
+            .map_err(anyhow::Error::msg)
+    }
+}
+
+#[derive(Args, Clone)]
+pub struct NetFlags {
+    /// lockstep: bit-exact and as fast as possible; realtime: ticks at k T / time-scale.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: ClockMode,
+    /// Real time runs this many times faster than simulated time.
+    #[arg(long, default_value_t = 1.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
+    pub time_scale: f64,
+    /// Output folder (default results/<name>/).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Send each player's full state every M ticks (errors go every tick).
+    #[arg(long, default_value_t = 1)]
+    pub telemetry_every: u64,
+    /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
+    #[arg(long, default_value_t = 256)]
+    pub history: u32,
+    /// Real time: refresh every decoder at full precision after this many consecutive saturated
+    /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
+    #[arg(long, default_value_t = 3)]
+    pub refresh_after: u32,
+    /// Report copy digests for the audit at stream positions that are multiples of this.
+    #[arg(long, default_value_t = 4)]
+    pub audit_every: u64,
+    /// Send telemetry after at most this many ticks.
+    #[arg(long, default_value_t = 64)]
+    pub batch: u64,
+    /// Lockstep: grant ticks up to this many past the slowest player.
+    #[arg(long, default_value_t = 1024)]
+    pub window: u64,
+    /// Real time: stretch the clock while any player is more than K ticks behind (default: the
+    /// paper's fixed clock, never stretched).
+    #[arg(long, value_name = "K")]
+    pub max_lag: Option<u64>,
+    /// Stream integrity: bytes of truncated HMAC in each tag, or off (a trusted cluster).
+    #[arg(long, default_value = "4", value_parser = parse_tag)]
+    pub auth_tag: u8,
+    /// Stream positions between two tags (the detection delay in ticks).
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
+    pub tag_every: u32,
+    /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
+    /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
+    #[arg(long, default_value_t = 30.0, value_parser = parse_wait)]
+    pub wait_bound: f64,
+}
+
+/// A finite number in [lo, hi], checked where it is parsed: durations, scales and fractions
+/// never reach a conversion or an allocation unchecked.
+pub fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |s: &str| {
+        s.parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite() && (lo..=hi).contains(v))
+            .ok_or_else(|| format!("{s}: expected a number in [{lo}, {hi}]"))
+    }
+}
+
+pub fn parse_wait(s: &str) -> Result<f64, String> {
+    s.parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite() && *v > 0.0 && *v <= 86400.0)
+        .ok_or_else(|| format!("{s}: expected seconds in (0, 86400]"))
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ChaosClock {
+    Lockstep,
+    Realtime,
+    Both,
+}
+
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// One process of the TCP floor (started by `qnash bench net`).
+    #[command(hide = true)]
+    FloorNode { args: Vec<String> },
+    /// Wake-up lateness of tokio's sleep, the timerfd deadline and a bare clock_nanosleep loop.
+    Clock {
+        #[arg(long, default_value_t = 10.0, value_parser = within(0.01, 60_000.0))]
+        period_ms: f64,
+        #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        ticks: u64,
+    },
+    /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
+    Net {
+        #[arg(long, value_delimiter = ',', default_value = "5,20,50", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
+        players: Vec<u64>,
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
+        ticks: u64,
+        /// realtime: find the highest time-scale at which the paper scenario holds its clock and
+        /// converges to 1e-4, next to its lockstep ticks/s.
+        #[arg(long, value_enum, default_value = "lockstep")]
+        clock: ClockMode,
+        /// Where the generated scenarios and run outputs go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn parse_reset(s: &str) -> Result<LinkReset, String> {
+    let bad = || format!("{s}: expected TICK:PLAYER:PEER with player ids from 1");
+    let p: Vec<&str> = s.split(':').collect();
+    let id = |v: &str| v.parse::<u32>().ok().and_then(PlayerId::from_number).ok_or_else(bad);
+    match p.as_slice() {
+        [k, i, j] => Ok(LinkReset { at: k.parse().map_err(|_| bad())?, player: id(i)?, peer: id(j)? }),
+        _ => Err(bad()),
+    }
+}
+
+#[derive(Subcommand)]
+pub enum Cmd {
+    /// Launch the coordinator and N player processes on 127.0.0.1 and run the scenario over TCP.
+    Run {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        net: NetFlags,
+        /// Test hook: at tick K player I closes its link to J (repeatable), e.g. 100:1:2.
+        #[arg(long = "reset-link", value_name = "K:I:J", value_parser = parse_reset)]
+        reset_link: Vec<LinkReset>,
+        /// No progress bar or table.
+        #[arg(long)]
+        quiet: bool,
+        /// Run each player in its own network namespace (needs root, ip, nft); os-partition
+        /// faults turn this on.
+        #[arg(long)]
+        netns: bool,
+        /// Players write an on-disk checkpoint every tick and a killed player restores x^i from
+        /// it (exact) instead of from its neighbours' copies (off by the quantization error).
+        #[arg(long)]
+        checkpoint: bool,
+    },
+    /// One player process (started by `qnash run`, srun, or by hand).
+    Player {
+        /// 1-based player id; defaults to SLURM_PROCID (rank 0 is the coordinator).
+        #[arg(long)]
+        id: Option<u32>,
+        /// Coordinator address host:port.
+        #[arg(long, conflicts_with = "coordinator_file")]
+        coordinator: Option<String>,
+        /// A file the coordinator writes its address to (waited for).
+        #[arg(long)]
+        coordinator_file: Option<PathBuf>,
+        /// Where to accept neighbour links.
+        #[arg(long, default_value = "127.0.0.1:0")]
+        listen: String,
+        /// The address neighbours dial, when it is not the one bound (NAT, a forwarded port, a
+        /// proxy); default: the bound address.
+        #[arg(long)]
+        advertise: Option<String>,
+        /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET).
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
+        /// Log here instead of stderr.
+        #[arg(long)]
+        log_file: Option<PathBuf>,
+        /// Checkpoint folder (see `qnash run --checkpoint`).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Seconds to keep the state and wait for a coordinator at the same address after the
+        /// control connection drops (0: end at once).
+        #[arg(long, default_value_t = 30.0, value_parser = within(0.0, 86400.0))]
+        coordinator_grace: f64,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+    /// The coordinator alone, for players launched elsewhere.
+    Coordinator {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        net: NetFlags,
+        #[arg(long, default_value = "127.0.0.1:0")]
+        listen: String,
+        /// Write the bound address here for `qnash player --coordinator-file`.
+        #[arg(long)]
+        addr_file: Option<PathBuf>,
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
+        /// Go on with the run in DIR whose coordinator died, from DIR/record, at the address it
+        /// had (the scenario and flags come from the record).
+        #[arg(long, value_name = "DIR")]
+        resume: Option<PathBuf>,
+        /// Print nothing but errors.
+        #[arg(long)]
+        quiet: bool,
+        /// The players keep checkpoints (as under `qnash run --checkpoint`).
+        #[arg(long)]
+        checkpoint_players: bool,
+        /// The launcher's socket, when `qnash run` started this coordinator as its child.
+        #[arg(long, hide = true)]
+        launcher_fd: Option<i32>,
+    },
+    /// A seeded campaign of random overlapping fault schedules, each run over the network and
+    /// checked: ends within a bound, no panic, nothing lost or duplicated, every copy agrees or
+    /// was repaired, every fault recovered, lockstep bit-identical to the fault-free run where no
+    /// state was lost. Prints the command that reproduces each failure.
+    Chaos {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        schedules: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "both")]
+        clock: ChaosClock,
+        /// Real-time runs go this many times faster than simulated time.
+        #[arg(long, default_value_t = 10.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
+        time_scale: f64,
+        /// Seconds after which a run that has not ended fails and is killed.
+        #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]
+        bound: f64,
+        #[arg(long, default_value = "results/chaos")]
+        out: PathBuf,
+    },
+    /// Deterministic in-process run of N sans-IO players.
+    Sim {
+        #[command(flatten)]
+        common: Common,
+        /// Output folder (default results/<name>/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also run sampled-f64 and continuous, for Fig. 4.
+        #[arg(long)]
+        compare: bool,
+        /// Use the scenario's parameters or the theory design.
+        #[arg(long, value_enum, default_value = "scenario")]
+        design: DesignChoice,
+        #[command(flatten)]
+        theory: Theory,
+        /// Apply every frame one tick late, at (k+1)T, as in real time under load.
+        #[arg(long)]
+        one_tick_late: bool,
+    },
+    /// Theory of Section 3 and Theorems 1-3 for the scenario.
+    Design {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        theory: Theory,
+    },
+    /// The Nash equilibrium, computed centrally.
+    Ne {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The fewest payload bits per edge to reach and keep an accuracy: searches alpha, epsilon,
+    /// T, L, s0, gamma and L0, and checks the choice for robustness.
+    Tune {
+        #[command(flatten)]
+        common: Common,
+        /// error/error(0) to reach and keep to the end of the run.
+        #[arg(long, default_value_t = 1e-6, value_parser = within(1e-15, 0.5))]
+        target: f64,
+        /// Simulations in all: the search, the robustness checks and the L0 scan.
+        #[arg(long, default_value_t = qnash::tune::DEFAULT_BUDGET)]
+        budget: usize,
+        /// Output folder (default results/<name>/tune/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Seeds of the redrawn initial estimates: SEED, SEED + 1, SEED + 2.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Drop the one-tick-late requirement (search and checks): cheaper where delay-tolerant
+        /// consensus is the bottleneck, at the price of that robustness.
+        #[arg(long)]
+        no_late_check: bool,
+    },
+    /// Least bandwidth per convergence rate (Fig. 5).
+    Sweep {
+        #[command(flatten)]
+        common: Common,
+        /// Comma-separated gamma values.
+        #[arg(long, value_delimiter = ',', required = true, value_parser = within(1e-6, 1e6))]
+        gamma: Vec<f64>,
+        /// Candidate periods T.
+        #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0", value_parser = within(1e-6, MAX_PERIOD))]
+        periods: Vec<f64>,
+        #[arg(long, default_value_t = 6)]
+        max_levels: u32,
+        /// Final error every accepted run must reach.
+        #[arg(long, default_value_t = 1e-4, value_parser = within(f64::MIN_POSITIVE, f64::MAX))]
+        tol: f64,
+        #[arg(long, default_value_t = 400.0, value_parser = within(1e-6, 1e7))]
+        max_duration: f64,
+        /// Accept fitted rates down to (1 - slack) gamma.
+        #[arg(long, default_value_t = 0.02, value_parser = within(0.0, 0.99))]
+        rate_slack: f64,
+        /// Keep the scenario's alpha and epsilon instead of scaling them with gamma.
+        #[arg(long)]
+        fixed_gains: bool,
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        theory: Theory,
+    },
+}
