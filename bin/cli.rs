@@ -167,7 +167,7 @@ pub enum BenchCmd {
     },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
-        #[arg(long, value_delimiter = ',', default_value = "5,20,50", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
+        #[arg(long, value_delimiter = ',', default_value = "5,20,100", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
         players: Vec<u64>,
         #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
         ticks: u64,

@@ -15,4 +15,6 @@ rm -f "$run_dir/coordinator.addr"
 # A per-job secret, handed to every rank through a 0600 file, never the command line.
 export QNASH_SECRET_FILE=$run_dir/.secret
 (umask 077 && od -An -N32 -tx1 /dev/urandom | tr -d ' \n' > "$QNASH_SECRET_FILE")
-srun --overcommit --kill-on-bad-exit=1 deploy/slurm/rank.sh "$run_dir" "$@"
+# QNASH_KILL_ON_BAD_EXIT=0 keeps the other ranks running when one dies, so it can be restarted
+# by hand (deploy/slurm/README.md, "When a node dies").
+srun --overcommit --kill-on-bad-exit="${QNASH_KILL_ON_BAD_EXIT:-1}" deploy/slurm/rank.sh "$run_dir" "$@"

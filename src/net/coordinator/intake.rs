@@ -38,8 +38,9 @@ pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, mut o: Opener
     }
 }
 
-/// Challenges every connection; at most `UNAUTHENTICATED_SLOTS` wait to register at once, each
-/// for at most `timeouts::UNAUTHENTICATED`. Refusals are codes, counted and logged.
+/// Challenges every connection; at most `UNAUTHENTICATED_SLOTS` more than the run's players wait
+/// to register at once, each for at most `timeouts::UNAUTHENTICATED`. Refusals are codes, counted
+/// and logged.
 pub(super) async fn accept_registrations(
     listener: Listener,
     run: RunShape,
@@ -47,7 +48,8 @@ pub(super) async fn accept_registrations(
     tx: mpsc::Sender<Registered>,
     refused: Arc<AtomicU64>,
 ) {
-    let gate = Gate::new(UNAUTHENTICATED_SLOTS);
+    // Every player of the run may register at once; a flood holds at most the rest.
+    let gate = Gate::new(UNAUTHENTICATED_SLOTS + run.players);
     loop {
         let (reader, writer, addr, pass) = match listener.next(&gate).await {
             Incoming::Admitted { reader, writer, addr, pass } => (reader, writer, addr, pass),
