@@ -217,37 +217,7 @@ pub enum Cmd {
         checkpoint: bool,
     },
     /// One player process (started by `qnash run`, srun, or by hand).
-    Player {
-        /// 1-based player id; defaults to SLURM_PROCID (rank 0 is the coordinator).
-        #[arg(long)]
-        id: Option<u32>,
-        /// Coordinator address host:port.
-        #[arg(long, conflicts_with = "coordinator_file")]
-        coordinator: Option<String>,
-        /// A file the coordinator writes its address to (waited for).
-        #[arg(long)]
-        coordinator_file: Option<PathBuf>,
-        /// Where to accept neighbour links.
-        #[arg(long, default_value = "127.0.0.1:0")]
-        listen: String,
-        /// The address neighbours dial, when it is not the one bound (NAT, a forwarded port, a
-        /// proxy); default: the bound address.
-        #[arg(long)]
-        advertise: Option<String>,
-        /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET).
-        #[arg(long)]
-        secret_file: Option<PathBuf>,
-        /// Log here instead of stderr.
-        #[arg(long)]
-        log_file: Option<PathBuf>,
-        /// Checkpoint folder (see `qnash run --checkpoint`).
-        #[arg(long)]
-        checkpoint: Option<PathBuf>,
-        /// Seconds to keep the state and wait for a coordinator at the same address after the
-        /// control connection drops (0: end at once).
-        #[arg(long, default_value_t = 30.0, value_parser = within(0.0, 86400.0))]
-        coordinator_grace: f64,
-    },
+    Player(PlayerArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -284,24 +254,7 @@ pub enum Cmd {
     /// checked: ends within a bound, no panic, nothing lost or duplicated, every copy agrees or
     /// was repaired, every fault recovered, lockstep bit-identical to the fault-free run where no
     /// state was lost. Prints the command that reproduces each failure.
-    Chaos {
-        #[command(flatten)]
-        common: Common,
-        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
-        schedules: u64,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, value_enum, default_value = "both")]
-        clock: ChaosClock,
-        /// Real-time runs go this many times faster than simulated time.
-        #[arg(long, default_value_t = 10.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
-        time_scale: f64,
-        /// Seconds after which a run that has not ended fails and is killed.
-        #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]
-        bound: f64,
-        #[arg(long, default_value = "results/chaos")]
-        out: PathBuf,
-    },
+    Chaos(ChaosArgs),
     /// Deterministic in-process run of N sans-IO players.
     Sim {
         #[command(flatten)]
@@ -391,4 +344,59 @@ pub enum Cmd {
         #[command(flatten)]
         theory: Theory,
     },
+}
+
+/// `qnash player`.
+#[derive(Args)]
+pub struct PlayerArgs {
+    /// 1-based player id; defaults to SLURM_PROCID (rank 0 is the coordinator).
+    #[arg(long)]
+    pub id: Option<u32>,
+    /// Coordinator address host:port.
+    #[arg(long, conflicts_with = "coordinator_file")]
+    pub coordinator: Option<String>,
+    /// A file the coordinator writes its address to (waited for).
+    #[arg(long)]
+    pub coordinator_file: Option<PathBuf>,
+    /// Where to accept neighbour links.
+    #[arg(long, default_value = "127.0.0.1:0")]
+    pub listen: String,
+    /// The address neighbours dial, when it is not the one bound (NAT, a forwarded port, a
+    /// proxy); default: the bound address.
+    #[arg(long)]
+    pub advertise: Option<String>,
+    /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET).
+    #[arg(long)]
+    pub secret_file: Option<PathBuf>,
+    /// Log here instead of stderr.
+    #[arg(long)]
+    pub log_file: Option<PathBuf>,
+    /// Checkpoint folder (see `qnash run --checkpoint`).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Seconds to keep the state and wait for a coordinator at the same address after the
+    /// control connection drops (0: end at once).
+    #[arg(long, default_value_t = 30.0, value_parser = within(0.0, 86400.0))]
+    pub coordinator_grace: f64,
+}
+
+/// `qnash chaos`.
+#[derive(Args)]
+pub struct ChaosArgs {
+    #[command(flatten)]
+    pub common: Common,
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub schedules: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "both")]
+    pub clock: ChaosClock,
+    /// Real-time runs go this many times faster than simulated time.
+    #[arg(long, default_value_t = 10.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
+    pub time_scale: f64,
+    /// Seconds after which a run that has not ended fails and is killed.
+    #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]
+    pub bound: f64,
+    #[arg(long, default_value = "results/chaos")]
+    pub out: PathBuf,
 }

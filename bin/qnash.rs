@@ -38,7 +38,7 @@ fn player_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match &cli.cmd {
-        Cmd::Player { log_file, .. } => init_tracing(log_file.as_deref(), "info")?,
+        Cmd::Player(p) => init_tracing(p.log_file.as_deref(), "info")?,
         _ => init_tracing(None, "warn")?,
     }
     match cli.cmd {
@@ -46,80 +46,9 @@ fn main() -> anyhow::Result<()> {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
             runtime()?.block_on(app::run(opts)).context("qnash run")?;
         }
-        Cmd::Player { id, coordinator, coordinator_file, listen, advertise, secret_file, log_file: _, checkpoint, coordinator_grace } => {
-            let id = node::resolve_id(id).map_err(anyhow::Error::msg)?;
-            let secret = qnash::net::load_secret(secret_file.as_deref()).map_err(anyhow::Error::msg)?;
-            let rt = player_runtime()?;
-            let coordinator =
-                rt.block_on(node::coordinator_address(coordinator, coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
-            let args = NodeArgs {
-                id,
-                coordinator,
-                listen,
-                advertise,
-                secret,
-                connect_timeout: timeouts::COORDINATOR_CONNECT,
-                checkpoint,
-                coordinator_grace: std::time::Duration::from_secs_f64(coordinator_grace),
-            };
-            if let Err(e) = rt.block_on(tokio::task::LocalSet::new().run_until(node::run(args))) {
-                tracing::error!("{e}");
-                return Err(e).context("qnash player");
-            }
-        }
-        Cmd::Bench { which: BenchCmd::FloorNode { args } } => {
-            qnash::bench::floor::node(&qnash::bench::floor::FloorNode::parse(&args).map_err(anyhow::Error::msg)?)?;
-        }
-        Cmd::Bench { which: BenchCmd::Clock { period_ms, ticks } } => {
-            let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
-            for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
-                println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
-            }
-        }
-        Cmd::Bench { which: BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } } => {
-            let dir = qnash::bench::bench_dir(out)?;
-            let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir)).context("qnash bench net --clock realtime")?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                print!("{}", qnash::bench::realtime::table(&r));
-            }
-        }
-        Cmd::Bench { which: BenchCmd::Net { players, ticks, out, json, .. } } => {
-            let dir = qnash::bench::bench_dir(out)?;
-            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
-            let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&rows)?);
-            } else {
-                print!("{}", qnash::bench::table(&rows));
-            }
-        }
-        Cmd::Chaos { common, schedules, seed, clock, time_scale, bound, out } => {
-            let clocks = match clock {
-                ChaosClock::Lockstep => vec![ClockMode::Lockstep],
-                ChaosClock::Realtime => vec![ClockMode::Realtime],
-                ChaosClock::Both => vec![ClockMode::Lockstep, ClockMode::Realtime],
-            };
-            let o = qnash::chaos::ChaosOptions {
-                scenario: common.scenario,
-                overrides: common.set,
-                schedules,
-                seed,
-                clocks,
-                time_scale,
-                out,
-                bound: std::time::Duration::from_secs_f64(bound.clamp(1.0, 86400.0)),
-                progress: true,
-            };
-            println!("seed {seed}: {schedules} schedules; outputs in {}", o.out.display());
-            let c = qnash::chaos::campaign(&o).context("qnash chaos")?;
-            print!("{}", c.report());
-            println!("wrote {}", o.out.join("chaos.json").display());
-            if c.failed > 0 {
-                anyhow::bail!("{} of {} chaos runs failed", c.failed, c.runs);
-            }
-        }
+        Cmd::Player(p) => player(p)?,
+        Cmd::Bench { which } => bench(which)?,
+        Cmd::Chaos(c) => chaos(c)?,
         Cmd::Coordinator { common, net, listen, addr_file, secret_file, resume, quiet, checkpoint_players, launcher_fd } => {
             let resume = resume.map(|dir| ResumeOptions { dir, secret_file: secret_file.clone(), progress: !quiet, launcher_fd });
             let opts = CoordinatorOptions {
@@ -183,6 +112,90 @@ fn main() -> anyhow::Result<()> {
             };
             app::run_sweep(common.scenario.as_deref(), &cfg, out, true).context("qnash sweep")?;
         }
+    }
+    Ok(())
+}
+
+fn player(p: PlayerArgs) -> anyhow::Result<()> {
+    let id = node::resolve_id(p.id).map_err(anyhow::Error::msg)?;
+    let secret = qnash::net::load_secret(p.secret_file.as_deref()).map_err(anyhow::Error::msg)?;
+    let rt = player_runtime()?;
+    let coordinator = rt.block_on(node::coordinator_address(p.coordinator, p.coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
+    let args = NodeArgs {
+        id,
+        coordinator,
+        listen: p.listen,
+        advertise: p.advertise,
+        secret,
+        connect_timeout: timeouts::COORDINATOR_CONNECT,
+        checkpoint: p.checkpoint,
+        coordinator_grace: std::time::Duration::from_secs_f64(p.coordinator_grace),
+    };
+    if let Err(e) = rt.block_on(tokio::task::LocalSet::new().run_until(node::run(args))) {
+        tracing::error!("{e}");
+        return Err(e).context("qnash player");
+    }
+    Ok(())
+}
+
+fn bench(which: BenchCmd) -> anyhow::Result<()> {
+    match which {
+        BenchCmd::FloorNode { args } => {
+            qnash::bench::floor::node(&qnash::bench::floor::FloorNode::parse(&args).map_err(anyhow::Error::msg)?)?;
+        }
+        BenchCmd::Clock { period_ms, ticks } => {
+            let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
+            for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
+                println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
+            }
+        }
+        BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } => {
+            let dir = qnash::bench::bench_dir(out)?;
+            let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir)).context("qnash bench net --clock realtime")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", qnash::bench::realtime::table(&r));
+            }
+        }
+        BenchCmd::Net { players, ticks, out, json, .. } => {
+            let dir = qnash::bench::bench_dir(out)?;
+            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
+            let rows = runtime()?.block_on(qnash::bench::net(&players, ticks, &dir)).context("qnash bench net")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                print!("{}", qnash::bench::table(&rows));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
+    let ChaosArgs { common, schedules, seed, clock, time_scale, bound, out } = c;
+    let clocks = match clock {
+        ChaosClock::Lockstep => vec![ClockMode::Lockstep],
+        ChaosClock::Realtime => vec![ClockMode::Realtime],
+        ChaosClock::Both => vec![ClockMode::Lockstep, ClockMode::Realtime],
+    };
+    let o = qnash::chaos::ChaosOptions {
+        scenario: common.scenario,
+        overrides: common.set,
+        schedules,
+        seed,
+        clocks,
+        time_scale,
+        out,
+        bound: std::time::Duration::from_secs_f64(bound.clamp(1.0, 86400.0)),
+        progress: true,
+    };
+    println!("seed {seed}: {schedules} schedules; outputs in {}", o.out.display());
+    let c = qnash::chaos::campaign(&o).context("qnash chaos")?;
+    print!("{}", c.report());
+    println!("wrote {}", o.out.join("chaos.json").display());
+    if c.failed > 0 {
+        anyhow::bail!("{} of {} chaos runs failed", c.failed, c.runs);
     }
     Ok(())
 }

@@ -12,15 +12,13 @@ use std::sync::Arc;
 
 use tokio::time::Instant;
 
+use super::inbound::{Applied, Inbound};
 use super::telemetry::Telemetry;
 use crate::core::id::PlayerId;
 use crate::net::link::{LinkCmd, OutItem, OutKind};
-use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkFault, LinkStats, RunParams, ToCoordinator, ToPlayer};
+use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkStats, RunParams, ToCoordinator, ToPlayer};
 use crate::net::wire::{Control, Item, Wire};
 use crate::player::{Arrival, Player, PlayerError, StreamState};
-
-/// The longest peer address a PeerMoved may carry (a host name and a port).
-pub(super) const MAX_ADDR: usize = 256;
 
 /// What the core asks its shell to do.
 #[derive(Debug)]
@@ -39,52 +37,6 @@ pub enum Output {
     EndLinks,
     /// A tick ran (the shell writes a checkpoint if it keeps them).
     Ticked,
-}
-
-/// The receive side of one link, as the core sees it.
-#[derive(Debug, Default)]
-struct Inbound {
-    /// Delivered and not yet applied (lockstep holds a frame until its tick).
-    queue: VecDeque<Item>,
-    ended: bool,
-    stats: LinkStats,
-    /// The last items applied, with the position each filled, so a stream set back can undo
-    /// their counts.
-    applied: VecDeque<(u64, Applied)>,
-}
-
-/// What applying one item counted.
-#[derive(Debug, Clone, Copy)]
-enum Applied {
-    Frame,
-    State { kind: Control, jumped: u64 },
-}
-
-/// Items remembered for undoing; a stream is set back by at most what was in flight.
-const APPLIED_KEPT: usize = 1024;
-
-impl Inbound {
-    fn remember(&mut self, position: u64, a: Applied) {
-        if self.applied.len() == APPLIED_KEPT {
-            self.applied.pop_front();
-        }
-        self.applied.push_back((position, a));
-    }
-
-    /// The stream goes back to position `to`: what was applied from there on never counted.
-    fn set_back(&mut self, to: u64) {
-        while let Some(&(p, a)) = self.applied.back().filter(|(p, _)| *p >= to) {
-            let _ = p;
-            self.applied.pop_back();
-            match a {
-                Applied::Frame => self.stats.frames_applied -= 1,
-                Applied::State { kind, jumped } => {
-                    *self.stats.states_applied.of(kind) -= 1;
-                    self.stats.superseded_by_resync -= jumped;
-                }
-            }
-        }
-    }
 }
 
 pub struct NodeCore {
@@ -167,29 +119,14 @@ impl NodeCore {
         self.peers.iter().position(|&p| p == peer)
     }
 
-    /// A control message that no coordinator of this run sends: refused before it touches
-    /// anything (a tick or an end past the run would integrate for as long as it says, a wall
-    /// duration past the run would overflow a deadline).
+    /// A control message that no coordinator of this run sends is refused before it touches
+    /// anything (see `bounds`).
     fn check(&self, msg: &ToPlayer) -> Result<(), PlayerError> {
-        let ticks = self.run_ticks();
         let wall_s = self.player.config().sampling.end() / self.params.time_scale;
-        let too_long = |d: &std::time::Duration| d.as_secs_f64() > wall_s + 1.0;
-        let what = match msg {
-            ToPlayer::Tick { k } if *k >= ticks => format!("tick {k} of a run of {ticks} ticks"),
-            ToPlayer::Finish { ticks: t } if *t != ticks => format!("finish after {t} ticks in a run of {ticks}"),
-            ToPlayer::LinkFault { fault: LinkFault::Cut { lasting }, .. }
-            | ToPlayer::LinkFault { fault: LinkFault::Delay { lasting, .. }, .. }
-                if too_long(lasting) =>
-            {
-                format!("a link fault of {lasting:?}, longer than the run's {wall_s:.3} wall seconds")
-            }
-            ToPlayer::LinkFault { fault: LinkFault::Delay { hold, .. }, .. } if too_long(hold) => {
-                format!("a delay of {hold:?}, longer than the run's {wall_s:.3} wall seconds")
-            }
-            ToPlayer::PeerMoved { addr, .. } if addr.len() > MAX_ADDR => format!("a peer address of {} bytes", addr.len()),
-            _ => return Ok(()),
-        };
-        Err(PlayerError::BadControl { me: self.id, what })
+        match super::bounds::refused(msg, self.run_ticks(), wall_s) {
+            Some(what) => Err(PlayerError::BadControl { me: self.id, what }),
+            None => Ok(()),
+        }
     }
 
     pub fn control(&mut self, msg: ToPlayer, now: Instant) -> Result<(), PlayerError> {

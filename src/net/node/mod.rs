@@ -4,11 +4,13 @@
 //! its rows and digests; `serve` is the shell that moves bytes for it. Everything runs on one
 //! thread: the shell sits in a `RefCell` that the link tasks and the control reader call into.
 
+mod bounds;
 mod control;
 #[cfg(test)]
 mod harness;
 #[cfg(test)]
 mod hostile;
+mod inbound;
 mod machine;
 mod register;
 mod serve;
@@ -84,8 +86,8 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let listener = Listener::bind(&args.listen).await.map_err(|e| setup(format!("bind {}: {e}", args.listen)))?;
     let bound = listener.local_addr().map_err(|e| setup(e.to_string()))?.to_string();
     let listen = match &args.advertise {
-        Some(a) if a.len() > machine::MAX_ADDR => {
-            return Err(setup(format!("--advertise of {} bytes: at most {}", a.len(), machine::MAX_ADDR)))
+        Some(a) if a.len() > bounds::MAX_ADDR => {
+            return Err(setup(format!("--advertise of {} bytes: at most {}", a.len(), bounds::MAX_ADDR)))
         }
         Some(a) => a.clone(),
         None => bound,

@@ -1,0 +1,53 @@
+//! The receive side of one link as the core sees it: what was delivered and not yet applied, and
+//! a short ledger of what was applied, so a stream set back to an older position (its sender was
+//! rebuilt) can undo the counts of what never happened.
+
+use std::collections::VecDeque;
+
+use crate::net::proto::LinkStats;
+use crate::net::wire::{Control, Item};
+
+/// The receive side of one link, as the core sees it.
+#[derive(Debug, Default)]
+pub(super) struct Inbound {
+    /// Delivered and not yet applied (lockstep holds a frame until its tick).
+    pub(super) queue: VecDeque<Item>,
+    pub(super) ended: bool,
+    pub(super) stats: LinkStats,
+    /// The last items applied, with the position each filled, so a stream set back can undo
+    /// their counts.
+    pub(super) applied: VecDeque<(u64, Applied)>,
+}
+
+/// What applying one item counted.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Applied {
+    Frame,
+    State { kind: Control, jumped: u64 },
+}
+
+/// Items remembered for undoing; a stream is set back by at most what was in flight.
+const APPLIED_KEPT: usize = 1024;
+
+impl Inbound {
+    pub(super) fn remember(&mut self, position: u64, a: Applied) {
+        if self.applied.len() == APPLIED_KEPT {
+            self.applied.pop_front();
+        }
+        self.applied.push_back((position, a));
+    }
+
+    /// The stream goes back to position `to`: what was applied from there on never counted.
+    pub(super) fn set_back(&mut self, to: u64) {
+        while let Some(&(_, a)) = self.applied.back().filter(|(p, _)| *p >= to) {
+            self.applied.pop_back();
+            match a {
+                Applied::Frame => self.stats.frames_applied -= 1,
+                Applied::State { kind, jumped } => {
+                    *self.stats.states_applied.of(kind) -= 1;
+                    self.stats.superseded_by_resync -= jumped;
+                }
+            }
+        }
+    }
+}
