@@ -14,7 +14,7 @@ use tokio::sync::Notify;
 use tokio::time::Instant;
 
 use super::register::{self, Reply};
-use super::Shared;
+use super::{NodeError, Shared};
 use crate::net::proto::{Batch, Continuing, Opener, Sealer, ToCoordinator, ToPlayer};
 use crate::net::transport::{Reader, SharedWriter};
 
@@ -223,6 +223,7 @@ async fn reconnect(shell: Shared) {
         let left = deadline.saturating_duration_since(Instant::now());
         match register::register(&args, Some(continuing), left).await {
             Ok(reg) => break Ok(reg),
+            Err(e @ NodeError::Refused { .. }) => break Err(e.to_string()),
             Err(e) if Instant::now() + Duration::from_millis(100) < deadline => {
                 tracing::debug!("no coordinator yet: {e}");
                 tokio::time::sleep(Duration::from_millis(100)).await;

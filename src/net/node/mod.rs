@@ -35,7 +35,7 @@ use self::control::CtlLink;
 use self::register::{RegArgs, Reply};
 use self::serve::Shell;
 use super::link::{accept_loop, Link, LinkSpec, LinkStart, Refusals, Route};
-use super::proto::{FinalReport, LinkReport, ToCoordinator, Welcome};
+use super::proto::{FinalReport, LinkReport, Refusal, ToCoordinator, Welcome};
 use super::transport::{Listener, TransportError};
 use super::wire::Wire;
 use super::{peak_rss_kb, timeouts};
@@ -52,6 +52,9 @@ pub enum NodeError {
     /// flood holds it): worth trying again.
     #[error("player {id}: the coordinator's port is busy: {code}")]
     Busy { id: PlayerId, code: super::proto::Refusal },
+    /// A coordinator that read the registration said no: asking again gets the same answer.
+    #[error("player {id}: coordinator refused registration: {code}")]
+    Refused { id: PlayerId, code: super::proto::Refusal },
 }
 
 pub struct NodeArgs {
@@ -142,14 +145,16 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
 }
 
 /// Registers this process. A registration that a dying coordinator cut off (a restarted player
-/// waits for its state while the coordinator gathers it) is tried again within the grace time:
-/// a resumed coordinator answers at the same address.
+/// waits for its state while the coordinator gathers it), that found the port busy, or that came
+/// before the coordinator saw this player's previous process go, is tried again within the grace
+/// time: a resumed coordinator answers at the same address.
 async fn first_registration(a: &RegArgs, connect: Duration, grace: Duration) -> Result<register::Registered, NodeError> {
     let deadline = Instant::now() + connect.max(grace);
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         match register::register(a, None, left).await {
-            Err(e @ (NodeError::Control { .. } | NodeError::Busy { .. }))
+            // The coordinator may not yet have seen this player's previous process close.
+            Err(e @ (NodeError::Control { .. } | NodeError::Busy { .. } | NodeError::Refused { code: Refusal::Registered, .. }))
                 if !grace.is_zero() && Instant::now() + RETRY_REGISTER < deadline =>
             {
                 tracing::warn!("{e}: registering again");

@@ -143,7 +143,7 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
 fn refused(id: PlayerId, code: Refusal) -> NodeError {
     match code {
         Refusal::Busy => NodeError::Busy { id, code },
-        _ => NodeError::Setup { id, msg: format!("coordinator refused registration: {code}") },
+        _ => NodeError::Refused { id, code },
     }
 }
 
