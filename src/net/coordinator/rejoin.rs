@@ -93,7 +93,7 @@ impl Coord<'_> {
                 }
                 Source::Wait if waited < timeouts::REJOIN_WAIT => {}
                 Source::Wait | Source::Lost => {
-                    let state = self.restarted(s);
+                    let state = self.restarted(s)?;
                     let r = self.roster.rejoin_mut(i).expect("rejoining");
                     r.lost.push(s);
                     r.got.insert(s, state);
@@ -117,9 +117,9 @@ impl Coord<'_> {
     /// The state a lost stream starts again from: the owner's initial estimate at full precision,
     /// at a position past any the audit saw (and the audit forgets that stream's past beyond it).
     /// Every rejoin that needs it gets this same state.
-    fn restarted(&mut self, s: PlayerId) -> StreamState {
+    fn restarted(&mut self, s: PlayerId) -> Result<StreamState, CoordError> {
         if let Some(st) = self.restarted.get(&s) {
-            return st.clone();
+            return Ok(st.clone());
         }
         let position = match self.cfg.params.clock {
             // Lockstep keeps positions on ticks, so the neighbours' gating stays aligned.
@@ -134,9 +134,9 @@ impl Coord<'_> {
             r.state_lost = true;
         }
         self.restarted.insert(s, state.clone());
-        let _ = self.log(&Entry::Lost { stream: s, position });
+        self.log(&Entry::Lost { stream: s, position })?;
         self.refreshing = self.cfg.params.refresh_after > 0;
-        state
+        Ok(state)
     }
 
     /// After a stream was lost, each player (as it comes back) refreshes on saturation: the
