@@ -215,3 +215,19 @@ mod fuzzlike {
         }
     }
 }
+
+#[test]
+fn huge_game_parameters_are_refused_before_they_overflow_the_game() {
+    for set in ["game.c=1e308", "game.c=-1e308", "game.a=[1e308,0.91,0.86,0.81,0.76]"] {
+        let err = refused_within_4gb(&["ne", "--set", set]);
+        assert!(err.contains("larger in magnitude than the limit"), "{set}: {err}");
+    }
+}
+
+#[test]
+fn a_parse_error_on_a_huge_line_is_a_short_message() {
+    let line = format!("[extra]\nx = \"{}\" oops\n", "a".repeat(3 << 20));
+    let (err, _) = refused("huge-line", &(base() + &line));
+    assert!(err.len() < 8000, "{} bytes of error", err.len());
+    assert!(err.contains("more bytes"), "the message says it was cut: {}", &err[..err.len().min(500)]);
+}

@@ -2,7 +2,7 @@
 //! the line; and the `--set` overrides.
 
 use super::auto::{Param, Tunable};
-use super::limits::{MAX_LEVELS, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
+use super::limits::{self, MAX_LEVELS, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
 use crate::core::dynamics::default_substeps;
@@ -45,6 +45,23 @@ impl Ctx<'_> {
         } else {
             Err(self.err(key, format!("must be a finite number, got {v}")))
         }
+    }
+
+    /// A game parameter: finite and of magnitude at most [`limits::MAX_MAGNITUDE`], since larger
+    /// ones overflow once the game multiplies them (an infinite H sends the SVD into a loop that
+    /// never converges).
+    pub(super) fn game_param(&self, key: &str, v: f64) -> Result<f64, ScenarioError> {
+        if self.finite(key, v)?.abs() > limits::MAX_MAGNITUDE {
+            return Err(self.err(key, format!("{v:e} is larger in magnitude than the limit of {:e}", limits::MAX_MAGNITUDE)));
+        }
+        Ok(v)
+    }
+
+    pub(super) fn game_params<'v>(&self, key: &str, vs: impl IntoIterator<Item = &'v f64>) -> Result<(), ScenarioError> {
+        for v in vs {
+            self.game_param(key, *v)?;
+        }
+        Ok(())
     }
 
     pub(super) fn positive(&self, key: &str, v: f64) -> Result<f64, ScenarioError> {

@@ -27,6 +27,11 @@ pub const MAX_PERIOD: f64 = 3600.0;
 pub const MAX_SUBSTEPS: usize = 100_000;
 pub const MAX_LEVELS: i64 = 1 << 20;
 pub const MAX_GARBAGE: u32 = 100_000;
+/// The largest magnitude of any number in a scenario: a game's products of such numbers stay
+/// finite.
+pub const MAX_MAGNITUDE: f64 = 1e100;
+/// The longest error message about a scenario's text (the parser quotes the line it failed on).
+pub const MAX_ERROR_CHARS: usize = 2000;
 /// Bytes, the estimate of [`memory`].
 pub const MAX_MEMORY: u64 = 16 << 30;
 /// The range of `--time-scale`: from a thousand times slower than simulated time to a million

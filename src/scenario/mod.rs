@@ -143,7 +143,8 @@ impl Scenario {
         if text.len() > limits::MAX_SCENARIO_BYTES {
             return Err(too_long(text.len()));
         }
-        let parse_err = |e: toml::de::Error, note: &str| ScenarioError::Parse { file: file.into(), msg: format!("{note}{e}") };
+        // The parser quotes the offending line, which may be megabytes long.
+        let parse_err = |e: toml::de::Error, note: &str| ScenarioError::Parse { file: file.into(), msg: shortened(format!("{note}{e}")) };
         let (effective, note) = if overrides.is_empty() {
             (text.to_string(), "")
         } else {
@@ -262,5 +263,13 @@ impl Scenario {
 
     pub fn game(&self) -> &dyn Game {
         self.game.as_ref()
+    }
+}
+
+/// At most [`limits::MAX_ERROR_CHARS`] characters of a message, marked where it was cut.
+fn shortened(msg: String) -> String {
+    match msg.char_indices().nth(limits::MAX_ERROR_CHARS) {
+        Some((cut, _)) => format!("{}... ({} more bytes)", &msg[..cut], msg.len() - cut),
+        None => msg,
     }
 }

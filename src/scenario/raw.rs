@@ -213,21 +213,21 @@ pub(super) fn build_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioErr
     };
     match g {
         RawGame::Energy(e) => {
-            cx.all_finite("game.a", &e.a)?;
-            cx.all_finite("game.b", e.b.iter().flatten())?;
-            cx.finite("game.c", e.c)?;
-            cx.all_finite("game.d", &e.d)?;
+            cx.game_params("game.a", &e.a)?;
+            cx.game_params("game.b", e.b.iter().flatten())?;
+            cx.game_param("game.c", e.c)?;
+            cx.game_params("game.d", &e.d)?;
             AffineGame::energy(e.a, e.b, e.c, e.d).map_err(map)
         }
         RawGame::Quadratic(q) => {
-            cx.all_finite("game.H", q.h_mat.iter().flatten())?;
-            cx.all_finite("game.h", &q.h)?;
+            cx.game_params("game.H", q.h_mat.iter().flatten())?;
+            cx.game_params("game.h", &q.h)?;
             AffineGame::quadratic(q.blocks, q.h_mat, q.h).map_err(map)
         }
         RawGame::Cournot(c) => {
-            cx.finite("game.intercept", c.intercept)?;
-            cx.finite("game.slope", c.slope)?;
-            cx.all_finite("game.marginal_cost", &c.marginal_cost)?;
+            cx.game_param("game.intercept", c.intercept)?;
+            cx.game_param("game.slope", c.slope)?;
+            cx.game_params("game.marginal_cost", &c.marginal_cost)?;
             AffineGame::cournot(c.players, c.intercept, c.slope, c.marginal_cost).map_err(map)
         }
     }
