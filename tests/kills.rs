@@ -89,6 +89,17 @@ fn kills_during_a_partition_and_a_pause_recover() {
     survived(&s, &["partition", "kill", "pause", "kill"]);
 }
 
+#[test]
+fn a_link_fault_that_starts_while_a_player_rejoins_reaches_it_after_its_welcome() {
+    // The pause holds player 2's rejoin open (player 3 holds a copy it needs) while the partition
+    // of its link starts: the restarted process must get its Welcome first.
+    let d = tmpdir("kills-link-rejoin");
+    let f = "{at=100,kind=\"kill\",target=2,duration=0.2},{at=101,kind=\"pause\",target=3,duration=3.0},\
+             {at=110,kind=\"partition\",target=[1,2],duration=0.5}";
+    let s = run(&d.join("realtime"), &["--clock", "realtime", "--time-scale", "10"], f);
+    survived(&s, &["kill", "pause", "partition"]);
+}
+
 /// Starts `qnash run` with `args`, waits for run.json, and returns the child and a player's pid.
 fn started(dir: &std::path::Path, args: &[&str], player: usize) -> (std::process::Child, i32) {
     let child = qnash().args(["run", "--quiet", "--wait-bound", "2"]).args(args).arg("--out").arg(dir).spawn().unwrap();

@@ -13,7 +13,7 @@ use tokio::time::Instant;
 use super::intake::{forward, Inbound, Registered};
 use super::record::{Entry, RecordWriter};
 use super::recovery;
-use super::roster::{Conn, Phase, Roster};
+use super::roster::{Conn, Phase, Roster, HELD_MAX};
 use super::telemetry::{Repair, Telemetry};
 use super::watch::Heard;
 use super::{CoordError, CoordinatorConfig};
@@ -174,6 +174,14 @@ impl<'a> Coord<'a> {
         }
         let tick = self.next_tick;
         let slot = self.roster.slot_mut(id);
+        if let Phase::Rejoining(r) = &mut slot.phase {
+            if !matches!(msg, ToPlayer::Welcome(_) | ToPlayer::Refused { .. } | ToPlayer::Resumed { .. }) {
+                if r.held.len() < HELD_MAX {
+                    r.held.push(msg.clone());
+                }
+                return Ok(());
+            }
+        }
         if let Some(w) = slot.conn.as_mut() {
             if let Err(e) = w.send(msg).await {
                 if matches!(slot.phase, Phase::Dying) {

@@ -164,6 +164,9 @@ impl Coord<'_> {
         self.log(&entry)?;
         let w = self.welcome(i, Some(recovery));
         self.send(i, &ToPlayer::Welcome(Box::new(w))).await?;
+        for m in &r.held {
+            self.send(i, m).await?;
+        }
         self.refresh_from_now(i).await?;
         // Its neighbours with a process learn where it listens; those still rejoining will find
         // it in their own Welcome.

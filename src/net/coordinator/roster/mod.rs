@@ -45,11 +45,17 @@ pub(super) struct Rejoin {
     pub(super) got: HashMap<PlayerId, StreamState>,
     pub(super) lost: Vec<PlayerId>,
     pub(super) since: Instant,
+    /// Control messages for it (link faults, repairs) that came before its Welcome: its process
+    /// reads nothing else first, so they go right after it.
+    pub(super) held: Vec<ToPlayer>,
 }
+
+/// Messages held for one rejoining player; a rejoin is bounded in time, and so is this.
+pub(super) const HELD_MAX: usize = 256;
 
 impl Rejoin {
     pub(super) fn new(listen: String, checkpoint: Option<StreamState>, now: Instant) -> Self {
-        Self { listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now }
+        Self { listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now, held: Vec::new() }
     }
 }
 
