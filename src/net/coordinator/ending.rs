@@ -44,7 +44,7 @@ impl Coord<'_> {
     ) -> Result<(f64, f64), CoordError> {
         self.replay(&header, entries).await?;
         if let Some(path) = &self.cfg.record {
-            let mut w = RecordWriter::open(path)?;
+            let mut w = RecordWriter::resume(path)?;
             w.append(&crate::net::coordinator::Entry::Resumed { t: self.now_s() })?;
             w.flush()?;
             self.record = Some(w);

@@ -102,7 +102,16 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
 }
 
 impl RecordWriter {
-    /// Appends to `path` (a resumed coordinator goes on with the same file).
+    /// A resumed coordinator goes on with the same file, after its last whole entry: a torn tail
+    /// is cut off first, or what follows it would be read as part of it.
+    pub fn resume(path: &Path) -> Result<Self, RecordError> {
+        let bytes = std::fs::read(path).map_err(io(path))?;
+        let whole = whole_entries(&bytes).1;
+        OpenOptions::new().write(true).open(path).and_then(|f| f.set_len(whole as u64)).map_err(io(path))?;
+        Self::open(path)
+    }
+
+    /// Appends to `path`.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let f = OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
         Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f) })
@@ -130,22 +139,34 @@ impl RecordWriter {
     }
 }
 
-/// Reads a record: its header (the first entry) and everything after it. Bounded by the file:
-/// an entry longer than what is left is a torn tail, and reading stops there.
+/// The entries' bodies, and the length of the whole entries: bounded by the file, an entry
+/// longer than what is left (or a prefix cut short) is a torn tail, where reading stops.
+fn whole_entries(bytes: &[u8]) -> (Vec<(usize, &[u8])>, usize) {
+    let (mut bodies, mut at) = (Vec::new(), 0usize);
+    while at + 4 <= bytes.len() {
+        let len = u32::from_be_bytes(bytes[at..at + 4].try_into().expect("4 bytes")) as usize;
+        let Some(body) = bytes.get(at + 4..at + 4 + len) else { break };
+        bodies.push((at, body));
+        at += 4 + len;
+    }
+    if at < bytes.len() {
+        tracing::warn!(at, torn = bytes.len() - at, "record ends in a torn entry (the coordinator died mid-write): ignored");
+    }
+    (bodies, at)
+}
+
+/// Reads a record: its header (the first entry) and everything after it.
 pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     let bad = |why: String| RecordError::Bad { path: path.display().to_string(), why };
     let mut bytes = Vec::new();
     File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(path))?;
     let mut entries = Vec::new();
-    let mut at = 0usize;
-    while at + 4 <= bytes.len() {
-        let len = u32::from_be_bytes(bytes[at..at + 4].try_into().expect("4 bytes")) as usize;
-        let Some(body) = bytes.get(at + 4..at + 4 + len) else {
-            tracing::warn!(at, len, "record ends in a torn entry (the coordinator died mid-write): ignored");
-            break;
-        };
-        entries.push(postcard::from_bytes::<Entry>(body).map_err(|e| bad(format!("entry at byte {at}: {e}")))?);
-        at += 4 + len;
+    for (at, body) in whole_entries(&bytes).0 {
+        match postcard::take_from_bytes::<Entry>(body) {
+            Ok((e, [])) => entries.push(e),
+            Ok((_, rest)) => return Err(bad(format!("entry at byte {at}: {} bytes after its end", rest.len()))),
+            Err(e) => return Err(bad(format!("entry at byte {at}: {e}"))),
+        }
     }
     let mut it = entries.into_iter();
     match it.next() {
@@ -179,7 +200,7 @@ mod tests {
     }
 
     #[test]
-    fn borrowed_and_owned_entries_read_back_alike_and_a_torn_tail_is_ignored() {
+    fn borrowed_and_owned_entries_read_back_alike_and_a_torn_tail_is_ignored_then_cut_off() {
         let dir = std::env::temp_dir().join(format!("qnash-record-{}", std::process::id()));
         let _ = std::fs::remove_file(&dir);
         let mut w = RecordWriter::open(&dir).unwrap();
@@ -197,8 +218,19 @@ mod tests {
         assert_eq!(h, header());
         assert_eq!(
             e,
-            vec![Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b) }, Entry::Fault { index: 1, t: 0.6, coalesced: true }]
+            vec![
+                Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b.clone()) },
+                Entry::Fault { index: 1, t: 0.6, coalesced: true }
+            ]
         );
+        // A resumed coordinator cuts the torn tail off before it appends, so a second resume
+        // reads what the first one wrote.
+        let mut w = RecordWriter::resume(&dir).unwrap();
+        w.append(&Entry::Resumed { t: 2.0 }).unwrap();
+        w.flush().unwrap();
+        let (_, e) = read(&dir).unwrap();
+        assert_eq!(e.last(), Some(&Entry::Resumed { t: 2.0 }));
+        assert_eq!(e.len(), 3);
         std::fs::remove_file(&dir).unwrap();
     }
 }
