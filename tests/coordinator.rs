@@ -85,3 +85,15 @@ fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
     assert_eq!(s["missing_samples"], 0);
     assert!(s["final_error"].as_f64().unwrap() < 1e-4);
 }
+
+#[test]
+fn a_pause_or_a_kill_still_running_when_the_coordinator_died_is_waited_for() {
+    let d = tmpdir("coord-ongoing");
+    let args = ["--wait-bound", "1", "--window", "4"];
+    let pause = "{at=100,kind=\"pause\",target=3,duration=2.0},{at=100,kind=\"kill\",target=\"coordinator\",duration=0.1}";
+    let s = run(&d.join("pause"), &args, pause);
+    survived(&s, &["pause", "kill"]);
+    let kill = "{at=100,kind=\"kill\",target=2,duration=2.0},{at=101,kind=\"kill\",target=\"coordinator\",duration=0.1}";
+    let s = run(&d.join("kill"), &args, kill);
+    survived(&s, &["kill", "kill"]);
+}

@@ -100,6 +100,13 @@ fn a_link_fault_that_starts_while_a_player_rejoins_reaches_it_after_its_welcome(
     survived(&s, &["kill", "pause", "partition"]);
 }
 
+#[test]
+fn a_kill_longer_than_the_wait_bound_is_not_a_lockstep_stall() {
+    let d = tmpdir("kills-long");
+    let s = run(&d.join("lockstep"), &["--wait-bound", "1"], &kill(10, 2, 2.0));
+    survived(&s, &["kill"]);
+}
+
 /// Starts `qnash run` with `args`, waits for run.json, and returns the child and a player's pid.
 fn started(dir: &std::path::Path, args: &[&str], player: usize) -> (std::process::Child, i32) {
     let child = qnash().args(["run", "--quiet", "--wait-bound", "2"]).args(args).arg("--out").arg(dir).spawn().unwrap();

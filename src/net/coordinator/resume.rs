@@ -95,7 +95,18 @@ impl Coord<'_> {
                 Phase::Resuming => format!("player {id} did not come back after the coordinator restarted"),
                 _ => format!("player {id} was down when the coordinator restarted"),
             };
-            self.roster.slot_mut(id).due_back = Some((now + self.cfg.wait_bound, why));
+            // A pause or a kill still running when the coordinator died explains its silence.
+            let explained = self
+                .telemetry
+                .faults
+                .iter()
+                .filter(|r| r.ongoing() && matches!(r.fault, Fault::Pause { player, .. } | Fault::Kill { player, .. } if player == id))
+                .map(|r| super::faults::wall(r.fault.lasting(), self.cfg.params.time_scale))
+                .max()
+                .unwrap_or_default();
+            let bound = explained.saturating_add(self.cfg.wait_bound);
+            let due = now.checked_add(bound).unwrap_or(now + std::time::Duration::from_secs(86_400));
+            self.roster.slot_mut(id).due_back = Some((due, why));
         }
         self.next_tick = match self.cfg.params.clock {
             ClockMode::Lockstep => self.telemetry.min_done(),

@@ -80,7 +80,13 @@ impl Coord<'_> {
         let held = self.held_until();
         let Some(p) = progress else { return self.silent(now, held) };
         let done = self.telemetry.min_done();
-        if done > p.done {
+        // A player that is down within its own due time (a kill's down time and the bound)
+        // explains the hold: that due time is its bound, not the stall's.
+        let down_in_time = self
+            .roster
+            .ids()
+            .any(|id| !self.roster.is_live(id) && self.roster.slot(id).due_back.as_ref().is_some_and(|(due, _)| now <= *due));
+        if done > p.done || down_in_time {
             *p = Progress { done, at: now };
             self.heard.probed = None;
             return Ok(());
