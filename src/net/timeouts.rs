@@ -29,6 +29,8 @@ pub const LINKS_UP: Duration = Duration::from_secs(60);
 pub const REJOIN_AT_END: Duration = Duration::from_secs(30);
 /// The default of --wait-bound: how long a run waits on a player beyond what its faults explain.
 pub const WAIT_BOUND: Duration = Duration::from_secs(30);
+/// How long a player keeps its state for a coordinator that died (`--coordinator-grace`).
+pub const COORDINATOR_GRACE: Duration = Duration::from_secs(30);
 /// How often the coordinator looks at its bounds and at rejoins waiting on a checkpoint.
 pub const WATCH: Duration = Duration::from_millis(50);
 /// A rejoin waiting for a down owner that may come back with its checkpoint, before its

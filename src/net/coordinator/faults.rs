@@ -20,7 +20,7 @@ pub(super) enum Step {
 }
 
 /// Simulated time to wall time at `time_scale`; a duration too long for a `Duration` saturates.
-pub(super) fn wall(d: Duration, time_scale: f64) -> Duration {
+pub fn wall(d: Duration, time_scale: f64) -> Duration {
     Duration::try_from_secs_f64(d.as_secs_f64() / time_scale).unwrap_or(Duration::MAX)
 }
 

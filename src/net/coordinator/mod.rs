@@ -22,6 +22,7 @@ mod schedule;
 mod telemetry;
 mod watch;
 
+pub use faults::wall;
 pub use record::{Entry, Header, RecordError};
 pub use recovery::{FaultRecord, FaultReport};
 pub use telemetry::Repair;

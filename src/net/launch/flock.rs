@@ -30,6 +30,7 @@ struct Place {
     netns: Option<String>,
     listen: String,
     checkpoint: Option<PathBuf>,
+    coordinator_grace: std::time::Duration,
 }
 
 fn spawn_player(
@@ -55,6 +56,7 @@ fn spawn_player(
         .arg("--log-file")
         .arg(logs.join(format!("player-{id}.log")))
         .args(place.checkpoint.iter().flat_map(|c| [std::ffi::OsStr::new("--checkpoint"), c.as_os_str()]))
+        .args(["--coordinator-grace", &format!("{:?}", place.coordinator_grace.as_secs_f64())])
         .env("QNASH_SECRET_FILE", secret_file)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -87,16 +89,19 @@ pub(super) struct Flock {
     pub(super) flood_done: mpsc::UnboundedSender<()>,
     pub(super) netns: Option<Arc<Netns>>,
     pub(super) checkpoint: Option<PathBuf>,
+    /// How long players keep their state for a coordinator that died: long enough for the
+    /// longest scheduled coordinator kill.
+    pub(super) coordinator_grace: std::time::Duration,
     /// Pauses that are over: (player, pid) to SIGCONT, through its pidfd, from the launcher loop.
     pub(super) resume: mpsc::UnboundedSender<(PlayerId, u32)>,
 }
 
 impl Flock {
     fn place(&self, id: PlayerId) -> Place {
-        let checkpoint = self.checkpoint.clone();
+        let (checkpoint, coordinator_grace) = (self.checkpoint.clone(), self.coordinator_grace);
         match &self.netns {
-            Some(ns) => Place { netns: Some(ns.name(id)), listen: format!("{}:0", ns.player_ip(id)), checkpoint },
-            None => Place { netns: None, listen: "127.0.0.1:0".into(), checkpoint },
+            Some(ns) => Place { netns: Some(ns.name(id)), listen: format!("{}:0", ns.player_ip(id)), checkpoint, coordinator_grace },
+            None => Place { netns: None, listen: "127.0.0.1:0".into(), checkpoint, coordinator_grace },
         }
     }
 

@@ -231,6 +231,16 @@ fn fd_budget(g: &crate::core::graph::Graph) -> Result<(), LaunchError> {
     Ok(ensure(need, &format!("{} players, degree up to {degree}", g.players()))?)
 }
 
+/// The players' grace for a dead coordinator: the default, or the longest scheduled coordinator
+/// kill's wall down time plus the wait bound.
+fn coordinator_grace(sc: &Scenario, net: &NetOptions) -> std::time::Duration {
+    let down = sc.faults.iter().filter_map(|f| match f {
+        Fault::KillCoordinator { down, .. } => Some(crate::net::coordinator::wall(*down, net.params.time_scale)),
+        _ => None,
+    });
+    down.map(|d| d.saturating_add(net.wait_bound)).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
+}
+
 pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
     fd_budget(&setup.scenario.graph)?;
@@ -269,6 +279,7 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
         flood_done: flood_tx,
         netns,
         checkpoint,
+        coordinator_grace: coordinator_grace(&setup.scenario, &o.net),
         resume: resume_tx,
     };
     let (proc_tx, proc_rx) = mpsc::unbounded_channel();
@@ -293,5 +304,21 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
         Ok(net) => Ok(Ran::Here(Box::new(o.net.launched(setup, out, net)))),
         Err(supervise::Failed::Early(e)) => Err(e),
         Err(supervise::Failed::Run { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn players_wait_for_a_coordinator_as_long_as_its_scheduled_kill_lasts() {
+        let kill = "faults=[{at=10,kind=\"kill\",target=\"coordinator\",duration=20.0}]".to_string();
+        let sc = Scenario::load(None, &[kill]).unwrap();
+        let net = NetOptions::new(None, ClockMode::Realtime, 0.5);
+        // 20 s of simulated down time at half speed is 40 s of wall time, then the bound.
+        assert_eq!(coordinator_grace(&sc, &net), std::time::Duration::from_secs(40) + net.wait_bound);
+        let plain = Scenario::load(None, &[]).unwrap();
+        assert_eq!(coordinator_grace(&plain, &net), timeouts::COORDINATOR_GRACE);
     }
 }
