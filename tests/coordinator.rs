@@ -97,3 +97,15 @@ fn a_pause_or_a_kill_still_running_when_the_coordinator_died_is_waited_for() {
     let s = run(&d.join("kill"), &args, kill);
     survived(&s, &["kill", "kill"]);
 }
+
+#[test]
+fn a_kill_recovered_before_the_coordinator_died_reports_the_same_figures_after_the_resume() {
+    let d = tmpdir("coord-report");
+    let kill = "{at=100,kind=\"kill\",target=2,duration=0.3}";
+    let alone = run(&d.join("alone"), &[], kill);
+    let resumed = run(&d.join("resumed"), &[], &format!("{kill},{{at=101,kind=\"kill\",target=\"coordinator\",duration=0.2}}"));
+    survived(&resumed, &["kill", "kill"]);
+    let (a, b) = (&alone["faults"][0], &resumed["faults"][0]);
+    assert_eq!(a["end_tick"], b["end_tick"], "the replayed rejoin keeps its tick: {a} / {b}");
+    assert_eq!(a["recovery_bits"], b["recovery_bits"], "and the state it moved: {a} / {b}");
+}

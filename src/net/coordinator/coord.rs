@@ -357,8 +357,14 @@ impl<'a> Coord<'a> {
 
     /// A restarted player is back: its kills (with any coalesced into them) are over.
     pub(super) fn rejoined(&mut self, id: PlayerId) -> Result<(), CoordError> {
-        let (now, tick) = (self.now_s(), self.next_tick);
-        self.log(&Entry::Rejoined { id, t: now })?;
+        let tick = self.next_tick;
+        self.rejoined_at(id, tick)
+    }
+
+    /// The same at a given tick (a record being replayed says which).
+    pub(super) fn rejoined_at(&mut self, id: PlayerId, tick: u64) -> Result<(), CoordError> {
+        let now = self.now_s();
+        self.log(&Entry::Rejoined { id, t: now, tick })?;
         let pairs = self.recovery_pairs(&[id]);
         for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::Kill { player, .. } if player == id)) {
             r.end(tick, now, pairs.clone());

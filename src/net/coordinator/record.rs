@@ -14,7 +14,7 @@ use thiserror::Error;
 use crate::core::id::PlayerId;
 use crate::net::proto::{Batch, RunParams};
 
-pub const RECORD_VERSION: u32 = 1;
+pub const RECORD_VERSION: u32 = 2;
 
 #[derive(Debug, Error)]
 pub enum RecordError {
@@ -68,11 +68,14 @@ pub enum Entry {
         listen: String,
         pid: u32,
         t: f64,
+        /// Bytes of state gathered to rebuild it (its kill's recovery bits count them).
+        moved: u64,
     },
-    /// A restarted player is back (its links are up): its kill is over.
+    /// A restarted player is back (its links are up) at tick `tick`: its kill is over.
     Rejoined {
         id: PlayerId,
         t: f64,
+        tick: u64,
     },
     /// A stream lost everywhere started again at `position`.
     Lost {

@@ -160,7 +160,8 @@ impl Coord<'_> {
         }
         tracing::info!(id = %i, lost = ?r.lost, "welcoming a restarted player");
         let slot = self.roster.slot(i);
-        let entry = Entry::Welcomed { id: i, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: self.now_s() };
+        let entry =
+            Entry::Welcomed { id: i, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: self.now_s(), moved };
         self.log(&entry)?;
         let w = self.welcome(i, Some(recovery));
         self.send(i, &ToPlayer::Welcome(Box::new(w))).await?;

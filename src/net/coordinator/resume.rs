@@ -138,22 +138,27 @@ impl Coord<'_> {
                 } else {
                     t + super::faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64()
                 };
-                let mut r = FaultRecord::new(f, t, end_s, 0);
+                let pairs = super::recovery::touching(&self.sc().graph, &f.players(self.sc().graph.players()));
+                let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
+                let mut r = FaultRecord::new(f, t, end_s, overhead);
                 r.coalesced = coalesced;
                 self.telemetry.faults.push(r);
             }
             // Its new process holds its streams from its Welcome on: it comes back continuing.
-            Entry::Welcomed { id, incarnation, listen, pid, t } => {
+            Entry::Welcomed { id, incarnation, listen, pid, t, moved } => {
                 self.replay_now = t;
+                if let Some(f) = self.telemetry.kill_record(id) {
+                    f.state_bytes += moved;
+                }
                 let slot = self.roster.slot_mut(id);
                 (slot.listen, slot.pid, slot.phase) = (listen, pid, Phase::Resuming);
                 if slot.incarnation != incarnation {
                     (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
                 }
             }
-            Entry::Rejoined { id, t } => {
+            Entry::Rejoined { id, t, tick } => {
                 self.replay_now = t;
-                self.rejoined(id)?;
+                self.rejoined_at(id, tick)?;
             }
             Entry::Lost { stream, position } => {
                 let sc = self.sc();
