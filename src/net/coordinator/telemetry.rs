@@ -47,6 +47,21 @@ pub(super) struct Telemetry {
     dim: usize,
 }
 
+/// The largest count a player may report: far above what the longest run the limits allow can
+/// count (10^7 ticks of 16 KiB frames is under 2^38 bytes), and low enough that the summary's sums
+/// of N players' counters never overflow.
+const MAX_COUNTER: u64 = 1 << 48;
+
+/// The largest unsigned integer anywhere in a report's counters.
+fn largest_count(v: &serde_json::Value) -> Option<u64> {
+    match v {
+        serde_json::Value::Number(n) => n.as_u64(),
+        serde_json::Value::Array(a) => a.iter().filter_map(largest_count).max(),
+        serde_json::Value::Object(o) => o.values().filter_map(largest_count).max(),
+        _ => None,
+    }
+}
+
 impl Telemetry {
     pub(super) fn new(graph: &Graph, ticks: u64, dim: usize) -> Self {
         let players = graph.players();
@@ -85,7 +100,7 @@ impl Telemetry {
         let (i, ticks, dim) = (from.index(), self.ticks(), self.dim);
         // Progress past the run's end would push the lockstep grant past any tick.
         self.done[i] = self.done[i].max(b.done.min(ticks));
-        if b.overhead_bytes.len() == self.overhead[i].len() {
+        if b.overhead_bytes.len() == self.overhead[i].len() && b.overhead_bytes.iter().all(|&v| v <= MAX_COUNTER) {
             self.overhead[i] = b.overhead_bytes;
         }
         let tick = b.rows.last().map_or(b.done, |r| r.k).min(ticks);
@@ -143,6 +158,21 @@ impl Telemetry {
         }
         if !each_once(f.links.iter().map(|l| l.peer).collect()) || !each_once(f.copies.iter().map(|c| c.0).collect()) {
             return Err("its final report names links or copies of players that are not its neighbours".into());
+        }
+        // Counters only: the digests in `own` and `copies` are hashes and may be any u64.
+        let counted = serde_json::json!([
+            f.stats,
+            f.links,
+            f.peak_rss_kb,
+            f.bad_handshakes,
+            f.auth_failures,
+            f.decode_errors,
+            f.telemetry_bytes,
+            f.overruns,
+            f.ticks_processed
+        ]);
+        if let Some(v) = largest_count(&counted).filter(|&v| v > MAX_COUNTER) {
+            return Err(format!("its final report counts {v}, more than any run can (at most {MAX_COUNTER})"));
         }
         f.id = from;
         self.finals[from.index()] = Some(f);
