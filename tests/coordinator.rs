@@ -53,19 +53,7 @@ fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let players: Vec<std::process::Child> = (1..=5)
-        .map(|i| {
-            qnash()
-                .args(["player", "--id", &i.to_string()])
-                .arg("--coordinator-file")
-                .arg(&addr)
-                .arg("--secret-file")
-                .arg(&secret)
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .unwrap()
-        })
-        .collect();
+    let players: Vec<std::process::Child> = players_by_hand(&addr, &secret);
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     while !out.join("run.json").exists() {
         assert!(std::time::Instant::now() < deadline, "run.json did not appear");
@@ -89,11 +77,12 @@ fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
 #[test]
 fn a_pause_or_a_kill_still_running_when_the_coordinator_died_is_waited_for() {
     let d = tmpdir("coord-ongoing");
-    let args = ["--wait-bound", "1", "--window", "4"];
-    let pause = "{at=100,kind=\"pause\",target=3,duration=2.0},{at=100,kind=\"kill\",target=\"coordinator\",duration=0.1}";
+    // Each fault outlasts the bound, which must count from its end.
+    let args = ["--wait-bound", "3", "--window", "4"];
+    let pause = "{at=100,kind=\"pause\",target=3,duration=4.0},{at=100,kind=\"kill\",target=\"coordinator\",duration=0.1}";
     let s = run(&d.join("pause"), &args, pause);
     survived(&s, &["pause", "kill"]);
-    let kill = "{at=100,kind=\"kill\",target=2,duration=2.0},{at=101,kind=\"kill\",target=\"coordinator\",duration=0.1}";
+    let kill = "{at=100,kind=\"kill\",target=2,duration=4.0},{at=101,kind=\"kill\",target=\"coordinator\",duration=0.1}";
     let s = run(&d.join("kill"), &args, kill);
     survived(&s, &["kill", "kill"]);
 }

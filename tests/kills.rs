@@ -103,7 +103,7 @@ fn a_link_fault_that_starts_while_a_player_rejoins_reaches_it_after_its_welcome(
 #[test]
 fn a_kill_longer_than_the_wait_bound_is_not_a_lockstep_stall() {
     let d = tmpdir("kills-long");
-    let s = run(&d.join("lockstep"), &["--wait-bound", "1"], &kill(10, 2, 2.0));
+    let s = run(&d.join("lockstep"), &["--wait-bound", "2"], &kill(10, 2, 4.0));
     survived(&s, &["kill"]);
 }
 
@@ -177,19 +177,7 @@ fn a_player_that_never_comes_back_ends_a_manual_run_within_its_bound() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let mut players: Vec<std::process::Child> = (1..=5)
-        .map(|i| {
-            qnash()
-                .args(["player", "--id", &i.to_string()])
-                .arg("--coordinator-file")
-                .arg(&addr)
-                .arg("--secret-file")
-                .arg(&secret)
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .unwrap()
-        })
-        .collect();
+    let mut players: Vec<std::process::Child> = players_by_hand(&addr, &secret);
     let info = d.join("out/run.json");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     while !info.exists() {

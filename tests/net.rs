@@ -144,34 +144,6 @@ fn realtime_at_any_speed_is_late_never_lost() {
     }
 }
 
-/// Starts `qnash run` in the background and waits for its run.json.
-#[allow(clippy::zombie_processes)] // the child is returned, and every caller waits on it
-fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
-    let mut child = qnash()
-        .args(["run", "--quiet"])
-        .args(extra)
-        .arg("--out")
-        .arg(dir)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(t) = std::fs::read_to_string(dir.join("run.json")) {
-            if let Ok(v) = serde_json::from_str(&t) {
-                return (child, v);
-            }
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!("run.json never appeared: {}", String::from_utf8_lossy(&out.stderr));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 fn send_raw(addr: &str, bytes: &[u8]) {
     if let Ok(mut s) = TcpStream::connect(addr) {
         let _ = s.set_read_timeout(Some(Duration::from_millis(500)));

@@ -6,34 +6,7 @@ use common::*;
 
 use std::io::Write;
 use std::net::TcpStream;
-use std::path::Path;
 use std::time::{Duration, Instant};
-
-/// Starts `qnash run` in the background and waits for its run.json.
-#[allow(clippy::zombie_processes)] // the child is returned, and every caller waits on it
-fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
-    let mut child = qnash()
-        .args(["run", "--quiet"])
-        .args(extra)
-        .arg("--out")
-        .arg(dir)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Some(v) = std::fs::read_to_string(dir.join("run.json")).ok().and_then(|t| serde_json::from_str(&t).ok()) {
-            return (child, v);
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!("run.json never appeared: {}", String::from_utf8_lossy(&out.stderr));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 /// A field of /proc/PID/status in KiB (VmHWM, VmRSS, VmPeak).
 fn status_kb(pid: u32, field: &str) -> u64 {

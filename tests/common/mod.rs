@@ -60,3 +60,46 @@ pub fn secret_file(dir: &Path) -> PathBuf {
     std::fs::set_permissions(&p, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
     p
 }
+
+/// Starts `qnash run` in the background and waits for its run.json.
+#[allow(clippy::zombie_processes)] // the child is returned, and every caller waits on it
+pub fn start(dir: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    let mut child = qnash()
+        .args(["run", "--quiet"])
+        .args(extra)
+        .arg("--out")
+        .arg(dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        if let Some(v) = std::fs::read_to_string(dir.join("run.json")).ok().and_then(|t| serde_json::from_str(&t).ok()) {
+            return (child, v);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!("run.json never appeared: {}", String::from_utf8_lossy(&out.stderr));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// Players 1 to 5 started by hand, finding the coordinator through its address file.
+pub fn players_by_hand(addr: &Path, secret: &Path) -> Vec<std::process::Child> {
+    (1..=5)
+        .map(|i| {
+            qnash()
+                .args(["player", "--id", &i.to_string()])
+                .arg("--coordinator-file")
+                .arg(addr)
+                .arg("--secret-file")
+                .arg(secret)
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .unwrap()
+        })
+        .collect()
+}

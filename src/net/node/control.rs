@@ -74,8 +74,14 @@ impl CtlLink {
             }
             self.unacked.push_back(b.clone());
         }
+        self.write(&msg)
+    }
+
+    /// Seals `msg` and writes what the socket takes now; the rest waits for the writer task,
+    /// behind anything already waiting.
+    fn write(&mut self, msg: &ToCoordinator) -> Result<(), String> {
         let Some((w, sealer)) = self.out.as_mut() else { return Ok(()) };
-        let bytes = sealer.seal(&msg);
+        let bytes = sealer.seal(msg);
         if self.backlog.is_empty() && !self.busy {
             match w.try_raw(&bytes) {
                 Ok(n) if n == bytes.len() => return Ok(()),
@@ -115,23 +121,8 @@ impl CtlLink {
         let again: Vec<Box<Batch>> = self.unacked.iter().cloned().collect();
         tracing::info!(have, again = again.len(), "control connection back: sending the unacknowledged batches again");
         for b in again {
-            self.send_again(b)?;
+            self.write(&ToCoordinator::Batch(b))?;
         }
-        Ok(())
-    }
-
-    fn send_again(&mut self, b: Box<Batch>) -> Result<(), String> {
-        let Some((w, sealer)) = self.out.as_mut() else { return Ok(()) };
-        let bytes = sealer.seal(&ToCoordinator::Batch(b));
-        if self.backlog.is_empty() && !self.busy {
-            match w.try_raw(&bytes) {
-                Ok(n) => self.backlog.extend(&bytes[n..]),
-                Err(e) => return Err(format!("control connection: {e}")),
-            }
-        } else {
-            self.backlog.extend(&bytes);
-        }
-        self.wake.notify_one();
         Ok(())
     }
 
