@@ -73,13 +73,10 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
         let t0 = Instant::now();
         let rec = simulate(&setup, false);
         let sim_tps = rec.ticks as f64 / t0.elapsed().as_secs_f64();
-        let opts = RunOptions {
-            net: NetOptions { out: Some(dir.join(format!("run-{players}"))), ..NetOptions::new(Some(path), ClockMode::Lockstep, 1.0) },
-            resets: Vec::new(),
-            progress: false,
-            netns: false,
-            checkpoint: false,
-        };
+        let opts = RunOptions::plain(NetOptions {
+            out: Some(dir.join(format!("run-{players}"))),
+            ..NetOptions::new(Some(path), ClockMode::Lockstep, 1.0)
+        });
         let l = launch::run(opts).await?.into_here()?;
         let x = network::figures(&l.setup, &l.net);
         let net_tps = x.ticks_per_wall_second;

@@ -34,13 +34,10 @@ pub struct RealtimeLimit {
 }
 
 async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, f64), AppError> {
-    let opts = RunOptions {
-        net: NetOptions { out: Some(dir.join(format!("{}-{time_scale}", clock.as_str()))), ..NetOptions::new(None, clock, time_scale) },
-        resets: Vec::new(),
-        progress: false,
-        netns: false,
-        checkpoint: false,
-    };
+    let opts = RunOptions::plain(NetOptions {
+        out: Some(dir.join(format!("{}-{time_scale}", clock.as_str()))),
+        ..NetOptions::new(None, clock, time_scale)
+    });
     let l = launch::run(opts).await?.into_here()?;
     let x = network::figures(&l.setup, &l.net);
     let final_error = l.net.record.trajectory.total_errors().last().copied().unwrap_or(f64::INFINITY);

@@ -193,6 +193,14 @@ pub struct RunOptions {
     pub checkpoint: bool,
 }
 
+impl RunOptions {
+    /// A run with these options and nothing else: no resets, no progress bar, no namespaces,
+    /// no checkpoints (what benchmarks launch).
+    pub fn plain(net: NetOptions) -> Self {
+        Self { net, resets: Vec::new(), progress: false, netns: false, checkpoint: false }
+    }
+}
+
 /// The players' network namespaces, when the run needs them.
 fn namespaces(o: &RunOptions, sc: &Scenario) -> Result<Option<Arc<Netns>>, LaunchError> {
     let want = o.netns || sc.faults.iter().any(|f| matches!(f, Fault::OsPartition { .. }));
