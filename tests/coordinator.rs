@@ -42,14 +42,8 @@ fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
     let secret = secret_file(&d);
     let addr = d.join("addr");
     let out = d.join("out");
-    let mut coord = qnash()
-        .args(["coordinator", "--quiet", "--listen", "127.0.0.1:0", "--clock", "realtime", "--time-scale", "4"])
-        .arg("--addr-file")
-        .arg(&addr)
-        .arg("--secret-file")
-        .arg(&secret)
-        .arg("--out")
-        .arg(&out)
+    let mut coord = coordinator_by_hand(&addr, &secret, &out)
+        .args(["--quiet", "--clock", "realtime", "--time-scale", "4"])
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();

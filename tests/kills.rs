@@ -165,14 +165,8 @@ fn a_player_that_never_comes_back_ends_a_manual_run_within_its_bound() {
     let d = tmpdir("kills-manual");
     let secret = secret_file(&d);
     let addr = d.join("addr");
-    let coord = qnash()
-        .args(["coordinator", "--listen", "127.0.0.1:0", "--wait-bound", "2", "--set", "run.duration=20000"])
-        .arg("--addr-file")
-        .arg(&addr)
-        .arg("--secret-file")
-        .arg(&secret)
-        .arg("--out")
-        .arg(d.join("out"))
+    let coord = coordinator_by_hand(&addr, &secret, &d.join("out"))
+        .args(["--wait-bound", "2", "--set", "run.duration=20000"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()

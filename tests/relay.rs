@@ -73,14 +73,8 @@ fn a_relay_that_alters_a_link_is_refused_or_detected_and_repaired_never_silent()
     let c = conns.clone();
     let target = player2.clone();
     std::thread::spawn(move || relay(relay_listener, target, c));
-    let mut coord = qnash()
-        .args(["coordinator", "--quiet", "--listen", "127.0.0.1:0"])
-        .arg("--addr-file")
-        .arg(&addr)
-        .arg("--secret-file")
-        .arg(&secret)
-        .arg("--out")
-        .arg(&out)
+    let mut coord = coordinator_by_hand(&addr, &secret, &out)
+        .arg("--quiet")
         .stderr(std::fs::File::create(d.join("coordinator.stderr")).unwrap())
         .spawn()
         .unwrap();

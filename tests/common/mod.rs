@@ -103,3 +103,11 @@ pub fn players_by_hand(addr: &Path, secret: &Path) -> Vec<std::process::Child> {
         })
         .collect()
 }
+
+/// `qnash coordinator` for players started by hand: it listens on 127.0.0.1, writes its address
+/// to `addr` and its outputs to `out`; callers add their flags and where its output goes.
+pub fn coordinator_by_hand(addr: &Path, secret: &Path, out: &Path) -> Command {
+    let mut c = qnash();
+    c.args(["coordinator", "--listen", "127.0.0.1:0"]).arg("--addr-file").arg(addr).arg("--secret-file").arg(secret).arg("--out").arg(out);
+    c
+}
