@@ -129,7 +129,9 @@ impl Player {
         }
         self.x = match r.checkpoint {
             Some(x) if x.len() == n => x,
-            _ if r.reinit => std::mem::take(&mut self.x),
+            // Before its first frame (a kill at tick 0) no copy has moved from the origin, and
+            // x^i has not moved from its initial estimate, which this player still holds.
+            _ if r.reinit || r.own.next_k == 0 => std::mem::take(&mut self.x),
             _ => r.own.xhat.clone(),
         };
         let own_next_k = r.own.next_k;
