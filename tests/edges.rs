@@ -29,3 +29,36 @@ fn a_player_killed_before_its_first_frame_restarts_from_its_exact_initial_estima
         assert!(a == b, "{tag}: trajectory.csv differs from qnash sim's");
     }
 }
+
+/// One fault of every kind that takes a duration, each running to the run's last tick (39.9 s).
+const TO_THE_LAST_TICK: &str = "{at=390,kind=\"partition\",target=[1,2],duration=0.9},\
+{at=390,kind=\"delay\",target=[2,3],duration=0.5,ms=400},\
+{at=391,kind=\"pause\",target=3,duration=0.8},\
+{at=392,kind=\"kill\",target=4,duration=0.7}";
+
+#[test]
+fn faults_that_end_at_the_last_tick_are_waited_out_in_both_clocks() {
+    let d = tmpdir("edges-last-tick");
+    for (tag, args) in [("lockstep", vec![]), ("realtime", vec!["--clock", "realtime", "--time-scale", "10"])] {
+        let s = run(&d.join(tag), &args, TO_THE_LAST_TICK);
+        survived(&s, &["partition", "delay", "pause", "kill"]);
+    }
+}
+
+#[test]
+fn a_fault_of_any_kind_that_outlasts_the_last_tick_is_refused_up_front() {
+    let d = tmpdir("edges-outlast");
+    for (fault, key) in [
+        ("{at=390,kind=\"partition\",target=[1,2],duration=1.0}", "faults[0].duration"),
+        ("{at=390,kind=\"delay\",target=[2,3],duration=0.5,ms=500}", "faults[0].ms"),
+        ("{at=399,kind=\"delay\",target=[2,3],duration=0.1,ms=1}", "faults[0].duration"),
+        ("{at=391,kind=\"pause\",target=3,duration=0.9}", "faults[0].duration"),
+        ("{at=392,kind=\"kill\",target=4,duration=0.8}", "faults[0].duration"),
+        ("{at=395,kind=\"kill\",target=\"coordinator\",duration=0.5}", "faults[0].duration"),
+    ] {
+        let out = d.join("never-written");
+        let err = run_err(qnash().args(["run", "--quiet", "--set", &format!("faults=[{fault}]")]).arg("--out").arg(&out));
+        assert!(err.contains(key) && err.contains("after the run's last tick at 39.900 s"), "{fault}: {err}");
+        assert!(!out.exists(), "{fault}: refused before anything started");
+    }
+}

@@ -173,7 +173,7 @@ fn hostile_fault_durations_are_refused_naming_the_fault_and_the_limit() {
     let err = fault_refused("{at=10,kind=\"kill\",target=2,duration=1e9}", &[]);
     assert!(err.contains("faults[0].duration") && err.contains("longer than the run"), "{err}");
     let err = fault_refused("{at=390,kind=\"kill\",target=2,duration=2.0}", &[]);
-    assert!(err.contains("faults[0].duration") && err.contains("comes back after the run ends"), "{err}");
+    assert!(err.contains("faults[0].duration") && err.contains("after the run's last tick at 39.900 s"), "{err}");
     let err = fault_refused("{at=10,kind=\"garbage\",target=2,connections=4000000000}", &[]);
     assert!(err.contains("faults[0].connections") && err.contains("limit of 100000"), "{err}");
     let err = fault_refused("{at=10,kind=\"partition\",target=[1,2],duration=1.0}", &["--time-scale", "1e-300"]);

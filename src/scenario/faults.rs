@@ -13,6 +13,10 @@
 //! connections = 30    # garbage only: how many bad connections to open (default 30)
 //! seed = 7            # garbage only: the logged seed of the random bytes (default: from `at`)
 //! ```
+//!
+//! Every fault is over by the run's last tick, t = (ticks - 1) T: its start plus its duration
+//! (plus a delay's hold) may reach that tick and no further. One that would outlast it is
+//! refused up front, whatever its kind, since nothing would repair it before the drain.
 
 use std::time::Duration;
 
@@ -254,17 +258,6 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
     Ok(match f.kind {
         RawKind::Kill => {
             let down = lasting()?;
-            // A restart after the last tick would leave lockstep waiting for a process the run
-            // no longer needs.
-            let back = at as f64 * period + down.as_secs_f64();
-            if back >= run_s {
-                let msg = format!(
-                    "a kill at {:.3} s down for {} s comes back after the run ends ({run_s} s)",
-                    at as f64 * period,
-                    down.as_secs_f64()
-                );
-                return Err((key("duration"), msg));
-            }
             match &f.target {
                 RawTarget::Name(n) if n == "coordinator" => Fault::KillCoordinator { at, down },
                 RawTarget::Name(n) => {
@@ -300,9 +293,38 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
     })
 }
 
+/// The one rule for the run's end, for every kind: a fault is over by the run's last tick. One
+/// that outlasted it would leave a link cut, a process stopped or a message held while the run
+/// drains its streams, which then waits on what no tick will ever repair.
+fn within_the_run(idx: usize, f: &Fault, period: f64, ticks: u64) -> Result<(), (String, String)> {
+    let reach = match f {
+        // The last message a delay holds is let go `hold` after the delay ends.
+        Fault::Delay { lasting, hold, .. } => *lasting + *hold,
+        _ => f.lasting(),
+    };
+    let (start, last) = (f.at() as f64 * period, ticks.saturating_sub(1) as f64 * period);
+    let end = start + reach.as_secs_f64();
+    // A fault that ends exactly at the last tick fits: allow for the rounding of at × T.
+    if end > last * (1.0 + 1e-12) + 1e-12 {
+        // Name the key that pushed it past the end: a delay's own length, or its hold after.
+        let key = if matches!(f, Fault::Delay { .. }) && start + f.lasting().as_secs_f64() <= last { "ms" } else { "duration" };
+        let msg = format!(
+            "a {} at {start:.3} s that lasts {:.3} s ends at {end:.3} s, after the run's last tick at {last:.3} s; faults must be over by then",
+            f.name(),
+            reach.as_secs_f64()
+        );
+        return Err((format!("faults[{idx}].{key}"), msg));
+    }
+    Ok(())
+}
+
 /// Validates the schedule and sorts it by tick.
 pub(crate) fn validate(raw: Vec<RawFault>, graph: &Graph, period: f64, ticks: u64) -> Result<Vec<Fault>, (String, String)> {
-    let mut out = raw.into_iter().enumerate().map(|(i, f)| one(i, f, graph, period, ticks)).collect::<Result<Vec<_>, _>>()?;
+    let mut out = raw
+        .into_iter()
+        .enumerate()
+        .map(|(i, f)| one(i, f, graph, period, ticks).and_then(|g| within_the_run(i, &g, period, ticks).map(|_| g)))
+        .collect::<Result<Vec<_>, _>>()?;
     out.sort_by_key(Fault::at);
     Ok(out)
 }
