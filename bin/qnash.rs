@@ -35,7 +35,19 @@ fn player_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }
 
-fn main() -> anyhow::Result<()> {
+/// Errors print as anyhow prints them; the exit status says which kind of failure it was.
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:?}");
+            let code = e.chain().find_map(|c| c.downcast_ref::<app::AppError>()).map_or(1, app::AppError::exit_code);
+            std::process::ExitCode::from(code)
+        }
+    }
+}
+
+fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match &cli.cmd {
         Cmd::Player(p) => init_tracing(p.log_file.as_deref(), "info")?,

@@ -30,12 +30,24 @@ pub enum AppError {
     Ne(#[from] NeError),
     #[error(transparent)]
     Launch(#[from] LaunchError),
-    #[error("the run's verdict is {verdict}: {reasons} (outputs in {out})")]
-    Verdict { verdict: &'static str, reasons: String, out: String },
+    #[error("the run's verdict is {}: {reasons} (outputs in {out})", verdict.as_str())]
+    Verdict { verdict: network::Verdict, reasons: String, out: String },
     #[error(transparent)]
     Tune(#[from] TuneError),
     #[error("{0}")]
     Usage(String),
+}
+
+impl AppError {
+    /// The process's exit status: a verdict's own (see [`network::Verdict::exit_code`]), the
+    /// incomplete verdict's for a run that ended early, 1 for anything else.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Self::Verdict { verdict, .. } => verdict.exit_code(),
+            Self::Launch(LaunchError::Incomplete(_)) => network::Verdict::Incomplete.exit_code(),
+            _ => 1,
+        }
+    }
 }
 
 /// Which parameters a run uses.
@@ -142,6 +154,9 @@ pub fn net_human(x: &NetFigures) -> String {
             p.requested_ticks_per_s, p.achieved_ticks_per_s, x.lateness_ticks
         );
     }
+    for st in &x.coordinator_stalls {
+        s += &format!("  the coordinator's process stalled for {:.3} s at tick {} (its monotonic clock jumped)\n", st.seconds, st.tick);
+    }
     s += &network::table(&x.per_edge);
     s += &network::fault_table(&x.faults);
     s += &format!(
@@ -170,11 +185,11 @@ fn print_net(summary: &Summary, out: &Path) {
     }
 }
 
-/// A verdict scripts and CI can rely on: diverged and incomplete runs fail (after writing).
+/// A verdict scripts and CI can rely on: late, diverged and incomplete runs fail (after writing).
 fn checked(summary: Summary, out: &Path) -> Result<Summary, AppError> {
     match &summary.net {
         Some(x) if !x.verdict.ok() => {
-            Err(AppError::Verdict { verdict: x.verdict.as_str(), reasons: x.verdict_reasons.join("; "), out: out.display().to_string() })
+            Err(AppError::Verdict { verdict: x.verdict, reasons: x.verdict_reasons.join("; "), out: out.display().to_string() })
         }
         _ => Ok(summary),
     }
@@ -220,12 +235,8 @@ fn child_verdict(out: &Path, status: std::process::ExitStatus) -> Result<(), App
         std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
     let reasons = summary.as_ref().and_then(|s| s["verdict_reasons"].as_array().cloned()).unwrap_or_default();
     let reasons: Vec<String> = reasons.iter().filter_map(|r| r.as_str().map(String::from)).collect();
-    match summary.as_ref().and_then(|s| s["verdict"].as_str()) {
-        Some(v) if v == "diverged" || v == "incomplete" => Err(AppError::Verdict {
-            verdict: if v == "diverged" { "diverged" } else { "incomplete" },
-            reasons: reasons.join("; "),
-            out: out.display().to_string(),
-        }),
+    match summary.as_ref().and_then(|s| s["verdict"].as_str()).and_then(network::Verdict::parse) {
+        Some(verdict) if !verdict.ok() => Err(AppError::Verdict { verdict, reasons: reasons.join("; "), out: out.display().to_string() }),
         _ => Err(AppError::Usage(format!("the coordinator exited with {status} (see {}/logs/coordinator.log)", out.display()))),
     }
 }

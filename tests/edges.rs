@@ -62,3 +62,62 @@ fn a_fault_of_any_kind_that_outlasts_the_last_tick_is_refused_up_front() {
         assert!(!out.exists(), "{fault}: refused before anything started");
     }
 }
+
+/// `qnash run` with `args`, its exit status and summary.json.
+fn status_and_summary(dir: &std::path::Path, args: &[&str]) -> (Option<i32>, serde_json::Value) {
+    let out = qnash().args(["run", "--quiet"]).args(args).arg("--out").arg(dir).output().unwrap();
+    (out.status.code(), json(&dir.join("summary.json")))
+}
+
+#[test]
+fn a_clock_no_machine_holds_ends_late_with_its_own_exit_status_never_clean() {
+    let d = tmpdir("edges-late");
+    // 10^7 ticks a second: whatever the machine, the players cannot keep it.
+    let (code, s) = status_and_summary(&d.join("fast"), &["--clock", "realtime", "--time-scale", "1000000"]);
+    assert_eq!(s["pace"]["held"], false, "{}", s["pace"]);
+    assert_ne!(s["verdict"], "clean");
+    if s["verdict"] == "late" {
+        assert_eq!(code, Some(5), "late exits 5");
+        let why = s["verdict_reasons"].to_string();
+        assert!(why.contains("the clock was not held") && why.contains("achieved"), "{why}");
+    } else {
+        // Copies the audit could not check, or that diverged, come first: never clean either.
+        assert!(matches!(code, Some(3 | 4)), "{code:?} {}", s["verdict"]);
+    }
+    assert_eq!(s["audit"]["unverifiable"].as_u64().unwrap() > 0, s["verdict_reasons"].to_string().contains("unverifiable"));
+}
+
+/// Stops `pid` for `seconds` of wall time.
+fn stop_for(pid: i32, seconds: f64) {
+    // SAFETY: signals to the run's own launcher process, which this test started.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(std::time::Duration::from_secs_f64(seconds));
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+}
+
+#[test]
+fn a_stopped_coordinator_is_reported_as_its_own_stall_late_in_real_time_and_never_blamed_on_a_player() {
+    let d = tmpdir("edges-stall");
+    // Real time: 3 s of a 4 s run without ticks is a clock not held.
+    let (child, info) = start(&d.join("realtime"), &["--clock", "realtime", "--time-scale", "10", "--wait-bound", "2"]);
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    stop_for(info["coordinator_pid"].as_i64().unwrap() as i32, 3.0);
+    let out = child.wait_with_output().unwrap();
+    let s = json(&d.join("realtime/summary.json"));
+    assert_eq!(s["verdict"], "late", "{}", s["verdict_reasons"]);
+    assert_eq!(out.status.code(), Some(5));
+    let stall = &s["coordinator_stalls"][0];
+    assert!(stall["seconds"].as_f64().unwrap() >= 2.5, "{}", s["coordinator_stalls"]);
+    assert!(s["verdict_reasons"].to_string().contains("the coordinator's process stalled"), "{}", s["verdict_reasons"]);
+    // Lockstep: a stop longer than --wait-bound blames nobody, and the run stays bit-identical.
+    let (child, info) = start(&d.join("lockstep"), &["--wait-bound", "1", "--set", "run.duration=4000"]);
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    stop_for(info["coordinator_pid"].as_i64().unwrap() as i32, 2.5);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s = json(&d.join("lockstep/summary.json"));
+    assert_eq!(s["verdict"], "clean", "{}", s["verdict_reasons"]);
+    assert!(s["coordinator_stalls"][0]["seconds"].as_f64().unwrap() >= 2.0, "{}", s["coordinator_stalls"]);
+    let base = sim(&d.join("sim"), &["--set", "run.duration=4000"]);
+    assert_eq!(s["final_states"], base["final_states"]);
+}

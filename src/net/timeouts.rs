@@ -33,6 +33,9 @@ pub const WAIT_BOUND: Duration = Duration::from_secs(30);
 pub const COORDINATOR_GRACE: Duration = Duration::from_secs(30);
 /// How often the coordinator looks at its bounds and at rejoins waiting on a checkpoint.
 pub const WATCH: Duration = Duration::from_millis(50);
+/// A gap between two of the coordinator's looks at its clock (each at most `WATCH` apart) past
+/// which its own process is reported stalled: stopped, or not scheduled.
+pub const COORDINATOR_STALL: Duration = Duration::from_millis(500);
 /// A rejoin waiting for a down owner that may come back with its checkpoint, before its
 /// stream is called lost.
 pub const REJOIN_WAIT: Duration = Duration::from_secs(30);

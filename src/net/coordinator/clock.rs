@@ -16,10 +16,12 @@ use crate::net::timeouts;
 
 impl Coord<'_> {
     pub(super) async fn run_clock(&mut self) -> Result<(), CoordError> {
+        self.stalls.arm(true);
         match self.cfg.params.clock {
             ClockMode::Lockstep => self.lockstep().await?,
             ClockMode::Realtime => self.realtime().await?,
         }
+        self.stalls.arm(false);
         self.bar.finish_and_clear();
         Ok(())
     }
@@ -75,8 +77,9 @@ impl Coord<'_> {
     ) -> Result<(), CoordError> {
         tokio::select! {
             ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
-            _ = watch.tick() => self.watch(progress).await?,
+            _ = watch.tick() => { self.look_at_clock(); self.watch(progress).await? }
         }
+        self.look_at_clock();
         Ok(())
     }
 
@@ -137,8 +140,9 @@ impl Coord<'_> {
         let timer = self.timer.clone();
         let mut flush = watcher();
         loop {
+            self.look_at_clock();
             tokio::select! {
-                r = timer.sleep_until(due) => return r.map_err(CoordError::Io),
+                r = timer.sleep_until(due) => { self.look_at_clock(); return r.map_err(CoordError::Io) }
                 ev = self.next_event() => { let ev = ev?; self.handle(ev).await?; }
                 // A long wait still hands the record to the kernel on time.
                 _ = flush.tick() => self.flush_record().await?,

@@ -82,6 +82,7 @@ pub(super) struct Coord<'a> {
     repairing: Vec<(PlayerId, PlayerId)>,
     pub(super) achieved_period_s: Option<f64>,
     pub(super) timer: std::rc::Rc<crate::net::timer::Deadline>,
+    pub(super) stalls: super::stall::StallWatch,
 }
 
 /// Where the coordinator's events come from.
@@ -125,6 +126,7 @@ impl<'a> Coord<'a> {
             refreshing: false,
             achieved_period_s: None,
             timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
+            stalls: Default::default(),
         }
     }
 

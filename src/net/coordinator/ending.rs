@@ -191,6 +191,7 @@ impl Coord<'_> {
             agreement,
             pids: self.roster.pids(),
             achieved_period_s: self.achieved_period_s,
+            coordinator_stalls: self.stalls.stalls,
         }
     }
 }

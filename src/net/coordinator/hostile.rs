@@ -28,8 +28,17 @@ fn tick() -> impl Strategy<Value = u64> {
 fn row() -> impl Strategy<Value = Row> {
     let state =
         proptest::option::of(prop_oneof![4 => Just(DIM), 1 => 0usize..40].prop_flat_map(|n| proptest::collection::vec(any::<f64>(), n)));
-    (tick(), any::<f64>(), state, any::<u64>(), any::<u64>(), proptest::option::of(any::<i64>()))
-        .prop_map(|(k, error, state, saturations, frame_bytes, lateness_us)| Row { k, error, state, saturations, frame_bytes, lateness_us })
+    (tick(), any::<f64>(), state, any::<u64>(), any::<u64>(), proptest::option::of(any::<i64>())).prop_map(
+        |(k, error, state, saturations, frame_bytes, lateness_us)| Row {
+            k,
+            error,
+            state,
+            saturations,
+            frame_bytes,
+            lateness_us,
+            overran: false,
+        },
+    )
 }
 
 fn batch() -> impl Strategy<Value = Batch> {

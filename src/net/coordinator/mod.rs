@@ -19,12 +19,14 @@ mod rejoin;
 mod resume;
 mod roster;
 mod schedule;
+mod stall;
 mod telemetry;
 mod watch;
 
 pub use faults::wall;
 pub use record::{Entry, Header, RecordError};
 pub use recovery::{FaultRecord, FaultReport};
+pub use stall::Stall;
 pub use telemetry::Repair;
 
 use std::path::PathBuf;
@@ -154,6 +156,8 @@ pub struct NetRun {
     pub pids: Vec<u32>,
     /// Real time: the wall period the clock actually kept (stretched by --max-lag).
     pub achieved_period_s: Option<f64>,
+    /// Stalls of the coordinator's own process while the clock ran.
+    pub coordinator_stalls: Vec<Stall>,
 }
 
 pub struct Coordinator {

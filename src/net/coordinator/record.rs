@@ -14,7 +14,7 @@ use thiserror::Error;
 use crate::core::id::PlayerId;
 use crate::net::proto::{Batch, RunParams};
 
-pub const RECORD_VERSION: u32 = 2;
+pub const RECORD_VERSION: u32 = 3;
 
 #[derive(Debug, Error)]
 pub enum RecordError {

@@ -51,6 +51,17 @@ pub struct FaultReport {
     pub coalesced: bool,
 }
 
+impl FaultReport {
+    /// Whether the fault touched player `id` directly (a coordinator's kill touches every one).
+    pub fn touches(&self, id: PlayerId) -> bool {
+        match self.target {
+            Target::Player(p) => p == id,
+            Target::Link(a, b) => a == id || b == id,
+            Target::Coordinator => true,
+        }
+    }
+}
+
 /// Every directed link (holder, owner) with an end among `players`.
 pub(super) fn touching(graph: &Graph, players: &[PlayerId]) -> Vec<(PlayerId, PlayerId)> {
     let mut out = Vec::new();

@@ -125,8 +125,8 @@ impl Coord<'_> {
         Ok(())
     }
 
-    /// When the faults that hold lockstep (pauses, partitions, delays) are over; kills have
-    /// their own due time.
+    /// When the faults that hold lockstep (pauses, partitions, delays) are over, or the
+    /// coordinator's own last stall (see `stall`); kills have their own due time.
     fn held_until(&self) -> Instant {
         let end = self
             .telemetry
@@ -135,7 +135,8 @@ impl Coord<'_> {
             .filter(|r| !matches!(r.fault, Fault::Kill { .. }) && r.end_s.is_finite())
             .map(|r| r.end_s)
             .fold(0.0, f64::max);
-        self.started + std::time::Duration::from_secs_f64(end)
+        let faults = self.started + std::time::Duration::from_secs_f64(end);
+        self.stalls.ended.map_or(faults, |s| s.max(faults))
     }
 
     /// The players lockstep waits for at tick `done`, each with what it is doing.

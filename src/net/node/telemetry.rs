@@ -24,6 +24,8 @@ pub(super) struct Telemetry {
     /// Real time: when tick `first.0` was due, the wall period, and the tick running now.
     schedule: Option<(u64, Instant, Duration)>,
     current: Option<(u64, Instant)>,
+    /// Whether the tick running now overran (its due came before the last tick's work was done).
+    overran: bool,
     /// When the work of the last tick was done, and whether a tick ran since the last idle.
     work_done: Option<Instant>,
     ticked: bool,
@@ -44,6 +46,7 @@ impl Telemetry {
             reported_done: 0,
             schedule: None,
             current: None,
+            overran: false,
             work_done: None,
             ticked: false,
             overruns: 0,
@@ -66,9 +69,8 @@ impl Telemetry {
         if self.schedule.is_none() {
             self.schedule = Some((k, now, Duration::try_from_secs_f64(wall_period).unwrap_or_default()));
         }
-        if self.due(k).is_some_and(|due| self.work_done.is_some_and(|w| w > due)) {
-            self.overruns += 1;
-        }
+        self.overran = self.due(k).is_some_and(|due| self.work_done.is_some_and(|w| w > due));
+        self.overruns += self.overran as u64;
         self.current = Some((k, now));
     }
 
@@ -104,6 +106,7 @@ impl Telemetry {
             saturations: player.stats().saturations,
             frame_bytes: self.frame_bytes,
             lateness_us,
+            overran: std::mem::take(&mut self.overran),
         });
         self.frame_bytes += frame_len;
         self.first_tick.get_or_insert(now);

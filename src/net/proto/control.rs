@@ -254,6 +254,8 @@ pub struct Row {
     pub frame_bytes: u64,
     /// Real time only: how late this tick was processed against the player's own schedule, µs.
     pub lateness_us: Option<i64>,
+    /// Real time only: this tick was due before the previous tick's work was done.
+    pub overran: bool,
 }
 
 /// Telemetry since the last batch.

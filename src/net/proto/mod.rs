@@ -19,7 +19,8 @@ use crate::player::StreamState;
 
 /// 3: control messages after registration are sealed, and a registration is one MACed
 /// [`Registration`]; refusals on the coordinator's port are codes ([`Refusal`]), not strings.
-pub const PROTOCOL_VERSION: u32 = 3;
+/// 4: a telemetry row says whether its tick overran, so the pace can leave out what faults explain.
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;

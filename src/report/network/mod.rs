@@ -5,16 +5,18 @@
 mod edges;
 mod incomplete;
 mod tables;
+mod verdict;
 
 pub use edges::{edges, table, EdgeFigures};
 pub use incomplete::{incomplete, IncompleteSummary};
 pub use tables::{bitrate_plot, fault_table, verdict_line};
+pub use verdict::Pace;
 
 use serde::Serialize;
 
 use crate::core::id::PlayerId;
 use crate::net::audit::Agreement;
-use crate::net::coordinator::{FaultReport, NetRun, Repair};
+use crate::net::coordinator::{FaultReport, NetRun, Repair, Stall};
 use crate::net::proto::ClockMode;
 use crate::scenario::Setup;
 
@@ -76,14 +78,18 @@ pub struct Refused {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Verdict {
-    /// Every check agreed, nothing lost, nothing tampered with.
+    /// Every check agreed, nothing lost, nothing tampered with, the scenario's initial state,
+    /// and in real time the clock held (the promises are in `verdict`).
     Clean,
     /// Divergences or tampering were seen, and each was repaired; the end agreed.
     Repaired,
-    /// A copy disagreed with its owner at the end, a divergence was never repaired, or frames
-    /// were lost or duplicated.
+    /// Real time: the copies are clean or repaired, but the clock was not held beyond what the
+    /// faults explain, or the coordinator's process stalled.
+    Late,
+    /// A copy disagreed with its owner at the end, a divergence was never repaired, frames
+    /// were lost or duplicated, or a player did not start from the scenario's state.
     Diverged,
-    /// The run did not finish, or the audit could not check it.
+    /// The run did not finish, or the audit could not check all of it.
     Incomplete,
 }
 
@@ -92,28 +98,31 @@ impl Verdict {
         match self {
             Self::Clean => "clean",
             Self::Repaired => "repaired",
+            Self::Late => "late",
             Self::Diverged => "diverged",
             Self::Incomplete => "incomplete",
         }
     }
 
-    /// Scripts and CI rely on the exit status: diverged and incomplete fail.
+    /// Scripts and CI rely on the exit status: late, diverged and incomplete fail.
     pub fn ok(&self) -> bool {
         matches!(self, Self::Clean | Self::Repaired)
     }
-}
 
-/// Real time: did the players keep the clock?
-#[derive(Debug, Clone, Serialize)]
-pub struct Pace {
-    pub requested_ticks_per_s: f64,
-    /// The slowest player's ticks over its wall time from first to last tick.
-    pub achieved_ticks_per_s: f64,
-    pub held: bool,
-    /// The wall period the coordinator kept (longer than requested only with --max-lag).
-    pub achieved_period_s: Option<f64>,
-    /// Ticks that came before the previous tick's work was done, per player.
-    pub overruns: Vec<(PlayerId, u64)>,
+    /// The exit status of `qnash run` and `qnash coordinator` with this verdict (1 is any other
+    /// error, 2 a command line clap refused).
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Self::Clean | Self::Repaired => 0,
+            Self::Diverged => 3,
+            Self::Incomplete => 4,
+            Self::Late => 5,
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        [Self::Clean, Self::Repaired, Self::Late, Self::Diverged, Self::Incomplete].into_iter().find(|v| v.as_str() == s)
+    }
 }
 
 /// What `qnash run` adds to summary.json.
@@ -157,6 +166,9 @@ pub struct NetFigures {
     pub repairs: Vec<Repair>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub pace: Option<Pace>,
+    /// Stalls of the coordinator's own process while the clock ran (late in real time; in
+    /// lockstep only reported, since the clock there is the players' progress).
+    pub coordinator_stalls: Vec<Stall>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tick_jitter: Option<Jitter>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -179,61 +191,6 @@ fn max_of(e: &[EdgeFigures], f: impl Fn(&EdgeFigures) -> f64) -> f64 {
     e.iter().map(f).fold(0.0, f64::max)
 }
 
-fn verdict(audit: &Agreement, e: &[EdgeFigures], tampered: u64) -> (Verdict, Vec<String>) {
-    let mut why = Vec::new();
-    let unrepaired = audit.divergences.iter().filter(|d| d.repaired_at.is_none()).count();
-    if audit.checks == 0 {
-        why.push("the audit made no check".to_string());
-        return (Verdict::Incomplete, why);
-    }
-    let lost: u64 = e.iter().map(|x| x.lost).sum();
-    let dup: u64 = e.iter().map(|x| x.duplicated + x.out_of_order).sum();
-    if audit.final_agreed < audit.final_checks {
-        why.push(format!(
-            "{} of {} copies disagree with their owner at the end",
-            audit.final_checks - audit.final_agreed,
-            audit.final_checks
-        ));
-    }
-    if unrepaired > 0 {
-        why.push(format!("{unrepaired} divergences were never repaired"));
-    }
-    if lost > 0 || dup > 0 {
-        why.push(format!("{lost} frames lost, {dup} duplicated or out of order"));
-    }
-    if e.iter().any(|x| !x.accounts_close) {
-        why.push("an edge's accounts do not close".to_string());
-    }
-    if !why.is_empty() {
-        return (Verdict::Diverged, why);
-    }
-    if !audit.divergences.is_empty() || tampered > 0 {
-        why.push(format!("{} divergences and {tampered} tampered streams, all repaired", audit.divergences.len()));
-        return (Verdict::Repaired, why);
-    }
-    (Verdict::Clean, why)
-}
-
-fn pace(setup: &Setup, net: &NetRun) -> Pace {
-    let requested = net.params.time_scale / setup.sampling().period;
-    let achieved = net
-        .finals
-        .iter()
-        .map(|f| if f.tick_span_s > 0.0 { (f.ticks_processed.saturating_sub(1)) as f64 / f.tick_span_s } else { f64::INFINITY })
-        .fold(f64::INFINITY, f64::min);
-    let achieved = if achieved.is_finite() { achieved } else { requested };
-    // Held: the players ran the ticks at the rate asked, and (nearly) never had a tick come
-    // before the previous one's work was done.
-    let worst_overruns = net.finals.iter().map(|f| f.overruns as f64 / f.ticks_processed.max(1) as f64).fold(0.0, f64::max);
-    Pace {
-        requested_ticks_per_s: requested,
-        achieved_ticks_per_s: achieved,
-        held: achieved >= 0.95 * requested && worst_overruns <= 0.05,
-        achieved_period_s: net.achieved_period_s,
-        overruns: net.finals.iter().map(|f| (f.id, f.overruns)).collect(),
-    }
-}
-
 /// The network figures of a run, computed once and shared by summary.json and the tables.
 pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
     let e = edges(setup, net);
@@ -254,7 +211,17 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
     let realtime = net.params.clock == ClockMode::Realtime;
     let wall = |f: &dyn Fn(&EdgeFigures) -> Option<f64>| realtime.then(|| max_of(&e, |x| f(x).unwrap_or(0.0)));
     let tampered = sum(&|x| x.tampered);
-    let (v, why) = verdict(&net.agreement, &e, tampered);
+    let pace = realtime.then(|| verdict::pace(setup, net));
+    let facts = verdict::Facts {
+        audit: &net.agreement,
+        edges: &e,
+        tampered,
+        links: setup.scenario.graph.players() > 1,
+        initial: verdict::initial_state(setup, net),
+        pace: pace.as_ref(),
+        stalls: if realtime { &net.coordinator_stalls } else { &[] },
+    };
+    let (v, why) = verdict::verdict(&facts);
     let mut lateness = [0u64; 7];
     for l in links() {
         for (a, b) in lateness.iter_mut().zip(l.lateness_ticks) {
@@ -297,7 +264,8 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
             tampered,
         },
         repairs: net.repairs.clone(),
-        pace: realtime.then(|| pace(setup, net)),
+        pace,
+        coordinator_stalls: net.coordinator_stalls.clone(),
         tick_jitter: realtime.then(|| Jitter::of(&net.lateness_us)),
         coordinator_tick_jitter: realtime.then(|| Jitter::of(&net.coordinator_lateness_us)),
         clock_floor: realtime.then(|| Jitter::of(&net.clock_floor_us)),

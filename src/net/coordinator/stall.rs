@@ -1,0 +1,86 @@
+//! Stalls of the coordinator's own process. Its loop looks at its monotonic clock at least every
+//! `timeouts::WATCH` while the clock runs; a gap of more than `timeouts::COORDINATOR_STALL`
+//! between two looks means the process was stopped (SIGSTOP) or starved, and the players were
+//! not. The stall is reported as the coordinator's, every bound that counts silence moves on by
+//! its length (so no player is blamed for it), and in real time it makes the run late: the
+//! ticks it should have released in that time went out late.
+
+use std::time::Duration;
+
+use serde::Serialize;
+use tokio::time::Instant;
+
+use super::coord::Coord;
+use crate::net::timeouts;
+
+/// One stall: when it was seen, and how long the loop did not run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Stall {
+    /// The clock's tick when the loop ran again.
+    pub tick: u64,
+    /// Seconds since the run began at which the loop ran again.
+    pub at_s: f64,
+    pub seconds: f64,
+}
+
+/// The last look at the clock, and the stalls seen.
+#[derive(Debug, Default)]
+pub(super) struct StallWatch {
+    last: Option<Instant>,
+    /// When the latest stall ended: the bounds count silence from there.
+    pub(super) ended: Option<Instant>,
+    pub(super) stalls: Vec<Stall>,
+}
+
+impl StallWatch {
+    /// Looks start (the clock runs) or stop (a wait that legitimately sleeps longer).
+    pub(super) fn arm(&mut self, on: bool) {
+        self.last = on.then(Instant::now);
+    }
+
+    /// The gap since the last look, if it was a stall.
+    fn look(&mut self, now: Instant) -> Option<Duration> {
+        let gap = now.saturating_duration_since(self.last.replace(now)?);
+        (gap > timeouts::COORDINATOR_STALL).then_some(gap)
+    }
+}
+
+impl Coord<'_> {
+    /// Called on every turn of the loop while the clock runs.
+    pub(super) fn look_at_clock(&mut self) {
+        if self.replaying {
+            return;
+        }
+        let now = Instant::now();
+        let Some(gap) = self.stalls.look(now) else { return };
+        let stall = Stall { tick: self.next_tick, at_s: self.now_s(), seconds: gap.as_secs_f64() };
+        tracing::warn!(tick = stall.tick, seconds = stall.seconds, "the coordinator's process stalled (its monotonic clock jumped)");
+        self.stalls.stalls.push(stall);
+        self.stalls.ended = Some(now);
+        // A player due back was due on a clock that did not run here either.
+        for id in self.roster.ids().collect::<Vec<_>>() {
+            if let Some((due, _)) = &mut self.roster.slot_mut(id).due_back {
+                *due += gap;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_gap_longer_than_the_bound_is_a_stall_and_a_disarmed_watch_sees_none() {
+        let mut w = StallWatch::default();
+        let t0 = Instant::now();
+        assert_eq!(w.look(t0), None, "not armed");
+        w.arm(true);
+        let t1 = w.last.unwrap();
+        assert_eq!(w.look(t1 + timeouts::WATCH), None);
+        let late = t1 + timeouts::WATCH + timeouts::COORDINATOR_STALL * 2;
+        assert_eq!(w.look(late), Some(timeouts::COORDINATOR_STALL * 2));
+        w.arm(false);
+        assert_eq!(w.look(late + Duration::from_secs(60)), None);
+    }
+}
