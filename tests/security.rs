@@ -287,7 +287,7 @@ fn oversized_strings_from_peers_are_neither_logged_nor_echoed() {
         .spawn()
         .unwrap();
     let (mut s, _) = fake.accept().unwrap();
-    s.write_all(&proto::encode(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce: [0; 32] })).unwrap();
+    s.write_all(&proto::encode(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce: [0; 32], digest: String::new() })).unwrap();
     let mut len = [0u8; 4];
     std::io::Read::read_exact(&mut s, &mut len).unwrap();
     std::io::Read::read_exact(&mut s, &mut vec![0; proto::body_len(len).unwrap()]).unwrap();
@@ -296,8 +296,11 @@ fn oversized_strings_from_peers_are_neither_logged_nor_echoed() {
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(!fake_player.status.success());
+    // The replies are a Challenge (the coordinator's names the run's 64-character digest) and a
+    // refusal code: nothing of the marker, and far shorter than even one of its 300 repeats.
     for (i, r) in replies.iter().enumerate() {
-        assert!(r.len() < 64, "reply {i} is {} bytes: an echo", r.len());
+        assert!(r.len() < 128, "reply {i} is {} bytes: an echo", r.len());
+        assert!(!r.windows(8).any(|w| w == b"<script>"), "reply {i} echoes the marker");
     }
     let mut logs = vec![String::from_utf8_lossy(&out.stderr).into_owned(), String::from_utf8_lossy(&fake_player.stderr).into_owned()];
     for e in std::fs::read_dir(d.join("run/logs")).unwrap() {

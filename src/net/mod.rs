@@ -9,11 +9,13 @@
 //! - [`coordinator`]: registration, the clock, faults, rejoins, telemetry, results;
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
+//! - [`checkpoint`]: a player's on-disk checkpoint, and why a restarted player refuses one;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
 //! - [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision;
 //! - [`fdlimit`]: the file descriptors a run needs, and the soft RLIMIT_NOFILE raised to them.
 
 pub mod audit;
+pub mod checkpoint;
 pub mod coordinator;
 pub mod fdlimit;
 pub mod garbage;

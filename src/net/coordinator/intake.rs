@@ -60,9 +60,9 @@ pub(super) async fn accept_registrations(
                 continue;
             }
         };
-        let (secret, tx, refused) = (secret.clone(), tx.clone(), refused.clone());
+        let (secret, tx, refused, run) = (secret.clone(), tx.clone(), refused.clone(), run.clone());
         tokio::spawn(async move {
-            let outcome = tokio::time::timeout(timeouts::UNAUTHENTICATED, challenge(reader, writer, run, &secret)).await;
+            let outcome = tokio::time::timeout(timeouts::UNAUTHENTICATED, challenge(reader, writer, &run, &secret)).await;
             drop(pass);
             let (mut writer, code) = match outcome {
                 Ok(Ok(Some(r))) => {
@@ -84,17 +84,18 @@ pub(super) async fn accept_registrations(
     }
 }
 
-/// What the port checks a registration against: the number of players, and the dimension a
-/// checkpoint in a Register has.
-#[derive(Debug, Clone, Copy)]
+/// What the port checks a registration against: the number of players, the dimension a
+/// checkpoint in a Register has, and the run's scenario digest (the Challenge names it).
+#[derive(Debug, Clone)]
 pub(super) struct RunShape {
     pub(super) players: usize,
     pub(super) dim: usize,
+    pub(super) digest: Arc<str>,
 }
 
-async fn challenge(mut reader: Reader, mut writer: Writer, run: RunShape, secret: &[u8]) -> Result<Option<Registered>, (Writer, Refusal)> {
+async fn challenge(mut reader: Reader, mut writer: Writer, run: &RunShape, secret: &[u8]) -> Result<Option<Registered>, (Writer, Refusal)> {
     let nonce: Nonce = random_bytes();
-    if writer.send(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce }).await.is_err() {
+    if writer.send(&ToPlayer::Challenge { version: PROTOCOL_VERSION, nonce, digest: run.digest.to_string() }).await.is_err() {
         return Ok(None);
     }
     reader.expect(caps::register(run.dim));
@@ -105,7 +106,7 @@ async fn challenge(mut reader: Reader, mut writer: Writer, run: RunShape, secret
             if reg.version != PROTOCOL_VERSION {
                 tracing::debug!(version = reg.version, "registration in another protocol version");
                 Refusal::Version
-            } else if !proto::verify(secret, "register", &[&nonce, &body], &mac) {
+            } else if !proto::verify(secret, "register", &[&nonce, run.digest.as_bytes(), &body], &mac) {
                 Refusal::Auth
             } else if id.index() >= run.players {
                 Refusal::UnknownId

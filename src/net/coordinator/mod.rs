@@ -205,7 +205,7 @@ impl Coordinator {
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
         let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim() };
+        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim(), digest: cfg.setup.scenario.digest().into() };
         let acceptor = tokio::spawn(accept_registrations(self.listener, shape, secret, reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();

@@ -44,7 +44,7 @@ fn control() -> impl Strategy<Value = ToPlayer> {
         id().prop_map(|peer| ToPlayer::Repair { peer }),
         any::<u32>().prop_map(|seq| ToPlayer::Probe { seq }),
         Just(ToPlayer::Refused { code: Refusal::Busy }),
-        any::<[u8; 32]>().prop_map(|nonce| ToPlayer::Challenge { version: 3, nonce }),
+        (any::<[u8; 32]>(), ".{0,80}").prop_map(|(nonce, digest)| ToPlayer::Challenge { version: 4, nonce, digest }),
     ]
 }
 

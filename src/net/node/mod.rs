@@ -106,7 +106,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     });
     let reg = first_registration(&reg_args, args.connect_timeout, args.coordinator_grace).await?;
     let Reply::Welcome(welcome) = reg.reply else { return Err(setup("the coordinator resumed a player it never welcomed".into())) };
-    let built = register::build_player(&args, &welcome)?;
+    let built = register::build_player(&args, &welcome, reg.found)?;
     let degree = built.player.config().neighbors.len();
     super::fdlimit::ensure(super::fdlimit::player_need(degree), &format!("a player with {degree} links"))
         .map_err(|e| setup(e.to_string()))?;
@@ -116,7 +116,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let sides = specs.iter().map(LinkSpec::send_side).collect();
     let core = NodeCore::new(built.player, welcome.params, wire, welcome.recovery.is_some(), Instant::now());
     let ctl = CtlLink::new(reg.writer.shared(), reg.sealer);
-    let shell: Shared = Rc::new(RefCell::new(Shell::new(core, sides, ctl, args.coordinator_grace, reg_args)));
+    let shell: Shared = Rc::new(RefCell::new(Shell::new(core, sides, ctl, args.coordinator_grace, reg_args, welcome.digest.clone())));
     let refusals = Arc::new(Refusals::default());
     let (joins, acceptor) = spawn_links(&shell, specs, listener, &args, &welcome.digest, &refusals);
     let writer = tokio::task::spawn_local(control::writer(shell.clone()));

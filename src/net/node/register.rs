@@ -9,10 +9,10 @@ use tokio::time::Instant;
 
 use super::{NodeArgs, NodeError};
 use crate::core::id::PlayerId;
+use crate::net::checkpoint::{self, CheckpointOutcome, Found};
 use crate::net::link::LinkStart;
 use crate::net::proto::{
-    self, Checkpoint, ClockMode, Continuing, ControlKeys, Opener, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, Welcome,
-    PROTOCOL_VERSION,
+    self, ClockMode, Continuing, ControlKeys, Opener, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
 };
 use crate::net::transport::{self, Reader, Writer};
 use crate::net::{random_bytes, timeouts};
@@ -90,6 +90,8 @@ pub(super) struct Registered {
     pub(super) sealer: Sealer,
     pub(super) opener: Opener,
     pub(super) reply: Reply,
+    /// A first registration's checkpoint, checked against the run the Challenge named.
+    pub(super) found: Found,
 }
 
 /// Dials the coordinator (for at most `within`), answers its Challenge with an authenticated
@@ -99,16 +101,22 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
     let setup = |msg: String| NodeError::Setup { id, msg };
     let ctl_err = |source| NodeError::Control { id, source };
     let (mut cr, mut cw) = connect_retry(&a.coordinator, within).await.map_err(|e| setup(format!("coordinator {}: {e}", a.coordinator)))?;
-    let nonce_c = match cr.recv_timeout::<ToPlayer>(timeouts::CHALLENGE).await.map_err(ctl_err)? {
-        ToPlayer::Challenge { version, nonce } if version == PROTOCOL_VERSION => nonce,
+    let (nonce_c, digest) = match cr.recv_timeout::<ToPlayer>(timeouts::CHALLENGE).await.map_err(ctl_err)? {
+        ToPlayer::Challenge { version, nonce, digest } if version == PROTOCOL_VERSION => (nonce, digest),
         ToPlayer::Challenge { version, .. } => {
             return Err(setup(format!("coordinator speaks protocol {version}, this player {PROTOCOL_VERSION}")))
         }
         ToPlayer::Refused { code } => return Err(refused(id, code)),
         _ => return Err(setup("expected the coordinator's Challenge, got another message".into())),
     };
-    // A restarted player's checkpoint is a source of its own stream when no copy survives.
-    let checkpoint = a.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).map(|c| c.own);
+    // A restarted player's checkpoint is a source of its own stream when no copy survives: only
+    // one that is sound, its own and this run's. A running player registering again keeps its
+    // state and offers none.
+    let found = match a.checkpoint.as_deref() {
+        Some(dir) if continuing.is_none() => checkpoint::load(dir, id, &digest),
+        _ => Found::Absent,
+    };
+    let checkpoint = found.own().cloned();
     let reg = Registration {
         version: PROTOCOL_VERSION,
         id,
@@ -120,7 +128,9 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
         continuing,
     };
     let body = postcard::to_stdvec(&reg).expect("registrations serialise");
-    let mac = proto::mac(&a.secret, "register", &[&nonce_c, &body]);
+    // The MAC covers the digest the Challenge named: the coordinator refuses a registration that
+    // saw another one, so the checkpoint was checked against this run.
+    let mac = proto::mac(&a.secret, "register", &[&nonce_c, digest.as_bytes(), &body]);
     cw.send(&ToCoordinator::Register { reg: Box::new(reg), mac }).await.map_err(ctl_err)?;
     let (sealer, mut opener) = ControlKeys::derive(&a.secret, &[&nonce_c[..], &body].concat()).player();
     // The Welcome carries the scenario text and a rejoin's streams.
@@ -137,7 +147,7 @@ pub(super) async fn register(a: &RegArgs, continuing: Option<Continuing>, within
             _ => return Err(setup("the coordinator's answer failed authentication".into())),
         },
     };
-    Ok(Registered { reader: cr, writer: cw, sealer, opener, reply })
+    Ok(Registered { reader: cr, writer: cw, sealer, opener, reply, found })
 }
 
 fn refused(id: PlayerId, code: Refusal) -> NodeError {
@@ -154,7 +164,7 @@ pub(super) struct Built {
 }
 
 /// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
-pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, NodeError> {
+pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> Result<Built, NodeError> {
     let id = args.id;
     let setup_err = |msg: String| NodeError::Setup { id, msg };
     // The scenario's errors quote the coordinator's text: only a short escaped prefix of them.
@@ -181,9 +191,13 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
         for (peer, s) in &r.peers {
             starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
         }
-        let checkpoint = args.checkpoint.as_deref().and_then(|p| read_checkpoint(p, id)).filter(|c| c.own == r.own).map(|c| c.x);
-        if checkpoint.is_some() {
-            tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint");
+        let (checkpoint, o) = found.restore(&r.own, player.state().len());
+        match &o {
+            CheckpointOutcome::Restored => tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint"),
+            CheckpointOutcome::Refused(e) => {
+                tracing::warn!(%id, reason = %e, "restarted: the on-disk checkpoint was refused ({e}) and is not used")
+            }
+            CheckpointOutcome::None => {}
         }
         let rebuild =
             Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time, reinit: r.reinit };
@@ -195,23 +209,4 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome) -> Result<Built, 
         }
     }
     Ok(Built { player, starts })
-}
-
-pub(super) fn checkpoint_path(dir: &Path, id: PlayerId) -> std::path::PathBuf {
-    dir.join(format!("player-{id}.ckpt"))
-}
-
-fn read_checkpoint(dir: &Path, id: PlayerId) -> Option<Checkpoint> {
-    let bytes = std::fs::read(checkpoint_path(dir, id)).ok()?;
-    proto::decode_prefixed::<Checkpoint>(&bytes).ok().filter(|c| c.id == id)
-}
-
-/// Written after the tick's frame left, atomically (rename), not fsynced: it survives the
-/// process, not the machine.
-pub(super) fn write_checkpoint(dir: &Path, c: &Checkpoint) {
-    let path = checkpoint_path(dir, c.id);
-    let tmp = path.with_extension("tmp");
-    if let Err(e) = std::fs::write(&tmp, proto::encode(c)).and_then(|_| std::fs::rename(&tmp, &path)) {
-        tracing::error!("checkpoint {}: {e}", path.display());
-    }
 }

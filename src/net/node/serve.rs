@@ -13,10 +13,11 @@ use tokio::time::Instant;
 
 use super::control::{self, CtlLink};
 use super::machine::{NodeCore, Output};
-use super::register::{self, RegArgs};
+use super::register::RegArgs;
 use crate::core::id::PlayerId;
+use crate::net::checkpoint::{self, Checkpoint};
 use crate::net::link::{Host, LinkCmd, LinkEvent, SendSide};
-use crate::net::proto::{Checkpoint, ClockMode, Continuing, ToCoordinator, ToPlayer};
+use crate::net::proto::{ClockMode, Continuing, ToCoordinator, ToPlayer};
 use crate::net::wire::Item;
 use crate::player::PlayerError;
 
@@ -33,6 +34,8 @@ pub(super) struct Shell {
     pub(super) grace: Duration,
     pub(super) reg_args: Rc<RegArgs>,
     checkpoint: Option<PathBuf>,
+    /// The run's scenario digest, which every checkpoint names.
+    digest: String,
     /// Links that came up at least once.
     pub(super) up: HashSet<usize>,
     /// A fatal error inside a callback, for the main task to return.
@@ -42,7 +45,7 @@ pub(super) struct Shell {
 }
 
 impl Shell {
-    pub(super) fn new(core: NodeCore, sides: Vec<SendSide>, ctl: CtlLink, grace: Duration, reg_args: Rc<RegArgs>) -> Self {
+    pub(super) fn new(core: NodeCore, sides: Vec<SendSide>, ctl: CtlLink, grace: Duration, reg_args: Rc<RegArgs>, digest: String) -> Self {
         Self {
             id: reg_args.id,
             core,
@@ -52,6 +55,7 @@ impl Shell {
             ctl_error: None,
             grace,
             checkpoint: reg_args.checkpoint.clone(),
+            digest,
             reg_args,
             up: HashSet::new(),
             fatal: None,
@@ -157,7 +161,7 @@ impl Shell {
         if let Some(dir) = &self.checkpoint {
             let p = self.core.player();
             let c = Checkpoint { id: self.id, x: p.state().to_vec(), time: p.time(), own: p.own_state() };
-            register::write_checkpoint(dir, &c);
+            checkpoint::store(dir, &c, &self.digest);
         }
     }
 

@@ -21,6 +21,8 @@ pub enum ToPlayer {
     Challenge {
         version: u32,
         nonce: Nonce,
+        /// The run's scenario digest (not secret: every link's Hello carries it too).
+        digest: String,
     },
     Welcome(Box<Welcome>),
     Refused {

@@ -19,7 +19,9 @@ use crate::player::StreamState;
 
 /// 3: control messages after registration are sealed, and a registration is one MACed
 /// [`Registration`]; refusals on the coordinator's port are codes ([`Refusal`]), not strings.
-pub const PROTOCOL_VERSION: u32 = 3;
+/// 4: the coordinator's Challenge names the run (its scenario digest, which the registration's
+/// MAC covers), so a restarted player checks its checkpoint before it offers it.
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;
@@ -130,15 +132,6 @@ pub fn decode_prefixed<T: DeserializeOwned>(buf: &[u8]) -> Result<T, ProtoError>
         return Err(ProtoError::Malformed(format!("{} bytes after the message", body.len() - len)));
     }
     decode(body)
-}
-
-/// A player's on-disk checkpoint, written after every tick with `--checkpoint`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Checkpoint {
-    pub id: crate::core::id::PlayerId,
-    pub x: Vec<f64>,
-    pub time: f64,
-    pub own: StreamState,
 }
 
 #[cfg(test)]
