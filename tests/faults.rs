@@ -61,6 +61,7 @@ fn killed_player_is_rebuilt_from_its_neighbours_in_lockstep() {
     let f = &s["faults"][0];
     assert!(f["recovery_bits"].as_u64().unwrap() > 64 * 15, "the rebuilt state crossed the control plane: {f}");
     assert!(f["end_s"].as_f64().unwrap() - f["start_s"].as_f64().unwrap() >= 0.3, "restart after the duration");
+    assert_eq!(f["checkpoint"], "none", "it keeps no checkpoint: {f}");
     // The rebuilt x^i is off by at most the quantization error, so the run differs slightly.
     assert_ne!(s["final_states"], base["final_states"]);
     let log = std::fs::read_to_string(d.join("run/logs/player-5.log")).unwrap();
@@ -121,5 +122,6 @@ fn with_a_checkpoint_a_killed_player_resumes_bit_for_bit() {
     let s = run(&d.join("run"), &["--checkpoint"], "{at=100,kind=\"kill\",target=5,duration=0.3}");
     survived(&s, &["kill"]);
     assert_eq!(s["final_states"], base["final_states"], "an exact x^i from disk loses nothing");
+    assert_eq!(s["faults"][0]["checkpoint"], "restored", "{}", s["faults"][0]);
     assert!(std::fs::read_to_string(d.join("run/logs/player-5.log")).unwrap().contains("restored from the on-disk checkpoint"));
 }

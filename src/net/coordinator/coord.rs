@@ -320,6 +320,7 @@ impl<'a> Coord<'a> {
                 }
             }
             ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state).await?,
+            ToCoordinator::Restarted { checkpoint } => self.checkpoint_used(id, checkpoint)?,
             ToCoordinator::Final(f) => self
                 .telemetry
                 .final_report(id, *f)

@@ -12,9 +12,11 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::core::id::PlayerId;
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::proto::{Batch, RunParams};
 
-pub const RECORD_VERSION: u32 = 2;
+/// 3: [`Entry::Checkpoint`].
+pub const RECORD_VERSION: u32 = 3;
 
 #[derive(Debug, Error)]
 pub enum RecordError {
@@ -85,6 +87,11 @@ pub enum Entry {
     /// A coordinator resumed from this record.
     Resumed {
         t: f64,
+    },
+    /// What a restarted player did with its checkpoint (its kill's row shows it).
+    Checkpoint {
+        id: PlayerId,
+        outcome: CheckpointOutcome,
     },
 }
 
@@ -212,6 +219,8 @@ mod tests {
         let id = PlayerId::from_number(2).unwrap();
         w.batch(id, 9, 0.5, &b).unwrap();
         w.append(&Entry::Fault { index: 1, t: 0.6, coalesced: true }).unwrap();
+        let refused = CheckpointOutcome::Refused(crate::net::checkpoint::CheckpointError::Stale { have: 3, want: 4 });
+        w.append(&Entry::Checkpoint { id, outcome: refused.clone() }).unwrap();
         w.flush().unwrap();
         drop(w);
         // A torn entry at the end: a length with half its bytes.
@@ -223,7 +232,8 @@ mod tests {
             e,
             vec![
                 Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b.clone()) },
-                Entry::Fault { index: 1, t: 0.6, coalesced: true }
+                Entry::Fault { index: 1, t: 0.6, coalesced: true },
+                Entry::Checkpoint { id, outcome: refused }
             ]
         );
         // A resumed coordinator cuts the torn tail off before it appends, so a second resume
@@ -233,7 +243,7 @@ mod tests {
         w.flush().unwrap();
         let (_, e) = read(&dir).unwrap();
         assert_eq!(e.last(), Some(&Entry::Resumed { t: 2.0 }));
-        assert_eq!(e.len(), 3);
+        assert_eq!(e.len(), 4);
         std::fs::remove_file(&dir).unwrap();
     }
 }

@@ -6,6 +6,7 @@ use serde::Serialize;
 use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 use crate::net::audit::{Checked, Outcome};
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::scenario::faults::{Fault, Target};
 
 /// What the coordinator knows of one executed fault.
@@ -30,6 +31,9 @@ pub struct FaultRecord {
     pub state_lost: bool,
     /// A kill of a player already down, merged into the kill that took it down.
     pub coalesced: bool,
+    /// A kill: what the restarted player did with its checkpoint, as it reported (None until it
+    /// did, and for every other fault).
+    pub checkpoint: Option<CheckpointOutcome>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -49,6 +53,10 @@ pub struct FaultReport {
     pub recovery_bits: u64,
     pub state_lost: bool,
     pub coalesced: bool,
+    /// A kill's checkpoint: `restored`, `refused: <reason>` or `none` (it keeps none); null for
+    /// other faults, a coalesced kill, or a restart whose report never came.
+    #[serde(serialize_with = "crate::net::checkpoint::outcome_text")]
+    pub checkpoint: Option<CheckpointOutcome>,
 }
 
 /// Every directed link (holder, owner) with an end among `players`.
@@ -79,6 +87,7 @@ impl FaultRecord {
             overhead_end: 0,
             state_lost: false,
             coalesced: false,
+            checkpoint: None,
         }
     }
 
@@ -134,6 +143,7 @@ impl FaultRecord {
             recovery_bits: self.recovered.map_or(0, |_| 8 * (moved + self.state_bytes)),
             state_lost: self.state_lost,
             coalesced: self.coalesced,
+            checkpoint: self.checkpoint.clone(),
         }
     }
 }

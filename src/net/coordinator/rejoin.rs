@@ -13,6 +13,7 @@ use super::roster::{self, Phase, Rejoin, Source};
 use super::CoordError;
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::proto::{self, ClockMode, Refusal, ToPlayer};
 use crate::net::timeouts;
 use crate::player::StreamState;
@@ -36,6 +37,26 @@ impl Coord<'_> {
         self.attach(r);
         self.roster.slot_mut(id).phase = Phase::Rejoining(Box::new(Rejoin::new(listen, checkpoint, Instant::now())));
         self.advance_rejoins().await
+    }
+
+    /// A restarted player, welcomed and not ready yet, says what became of its checkpoint: its
+    /// kill's row shows it.
+    pub(super) fn checkpoint_used(&mut self, id: PlayerId, outcome: CheckpointOutcome) -> Result<(), CoordError> {
+        if !matches!(self.roster.slot(id).phase, Phase::Welcomed) {
+            tracing::warn!(%id, "checkpoint report from a player that is not restarting ignored");
+            return Ok(());
+        }
+        let outcome = match outcome {
+            CheckpointOutcome::Refused(e) => CheckpointOutcome::Refused(e.bounded()),
+            o => o,
+        };
+        if let CheckpointOutcome::Refused(e) = &outcome {
+            tracing::warn!(%id, reason = %e, "the restarted player refused its checkpoint: rebuilt from its neighbours' copies");
+        }
+        if let Some(r) = self.telemetry.kill_record(id) {
+            r.checkpoint = Some(outcome.clone());
+        }
+        self.log(&Entry::Checkpoint { id, outcome })
     }
 
     /// A holder's answer for a stream some rejoin asked for.

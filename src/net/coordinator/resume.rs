@@ -156,6 +156,11 @@ impl Coord<'_> {
                     (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
                 }
             }
+            Entry::Checkpoint { id, outcome } => {
+                if let Some(f) = self.telemetry.kill_record(id) {
+                    f.checkpoint = Some(outcome);
+                }
+            }
             Entry::Rejoined { id, t, tick } => {
                 self.replay_now = t;
                 self.rejoined_at(id, tick)?;

@@ -117,6 +117,9 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let core = NodeCore::new(built.player, welcome.params, wire, welcome.recovery.is_some(), Instant::now());
     let ctl = CtlLink::new(reg.writer.shared(), reg.sealer);
     let shell: Shared = Rc::new(RefCell::new(Shell::new(core, sides, ctl, args.coordinator_grace, reg_args, welcome.digest.clone())));
+    if let Some(checkpoint) = built.checkpoint {
+        shell.borrow_mut().report(ToCoordinator::Restarted { checkpoint });
+    }
     let refusals = Arc::new(Refusals::default());
     let (joins, acceptor) = spawn_links(&shell, specs, listener, &args, &welcome.digest, &refusals);
     let writer = tokio::task::spawn_local(control::writer(shell.clone()));

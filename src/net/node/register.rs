@@ -161,6 +161,8 @@ fn refused(id: PlayerId, code: Refusal) -> NodeError {
 pub(super) struct Built {
     pub(super) player: Player,
     pub(super) starts: HashMap<PlayerId, LinkStart>,
+    /// A restart: what became of its checkpoint.
+    pub(super) checkpoint: Option<CheckpointOutcome>,
 }
 
 /// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
@@ -187,6 +189,7 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> 
     }
     let mut player = Player::new(cfg, setup.scenario.init[id.index()].clone());
     let mut starts = HashMap::new();
+    let mut outcome = None;
     if let Some(r) = &welcome.recovery {
         for (peer, s) in &r.peers {
             starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
@@ -199,6 +202,7 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> 
             }
             CheckpointOutcome::None => {}
         }
+        outcome = Some(o);
         let rebuild =
             Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time, reinit: r.reinit };
         player.rebuild(rebuild).map_err(|e| setup_err(e.to_string()))?;
@@ -208,5 +212,5 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> 
             tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
         }
     }
-    Ok(Built { player, starts })
+    Ok(Built { player, starts, checkpoint: outcome })
 }

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{ClockMode, Nonce, Refusal, Tag};
 use crate::core::id::PlayerId;
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::wire::Control;
 use crate::player::{PlayerStats, StreamState};
 
@@ -201,6 +202,11 @@ pub enum ToCoordinator {
     },
     Ready {
         peers: u32,
+    },
+    /// A restarted player, right after its Welcome: what became of its on-disk checkpoint (the
+    /// coordinator cannot see the player's disk).
+    Restarted {
+        checkpoint: CheckpointOutcome,
     },
     Batch(Box<Batch>),
     Final(Box<FinalReport>),

@@ -20,7 +20,8 @@ use crate::player::StreamState;
 /// 3: control messages after registration are sealed, and a registration is one MACed
 /// [`Registration`]; refusals on the coordinator's port are codes ([`Refusal`]), not strings.
 /// 4: the coordinator's Challenge names the run (its scenario digest, which the registration's
-/// MAC covers), so a restarted player checks its checkpoint before it offers it.
+/// MAC covers), so a restarted player checks its checkpoint before it offers it; and a
+/// restarted player reports what became of its checkpoint ([`ToCoordinator::Restarted`]).
 pub const PROTOCOL_VERSION: u32 = 4;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].

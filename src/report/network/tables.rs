@@ -1,6 +1,7 @@
 //! What `qnash run` prints besides the summary, and the bit-rate plot.
 
 use super::{NetFigures, Verdict};
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::coordinator::{FaultReport, NetRun};
 use crate::report::plots::{color, write, Panel, Series};
 use crate::report::ReportError;
@@ -20,13 +21,17 @@ pub fn fault_table(faults: &[FaultReport]) -> String {
             (Some(t), Some(w)) => format!("{t} ticks, {w:.3} s"),
             _ => "NOT RECOVERED".into(),
         };
-        let lost = match (f.state_lost, f.coalesced) {
-            (true, _) => " (state lost)",
-            (false, true) => " (coalesced: already down)",
-            _ => "",
+        let mut notes = match (f.state_lost, f.coalesced) {
+            (true, _) => " (state lost)".to_string(),
+            (false, true) => " (coalesced: already down)".to_string(),
+            _ => String::new(),
         };
+        // A kill without checkpoints says nothing here; summary.json has "none".
+        if let Some(c) = f.checkpoint.as_ref().filter(|c| **c != CheckpointOutcome::None) {
+            notes += &format!(" (checkpoint {c})");
+        }
         s += &format!(
-            "{:>12} {:>8} {:>6} {:>8.3} - {:>7.3} {:>16} {:>14}{lost}\n",
+            "{:>12} {:>8} {:>6} {:>8.3} - {:>7.3} {:>16} {:>14}{notes}\n",
             f.kind,
             f.target.to_string(),
             f.at_tick,
@@ -80,4 +85,42 @@ pub fn bitrate_plot(dir: &std::path::Path, setup: &Setup, net: &NetRun, window: 
     });
     let title = format!("Bit rate per edge ({window}-tick window, simulated seconds)");
     write(dir, "bitrate", &[Panel { title, x_label: "t [s]".into(), y_label: "bit/s".into(), log_y: false, legend_low: true, series }])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::id::PlayerId;
+    use crate::net::checkpoint::CheckpointError;
+    use crate::scenario::faults::Target;
+
+    fn kill(checkpoint: Option<CheckpointOutcome>) -> FaultReport {
+        FaultReport {
+            kind: "kill",
+            target: Target::Player(PlayerId::from_number(5).unwrap()),
+            at_tick: 100,
+            start_s: 1.0,
+            end_s: 1.3,
+            end_tick: Some(100),
+            recovered_after_ticks: Some(2),
+            recovered_after_s: Some(0.01),
+            recovery_bits: 640,
+            state_lost: false,
+            coalesced: false,
+            checkpoint,
+        }
+    }
+
+    #[test]
+    fn a_kill_s_row_says_what_became_of_its_checkpoint() {
+        let refused = CheckpointOutcome::Refused(CheckpointError::Checksum);
+        let t = fault_table(&[kill(Some(refused.clone())), kill(Some(CheckpointOutcome::Restored)), kill(Some(CheckpointOutcome::None))]);
+        let rows: Vec<&str> = t.lines().skip(1).collect();
+        assert!(rows[0].ends_with(" (checkpoint refused: checksum mismatch)"), "{t}");
+        assert!(rows[1].ends_with(" (checkpoint restored)"), "{t}");
+        assert!(rows[2].ends_with(" 640"), "{t}");
+        let json = serde_json::to_value(kill(Some(refused))).unwrap();
+        assert_eq!(json["checkpoint"], "refused: checksum mismatch");
+        assert_eq!(serde_json::to_value(kill(None)).unwrap()["checkpoint"], serde_json::Value::Null);
+    }
 }
