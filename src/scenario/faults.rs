@@ -12,6 +12,11 @@
 //! ms = 20             # delay only: how long each message is held, simulated milliseconds
 //! connections = 30    # garbage only: how many bad connections to open (default 30)
 //! seed = 7            # garbage only: the logged seed of the random bytes (default: from `at`)
+//! checkpoint = "flip" # a player's kill only, under `qnash run --checkpoint` (refused without):
+//!                     # the launcher damages its checkpoint between the kill and the restart:
+//!                     # flip (one byte in the middle) | truncate (to half) | stale (one stream
+//!                     # position back) | foreign (another run's); the restart refuses it and the
+//!                     # fault's row says why
 //! ```
 
 use std::time::Duration;
@@ -72,6 +77,42 @@ pub(crate) struct RawFault {
     ms: Option<f64>,
     connections: Option<u32>,
     seed: Option<u64>,
+    checkpoint: Option<String>,
+}
+
+/// How a kill fault damages the killed player's checkpoint before its restart, to show that the
+/// restart refuses it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CheckpointDamage {
+    /// One byte in the middle of the file flipped.
+    Flip,
+    /// The file cut to half its length.
+    Truncate,
+    /// A sound file one stream position behind, as a checkpoint written earlier would be.
+    Stale,
+    /// A sound file of another run (another scenario digest).
+    Foreign,
+}
+
+impl CheckpointDamage {
+    pub const ALL: [Self; 4] = [Self::Flip, Self::Truncate, Self::Stale, Self::Foreign];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Flip => "flip",
+            Self::Truncate => "truncate",
+            Self::Stale => "stale",
+            Self::Foreign => "foreign",
+        }
+    }
+
+    fn parse(key: &str, s: &str) -> Result<Self, (String, String)> {
+        Self::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| {
+            let allowed: Vec<String> = Self::ALL.iter().map(|d| format!("\"{}\"", d.name())).collect();
+            (key.to_string(), format!("\"{}\" is no checkpoint damage: one of {}", crate::net::printable(s, 40), allowed.join(", ")))
+        })
+    }
 }
 
 /// A graph edge, the lower id first.
@@ -109,8 +150,9 @@ impl std::fmt::Display for Target {
 /// One scheduled fault. Durations are simulated time; the wall time is that over the time-scale.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Fault {
-    /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours.
-    Kill { at: u64, player: PlayerId, down: Duration },
+    /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours
+    /// (or its checkpoint, which `checkpoint` damages in between).
+    Kill { at: u64, player: PlayerId, down: Duration, checkpoint: Option<CheckpointDamage> },
     /// SIGKILL the coordinator, start it again after `down` from its record (`--resume`); the
     /// players keep their state and register again.
     KillCoordinator { at: u64, down: Duration },
@@ -251,6 +293,11 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
     if f.kind != RawKind::Delay && f.ms.is_some() {
         return Err((key("ms"), "ms applies only to kind = \"delay\"".into()));
     }
+    let checkpoint = f.checkpoint.as_deref().map(|c| CheckpointDamage::parse(&key("checkpoint"), c)).transpose()?;
+    let a_player_s_kill = f.kind == RawKind::Kill && matches!(f.target, RawTarget::Player(_));
+    if checkpoint.is_some() && !a_player_s_kill {
+        return Err((key("checkpoint"), "checkpoint applies only to kind = \"kill\" of a player".into()));
+    }
     Ok(match f.kind {
         RawKind::Kill => {
             let down = lasting()?;
@@ -271,7 +318,7 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
                     let n = crate::net::printable(n, 40);
                     return Err((key("target"), format!("\"{n}\" names nothing: a kill takes a player id or \"coordinator\"")));
                 }
-                _ => Fault::Kill { at, player: on_player()?, down },
+                _ => Fault::Kill { at, player: on_player()?, down, checkpoint },
             }
         }
         RawKind::Pause => Fault::Pause { at, player: on_player()?, lasting: lasting()? },

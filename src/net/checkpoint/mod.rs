@@ -15,10 +15,12 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use thiserror::Error;
 
 use crate::core::id::PlayerId;
 use crate::player::StreamState;
+use crate::scenario::faults::CheckpointDamage;
 
 /// What a player writes after every tick.
 #[derive(Debug, Clone, PartialEq)]
@@ -159,5 +161,37 @@ pub fn store(dir: &Path, c: &Checkpoint, digest: &str) {
     let tmp = path.with_extension("tmp");
     if let Err(e) = std::fs::write(&tmp, encode(c, digest)).and_then(|_| std::fs::rename(&tmp, &path)) {
         tracing::error!("checkpoint {}: {e}", path.display());
+    }
+}
+
+/// A file damaged on purpose, as the `checkpoint` option of a kill fault asks: one byte
+/// flipped in the middle, cut to half its length, one stream position back (a checkpoint a
+/// tick older would say so; checksum valid), or another run's (checksum valid). Stale and
+/// foreign need a sound file to rewrite.
+pub fn damage(mut bytes: Vec<u8>, how: CheckpointDamage) -> Result<Vec<u8>, CheckpointError> {
+    let middle = bytes.len() / 2;
+    match how {
+        CheckpointDamage::Flip => {
+            if let Some(b) = bytes.get_mut(middle) {
+                *b ^= 0xff;
+            }
+            Ok(bytes)
+        }
+        CheckpointDamage::Truncate => {
+            bytes.truncate(middle);
+            Ok(bytes)
+        }
+        CheckpointDamage::Stale | CheckpointDamage::Foreign => {
+            let (u, digest) = format::unseal(&bytes)?;
+            let id = u.id.ok_or(CheckpointError::AnotherPlayer { found: u.number })?;
+            let mut c = Checkpoint { id, x: u.x, time: u.time, own: u.own };
+            let mut digest = String::from_utf8_lossy(&digest).into_owned();
+            if how == CheckpointDamage::Stale {
+                c.own.next_k = c.own.next_k.checked_sub(1).unwrap_or(1);
+            } else {
+                digest = Sha256::digest(digest.as_bytes()).iter().map(|b| format!("{b:02x}")).collect();
+            }
+            Ok(encode(&c, &digest))
+        }
     }
 }

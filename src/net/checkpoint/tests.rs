@@ -3,6 +3,7 @@ use sha2::{Digest, Sha256};
 
 use super::*;
 use crate::core::quantizer::Epoch;
+use crate::scenario::faults::CheckpointDamage;
 
 const DIGEST: &str = "3f1c0e5b9a7d2c4e6f8091a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c4d5e6";
 
@@ -155,4 +156,28 @@ proptest! {
         let _ = decode(&bytes, id(1), DIGEST);
         let _ = decode(&tail, id(1), DIGEST);
     }
+}
+
+#[test]
+fn each_damage_on_purpose_is_refused_for_the_reason_it_names() {
+    let c = sample(15);
+    let bytes = encode(&c, DIGEST);
+    let refusal = |how| {
+        let damaged = damage(bytes.clone(), how).unwrap();
+        let found = decode(&damaged, id(2), DIGEST).map_or_else(Found::Refused, Found::Valid);
+        found.restore(&c.own, 15).1
+    };
+    let refused = CheckpointOutcome::Refused;
+    assert_eq!(refusal(CheckpointDamage::Flip), refused(CheckpointError::Checksum));
+    assert_eq!(
+        refusal(CheckpointDamage::Truncate),
+        refused(CheckpointError::Truncated { len: bytes.len() as u64 / 2, need: bytes.len() as u64 })
+    );
+    assert_eq!(refusal(CheckpointDamage::Stale), refused(CheckpointError::Stale { have: 100, want: 101 }));
+    assert!(matches!(refusal(CheckpointDamage::Foreign), CheckpointOutcome::Refused(CheckpointError::AnotherRun { .. })));
+    // Rewriting needs a sound file.
+    assert_eq!(
+        damage(bytes[..40].to_vec(), CheckpointDamage::Stale),
+        Err(CheckpointError::Truncated { len: 40, need: bytes.len() as u64 })
+    );
 }

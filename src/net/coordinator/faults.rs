@@ -30,8 +30,9 @@ pub(super) fn steps(f: &Fault, time_scale: f64, listen: &str, neighbour: PlayerI
     let both =
         |i: PlayerId, j: PlayerId, fault: LinkFault| vec![Step::Link { to: i, peer: j, fault }, Step::Link { to: j, peer: i, fault }];
     match *f {
-        Fault::Kill { player, down, .. } => {
-            vec![Step::Dying(player), Step::Process(ProcFault::Kill { id: player, restart_after: wall(down, time_scale) })]
+        Fault::Kill { player, down, checkpoint, .. } => {
+            let kill = ProcFault::Kill { id: player, restart_after: wall(down, time_scale), damage: checkpoint };
+            vec![Step::Dying(player), Step::Process(kill)]
         }
         Fault::KillCoordinator { down, .. } => vec![Step::Process(ProcFault::KillCoordinator { restart_after: wall(down, time_scale) })],
         Fault::Pause { player, lasting, .. } => vec![Step::Process(ProcFault::Pause { id: player, lasting: wall(lasting, time_scale) })],
@@ -56,7 +57,7 @@ pub(super) fn steps(f: &Fault, time_scale: f64, listen: &str, neighbour: PlayerI
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::faults::Edge;
+    use crate::scenario::faults::{CheckpointDamage, Edge};
 
     fn id(n: u32) -> PlayerId {
         PlayerId::from_number(n).unwrap()
@@ -72,11 +73,13 @@ mod tests {
 
     #[test]
     fn a_kill_marks_the_player_dying_before_the_launcher_acts() {
-        let f = Fault::Kill { at: 1, player: id(3), down: Duration::from_secs(1) };
+        let f = Fault::Kill { at: 1, player: id(3), down: Duration::from_secs(1), checkpoint: Some(CheckpointDamage::Stale) };
         let s = steps(&f, 1.0, "", id(2), "");
         assert_eq!(s[0], Step::Dying(id(3)));
         assert!(
-            matches!(s[1], Step::Process(ProcFault::Kill { id: i, restart_after }) if i == id(3) && restart_after == Duration::from_secs(1))
+            matches!(s[1], Step::Process(ProcFault::Kill { id: i, restart_after, damage: Some(CheckpointDamage::Stale) }) if i == id(3) && restart_after == Duration::from_secs(1)),
+            "the launcher learns the damage with the kill: {:?}",
+            s[1]
         );
         assert_eq!(wall(Duration::from_secs(1), 1e-300), Duration::MAX, "a huge wall time saturates instead of panicking");
     }

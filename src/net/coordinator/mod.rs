@@ -46,7 +46,7 @@ use super::proto::{FinalReport, Row, RunParams};
 use super::transport::Listener;
 use crate::core::id::PlayerId;
 use crate::record::RunRecord;
-use crate::scenario::faults::Target;
+use crate::scenario::faults::{CheckpointDamage, Target};
 use crate::scenario::Setup;
 
 #[derive(Debug, Error)]
@@ -83,6 +83,8 @@ pub enum ProcFault {
     Kill {
         id: PlayerId,
         restart_after: Duration,
+        /// Damage its checkpoint before the restart.
+        damage: Option<CheckpointDamage>,
     },
     /// Kill this coordinator and start it again from its record after `restart_after`.
     KillCoordinator {

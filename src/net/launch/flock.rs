@@ -13,8 +13,10 @@ use tokio::sync::mpsc;
 use super::process::Proc;
 use super::LaunchError;
 use crate::core::id::PlayerId;
+use crate::net::checkpoint;
 use crate::net::coordinator::ProcFault;
 use crate::net::netns::Netns;
+use crate::scenario::faults::CheckpointDamage;
 
 /// A child's exit: (player, pid, status).
 pub(super) type Exit = (PlayerId, u32, std::io::Result<ExitStatus>);
@@ -84,6 +86,8 @@ pub(super) struct Flock {
     /// Killed players not yet restarted, with when their restart is due: a kill while down
     /// moves the restart later, never spawns a second process.
     pub(super) down: HashMap<PlayerId, tokio::time::Instant>,
+    /// Killed players whose checkpoint is to be damaged before their restart.
+    pub(super) damage: HashMap<PlayerId, CheckpointDamage>,
     pub(super) exit_tx: mpsc::UnboundedSender<Exit>,
     /// One message per garbage flood that finished (the coordinator counts them down).
     pub(super) flood_done: mpsc::UnboundedSender<()>,
@@ -145,6 +149,7 @@ impl Flock {
         match self.down.get(&id) {
             Some(&at) if at <= tokio::time::Instant::now() => {
                 self.down.remove(&id);
+                self.damage_checkpoint(id);
                 tracing::info!(%id, "fault: restarting player");
                 self.spawn(id)
             }
@@ -164,7 +169,28 @@ impl Flock {
         }
     }
 
-    fn kill(&mut self, id: PlayerId, restart_after: Duration, respawn: &mpsc::UnboundedSender<PlayerId>) {
+    /// A kill fault's damage to the player's checkpoint, done while no process of it runs (its
+    /// killed process is long dead, the next not started).
+    fn damage_checkpoint(&mut self, id: PlayerId) {
+        let Some(how) = self.damage.remove(&id) else { return };
+        let Some(dir) = &self.checkpoint else {
+            return tracing::warn!(%id, damage = how.name(), "fault: no checkpoints kept, nothing to damage");
+        };
+        let path = checkpoint::path(dir, id);
+        let damaged = std::fs::read(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|b| checkpoint::damage(b, how).map_err(|e| e.to_string()))
+            .and_then(|b| std::fs::write(&path, b).map_err(|e| e.to_string()));
+        match damaged {
+            Ok(()) => tracing::info!(%id, damage = how.name(), "fault: checkpoint damaged before the restart"),
+            Err(e) => tracing::warn!(%id, damage = how.name(), "fault: checkpoint {} could not be damaged: {e}", path.display()),
+        }
+    }
+
+    fn kill(&mut self, id: PlayerId, restart_after: Duration, damage: Option<CheckpointDamage>, respawn: &mpsc::UnboundedSender<PlayerId>) {
+        if let Some(how) = damage {
+            self.damage.insert(id, how);
+        }
         let due = tokio::time::Instant::now() + restart_after;
         if let Some(pid) = self.running(id).map(|p| p.pid) {
             self.procs[&id].signal(libc::SIGKILL);
@@ -193,7 +219,7 @@ impl Flock {
     /// Carries out a process fault; a kill schedules its restart on `respawn`.
     pub(super) fn execute(&mut self, f: ProcFault, respawn: &mpsc::UnboundedSender<PlayerId>) -> Result<(), LaunchError> {
         match f {
-            ProcFault::Kill { id, restart_after } => self.kill(id, restart_after, respawn),
+            ProcFault::Kill { id, restart_after, damage } => self.kill(id, restart_after, damage, respawn),
             // The launcher of a coordinator in its own process carries this one out.
             ProcFault::KillCoordinator { .. } => {
                 return Err(LaunchError::Usage("a coordinator kill needs the coordinator in its own process".into()))

@@ -249,8 +249,23 @@ fn coordinator_grace(sc: &Scenario, net: &NetOptions) -> std::time::Duration {
     down.map(|d| d.saturating_add(net.wait_bound)).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
 }
 
+/// A kill that damages a checkpoint means nothing when players keep none: refused up front.
+fn damage_needs_checkpoints(sc: &Scenario, checkpoints: bool) -> Result<(), LaunchError> {
+    let damaging = sc.faults.iter().find_map(|f| match f {
+        Fault::Kill { at, player, checkpoint: Some(how), .. } => Some((at, player, how.name())),
+        _ => None,
+    });
+    match damaging {
+        Some((at, player, how)) if !checkpoints => Err(LaunchError::Usage(format!(
+            "the kill of player {player} at tick {at} damages its checkpoint (checkpoint = \"{how}\"), but the players keep none: run with --checkpoint"
+        ))),
+        _ => Ok(()),
+    }
+}
+
 pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    damage_needs_checkpoints(&setup.scenario, o.checkpoint)?;
     fd_budget(&setup.scenario.graph)?;
     let secret_file = out.join(".secret");
     let ran = launch(o, setup, out, secret_file.clone()).await;
@@ -283,6 +298,7 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
         procs: Default::default(),
         expected: Default::default(),
         down: Default::default(),
+        damage: Default::default(),
         exit_tx,
         flood_done: flood_tx,
         netns,
