@@ -48,7 +48,7 @@ use super::proto::{FinalReport, Row, RunParams};
 use super::transport::Listener;
 use crate::core::id::PlayerId;
 use crate::record::RunRecord;
-use crate::scenario::faults::Target;
+use crate::scenario::faults::{CheckpointDamage, Target};
 use crate::scenario::Setup;
 
 #[derive(Debug, Error)]
@@ -85,6 +85,8 @@ pub enum ProcFault {
     Kill {
         id: PlayerId,
         restart_after: Duration,
+        /// Damage its checkpoint before the restart.
+        damage: Option<CheckpointDamage>,
     },
     /// Kill this coordinator and start it again from its record after `restart_after`.
     KillCoordinator {
@@ -209,7 +211,7 @@ impl Coordinator {
         let refused = Arc::new(AtomicU64::new(0));
         let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
         let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim() };
+        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim(), digest: cfg.setup.scenario.digest().into() };
         let acceptor = tokio::spawn(accept_registrations(self.listener, shape, secret, reg_tx, refused.clone()));
         let (in_tx, inbox) = mpsc::unbounded_channel();
         let sampling = cfg.setup.sampling();

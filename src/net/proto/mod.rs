@@ -19,8 +19,11 @@ use crate::player::StreamState;
 
 /// 3: control messages after registration are sealed, and a registration is one MACed
 /// [`Registration`]; refusals on the coordinator's port are codes ([`Refusal`]), not strings.
-/// 4: a telemetry row says whether its tick overran, so the pace can leave out what faults explain.
-pub const PROTOCOL_VERSION: u32 = 4;
+/// 4: the coordinator's Challenge names the run (its scenario digest, which the registration's
+/// MAC covers), so a restarted player checks its checkpoint before it offers it; and a
+/// restarted player reports what became of its checkpoint ([`ToCoordinator::Restarted`]).
+/// 5: a telemetry row says whether its tick overran, so the pace can leave out what faults explain.
+pub const PROTOCOL_VERSION: u32 = 5;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;
@@ -131,15 +134,6 @@ pub fn decode_prefixed<T: DeserializeOwned>(buf: &[u8]) -> Result<T, ProtoError>
         return Err(ProtoError::Malformed(format!("{} bytes after the message", body.len() - len)));
     }
     decode(body)
-}
-
-/// A player's on-disk checkpoint, written after every tick with `--checkpoint`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Checkpoint {
-    pub id: crate::core::id::PlayerId,
-    pub x: Vec<f64>,
-    pub time: f64,
-    pub own: StreamState,
 }
 
 #[cfg(test)]
