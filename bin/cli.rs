@@ -391,9 +391,10 @@ pub struct ChaosArgs {
     pub seed: u64,
     #[arg(long, value_enum, default_value = "both")]
     pub clock: ChaosClock,
-    /// Real-time runs go this many times faster than simulated time.
-    #[arg(long, default_value_t = 10.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
-    pub time_scale: f64,
+    /// Each real-time run draws its time-scale (how many times faster than simulated time) from
+    /// this list; include rates the machine cannot hold, where `late` is the true verdict.
+    #[arg(long, value_delimiter = ',', default_values_t = [10.0, 100.0, 1000.0], value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
+    pub time_scale: Vec<f64>,
     /// Seconds after which a run that has not ended fails and is killed.
     #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]
     pub bound: f64,

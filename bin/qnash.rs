@@ -197,7 +197,7 @@ fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
         schedules,
         seed,
         clocks,
-        time_scale,
+        time_scales: time_scale,
         out,
         bound: std::time::Duration::from_secs_f64(bound.clamp(1.0, 86400.0)),
         progress: true,

@@ -18,6 +18,8 @@ pub struct Outcome {
     pub clock: ClockMode,
     pub faults: String,
     pub checkpoint: bool,
+    /// Real time: the time-scale the schedule drew.
+    pub time_scale: Option<f64>,
     pub wall_s: f64,
     pub verdict: Option<String>,
     /// Final states compared bit for bit with the fault-free run (lockstep, nothing lost).
@@ -39,12 +41,15 @@ impl Outcome {
         let result = if self.passed() { "pass".to_string() } else { format!("FAIL: {}", self.failures.join("; ")) };
         let how = if self.exact {
             "bit-identical"
+        } else if self.verdict.as_deref() == Some("late") {
+            "late"
         } else if self.state_lost {
             "state lost"
         } else {
             "converged"
         };
-        format!("{:>4} {:>8} {:>6.1}s {:>13}  {}  {}", self.index, self.clock.as_str(), self.wall_s, how, self.faults, result)
+        let ts = self.time_scale.map_or(String::new(), |t| format!("x{t}"));
+        format!("{:>4} {:>8} {:>8} {:>6.1}s {:>13}  {}  {}", self.index, self.clock.as_str(), ts, self.wall_s, how, self.faults, result)
     }
 }
 
@@ -56,62 +61,159 @@ fn panicked(dir: &Path) -> Option<String> {
     files.iter().find(|f| std::fs::read_to_string(f).is_ok_and(|t| t.contains("panicked at"))).map(|f| f.display().to_string())
 }
 
-/// Checks one run. `ended` is its exit status, None when it outlived its bound.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn outcome(
-    index: u64,
-    s: &Schedule,
-    clock: ClockMode,
-    dir: &Path,
-    ended: Option<std::process::ExitStatus>,
-    base: &Value,
-    wall: Duration,
-    repro: String,
-) -> Outcome {
-    let mut fail = Vec::new();
-    let summary: Option<Value> = std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    match ended {
-        None => fail.push(format!("did not end within its bound ({:.0} s)", wall.as_secs_f64())),
-        Some(st) if !st.success() => fail.push(format!("exit status {st}")),
-        _ => {}
+/// What the summary says of the clock: held (always in lockstep), and the coordinator's stalls.
+struct Clock {
+    held: bool,
+    stalls: usize,
+    longest_stall_s: f64,
+}
+
+impl Clock {
+    fn of(v: &Value, clock: ClockMode) -> Self {
+        let stalls = v["coordinator_stalls"].as_array().cloned().unwrap_or_default();
+        let longest_stall_s = stalls.iter().filter_map(|s| s["seconds"].as_f64()).fold(0.0, f64::max);
+        let held = clock == ClockMode::Lockstep || v["pace"]["held"] == true;
+        // In lockstep a stall is only reported: the clock there is the players' progress.
+        let stalls = if clock == ClockMode::Realtime { stalls.len() } else { 0 };
+        Self { held, stalls, longest_stall_s }
     }
-    if let Some(f) = panicked(dir) {
-        fail.push(format!("a process panicked ({f})"));
+
+    fn kept(&self) -> bool {
+        self.held && self.stalls == 0
     }
-    let s_json = summary.unwrap_or(Value::Null);
-    let verdict = s_json["verdict"].as_str().map(String::from);
-    if !matches!(verdict.as_deref(), Some("clean" | "repaired")) {
-        fail.push(format!("verdict {}", verdict.as_deref().unwrap_or("missing")));
+}
+
+/// The verdict must be what the summary's own facts support, and the exit status its own.
+fn verdict_is_true(v: &Value, verdict: Option<&str>, clock: &Clock, status: Option<std::process::ExitStatus>, fail: &mut Vec<String>) {
+    let unverifiable = v["audit"]["unverifiable"].as_u64().unwrap_or(0);
+    let divergences = v["audit"]["divergences"].as_array().map_or(0, Vec::len);
+    let clean_copies = v["decoder_agreement"].as_f64() == Some(1.0) && divergences == 0 && unverifiable == 0;
+    let (truth, code) = match verdict {
+        Some("clean") => (clean_copies && clock.kept(), 0),
+        Some("repaired") => (divergences > 0 && unverifiable == 0 && clock.kept(), 0),
+        Some("late") => (!clock.kept() && unverifiable == 0, 5),
+        // The audit could not check everything: a pass only where the clock was not kept.
+        Some("incomplete") => (!clock.kept() && unverifiable > 0, 4),
+        _ => (false, -1),
+    };
+    if !truth {
+        fail.push(format!(
+            "verdict {} is not what the facts say (pace held {}, {} stalls, {unverifiable} unverifiable, {divergences} divergences)",
+            verdict.unwrap_or("missing"),
+            clock.held,
+            clock.stalls
+        ));
     }
+    if let Some(st) = status.filter(|st| st.code() != Some(code)) {
+        fail.push(format!("exit status {st} for verdict {}", verdict.unwrap_or("missing")));
+    }
+}
+
+/// What must hold whatever the machine: nothing lost or duplicated, every copy agreeing with its
+/// owner at the end, every fault listed with its recovery.
+fn guarantees(v: &Value, s: &Schedule, fail: &mut Vec<String>) {
     for key in ["messages_lost", "messages_duplicated"] {
-        if s_json[key].as_u64() != Some(0) {
-            fail.push(format!("{key} = {}", s_json[key]));
+        if v[key].as_u64() != Some(0) {
+            fail.push(format!("{key} = {}", v[key]));
         }
     }
-    let unrepaired = s_json["audit"]["divergences"].as_array().map_or(0, |d| d.iter().filter(|x| x["repaired_at"].is_null()).count());
-    if s_json["decoder_agreement"].as_f64() != Some(1.0) && unrepaired > 0 {
-        fail.push(format!("agreement {} with {unrepaired} divergences not repaired", s_json["decoder_agreement"]));
+    if v["audit"]["final_checks"] != v["audit"]["final_agreed"] {
+        fail.push(format!("{} of {} copies agree at the end", v["audit"]["final_agreed"], v["audit"]["final_checks"]));
     }
-    let faults = s_json["faults"].as_array().cloned().unwrap_or_default();
+    let faults = v["faults"].as_array().cloned().unwrap_or_default();
     if faults.len() != s.faults.len() {
         fail.push(format!("{} faults listed of {}", faults.len(), s.faults.len()));
     }
     if let Some(f) = faults.iter().find(|f| !f["recovered_after_s"].is_number()) {
         fail.push(format!("fault {} on {} at tick {} has no recovery", f["kind"], f["target"], f["at_tick"]));
     }
-    let state_lost = faults.iter().any(|f| f["state_lost"] == true);
-    // x^i lives only in its process: a killed player without a checkpoint comes back close to,
-    // not exactly at, where it was.
-    let exact = clock == ClockMode::Lockstep && !state_lost && (s.checkpoint || !s.faults.iter().any(|f| f.is_player_kill()));
-    let relative = match (s_json["final_error"].as_f64(), s_json["initial_error"].as_f64()) {
-        (Some(f), Some(i)) if i > 0.0 => Some(f / i),
-        _ => None,
-    };
-    if exact && s_json["final_states"] != base["final_states"] {
-        fail.push("final states differ from the fault-free run's".into());
+}
+
+/// A schedule with a fault past the last tick is refused before anything runs.
+fn refused_up_front(dir: &Path, status: Option<std::process::ExitStatus>, fail: &mut Vec<String>) {
+    let err = std::fs::read_to_string(dir.join("run.stderr")).unwrap_or_default();
+    if status.and_then(|s| s.code()) != Some(1) || !err.contains("after the run's last tick") {
+        fail.push(format!("a fault that outlasts the run was not refused up front (exit {status:?})"));
     }
-    if !exact && !relative.is_some_and(|r| r <= 1e-4) {
-        fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
+    if dir.join("run.json").exists() {
+        fail.push("the refused run started".into());
+    }
+}
+
+/// A stop of the coordinator that began while the clock ran is its own stall, of about its length.
+fn stop_seen(s: &Schedule, v: &Value, clock: &Clock, stopped_after: Option<Duration>, fail: &mut Vec<String>) {
+    let (Some(stop), Some(after)) = (s.stop, stopped_after) else { return };
+    let ticking = v["tick_wall_seconds"].as_f64().unwrap_or(0.0) - stop.lasting.as_secs_f64();
+    if after.as_secs_f64() + 0.1 < ticking && clock.longest_stall_s < 0.8 * stop.lasting.as_secs_f64() {
+        fail.push(format!(
+            "a {:.1} s stop of the coordinator {:.2} s into the clock was not reported as its stall",
+            stop.lasting.as_secs_f64(),
+            after.as_secs_f64()
+        ));
+    }
+}
+
+/// A damaged checkpoint is refused (or there was none to damage), never restored.
+fn damaged_never_restored(s: &Schedule, v: &Value, fail: &mut Vec<String>) {
+    let rows = v["faults"].as_array().cloned().unwrap_or_default();
+    for f in &s.faults {
+        let super::schedule::Nemesis::Kill { at, player, damage: Some(_), .. } = *f else { continue };
+        let row = rows.iter().find(|r| r["kind"] == "kill" && r["at_tick"] == at && r["target"] == player.number());
+        if row.is_some_and(|r| r["checkpoint"] == "restored") {
+            fail.push(format!("{} restored a damaged checkpoint", super::schedule::describe_one(f)));
+        }
+    }
+}
+
+/// Checks one run.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn outcome(
+    index: u64,
+    s: &Schedule,
+    clock: ClockMode,
+    dir: &Path,
+    ended: &super::Ended,
+    base: &Value,
+    wall: Duration,
+    repro: String,
+) -> Outcome {
+    let mut fail = Vec::new();
+    if ended.status.is_none() {
+        fail.push(format!("did not end within its bound ({:.0} s)", wall.as_secs_f64()));
+    }
+    if let Some(f) = panicked(dir) {
+        fail.push(format!("a process panicked ({f})"));
+    }
+    let summary: Option<Value> = std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let v = summary.unwrap_or(Value::Null);
+    let verdict = v["verdict"].as_str().map(String::from);
+    let (mut exact, mut relative, mut state_lost) = (false, None, false);
+    if s.outlasts {
+        refused_up_front(dir, ended.status, &mut fail);
+    } else {
+        let c = Clock::of(&v, clock);
+        verdict_is_true(&v, verdict.as_deref(), &c, ended.status, &mut fail);
+        guarantees(&v, s, &mut fail);
+        stop_seen(s, &v, &c, ended.stopped_after, &mut fail);
+        state_lost = v["faults"].as_array().is_some_and(|f| f.iter().any(|f| f["state_lost"] == true));
+        // x^i lives only in its process: a killed player without a checkpoint comes back close
+        // to, not exactly at, where it was.
+        let rebuilt = s.faults.iter().any(|f| f.is_player_kill() && (!s.checkpoint || f.damages_checkpoint()));
+        exact = clock == ClockMode::Lockstep && !state_lost && !rebuilt;
+        damaged_never_restored(s, &v, &mut fail);
+        relative = match (v["final_error"].as_f64(), v["initial_error"].as_f64()) {
+            (Some(f), Some(i)) if i > 0.0 => Some(f / i),
+            _ => None,
+        };
+        if exact && v["final_states"] != base["final_states"] {
+            fail.push("final states differ from the fault-free run's".into());
+        }
+        // Convergence is promised where the clock was kept and the run had time after its
+        // faults: a state lost in the last ticks starts over from its initial estimate.
+        let time_left = !(state_lost && s.placement == super::schedule::Placement::End);
+        if !exact && c.kept() && time_left && !relative.is_some_and(|r| r <= 1e-4) {
+            fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
+        }
     }
     Outcome {
         index,
@@ -119,6 +221,7 @@ pub(super) fn outcome(
         clock,
         faults: s.describe(),
         checkpoint: s.checkpoint,
+        time_scale: (clock == ClockMode::Realtime).then_some(s.time_scale),
         wall_s: wall.as_secs_f64(),
         verdict,
         exact,

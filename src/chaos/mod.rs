@@ -1,8 +1,9 @@
 //! `qnash chaos`: a seeded campaign of random fault schedules (`schedule`), each run as a real
 //! `qnash run` in both clocks and checked against the invariants the system promises (`check`):
 //! it ends within a bound, nothing panics, nothing is lost or duplicated, every copy agrees (or
-//! every divergence was repaired), every fault is listed with its recovery, and the final
-//! states equal the fault-free run's bit for bit in lockstep wherever no state was lost.
+//! every divergence was repaired), every fault is listed with its recovery, the final states
+//! equal the fault-free run's bit for bit in lockstep wherever no state was lost, and above all
+//! the verdict is true: `late` where the clock was not held is a pass, `clean` there a failure.
 
 mod check;
 pub mod schedule;
@@ -17,7 +18,7 @@ use thiserror::Error;
 
 use crate::net::proto::ClockMode;
 use crate::scenario::{Scenario, ScenarioError};
-use schedule::{Limits, Schedule};
+use schedule::{Limits, Schedule, Stop};
 
 #[derive(Debug, Error)]
 pub enum ChaosError {
@@ -40,8 +41,8 @@ pub struct ChaosOptions {
     pub schedules: u64,
     pub seed: u64,
     pub clocks: Vec<ClockMode>,
-    /// Real time runs at this time-scale.
-    pub time_scale: f64,
+    /// Each real-time run draws its time-scale from these.
+    pub time_scales: Vec<f64>,
     pub out: PathBuf,
     /// A run that has not ended after this long fails "ends within a bound" and is killed.
     pub bound: Duration,
@@ -60,7 +61,7 @@ impl ChaosOptions {
             a.push("--checkpoint".into());
         }
         if clock == ClockMode::Realtime {
-            a.extend(["--clock".into(), "realtime".into(), "--time-scale".into(), format!("{:?}", self.time_scale)]);
+            a.extend(["--clock".into(), "realtime".into(), "--time-scale".into(), format!("{:?}", s.time_scale)]);
         }
         a
     }
@@ -70,7 +71,8 @@ impl ChaosOptions {
 pub fn campaign(o: &ChaosOptions) -> Result<Campaign, ChaosError> {
     let started = Instant::now();
     let sc = Scenario::load(o.scenario.as_deref(), &o.overrides)?;
-    let lim = Limits { ticks: sc.ticks(), os_partitions: crate::net::netns::unavailable().is_none(), period: sc.period };
+    let os_partitions = crate::net::netns::unavailable().is_none();
+    let lim = Limits { ticks: sc.ticks(), os_partitions, period: sc.period, time_scales: &o.time_scales };
     std::fs::create_dir_all(&o.out).map_err(io(format!("create {}", o.out.display())))?;
     let exe = std::env::current_exe().map_err(io("locate the qnash binary"))?;
     let base = baseline(&exe, o)?;
@@ -81,8 +83,8 @@ pub fn campaign(o: &ChaosOptions) -> Result<Campaign, ChaosError> {
             let dir = o.out.join(format!("{i:04}-{}", clock.as_str()));
             let args = o.run_args(&s, clock);
             let t = Instant::now();
-            let ended = run_bounded(&exe, &args, &dir, o.bound)?;
-            let out = check::outcome(i, &s, clock, &dir, ended, &base, t.elapsed(), repro(&args));
+            let ended = run_bounded(&exe, &args, &dir, o.bound, s.stop)?;
+            let out = check::outcome(i, &s, clock, &dir, &ended, &base, t.elapsed(), repro(&args));
             if o.progress {
                 println!("{}", out.line());
             }
@@ -111,9 +113,16 @@ fn baseline(exe: &Path, o: &ChaosOptions) -> Result<serde_json::Value, ChaosErro
     serde_json::from_str(&text).map_err(|e| ChaosError::Baseline(e.to_string()))
 }
 
-/// Runs `qnash run ARGS --out DIR`, killing it if it outlives `bound`. Returns its exit status,
-/// or None when it had to be killed.
-fn run_bounded(exe: &Path, args: &[String], dir: &Path, bound: Duration) -> Result<Option<std::process::ExitStatus>, ChaosError> {
+/// How a run ended: its exit status (None when it outlived its bound and was killed), and when
+/// a stop of the coordinator began after the clock started, if one was sent.
+pub(crate) struct Ended {
+    pub status: Option<std::process::ExitStatus>,
+    pub stopped_after: Option<Duration>,
+}
+
+/// Runs `qnash run ARGS --out DIR`, killing it if it outlives `bound`, and stopping its
+/// coordinator as `stop` says once its run.json (written as the clock starts) is there.
+fn run_bounded(exe: &Path, args: &[String], dir: &Path, bound: Duration, stop: Option<Stop>) -> Result<Ended, ChaosError> {
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(io(format!("create {}", dir.display())))?;
     let stderr = std::fs::File::create(dir.join("run.stderr")).map_err(io("run.stderr"))?;
@@ -127,18 +136,43 @@ fn run_bounded(exe: &Path, args: &[String], dir: &Path, bound: Duration) -> Resu
         .spawn()
         .map_err(io("spawn qnash run"))?;
     let deadline = Instant::now() + bound;
+    let (mut clock_started, mut stopped_after) = (None, None);
     loop {
         if let Some(st) = child.try_wait().map_err(io("wait for qnash run"))? {
-            return Ok(Some(st));
+            return Ok(Ended { status: Some(st), stopped_after });
         }
         if Instant::now() > deadline {
             // The launcher's children die with it (PR_SET_PDEATHSIG).
             let _ = child.kill();
             let _ = child.wait();
-            return Ok(None);
+            return Ok(Ended { status: None, stopped_after });
         }
-        std::thread::sleep(Duration::from_millis(20));
+        if let (Some(s), None) = (stop, stopped_after) {
+            let started = *clock_started.get_or_insert_with(|| coordinator_pid(dir).map(|p| (p, Instant::now())));
+            match started {
+                Some((pid, at)) if at.elapsed() >= s.after => {
+                    stopped_after = Some(at.elapsed());
+                    signal(pid, "STOP");
+                    std::thread::sleep(s.lasting);
+                    signal(pid, "CONT");
+                }
+                None => clock_started = None,
+                _ => {}
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
     }
+}
+
+/// The coordinator's pid from run.json, once it is there.
+fn coordinator_pid(dir: &Path) -> Option<u32> {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).ok()?).ok()?;
+    v["coordinator_pid"].as_u64().and_then(|p| u32::try_from(p).ok())
+}
+
+/// kill(1) rather than a raw syscall: a stop from outside, as an operator would send it.
+fn signal(pid: u32, sig: &str) {
+    let _ = Command::new("kill").arg(format!("-{sig}")).arg(pid.to_string()).stdout(Stdio::null()).stderr(Stdio::null()).status();
 }
 
 /// The command a user types to run this schedule again.

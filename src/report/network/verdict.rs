@@ -116,9 +116,13 @@ pub(super) enum Initial {
 }
 
 pub(super) fn initial_state(setup: &Setup, net: &NetRun) -> Initial {
+    // In real time the rows a killed process had not sent yet die with it (missing_samples);
+    // a restarted process goes on from the clock's tick and cannot send them again.
+    let killed = |id: PlayerId| net.faults.iter().any(|f| f.kind == "kill" && f.target == crate::scenario::faults::Target::Player(id));
     for (i, init) in setup.scenario.init.iter().enumerate() {
         let id = PlayerId::from_index(i);
         match net.rows.get(i).and_then(|r| r.first()).and_then(|r| r.as_ref()).and_then(|r| r.state.as_ref()) {
+            None if killed(id) => {}
             None => return Initial::Missing(id),
             Some(x) if x.iter().map(|v| v.to_bits()).ne(init.iter().map(|v| v.to_bits())) => return Initial::Other(id),
             Some(_) => {}
