@@ -17,9 +17,10 @@
 //! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
 //!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
 //!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
-//!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume.
+//!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume;
+//!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
-//!   ([`report::network`]), CSVs and plots.
+//!   and the verdict, derived from measured facts only ([`report::network`]), CSVs and plots.
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
 //!   `qnash bench clock` (the bare sleep loop under real-time jitter).
 //! - [`chaos`]: `qnash chaos`, seeded campaigns of random overlapping fault schedules
