@@ -57,12 +57,22 @@ fn a_coordinator_killed_by_hand_is_resumed_by_hand() {
     coord.kill().unwrap();
     coord.wait().unwrap();
     std::thread::sleep(std::time::Duration::from_millis(300));
-    run_ok(qnash().args(["coordinator", "--quiet", "--resume"]).arg(&out).arg("--secret-file").arg(&secret));
+    let resumed = qnash().args(["coordinator", "--quiet", "--resume"]).arg(&out).arg("--secret-file").arg(&secret).output().unwrap();
     for mut p in players {
         assert!(p.wait().unwrap().success(), "every player finished with the resumed coordinator");
     }
     let s = json(&out.join("summary.json"));
-    assert_eq!(s["verdict"], "clean", "{}", s["verdict_reasons"]);
+    // No scheduled fault explains the real-time clock's hold while no coordinator ran: unless
+    // the players caught up within the pace's allowance, the true verdict is late (exit 5).
+    match s["verdict"].as_str() {
+        Some("clean") => assert!(resumed.status.success()),
+        Some("late") => {
+            assert_eq!(resumed.status.code(), Some(5));
+            assert_eq!(s["pace"]["held"], false, "{}", s["verdict_reasons"]);
+        }
+        v => panic!("verdict {v:?}: {}", s["verdict_reasons"]),
+    }
+    assert_eq!(s["decoder_agreement"], 1.0);
     assert_eq!(s["messages_lost"], 0);
     assert_eq!(s["missing_samples"], 0);
     assert!(s["final_error"].as_f64().unwrap() < 1e-4);

@@ -120,8 +120,14 @@ fn realtime_at_any_speed_is_late_never_lost() {
     let d = tmpdir("net-realtime-speeds");
     // From a tenth of the wall clock to a clock far faster than this machine can hold.
     for ts in ["10", "100", "200", "1000"] {
-        let r = net(&d.join(ts), &["--clock", "realtime", "--time-scale", ts]);
+        let out =
+            qnash().args(["run", "--quiet", "--clock", "realtime", "--time-scale", ts]).arg("--out").arg(d.join(ts)).output().unwrap();
+        let r = json(&d.join(ts).join("summary.json"));
         let why = format!("time-scale {ts}: {}", r["verdict_reasons"]);
+        // The verdict is the pace's: clean (exit 0) where the clock was held, late (exit 5) not.
+        let held = r["pace"]["held"] == true;
+        assert_eq!(r["verdict"], if held { "clean" } else { "late" }, "{why}");
+        assert_eq!(out.status.code(), Some(if held { 0 } else { 5 }), "{why}");
         assert_eq!(r["reconnects"], 0, "{why}");
         assert_eq!(r["resyncs"], 0, "{why}");
         assert_eq!(r["messages_lost"], 0, "{why}");
@@ -129,7 +135,6 @@ fn realtime_at_any_speed_is_late_never_lost() {
         assert_eq!(r["decoder_agreement"], 1.0, "{why}: {}", r["audit"]);
         assert_eq!(r["audit"]["unverifiable"], 0, "{why}");
         assert_eq!(r["accounts_close"], true, "{why}");
-        assert_eq!(r["verdict"], "clean", "{why}");
         assert!(r["per_edge"].as_array().unwrap().iter().all(|e| e["out_of_order"] == 0), "frames applied in stream order");
         let pace = &r["pace"];
         assert!(pace["overruns"].as_array().unwrap().len() == 5 && pace["achieved_ticks_per_s"].is_number(), "{pace}");
