@@ -13,6 +13,8 @@ mod handshake;
 mod outbox;
 mod send;
 mod stream;
+#[cfg(test)]
+mod tests;
 
 pub use handshake::{accept_loop, Accepted, Route};
 pub use send::SendSide;

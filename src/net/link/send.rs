@@ -93,6 +93,12 @@ impl SendSide {
     pub(super) fn go_live(&mut self, writer: Rc<SharedWriter>, mac: StreamMac, position: u64, caught_up: bool) {
         self.live = Some(Live { writer, mac, last_tag: position, pending: caught_up, broken: None });
         self.tag_if_due(position, true);
+        // The end is the stream's last item and, like the others, owed to every connection
+        // after it: there was none when it was sent, or the one it went out on may have died
+        // before the peer read it. The peer takes a second end as the first.
+        if self.ended {
+            self.emit_end();
+        }
     }
 
     /// The connection is gone; what it did not take is in the outbox for the next one.
@@ -134,20 +140,27 @@ impl SendSide {
         }
     }
 
-    /// The last tag and the end of the stream.
+    /// The stream ends: nothing more is sent on it. The end goes out now if the link is up,
+    /// else when it next is.
     pub fn end(&mut self) {
         if self.ended {
             return;
         }
         self.ended = true;
+        self.emit_end();
+    }
+
+    /// The last tag and the end, on the live connection; counted only when they go out.
+    fn emit_end(&mut self) {
+        if self.live.is_none() {
+            return;
+        }
         let at = self.outbox.produced();
         self.tag_if_due(at, true);
         let bytes: Arc<[u8]> = self.wire.encode_end(at).into();
         self.stats.controls_sent.end += 1;
         self.stats.control_bytes.end += bytes.len() as u64;
-        if self.live.is_some() {
-            self.emit(bytes);
-        }
+        self.emit(bytes);
     }
 
     /// A tag when `tag_every` positions passed since the last one (or, with `force`, when any

@@ -59,6 +59,9 @@ impl<H: Host + 'static> Link<H> {
                 let side = h.side(self.slot);
                 match side.plan(&want)? {
                     Plan::Nothing => {
+                        if side.ended {
+                            tracing::info!(peer = %self.spec.peer, at = want.next_k, "this stream ended before the connection: its end goes out on it");
+                        }
                         let shared = Rc::new(writer.shared());
                         side.go_live(shared.clone(), send_mac, want.next_k, sent);
                         drop(h);
