@@ -152,7 +152,7 @@ pub struct Link<H: Host> {
     recv_next: u64,
     /// The copy cannot be trusted (a tag failed): the next connection asks for a resync.
     resync_needed: bool,
-    /// The peer's stream ended: once ours did too, a hang-up is the run's end.
+    /// The peer's stream ended: once ours did too, a hang-up is most likely the run's end.
     peer_ended: bool,
     cut_until: Option<Instant>,
 }
@@ -176,8 +176,10 @@ impl<H: Host + 'static> Link<H> {
         Resume { next_k: self.recv_next, need: self.host.borrow().need(), resync: self.resync_needed }
     }
 
-    fn ended(&self) -> bool {
-        self.host.borrow_mut().side(self.slot).ended
+    /// Both streams ended: a connection lost now is no news (the run is ending), but the link
+    /// still comes up when it can, since the peer may not have read our end.
+    fn both_ended(&self) -> bool {
+        self.peer_ended && self.host.borrow_mut().side(self.slot).ended
     }
 
     fn event(&self, ev: LinkEvent) {
@@ -200,7 +202,11 @@ impl<H: Host + 'static> Link<H> {
             attempt = 0;
             match self.stream(conn).await {
                 Ok(()) => break,
-                Err(_) if self.ended() && self.peer_ended => break,
+                // The peer's process may be gone, or a fault cut the connection before our end
+                // reached it: only a new connection can bring it, so the link does not stop.
+                Err(reason) if self.both_ended() => {
+                    tracing::debug!(peer = %self.spec.peer, %reason, "link closed after both streams ended")
+                }
                 Err(reason) => self.event(LinkEvent::Down { reason }),
             }
         }
@@ -275,6 +281,9 @@ impl<H: Host + 'static> Link<H> {
             *attempt += 1;
             match self.dialer_handshake().await {
                 Ok(c) => return Some(Attempt::Connected(Box::new(c))),
+                Err(e) if self.both_ended() => {
+                    tracing::debug!(peer = %self.spec.peer, "link handshake after both streams ended failed: {e}")
+                }
                 Err(e) => tracing::warn!(peer = %self.spec.peer, "link handshake failed: {e}"),
             }
         }
