@@ -131,16 +131,20 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     shell.borrow_mut().report(ToCoordinator::Ready { peers });
     tracing::info!(%id, peers, "all links up");
     let served = serve(&shell, id).await;
-    let report = close(&shell, joins, acceptor, &refusals);
+    let report = close(&shell, &refusals);
     if let Err(e) = served {
+        stop_links(joins, acceptor);
         reader.abort();
         writer.abort();
         return Err(e);
     }
     shell.borrow_mut().report(ToCoordinator::Final(Box::new(report)));
     let flushed = control::drained(&shell, timeouts::HANG_UP).await;
-    // Wait for the coordinator to hang up, so our Final is read before the socket closes.
+    // Wait for the coordinator to hang up, so our Final is read before the socket closes. It
+    // hangs up once every player reported, and the links serve until then: a neighbour whose
+    // connection broke before our stream's end reached it comes back for it.
     let _ = tokio::time::timeout(timeouts::HANG_UP, reader).await;
+    stop_links(joins, acceptor);
     writer.abort();
     flushed.map_err(setup)?;
     tracing::info!(%id, "finished");
@@ -277,13 +281,17 @@ async fn serve(shell: &Shared, id: PlayerId) -> Result<(), NodeError> {
     }
 }
 
-/// Ends the links and gathers the final report from the core's counts and the links'.
-fn close(shell: &Shared, joins: Vec<JoinHandle<()>>, acceptor: JoinHandle<()>, refusals: &Refusals) -> FinalReport {
+fn stop_links(joins: Vec<JoinHandle<()>>, acceptor: JoinHandle<()>) {
     for j in &joins {
         j.abort();
     }
     acceptor.abort();
+}
+
+/// Closes the core and gathers the final report from its counts and the links'.
+fn close(shell: &Shared, refusals: &Refusals) -> FinalReport {
     let mut s = shell.borrow_mut();
+    s.closed = true;
     let closing = s.core.close(Instant::now());
     if let Some(mut b) = closing.batch.clone() {
         b.overhead_bytes = s.sides.iter().map(|x| x.stats.handshake_bytes + x.stats.replay_bytes + x.stats.control_bytes.total()).collect();

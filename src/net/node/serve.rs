@@ -40,6 +40,8 @@ pub(super) struct Shell {
     pub(super) up: HashSet<usize>,
     /// A fatal error inside a callback, for the main task to return.
     pub(super) fatal: Option<String>,
+    /// The final report is made: the links only serve the neighbours from here on.
+    pub(super) closed: bool,
     /// Wakes the main task: links up, finished, fatal.
     pub(super) news: Rc<Notify>,
 }
@@ -59,6 +61,7 @@ impl Shell {
             reg_args,
             up: HashSet::new(),
             fatal: None,
+            closed: false,
             news: Rc::new(Notify::new()),
         }
     }
@@ -177,6 +180,12 @@ impl Host for Shell {
 
     fn deliver(&mut self, slot: usize, item: Item) {
         let (peer, now) = (self.core.peers()[slot], Instant::now());
+        // Only a neighbour catching up on our end reconnects now; what it sends again was
+        // applied before its own end, and nothing applied now would be in the final report.
+        if self.closed {
+            tracing::debug!(%peer, "item after the final report ignored");
+            return;
+        }
         let r = self.core.item(peer, item, now);
         self.after(r, now);
     }
