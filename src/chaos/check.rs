@@ -143,6 +143,10 @@ fn refused_up_front(dir: &Path, status: Option<std::process::ExitStatus>, fail: 
 /// A stop of the coordinator that began while the clock ran is its own stall, of about its length.
 fn stop_seen(s: &Schedule, v: &Value, clock: &Clock, stopped_after: Option<Duration>, fail: &mut Vec<String>) {
     let (Some(stop), Some(after)) = (s.stop, stopped_after) else { return };
+    // A coordinator that was killed may be between its processes when the stop comes.
+    if s.faults.iter().any(|f| matches!(f, super::schedule::Nemesis::KillCoordinator { .. })) {
+        return;
+    }
     let ticking = v["tick_wall_seconds"].as_f64().unwrap_or(0.0) - stop.lasting.as_secs_f64();
     if after.as_secs_f64() + 0.1 < ticking && clock.longest_stall_s < 0.8 * stop.lasting.as_secs_f64() {
         fail.push(format!(

@@ -148,15 +148,16 @@ fn run_bounded(exe: &Path, args: &[String], dir: &Path, bound: Duration, stop: O
             return Ok(Ended { status: None, stopped_after });
         }
         if let (Some(s), None) = (stop, stopped_after) {
-            let started = *clock_started.get_or_insert_with(|| coordinator_pid(dir).map(|p| (p, Instant::now())));
-            match started {
-                Some((pid, at)) if at.elapsed() >= s.after => {
+            let started = *clock_started.get_or_insert_with(|| coordinator_pid(dir).map(|_| Instant::now()));
+            match (started, coordinator_pid(dir)) {
+                // The pid is read again at the stop: a resumed coordinator is another process.
+                (Some(at), Some(pid)) if at.elapsed() >= s.after => {
                     stopped_after = Some(at.elapsed());
                     signal(pid, "STOP");
                     std::thread::sleep(s.lasting);
                     signal(pid, "CONT");
                 }
-                None => clock_started = None,
+                (None, _) => clock_started = None,
                 _ => {}
             }
         }
