@@ -231,3 +231,37 @@ fn a_parse_error_on_a_huge_line_is_a_short_message() {
     assert!(err.len() < 8000, "{} bytes of error", err.len());
     assert!(err.contains("more bytes"), "the message says it was cut: {}", &err[..err.len().min(500)]);
 }
+
+#[test]
+fn a_name_that_is_not_one_plain_folder_name_is_refused_and_nothing_is_written_outside() {
+    let dir = tmpdir("names");
+    let work = dir.join("work");
+    std::fs::create_dir_all(&work).unwrap();
+    let named = |name: &str| base().replace("name = \"paper-energy\"", &format!("name = {name}"));
+    for (name, why) in [
+        ("\"../../escape\"", "path separator"),
+        ("\"/tmp/escape\"", "path separator"),
+        ("\"a\\\\b\"", "path separator"),
+        ("\"..\"", "starts with a dot"),
+        ("\".hidden\"", "starts with a dot"),
+        ("\"\"", "must not be empty"),
+        ("\"a\\u0000b\"", "control character"),
+        ("\"tab\\there\"", "control character"),
+    ] {
+        let p = write(&dir, "s.toml", &named(name));
+        // Without --out: the name alone decides where the outputs go.
+        let err = run_err(qnash().arg("sim").arg(&p).current_dir(&work));
+        assert!(err.contains("key `name`") && err.contains(why), "{name}: {err}");
+    }
+    assert!(!dir.join("escape").exists(), "nothing written outside results/");
+    assert!(!work.join("results").exists(), "a refused scenario writes nothing");
+    let long = format!("\"{}\"", "n".repeat(256));
+    let err = run_err(qnash().arg("sim").arg(write(&dir, "s.toml", &named(&long))).current_dir(&work));
+    assert!(err.contains("key `name`") && err.contains("limit of 255 bytes"), "{err}");
+    // A name taken from the file's name obeys the same rule, and says where it came from.
+    let unnamed = base().replace("name = \"paper-energy\"\n", "");
+    let err = run_err(qnash().arg("sim").arg(write(&dir, ".hidden.toml", &unnamed)).current_dir(&work));
+    assert!(err.contains("key `name`") && err.contains("the file's name"), "{err}");
+    run_ok(qnash().arg("sim").arg(write(&dir, "fine.toml", &named("\"plain-name_1.0\""))).current_dir(&work));
+    assert!(work.join("results/plain-name_1.0/summary.json").exists());
+}

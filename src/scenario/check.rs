@@ -2,7 +2,7 @@
 //! the line; and the `--set` overrides.
 
 use super::auto::{Param, Tunable};
-use super::limits::{self, MAX_LEVELS, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
+use super::limits::{self, MAX_LEVELS, MAX_NAME_BYTES, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
 use crate::core::dynamics::default_substeps;
@@ -112,6 +112,28 @@ pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), Scenario
     }
     cur.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
+}
+
+/// The scenario's name is the folder `results/<name>/` a run writes to, so it must be one plain
+/// path component: a separator or `..` would write outside `results/`, a leading dot hides the
+/// folder (or, as `.`, is `results/` itself), and control characters garble every listing.
+/// `derived` says the name came from the file's name, not from the `name` key.
+pub(super) fn name(name: &str, derived: bool, cx: &Ctx) -> Result<(), ScenarioError> {
+    let why = if name.is_empty() {
+        "must not be empty".to_string()
+    } else if name.len() > MAX_NAME_BYTES {
+        format!("{} bytes is more than the limit of {MAX_NAME_BYTES} bytes (a folder name)", name.len())
+    } else if name.contains(['/', '\\']) {
+        "contains a path separator: it names the folder results/<name>/ and must not leave it".into()
+    } else if name.starts_with('.') {
+        "starts with a dot: `.` and `..` name folders outside results/<name>/, and a leading dot hides the folder".into()
+    } else if let Some(c) = name.chars().find(|c| c.is_control()) {
+        format!("contains the control character {:?}", c)
+    } else {
+        return Ok(());
+    };
+    let from = if derived { " (the file's name; set `name` to another)" } else { "" };
+    Err(cx.err("name", format!("\"{}\"{from} {why}", crate::net::printable(name, 60))))
 }
 
 /// x^i(0) for each player: N rows of n, given whole or as actions plus a per-player offset.

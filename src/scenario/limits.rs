@@ -5,6 +5,7 @@
 //! | what | limit |
 //! |---|---|
 //! | the scenario text | [`MAX_SCENARIO_BYTES`] (4 MiB) |
+//! | `name` (the folder `results/<name>/`) | [`MAX_NAME_BYTES`] (255), one plain path component |
 //! | players N | [`MAX_PLAYERS`] (1,000) |
 //! | dimension n (all actions) | [`MAX_DIM`] (2,000: H is n x n in every process) |
 //! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
@@ -19,6 +20,8 @@
 
 /// Bytes of scenario text: a file, or the text after `--set` overrides.
 pub const MAX_SCENARIO_BYTES: usize = 4 << 20;
+/// A file name's longest on Linux (NAME_MAX).
+pub const MAX_NAME_BYTES: usize = 255;
 pub const MAX_PLAYERS: usize = 1000;
 pub const MAX_DIM: usize = 2000;
 pub const MAX_TICKS: u64 = 10_000_000;

@@ -163,6 +163,8 @@ impl Scenario {
     }
 
     fn validate(raw: RawScenario, cx: &Ctx, text: String) -> Result<Self, ScenarioError> {
+        // First: a bad name is refused before the game's checks, which can take a while.
+        check::name(raw.name.as_deref().unwrap_or(&default_name(cx.file)), raw.name.is_none(), cx)?;
         let game = raw::build_game(raw.game, cx)?;
         let (big_n, n) = (game.players(), game.dim());
         let graph = raw::build_graph(&raw.graph, big_n).map_err(|e| cx.err(raw::graph_key(&raw.graph), e.to_string()))?;
