@@ -96,6 +96,25 @@ fn link_resets_replay_or_resync_and_change_nothing() {
 }
 
 #[test]
+fn a_reset_of_a_link_the_run_does_not_have_is_refused_before_anything_starts() {
+    let d = tmpdir("net-reset-bad");
+    for (reset, why) in [
+        ("10:9:1", "player 9 is outside 1..=5"),
+        ("10:1:3", "player 3 is not a neighbour of player 1"),
+        ("10:2:2", "player 2 is not a neighbour of player 2"),
+        ("400:1:2", "tick 400 is past the run's last tick 399"),
+    ] {
+        let out = d.join(reset.replace(':', "-"));
+        let err = run_err(qnash().args(["run", "--quiet", "--reset-link", reset]).arg("--out").arg(&out));
+        assert!(err.contains(&format!("--reset-link {reset}")) && err.contains(why), "{reset}: {err}");
+        assert!(!out.join("logs").exists() && !out.join("run.json").exists(), "{reset}: nothing started");
+    }
+    let kill = "faults=[{at=100,kind=\"kill\",target=\"coordinator\",duration=0.5}]";
+    let err = run_err(qnash().args(["run", "--quiet", "--reset-link", "10:1:2", "--set", kill]).arg("--out").arg(d.join("kill")));
+    assert!(err.contains("--reset-link cannot be combined with a fault that kills the coordinator"), "{err}");
+}
+
+#[test]
 fn realtime_meets_the_bound_and_reports_jitter() {
     let d = tmpdir("net-realtime");
     let r = net(&d, &["--clock", "realtime", "--time-scale", "10"]);

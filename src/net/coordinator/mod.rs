@@ -77,6 +77,26 @@ pub struct LinkReset {
     pub peer: PlayerId,
 }
 
+impl LinkReset {
+    /// Whether the run can carry it out: a player of the graph, one of its neighbours, a tick
+    /// the run reaches. The coordinator indexes its roster by these ids, and a tick past the
+    /// end would never come; either is refused before anything starts, naming which.
+    pub fn check(&self, graph: &crate::core::graph::Graph, ticks: u64) -> Result<(), String> {
+        let players = graph.players();
+        let flag = format!("--reset-link {}:{}:{}", self.at, self.player, self.peer);
+        if self.player.index() >= players {
+            return Err(format!("{flag}: player {} is outside 1..={players}", self.player));
+        }
+        if !graph.neighbors(self.player.index()).iter().any(|&(j, _)| j == self.peer.index()) {
+            return Err(format!("{flag}: player {} is not a neighbour of player {}, so they have no link", self.peer, self.player));
+        }
+        if self.at >= ticks {
+            return Err(format!("{flag}: tick {} is past the run's last tick {}", self.at, ticks.saturating_sub(1)));
+        }
+        Ok(())
+    }
+}
+
 /// Faults the launcher carries out, since it owns the processes. Durations are wall time.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum ProcFault {

@@ -249,8 +249,21 @@ fn coordinator_grace(sc: &Scenario, net: &NetOptions) -> std::time::Duration {
     down.map(|d| d.saturating_add(net.wait_bound)).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
 }
 
+/// The test hook's resets, checked against the scenario before anything starts.
+fn check_resets(o: &RunOptions, sc: &Scenario) -> Result<(), LaunchError> {
+    for r in &o.resets {
+        r.check(&sc.graph, sc.ticks()).map_err(LaunchError::Usage)?;
+    }
+    // A coordinator in its own process (for its kill) takes no --reset-link: refused, not ignored.
+    if !o.resets.is_empty() && sc.faults.iter().any(|f| matches!(f, Fault::KillCoordinator { .. })) {
+        return Err(LaunchError::Usage("--reset-link cannot be combined with a fault that kills the coordinator".into()));
+    }
+    Ok(())
+}
+
 pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
+    check_resets(&o, &setup.scenario)?;
     fd_budget(&setup.scenario.graph)?;
     let secret_file = out.join(".secret");
     let ran = launch(o, setup, out, secret_file.clone()).await;
