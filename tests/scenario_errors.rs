@@ -98,13 +98,19 @@ fn syntax_error_gives_a_line() {
 /// `qnash ARGS` under a 4 GB address-space limit (as the review ran it): a refusal must come
 /// before any large allocation. Returns stderr.
 fn refused_within_4gb(args: &[&str]) -> String {
+    refused_within(4_000_000_000, args)
+}
+
+/// `qnash ARGS` under an address-space limit of `bytes`, refused with an error (not killed).
+fn refused_within(bytes: u64, args: &[&str]) -> String {
     use std::os::unix::process::CommandExt;
     let mut c = qnash();
-    c.args(args);
+    // An error's backtrace, symbolised from the debug binary, needs more than a tight limit.
+    c.args(args).env("RUST_BACKTRACE", "0").env("RUST_LIB_BACKTRACE", "0");
     // SAFETY: the closure runs in the forked child before exec and only calls setrlimit.
     unsafe {
-        c.pre_exec(|| {
-            let r = libc::rlimit { rlim_cur: 4_000_000_000, rlim_max: 4_000_000_000 };
+        c.pre_exec(move || {
+            let r = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
             libc::setrlimit(libc::RLIMIT_AS, &r);
             Ok(())
         });
@@ -150,6 +156,36 @@ fn hostile_sizes_are_refused_naming_the_key_and_the_limit() {
     assert!(err.contains("dynamics.alpha") && err.contains("limit of 100000"), "{err}");
     let err = refused_within_4gb(&["sim", "--set", "quantizer.period=1e300"]);
     assert!(err.contains("quantizer.period") && err.contains("limit of 3600 s"), "{err}");
+}
+
+/// The parser's memory grows with what it holds, about 200 bytes a value and 1 KB a key, so
+/// each of these 4 MiB texts took it 110 to 520 MB before it could be refused; under a 256 MB
+/// address space the first two aborted. The scan refuses them before the parser starts.
+#[test]
+fn texts_the_parser_would_swell_on_are_refused_before_it_starts() {
+    let dir = tmpdir("pre-parse");
+    let head = "[game]\nkind = \"cournot\"\nplayers = 2\nintercept = 10.0\nslope = 1.0\n";
+    let ones = vec!["1"; 2_000_000].join(",");
+    let long = format!("{head}marginal_cost = [{ones}]\n[graph]\nkind = \"ring\"\n");
+    let keys: Vec<String> = (0..400_000).map(|i| format!("k{i}=1")).collect();
+    let inline = format!("{head}marginal_cost = [1, 2]\nx = {{{}}}\n[graph]\nkind = \"ring\"\n", keys.join(","));
+    let headers = format!("{head}marginal_cost = [1, 2]\n[graph]\nkind = \"ring\"\n{}", "[[faults]]\n".repeat(350_000));
+    let deep = format!("{head}marginal_cost = {}1, 2{}\n[graph]\nkind = \"ring\"\n", "[".repeat(100), "]".repeat(100));
+    for (name, text, key, limit) in [
+        ("long", long, "game.marginal_cost", "more than 499500 elements, the limit"),
+        ("inline", inline, "game.x", "more than 65536 keys and table headers, the limit"),
+        ("headers", headers, "faults", "more than 65536 keys and table headers, the limit"),
+        ("deep", deep, "game.marginal_cost", "nested more than 8 deep, the limit"),
+    ] {
+        assert!(text.len() <= 4 << 20, "{name} is within the size limit");
+        let p = write(&dir, &format!("{name}.toml"), &text);
+        let err = refused_within(256 << 20, &["sim", p.to_str().unwrap()]);
+        assert!(err.contains(&format!("key `{key}`")) && err.contains(limit), "{name}: {err}");
+    }
+    // An override's value is scanned before it is parsed too (one argument holds at most 128 KiB).
+    let set = format!("game.d={}10{}", "[".repeat(9), "]".repeat(9));
+    let err = refused_within(256 << 20, &["sim", "--set", &set]);
+    assert!(err.contains(&format!("--set {set}")) && err.contains("nested more than 8 deep"), "{err}");
 }
 
 #[test]

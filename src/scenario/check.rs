@@ -97,7 +97,9 @@ impl Ctx<'_> {
 pub fn apply_override(table: &mut toml::Table, arg: &str) -> Result<(), ScenarioError> {
     let bad = |msg: &str| ScenarioError::Override { arg: arg.into(), msg: msg.into() };
     let (path, raw) = arg.split_once('=').ok_or_else(|| bad("expected key.path=value"))?;
-    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+    let wrapped = format!("v = {raw}");
+    super::scan::scan(&wrapped).map_err(|t| bad(&t.msg))?;
+    let value = match toml::from_str::<toml::Table>(&wrapped) {
         Ok(mut t) => t.remove("v").expect("parsed table has v"),
         Err(_) => toml::Value::String(raw.to_string()),
     };

@@ -6,6 +6,9 @@
 //! |---|---|
 //! | the scenario text | [`MAX_SCENARIO_BYTES`] (4 MiB) |
 //! | `name` (the folder `results/<name>/`) | [`MAX_NAME_BYTES`] (255), one plain path component |
+//! | elements of one array, counted before parsing | [`MAX_ARRAY_LEN`] (499,500: `graph.edges` of a complete graph of 1,000 players) |
+//! | keys and table headers, counted before parsing | [`MAX_KEYS`] (65,536: about 9,000 faults) |
+//! | arrays and inline tables nested | [`MAX_NESTING`] (8; a scenario needs 3) |
 //! | players N | [`MAX_PLAYERS`] (1,000) |
 //! | dimension n (all actions) | [`MAX_DIM`] (2,000: H is n x n in every process) |
 //! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
@@ -20,6 +23,17 @@
 
 /// Bytes of scenario text: a file, or the text after `--set` overrides.
 pub const MAX_SCENARIO_BYTES: usize = 4 << 20;
+/// Before parsing (see `scan.rs`): the TOML parser keeps about 200 bytes a value and 1.7 KB a
+/// key, so these keep it within about 110 MB for the longest array and 110 MB for the keys
+/// (peak RSS of `qnash sim`), where 4 MiB of one array or of keys cost it 420 and 520 MB. The
+/// longest array a scenario needs is the edge list of the complete graph on [`MAX_PLAYERS`]
+/// players; the others (H's rows and columns, the estimates, the per-player lists) hold at most
+/// [`MAX_DIM`] values each, and a scenario needs about 6 keys a fault and 40 besides. What the
+/// scan cannot bound is a text of many legitimate rows: H written out at n = 1,414 is 2 million
+/// values and costs the parser 360 MB, as it did before.
+pub const MAX_ARRAY_LEN: usize = MAX_PLAYERS * (MAX_PLAYERS - 1) / 2;
+pub const MAX_KEYS: usize = 1 << 16;
+pub const MAX_NESTING: usize = 8;
 /// A file name's longest on Linux (NAME_MAX).
 pub const MAX_NAME_BYTES: usize = 255;
 pub const MAX_PLAYERS: usize = 1000;

@@ -7,6 +7,7 @@ mod check;
 pub mod faults;
 pub mod limits;
 mod raw;
+mod scan;
 mod setup;
 
 pub use auto::Tunable;
@@ -143,6 +144,7 @@ impl Scenario {
         if text.len() > limits::MAX_SCENARIO_BYTES {
             return Err(too_long(text.len()));
         }
+        bounded(text, file, true)?;
         // The parser quotes the offending line, which may be megabytes long.
         let parse_err = |e: toml::de::Error, note: &str| ScenarioError::Parse { file: file.into(), msg: shortened(format!("{note}{e}")) };
         let (effective, note) = if overrides.is_empty() {
@@ -156,6 +158,9 @@ impl Scenario {
         };
         if effective.len() > limits::MAX_SCENARIO_BYTES {
             return Err(too_long(effective.len()));
+        }
+        if !overrides.is_empty() {
+            bounded(&effective, file, false)?;
         }
         let raw: RawScenario = toml::from_str(&effective).map_err(|e| parse_err(e, note))?;
         // Line numbers refer to the file as the user wrote it.
@@ -266,6 +271,14 @@ impl Scenario {
     pub fn game(&self) -> &dyn Game {
         self.game.as_ref()
     }
+}
+
+/// The pre-parse scan's limits (see `scan.rs`); `lines` when the text is the file as written.
+fn bounded(text: &str, file: &str, lines: bool) -> Result<(), ScenarioError> {
+    scan::scan(text).map_err(|t| {
+        let msg = if lines { t.msg } else { format!("after --set overrides: {}", t.msg) };
+        ScenarioError::Invalid { file: file.into(), key: t.key, line: lines.then_some(t.line), msg }
+    })
 }
 
 /// At most [`limits::MAX_ERROR_CHARS`] characters of a message, marked where it was cut.
