@@ -61,6 +61,28 @@ fn sampled_f64_mode_also_matches() {
     assert_eq!(r["payload_bits_per_message"], 64 * 15);
 }
 
+/// A one-player game: the lone player's own gradient play, with no link and nothing to audit.
+const LONE: &str = "name = \"lone\"\n[game]\nkind = \"cournot\"\nplayers = 1\nintercept = 10.0\nslope = 1.0\nmarginal_cost = [1.0]\n\
+[graph]\nkind = \"complete\"\n[dynamics]\nalpha = 1.0\nepsilon = 1.0\n[quantizer]\nperiod = 0.1\nlevels = 1\nscale0 = 10.0\ndecay = 0.5\n\
+[run]\nduration = 5.0\n";
+
+#[test]
+fn a_one_player_run_is_clean_and_equals_the_simulation() {
+    let d = tmpdir("net-lone");
+    let p = write(&d, "lone.toml", LONE);
+    let s = sim(&d.join("sim"), &[p.to_str().unwrap()]);
+    let r = net(&d.join("run"), &[p.to_str().unwrap()]);
+    assert_eq!(r["verdict"], "clean", "{}", r["verdict_reasons"]);
+    assert_eq!(r["audit"]["checks"], 0, "a lone player holds no copy");
+    assert_eq!(r["per_edge"].as_array().map(Vec::len), Some(0));
+    assert_eq!(s["final_states"], r["final_states"]);
+    assert!(r["final_error"].as_f64().unwrap() < s["initial_error"].as_f64().unwrap(), "it moved towards the equilibrium");
+    // A fault needs a neighbour to act through; refused, where it used to panic the coordinator.
+    let pause = "faults=[{at=10,kind=\"pause\",target=1,duration=0.5}]";
+    let err = run_err(qnash().args(["run", "--quiet"]).arg(&p).args(["--set", pause]).arg("--out").arg(d.join("fault")));
+    assert!(err.contains("key `faults`") && err.contains("one-player scenario"), "{err}");
+}
+
 fn resets() -> Vec<String> {
     (1..40).flat_map(|i| ["--reset-link".to_string(), format!("{}:{}:{}", i * 10, i % 5 + 1, (i + 1) % 5 + 1)]).collect()
 }

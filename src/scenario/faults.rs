@@ -302,6 +302,11 @@ fn one(idx: usize, f: RawFault, graph: &Graph, period: f64, ticks: u64) -> Resul
 
 /// Validates the schedule and sorts it by tick.
 pub(crate) fn validate(raw: Vec<RawFault>, graph: &Graph, period: f64, ticks: u64) -> Result<Vec<Fault>, (String, String)> {
+    // Every fault acts through or recovers by a neighbour (its links, the copies a kill is
+    // rebuilt from, the handshakes a flood forges), and a lone player has none.
+    if graph.players() == 1 && !raw.is_empty() {
+        return Err(("faults".into(), "a one-player scenario has no neighbour or link for a fault to act on or recover through".into()));
+    }
     let mut out = raw.into_iter().enumerate().map(|(i, f)| one(i, f, graph, period, ticks)).collect::<Result<Vec<_>, _>>()?;
     out.sort_by_key(Fault::at);
     Ok(out)

@@ -179,10 +179,12 @@ fn max_of(e: &[EdgeFigures], f: impl Fn(&EdgeFigures) -> f64) -> f64 {
     e.iter().map(f).fold(0.0, f64::max)
 }
 
-fn verdict(audit: &Agreement, e: &[EdgeFigures], tampered: u64) -> (Verdict, Vec<String>) {
+/// `linked`: the graph has an edge. Without one (a lone player) there is no copy to audit, and
+/// zero checks is what a whole run makes.
+fn verdict(audit: &Agreement, e: &[EdgeFigures], tampered: u64, linked: bool) -> (Verdict, Vec<String>) {
     let mut why = Vec::new();
     let unrepaired = audit.divergences.iter().filter(|d| d.repaired_at.is_none()).count();
-    if audit.checks == 0 {
+    if audit.checks == 0 && linked {
         why.push("the audit made no check".to_string());
         return (Verdict::Incomplete, why);
     }
@@ -254,7 +256,7 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
     let realtime = net.params.clock == ClockMode::Realtime;
     let wall = |f: &dyn Fn(&EdgeFigures) -> Option<f64>| realtime.then(|| max_of(&e, |x| f(x).unwrap_or(0.0)));
     let tampered = sum(&|x| x.tampered);
-    let (v, why) = verdict(&net.agreement, &e, tampered);
+    let (v, why) = verdict(&net.agreement, &e, tampered, setup.scenario.graph.players() > 1);
     let mut lateness = [0u64; 7];
     for l in links() {
         for (a, b) in lateness.iter_mut().zip(l.lateness_ticks) {
@@ -310,5 +312,28 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
         audit: net.agreement.clone(),
         faults: net.faults.clone(),
         missing_samples: net.missing_samples,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_audit_check_is_incomplete_unless_there_is_no_link_to_check() {
+        let none = Agreement {
+            checks: 0,
+            agreed: 0,
+            diverged: 0,
+            unverifiable: 0,
+            decoder_agreement: 1.0,
+            final_checks: 0,
+            final_agreed: 0,
+            first_divergence: None,
+            divergences: Vec::new(),
+        };
+        let (v, why) = verdict(&none, &[], 0, true);
+        assert_eq!((v.as_str(), why), ("incomplete", vec!["the audit made no check".to_string()]));
+        assert_eq!(verdict(&none, &[], 0, false).0.as_str(), "clean");
     }
 }
