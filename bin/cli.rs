@@ -61,7 +61,7 @@ impl NetFlags {
             params,
             window: self.window,
             max_lag: self.max_lag,
-            wait_bound: std::time::Duration::from_secs_f64(self.wait_bound),
+            wait_bound: self.wait_bound.map_or(qnash::net::timeouts::WAIT_BOUND, std::time::Duration::from_secs_f64),
         }
     }
 }
@@ -124,8 +124,9 @@ pub struct NetFlags {
     pub tag_every: u32,
     /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
     /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
-    #[arg(long, default_value_t = 30.0, value_parser = parse_wait)]
-    pub wait_bound: f64,
+    /// Default 30; with --resume, the run's own from its record.
+    #[arg(long, value_parser = parse_wait)]
+    pub wait_bound: Option<f64>,
 }
 
 /// A finite number in [lo, hi], checked where it is parsed: durations, scales and fractions

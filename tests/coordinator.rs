@@ -92,3 +92,45 @@ fn a_kill_recovered_before_the_coordinator_died_reports_the_same_figures_after_t
     assert_eq!(a["end_tick"], b["end_tick"], "the replayed rejoin keeps its tick: {a} / {b}");
     assert_eq!(a["recovery_bits"], b["recovery_bits"], "and the state it moved: {a} / {b}");
 }
+
+#[test]
+fn a_finished_run_is_not_resumed_and_its_summary_stands() {
+    let d = tmpdir("coord-finished");
+    let out = d.join("run");
+    run_ok(qnash().args(["run", "--quiet"]).arg("--out").arg(&out));
+    let summary = std::fs::read(out.join("summary.json")).unwrap();
+    let secret = secret_file(&d);
+    let err =
+        run_err(qnash().args(["coordinator", "--quiet", "--wait-bound", "60", "--resume"]).arg(&out).arg("--secret-file").arg(&secret));
+    assert!(err.contains("the run finished at tick 400") && err.contains(" UTC (") && err.contains("nothing to resume"), "{err}");
+    assert!(std::fs::read(out.join("summary.json")).unwrap() == summary, "summary.json is untouched");
+}
+
+#[test]
+fn a_resumed_coordinator_waits_for_its_players_as_long_as_its_own_wait_bound() {
+    let d = tmpdir("coord-resume-bound");
+    let (secret, addr, out) = (secret_file(&d), d.join("addr"), d.join("out"));
+    // Real time at the scenario's pace: 40 s, long enough to be killed mid-run.
+    let mut coord = coordinator_by_hand(&addr, &secret, &out)
+        .args(["--quiet", "--clock", "realtime"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut players = players_by_hand(&addr, &secret);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !out.join("run.json").exists() {
+        assert!(std::time::Instant::now() < deadline, "run.json did not appear");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // Everything dies: no player comes back to the resumed coordinator.
+    for c in std::iter::once(&mut coord).chain(players.iter_mut()) {
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+    let err =
+        run_err(qnash().args(["coordinator", "--quiet", "--wait-bound", "1", "--resume"]).arg(&out).arg("--secret-file").arg(&secret));
+    let s = json(&out.join("summary.json"));
+    assert_eq!(s["verdict"], "incomplete", "{err}");
+    let reasons = s["verdict_reasons"].to_string();
+    assert!(reasons.contains("when the coordinator restarted 1.0 s ago"), "the --wait-bound given, not the record's 30 s: {reasons}");
+}

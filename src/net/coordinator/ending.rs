@@ -154,6 +154,9 @@ impl Coord<'_> {
                 .map_err(|_| CoordError::Timeout { what: format!("final reports from players {}", self.telemetry.without_final()) })??;
             self.handle(ev).await?;
         }
+        // Before the summary is written: a coordinator asked to resume this run refuses at once.
+        let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        self.log(&super::record::Entry::Finished { t: self.now_s(), unix, tick: ticks })?;
         self.flush_record().await?;
         for id in self.roster.ids().collect::<Vec<_>>() {
             self.roster.slot_mut(id).conn = None;

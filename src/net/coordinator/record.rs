@@ -86,6 +86,13 @@ pub enum Entry {
     Resumed {
         t: f64,
     },
+    /// The run ended with every final report in (`tick`: its tick count), at Unix time `unix`:
+    /// there is nothing left to resume.
+    Finished {
+        t: f64,
+        unix: f64,
+        tick: u64,
+    },
 }
 
 /// The same entries, borrowed, for writing without a copy (postcard encodes both alike).
@@ -179,6 +186,21 @@ pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     }
 }
 
+/// Unix time as a UTC date and time, for messages (days to a civil date as in H. Hinnant's
+/// `civil_from_days`).
+pub fn utc(unix: f64) -> String {
+    let secs = unix.max(0.0) as i64;
+    let (days, rest) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let (era, doe) = (z.div_euclid(146_097), z.rem_euclid(146_097));
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let (d, m) = (doy - (153 * mp + 2) / 5 + 1, if mp < 10 { mp + 3 } else { mp - 9 });
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02} UTC", rest / 3600, rest / 60 % 60, rest % 60)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,6 +222,13 @@ mod tests {
             startup_seconds: 0.1,
             players: vec![("a".into(), 7, 9)],
         }
+    }
+
+    #[test]
+    fn utc_dates_are_the_calendar_s() {
+        assert_eq!(utc(0.0), "1970-01-01 00:00:00 UTC");
+        assert_eq!(utc(951_782_400.0), "2000-02-29 00:00:00 UTC");
+        assert_eq!(utc(1_700_000_000.5), "2023-11-14 22:13:20 UTC");
     }
 
     #[test]

@@ -91,10 +91,6 @@ impl Coord<'_> {
         self.replaying = false;
         let now = Instant::now();
         for id in self.roster.ids().collect::<Vec<_>>() {
-            let why = match self.roster.slot(id).phase {
-                Phase::Resuming => format!("player {id} did not come back after the coordinator restarted"),
-                _ => format!("player {id} was down when the coordinator restarted"),
-            };
             // A pause or a kill still running when the coordinator died explains its silence.
             let explained = self
                 .telemetry
@@ -105,6 +101,12 @@ impl Coord<'_> {
                 .max()
                 .unwrap_or_default();
             let bound = explained.saturating_add(self.cfg.wait_bound);
+            // Read once the bound has passed, so "ago" names the bound this coordinator used.
+            let ago = format!("{:.1} s ago", bound.as_secs_f64());
+            let why = match self.roster.slot(id).phase {
+                Phase::Resuming => format!("player {id} was running when the coordinator restarted {ago}"),
+                _ => format!("player {id} was down when the coordinator restarted {ago}"),
+            };
             let due = now.checked_add(bound).unwrap_or(now + std::time::Duration::from_secs(86_400));
             self.roster.slot_mut(id).due_back = Some((due, why));
         }
@@ -118,7 +120,8 @@ impl Coord<'_> {
 
     async fn apply(&mut self, e: Entry) -> Result<(), CoordError> {
         match e {
-            Entry::Header(_) | Entry::Resumed { .. } => {}
+            // A finished record is refused before it is replayed (`launch::resume`).
+            Entry::Header(_) | Entry::Resumed { .. } | Entry::Finished { .. } => {}
             Entry::Batch { from, incarnation, t, batch } => {
                 self.replay_now = t;
                 if from.index() < self.sc().graph.players() {

@@ -8,7 +8,7 @@ use std::time::Duration;
 use super::flock::io;
 use super::side::{self, LauncherSide};
 use super::{incomplete, LaunchError, Launched, NetOptions};
-use crate::net::coordinator::{record, Aborted, Coordinator, CoordinatorConfig};
+use crate::net::coordinator::{record, Aborted, Coordinator, CoordinatorConfig, Entry};
 use crate::scenario::{Scenario, Setup};
 
 pub struct CoordinatorOptions {
@@ -70,11 +70,17 @@ pub struct ResumeOptions {
     pub secret_file: Option<PathBuf>,
     pub progress: bool,
     pub launcher_fd: Option<i32>,
+    /// `--wait-bound` given to the resuming coordinator: it replaces the record's.
+    pub wait_bound: Option<Duration>,
 }
 
 /// `qnash coordinator --resume DIR`: the run as the record set it up, at the address it had.
 pub async fn resume(o: ResumeOptions) -> Result<Launched, LaunchError> {
     let (header, entries) = record::read(&o.dir.join("record"))?;
+    // Resuming a finished run would wait for players that are gone, then overwrite its summary.
+    if let Some(&Entry::Finished { t, unix, tick }) = entries.iter().rev().find(|e| matches!(e, Entry::Finished { .. })) {
+        return Err(LaunchError::Finished { dir: o.dir.display().to_string(), tick, when: record::utc(unix), after: t });
+    }
     let sc = Scenario::from_str(&header.scenario, &header.source, &[])?;
     if sc.digest() != header.digest {
         return Err(LaunchError::Usage(format!("{}: the recorded scenario does not match its digest", o.dir.display())));
@@ -93,7 +99,7 @@ pub async fn resume(o: ResumeOptions) -> Result<Launched, LaunchError> {
         params: header.params,
         window: header.window,
         max_lag: header.max_lag,
-        wait_bound: Duration::from_millis(header.wait_bound_ms),
+        wait_bound: o.wait_bound.unwrap_or(Duration::from_millis(header.wait_bound_ms)),
     };
     let cfg = CoordinatorConfig {
         checkpoints: header.checkpoints,

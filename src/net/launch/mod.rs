@@ -52,6 +52,10 @@ pub enum LaunchError {
     Incomplete(Box<Incomplete>),
     #[error(transparent)]
     Record(#[from] crate::net::coordinator::RecordError),
+    #[error(
+        "{dir}: the run finished at tick {tick}, {when} ({after:.1} s after it started): there is nothing to resume, and its outputs stand"
+    )]
+    Finished { dir: String, tick: u64, when: String, after: f64 },
 }
 
 /// A run that ended early: why, and what it measured until then.
