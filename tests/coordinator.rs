@@ -134,3 +134,42 @@ fn a_resumed_coordinator_waits_for_its_players_as_long_as_its_own_wait_bound() {
     let reasons = s["verdict_reasons"].to_string();
     assert!(reasons.contains("when the coordinator restarted 1.0 s ago"), "the --wait-bound given, not the record's 30 s: {reasons}");
 }
+
+#[test]
+fn a_coordinator_process_killed_by_hand_leaves_an_incomplete_summary_from_its_record() {
+    let d = tmpdir("coord-hand-kill");
+    // A scheduled coordinator kill near the end runs the coordinator as its own process; in
+    // real time at the scenario's pace the run lasts 40 s, so the hand kill comes first.
+    let late = "faults=[{at=390,kind=\"kill\",target=\"coordinator\",duration=0.5}]";
+    let (mut run, info) = start(&d, &["--clock", "realtime", "--batch", "2", "--set", late]);
+    let pid = info["coordinator_pid"].as_i64().unwrap() as i32;
+    assert!(pid != 0 && pid as u32 != run.id(), "the coordinator is the launcher's child: {info}");
+    // Killed once its record holds telemetry beyond the header, which the summary must show.
+    let header = std::fs::metadata(d.join("record")).unwrap().len();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while std::fs::metadata(d.join("record")).unwrap().len() < header + 1000 {
+        assert!(std::time::Instant::now() < deadline, "the record did not grow");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // SAFETY: kill(2) on the pid run.json names, the coordinator child of our own `qnash run`.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let status = loop {
+        if let Some(st) = run.try_wait().unwrap() {
+            break st;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = run.kill();
+            panic!("qnash run did not end after its coordinator was killed");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    assert!(!status.success() && status.code().is_some(), "it fails with an error: {status}");
+    let s = json(&d.join("summary.json"));
+    assert_eq!(s["verdict"], "incomplete");
+    let reasons = s["verdict_reasons"].to_string();
+    assert!(reasons.contains("the coordinator's process was killed (signal 9) at tick "), "{reasons}");
+    assert!(s["trajectory_samples"].as_u64().unwrap() > 0, "the record's telemetry: {s}");
+    assert!(s["reached"].as_array().unwrap().iter().all(|r| r[1].as_u64().unwrap() > 0), "{}", s["reached"]);
+    assert!(d.join("trajectory.csv").exists());
+}

@@ -212,14 +212,7 @@ impl Coordinator {
         abort: Option<mpsc::UnboundedReceiver<String>>,
         resume: Option<(Header, Vec<Entry>)>,
     ) -> Result<NetRun, Box<Aborted>> {
-        // Times in the record count from the first coordinator's start.
-        let started = match &resume {
-            Some((h, _)) => {
-                let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-                Instant::now().checked_sub(Duration::from_secs_f64((unix - h.started_unix).clamp(0.0, 1e9))).unwrap_or_else(Instant::now)
-            }
-            None => Instant::now(),
-        };
+        let started = resume.as_ref().map_or_else(Instant::now, |(h, _)| started_at(h));
         let graph = &cfg.setup.scenario.graph;
         let secret: Arc<[u8]> = cfg.secret.clone().into();
         let refused = Arc::new(AtomicU64::new(0));
@@ -250,6 +243,31 @@ impl Coordinator {
             }
         }
     }
+}
+
+/// When the run began, on this process's clock: times in the record count from the first
+/// coordinator's start.
+fn started_at(h: &Header) -> Instant {
+    let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+    Instant::now().checked_sub(Duration::from_secs_f64((unix - h.started_unix).clamp(0.0, 1e9))).unwrap_or_else(Instant::now)
+}
+
+/// What a run whose coordinator died had measured, read from its record (`None`: it died
+/// before the record began) by the replay a resumed coordinator does, with nothing sent; and
+/// the tick the run was at.
+pub async fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -> Result<(Partial, u64), CoordError> {
+    let graph = &cfg.setup.scenario.graph;
+    let (in_tx, inbox) = mpsc::unbounded_channel();
+    let channels = coord::Channels { inbox, in_tx, reg_rx: mpsc::channel(1).1, abort: None };
+    let sampling = cfg.setup.sampling();
+    let telemetry = Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim());
+    let started = record.as_ref().map_or_else(Instant::now, |(h, _)| started_at(h));
+    let refused = Arc::new(AtomicU64::new(0));
+    let mut c = Coord::new(cfg, Roster::new(graph.players()), telemetry, channels, started, ProgressBar::hidden(), refused);
+    if let Some((header, entries)) = record {
+        c.replay(&header, entries).await?;
+    }
+    Ok((c.partial(0), c.next_tick))
 }
 
 /// A run that ended early, with what it measured until then.

@@ -6,7 +6,7 @@
 
 use std::os::fd::{AsRawFd, OwnedFd};
 use std::path::Path;
-use std::process::Stdio;
+use std::process::{ExitStatus, Stdio};
 
 use tokio::sync::mpsc;
 use tokio::time::Instant;
@@ -17,7 +17,7 @@ use super::side::{self, CoordinatorLink, Down, Up, CHILD_FD};
 use super::supervise::{exit_meaning, Ends};
 use super::{LaunchError, Ran, RunOptions};
 use crate::core::id::PlayerId;
-use crate::net::coordinator::ProcFault;
+use crate::net::coordinator::{record, Entry, ProcFault};
 use crate::net::timeouts;
 use crate::scenario::Setup;
 
@@ -111,6 +111,11 @@ pub(super) async fn run(
         .chain(coordinator_args(o, out, &flock.secret_file, !o.progress))
         .collect();
     let status = supervise(&mut flock, &mut ends, coord, &resume, &log).await;
+    if let Some(signal) = status.as_ref().ok().and_then(std::os::unix::process::ExitStatusExt::signal) {
+        // Nobody resumes it: its players would only wait out their grace.
+        flock.kill_all();
+        return killed(o, setup, out, signal, status?).await;
+    }
     // Players exit once the coordinator hangs up; give them a moment, then make sure.
     let deadline = Instant::now() + timeouts::PLAYERS_EXIT;
     while !flock.all().is_empty() {
@@ -121,6 +126,26 @@ pub(super) async fn run(
     }
     flock.kill_all();
     Ok(Ran::Child { out: out.to_path_buf(), status: status? })
+}
+
+/// The coordinator's process was killed by a signal other than its scheduled kill, so it
+/// wrote no summary: what it measured is read back from its record and returned as an
+/// incomplete run (which the caller writes). A run whose record says it finished is left as
+/// the coordinator left it.
+async fn killed(o: &RunOptions, setup: &Setup, out: &Path, signal: i32, status: ExitStatus) -> Result<Ran, LaunchError> {
+    let record = match record::read(&out.join("record")) {
+        Ok((_, e)) if e.iter().any(|e| matches!(e, Entry::Finished { .. })) => return Ok(Ran::Child { out: out.to_path_buf(), status }),
+        Ok(r) => Some(r),
+        // Killed before every player registered: nothing was measured yet.
+        Err(e) => {
+            tracing::warn!("the coordinator's record: {e}");
+            None
+        }
+    };
+    let cfg = o.net.coordinator(setup, Vec::new(), out, false);
+    let (partial, tick) = crate::net::coordinator::measured(&cfg, record).await?;
+    let reason = format!("the coordinator's process was killed (signal {signal}) at tick {tick}");
+    Err(super::incomplete(setup, out, reason, partial))
 }
 
 /// The launcher's loop with a coordinator process: until it exits other than by its own kill.
