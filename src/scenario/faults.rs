@@ -367,6 +367,11 @@ fn within_the_run(idx: usize, f: &Fault, period: f64, ticks: u64) -> Result<(), 
 
 /// Validates the schedule and sorts it by tick.
 pub(crate) fn validate(raw: Vec<RawFault>, graph: &Graph, period: f64, ticks: u64) -> Result<Vec<Fault>, (String, String)> {
+    // Every fault acts through or recovers by a neighbour (its links, the copies a kill is
+    // rebuilt from, the handshakes a flood forges), and a lone player has none.
+    if graph.players() == 1 && !raw.is_empty() {
+        return Err(("faults".into(), "a one-player scenario has no neighbour or link for a fault to act on or recover through".into()));
+    }
     let mut out = raw
         .into_iter()
         .enumerate()

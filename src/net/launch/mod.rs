@@ -52,6 +52,10 @@ pub enum LaunchError {
     Incomplete(Box<Incomplete>),
     #[error(transparent)]
     Record(#[from] crate::net::coordinator::RecordError),
+    #[error(
+        "{dir}: the run finished at tick {tick}, {when} ({after:.1} s after it started): there is nothing to resume, and its outputs stand"
+    )]
+    Finished { dir: String, tick: u64, when: String, after: f64 },
 }
 
 /// A run that ended early: why, and what it measured until then.
@@ -263,9 +267,22 @@ fn damage_needs_checkpoints(sc: &Scenario, checkpoints: bool) -> Result<(), Laun
     }
 }
 
+/// The test hook's resets, checked against the scenario before anything starts.
+fn check_resets(o: &RunOptions, sc: &Scenario) -> Result<(), LaunchError> {
+    for r in &o.resets {
+        r.check(&sc.graph, sc.ticks()).map_err(LaunchError::Usage)?;
+    }
+    // A coordinator in its own process (for its kill) takes no --reset-link: refused, not ignored.
+    if !o.resets.is_empty() && sc.faults.iter().any(|f| matches!(f, Fault::KillCoordinator { .. })) {
+        return Err(LaunchError::Usage("--reset-link cannot be combined with a fault that kills the coordinator".into()));
+    }
+    Ok(())
+}
+
 pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
     damage_needs_checkpoints(&setup.scenario, o.checkpoint)?;
+    check_resets(&o, &setup.scenario)?;
     fd_budget(&setup.scenario.graph)?;
     let secret_file = out.join(".secret");
     let ran = launch(o, setup, out, secret_file.clone()).await;

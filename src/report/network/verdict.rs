@@ -286,6 +286,7 @@ mod tests {
         let (v, why) = verdict(&f);
         assert_eq!((v, why.len()), (Verdict::Diverged, 3), "{why:?}");
         let none = audit(0, 0, 0);
+        assert_eq!(verdict(&facts(&none)).1, vec!["the audit made no check".to_string()], "a run with links");
         let mut one = facts(&none);
         one.links = false;
         assert_eq!(verdict(&one).0, Verdict::Clean, "a game of one player has no copies to check");
