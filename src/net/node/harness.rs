@@ -217,4 +217,21 @@ mod tests {
         let holder = h.cores[1].player().peer_state(PlayerId::from_index(0)).unwrap();
         assert_eq!(holder, h.cores[0].player().own_state());
     }
+
+    #[test]
+    fn a_real_time_player_that_missed_the_last_ticks_keeps_its_state_instead_of_integrating_them() {
+        let setup = Setup::new(Scenario::load(None, &[]).unwrap()).unwrap();
+        let ticks = setup.sampling().ticks;
+        let params = RunParams::defaults(ClockMode::Realtime, 10.0);
+        let now = Instant::now();
+        let p = setup.players().into_iter().next().unwrap();
+        let wire = Wire::new(p.config().codec.clone(), params.tag_bytes as usize);
+        let mut core = NodeCore::new(p, params, wire, false, now);
+        let before = core.player().state().to_vec();
+        // It never ran a tick (it came back after them) when the run's Finish came.
+        core.control(ToPlayer::Finish { ticks }, now).unwrap();
+        core.close(now);
+        assert_eq!(core.player().state(), &before[..], "the ticks it never ran moved x^i");
+        assert_eq!(core.player().time(), setup.sampling().time(ticks));
+    }
 }

@@ -435,6 +435,16 @@ impl NodeCore {
     /// The last telemetry, the final state at the end of the run, and what the core counted.
     pub fn close(&mut self, now: Instant) -> Closing {
         let ticks = self.finish.unwrap_or_else(|| self.player.next_tick());
+        // Real time: ticks this player never ran (it came back after them) are skipped, as in
+        // `tick`; integrating them with the consensus drive of its last tick would move x^i far
+        // off along a drive nobody sent.
+        if self.params.clock == ClockMode::Realtime && self.player.next_tick() < ticks {
+            tracing::warn!(
+                missed = ticks - self.player.next_tick(),
+                "real time: the run ended before this player ran its last ticks; skipped"
+            );
+            self.player.skip_to(ticks);
+        }
         self.player.advance_to(self.player.config().sampling.time(ticks));
         let batch = self.telemetry.flush(now, self.done());
         let own = self.player.own_digest();
