@@ -90,7 +90,7 @@ fn verdict_is_true(v: &Value, verdict: Option<&str>, clock: &Clock, status: Opti
     let clean_copies = v["decoder_agreement"].as_f64() == Some(1.0) && divergences == 0 && unverifiable == 0;
     let (truth, code) = match verdict {
         Some("clean") => (clean_copies && clock.kept(), 0),
-        Some("repaired") => (divergences > 0 && unverifiable == 0 && clock.kept(), 0),
+        Some("repaired") => ((divergences > 0 || v["refused"]["tampered"].as_u64() > Some(0)) && unverifiable == 0 && clock.kept(), 0),
         Some("late") => (!clock.kept() && unverifiable == 0, 5),
         // The audit could not check everything: a pass only where the clock was not kept.
         Some("incomplete") => (!clock.kept() && unverifiable > 0, 4),
@@ -147,7 +147,7 @@ fn stop_seen(s: &Schedule, v: &Value, clock: &Clock, stopped_after: Option<Durat
     if s.faults.iter().any(|f| matches!(f, super::schedule::Nemesis::KillCoordinator { .. })) {
         return;
     }
-    let ticking = v["tick_wall_seconds"].as_f64().unwrap_or(0.0) - stop.lasting.as_secs_f64();
+    let ticking = v["clock_wall_seconds"].as_f64().unwrap_or(0.0) - stop.lasting.as_secs_f64();
     if after.as_secs_f64() + 0.1 < ticking && clock.longest_stall_s < 0.8 * stop.lasting.as_secs_f64() {
         fail.push(format!(
             "a {:.1} s stop of the coordinator {:.2} s into the clock was not reported as its stall",
@@ -213,8 +213,16 @@ pub(super) fn outcome(
             fail.push("final states differ from the fault-free run's".into());
         }
         // Convergence is promised where the clock was kept and the run had time after its
-        // faults: a state lost in the last ticks starts over from its initial estimate.
-        let time_left = !(state_lost && s.placement == super::schedule::Placement::End);
+        // faults: a state lost in the last ticks starts over from its initial estimate, and a
+        // player back only at the end (its links up after the last tick) ran none of the rest.
+        let ticks = v["ticks"].as_f64().unwrap_or(f64::INFINITY);
+        let late_recovery = v["faults"].as_array().is_some_and(|f| {
+            f.iter().any(|f| {
+                f["end_tick"].as_u64().zip(f["recovered_after_ticks"].as_u64()).is_some_and(|(e, r)| (e + r) as f64 > 0.75 * ticks)
+            })
+        });
+        let lost_at_end = state_lost && s.placement == super::schedule::Placement::End;
+        let time_left = !(lost_at_end || late_recovery && clock == ClockMode::Realtime);
         if !exact && c.kept() && time_left && !relative.is_some_and(|r| r <= 1e-4) {
             fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
         }

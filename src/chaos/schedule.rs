@@ -205,7 +205,9 @@ pub fn generate(seed: u64, index: u64, graph: &Graph, lim: Limits) -> Schedule {
     // middle that the dynamics have the rest of the run to converge again, or at the end.
     let placement = match d.below(4) {
         0 => Placement::Start,
-        1 => Placement::End,
+        // The last ticks need room: 40 ticks of cluster, and a period of 2 ms for a delay's
+        // millisecond length and hold.
+        1 if lim.ticks >= 60 && lim.period >= 0.002 => Placement::End,
         _ => Placement::Middle,
     };
     let last = lim.ticks.saturating_sub(1);

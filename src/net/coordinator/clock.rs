@@ -17,10 +17,12 @@ use crate::net::timeouts;
 impl Coord<'_> {
     pub(super) async fn run_clock(&mut self) -> Result<(), CoordError> {
         self.stalls.arm(true);
+        let started = Instant::now();
         match self.cfg.params.clock {
             ClockMode::Lockstep => self.lockstep().await?,
             ClockMode::Realtime => self.realtime().await?,
         }
+        self.clock_seconds += started.elapsed().as_secs_f64();
         self.stalls.arm(false);
         self.bar.finish_and_clear();
         Ok(())
@@ -124,6 +126,8 @@ impl Coord<'_> {
         self.achieved_period_s = Some(first.elapsed().as_secs_f64() / (ticks - k0.min(ticks)).max(1) as f64);
         stop.store(true, Ordering::Relaxed);
         self.telemetry.clock_floor_us = floor.join().unwrap_or_default();
+        // The join waits out the floor's last sleep, up to a wall period: not a stall.
+        self.stalls.arm(true);
         // Let the last period run out, and any restarted player come back, before the end.
         self.wait_until(start + wall_period.mul_f64(ticks as f64)).await?;
         let deadline = Instant::now() + timeouts::REJOIN_AT_END;

@@ -83,6 +83,8 @@ pub(super) struct Coord<'a> {
     pub(super) achieved_period_s: Option<f64>,
     pub(super) timer: std::rc::Rc<crate::net::timer::Deadline>,
     pub(super) stalls: super::stall::StallWatch,
+    /// Wall seconds this process's clock ran (its stalls are looked for only then).
+    pub(super) clock_seconds: f64,
 }
 
 /// Where the coordinator's events come from.
@@ -127,6 +129,7 @@ impl<'a> Coord<'a> {
             achieved_period_s: None,
             timer: std::rc::Rc::new(crate::net::timer::Deadline::new().expect("a timerfd (Linux)")),
             stalls: Default::default(),
+            clock_seconds: 0.0,
         }
     }
 

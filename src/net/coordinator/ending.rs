@@ -195,6 +195,7 @@ impl Coord<'_> {
             pids: self.roster.pids(),
             achieved_period_s: self.achieved_period_s,
             coordinator_stalls: self.stalls.stalls,
+            clock_wall_seconds: self.clock_seconds,
         }
     }
 }

@@ -180,6 +180,8 @@ pub struct NetRun {
     pub achieved_period_s: Option<f64>,
     /// Stalls of the coordinator's own process while the clock ran.
     pub coordinator_stalls: Vec<Stall>,
+    /// Wall seconds the clock ran in this coordinator's process (not the finish).
+    pub clock_wall_seconds: f64,
 }
 
 pub struct Coordinator {

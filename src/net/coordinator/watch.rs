@@ -61,6 +61,8 @@ impl Progress {
 impl Coord<'_> {
     /// Checks every bound; `progress` is Some in lockstep.
     pub(super) async fn watch(&mut self, progress: Option<&mut Progress>) -> Result<(), CoordError> {
+        // A stall that came while the loop did a tick's work is seen before any bound is.
+        self.look_at_clock();
         self.flush_record().await?;
         if !self.roster.rejoining().is_empty() {
             self.advance_rejoins().await?;

@@ -169,6 +169,8 @@ pub struct NetFigures {
     /// Stalls of the coordinator's own process while the clock ran (late in real time; in
     /// lockstep only reported, since the clock there is the players' progress).
     pub coordinator_stalls: Vec<Stall>,
+    /// Wall seconds the clock ran in the last coordinator's process, the time stalls are looked for.
+    pub clock_wall_seconds: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tick_jitter: Option<Jitter>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -266,6 +268,7 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
         repairs: net.repairs.clone(),
         pace,
         coordinator_stalls: net.coordinator_stalls.clone(),
+        clock_wall_seconds: net.clock_wall_seconds,
         tick_jitter: realtime.then(|| Jitter::of(&net.lateness_us)),
         coordinator_tick_jitter: realtime.then(|| Jitter::of(&net.coordinator_lateness_us)),
         clock_floor: realtime.then(|| Jitter::of(&net.clock_floor_us)),

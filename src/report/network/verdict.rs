@@ -41,7 +41,8 @@ pub struct Pace {
     pub held: bool,
     /// The wall period the coordinator kept (longer than requested only with --max-lag).
     pub achieved_period_s: Option<f64>,
-    /// Ticks that came before the previous tick's work was done, per player.
+    /// Ticks that came before the previous tick's work was done, per player (from its rows,
+    /// over every process it ran as).
     pub overruns: Vec<(PlayerId, u64)>,
     /// Of those, the ones a scheduled fault explains.
     pub overruns_explained: Vec<(PlayerId, u64)>,
@@ -86,22 +87,24 @@ pub(super) fn pace(setup: &Setup, net: &NetRun) -> Pace {
         .map(|f| if f.tick_span_s > 0.0 { (f.ticks_processed.saturating_sub(1)) as f64 / f.tick_span_s } else { f64::INFINITY })
         .fold(f64::INFINITY, f64::min);
     let achieved = if achieved.is_finite() { achieved } else { requested };
-    let explained: Vec<(PlayerId, u64)> = net
-        .finals
+    // Counted from the rows, both sides: a restarted player's process counts only its own ticks,
+    // and its rows are every process's.
+    let rows = |id: PlayerId| net.rows.get(id.index()).map_or(&[][..], |r| &r[..]);
+    let overruns: Vec<(PlayerId, u64)> =
+        net.finals.iter().map(|f| (f.id, rows(f.id).iter().flatten().filter(|r| r.overran).count() as u64)).collect();
+    let explained: Vec<(PlayerId, u64)> =
+        net.finals.iter().map(|f| (f.id, explained(rows(f.id), &windows(&net.faults, f.id, ticks)))).collect();
+    let worst = overruns
         .iter()
-        .map(|f| {
-            let rows = net.rows.get(f.id.index()).map_or(&[][..], |r| &r[..]);
-            (f.id, explained(rows, &windows(&net.faults, f.id, ticks)).min(f.overruns))
-        })
-        .collect();
-    let worst =
-        net.finals.iter().zip(&explained).map(|(f, (_, e))| (f.overruns - e) as f64 / f.ticks_processed.max(1) as f64).fold(0.0, f64::max);
+        .zip(&explained)
+        .map(|(&(id, o), &(_, e))| o.saturating_sub(e) as f64 / rows(id).iter().flatten().count().max(1) as f64)
+        .fold(0.0, f64::max);
     Pace {
         requested_ticks_per_s: requested,
         achieved_ticks_per_s: achieved,
         held: achieved >= RATE_SHARE * requested && worst <= OVERRUN_SHARE,
         achieved_period_s: net.achieved_period_s,
-        overruns: net.finals.iter().map(|f| (f.id, f.overruns)).collect(),
+        overruns,
         overruns_explained: explained,
     }
 }
@@ -118,7 +121,12 @@ pub(super) enum Initial {
 pub(super) fn initial_state(setup: &Setup, net: &NetRun) -> Initial {
     // In real time the rows a killed process had not sent yet die with it (missing_samples);
     // a restarted process goes on from the clock's tick and cannot send them again.
-    let killed = |id: PlayerId| net.faults.iter().any(|f| f.kind == "kill" && f.target == crate::scenario::faults::Target::Player(id));
+    let killed = |id: PlayerId| {
+        let rows = net.rows.get(id.index()).map_or(&[][..], |r| &r[..]);
+        let kills = net.faults.iter().filter(|f| f.kind == "kill" && f.target == crate::scenario::faults::Target::Player(id));
+        // Only when its first process delivered no row before it was killed.
+        kills.map(|f| f.at_tick).min().is_some_and(|at| rows.iter().take(at as usize + 1).all(Option::is_none))
+    };
     for (i, init) in setup.scenario.init.iter().enumerate() {
         let id = PlayerId::from_index(i);
         match net.rows.get(i).and_then(|r| r.first()).and_then(|r| r.as_ref()).and_then(|r| r.state.as_ref()) {
@@ -191,7 +199,7 @@ fn late(f: &Facts) -> Vec<String> {
     let mut why = Vec::new();
     let Some(p) = f.pace else { return why };
     if !p.held {
-        let unexplained: u64 = p.overruns.iter().zip(&p.overruns_explained).map(|(o, e)| o.1 - e.1).sum();
+        let unexplained: u64 = p.overruns.iter().zip(&p.overruns_explained).map(|(o, e)| o.1.saturating_sub(e.1)).sum();
         why.push(format!(
             "the clock was not held: requested {:.0} ticks/s, achieved {:.0} ticks/s, {unexplained} overruns no fault explains",
             p.requested_ticks_per_s, p.achieved_ticks_per_s
