@@ -174,7 +174,10 @@ impl Coord<'_> {
         let Phase::Rejoining(r) = std::mem::replace(&mut self.roster.slot_mut(i).phase, Phase::Welcomed) else {
             unreachable!("complete rejoins are rejoining")
         };
-        let recovery = roster::recovery(i, &r.got, r.lost.contains(&i), self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
+        // Its own stream was started again while it was down (a neighbour's rejoin found it lost
+        // everywhere) if the copy gathered is still that restarted state: then it starts again too.
+        let lost = r.lost.contains(&i) || self.restarted.get(&i).is_some_and(|st| r.got.get(&i) == Some(st));
+        let recovery = roster::recovery(i, &r.got, lost, self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
         let moved = std::mem::take(&mut self.share_bytes) + proto::encode(&recovery).len() as u64;
         if let Some(f) = self.telemetry.kill_record(i) {
             f.state_bytes += moved;
