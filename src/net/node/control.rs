@@ -252,6 +252,15 @@ pub(super) fn continuing(core: &super::NodeCore, ctl: &CtlLink) -> Continuing {
     Continuing { done: core.done(), grant: core.grant(), own_next_k: core.player().own_next_k(), acked: ctl.acked() }
 }
 
+/// Waits (bounded) until the coordinator hangs up the current control connection, whichever
+/// registration opened it.
+pub(super) async fn hung_up(shell: &Shared, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    while shell.borrow().ctl.connected() && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
 /// Waits (bounded) until every control byte went out.
 pub(super) async fn drained(shell: &Shared, limit: Duration) -> Result<(), String> {
     let deadline = Instant::now() + limit;

@@ -142,8 +142,10 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let flushed = control::drained(&shell, timeouts::HANG_UP).await;
     // Wait for the coordinator to hang up, so our Final is read before the socket closes. It
     // hangs up once every player reported, and the links serve until then: a neighbour whose
-    // connection broke before our stream's end reached it comes back for it.
-    let _ = tokio::time::timeout(timeouts::HANG_UP, reader).await;
+    // connection broke before our stream's end reached it comes back for it. The connection
+    // waited on is the current one: after a coordinator's restart the first reader is long gone.
+    control::hung_up(&shell, timeouts::HANG_UP).await;
+    reader.abort();
     stop_links(joins, acceptor);
     writer.abort();
     flushed.map_err(setup)?;
