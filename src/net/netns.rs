@@ -45,6 +45,13 @@ fn run(args: &[&str]) -> Result<(), NetnsError> {
 
 /// One run's namespaces: `qn<tag>-<i>` for player i at `10.201.<net>.<i>`, the coordinator on
 /// the bridge at `10.201.<net>.254`.
+/// One cut in force: its namespace and its own nft table.
+#[derive(Debug, Clone)]
+pub struct Cut {
+    ns: String,
+    table: String,
+}
+
 pub struct Netns {
     tag: u32,
     net: u8,
@@ -105,19 +112,23 @@ impl Netns {
         Ok(())
     }
 
-    /// Drops every packet between players i and j, in i's namespace (both directions).
-    pub fn cut(&self, i: PlayerId, j: PlayerId) -> Result<(), NetnsError> {
-        let ns = self.name(i);
-        let peer = self.player_ip(j);
-        run(&["ip", "netns", "exec", &ns, "nft", "add", "table", "inet", "qnash"])?;
-        run(&["ip", "netns", "exec", &ns, "nft", "add", "chain", "inet", "qnash", "out", "{ type filter hook output priority 0 ; }"])?;
-        run(&["ip", "netns", "exec", &ns, "nft", "add", "chain", "inet", "qnash", "in", "{ type filter hook input priority 0 ; }"])?;
-        run(&["ip", "netns", "exec", &ns, "nft", "add", "rule", "inet", "qnash", "out", "ip", "daddr", &peer, "drop"])?;
-        run(&["ip", "netns", "exec", &ns, "nft", "add", "rule", "inet", "qnash", "in", "ip", "saddr", &peer, "drop"])
+    /// Drops every packet between players i and j, in i's namespace (both directions). Each cut
+    /// has a table of its own, so cuts that overlap in one namespace (the same link twice, or
+    /// two of i's links) end each at its own time, and a repair never races another cut.
+    pub fn cut(&self, i: PlayerId, j: PlayerId) -> Result<Cut, NetnsError> {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let cut = Cut { ns: self.name(i), table: format!("qnash{}", NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)) };
+        let (ns, t, peer) = (&cut.ns, &cut.table, self.player_ip(j));
+        run(&["ip", "netns", "exec", ns, "nft", "add", "table", "inet", t])?;
+        run(&["ip", "netns", "exec", ns, "nft", "add", "chain", "inet", t, "out", "{ type filter hook output priority 0 ; }"])?;
+        run(&["ip", "netns", "exec", ns, "nft", "add", "chain", "inet", t, "in", "{ type filter hook input priority 0 ; }"])?;
+        run(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", t, "out", "ip", "daddr", &peer, "drop"])?;
+        run(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", t, "in", "ip", "saddr", &peer, "drop"])?;
+        Ok(cut)
     }
 
-    pub fn repair(&self, i: PlayerId) -> Result<(), NetnsError> {
-        run(&["ip", "netns", "exec", &self.name(i), "nft", "delete", "table", "inet", "qnash"])
+    pub fn repair(&self, cut: &Cut) -> Result<(), NetnsError> {
+        run(&["ip", "netns", "exec", &cut.ns, "nft", "delete", "table", "inet", &cut.table])
     }
 
     pub fn destroy(&mut self) {

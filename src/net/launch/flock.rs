@@ -250,11 +250,11 @@ impl Flock {
                 let Some(ns) = self.netns.clone() else {
                     return Err(LaunchError::Usage(format!("os-partition of [{i}, {j}] needs the players in network namespaces")));
                 };
-                ns.cut(i, j).map_err(|e| LaunchError::Usage(e.to_string()))?;
+                let cut = ns.cut(i, j).map_err(|e| LaunchError::Usage(e.to_string()))?;
                 tracing::info!(%i, %j, ?lasting, "fault: nft drop rule between the players' namespaces");
                 tokio::spawn(async move {
                     tokio::time::sleep(lasting).await;
-                    let r = tokio::task::spawn_blocking(move || ns.repair(i)).await;
+                    let r = tokio::task::spawn_blocking(move || ns.repair(&cut)).await;
                     if let Ok(Err(e)) = r {
                         tracing::error!("os-partition repair: {e}");
                     }
