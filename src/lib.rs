@@ -47,3 +47,4 @@ pub mod sim;
 pub mod sweep;
 pub mod theory;
 pub mod tune;
+pub mod world;

@@ -84,7 +84,7 @@ impl Clock {
 }
 
 /// The verdict must be what the summary's own facts support, and the exit status its own.
-fn verdict_is_true(v: &Value, verdict: Option<&str>, clock: &Clock, status: Option<std::process::ExitStatus>, fail: &mut Vec<String>) {
+fn verdict_is_true(v: &Value, verdict: Option<&str>, clock: &Clock, status: Option<i32>, fail: &mut Vec<String>) {
     let unverifiable = v["audit"]["unverifiable"].as_u64().unwrap_or(0);
     let divergences = v["audit"]["divergences"].as_array().map_or(0, Vec::len);
     let clean_copies = v["decoder_agreement"].as_f64() == Some(1.0) && divergences == 0 && unverifiable == 0;
@@ -104,7 +104,7 @@ fn verdict_is_true(v: &Value, verdict: Option<&str>, clock: &Clock, status: Opti
             clock.stalls
         ));
     }
-    if let Some(st) = status.filter(|st| st.code() != Some(code)) {
+    if let Some(st) = status.filter(|st| *st != code) {
         fail.push(format!("exit status {st} for verdict {}", verdict.unwrap_or("missing")));
     }
 }
@@ -130,12 +130,11 @@ fn guarantees(v: &Value, s: &Schedule, fail: &mut Vec<String>) {
 }
 
 /// A schedule with a fault past the last tick is refused before anything runs.
-fn refused_up_front(dir: &Path, status: Option<std::process::ExitStatus>, fail: &mut Vec<String>) {
-    let err = std::fs::read_to_string(dir.join("run.stderr")).unwrap_or_default();
-    if status.and_then(|s| s.code()) != Some(1) || !err.contains("after the run's last tick") {
-        fail.push(format!("a fault that outlasts the run was not refused up front (exit {status:?})"));
+fn refused_up_front(f: &Facts, fail: &mut Vec<String>) {
+    if f.status != Some(1) || !f.error.contains("after the run's last tick") {
+        fail.push(format!("a fault that outlasts the run was not refused up front (exit {:?})", f.status));
     }
-    if dir.join("run.json").exists() {
+    if f.started {
         fail.push("the refused run started".into());
     }
 }
@@ -169,42 +168,48 @@ fn damaged_never_restored(s: &Schedule, v: &Value, fail: &mut Vec<String>) {
     }
 }
 
-/// Checks one run.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn outcome(
-    index: u64,
-    s: &Schedule,
-    clock: ClockMode,
-    dir: &Path,
-    ended: &super::Ended,
-    base: &Value,
-    wall: Duration,
-    repro: String,
-) -> Outcome {
+/// What one run left to judge it by, wherever it ran (processes or the world).
+pub(crate) struct Facts<'a> {
+    /// summary.json (Null when there is none).
+    pub summary: &'a Value,
+    /// The exit status the run ended with; None when it did not end within its bound.
+    pub status: Option<i32>,
+    /// When a stop of the coordinator began after the clock started, if one was sent.
+    pub stopped_after: Option<Duration>,
+    /// What the run said on its way out (its stderr), for a refusal.
+    pub error: String,
+    /// The clock started (run.json was written).
+    pub started: bool,
+}
+
+/// A run's judgement: the invariants that failed, and what kind of pass it was.
+pub(crate) struct Judged {
+    pub failures: Vec<String>,
+    pub verdict: Option<String>,
+    pub exact: bool,
+    pub relative: Option<f64>,
+    pub state_lost: bool,
+}
+
+/// Checks one run's facts against what the system promises for its schedule.
+pub(crate) fn judge(s: &Schedule, clock: ClockMode, f: &Facts, base: &Value) -> Judged {
     let mut fail = Vec::new();
-    if ended.status.is_none() {
-        fail.push(format!("did not end within its bound ({:.0} s)", wall.as_secs_f64()));
-    }
-    if let Some(f) = panicked(dir) {
-        fail.push(format!("a process panicked ({f})"));
-    }
-    let summary: Option<Value> = std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    let v = summary.unwrap_or(Value::Null);
+    let v = f.summary;
     let verdict = v["verdict"].as_str().map(String::from);
     let (mut exact, mut relative, mut state_lost) = (false, None, false);
     if s.outlasts {
-        refused_up_front(dir, ended.status, &mut fail);
+        refused_up_front(f, &mut fail);
     } else {
-        let c = Clock::of(&v, clock);
-        verdict_is_true(&v, verdict.as_deref(), &c, ended.status, &mut fail);
-        guarantees(&v, s, &mut fail);
-        stop_seen(s, &v, &c, ended.stopped_after, &mut fail);
+        let c = Clock::of(v, clock);
+        verdict_is_true(v, verdict.as_deref(), &c, f.status, &mut fail);
+        guarantees(v, s, &mut fail);
+        stop_seen(s, v, &c, f.stopped_after, &mut fail);
         state_lost = v["faults"].as_array().is_some_and(|f| f.iter().any(|f| f["state_lost"] == true));
         // x^i lives only in its process: a killed player without a checkpoint comes back close
         // to, not exactly at, where it was.
         let rebuilt = s.faults.iter().any(|f| f.is_player_kill() && (!s.checkpoint || f.damages_checkpoint()));
         exact = clock == ClockMode::Lockstep && !state_lost && !rebuilt;
-        damaged_never_restored(s, &v, &mut fail);
+        damaged_never_restored(s, v, &mut fail);
         relative = match (v["final_error"].as_f64(), v["initial_error"].as_f64()) {
             (Some(f), Some(i)) if i > 0.0 => Some(f / i),
             _ => None,
@@ -227,6 +232,37 @@ pub(super) fn outcome(
             fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
         }
     }
+    Judged { failures: fail, verdict, exact, relative, state_lost }
+}
+
+/// Checks one process-level run from its folder.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn outcome(
+    index: u64,
+    s: &Schedule,
+    clock: ClockMode,
+    dir: &Path,
+    ended: &super::Ended,
+    base: &Value,
+    wall: Duration,
+    repro: String,
+) -> Outcome {
+    let summary: Option<Value> = std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let v = summary.unwrap_or(Value::Null);
+    let facts = Facts {
+        summary: &v,
+        status: ended.status.map(|st| st.code().unwrap_or(-1)),
+        stopped_after: ended.stopped_after,
+        error: std::fs::read_to_string(dir.join("run.stderr")).unwrap_or_default(),
+        started: dir.join("run.json").exists(),
+    };
+    let mut j = judge(s, clock, &facts, base);
+    if ended.status.is_none() {
+        j.failures.insert(0, format!("did not end within its bound ({:.0} s)", wall.as_secs_f64()));
+    }
+    if let Some(f) = panicked(dir) {
+        j.failures.insert(0, format!("a process panicked ({f})"));
+    }
     Outcome {
         index,
         seed: s.seed,
@@ -235,11 +271,11 @@ pub(super) fn outcome(
         checkpoint: s.checkpoint,
         time_scale: (clock == ClockMode::Realtime).then_some(s.time_scale),
         wall_s: wall.as_secs_f64(),
-        verdict,
-        exact,
-        relative_error: relative,
-        state_lost,
-        failures: fail,
+        verdict: j.verdict,
+        exact: j.exact,
+        relative_error: j.relative,
+        state_lost: j.state_lost,
+        failures: j.failures,
         repro,
     }
 }

@@ -5,7 +5,7 @@
 //! equal the fault-free run's bit for bit in lockstep wherever no state was lost, and above all
 //! the verdict is true: `late` where the clock was not held is a pass, `clean` there a failure.
 
-mod check;
+pub(crate) mod check;
 pub mod schedule;
 
 pub use check::{Campaign, Outcome};

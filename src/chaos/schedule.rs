@@ -307,14 +307,35 @@ fn outlast(faults: &mut [Nemesis], last: u64, period: f64) -> bool {
 }
 
 fn at(f: &Nemesis) -> u64 {
-    match *f {
-        Nemesis::Kill { at, .. }
-        | Nemesis::KillCoordinator { at, .. }
-        | Nemesis::Pause { at, .. }
-        | Nemesis::Partition { at, .. }
-        | Nemesis::Delay { at, .. }
-        | Nemesis::Garbage { at, .. }
-        | Nemesis::OsPartition { at, .. } => at,
+    f.at()
+}
+
+impl Nemesis {
+    /// The tick the fault starts at.
+    pub fn at(&self) -> u64 {
+        match *self {
+            Self::Kill { at, .. }
+            | Self::KillCoordinator { at, .. }
+            | Self::Pause { at, .. }
+            | Self::Partition { at, .. }
+            | Self::Delay { at, .. }
+            | Self::Garbage { at, .. }
+            | Self::OsPartition { at, .. } => at,
+        }
+    }
+
+    /// The same fault starting at another tick (a shrinker moves faults earlier).
+    pub fn starting_at(mut self, tick: u64) -> Self {
+        match &mut self {
+            Self::Kill { at, .. }
+            | Self::KillCoordinator { at, .. }
+            | Self::Pause { at, .. }
+            | Self::Partition { at, .. }
+            | Self::Delay { at, .. }
+            | Self::Garbage { at, .. }
+            | Self::OsPartition { at, .. } => *at = tick,
+        }
+        self
     }
 }
 
