@@ -10,7 +10,7 @@ use crate::core::id::PlayerId;
 use crate::core::rng::SplitMix64;
 
 /// What one connection tries.
-fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: PlayerId, neighbour: PlayerId) -> Vec<Vec<u8>> {
+pub(crate) fn attempt(i: u32, rng: &mut SplitMix64, digest: &str, target: PlayerId, neighbour: PlayerId) -> Vec<Vec<u8>> {
     let hello = |version, digest: &str, from, to| {
         proto::encode(&LinkMsg::Hello { version, digest: digest.into(), from, to, nonce: [7; 32], resume: Resume::at(0, 0) })
     };

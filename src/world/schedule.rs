@@ -142,6 +142,22 @@ impl WorldSchedule {
     }
 }
 
+/// Delta debugging: from a schedule that fails, take the first one-step-smaller schedule that
+/// still fails (`fails` says how, or None), until none does. Each step removes a fault or moves
+/// one earlier, so it ends; the cap bounds its cost. The smallest schedule, how it fails, and
+/// the steps taken.
+pub fn shrink(s: &WorldSchedule, mut fails: impl FnMut(&WorldSchedule) -> Option<Vec<String>>) -> (WorldSchedule, Vec<String>, usize) {
+    let (mut at, mut failures, mut steps) = (s.clone(), Vec::new(), 0);
+    while steps < 200 {
+        let Some((next, f)) = at.smaller().into_iter().find_map(|c| fails(&c).map(|f| (c, f))) else { break };
+        (at, failures, steps) = (next, f, steps + 1);
+    }
+    if steps == 0 {
+        failures = fails(&at).unwrap_or_default();
+    }
+    (at, failures, steps)
+}
+
 fn earlier(at: u64) -> Vec<u64> {
     let mut v = Vec::new();
     if at > 1 {
@@ -189,5 +205,22 @@ mod tests {
             assert!(t.size() < s.size() || (t.size() == s.size() && ticks(&t) < ticks(&s)), "{} from {}", t.describe(), s.describe());
         }
         assert!(s.smaller().len() >= s.size());
+    }
+
+    #[test]
+    fn shrinking_keeps_only_the_fault_that_fails_moved_to_its_earliest_failing_tick() {
+        let g = graph();
+        let lim = Limits { ticks: 400, os_partitions: false, period: 0.1, time_scales: &[10.0] };
+        let kills_2_after_5 = |s: &WorldSchedule| {
+            s.base.faults.iter().any(|f| matches!(f, Nemesis::Kill { player, at, .. } if player.number() == 2 && *at >= 5))
+        };
+        let s = (0..500).map(|i| WorldSchedule::generate(3, i, &g, lim)).find(|s| s.size() >= 3 && kills_2_after_5(s)).unwrap();
+        let (small, failures, steps) = shrink(&s, |c| kills_2_after_5(c).then(|| vec!["kills 2".to_string()]));
+        assert_eq!(small.size(), 1, "{}", small.describe());
+        assert!(small.base.faults[0].is_player_kill() && small.base.faults[0].at() == 5, "{}", small.describe());
+        assert_eq!(failures, vec!["kills 2".to_string()]);
+        assert!(steps >= s.size() - 1);
+        let (same, _, none) = shrink(&small, |c| kills_2_after_5(c).then(Vec::new));
+        assert_eq!((same, none), (small, 0));
     }
 }

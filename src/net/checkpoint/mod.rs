@@ -150,8 +150,13 @@ pub fn load(dir: &Path, id: PlayerId, digest: &str) -> Found {
     match read {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Found::Absent,
         Err(e) => Found::Refused(CheckpointError::Unreadable { why: e.to_string() }.bounded()),
-        Ok(_) => decode(&bytes, id, digest).map_or_else(Found::Refused, Found::Valid),
+        Ok(_) => found(&bytes, id, digest),
     }
+}
+
+/// What a checkpoint's bytes are worth to player `id` of the run with `digest`.
+pub fn found(bytes: &[u8], id: PlayerId, digest: &str) -> Found {
+    decode(bytes, id, digest).map_or_else(Found::Refused, Found::Valid)
 }
 
 /// Written after the tick's frame left, atomically (rename), not fsynced: it survives the
