@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use tokio::sync::mpsc;
 
+use super::core::ConnId;
 use crate::core::id::PlayerId;
 use crate::net::proto::{self, caps, ControlKeys, Nonce, Opener, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
 use crate::net::transport::{Gate, Incoming, Listener, Reader, TransportError, Writer, UNAUTHENTICATED_SLOTS};
@@ -23,16 +24,16 @@ pub(super) struct Registered {
     pub(super) opener: Opener,
 }
 
-/// A message from player `id`'s connection of generation `gen`.
-pub(super) type Inbound = (PlayerId, u32, Result<ToCoordinator, TransportError>);
+/// A message from a registered connection, or its end.
+pub(super) type Inbound = (ConnId, Result<ToCoordinator, TransportError>);
 
-pub(super) async fn forward(id: PlayerId, gen: u32, mut r: Reader, mut o: Opener, tx: mpsc::UnboundedSender<Inbound>) {
+pub(super) async fn forward(conn: ConnId, mut r: Reader, mut o: Opener, tx: mpsc::UnboundedSender<Inbound>) {
     // The connection proved the secret: its messages may be as long as telemetry needs.
     r.expect(caps::AUTHENTICATED);
     loop {
         let m = r.recv_sealed::<ToCoordinator>(&mut o).await;
         let end = m.is_err();
-        if tx.send((id, gen, m)).is_err() || end {
+        if tx.send((conn, m)).is_err() || end {
             return;
         }
     }

@@ -1,48 +1,40 @@
 //! The coordinator: registers N authenticated players, tells each only its neighbours'
 //! addresses, keeps the sampling clock (lockstep grants or real time), executes the fault
 //! schedule, rebuilds killed players from their neighbours, audits every copy online and orders
-//! repairs, and collects telemetry and the final reports. `coord` is the loop and its events,
-//! `clock` the two clocks, `intake` owns the port (authentication, forwarding), `roster` who is
-//! live or rejoining, `telemetry` what was measured, `recovery` the faults' recoveries, `faults`
-//! what a fault turns into.
+//! repairs, and collects telemetry and the final reports. `core` makes every decision, sans IO
+//! ([`CoordinatorCore`]); `shell` drives it with the port, the sockets, the timer and the record
+//! file; `intake` owns the port (authentication, forwarding), `roster` who is live or
+//! rejoining, `telemetry` what was measured, `recovery` the faults' recoveries, `faults` what a
+//! fault turns into.
 
-mod clock;
-mod coord;
-mod ending;
+pub mod core;
 mod faults;
 #[cfg(test)]
 mod hostile;
 mod intake;
 pub mod record;
 mod recovery;
-mod rejoin;
-mod resume;
 mod roster;
-mod schedule;
-mod stall;
+mod shell;
 mod telemetry;
-mod watch;
 
+pub use self::core::stall::Stall;
+pub use self::core::{ConnId, CoordinatorCore, CoreConfig, Input, Output};
 pub use faults::wall;
 pub use record::{Entry, Header, RecordError};
-pub use recovery::{FaultRecord, FaultReport};
-pub use stall::Stall;
+pub use recovery::{fault_end_s, FaultRecord, FaultReport};
+pub use shell::measured;
 pub use telemetry::Repair;
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 use std::time::Duration;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use thiserror::Error;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
-use self::coord::Coord;
-use self::intake::{accept_registrations, Registered, RunShape};
-use self::roster::Roster;
-use self::telemetry::Telemetry;
 use super::audit::Agreement;
 use super::proto::{FinalReport, Row, RunParams};
 use super::transport::Listener;
@@ -220,62 +212,8 @@ impl Coordinator {
         abort: Option<mpsc::UnboundedReceiver<String>>,
         resume: Option<(Header, Vec<Entry>)>,
     ) -> Result<NetRun, Box<Aborted>> {
-        let started = resume.as_ref().map_or_else(Instant::now, |(h, _)| started_at(h));
-        let graph = &cfg.setup.scenario.graph;
-        let secret: Arc<[u8]> = cfg.secret.clone().into();
-        let refused = Arc::new(AtomicU64::new(0));
-        let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
-        let own_addr = self.listener.local_addr().map(|a| a.to_string());
-        let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim(), digest: cfg.setup.scenario.digest().into() };
-        let acceptor = tokio::spawn(accept_registrations(self.listener, shape, secret, reg_tx, refused.clone()));
-        let (in_tx, inbox) = mpsc::unbounded_channel();
-        let sampling = cfg.setup.sampling();
-        let bar = if cfg.progress { ProgressBar::new(sampling.ticks) } else { ProgressBar::hidden() };
-        bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
-        let channels = coord::Channels { inbox, in_tx, reg_rx, abort };
-        let telemetry = Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim());
-        let mut c = Coord::new(&cfg, Roster::new(graph.players()), telemetry, channels, started, bar, refused.clone());
-        let driven = match (own_addr, resume) {
-            (Ok(addr), None) => c.drive(&addr).await,
-            (Ok(_), Some((h, entries))) => c.drive_resumed(h, entries).await,
-            (Err(e), _) => Err(CoordError::Io(e)),
-        };
-        acceptor.abort();
-        match driven {
-            Ok((startup_seconds, tick_wall_seconds)) => Ok(c.into_run(startup_seconds, tick_wall_seconds, refused.load(Ordering::Relaxed))),
-            Err(error) => {
-                c.bar.abandon();
-                tracing::error!("run aborted: {error}");
-                c.abort_players(&error.to_string()).await;
-                Err(Box::new(Aborted { partial: c.partial(refused.load(Ordering::Relaxed)), error }))
-            }
-        }
+        shell::drive(self.listener, &cfg, abort, resume).await
     }
-}
-
-/// When the run began, on this process's clock: times in the record count from the first
-/// coordinator's start.
-fn started_at(h: &Header) -> Instant {
-    let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-    Instant::now().checked_sub(Duration::from_secs_f64((unix - h.started_unix).clamp(0.0, 1e9))).unwrap_or_else(Instant::now)
-}
-
-/// What a run whose coordinator died had measured, read from its record (`None`: it died
-/// before the record began) by the replay a resumed coordinator does, with nothing sent; and
-/// the tick the run was at.
-pub async fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -> Result<(Partial, u64), CoordError> {
-    let graph = &cfg.setup.scenario.graph;
-    let (in_tx, inbox) = mpsc::unbounded_channel();
-    let channels = coord::Channels { inbox, in_tx, reg_rx: mpsc::channel(1).1, abort: None };
-    let sampling = cfg.setup.sampling();
-    let telemetry = Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim());
-    let started = record.as_ref().map_or_else(Instant::now, |(h, _)| started_at(h));
-    let refused = Arc::new(AtomicU64::new(0));
-    let mut c = Coord::new(cfg, Roster::new(graph.players()), telemetry, channels, started, ProgressBar::hidden(), refused);
-    if let Some((header, entries)) = record {
-        c.replay(&header, entries).await?;
-    }
-    Ok((c.partial(0), c.next_tick))
 }
 
 /// A run that ended early, with what it measured until then.

@@ -104,6 +104,31 @@ pub enum Entry {
     },
 }
 
+impl Entry {
+    /// Seconds of run time at which it was learnt, for the entries that say.
+    pub fn t(&self) -> Option<f64> {
+        match *self {
+            Entry::Batch { t, .. }
+            | Entry::Fault { t, .. }
+            | Entry::Welcomed { t, .. }
+            | Entry::Rejoined { t, .. }
+            | Entry::Resumed { t }
+            | Entry::Finished { t, .. } => Some(t),
+            Entry::Header(_) | Entry::Lost { .. } | Entry::Checkpoint { .. } => None,
+        }
+    }
+
+    /// The player it is about, if any.
+    pub fn player(&self) -> Option<PlayerId> {
+        match *self {
+            Entry::Batch { from, .. } => Some(from),
+            Entry::Welcomed { id, .. } | Entry::Rejoined { id, .. } | Entry::Checkpoint { id, .. } => Some(id),
+            Entry::Lost { stream, .. } => Some(stream),
+            Entry::Header(_) | Entry::Fault { .. } | Entry::Resumed { .. } | Entry::Finished { .. } => None,
+        }
+    }
+}
+
 /// The same entries, borrowed, for writing without a copy (postcard encodes both alike).
 #[derive(Serialize)]
 enum EntryRef<'a> {

@@ -84,6 +84,16 @@ pub(super) fn touching(graph: &Graph, players: &[PlayerId]) -> Vec<(PlayerId, Pl
     out
 }
 
+/// When a fault that started at `start_s` (seconds of run time) ends by itself: a kill ends when
+/// its player is back (never by the clock), any other fault after its wall-time length, so one
+/// that lasts no time (a garbage flood) ends as it starts. Live and replayed records use this.
+pub fn fault_end_s(f: &Fault, start_s: f64, time_scale: f64) -> f64 {
+    if matches!(f, Fault::Kill { .. } | Fault::KillCoordinator { .. }) {
+        return f64::INFINITY;
+    }
+    start_s + super::faults::wall(f.lasting(), time_scale).as_secs_f64()
+}
+
 impl FaultRecord {
     pub(super) fn new(fault: Fault, start_s: f64, end_s: f64, overhead_start: u64) -> Self {
         Self {

@@ -143,7 +143,7 @@ async fn killed(o: &RunOptions, setup: &Setup, out: &Path, signal: i32, status: 
         }
     };
     let cfg = o.net.coordinator(setup, Vec::new(), out, false);
-    let (partial, tick) = crate::net::coordinator::measured(&cfg, record).await?;
+    let (partial, tick) = crate::net::coordinator::measured(&cfg, record);
     let reason = format!("the coordinator's process was killed (signal {signal}) at tick {tick}");
     Err(super::incomplete(setup, out, reason, partial))
 }

@@ -7,16 +7,15 @@
 //! stream is lost and starts again at full precision. Kills can come in any number and order:
 //! the plan is made again whenever anyone's phase changes.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
+use std::time::Duration;
 
-use tokio::time::Instant;
-
+use super::core::ConnId;
 use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 use crate::core::quantizer::Epoch;
 use crate::core::sampling::Sampling;
-use crate::net::proto::{ClockMode, Recovery, Sealer, ToPlayer};
-use crate::net::transport::{TransportError, Writer};
+use crate::net::proto::{ClockMode, Recovery, ToPlayer};
 use crate::player::StreamState;
 
 #[derive(Debug)]
@@ -40,11 +39,11 @@ pub(super) struct Rejoin {
     /// Its own stream as its checkpoint on disk holds it, if it kept one.
     pub(super) checkpoint: Option<StreamState>,
     /// Streams asked for: stream -> holders asked and not answered yet.
-    pub(super) asked: HashMap<PlayerId, Vec<PlayerId>>,
+    pub(super) asked: BTreeMap<PlayerId, Vec<PlayerId>>,
     /// Streams gathered (the answer furthest along wins), and those found lost.
-    pub(super) got: HashMap<PlayerId, StreamState>,
+    pub(super) got: BTreeMap<PlayerId, StreamState>,
     pub(super) lost: Vec<PlayerId>,
-    pub(super) since: Instant,
+    pub(super) since: Duration,
     /// Control messages for it (link faults, repairs) that came before its Welcome: its process
     /// reads nothing else first, so they go right after it.
     pub(super) held: Vec<ToPlayer>,
@@ -54,32 +53,21 @@ pub(super) struct Rejoin {
 pub(super) const HELD_MAX: usize = 256;
 
 impl Rejoin {
-    pub(super) fn new(listen: String, checkpoint: Option<StreamState>, now: Instant) -> Self {
-        Self { listen, checkpoint, asked: HashMap::new(), got: HashMap::new(), lost: Vec::new(), since: now, held: Vec::new() }
-    }
-}
-
-/// A registered player's control connection: its write half and the key that seals for it.
-pub(super) struct Conn {
-    pub(super) writer: Writer,
-    pub(super) sealer: Sealer,
-}
-
-impl Conn {
-    pub(super) async fn send(&mut self, msg: &ToPlayer) -> Result<usize, TransportError> {
-        self.writer.send_sealed(&mut self.sealer, msg).await
+    pub(super) fn new(listen: String, checkpoint: Option<StreamState>, now: Duration) -> Self {
+        Self { listen, checkpoint, asked: BTreeMap::new(), got: BTreeMap::new(), lost: Vec::new(), since: now, held: Vec::new() }
     }
 }
 
 pub(super) struct Slot {
-    pub(super) conn: Option<Conn>,
-    /// Bumped at every registration, so messages of a dead connection are told apart.
-    pub(super) gen: u32,
+    /// The connection the coordinator sends on, while it has one.
+    pub(super) conn: Option<ConnId>,
+    /// The latest connection registered: messages of any other are a dead connection's.
+    pub(super) gen: Option<ConnId>,
     pub(super) phase: Phase,
     pub(super) listen: String,
     pub(super) pid: u32,
     /// Down or rejoining: when it must be live again, and why it is gone.
-    pub(super) due_back: Option<(Instant, String)>,
+    pub(super) due_back: Option<(Duration, String)>,
     /// The player's process (random per process), and the last of its batches taken and
     /// acknowledged: a batch sent again after a coordinator restart is recognised.
     pub(super) incarnation: u64,
@@ -110,7 +98,7 @@ impl Roster {
             slots: (0..players)
                 .map(|_| Slot {
                     conn: None,
-                    gen: 0,
+                    gen: None,
                     phase: Phase::Down,
                     listen: String::new(),
                     pid: 0,
@@ -156,17 +144,17 @@ impl Roster {
         self.ids().filter(|&i| !self.is_live(i)).collect()
     }
 
-    /// A new connection for `id`; returns its generation.
-    pub(super) fn attach(&mut self, id: PlayerId, conn: Conn, listen: String, pid: u32, incarnation: u64) -> u32 {
+    /// A new connection for `id`; returns the one it replaces, which is to be closed.
+    pub(super) fn attach(&mut self, id: PlayerId, conn: ConnId, listen: String, pid: u32, incarnation: u64) -> Option<ConnId> {
         let slot = self.slot_mut(id);
-        slot.gen += 1;
-        slot.conn = Some(conn);
+        slot.gen = Some(conn);
+        let old = slot.conn.replace(conn);
         if slot.incarnation != incarnation {
             (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
         }
         slot.listen = listen;
         slot.pid = pid;
-        slot.gen
+        old
     }
 
     /// Whether a registration for `id` may start a rejoin: only a player that is down, or that
@@ -261,7 +249,7 @@ pub(super) fn restarted_stream(init: &[f64], position: u64, scale0: f64) -> Stre
 /// The recovery a restarted player is welcomed with.
 pub(super) fn recovery(
     me: PlayerId,
-    got: &HashMap<PlayerId, StreamState>,
+    got: &BTreeMap<PlayerId, StreamState>,
     lost: bool,
     clock: ClockMode,
     next_tick: u64,

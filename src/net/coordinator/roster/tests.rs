@@ -20,7 +20,7 @@ fn roster(players: usize) -> Roster {
 }
 
 fn rejoining(r: &mut Roster, i: PlayerId, checkpoint: Option<StreamState>) {
-    r.slot_mut(i).phase = Phase::Rejoining(Box::new(Rejoin::new(String::new(), checkpoint, Instant::now())));
+    r.slot_mut(i).phase = Phase::Rejoining(Box::new(Rejoin::new(String::new(), checkpoint, Duration::ZERO)));
 }
 
 #[test]

@@ -2,37 +2,37 @@
 //! faults for the launcher, the coordinator's own kill), its record, and the ends of faults
 //! whose time is over.
 
-use std::sync::atomic::Ordering;
-
-use tokio::time::Instant;
-
-use super::coord::Coord;
-use super::faults::{self, Step};
-use super::record::Entry;
-use super::recovery::{self, FaultRecord};
-use super::roster::Phase;
-use super::{CoordError, ProcFault};
+use super::stage::Stage;
+use super::{CoordinatorCore, Output};
 use crate::core::id::PlayerId;
+use crate::net::coordinator::faults::{self, Step};
+use crate::net::coordinator::record::Entry;
+use crate::net::coordinator::recovery::{self, FaultRecord};
+use crate::net::coordinator::roster::Phase;
+use crate::net::coordinator::{CoordError, ProcFault};
 use crate::net::proto::ToPlayer;
 use crate::net::timeouts;
 use crate::scenario::faults::{Fault, Target};
 
-impl Coord<'_> {
-    /// Faults and test resets scheduled at tick k, each once.
-    pub(super) async fn tick_events(&mut self, k: u64) -> Result<(), CoordError> {
+impl CoordinatorCore {
+    /// Faults and test resets scheduled up to tick k, each once.
+    pub(super) fn tick_events(&mut self, k: u64) -> Result<(), CoordError> {
         while self.events_done_to <= k {
             let at = self.events_done_to;
             self.events_done_to += 1;
-            self.start_faults(at).await?;
+            self.start_faults(at)?;
+            if matches!(self.stage, Stage::BeKilled { .. }) {
+                return Ok(());
+            }
             for r in self.cfg.resets.iter().filter(|r| r.at == at).copied().collect::<Vec<_>>() {
                 tracing::info!(player = %r.player, peer = %r.peer, at, "resetting link");
-                self.send(r.player, &ToPlayer::ResetLink { peer: r.peer }).await?;
+                self.send(r.player, &ToPlayer::ResetLink { peer: r.peer });
             }
         }
         Ok(())
     }
 
-    async fn start_faults(&mut self, k: u64) -> Result<(), CoordError> {
+    fn start_faults(&mut self, k: u64) -> Result<(), CoordError> {
         let mut due: Vec<(usize, Fault)> = self.sc().faults.iter().cloned().enumerate().filter(|(_, f)| f.at() == k).collect();
         // The coordinator's own kill comes last: the others of its tick are carried out first.
         due.sort_by_key(|(_, f)| matches!(f, Fault::KillCoordinator { .. }));
@@ -48,7 +48,7 @@ impl Coord<'_> {
                     Step::Dying(id) => {
                         coalesced = !self.dying(id);
                         if let (false, Fault::Kill { down, .. }) = (coalesced, &f) {
-                            let due = Instant::now() + faults::wall(*down, self.cfg.params.time_scale) + self.cfg.wait_bound;
+                            let due = self.due_back(faults::wall(*down, self.cfg.params.time_scale));
                             self.roster.slot_mut(id).due_back = Some((due, format!("player {id} was killed at tick {k}")));
                         }
                     }
@@ -57,55 +57,66 @@ impl Coord<'_> {
                     Step::Process(ProcFault::KillCoordinator { restart_after }) => {
                         // Recorded first, so the coordinator that resumes knows it happened;
                         // another kill of the coordinator at this tick is coalesced into it.
-                        self.push_fault(index, f.clone(), start_s, false)?;
+                        self.push_fault(index, f.clone(), start_s, false);
                         for (j, g) in due.iter().filter(|(j, g)| *j != index && matches!(g, Fault::KillCoordinator { .. })) {
-                            self.push_fault(*j, g.clone(), start_s, true)?;
+                            self.push_fault(*j, g.clone(), start_s, true);
                         }
-                        self.flush_record().await?;
-                        return self.be_killed(restart_after).await;
+                        return self.be_killed(restart_after);
                     }
                     Step::Process(p) => {
-                        if let Some(tx) = &self.cfg.proc_faults {
+                        if self.cfg.launcher {
                             if matches!(p, ProcFault::Garbage { .. }) {
-                                // Counted down by the launcher when the flood is over.
-                                self.cfg.pending_floods.fetch_add(1, Ordering::SeqCst);
+                                // Reported done by the launcher when the flood is over.
+                                self.floods += 1;
                             }
-                            let _ = tx.send(p);
+                            self.out.push_back(Output::Proc(p));
                         }
                     }
-                    Step::Link { to, peer, fault } => self.send(to, &ToPlayer::LinkFault { peer, fault }).await?,
+                    Step::Link { to, peer, fault } => self.send(to, &ToPlayer::LinkFault { peer, fault }),
                 }
             }
-            self.push_fault(index, f, start_s, coalesced)?;
+            self.push_fault(index, f, start_s, coalesced);
         }
         Ok(())
     }
 
     /// The fault record of the scenario's fault `index`, into the telemetry and the record.
-    fn push_fault(&mut self, index: usize, f: Fault, start_s: f64, coalesced: bool) -> Result<(), CoordError> {
-        let lasting = faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64();
-        let end_s = if matches!(f, Fault::Kill { .. } | Fault::KillCoordinator { .. }) { f64::INFINITY } else { start_s + lasting };
-        let pairs: Vec<_> = recovery::touching(&self.sc().graph, &f.players(self.sc().graph.players()));
+    fn push_fault(&mut self, index: usize, f: Fault, start_s: f64, coalesced: bool) {
+        let tick = self.next_tick;
+        self.fault_record(f, start_s, coalesced, tick);
+        self.log(Entry::Fault { index: index as u32, t: start_s, coalesced });
+    }
+
+    /// A fault started at `start_s`, live or in a replayed record: its end is the one
+    /// `recovery::fault_end_s` computes, and one that lasts no time (a garbage flood) is over
+    /// at once, at `tick`.
+    pub(super) fn fault_record(&mut self, f: Fault, start_s: f64, coalesced: bool, tick: u64) {
+        let end_s = recovery::fault_end_s(&f, start_s, self.cfg.params.time_scale);
+        let players = f.players(self.sc().graph.players());
+        let pairs: Vec<_> = recovery::touching(&self.sc().graph, &players);
         let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
         let mut record = FaultRecord::new(f, start_s, end_s, overhead);
         record.coalesced = coalesced;
+        if start_s >= end_s {
+            record.end(tick, start_s, self.recovery_pairs(&players));
+        }
         self.telemetry.faults.push(record);
-        self.log(&Entry::Fault { index: index as u32, t: start_s, coalesced })
     }
 
     /// Asks the launcher for this process's own SIGKILL and holds the clock until it comes.
-    async fn be_killed(&mut self, restart_after: std::time::Duration) -> Result<(), CoordError> {
-        let Some(tx) = &self.cfg.proc_faults else {
+    fn be_killed(&mut self, restart_after: std::time::Duration) -> Result<(), CoordError> {
+        if !self.cfg.launcher {
             return Err(CoordError::Fault {
                 kind: "kill",
                 target: Target::Coordinator,
                 why: "it needs the launcher; use qnash run".into(),
             });
-        };
+        }
         tracing::warn!(?restart_after, tick = self.next_tick, "fault: the coordinator asks to be killed");
-        let _ = tx.send(ProcFault::KillCoordinator { restart_after });
-        self.wait_until(Instant::now() + timeouts::BE_KILLED).await?;
-        Err(CoordError::Timeout { what: "the launcher to kill the coordinator".into() })
+        self.out.push_back(Output::Proc(ProcFault::KillCoordinator { restart_after }));
+        self.stage = Stage::BeKilled { deadline: self.now + timeouts::BE_KILLED };
+        self.flush_at = Some(self.now + timeouts::WATCH);
+        Ok(())
     }
 
     /// A kill: a player with a process (live, or still rejoining) is about to lose it; a player
@@ -121,7 +132,7 @@ impl Coord<'_> {
         true
     }
 
-    /// Time-bound faults whose wall time is over end now.
+    /// Time-bound faults whose time is over end now.
     pub(super) fn end_faults(&mut self) {
         let (now, tick) = (self.now_s(), self.next_tick);
         for i in 0..self.telemetry.faults.len() {

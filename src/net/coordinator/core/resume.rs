@@ -1,68 +1,65 @@
-//! A coordinator that died, rebuilt: the record replayed through the same code that built the
+//! A coordinator that died, rebuilt: its record fed back through the same code that built the
 //! view the first time (batches into the telemetry and the audit, faults, rejoins, lost
-//! streams, with the entries' times and nothing sent), then every running player registering
-//! again with its state (a continuing registration). The players never lost anything, so a
-//! lockstep run goes on bit for bit.
+//! streams), each entry at its own time, with every output dropped by the shell; then every
+//! running player registering again with its state (a continuing registration). The players
+//! never lost anything, so a lockstep run goes on bit for bit.
 
-use std::sync::atomic::Ordering;
+use std::time::Duration;
 
-use tokio::time::Instant;
-
-use super::coord::Coord;
-use super::intake::Registered;
-use super::record::{Entry, Header};
-use super::recovery::{self, FaultRecord};
-use super::roster::{self, Phase};
-use super::watch::Progress;
-use super::CoordError;
+use super::stage::Stage;
+use super::{ConnId, CoordinatorCore};
 use crate::core::id::PlayerId;
-use crate::net::proto::{ClockMode, Continuing, Refusal, ToPlayer};
+use crate::net::coordinator::faults::wall;
+use crate::net::coordinator::record::{Entry, Header};
+use crate::net::coordinator::recovery::{self, FaultRecord};
+use crate::net::coordinator::roster::{self, Phase};
+use crate::net::coordinator::CoordError;
+use crate::net::proto::{ClockMode, Continuing, Refusal, Registration, ToPlayer};
+use crate::net::timeouts;
 use crate::scenario::faults::Fault;
 
-impl Coord<'_> {
+impl CoordinatorCore {
     /// A running player registers again with its state: after its connection dropped, or after
     /// this coordinator resumed. It is taken back as it is, never rebuilt.
-    pub(super) async fn continued(&mut self, mut r: Registered, c: Continuing) -> Result<(), CoordError> {
-        let id = r.id;
-        if !self.roster.may_continue(id, r.reg.incarnation) {
-            self.refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(%id, "continuing registration from a process this coordinator does not know: refused");
-            let _ = r.writer.send_sealed(&mut r.sealer, &ToPlayer::Refused { code: Refusal::NotContinuing }).await;
+    pub(super) fn continued(&mut self, conn: ConnId, id: PlayerId, reg: Registration, c: Continuing) -> Result<(), CoordError> {
+        if !self.roster.may_continue(id, reg.incarnation) {
+            self.refuse(conn, id, Refusal::NotContinuing, "continuing registration from a process this coordinator does not know: refused");
             return Ok(());
         }
         let was_resuming = matches!(self.roster.slot(id).phase, Phase::Resuming);
         let i = id.index();
         self.telemetry.done[i] = self.telemetry.done[i].max(c.done);
         self.telemetry.positions[i] = self.telemetry.positions[i].max(c.own_next_k);
-        self.attach(r);
+        self.attach(conn, id, reg.listen, reg.pid, reg.incarnation);
         let slot = self.roster.slot_mut(id);
         slot.phase = Phase::Live;
         slot.due_back = None;
         let have = slot.batches_seen;
         slot.acked_sent = have;
         tracing::info!(%id, done = c.done, have, "player continues with its state");
-        self.send(id, &ToPlayer::Resumed { have }).await?;
-        self.refresh_from_now(id).await?;
+        self.send(id, &ToPlayer::Resumed { have });
+        self.refresh_from_now(id);
         // Welcomed back just before this coordinator's restart, and never seen ready: it is now.
         let open_kill = |r: &FaultRecord| r.ongoing() && !r.coalesced && matches!(r.fault, Fault::Kill { player, .. } if player == id);
         if self.telemetry.faults.iter().any(open_kill) {
-            self.rejoined(id)?;
+            self.rejoined_at(id, self.next_tick);
         }
         // A neighbour may have moved while no coordinator could tell it.
         for &(j, _) in self.sc().graph.neighbors(id.index()).to_vec().iter() {
             let addr = self.roster.slot(PlayerId::from_index(j)).listen.clone();
             if !addr.is_empty() {
-                self.send(id, &ToPlayer::PeerMoved { peer: PlayerId::from_index(j), addr }).await?;
+                self.send(id, &ToPlayer::PeerMoved { peer: PlayerId::from_index(j), addr });
             }
         }
         if self.granted > 0 {
             let until = self.granted;
-            self.send(id, &ToPlayer::Grant { until }).await?;
+            self.send(id, &ToPlayer::Grant { until });
         }
         if was_resuming && self.roster.resuming().is_empty() {
             self.resumed_all();
         }
-        self.advance_rejoins().await
+        self.advance_rejoins();
+        Ok(())
     }
 
     /// Every player the record knew is back: the coordinator's kills are over.
@@ -77,19 +74,29 @@ impl Coord<'_> {
         tracing::info!(tick, "every player is back with the resumed coordinator");
     }
 
-    /// Rebuilds the view from the record, as it was when the coordinator died.
-    pub(super) async fn replay(&mut self, header: &Header, entries: Vec<Entry>) -> Result<(), CoordError> {
-        for (i, (listen, pid, incarnation)) in header.players.iter().enumerate() {
+    /// The record's header: the players as they registered, each expected back.
+    pub(super) fn replay_header(&mut self, header: &Header) -> Result<(), CoordError> {
+        for (i, (listen, pid, incarnation)) in header.players.iter().enumerate().take(self.sc().graph.players()) {
             let slot = self.roster.slot_mut(PlayerId::from_index(i));
             (slot.listen, slot.pid, slot.incarnation, slot.phase) = (listen.clone(), *pid, *incarnation, Phase::Resuming);
         }
-        self.replaying = true;
-        let n = entries.len();
-        for e in entries {
-            self.apply(e).await?;
+        self.startup_seconds = header.startup_seconds;
+        self.stage = Stage::Replaying;
+        Ok(())
+    }
+
+    /// The tick a replayed run goes on from.
+    pub(super) fn replayed_tick(&self) -> u64 {
+        match self.cfg.params.clock {
+            ClockMode::Lockstep => self.telemetry.min_done(),
+            ClockMode::Realtime => self.telemetry.done.iter().copied().max().unwrap_or(0),
         }
-        self.replaying = false;
-        let now = Instant::now();
+    }
+
+    /// The record is all in: the resumed coordinator goes on live, waiting (bounded) for every
+    /// player it knew.
+    pub(super) fn go_live(&mut self) -> Result<(), CoordError> {
+        self.log(Entry::Resumed { t: self.now_s() });
         for id in self.roster.ids().collect::<Vec<_>>() {
             // A pause or a kill still running when the coordinator died explains its silence.
             let explained = self
@@ -97,59 +104,55 @@ impl Coord<'_> {
                 .faults
                 .iter()
                 .filter(|r| r.ongoing() && matches!(r.fault, Fault::Pause { player, .. } | Fault::Kill { player, .. } if player == id))
-                .map(|r| super::faults::wall(r.fault.lasting(), self.cfg.params.time_scale))
+                .map(|r| wall(r.fault.lasting(), self.cfg.params.time_scale))
                 .max()
                 .unwrap_or_default();
             let bound = explained.saturating_add(self.cfg.wait_bound);
-            // Read once the bound has passed, so "ago" names the bound this coordinator used.
             let ago = format!("{:.1} s ago", bound.as_secs_f64());
             let why = match self.roster.slot(id).phase {
                 Phase::Resuming => format!("player {id} was running when the coordinator restarted {ago}"),
                 _ => format!("player {id} was down when the coordinator restarted {ago}"),
             };
-            let due = now.checked_add(bound).unwrap_or(now + std::time::Duration::from_secs(86_400));
+            let due = self.due_back(explained);
             self.roster.slot_mut(id).due_back = Some((due, why));
         }
-        self.next_tick = match self.cfg.params.clock {
-            ClockMode::Lockstep => self.telemetry.min_done(),
-            ClockMode::Realtime => self.telemetry.done.iter().copied().max().unwrap_or(0),
-        };
-        tracing::info!(entries = n, tick = self.next_tick, down = ?self.roster.not_live(), "record replayed");
+        self.next_tick = self.replayed_tick();
+        tracing::info!(tick = self.next_tick, down = ?self.roster.not_live(), "record replayed");
+        self.tick_started = self.now;
+        self.stage = Stage::AwaitResumed;
+        self.watch_at = Some(self.now + timeouts::WATCH);
         Ok(())
     }
 
-    async fn apply(&mut self, e: Entry) -> Result<(), CoordError> {
+    /// One entry of the record, at its own time.
+    pub(super) fn replay(&mut self, e: Entry) -> Result<(), CoordError> {
+        if let Some(t) = e.t() {
+            self.now = Duration::try_from_secs_f64(t.max(0.0)).unwrap_or(self.now);
+        }
+        if let Some(id) = e.player().filter(|id| id.index() >= self.sc().graph.players()) {
+            tracing::warn!(%id, "record entry for a player this run does not have ignored");
+            return Ok(());
+        }
         match e {
             // A finished record is refused before it is replayed (`launch::resume`).
             Entry::Header(_) | Entry::Resumed { .. } | Entry::Finished { .. } => {}
-            Entry::Batch { from, incarnation, t, batch } => {
-                self.replay_now = t;
+            Entry::Batch { from, incarnation, batch, .. } => {
                 if from.index() < self.sc().graph.players() {
                     self.roster.slot_mut(from).incarnation = incarnation;
-                    self.batch(from, batch).await?;
+                    self.batch(from, batch);
                 }
             }
             Entry::Fault { index, t, coalesced } => {
-                self.replay_now = t;
                 let Some(f) = self.sc().faults.get(index as usize).cloned() else { return Ok(()) };
                 self.events_done_to = self.events_done_to.max(f.at() + 1);
                 if let (Fault::Kill { player, .. }, false) = (&f, coalesced) {
                     self.roster.slot_mut(*player).phase = Phase::Down;
                 }
-                let end_s = if f.lasting().is_zero() || matches!(f, Fault::Kill { .. } | Fault::KillCoordinator { .. }) {
-                    f64::INFINITY
-                } else {
-                    t + super::faults::wall(f.lasting(), self.cfg.params.time_scale).as_secs_f64()
-                };
-                let pairs = super::recovery::touching(&self.sc().graph, &f.players(self.sc().graph.players()));
-                let overhead = self.telemetry.overhead_on(&self.sc().graph, &pairs);
-                let mut r = FaultRecord::new(f, t, end_s, overhead);
-                r.coalesced = coalesced;
-                self.telemetry.faults.push(r);
+                let at = f.at();
+                self.fault_record(f, t, coalesced, at);
             }
             // Its new process holds its streams from its Welcome on: it comes back continuing.
-            Entry::Welcomed { id, incarnation, listen, pid, t, moved } => {
-                self.replay_now = t;
+            Entry::Welcomed { id, incarnation, listen, pid, moved, .. } => {
                 if let Some(f) = self.telemetry.kill_record(id) {
                     f.state_bytes += moved;
                 }
@@ -164,10 +167,7 @@ impl Coord<'_> {
                     f.checkpoint = Some(outcome);
                 }
             }
-            Entry::Rejoined { id, t, tick } => {
-                self.replay_now = t;
-                self.rejoined_at(id, tick)?;
-            }
+            Entry::Rejoined { id, tick, .. } => self.rejoined_at(id, tick),
             Entry::Lost { stream, position } => {
                 let sc = self.sc();
                 let state = roster::restarted_stream(&sc.init[stream.index()], position, sc.scale0);
@@ -178,15 +178,6 @@ impl Coord<'_> {
                 self.restarted.insert(stream, state);
                 self.refreshing = self.cfg.params.refresh_after > 0;
             }
-        }
-        Ok(())
-    }
-
-    /// Waits until every player the record knew as running is back (or a bound passes).
-    pub(super) async fn await_resumed(&mut self) -> Result<(), CoordError> {
-        let mut watch = super::clock::watcher();
-        while !self.roster.resuming().is_empty() {
-            self.next_watched(&mut watch, None::<&mut Progress>).await?;
         }
         Ok(())
     }

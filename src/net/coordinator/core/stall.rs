@@ -1,5 +1,5 @@
-//! Stalls of the coordinator's own process. Its loop looks at its monotonic clock at least every
-//! `timeouts::WATCH` while the clock runs; a gap of more than `timeouts::COORDINATOR_STALL`
+//! Stalls of the coordinator's own process. The shell wakes the core at least every
+//! `timeouts::WATCH` while the clock runs, and the core compares the times of its inputs; a gap of more than `timeouts::COORDINATOR_STALL`
 //! between two looks means the process was stopped (SIGSTOP) or starved, and the players were
 //! not. The stall is reported as the coordinator's, every bound that counts silence moves on by
 //! its length (so no player is blamed for it), and in real time it makes the run late: the
@@ -8,9 +8,8 @@
 use std::time::Duration;
 
 use serde::Serialize;
-use tokio::time::Instant;
 
-use super::coord::Coord;
+use super::CoordinatorCore;
 use crate::net::timeouts;
 
 /// One stall: when it was seen, and how long the loop did not run.
@@ -26,32 +25,29 @@ pub struct Stall {
 /// The last look at the clock, and the stalls seen.
 #[derive(Debug, Default)]
 pub(super) struct StallWatch {
-    last: Option<Instant>,
+    last: Option<Duration>,
     /// When the latest stall ended: the bounds count silence from there.
-    pub(super) ended: Option<Instant>,
+    pub(super) ended: Option<Duration>,
     pub(super) stalls: Vec<Stall>,
 }
 
 impl StallWatch {
-    /// Looks start (the clock runs) or stop (a wait that legitimately sleeps longer).
-    pub(super) fn arm(&mut self, on: bool) {
-        self.last = on.then(Instant::now);
+    /// Looks start at `now` (the clock runs), or stop (None).
+    pub(super) fn arm(&mut self, now: Option<Duration>) {
+        self.last = now;
     }
 
     /// The gap since the last look, if it was a stall.
-    fn look(&mut self, now: Instant) -> Option<Duration> {
-        let gap = now.saturating_duration_since(self.last.replace(now)?);
+    fn look(&mut self, now: Duration) -> Option<Duration> {
+        let gap = now.saturating_sub(self.last.replace(now)?);
         (gap > timeouts::COORDINATOR_STALL).then_some(gap)
     }
 }
 
-impl Coord<'_> {
-    /// Called on every turn of the loop while the clock runs.
+impl CoordinatorCore {
+    /// Called on every input: counts only while the clock runs.
     pub(super) fn look_at_clock(&mut self) {
-        if self.replaying {
-            return;
-        }
-        let now = Instant::now();
+        let now = self.now;
         let Some(gap) = self.stalls.look(now) else { return };
         let stall = Stall { tick: self.next_tick, at_s: self.now_s(), seconds: gap.as_secs_f64() };
         tracing::warn!(tick = stall.tick, seconds = stall.seconds, "the coordinator's process stalled (its monotonic clock jumped)");
@@ -60,7 +56,7 @@ impl Coord<'_> {
         // A player due back was due on a clock that did not run here either.
         for id in self.roster.ids().collect::<Vec<_>>() {
             if let Some((due, _)) = &mut self.roster.slot_mut(id).due_back {
-                *due += gap;
+                *due = due.saturating_add(gap);
             }
         }
     }
@@ -73,14 +69,14 @@ mod tests {
     #[test]
     fn a_gap_longer_than_the_bound_is_a_stall_and_a_disarmed_watch_sees_none() {
         let mut w = StallWatch::default();
-        let t0 = Instant::now();
+        let t0 = Duration::from_secs(3);
         assert_eq!(w.look(t0), None, "not armed");
-        w.arm(true);
-        let t1 = w.last.unwrap();
+        let t1 = t0 + Duration::from_millis(1);
+        w.arm(Some(t1));
         assert_eq!(w.look(t1 + timeouts::WATCH), None);
         let late = t1 + timeouts::WATCH + timeouts::COORDINATOR_STALL * 2;
         assert_eq!(w.look(late), Some(timeouts::COORDINATOR_STALL * 2));
-        w.arm(false);
+        w.arm(None);
         assert_eq!(w.look(late + Duration::from_secs(60)), None);
     }
 }

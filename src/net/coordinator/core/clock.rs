@@ -1,0 +1,177 @@
+//! The two clocks. Lockstep grants windows of ticks and holds them at every fault's tick and
+//! while a player is down; real time releases tick k at start + k T / time-scale, stretched
+//! only when --max-lag asks.
+
+use std::time::Duration;
+
+use super::stage::Stage;
+use super::CoordinatorCore;
+use crate::net::coordinator::CoordError;
+use crate::net::proto::ToPlayer;
+use crate::net::timeouts;
+
+/// The real-time clock's origin and what it counts.
+#[derive(Debug, Default)]
+pub(super) struct Realtime {
+    /// Run seconds at which tick 0 is (or would have been) due; later by every --max-lag hold.
+    start: f64,
+    /// The tick this core's clock began at, and when.
+    k0: u64,
+    first: Duration,
+    /// When the bounds were last looked at from a tick.
+    last_watch: Duration,
+}
+
+/// The run time of `s` seconds, which may be before the run began (then zero).
+fn at(s: f64) -> Duration {
+    Duration::try_from_secs_f64(s.max(0.0)).unwrap_or(Duration::MAX)
+}
+
+impl CoordinatorCore {
+    /// The next tick with a fault or a reset not yet carried out, if any.
+    fn next_event_tick(&self) -> Option<u64> {
+        let faults = self.sc().faults.iter().map(|f| f.at());
+        let resets = self.cfg.resets.iter().map(|r| r.at);
+        faults.chain(resets).filter(|&t| t >= self.events_done_to).min()
+    }
+
+    /// Lockstep, after every input: the ticks every player has done are over; grants go up to
+    /// `window` ticks past the slowest player, never past the next fault (which is started once
+    /// every player reached it) and never while a player is down or rejoining.
+    pub(super) fn lockstep(&mut self) -> Result<(), CoordError> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        let done = self.telemetry.min_done();
+        while self.next_tick < done {
+            self.telemetry.tick_wall.push(self.now_s());
+            self.show(self.next_tick);
+            self.next_tick += 1;
+        }
+        if done >= ticks {
+            return self.clock_over();
+        }
+        if self.next_event_tick().is_some_and(|t| t <= done) {
+            self.tick_events(done)?;
+            if matches!(self.stage, Stage::BeKilled { .. }) {
+                return Ok(());
+            }
+        }
+        self.end_faults();
+        if self.roster.all_live() {
+            let mut until = (done + self.cfg.window.max(1)).min(ticks);
+            if let Some(t) = self.next_event_tick() {
+                until = until.min(t);
+            }
+            // Grants are sent when they move by a good part of the window, not every batch.
+            let granted = self.granted;
+            if until > granted && (until >= granted + self.cfg.window / 4 || until == ticks || Some(until) == self.next_event_tick()) {
+                self.granted = until;
+                self.broadcast(&ToPlayer::Grant { until });
+            }
+        }
+        Ok(())
+    }
+
+    fn wall_period(&self) -> f64 {
+        self.sc().period / self.cfg.params.time_scale
+    }
+
+    /// Real time starts (or goes on, resumed, from the tick it was at, as if that tick were due now).
+    pub(super) fn start_realtime(&mut self) -> Result<(), CoordError> {
+        let k0 = self.next_tick;
+        self.rt.start = self.now_s() - self.wall_period() * k0 as f64;
+        self.rt.k0 = k0;
+        self.rt.first = self.now;
+        self.rt.last_watch = at(self.rt.start);
+        self.watch_at = Some(self.now + timeouts::WATCH);
+        self.heard.start(self.now);
+        self.next_rt_tick(k0)
+    }
+
+    fn next_rt_tick(&mut self, k: u64) -> Result<(), CoordError> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        if k >= ticks {
+            return self.rt_over();
+        }
+        self.next_tick = k;
+        match self.cfg.max_lag {
+            Some(lag) if k.saturating_sub(self.telemetry.min_done()) > lag => {
+                self.progress = super::watch::Progress::new(self.now);
+                self.stage = Stage::RtLag { k, held: self.now };
+                Ok(())
+            }
+            _ => self.wait_for(k),
+        }
+    }
+
+    /// Held for --max-lag: once the slowest player is within it, the clock goes on, later by
+    /// as long as it was held.
+    pub(super) fn lagged(&mut self, k: u64, held: Duration) -> Result<(), CoordError> {
+        let lag = self.cfg.max_lag.unwrap_or(u64::MAX);
+        if k.saturating_sub(self.telemetry.min_done()) > lag {
+            return Ok(());
+        }
+        self.rt.start += self.now.saturating_sub(held).as_secs_f64();
+        self.wait_for(k)
+    }
+
+    fn wait_for(&mut self, k: u64) -> Result<(), CoordError> {
+        let due = at(self.rt.start + self.wall_period() * k as f64);
+        self.stage = Stage::RtWait { k, due };
+        self.flush_at = Some(self.now + timeouts::WATCH);
+        if self.now >= due {
+            return self.release(k, due);
+        }
+        Ok(())
+    }
+
+    /// Tick `k` is due: its faults start, and it goes out.
+    pub(super) fn release(&mut self, k: u64, due: Duration) -> Result<(), CoordError> {
+        self.telemetry.coordinator_lateness_us.push(self.now.saturating_sub(due).as_micros() as i64);
+        self.tick_events(k)?;
+        if matches!(self.stage, Stage::BeKilled { .. }) {
+            return Ok(());
+        }
+        self.end_faults();
+        if self.now.saturating_sub(self.rt.last_watch) >= timeouts::WATCH {
+            self.rt.last_watch = self.now;
+            self.watch_bounds(false)?;
+        }
+        self.telemetry.tick_wall.push(self.now_s());
+        self.broadcast(&ToPlayer::Tick { k });
+        self.show(k);
+        self.next_rt_tick(k + 1)
+    }
+
+    /// Every tick is out: the last period runs out, then restarted players may come back.
+    fn rt_over(&mut self) -> Result<(), CoordError> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        self.next_tick = ticks;
+        let released = (ticks - self.rt.k0.min(ticks)).max(1) as f64;
+        self.achieved_period_s = Some(self.now.saturating_sub(self.rt.first).as_secs_f64() / released);
+        let until = at(self.rt.start + self.wall_period() * ticks as f64);
+        self.stage = Stage::RtTail { until };
+        if self.now >= until {
+            return self.rejoin_at_end(self.now + timeouts::REJOIN_AT_END);
+        }
+        Ok(())
+    }
+
+    /// Waits (bounded) for every player to be live before the finish, looking at the bounds
+    /// every `timeouts::WATCH`.
+    pub(super) fn rejoin_at_end(&mut self, deadline: Duration) -> Result<(), CoordError> {
+        if self.roster.all_live() || self.now >= deadline {
+            self.end_faults();
+            return self.clock_over();
+        }
+        self.stage = Stage::RtRejoinEnd { deadline, next: (self.now + timeouts::WATCH).min(deadline) };
+        Ok(())
+    }
+
+    pub(super) fn show(&mut self, k: u64) {
+        if !self.cfg.progress {
+            return;
+        }
+        let (error, bps) = self.telemetry.progress(k, &self.cfg.setup.sampling()).unzip();
+        self.out.push_back(super::Output::Progress { tick: k, error, bps });
+    }
+}
