@@ -18,7 +18,8 @@ use crate::net::proto::{Batch, RunParams};
 /// 3: [`Entry::Checkpoint`].
 /// 4: a telemetry row says whether its tick overran.
 /// 5: [`Entry::Finished`]: a finished run is not resumed.
-pub const RECORD_VERSION: u32 = 5;
+/// 6: [`Entry::FaultEnded`]: a resumed coordinator knows which faults were over, and when.
+pub const RECORD_VERSION: u32 = 6;
 
 #[derive(Debug, Error)]
 pub enum RecordError {
@@ -95,6 +96,12 @@ pub enum Entry {
         id: PlayerId,
         outcome: CheckpointOutcome,
     },
+    /// The run's fault record number `record` (in the order they started) ended at `tick`.
+    FaultEnded {
+        record: u32,
+        t: f64,
+        tick: u64,
+    },
     /// The run ended with every final report in (`tick`: its tick count), at Unix time `unix`:
     /// there is nothing left to resume.
     Finished {
@@ -113,6 +120,7 @@ impl Entry {
             | Entry::Welcomed { t, .. }
             | Entry::Rejoined { t, .. }
             | Entry::Resumed { t }
+            | Entry::FaultEnded { t, .. }
             | Entry::Finished { t, .. } => Some(t),
             Entry::Header(_) | Entry::Lost { .. } | Entry::Checkpoint { .. } => None,
         }
@@ -124,7 +132,7 @@ impl Entry {
             Entry::Batch { from, .. } => Some(from),
             Entry::Welcomed { id, .. } | Entry::Rejoined { id, .. } | Entry::Checkpoint { id, .. } => Some(id),
             Entry::Lost { stream, .. } => Some(stream),
-            Entry::Header(_) | Entry::Fault { .. } | Entry::Resumed { .. } | Entry::Finished { .. } => None,
+            Entry::Header(_) | Entry::Fault { .. } | Entry::FaultEnded { .. } | Entry::Resumed { .. } | Entry::Finished { .. } => None,
         }
     }
 }

@@ -17,6 +17,8 @@ mod resume;
 mod schedule;
 mod stage;
 pub mod stall;
+#[cfg(test)]
+mod tests;
 mod watch;
 
 use std::collections::{BTreeMap, VecDeque};

@@ -11,7 +11,7 @@ use super::{ConnId, CoordinatorCore};
 use crate::core::id::PlayerId;
 use crate::net::coordinator::faults::wall;
 use crate::net::coordinator::record::{Entry, Header};
-use crate::net::coordinator::recovery::{self, FaultRecord};
+use crate::net::coordinator::recovery::FaultRecord;
 use crate::net::coordinator::roster::{self, Phase};
 use crate::net::coordinator::CoordError;
 use crate::net::proto::{ClockMode, Continuing, Refusal, Registration, ToPlayer};
@@ -64,12 +64,12 @@ impl CoordinatorCore {
 
     /// Every player the record knew is back: the coordinator's kills are over.
     fn resumed_all(&mut self) {
-        let (now, tick) = (self.now_s(), self.next_tick);
-        let all: Vec<PlayerId> = self.roster.ids().collect();
-        let pairs: Vec<_> =
-            recovery::touching(&self.sc().graph, &all).into_iter().map(|(h, o)| (h, o, self.telemetry.done[o.index()])).collect();
-        for r in self.telemetry.faults.iter_mut().filter(|r| r.ongoing() && matches!(r.fault, Fault::KillCoordinator { .. })) {
-            r.end(tick, now, pairs.clone());
+        let tick = self.next_tick;
+        for i in 0..self.telemetry.faults.len() {
+            let r = &self.telemetry.faults[i];
+            if r.ongoing() && matches!(r.fault, Fault::KillCoordinator { .. }) {
+                self.end_fault(i, tick);
+            }
         }
         tracing::info!(tick, "every player is back with the resumed coordinator");
     }
@@ -168,6 +168,7 @@ impl CoordinatorCore {
                 }
             }
             Entry::Rejoined { id, tick, .. } => self.rejoined_at(id, tick),
+            Entry::FaultEnded { record, tick, .. } => self.end_fault(record as usize, tick),
             Entry::Lost { stream, position } => {
                 let sc = self.sc();
                 let state = roster::restarted_stream(&sc.init[stream.index()], position, sc.scale0);

@@ -134,13 +134,22 @@ impl CoordinatorCore {
 
     /// Time-bound faults whose time is over end now.
     pub(super) fn end_faults(&mut self) {
-        let (now, tick) = (self.now_s(), self.next_tick);
+        let now = self.now_s();
         for i in 0..self.telemetry.faults.len() {
             let r = &self.telemetry.faults[i];
             if r.ongoing() && now >= r.end_s {
-                let pairs = self.recovery_pairs(&r.fault.players(self.sc().graph.players()));
-                self.telemetry.faults[i].end(tick, now, pairs);
+                self.end_fault(i, self.next_tick);
             }
         }
+    }
+
+    /// Fault record `i` is over at `tick`, now: from here every copy touching it must agree
+    /// again. Recorded, so a resumed coordinator ends it alike.
+    pub(super) fn end_fault(&mut self, i: usize, tick: u64) {
+        let Some(r) = self.telemetry.faults.get(i) else { return };
+        let pairs = self.recovery_pairs(&r.fault.players(self.sc().graph.players()));
+        let now = self.now_s();
+        self.telemetry.faults[i].end(tick, now, pairs);
+        self.log(Entry::FaultEnded { record: i as u32, t: now, tick });
     }
 }
