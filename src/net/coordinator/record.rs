@@ -96,17 +96,17 @@ pub enum Entry {
         id: PlayerId,
         outcome: CheckpointOutcome,
     },
-    /// The run's fault record number `record` (in the order they started) ended at `tick`.
-    FaultEnded {
-        record: u32,
-        t: f64,
-        tick: u64,
-    },
     /// The run ended with every final report in (`tick`: its tick count), at Unix time `unix`:
     /// there is nothing left to resume.
     Finished {
         t: f64,
         unix: f64,
+        tick: u64,
+    },
+    /// The run's fault record number `record` (in the order they started) ended at `tick`.
+    FaultEnded {
+        record: u32,
+        t: f64,
         tick: u64,
     },
 }
@@ -207,13 +207,37 @@ fn whole_entries(bytes: &[u8]) -> (Vec<(usize, &[u8])>, usize) {
     (bodies, at)
 }
 
-/// Reads a record: its header (the first entry) and everything after it.
+/// The start of a header in any version: the version comes first, so it is read before the rest
+/// of an entry whose shape may be another version's.
+#[derive(Deserialize)]
+enum FirstEntry {
+    Header(VersionOnly),
+}
+
+#[derive(Deserialize)]
+struct VersionOnly {
+    version: u32,
+}
+
+/// Reads a record: its header (the first entry) and everything after it. A record of another
+/// version is refused, naming both, before any of its entries is read.
 pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     let bad = |why: String| RecordError::Bad { path: path.display().to_string(), why };
     let mut bytes = Vec::new();
     File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(path))?;
+    let bodies = whole_entries(&bytes).0;
+    let no_header = || bad("no header: the coordinator died before every player registered".into());
+    let first = bodies.first().ok_or_else(no_header)?;
+    let Ok((FirstEntry::Header(VersionOnly { version }), _)) = postcard::take_from_bytes::<FirstEntry>(first.1) else {
+        return Err(no_header());
+    };
+    if version != RECORD_VERSION {
+        return Err(bad(format!(
+            "written in record version {version}, and this qnash reads version {RECORD_VERSION} only: resume it with the qnash that wrote it"
+        )));
+    }
     let mut entries = Vec::new();
-    for (at, body) in whole_entries(&bytes).0 {
+    for (at, body) in bodies {
         match postcard::take_from_bytes::<Entry>(body) {
             Ok((e, [])) => entries.push(e),
             Ok((_, rest)) => return Err(bad(format!("entry at byte {at}: {} bytes after its end", rest.len()))),
@@ -222,9 +246,8 @@ pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     }
     let mut it = entries.into_iter();
     match it.next() {
-        Some(Entry::Header(h)) if h.version == RECORD_VERSION => Ok((*h, it.collect())),
-        Some(Entry::Header(h)) => Err(bad(format!("version {}, this qnash reads {RECORD_VERSION}", h.version))),
-        _ => Err(bad("no header: the coordinator died before every player registered".into())),
+        Some(Entry::Header(h)) => Ok((*h, it.collect())),
+        _ => Err(no_header()),
     }
 }
 
@@ -264,6 +287,20 @@ mod tests {
             startup_seconds: 0.1,
             players: vec![("a".into(), 7, 9)],
         }
+    }
+
+    #[test]
+    fn a_record_of_an_older_version_is_refused_by_its_version() {
+        let path = std::env::temp_dir().join(format!("qnash-record-v5-{}", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let mut w = RecordWriter::open(&path).unwrap();
+        w.header(&Header { version: 5, ..header() }).unwrap();
+        // An entry this version would read otherwise (or not at all): never looked at.
+        w.put(&[9, 9, 9]).unwrap();
+        w.flush().unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(e.contains("record version 5") && e.contains(&format!("reads version {RECORD_VERSION} only")), "{e}");
+        std::fs::remove_file(&path).unwrap();
     }
 
     #[test]

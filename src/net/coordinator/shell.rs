@@ -161,8 +161,8 @@ impl Shell<'_> {
         core.handle(Input::Replay(Entry::Header(Box::new(header))), now);
         for e in entries {
             core.handle(Input::Replay(e), now);
+            while core.poll().is_some() {}
         }
-        while core.poll().is_some() {}
         if let Some(path) = &self.cfg.record {
             match RecordWriter::resume(path) {
                 Ok(w) => self.record = Some(w),
@@ -343,6 +343,8 @@ pub fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -
         core.handle(Input::Replay(Entry::Header(Box::new(header))), now);
         for e in entries {
             core.handle(Input::Replay(e), now);
+            // Nothing is sent or recorded: the outputs are for nobody.
+            while core.poll().is_some() {}
         }
     }
     (core.partial(), core.tick())

@@ -114,8 +114,13 @@ impl CoordinatorCore {
         self.wait_for(k)
     }
 
+    /// The one home of a real-time tick's due time (tick `ticks` is the end of the last period).
+    fn tick_due(&self, k: u64) -> Duration {
+        at(self.rt.start + self.wall_period() * k as f64)
+    }
+
     fn wait_for(&mut self, k: u64) -> Result<(), CoordError> {
-        let due = at(self.rt.start + self.wall_period() * k as f64);
+        let due = self.tick_due(k);
         self.stage = Stage::RtWait { k, due };
         self.flush_at = Some(self.now + timeouts::WATCH);
         if self.now >= due {
@@ -148,8 +153,10 @@ impl CoordinatorCore {
         self.next_tick = ticks;
         let released = (ticks - self.rt.k0.min(ticks)).max(1) as f64;
         self.achieved_period_s = Some(self.now.saturating_sub(self.rt.first).as_secs_f64() / released);
-        let until = at(self.rt.start + self.wall_period() * ticks as f64);
+        let until = self.tick_due(ticks);
         self.stage = Stage::RtTail { until };
+        // The last period runs out with only the record kept going, as between ticks.
+        self.watch_at = None;
         if self.now >= until {
             return self.rejoin_at_end(self.now + timeouts::REJOIN_AT_END);
         }
@@ -164,6 +171,8 @@ impl CoordinatorCore {
             return self.clock_over();
         }
         self.stage = Stage::RtRejoinEnd { deadline, next: (self.now + timeouts::WATCH).min(deadline) };
+        // Its own look at the bounds comes at `next`.
+        self.watch_at = None;
         Ok(())
     }
 

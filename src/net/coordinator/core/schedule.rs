@@ -115,6 +115,8 @@ impl CoordinatorCore {
         tracing::warn!(?restart_after, tick = self.next_tick, "fault: the coordinator asks to be killed");
         self.out.push_back(Output::Proc(ProcFault::KillCoordinator { restart_after }));
         self.stage = Stage::BeKilled { deadline: self.now + timeouts::BE_KILLED };
+        // Only the record is kept going: nothing is judged while the clock is held for the kill.
+        self.watch_at = None;
         self.flush_at = Some(self.now + timeouts::WATCH);
         Ok(())
     }
