@@ -18,7 +18,8 @@ use crate::net::proto::{Batch, RunParams};
 /// 3: [`Entry::Checkpoint`].
 /// 4: a telemetry row says whether its tick overran.
 /// 5: [`Entry::Finished`]: a finished run is not resumed.
-/// 6: [`Entry::FaultEnded`]: a resumed coordinator knows which faults were over, and when.
+/// 6: [`Entry::FaultEnded`], and the tick in [`Entry::Fault`]: a resumed coordinator knows
+///    which faults were over, and when.
 pub const RECORD_VERSION: u32 = 6;
 
 #[derive(Debug, Error)]
@@ -60,10 +61,12 @@ pub enum Entry {
         t: f64,
         batch: Box<Batch>,
     },
-    /// The scenario's fault number `index` started (or was coalesced into an earlier kill).
+    /// The scenario's fault number `index` started (or was coalesced into an earlier kill) at
+    /// the clock's tick `tick`.
     Fault {
         index: u32,
         t: f64,
+        tick: u64,
         coalesced: bool,
     },
     /// A restarted player was welcomed back: its new process, and where it listens.
@@ -319,7 +322,7 @@ mod tests {
         let b = Batch { seq: 3, done: 5, rows: vec![], digests: vec![], overhead_bytes: vec![1, 2] };
         let id = PlayerId::from_number(2).unwrap();
         w.batch(id, 9, 0.5, &b).unwrap();
-        w.append(&Entry::Fault { index: 1, t: 0.6, coalesced: true }).unwrap();
+        w.append(&Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true }).unwrap();
         let refused = CheckpointOutcome::Refused(crate::net::checkpoint::CheckpointError::Stale { have: 3, want: 4 });
         w.append(&Entry::Checkpoint { id, outcome: refused.clone() }).unwrap();
         w.flush().unwrap();
@@ -333,7 +336,7 @@ mod tests {
             e,
             vec![
                 Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b.clone()) },
-                Entry::Fault { index: 1, t: 0.6, coalesced: true },
+                Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true },
                 Entry::Checkpoint { id, outcome: refused }
             ]
         );

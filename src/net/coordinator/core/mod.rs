@@ -244,7 +244,10 @@ impl CoordinatorCore {
         if self.ended.is_some() {
             return;
         }
-        self.now = self.now.max(now);
+        // A replayed entry says its own time; live time never goes back.
+        if !matches!(input, Input::Replay(_)) {
+            self.now = self.now.max(now);
+        }
         if let Err(e) = self.input(input).and_then(|()| self.advance()) {
             self.end(Err(e));
         }

@@ -142,14 +142,13 @@ impl CoordinatorCore {
                     self.batch(from, batch);
                 }
             }
-            Entry::Fault { index, t, coalesced } => {
+            Entry::Fault { index, t, tick, coalesced } => {
                 let Some(f) = self.sc().faults.get(index as usize).cloned() else { return Ok(()) };
                 self.events_done_to = self.events_done_to.max(f.at() + 1);
                 if let (Fault::Kill { player, .. }, false) = (&f, coalesced) {
                     self.roster.slot_mut(*player).phase = Phase::Down;
                 }
-                let at = f.at();
-                self.fault_record(f, t, coalesced, at);
+                self.fault_record(f, t, coalesced, tick);
             }
             // Its new process holds its streams from its Welcome on: it comes back continuing.
             Entry::Welcomed { id, incarnation, listen, pid, moved, .. } => {

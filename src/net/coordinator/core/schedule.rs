@@ -84,7 +84,7 @@ impl CoordinatorCore {
     fn push_fault(&mut self, index: usize, f: Fault, start_s: f64, coalesced: bool) {
         let tick = self.next_tick;
         self.fault_record(f, start_s, coalesced, tick);
-        self.log(Entry::Fault { index: index as u32, t: start_s, coalesced });
+        self.log(Entry::Fault { index: index as u32, t: start_s, tick, coalesced });
     }
 
     /// A fault started at `start_s`, live or in a replayed record: its end is the one

@@ -18,7 +18,7 @@ fn a_kill_goes_to_the_launcher_marks_the_player_dying_and_holds_lockstep() {
     let out = run.all_done(10);
     let kill = ProcFault::Kill { id: id(3), restart_after: Duration::from_millis(30), damage: None };
     assert!(out.contains(&Output::Proc(kill)), "{out:?}");
-    assert!(out.contains(&Output::Record(Entry::Fault { index: 0, t: 0.0, coalesced: false })));
+    assert!(out.contains(&Output::Record(Entry::Fault { index: 0, t: 0.0, tick: 10, coalesced: false })));
     assert_eq!(run.phases()[2], "dying");
     // Its due time is its down time and the wait bound.
     let due = run.core.roster.slot(id(3)).due_back.as_ref().map(|d| d.0);
