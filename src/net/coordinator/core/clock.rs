@@ -121,11 +121,9 @@ impl CoordinatorCore {
 
     fn wait_for(&mut self, k: u64) -> Result<(), CoordError> {
         let due = self.tick_due(k);
+        // Released by `advance` once due (at once if it is already).
         self.stage = Stage::RtWait { k, due };
         self.flush_at = Some(self.now + timeouts::WATCH);
-        if self.now >= due {
-            return self.release(k, due);
-        }
         Ok(())
     }
 

@@ -66,6 +66,16 @@ impl Stage {
         Stage::Registering { deadline: now + timeouts::REGISTRATIONS, seen: vec![false; players] }
     }
 
+    /// Which stage, and for the real-time ones which tick: a step that changes neither moved
+    /// nothing.
+    fn marker(&self) -> (std::mem::Discriminant<Stage>, u64) {
+        let k = match *self {
+            Stage::RtLag { k, .. } | Stage::RtWait { k, .. } => k,
+            _ => 0,
+        };
+        (std::mem::discriminant(self), k)
+    }
+
     /// The stage's own deadline, if it has one.
     pub(super) fn deadline(&self) -> Option<Duration> {
         match *self {
@@ -197,8 +207,19 @@ impl CoordinatorCore {
         }
     }
 
-    /// Goes as far as the run can go without another input.
+    /// Goes as far as the run can go without another input: a step at a time (ticks overdue
+    /// go out in this loop, however many), until a step leaves the run where it was.
     pub(super) fn advance(&mut self) -> Result<(), CoordError> {
+        loop {
+            let before = self.stage.marker();
+            self.step()?;
+            if self.stage.marker() == before {
+                return Ok(());
+            }
+        }
+    }
+
+    fn step(&mut self) -> Result<(), CoordError> {
         match &self.stage {
             Stage::Registering { seen, .. } if seen.iter().all(|&s| s) => self.welcome_all(),
             Stage::LinksUp { .. } if self.roster.all_live() => self.all_ready(),
@@ -233,7 +254,7 @@ impl CoordinatorCore {
         for i in std::mem::take(&mut self.deferred) {
             self.input(i)?;
         }
-        self.advance()
+        Ok(())
     }
 
     fn all_ready(&mut self) -> Result<(), CoordError> {
@@ -288,7 +309,7 @@ impl CoordinatorCore {
         self.watch_at = None;
         self.flush_at = None;
         self.stage = Stage::Floods { deadline: self.now + timeouts::FLOODS };
-        self.advance()
+        Ok(())
     }
 
     fn finals(&mut self) -> Result<(), CoordError> {
@@ -299,7 +320,7 @@ impl CoordinatorCore {
         let ticks = self.cfg.setup.sampling().ticks;
         self.broadcast(&ToPlayer::Finish { ticks });
         self.stage = Stage::Finals { deadline: self.now + timeouts::FINAL_REPORTS };
-        self.advance()
+        Ok(())
     }
 
     fn finished(&mut self) -> Result<(), CoordError> {

@@ -51,3 +51,17 @@ fn real_time_releases_tick_k_at_k_periods_and_max_lag_holds_it_for_the_slowest_p
     assert_eq!(ticks(&run.fire()), vec![3]);
     assert_eq!(run.core.telemetry.coordinator_lateness_us, vec![0, 0, 0, 0]);
 }
+
+#[test]
+fn a_stalled_coordinator_sends_every_overdue_tick_at_once_and_reports_its_stall() {
+    let mut run = Run::new(config(setup(""), ClockMode::Realtime));
+    run.start();
+    // No input for a second: 100 ticks of 10 ms are overdue, and the gap is the core's own stall.
+    run.now = Duration::from_secs(1);
+    let out = run.feed(Input::Timeout);
+    assert_eq!(ticks(&out), (1..=100).collect::<Vec<u64>>());
+    let stalls = &run.core.stalls.stalls;
+    assert_eq!(stalls.len(), 1, "{stalls:?}");
+    assert_eq!(stalls[0].seconds, 1.0);
+    assert_eq!(run.core.poll_timeout(), Some(Duration::from_millis(1010)));
+}
