@@ -81,7 +81,7 @@ struct Shell<'a> {
 pub(super) async fn drive(
     listener: Listener,
     cfg: &CoordinatorConfig,
-    mut abort: Option<mpsc::UnboundedReceiver<String>>,
+    abort: Option<mpsc::UnboundedReceiver<String>>,
     resume: Option<(Header, Vec<Entry>)>,
 ) -> Result<NetRun, Box<Aborted>> {
     let failed = |error: CoordError| Box::new(Aborted { error, partial: empty_partial(cfg) });
@@ -94,10 +94,10 @@ pub(super) async fn drive(
     let lead = cfg.launched.map_or(Duration::ZERO, |l| origin.saturating_duration_since(l));
     let graph = &cfg.setup.scenario.graph;
     let refused = Arc::new(AtomicU64::new(0));
-    let (reg_tx, mut reg_rx) = mpsc::channel::<Registered>(64);
+    let (reg_tx, reg_rx) = mpsc::channel::<Registered>(64);
     let shape = RunShape { players: graph.players(), dim: cfg.setup.scenario.game().dim(), digest: cfg.setup.scenario.digest().into() };
     let acceptor = tokio::spawn(accept_registrations(listener, shape, cfg.secret.clone().into(), reg_tx, refused.clone()));
-    let (in_tx, mut inbox) = mpsc::unbounded_channel();
+    let (in_tx, inbox) = mpsc::unbounded_channel();
     let bar = if cfg.progress { ProgressBar::new(cfg.setup.sampling().ticks) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
     let mut sh = Shell { cfg, origin, conns: BTreeMap::new(), next_conn: 0, in_tx, record: None, bar, own_addr, floods: 0, floor: None };
@@ -106,30 +106,16 @@ pub(super) async fn drive(
         sh.replay(&mut core, header, entries);
         sh.start_floor();
     }
-    let mut flood_poll = tokio::time::interval(crate::net::timeouts::POLL_FLOODS);
+    let mut events = Events { inbox, reg_rx, abort, timer, flood_poll: tokio::time::interval(crate::net::timeouts::POLL_FLOODS) };
     while !core.is_ended() {
         sh.carry_out(&mut core).await;
         if core.is_ended() {
             break;
         }
         let due = core.poll_timeout().map(|d| origin + d);
-        let input = tokio::select! {
-            Some((conn, m)) = inbox.recv() => match m {
-                Ok(msg) => Input::Message { conn, msg },
-                Err(e) => Input::Closed { conn, reason: e.to_string() },
-            },
-            Some(r) = reg_rx.recv() => sh.registered(r),
-            Some(why) = async { match abort.as_mut() { Some(rx) => rx.recv().await, None => std::future::pending().await } } => Input::Abort(why),
-            r = async { match due { Some(d) => timer.sleep_until(d).await, None => std::future::pending().await } } => match r {
-                Ok(()) => Input::Timeout,
-                Err(e) => Input::Failed(CoordError::Io(e)),
-            },
-            _ = flood_poll.tick(), if sh.floods > 0 => match sh.flood_done() {
-                Some(i) => i,
-                None => continue,
-            },
-        };
-        core.handle(input, sh.now());
+        if let Some(input) = events.next(&mut sh, due).await {
+            core.handle(input, sh.now());
+        }
     }
     sh.carry_out(&mut core).await;
     acceptor.abort();
@@ -146,6 +132,44 @@ pub(super) async fn drive(
             sh.bar.abandon();
             aborted.partial.refused_registrations += intake_refused;
             Err(aborted)
+        }
+    }
+}
+
+/// Where the core's inputs come from: the connections, the port, the launcher, the timer.
+struct Events {
+    inbox: mpsc::UnboundedReceiver<Inbound>,
+    reg_rx: mpsc::Receiver<Registered>,
+    abort: Option<mpsc::UnboundedReceiver<String>>,
+    timer: crate::net::timer::Deadline,
+    /// The launcher counts floods down; looked at while any runs.
+    flood_poll: tokio::time::Interval,
+}
+
+impl Events {
+    /// The next input, or None for a wake-up that brought none; `due` is the core's deadline.
+    async fn next(&mut self, sh: &mut Shell<'_>, due: Option<Instant>) -> Option<Input> {
+        let abort = async {
+            match self.abort.as_mut() {
+                Some(rx) => rx.recv().await,
+                None => std::future::pending().await,
+            }
+        };
+        let timer = async {
+            match due {
+                Some(d) => self.timer.sleep_until(d).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            Some((conn, m)) = self.inbox.recv() => Some(match m {
+                Ok(msg) => Input::Message { conn, msg },
+                Err(e) => Input::Closed { conn, reason: e.to_string() },
+            }),
+            Some(r) = self.reg_rx.recv() => Some(sh.registered(r)),
+            Some(why) = abort => Some(Input::Abort(why)),
+            r = timer => Some(r.map_or_else(|e| Input::Failed(CoordError::Io(e)), |()| Input::Timeout)),
+            _ = self.flood_poll.tick(), if sh.floods > 0 => sh.flood_done(),
         }
     }
 }
