@@ -16,12 +16,12 @@ const TICKS: u64 = 40;
 const DIM: usize = 15;
 
 /// Mostly ids of the run, sometimes any id the wire can carry.
-fn id() -> impl Strategy<Value = PlayerId> {
+pub(super) fn id() -> impl Strategy<Value = PlayerId> {
     prop_oneof![4 => 1u32..=7, 1 => 1u32..].prop_map(|n| PlayerId::from_number(n).expect("ids from 1"))
 }
 
 /// Mostly ticks and positions of the run, sometimes anything.
-fn tick() -> impl Strategy<Value = u64> {
+pub(super) fn tick() -> impl Strategy<Value = u64> {
     prop_oneof![4 => 0..TICKS + 3, 1 => any::<u64>()]
 }
 
@@ -41,7 +41,7 @@ fn row() -> impl Strategy<Value = Row> {
     )
 }
 
-fn batch() -> impl Strategy<Value = Batch> {
+pub(super) fn batch() -> impl Strategy<Value = Batch> {
     let digest =
         (id(), tick(), any::<u64>()).prop_map(|(owner, next_k, digest)| PositionDigest { owner, at: CopyDigest { next_k, digest } });
     (
@@ -54,7 +54,7 @@ fn batch() -> impl Strategy<Value = Batch> {
         .prop_map(|(done, rows, digests, overhead_bytes, seq)| Batch { done, rows, digests, overhead_bytes, seq })
 }
 
-fn final_report() -> impl Strategy<Value = FinalReport> {
+pub(super) fn final_report() -> impl Strategy<Value = FinalReport> {
     let state = prop_oneof![4 => Just(DIM), 1 => 0usize..40].prop_flat_map(|n| proptest::collection::vec(any::<f64>(), n));
     let copies =
         proptest::collection::vec((id(), tick(), any::<u64>()).prop_map(|(o, next_k, digest)| (o, CopyDigest { next_k, digest })), 0..4);

@@ -28,8 +28,10 @@ impl CoordinatorCore {
         }
         let was_resuming = matches!(self.roster.slot(id).phase, Phase::Resuming);
         let i = id.index();
-        self.telemetry.done[i] = self.telemetry.done[i].max(c.done);
-        self.telemetry.positions[i] = self.telemetry.positions[i].max(c.own_next_k);
+        // Its word, bounded by the run: progress past the end would end the clock at once.
+        let sampling = self.cfg.setup.sampling();
+        self.telemetry.done[i] = self.telemetry.done[i].max(c.done.min(sampling.ticks));
+        self.telemetry.positions[i] = self.telemetry.positions[i].max(c.own_next_k.min(sampling.max_position()));
         self.attach(conn, id, reg.listen, reg.pid, reg.incarnation);
         let slot = self.roster.slot_mut(id);
         slot.phase = Phase::Live;

@@ -108,6 +108,10 @@ impl CoordinatorCore {
         }
         self.look_at_clock();
         match input {
+            Input::Registered { conn, id, .. } if id.index() >= self.sc().graph.players() => {
+                self.refuse(conn, id, Refusal::UnknownId, "registration for a player this run does not have refused");
+                Ok(())
+            }
             Input::Registered { conn, id, reg } if matches!(self.stage, Stage::Registering { .. }) => {
                 self.first_registration(conn, id, *reg)
             }

@@ -3,6 +3,7 @@
 
 mod clock;
 mod faults;
+mod hostile;
 mod resume;
 
 use std::time::Duration;
