@@ -4,11 +4,12 @@
 
 use std::time::Duration;
 
-use super::{CoordinatorCore, Input, Output};
+use super::{ConnId, CoordinatorCore, Input, Output};
+use crate::core::id::PlayerId;
 use crate::net::coordinator::record::{Entry, Header, RECORD_VERSION};
 use crate::net::coordinator::roster::Phase;
 use crate::net::coordinator::CoordError;
-use crate::net::proto::{ClockMode, Refusal, ToPlayer};
+use crate::net::proto::{ClockMode, Refusal, Registration, ToPlayer};
 use crate::net::{printable, timeouts};
 
 #[derive(Debug)]
@@ -137,12 +138,7 @@ impl CoordinatorCore {
         }
     }
 
-    fn first_registration(
-        &mut self,
-        conn: super::ConnId,
-        id: crate::core::id::PlayerId,
-        reg: crate::net::proto::Registration,
-    ) -> Result<(), CoordError> {
+    fn first_registration(&mut self, conn: ConnId, id: PlayerId, reg: Registration) -> Result<(), CoordError> {
         let Stage::Registering { seen, .. } = &mut self.stage else { return Ok(()) };
         if seen[id.index()] {
             self.refuse(conn, id, Refusal::Registered, "second registration for the same id refused");
@@ -155,7 +151,7 @@ impl CoordinatorCore {
     }
 
     /// A registration refused: counted, logged, told, and its connection closed.
-    pub(super) fn refuse(&mut self, conn: super::ConnId, id: crate::core::id::PlayerId, code: Refusal, why: &str) {
+    pub(super) fn refuse(&mut self, conn: ConnId, id: PlayerId, code: Refusal, why: &str) {
         self.refused += 1;
         tracing::warn!(%id, "{why}");
         self.out.push_back(Output::Send { conn, msg: ToPlayer::Refused { code } });
