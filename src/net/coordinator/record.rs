@@ -18,7 +18,9 @@ use crate::net::proto::{Batch, RunParams};
 /// 3: [`Entry::Checkpoint`].
 /// 4: a telemetry row says whether its tick overran.
 /// 5: [`Entry::Finished`]: a finished run is not resumed.
-pub const RECORD_VERSION: u32 = 5;
+/// 6: [`Entry::FaultEnded`], and the tick in [`Entry::Fault`]: a resumed coordinator knows
+///    which faults were over, and when.
+pub const RECORD_VERSION: u32 = 6;
 
 #[derive(Debug, Error)]
 pub enum RecordError {
@@ -59,10 +61,12 @@ pub enum Entry {
         t: f64,
         batch: Box<Batch>,
     },
-    /// The scenario's fault number `index` started (or was coalesced into an earlier kill).
+    /// The scenario's fault number `index` started (or was coalesced into an earlier kill) at
+    /// the clock's tick `tick`.
     Fault {
         index: u32,
         t: f64,
+        tick: u64,
         coalesced: bool,
     },
     /// A restarted player was welcomed back: its new process, and where it listens.
@@ -102,6 +106,38 @@ pub enum Entry {
         unix: f64,
         tick: u64,
     },
+    /// The run's fault record number `record` (in the order they started) ended at `tick`.
+    FaultEnded {
+        record: u32,
+        t: f64,
+        tick: u64,
+    },
+}
+
+impl Entry {
+    /// Seconds of run time at which it was learnt, for the entries that say.
+    pub fn t(&self) -> Option<f64> {
+        match *self {
+            Entry::Batch { t, .. }
+            | Entry::Fault { t, .. }
+            | Entry::Welcomed { t, .. }
+            | Entry::Rejoined { t, .. }
+            | Entry::Resumed { t }
+            | Entry::FaultEnded { t, .. }
+            | Entry::Finished { t, .. } => Some(t),
+            Entry::Header(_) | Entry::Lost { .. } | Entry::Checkpoint { .. } => None,
+        }
+    }
+
+    /// The player it is about, if any.
+    pub fn player(&self) -> Option<PlayerId> {
+        match *self {
+            Entry::Batch { from, .. } => Some(from),
+            Entry::Welcomed { id, .. } | Entry::Rejoined { id, .. } | Entry::Checkpoint { id, .. } => Some(id),
+            Entry::Lost { stream, .. } => Some(stream),
+            Entry::Header(_) | Entry::Fault { .. } | Entry::FaultEnded { .. } | Entry::Resumed { .. } | Entry::Finished { .. } => None,
+        }
+    }
 }
 
 /// The same entries, borrowed, for writing without a copy (postcard encodes both alike).
@@ -174,13 +210,37 @@ fn whole_entries(bytes: &[u8]) -> (Vec<(usize, &[u8])>, usize) {
     (bodies, at)
 }
 
-/// Reads a record: its header (the first entry) and everything after it.
+/// The start of a header in any version: the version comes first, so it is read before the rest
+/// of an entry whose shape may be another version's.
+#[derive(Deserialize)]
+enum FirstEntry {
+    Header(VersionOnly),
+}
+
+#[derive(Deserialize)]
+struct VersionOnly {
+    version: u32,
+}
+
+/// Reads a record: its header (the first entry) and everything after it. A record of another
+/// version is refused, naming both, before any of its entries is read.
 pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     let bad = |why: String| RecordError::Bad { path: path.display().to_string(), why };
     let mut bytes = Vec::new();
     File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(path))?;
+    let bodies = whole_entries(&bytes).0;
+    let no_header = || bad("no header: the coordinator died before every player registered".into());
+    let first = bodies.first().ok_or_else(no_header)?;
+    let Ok((FirstEntry::Header(VersionOnly { version }), _)) = postcard::take_from_bytes::<FirstEntry>(first.1) else {
+        return Err(no_header());
+    };
+    if version != RECORD_VERSION {
+        return Err(bad(format!(
+            "written in record version {version}, and this qnash reads version {RECORD_VERSION} only: resume it with the qnash that wrote it"
+        )));
+    }
     let mut entries = Vec::new();
-    for (at, body) in whole_entries(&bytes).0 {
+    for (at, body) in bodies {
         match postcard::take_from_bytes::<Entry>(body) {
             Ok((e, [])) => entries.push(e),
             Ok((_, rest)) => return Err(bad(format!("entry at byte {at}: {} bytes after its end", rest.len()))),
@@ -189,9 +249,8 @@ pub fn read(path: &Path) -> Result<(Header, Vec<Entry>), RecordError> {
     }
     let mut it = entries.into_iter();
     match it.next() {
-        Some(Entry::Header(h)) if h.version == RECORD_VERSION => Ok((*h, it.collect())),
-        Some(Entry::Header(h)) => Err(bad(format!("version {}, this qnash reads {RECORD_VERSION}", h.version))),
-        _ => Err(bad("no header: the coordinator died before every player registered".into())),
+        Some(Entry::Header(h)) => Ok((*h, it.collect())),
+        _ => Err(no_header()),
     }
 }
 
@@ -234,6 +293,20 @@ mod tests {
     }
 
     #[test]
+    fn a_record_of_an_older_version_is_refused_by_its_version() {
+        let path = std::env::temp_dir().join(format!("qnash-record-v5-{}", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let mut w = RecordWriter::open(&path).unwrap();
+        w.header(&Header { version: 5, ..header() }).unwrap();
+        // An entry this version would read otherwise (or not at all): never looked at.
+        w.put(&[9, 9, 9]).unwrap();
+        w.flush().unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(e.contains("record version 5") && e.contains(&format!("reads version {RECORD_VERSION} only")), "{e}");
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
     fn utc_dates_are_the_calendar_s() {
         assert_eq!(utc(0.0), "1970-01-01 00:00:00 UTC");
         assert_eq!(utc(951_782_400.0), "2000-02-29 00:00:00 UTC");
@@ -249,7 +322,7 @@ mod tests {
         let b = Batch { seq: 3, done: 5, rows: vec![], digests: vec![], overhead_bytes: vec![1, 2] };
         let id = PlayerId::from_number(2).unwrap();
         w.batch(id, 9, 0.5, &b).unwrap();
-        w.append(&Entry::Fault { index: 1, t: 0.6, coalesced: true }).unwrap();
+        w.append(&Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true }).unwrap();
         let refused = CheckpointOutcome::Refused(crate::net::checkpoint::CheckpointError::Stale { have: 3, want: 4 });
         w.append(&Entry::Checkpoint { id, outcome: refused.clone() }).unwrap();
         w.flush().unwrap();
@@ -263,7 +336,7 @@ mod tests {
             e,
             vec![
                 Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b.clone()) },
-                Entry::Fault { index: 1, t: 0.6, coalesced: true },
+                Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true },
                 Entry::Checkpoint { id, outcome: refused }
             ]
         );
