@@ -3,6 +3,7 @@
 //! raises its limit before it starts anything (children inherit it), or refuses up front and
 //! names the limit.
 
+use rustix::process::{getrlimit, setrlimit, Resource, Rlimit};
 use thiserror::Error;
 
 use super::transport::UNAUTHENTICATED_SLOTS;
@@ -35,14 +36,10 @@ pub fn player_need(degree: usize) -> u64 {
     BASE + UNAUTHENTICATED_SLOTS as u64 + 1 + 2 * degree as u64
 }
 
-/// (soft, hard) RLIMIT_NOFILE of this process.
+/// (soft, hard) RLIMIT_NOFILE of this process; unlimited is u64::MAX.
 fn current() -> (u64, u64) {
-    let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
-    // SAFETY: getrlimit writes one rlimit into the struct we own.
-    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) } != 0 {
-        return (u64::MAX, u64::MAX);
-    }
-    (r.rlim_cur, r.rlim_max)
+    let r = getrlimit(Resource::Nofile);
+    (r.current.unwrap_or(u64::MAX), r.maximum.unwrap_or(u64::MAX))
 }
 
 /// What to set the soft limit to for `need`: None when it is already enough, an error when
@@ -61,11 +58,10 @@ pub fn plan(need: u64, soft: u64, hard: u64, what: &str) -> Result<Option<u64>, 
 pub fn ensure(need: u64, what: &str) -> Result<(), FdLimitError> {
     let (soft, hard) = current();
     let Some(to) = plan(need, soft, hard, what)? else { return Ok(()) };
-    let r = libc::rlimit { rlim_cur: to, rlim_max: hard };
-    // SAFETY: setrlimit reads one rlimit we own; raising the soft limit up to the hard one
-    // needs no privilege.
-    if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &r) } != 0 {
-        return Err(FdLimitError { need, hard: soft, what: format!("{what}; setrlimit failed: {}", std::io::Error::last_os_error()) });
+    let limit = Rlimit { current: Some(to), maximum: (hard != u64::MAX).then_some(hard) };
+    // Raising the soft limit up to the hard one needs no privilege.
+    if let Err(e) = setrlimit(Resource::Nofile, limit) {
+        return Err(FdLimitError { need, hard: soft, what: format!("{what}; setrlimit failed: {e}") });
     }
     tracing::info!(from = soft, to, "raised the soft RLIMIT_NOFILE");
     Ok(())

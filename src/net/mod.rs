@@ -37,12 +37,12 @@ pub fn random_bytes<const N: usize>() -> [u8; N] {
     let mut out = [0u8; N];
     let mut filled = 0;
     while filled < N {
-        // SAFETY: writes at most N - filled bytes into the live buffer.
-        let rc = unsafe { libc::getrandom(out[filled..].as_mut_ptr() as *mut libc::c_void, N - filled, 0) };
-        if rc > 0 {
-            filled += rc as usize;
-        } else if std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted {
-            panic!("getrandom failed: {}", std::io::Error::last_os_error());
+        match rustix::rand::getrandom(&mut out[filled..], rustix::rand::GetRandomFlags::empty()) {
+            Ok(n) => filled += n,
+            Err(rustix::io::Errno::INTR) => {}
+            // Only on a kernel without getrandom(2) (before 3.17) or a seccomp filter that
+            // forbids it: nothing secret can be made then, and nothing should go on.
+            Err(e) => panic!("getrandom failed: {e}"),
         }
     }
     out

@@ -19,8 +19,7 @@ pub enum NetnsError {
 
 /// Why namespaces cannot be used here, if they cannot.
 pub fn unavailable() -> Option<String> {
-    // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
+    if !rustix::process::geteuid().is_root() {
         return Some("root".into());
     }
     for tool in ["ip", "nft"] {

@@ -6,31 +6,27 @@
 //! `TIMER_ABSTIME`, nothing else.
 
 use std::io;
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::fd::OwnedFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use rustix::thread::{clock_nanosleep_absolute, ClockId};
+use rustix::time::{timerfd_create, timerfd_settime, Itimerspec, TimerfdClockId, TimerfdFlags, TimerfdTimerFlags, Timespec};
 use tokio::io::unix::AsyncFd;
 use tokio::time::Instant;
 
-fn monotonic_now() -> libc::timespec {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec into the live struct.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts
+fn monotonic_now() -> Timespec {
+    rustix::time::clock_gettime(ClockId::Monotonic)
 }
 
-fn add(ts: libc::timespec, d: Duration) -> libc::timespec {
+fn add(ts: Timespec, d: Duration) -> Timespec {
     let nanos = ts.tv_nsec as u64 + d.subsec_nanos() as u64;
-    libc::timespec {
-        tv_sec: ts.tv_sec + d.as_secs() as libc::time_t + (nanos / 1_000_000_000) as libc::time_t,
-        tv_nsec: (nanos % 1_000_000_000) as _,
-    }
+    Timespec { tv_sec: ts.tv_sec + d.as_secs() as i64 + (nanos / 1_000_000_000) as i64, tv_nsec: (nanos % 1_000_000_000) as _ }
 }
 
 /// `deadline` on CLOCK_MONOTONIC, through the offset to now (both clocks are the same one).
-fn absolute(deadline: Instant) -> libc::timespec {
+fn absolute(deadline: Instant) -> Timespec {
     let (now, ts) = (Instant::now(), monotonic_now());
     // A deadline already past fires at once; zero would disarm the timer, so one nanosecond.
     add(ts, deadline.saturating_duration_since(now).max(Duration::from_nanos(1)))
@@ -43,39 +39,28 @@ pub struct Deadline {
 
 impl Deadline {
     pub fn new() -> io::Result<Self> {
-        // SAFETY: timerfd_create has no preconditions; a non-negative result is a new fd we own.
-        let raw = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
-        if raw < 0 {
-            return Err(io::Error::last_os_error());
-        }
-        // SAFETY: `raw` is a valid fd nobody else owns; the OwnedFd keeps it open, and returns
-        // the same fd, for as long as the AsyncFd that owns it lives.
-        let fd = unsafe { OwnedFd::from_raw_fd(raw) };
+        let fd = timerfd_create(TimerfdClockId::Monotonic, TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC)?;
+        // SAFETY: tokio's registration, not a system call rustix could make: it is unsafe because
+        // the fd must stay open and the same for the AsyncFd's life. An OwnedFd moved into the
+        // AsyncFd is exactly that: nothing else can close it, and it returns the same fd.
         let fd = unsafe { AsyncFd::register_with_interest(fd, tokio::io::Interest::READABLE) }.map_err(|e| e.into_parts().1)?;
         Ok(Self { fd })
     }
 
     /// Waits until `deadline`. Cancel-safe: a later call re-arms the timer.
     pub async fn sleep_until(&self, deadline: Instant) -> io::Result<()> {
-        let spec = libc::itimerspec { it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 }, it_value: absolute(deadline) };
-        // SAFETY: the fd is a timerfd we own; settime reads one itimerspec.
-        let rc = unsafe { libc::timerfd_settime(self.fd.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, std::ptr::null_mut()) };
-        if rc < 0 {
-            return Err(io::Error::last_os_error());
-        }
+        let spec = Itimerspec { it_interval: Timespec { tv_sec: 0, tv_nsec: 0 }, it_value: absolute(deadline) };
+        timerfd_settime(self.fd.get_ref(), TimerfdTimerFlags::ABSTIME, &spec)?;
         loop {
             let mut guard = self.fd.readable().await?;
+            // The expiration count: 8 bytes, read whole or not at all.
             let mut expirations = [0u8; 8];
-            // SAFETY: reading 8 bytes (the expiration count) into a live buffer.
-            let n = unsafe { libc::read(self.fd.as_raw_fd(), expirations.as_mut_ptr() as *mut libc::c_void, 8) };
-            if n == 8 {
-                return Ok(());
+            match rustix::io::read(self.fd.get_ref(), &mut expirations) {
+                Ok(8) => return Ok(()),
+                Ok(n) => return Err(io::Error::other(format!("timerfd: read {n} bytes of an 8-byte count"))),
+                Err(rustix::io::Errno::AGAIN) => guard.clear_ready(),
+                Err(e) => return Err(e.into()),
             }
-            let e = io::Error::last_os_error();
-            if e.kind() != io::ErrorKind::WouldBlock {
-                return Err(e);
-            }
-            guard.clear_ready();
         }
     }
 }
@@ -89,12 +74,12 @@ pub fn os_floor(period: Duration, stop: Arc<AtomicBool>, max: usize) -> std::thr
         let mut k = 1u32;
         while !stop.load(Ordering::Relaxed) && late.len() < max {
             let due = add(start, period * k);
-            // SAFETY: clock_nanosleep reads the deadline; no remainder is asked for with TIMER_ABSTIME.
-            unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &due, std::ptr::null_mut()) };
+            // An interrupted sleep wakes early, and its lateness (negative) is measured as is.
+            let _ = clock_nanosleep_absolute(ClockId::Monotonic, &due);
             let now = monotonic_now();
-            // time_t and c_long are i64 here, not everywhere.
+            // Nanoseconds are a c_long, i64 here but not on every target.
             #[allow(clippy::unnecessary_cast)]
-            let us = (now.tv_sec - due.tv_sec) as i64 * 1_000_000 + (now.tv_nsec - due.tv_nsec) as i64 / 1000;
+            let us = (now.tv_sec - due.tv_sec) * 1_000_000 + (now.tv_nsec - due.tv_nsec) as i64 / 1000;
             late.push(us);
             k += 1;
         }

@@ -61,7 +61,8 @@ pub enum Incoming {
 /// Accept errors that say the process or the system is out of something (descriptors,
 /// buffers): the pending connection stays queued, so retrying at once would only spin.
 pub fn out_of_resources(e: &io::Error) -> bool {
-    matches!(e.raw_os_error(), Some(libc::EMFILE | libc::ENFILE | libc::ENOBUFS | libc::ENOMEM))
+    use rustix::io::Errno;
+    matches!(Errno::from_io_error(e), Some(Errno::MFILE | Errno::NFILE | Errno::NOBUFS | Errno::NOMEM))
 }
 
 impl Listener {
@@ -342,8 +343,9 @@ impl SharedWriter {
 
 /// TCP_INFO's bytes_sent and segs_out for a socket (Linux).
 fn tcp_info(fd: std::os::fd::RawFd) -> Option<TcpCounters> {
-    // SAFETY: tcp_info is plain old data; getsockopt writes at most `len` bytes into it and the
-    // fd stays open for the duration of the call because the caller owns the stream.
+    // SAFETY: rustix has no TCP_INFO option (its sockopt module stops short of it), so this is
+    // libc's getsockopt. tcp_info is plain old data; getsockopt writes at most `len` bytes into
+    // it, and the fd stays open for the duration of the call because the caller owns the stream.
     unsafe {
         let mut info: libc::tcp_info = std::mem::zeroed();
         let mut len = std::mem::size_of::<libc::tcp_info>() as libc::socklen_t;
@@ -383,11 +385,12 @@ mod tests {
 
     #[test]
     fn running_out_of_descriptors_is_told_apart_from_a_failed_connection() {
-        for code in [libc::EMFILE, libc::ENFILE, libc::ENOBUFS, libc::ENOMEM] {
-            assert!(out_of_resources(&io::Error::from_raw_os_error(code)), "{code}");
+        use rustix::io::Errno;
+        for e in [Errno::MFILE, Errno::NFILE, Errno::NOBUFS, Errno::NOMEM] {
+            assert!(out_of_resources(&e.into()), "{e}");
         }
-        for code in [libc::ECONNABORTED, libc::EPERM, libc::EPROTO] {
-            assert!(!out_of_resources(&io::Error::from_raw_os_error(code)), "{code}");
+        for e in [Errno::CONNABORTED, Errno::PERM, Errno::PROTO] {
+            assert!(!out_of_resources(&e.into()), "{e}");
         }
     }
 

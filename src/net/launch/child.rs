@@ -1,19 +1,20 @@
 //! `qnash run` with the coordinator in its own child process (`qnash coordinator`), so that the
-//! schedule can kill it: the launcher starts it with one end of a socket pair as its fd 3,
-//! spawns the players once it has an address, carries out the process faults it asks for, and
+//! schedule can kill it: the launcher starts it with one end of a socket pair (its number in
+//! `--launcher-fd`), spawns the players once it has an address, carries out the process faults it asks for, and
 //! after its kill starts it again with `--resume` at the same address. The child writes and
 //! prints the run's outputs itself.
 
-use std::os::fd::{AsRawFd, OwnedFd};
+use std::os::fd::AsRawFd;
 use std::path::Path;
 use std::process::{ExitStatus, Stdio};
 
+use rustix::process::Signal;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use super::flock::{io, Flock};
 use super::process::Proc;
-use super::side::{self, CoordinatorLink, Down, Up, CHILD_FD};
+use super::side::{self, CoordinatorLink, Down, Up};
 use super::supervise::{exit_meaning, Ends};
 use super::{LaunchError, Ran, RunOptions};
 use crate::core::id::PlayerId;
@@ -34,20 +35,13 @@ impl ChildCoordinator {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(log).map_err(io("coordinator log"))?;
         let mut cmd = tokio::process::Command::new(&flock.exe);
         cmd.arg("coordinator").args(args).stdin(Stdio::null()).stderr(log).kill_on_drop(true);
-        let fd = theirs.as_raw_fd();
-        // SAFETY: runs in the forked child before exec; dup2, fcntl and prctl are
-        // async-signal-safe. The pair's end becomes fd 3 (dup2 clears close-on-exec).
-        unsafe {
-            cmd.pre_exec(move || {
-                if libc::dup2(fd, CHILD_FD) < 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
-                Ok(())
-            });
-        }
+        // The child finds its end at the same number: fork keeps descriptors where they are.
+        cmd.arg("--launcher-fd").arg(theirs.as_raw_fd().to_string());
+        super::process::die_with_launcher(&mut cmd, Some(theirs));
         let child = cmd.spawn().map_err(io("spawn the coordinator"))?;
-        drop::<OwnedFd>(theirs);
+        // The command holds the launcher's copy of the child's end: closed here, so the pair
+        // reads end-of-file once the child is gone.
+        drop(cmd);
         let proc = Proc::new(child.id().unwrap_or(0));
         Ok(Self { child, proc, link: CoordinatorLink::new(mine)? })
     }
@@ -56,7 +50,6 @@ impl ChildCoordinator {
 /// The flags of `qnash coordinator` for this run.
 fn coordinator_args(o: &RunOptions, out: &Path, secret: &Path, quiet: bool) -> Vec<String> {
     let mut a = vec!["--out".into(), out.display().to_string(), "--secret-file".into(), secret.display().to_string()];
-    a.extend(["--launcher-fd".into(), CHILD_FD.to_string()]);
     if quiet {
         a.push("--quiet".into());
     }
@@ -166,7 +159,7 @@ async fn supervise(
             line = up(&mut coord) => match line {
                 Some(Up::Fault(ProcFault::KillCoordinator { restart_after })) => {
                     let c = coord.take().expect("a coordinator sent it");
-                    c.proc.signal(libc::SIGKILL);
+                    c.proc.signal(Signal::KILL);
                     let st = wait(c).await;
                     tracing::warn!(?restart_after, %st, "fault: coordinator killed; it resumes from its record");
                     restart = Some(Instant::now() + restart_after);
@@ -223,7 +216,7 @@ async fn wait(mut c: ChildCoordinator) -> std::process::ExitStatus {
             st
         }
         _ => {
-            c.proc.signal(libc::SIGKILL);
+            c.proc.signal(Signal::KILL);
             c.child.wait().await.unwrap_or_else(|_| std::os::unix::process::ExitStatusExt::from_raw(9))
         }
     }

@@ -8,6 +8,7 @@ use std::process::{ExitStatus, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
+use rustix::process::Signal;
 use tokio::sync::mpsc;
 
 use super::process::Proc;
@@ -64,14 +65,7 @@ fn spawn_player(
         .stdout(Stdio::null())
         .stderr(stderr)
         .kill_on_drop(true);
-    // SAFETY: the closure runs in the forked child before exec and only calls prctl, which is
-    // async-signal-safe.
-    unsafe {
-        cmd.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
-            Ok(())
-        });
-    }
+    super::process::die_with_launcher(&mut cmd, None);
     cmd.spawn().map_err(io(format!("spawn player {id}")))
 }
 
@@ -165,7 +159,7 @@ impl Flock {
 
     pub(super) fn kill_all(&self) {
         for p in self.procs.values() {
-            p.signal(libc::SIGKILL);
+            p.signal(Signal::KILL);
         }
     }
 
@@ -193,7 +187,7 @@ impl Flock {
         }
         let due = tokio::time::Instant::now() + restart_after;
         if let Some(pid) = self.running(id).map(|p| p.pid) {
-            self.procs[&id].signal(libc::SIGKILL);
+            self.procs[&id].signal(Signal::KILL);
             self.expected.insert(pid);
             tracing::info!(%id, pid, ?restart_after, "fault: SIGKILL, restart scheduled");
             self.down.insert(id, due);
@@ -212,7 +206,7 @@ impl Flock {
     /// A pause is over: continue that same process, if it still runs.
     pub(super) fn unpause(&self, id: PlayerId, pid: u32) {
         if let Some(p) = self.procs.get(&id).filter(|p| p.pid == pid) {
-            p.signal(libc::SIGCONT);
+            p.signal(Signal::CONT);
         }
     }
 
@@ -229,7 +223,7 @@ impl Flock {
                     tracing::warn!(%id, "fault: pause of a player that is down: nothing to pause");
                     return Ok(());
                 };
-                p.signal(libc::SIGSTOP);
+                p.signal(Signal::STOP);
                 tracing::info!(%id, pid = p.pid, ?lasting, "fault: SIGSTOP");
                 let resume = self.resume.clone();
                 let pid = p.pid;

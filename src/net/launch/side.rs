@@ -1,5 +1,5 @@
 //! The launcher and a coordinator it started as its own child process, over a socket pair the
-//! launcher made (the child's fd 3): process faults go up to the launcher, which owns the
+//! launcher made (inherited by the child, its number in `--launcher-fd`): process faults go up to the launcher, which owns the
 //! processes; the ends of garbage floods and requests to abort come down. One JSON line each.
 
 use std::os::fd::{FromRawFd, OwnedFd};
@@ -14,9 +14,6 @@ use tokio::sync::mpsc;
 use super::flock::io;
 use super::LaunchError;
 use crate::net::coordinator::ProcFault;
-
-/// The fd the child coordinator finds its end of the pair at.
-pub(super) const CHILD_FD: i32 = 3;
 
 #[derive(Debug, Serialize, Deserialize)]
 pub(super) enum Up {
@@ -43,10 +40,23 @@ fn stream(fd: OwnedFd) -> Result<UnixStream, LaunchError> {
     UnixStream::from_std(s).map_err(io("launcher socket"))
 }
 
+/// The inherited descriptor `fd`, checked to be an open socket other than the standard streams
+/// (the number comes from argv).
+fn inherited(fd: i32) -> Result<OwnedFd, LaunchError> {
+    let link = std::fs::read_link(format!("/proc/self/fd/{fd}")).ok();
+    let socket = link.as_ref().is_some_and(|l| l.to_string_lossy().starts_with("socket:"));
+    if fd <= 2 || !socket {
+        return Err(LaunchError::Usage(format!("--launcher-fd {fd}: not an inherited socket (it is for `qnash run` alone)")));
+    }
+    // SAFETY: adopting a descriptor inherited by number is what from_raw_fd is for, and no safe
+    // API (rustix's included) can vouch for a number from argv. It was just seen open and a
+    // socket, and the launcher passed it to this process alone; it is adopted once, here.
+    Ok(unsafe { OwnedFd::from_raw_fd(fd) })
+}
+
 /// In the child coordinator: its end of the pair, at `fd`.
 pub(super) fn coordinator_end(fd: i32) -> Result<LauncherSide, LaunchError> {
-    // SAFETY: the launcher passed this fd for this process alone; nothing else owns it.
-    let s = stream(unsafe { OwnedFd::from_raw_fd(fd) })?;
+    let s = stream(inherited(fd)?)?;
     let (r, mut w) = s.into_split();
     let (faults, mut rx) = mpsc::unbounded_channel::<ProcFault>();
     let (abort_tx, abort) = mpsc::unbounded_channel();
@@ -101,8 +111,23 @@ impl CoordinatorLink {
     }
 }
 
-/// A socket pair: (the launcher's end, the child's end, to become its fd 3).
+/// A socket pair: (the launcher's end, the child's end), both close-on-exec.
 pub(super) fn pair() -> Result<(OwnedFd, OwnedFd), LaunchError> {
     let (a, b) = std::os::unix::net::UnixStream::pair().map_err(io("socket pair"))?;
     Ok((a.into(), b.into()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_launcher_fd_that_is_no_inherited_socket_is_refused_by_number() {
+        let file = std::fs::File::open("/proc/self/status").unwrap();
+        let file_fd = std::os::fd::AsRawFd::as_raw_fd(&file);
+        for fd in [0, 2, file_fd, 1 << 20] {
+            let e = inherited(fd).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(e.contains(&format!("--launcher-fd {fd}")), "{fd}: {e}");
+        }
+    }
 }
