@@ -353,6 +353,25 @@ pub struct LinkStats {
     pub lateness_ticks: [u64; 7],
 }
 
+impl LinkStats {
+    /// The one definition of a link's overhead: every byte it sent beyond its data frames' first
+    /// sending (handshakes, replays after reconnects, control frames, tags included).
+    pub fn overhead_bytes(&self) -> u64 {
+        self.handshake_bytes + self.replay_bytes + self.control_bytes.total()
+    }
+
+    /// The part of [`Self::overhead_bytes`] that authenticates the stream (its tags), which
+    /// the report counts apart from what faults and recovery cost.
+    pub fn auth_bytes(&self) -> u64 {
+        self.control_bytes.tag
+    }
+
+    /// [`Self::overhead_bytes`] without the tags.
+    pub fn overhead_bytes_besides_auth(&self) -> u64 {
+        self.overhead_bytes() - self.auth_bytes()
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalReport {
     pub id: PlayerId,
@@ -372,4 +391,18 @@ pub struct FinalReport {
     /// Wall seconds between processing the first and the last tick.
     pub tick_span_s: f64,
     pub ticks_processed: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_links_overhead_is_everything_but_its_first_data_frames_and_auth_is_its_tags() {
+        let control_bytes = ControlCounts { refresh: 2, resync: 3, repair: 5, tag: 7, end: 11 };
+        let s = LinkStats { handshake_bytes: 100, replay_bytes: 40, wire_frame_bytes: 9999, control_bytes, ..Default::default() };
+        assert_eq!(s.overhead_bytes(), 100 + 40 + 2 + 3 + 5 + 7 + 11);
+        assert_eq!(s.auth_bytes(), 7);
+        assert_eq!(s.overhead_bytes_besides_auth(), s.overhead_bytes() - 7);
+    }
 }

@@ -75,7 +75,7 @@ pub fn edges(setup: &Setup, net: &NetRun) -> Vec<EdgeFigures> {
             let superseded = rx.start_position + rx.superseded_by_resync;
             let (applied, refreshed, lost) = (rx.frames_applied, rx.states_applied.refresh, sent.saturating_sub(held));
             let controls = l.controls_sent;
-            let auth = 8 * l.control_bytes.tag;
+            let auth = 8 * l.auth_bytes();
             out.push(EdgeFigures {
                 from: f.id,
                 to: link.peer,
@@ -97,7 +97,7 @@ pub fn edges(setup: &Setup, net: &NetRun) -> Vec<EdgeFigures> {
                 connections: l.connections,
                 replayed: l.frames_replayed,
                 controls,
-                overhead_bits: 8 * (l.handshake_bytes + l.replay_bytes + l.control_bytes.total()) - auth,
+                overhead_bits: 8 * l.overhead_bytes_besides_auth(),
                 auth_bits: auth,
                 sent,
                 applied,

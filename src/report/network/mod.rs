@@ -207,7 +207,7 @@ pub fn figures(setup: &Setup, net: &NetRun) -> NetFigures {
         resync: bytes(&|l| l.control_bytes.resync),
         repair: bytes(&|l| l.control_bytes.repair),
         end: bytes(&|l| l.control_bytes.end),
-        total: bytes(&|l| l.handshake_bytes + l.replay_bytes + l.control_bytes.total() - l.control_bytes.tag),
+        total: bytes(&|l| l.overhead_bytes_besides_auth()),
     };
     let fin = &net.finals;
     let realtime = net.params.clock == ClockMode::Realtime;
