@@ -10,6 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use crate::core::graph::Graph;
+use crate::net::retry::{Backoff, Policy};
 
 /// What one floor node needs: its index, the graph's edges, every node's port, rounds and frame.
 #[derive(Debug, Clone)]
@@ -50,10 +51,11 @@ pub fn node(n: &FloorNode) -> std::io::Result<()> {
     for &(a, b) in n.edges.iter().filter(|(a, b)| *a == n.id || *b == n.id) {
         let s = if a == n.id && a < b || b == n.id && b < a {
             let other = if a == n.id { b } else { a };
+            let mut backoff = Backoff::from_os(Policy::REDIAL);
             loop {
                 match TcpStream::connect(("127.0.0.1", n.ports[other])) {
                     Ok(s) => break s,
-                    Err(_) => std::thread::sleep(std::time::Duration::from_millis(5)),
+                    Err(_) => std::thread::sleep(backoff.next_wait()),
                 }
             }
         } else {

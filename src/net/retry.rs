@@ -25,6 +25,8 @@ impl Policy {
     pub const REGISTER: Policy = Policy { first: Duration::from_millis(100), cap: Duration::from_millis(800) };
     /// Accepting while the process is out of file descriptors.
     pub const ACCEPT: Policy = Policy { first: Duration::from_millis(100), cap: Duration::from_millis(100) };
+    /// The launcher looking for the address its coordinator child writes once it listens.
+    pub const ADDR_FILE: Policy = Policy { first: Duration::from_millis(5), cap: Duration::from_millis(100) };
 
     /// The window of attempt `n` (0-based): `first` doubling to at most `cap`.
     pub fn window(&self, n: u32) -> Duration {
@@ -43,6 +45,11 @@ pub struct Backoff {
 impl Backoff {
     pub fn new(policy: Policy, seed: u64) -> Self {
         Self { policy, attempt: 0, rng: SplitMix64::new(seed) }
+    }
+
+    /// A shell's backoff, seeded from the OS: peers that fail together draw apart.
+    pub fn from_os(policy: Policy) -> Self {
+        Self::new(policy, u64::from_le_bytes(crate::net::random_bytes()))
     }
 
     /// The wait before the next attempt: uniform in [w/2, w] for this attempt's window w.

@@ -10,8 +10,6 @@ pub const REGISTER: Duration = Duration::from_secs(10);
 /// A connection on a listening port, from accept until it has authenticated (or been refused):
 /// it holds one of the port's `transport::UNAUTHENTICATED_SLOTS` that long at most.
 pub const UNAUTHENTICATED: Duration = Duration::from_secs(12);
-/// Between accept attempts while the process is out of file descriptors.
-pub const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
 /// A player waiting for the coordinator's Challenge.
 pub const CHALLENGE: Duration = Duration::from_secs(30);
 /// How long a player keeps dialing the coordinator (it may start after the players under Slurm).

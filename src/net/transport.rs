@@ -20,7 +20,7 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::proto::{self, ProtoError};
-use super::timeouts;
+use super::retry::{Backoff, Policy};
 
 #[derive(Debug, Error)]
 pub enum TransportError {
@@ -81,14 +81,14 @@ impl Listener {
     }
 
     /// The next connection, admitted through `gate` or marked busy. Out of descriptors, it
-    /// backs off [`timeouts::ACCEPT_BACKOFF`] between attempts (logged once per spell); other
+    /// backs off under [`Policy::ACCEPT`] between attempts (logged once per spell); other
     /// accept errors concern one connection and are skipped.
     pub async fn next(&self, gate: &Gate) -> Incoming {
-        let mut starved = false;
+        let mut starved: Option<Backoff> = None;
         loop {
             match self.accept().await {
                 Ok((reader, writer, addr)) => {
-                    if starved {
+                    if starved.is_some() {
                         tracing::info!("accepting connections again");
                     }
                     return match gate.0.clone().try_acquire_owned() {
@@ -97,11 +97,11 @@ impl Listener {
                     };
                 }
                 Err(e) if out_of_resources(&e) => {
-                    if !starved {
-                        tracing::warn!("accept: {e}; backing off {:?} between attempts", timeouts::ACCEPT_BACKOFF);
-                        starved = true;
-                    }
-                    tokio::time::sleep(timeouts::ACCEPT_BACKOFF).await;
+                    let backoff = starved.get_or_insert_with(|| {
+                        tracing::warn!("accept: {e}; backing off up to {:?} between attempts", Policy::ACCEPT.cap);
+                        Backoff::from_os(Policy::ACCEPT)
+                    });
+                    tokio::time::sleep(backoff.next_wait()).await;
                 }
                 Err(e) => tracing::debug!("accept: {e}"),
             }

@@ -19,6 +19,7 @@ use super::supervise::{exit_meaning, Ends};
 use super::{LaunchError, Ran, RunOptions};
 use crate::core::id::PlayerId;
 use crate::net::coordinator::{record, Entry, ProcFault};
+use crate::net::retry::{Backoff, Policy};
 use crate::net::timeouts;
 use crate::scenario::Setup;
 
@@ -62,6 +63,7 @@ fn coordinator_args(o: &RunOptions, out: &Path, secret: &Path, quiet: bool) -> V
 /// Waits (bounded) for the child to write its address, or to exit.
 async fn address(file: &Path, c: &mut ChildCoordinator) -> Result<String, LaunchError> {
     let deadline = Instant::now() + timeouts::ADDR_FILE;
+    let mut backoff = Backoff::from_os(Policy::ADDR_FILE);
     loop {
         if let Ok(s) = std::fs::read_to_string(file) {
             if !s.trim().is_empty() {
@@ -74,7 +76,7 @@ async fn address(file: &Path, c: &mut ChildCoordinator) -> Result<String, Launch
         if Instant::now() > deadline {
             return Err(LaunchError::Usage(format!("the coordinator did not write {} within {:?}", file.display(), timeouts::ADDR_FILE)));
         }
-        tokio::time::sleep(timeouts::ADDR_FILE_POLL / 10).await;
+        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 
