@@ -10,6 +10,7 @@ use qnash::net::timeouts;
 use qnash::sweep::SweepConfig;
 
 mod cli;
+mod signals;
 use cli::*;
 
 fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Result<()> {
@@ -56,7 +57,7 @@ fn run() -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Run { common, net, reset_link, quiet, netns, checkpoint } => {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
-            runtime()?.block_on(app::run(opts)).context("qnash run")?;
+            runtime()?.block_on(app::run(opts, signals::shutdown())).context("qnash run")?;
         }
         Cmd::Player(p) => player(p)?,
         Cmd::Bench { which } => bench(which)?,

@@ -7,7 +7,7 @@ use thiserror::Error;
 
 use crate::core::design::{Design, DesignInputs};
 use crate::core::ne::NeError;
-use crate::net::launch::{self, CoordinatorOptions, LaunchError, Launched, Ran, ResumeOptions, RunOptions};
+use crate::net::launch::{self, CoordinatorOptions, LaunchError, Launched, Ran, ResumeOptions, RunOptions, Shutdown};
 use crate::record::RunRecord;
 use crate::report::figures::{self, SweepPoint};
 use crate::report::network::{self, NetFigures};
@@ -211,10 +211,10 @@ fn write_incomplete(e: LaunchError) -> AppError {
     AppError::Launch(e)
 }
 
-/// `qnash run`.
-pub async fn run(o: RunOptions) -> Result<(), AppError> {
+/// `qnash run`, stopped early (with what it measured) when `shutdown` says so.
+pub async fn run(o: RunOptions, shutdown: Shutdown) -> Result<(), AppError> {
     let print = o.progress;
-    match launch::run(o).await.map_err(write_incomplete)? {
+    match launch::run(o, shutdown).await.map_err(write_incomplete)? {
         Ran::Here(l) => {
             let summary = net_outputs(&l)?;
             if print {

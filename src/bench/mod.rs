@@ -77,7 +77,7 @@ pub async fn net(sizes: &[usize], ticks: u64, dir: &Path) -> Result<Vec<NetBench
             out: Some(dir.join(format!("run-{players}"))),
             ..NetOptions::new(Some(path), ClockMode::Lockstep, 1.0)
         });
-        let l = launch::run(opts).await?.into_here()?;
+        let l = launch::run(opts, launch::Shutdown::never()).await?.into_here()?;
         let x = network::figures(&l.setup, &l.net);
         let net_tps = x.ticks_per_wall_second;
         let rss: Vec<u64> = x.peak_rss_kb.iter().map(|p| p.1).collect();

@@ -38,7 +38,7 @@ async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, 
         out: Some(dir.join(format!("{}-{time_scale}", clock.as_str()))),
         ..NetOptions::new(None, clock, time_scale)
     });
-    let l = launch::run(opts).await?.into_here()?;
+    let l = launch::run(opts, launch::Shutdown::never()).await?.into_here()?;
     let x = network::figures(&l.setup, &l.net);
     let final_error = l.net.record.trajectory.total_errors().last().copied().unwrap_or(f64::INFINITY);
     let pace = x.pace.clone();

@@ -16,7 +16,7 @@ use super::flock::{io, Flock};
 use super::process::Proc;
 use super::side::{self, CoordinatorLink, Down, Up};
 use super::supervise::{exit_meaning, Ends};
-use super::{LaunchError, Ran, RunOptions};
+use super::{LaunchError, Ran, RunOptions, Shutdown};
 use crate::core::id::PlayerId;
 use crate::net::coordinator::{record, Entry, ProcFault};
 use crate::net::retry::{Backoff, Policy};
@@ -87,6 +87,7 @@ pub(super) async fn run(
     mut flock: Flock,
     bind: &str,
     mut ends: Ends,
+    shutdown: &mut Shutdown,
 ) -> Result<Ran, LaunchError> {
     let scenario = out.join("scenario.toml");
     std::fs::write(&scenario, &setup.scenario.text).map_err(io("write the run's scenario"))?;
@@ -105,7 +106,7 @@ pub(super) async fn run(
         .into_iter()
         .chain(coordinator_args(o, out, &flock.secret_file, !o.progress))
         .collect();
-    let status = supervise(&mut flock, &mut ends, coord, &resume, &log).await;
+    let status = supervise(&mut flock, &mut ends, coord, &resume, &log, shutdown).await;
     if let Some(signal) = status.as_ref().ok().and_then(std::os::unix::process::ExitStatusExt::signal) {
         // Nobody resumes it: its players would only wait out their grace.
         flock.kill_all();
@@ -150,9 +151,9 @@ async fn supervise(
     first: ChildCoordinator,
     resume: &[String],
     log: &Path,
+    shutdown: &mut Shutdown,
 ) -> Result<std::process::ExitStatus, LaunchError> {
     let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<PlayerId>();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
     let mut coord = Some(first);
     let mut restart: Option<Instant> = None;
     loop {
@@ -180,8 +181,7 @@ async fn supervise(
             r = ends.resumes.recv() => { if let Some((id, pid)) = r { flock.unpause(id, pid) } None }
             Some(()) = ends.floods_done.recv() => { if let Some(c) = coord.as_mut() { c.link.send(&Down::FloodDone).await } None }
             e = ends.exits.recv() => exit_meaning(flock, e),
-            _ = tokio::signal::ctrl_c() => Some(LaunchError::Interrupted("SIGINT")),
-            _ = term.recv() => Some(LaunchError::Interrupted("SIGTERM")),
+            stop = shutdown.recv() => Some(LaunchError::Interrupted(stop)),
         };
         if let Some(why) = why {
             tracing::error!("{why}: ending the run");

@@ -1,6 +1,7 @@
 //! `qnash run`: the coordinator in this process plus N `qnash player` children on 127.0.0.1,
-//! supervised: a child that dies ends the run with its exit status, and SIGINT/SIGTERM stop every
-//! child (each also has PR_SET_PDEATHSIG, so none outlives a killed launcher). `qnash coordinator`
+//! supervised: a child that dies ends the run with its exit status, and a [`Shutdown`] (the
+//! binary's SIGINT/SIGTERM) stops every child (each also has PR_SET_PDEATHSIG, so none outlives
+//! a killed launcher). `qnash coordinator`
 //! is the coordinator alone. Both return what was measured; writing and printing it is the
 //! report's job. `flock` owns the child processes.
 
@@ -8,10 +9,12 @@ mod alone;
 mod child;
 mod flock;
 mod process;
+mod shutdown;
 mod side;
 mod supervise;
 
 pub use alone::{coordinate, resume, CoordinatorOptions, ResumeOptions};
+pub use shutdown::{Interrupt, Shutdown};
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -43,7 +46,7 @@ pub enum LaunchError {
     #[error("player {id} (pid {pid}) exited unexpectedly: {status}")]
     PlayerDied { id: PlayerId, pid: u32, status: String },
     #[error("interrupted by {0}; every player process was stopped")]
-    Interrupted(&'static str),
+    Interrupted(Interrupt),
     #[error("{0}")]
     Usage(String),
     #[error(transparent)]
@@ -279,20 +282,21 @@ fn check_resets(o: &RunOptions, sc: &Scenario) -> Result<(), LaunchError> {
     Ok(())
 }
 
-pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
+/// `qnash run`: until the run ends, a child dies, or `shutdown` says stop.
+pub async fn run(o: RunOptions, shutdown: Shutdown) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
     damage_needs_checkpoints(&setup.scenario, o.checkpoint)?;
     check_resets(&o, &setup.scenario)?;
     fd_budget(&setup.scenario.graph)?;
     let secret_file = out.join(".secret");
-    let ran = launch(o, setup, out, secret_file.clone()).await;
+    let ran = launch(o, setup, out, secret_file.clone(), shutdown).await;
     // The secret is this run's alone: nothing after it needs the file, and it must not travel
     // with the results.
     let _ = std::fs::remove_file(&secret_file);
     ran
 }
 
-async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf) -> Result<Ran, LaunchError> {
+async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf, mut shutdown: Shutdown) -> Result<Ran, LaunchError> {
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("create {}", logs.display())))?;
     let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
@@ -327,7 +331,7 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
     let (abort_tx, abort_rx) = mpsc::unbounded_channel();
     let ends = supervise::Ends { proc_rx, exits, resumes, floods_done, abort: abort_tx, pending: Default::default() };
     if setup.scenario.faults.iter().any(|f| matches!(f, Fault::KillCoordinator { .. })) {
-        return child::run(&o, &setup, &out, flock, &bind, ends).await;
+        return child::run(&o, &setup, &out, flock, &bind, ends, &mut shutdown).await;
     }
     let coord = Coordinator::bind(&bind).await.map_err(io("bind coordinator"))?;
     flock.addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
@@ -341,10 +345,9 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
         checkpoints: o.checkpoint,
         ..o.net.coordinator(&setup, secret, &out, o.progress)
     };
-    match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends).await {
+    match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends, &mut shutdown).await {
         Ok(net) => Ok(Ran::Here(Box::new(o.net.launched(setup, out, net)))),
-        Err(supervise::Failed::Early(e)) => Err(e),
-        Err(supervise::Failed::Run { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
+        Err(supervise::Failed { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
     }
 }
 

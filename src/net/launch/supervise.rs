@@ -1,5 +1,5 @@
 //! The launcher's loop: runs the coordinator while carrying out process faults and watching the
-//! children. A child that dies unexpectedly, or a signal, asks the coordinator to end the run,
+//! children. A child that dies unexpectedly, or a stop from outside, asks the coordinator to end the run,
 //! which then hands back what it measured; at the end every child has exited or is killed.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -8,7 +8,7 @@ use std::sync::Arc;
 use tokio::sync::mpsc;
 
 use super::flock::{Exit, Flock};
-use super::LaunchError;
+use super::{LaunchError, Shutdown};
 use crate::core::id::PlayerId;
 use crate::net::coordinator::{Aborted, CoordError, NetRun, Partial, ProcFault};
 use crate::net::timeouts;
@@ -24,11 +24,10 @@ pub(super) struct Ends {
     pub(super) pending: Arc<AtomicUsize>,
 }
 
-pub(super) enum Failed {
-    /// Before the coordinator measured anything worth keeping.
-    Early(LaunchError),
-    /// The run ended early, with what it measured.
-    Run { reason: String, partial: Box<Partial> },
+/// A run that ended early, with what it measured.
+pub(super) struct Failed {
+    pub(super) reason: String,
+    pub(super) partial: Box<Partial>,
 }
 
 /// What a child's exit means: expected (a kill fault, a clean finish) or the reason to end the
@@ -41,10 +40,9 @@ pub(super) async fn supervise(
     coordinated: impl std::future::Future<Output = Result<NetRun, Box<Aborted>>>,
     flock: &mut Flock,
     mut ends: Ends,
+    shutdown: &mut Shutdown,
 ) -> Result<NetRun, Failed> {
     let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<PlayerId>();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .map_err(|e| Failed::Early(LaunchError::Io { what: "SIGTERM handler".into(), source: e }))?;
     tokio::pin!(coordinated);
     // Why the launcher asked the coordinator to stop, if it did.
     let mut asked: Option<LaunchError> = None;
@@ -62,8 +60,7 @@ pub(super) async fn supervise(
                 None
             }
             e = ends.exits.recv() => unexpected_exit(flock, e),
-            _ = tokio::signal::ctrl_c() => Some(LaunchError::Interrupted("SIGINT")),
-            _ = term.recv() => Some(LaunchError::Interrupted("SIGTERM")),
+            stop = shutdown.recv() => Some(LaunchError::Interrupted(stop)),
         };
         if let Some(why) = why {
             if asked.is_none() {
@@ -84,7 +81,7 @@ pub(super) async fn supervise(
                 }
                 (None, e) => e.to_string(),
             };
-            Err(Failed::Run { reason, partial: Box::new(partial) })
+            Err(Failed { reason, partial: Box::new(partial) })
         }
     };
     if result.is_err() {
