@@ -9,8 +9,9 @@ use qnash::core::design::DesignInputs;
 use qnash::core::id::PlayerId;
 use qnash::net::coordinator::LinkReset;
 use qnash::net::launch::NetOptions;
-use qnash::net::proto::{ClockMode, RunParams};
-use qnash::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS, TIME_SCALE};
+use qnash::net::proto::ClockMode;
+use qnash::net::settings::{parse_time_scale, RunSettings};
+use qnash::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS};
 
 #[derive(Parser)]
 #[command(name = "qnash", version, about = "Distributed Nash equilibrium seeking under quantized communication")]
@@ -46,31 +47,7 @@ pub struct Theory {
 
 impl NetFlags {
     pub fn options(self, common: Common) -> NetOptions {
-        let mut params = RunParams::defaults(self.clock, self.time_scale);
-        params.telemetry_every = self.telemetry_every;
-        params.audit_every = self.audit_every;
-        params.batch = self.batch;
-        params.history = self.history;
-        params.refresh_after = self.refresh_after;
-        params.tag_bytes = self.auth_tag;
-        params.tag_every = self.tag_every;
-        NetOptions {
-            scenario: common.scenario,
-            overrides: common.set,
-            out: self.out,
-            params,
-            window: self.window,
-            max_lag: self.max_lag,
-            wait_bound: self.wait_bound.map_or(qnash::net::timeouts::WAIT_BOUND, std::time::Duration::from_secs_f64),
-        }
-    }
-}
-
-/// `--auth-tag off` or a number of bytes (1 to 32).
-pub fn parse_tag(s: &str) -> Result<u8, String> {
-    match s {
-        "off" | "0" => Ok(0),
-        n => n.parse::<u8>().ok().filter(|b| (1..=32).contains(b)).ok_or_else(|| format!("{s}: expected off or 1..=32 bytes")),
+        NetOptions { scenario: common.scenario, overrides: common.set, out: self.out, settings: self.settings }
     }
 }
 
@@ -82,51 +59,15 @@ impl Theory {
     }
 }
 
+/// The flags of a networked run: its settings (defaults and checks in the library) and where
+/// its outputs go.
 #[derive(Args, Clone)]
 pub struct NetFlags {
-    /// lockstep: bit-exact and as fast as possible; realtime: ticks at k T / time-scale.
-    #[arg(long, value_enum, default_value = "lockstep")]
-    pub clock: ClockMode,
-    /// Real time runs this many times faster than simulated time.
-    #[arg(long, default_value_t = 1.0, value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
-    pub time_scale: f64,
+    #[command(flatten)]
+    pub settings: RunSettings,
     /// Output folder (default results/<name>/).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Send each player's full state every M ticks (errors go every tick).
-    #[arg(long, default_value_t = 1)]
-    pub telemetry_every: u64,
-    /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
-    #[arg(long, default_value_t = 256)]
-    pub history: u32,
-    /// Real time: refresh every decoder at full precision after this many consecutive saturated
-    /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
-    #[arg(long, default_value_t = 3)]
-    pub refresh_after: u32,
-    /// Report copy digests for the audit at stream positions that are multiples of this.
-    #[arg(long, default_value_t = 4)]
-    pub audit_every: u64,
-    /// Send telemetry after at most this many ticks.
-    #[arg(long, default_value_t = 64)]
-    pub batch: u64,
-    /// Lockstep: grant ticks up to this many past the slowest player.
-    #[arg(long, default_value_t = 1024)]
-    pub window: u64,
-    /// Real time: stretch the clock while any player is more than K ticks behind (default: the
-    /// paper's fixed clock, never stretched).
-    #[arg(long, value_name = "K")]
-    pub max_lag: Option<u64>,
-    /// Stream integrity: bytes of truncated HMAC in each tag, or off (a trusted cluster).
-    #[arg(long, default_value = "4", value_parser = parse_tag)]
-    pub auth_tag: u8,
-    /// Stream positions between two tags (the detection delay in ticks).
-    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
-    pub tag_every: u32,
-    /// Seconds the run waits on a player, beyond what its faults explain (a restart that does
-    /// not register, a lockstep tick nobody reaches, a state share): then it ends, incomplete.
-    /// Default 30; with --resume, the run's own from its record.
-    #[arg(long, value_parser = parse_wait)]
-    pub wait_bound: Option<f64>,
 }
 
 /// A finite number in [lo, hi], checked where it is parsed: durations, scales and fractions
@@ -138,13 +79,6 @@ pub fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone 
             .filter(|v| v.is_finite() && (lo..=hi).contains(v))
             .ok_or_else(|| format!("{s}: expected a number in [{lo}, {hi}]"))
     }
-}
-
-pub fn parse_wait(s: &str) -> Result<f64, String> {
-    s.parse::<f64>()
-        .ok()
-        .filter(|v| v.is_finite() && *v > 0.0 && *v <= 86400.0)
-        .ok_or_else(|| format!("{s}: expected seconds in (0, 86400]"))
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -394,7 +328,7 @@ pub struct ChaosArgs {
     pub clock: ChaosClock,
     /// Each real-time run draws its time-scale (how many times faster than simulated time) from
     /// this list; include rates the machine cannot hold, where `late` is the true verdict.
-    #[arg(long, value_delimiter = ',', default_values_t = [10.0, 100.0, 1000.0], value_parser = within(TIME_SCALE.0, TIME_SCALE.1))]
+    #[arg(long, value_delimiter = ',', default_values_t = [10.0, 100.0, 1000.0], value_parser = parse_time_scale)]
     pub time_scale: Vec<f64>,
     /// Seconds after which a run that has not ended fails and is killed.
     #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]

@@ -63,7 +63,7 @@ fn run() -> anyhow::Result<()> {
         Cmd::Bench { which } => bench(which)?,
         Cmd::Chaos(c) => chaos(c)?,
         Cmd::Coordinator { common, net, listen, addr_file, secret_file, resume, quiet, checkpoint_players, launcher_fd } => {
-            let wait_bound = net.wait_bound.map(std::time::Duration::from_secs_f64);
+            let wait_bound = net.settings.wait_bound;
             let resume =
                 resume.map(|dir| ResumeOptions { dir, secret_file: secret_file.clone(), progress: !quiet, launcher_fd, wait_bound });
             let opts = CoordinatorOptions {

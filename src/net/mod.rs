@@ -11,6 +11,7 @@
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`checkpoint`]: a player's on-disk checkpoint, and why a restarted player refuses one;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
+//! - [`settings`]: the run settings, in one shape the flags parse into and the launcher passes on;
 //! - [`retry`]: the one retry policy (backoff with seeded jitter); [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision;
 //! - [`fdlimit`]: the file descriptors a run needs, and the soft RLIMIT_NOFILE raised to them.
 
@@ -25,6 +26,7 @@ pub mod netns;
 pub mod node;
 pub mod proto;
 pub mod retry;
+pub mod settings;
 pub mod timeouts;
 pub mod timer;
 pub mod transport;

@@ -9,6 +9,7 @@ use super::flock::io;
 use super::side::{self, LauncherSide};
 use super::{incomplete, LaunchError, Launched, NetOptions};
 use crate::net::coordinator::{record, Aborted, Coordinator, CoordinatorConfig, Entry};
+use crate::net::settings::RunSettings;
 use crate::scenario::{Scenario, Setup};
 
 pub struct CoordinatorOptions {
@@ -93,15 +94,9 @@ pub async fn resume(o: ResumeOptions) -> Result<Launched, LaunchError> {
         Coordinator::bind(&header.addr).await.map_err(io(format!("bind {} (the address the players come back to)", header.addr)))?;
     tracing::info!(addr = %header.addr, entries = entries.len(), "resuming the coordinator from its record");
     let side = o.launcher_fd.map(side::coordinator_end).transpose()?;
-    let net = NetOptions {
-        scenario: None,
-        overrides: Vec::new(),
-        out: Some(o.dir.clone()),
-        params: header.params,
-        window: header.window,
-        max_lag: header.max_lag,
-        wait_bound: o.wait_bound.unwrap_or(Duration::from_millis(header.wait_bound_ms)),
-    };
+    let wait_bound = o.wait_bound.unwrap_or(Duration::from_millis(header.wait_bound_ms));
+    let settings = RunSettings::recorded(header.params, header.window, header.max_lag, wait_bound);
+    let net = NetOptions { scenario: None, overrides: Vec::new(), out: Some(o.dir.clone()), settings };
     let cfg = CoordinatorConfig {
         checkpoints: header.checkpoints,
         run_file: None,

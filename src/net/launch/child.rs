@@ -96,7 +96,7 @@ pub(super) async fn run(
     let log = flock.logs.join("coordinator.log");
     let mut first =
         vec![scenario.display().to_string(), "--listen".into(), bind.into(), "--addr-file".into(), addr_file.display().to_string()];
-    first.extend(o.net.flags());
+    first.extend(o.net.settings.to_args());
     first.extend(coordinator_args(o, out, &flock.secret_file, !o.progress));
     let mut coord = ChildCoordinator::start(&flock, &first, &log)?;
     flock.addr = address(&addr_file, &mut coord).await?;

@@ -25,7 +25,8 @@ use tokio::sync::mpsc;
 use self::flock::{io, Exit, Flock};
 use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
 use super::netns::Netns;
-use super::proto::{ClockMode, RunParams};
+use super::proto::ClockMode;
+use super::settings::RunSettings;
 use super::timeouts;
 use crate::core::id::PlayerId;
 use crate::core::ne::NeError;
@@ -80,67 +81,20 @@ fn incomplete(setup: &Setup, out: &Path, reason: String, partial: Partial) -> La
     LaunchError::Incomplete(Box::new(Incomplete { reason, setup: setup.clone(), out: out.to_path_buf(), partial }))
 }
 
-/// What `qnash run` and `qnash coordinator` share: the scenario, the clock and the run's knobs.
+/// What `qnash run` and `qnash coordinator` share: the scenario, where the outputs go, and the
+/// run's settings.
 #[derive(Debug, Clone)]
 pub struct NetOptions {
     pub scenario: Option<PathBuf>,
     pub overrides: Vec<String>,
     pub out: Option<PathBuf>,
-    /// The clock, telemetry, audit, replay, refresh and tag settings every player gets.
-    pub params: RunParams,
-    /// Lockstep: ticks a grant reaches past the slowest player.
-    pub window: u64,
-    /// Real time: stretch the clock while a player is more than this many ticks behind.
-    pub max_lag: Option<u64>,
-    /// How long the run waits on a player beyond what its faults explain.
-    pub wait_bound: std::time::Duration,
+    pub settings: RunSettings,
 }
 
 impl NetOptions {
-    /// The same options as `qnash coordinator` flags (for a coordinator in its own process).
-    fn flags(&self) -> Vec<String> {
-        let p = &self.params;
-        let mut f: Vec<String> = vec![
-            "--clock".into(),
-            p.clock.as_str().into(),
-            "--time-scale".into(),
-            format!("{:?}", p.time_scale),
-            "--telemetry-every".into(),
-            p.telemetry_every.to_string(),
-            "--history".into(),
-            p.history.to_string(),
-            "--refresh-after".into(),
-            p.refresh_after.to_string(),
-            "--audit-every".into(),
-            p.audit_every.to_string(),
-            "--batch".into(),
-            p.batch.to_string(),
-            "--window".into(),
-            self.window.to_string(),
-            "--auth-tag".into(),
-            if p.tag_bytes == 0 { "off".into() } else { p.tag_bytes.to_string() },
-            "--tag-every".into(),
-            p.tag_every.to_string(),
-            "--wait-bound".into(),
-            format!("{:?}", self.wait_bound.as_secs_f64()),
-        ];
-        if let Some(l) = self.max_lag {
-            f.extend(["--max-lag".into(), l.to_string()]);
-        }
-        f
-    }
-
     /// The defaults of `qnash run`, for a scenario and clock.
     pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
-        Self {
-            scenario,
-            overrides: Vec::new(),
-            out: None,
-            params: RunParams::defaults(clock, time_scale),
-            window: 1024,
-            max_lag: None,
-            wait_bound: timeouts::WAIT_BOUND,
-        }
+        Self { scenario, overrides: Vec::new(), out: None, settings: RunSettings::new(clock, time_scale) }
     }
 }
 
@@ -154,7 +108,7 @@ pub struct Launched {
 impl NetOptions {
     /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
     fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
-        crate::scenario::limits::time_scale("--time-scale", self.params.time_scale).map_err(LaunchError::Usage)?;
+        crate::scenario::limits::time_scale("--time-scale", self.settings.params.time_scale).map_err(LaunchError::Usage)?;
         // A file with auto keys is tuned first; players get the tuned text (issue 12).
         let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {
@@ -166,12 +120,15 @@ impl NetOptions {
         Ok((setup, out))
     }
 
+    /// The coordinator's configuration for these settings: the one place a `CoordinatorConfig`
+    /// is made from them (the callers fill in what only they know).
     fn coordinator(&self, setup: &Setup, secret: Vec<u8>, out: &Path, progress: bool) -> CoordinatorConfig {
+        let s = &self.settings;
         CoordinatorConfig {
             setup: setup.clone(),
-            params: self.params,
-            window: self.window,
-            max_lag: self.max_lag,
+            params: s.params,
+            window: s.window,
+            max_lag: s.max_lag,
             secret,
             resets: Vec::new(),
             progress,
@@ -180,7 +137,7 @@ impl NetOptions {
             proc_faults: None,
             pending_floods: Default::default(),
             checkpoints: false,
-            wait_bound: self.wait_bound,
+            wait_bound: s.wait_bound(),
             record: Some(out.join("record")),
         }
     }
@@ -250,10 +207,10 @@ fn fd_budget(g: &crate::core::graph::Graph) -> Result<(), LaunchError> {
 /// kill's wall down time plus the wait bound.
 fn coordinator_grace(sc: &Scenario, net: &NetOptions) -> std::time::Duration {
     let down = sc.faults.iter().filter_map(|f| match f {
-        Fault::KillCoordinator { down, .. } => Some(crate::net::coordinator::wall(*down, net.params.time_scale)),
+        Fault::KillCoordinator { down, .. } => Some(crate::net::coordinator::wall(*down, net.settings.params.time_scale)),
         _ => None,
     });
-    down.map(|d| d.saturating_add(net.wait_bound)).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
+    down.map(|d| d.saturating_add(net.settings.wait_bound())).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
 }
 
 /// A kill that damages a checkpoint means nothing when players keep none: refused up front.
@@ -361,7 +318,7 @@ mod tests {
         let sc = Scenario::load(None, &[kill]).unwrap();
         let net = NetOptions::new(None, ClockMode::Realtime, 0.5);
         // 20 s of simulated down time at half speed is 40 s of wall time, then the bound.
-        assert_eq!(coordinator_grace(&sc, &net), std::time::Duration::from_secs(40) + net.wait_bound);
+        assert_eq!(coordinator_grace(&sc, &net), std::time::Duration::from_secs(40) + net.settings.wait_bound());
         let plain = Scenario::load(None, &[]).unwrap();
         assert_eq!(coordinator_grace(&plain, &net), timeouts::COORDINATOR_GRACE);
     }

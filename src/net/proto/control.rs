@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::{ClockMode, Nonce, Refusal, Tag};
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::CheckpointOutcome;
+use crate::net::settings;
 use crate::net::wire::Control;
 use crate::player::{PlayerStats, StreamState};
 
@@ -110,43 +111,61 @@ pub struct Recovery {
     pub reinit: bool,
 }
 
-/// How a run's links and telemetry are set up; the same for every player.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// How a run's links and telemetry are set up; the same for every player. The flags of
+/// `qnash run` and `qnash coordinator` parse into it (inside [`crate::net::settings::RunSettings`]),
+/// with [`RunParams::DEFAULT`] as their defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, clap::Args)]
 pub struct RunParams {
+    /// lockstep: bit-exact and as fast as possible; realtime: ticks at k T / time-scale.
+    #[arg(long, value_enum, default_value_t = RunParams::DEFAULT.clock)]
     pub clock: ClockMode,
+    /// Real time runs this many times faster than simulated time.
+    #[arg(long, default_value_t = RunParams::DEFAULT.time_scale, value_parser = settings::parse_time_scale)]
     pub time_scale: f64,
-    /// Send x^i(kT) every this many ticks (errors go every tick).
+    /// Send each player's full state every M ticks (errors go every tick).
+    #[arg(long, default_value_t = RunParams::DEFAULT.telemetry_every)]
     pub telemetry_every: u64,
-    /// Report copy digests at stream positions that are multiples of this.
+    /// Report copy digests for the audit at stream positions that are multiples of this.
+    #[arg(long, default_value_t = RunParams::DEFAULT.audit_every)]
     pub audit_every: u64,
     /// Send telemetry after at most this many ticks.
+    #[arg(long, default_value_t = RunParams::DEFAULT.batch)]
     pub batch: u64,
-    /// Items each link keeps for replay after a reconnect.
+    /// Frames each link keeps for replay after a reconnect; older gaps are resynchronised.
+    #[arg(long, default_value_t = RunParams::DEFAULT.history)]
     pub history: u32,
-    /// Real time: consecutive saturated messages before a full-precision refresh (0: never).
+    /// Real time: refresh every decoder at full precision after this many consecutive saturated
+    /// messages from a player (0: never). The zoom-in scale cannot recover from faults without it.
+    #[arg(long, default_value_t = RunParams::DEFAULT.refresh_after)]
     pub refresh_after: u32,
-    /// Stream tags: bytes of truncated MAC, and positions between tags (0 bytes: off).
+    /// Stream integrity: bytes of truncated HMAC in each tag, or off (a trusted cluster).
+    #[arg(long = "auth-tag", value_name = "BYTES", default_value_t = RunParams::DEFAULT.tag_bytes, value_parser = settings::parse_tag)]
     pub tag_bytes: u8,
+    /// Stream positions between two tags (the detection delay in ticks).
+    #[arg(long, default_value_t = RunParams::DEFAULT.tag_every, value_parser = clap::value_parser!(u32).range(1..))]
     pub tag_every: u32,
 }
 
 impl RunParams {
-    /// `qnash run`'s defaults: telemetry every tick and a digest every 4 stream positions, in
-    /// batches of 64 ticks, 256 items of replay history, a real-time refresh after 3 saturated
-    /// messages, and a 4-byte tag every 64 positions (7 bytes every 64 x 24 bits: 3.6% of the
-    /// paper's payload).
+    /// `qnash run`'s defaults, the one place they are written: the lockstep clock at time-scale
+    /// 1, telemetry every tick and a digest every 4 stream positions, in batches of 64 ticks,
+    /// 256 items of replay history, a real-time refresh after 3 saturated messages, and a
+    /// 4-byte tag every 64 positions (7 bytes every 64 x 24 bits: 3.6% of the paper's payload).
+    pub const DEFAULT: RunParams = RunParams {
+        clock: ClockMode::Lockstep,
+        time_scale: 1.0,
+        telemetry_every: 1,
+        audit_every: 4,
+        batch: 64,
+        history: 256,
+        refresh_after: 3,
+        tag_bytes: 4,
+        tag_every: 64,
+    };
+
+    /// The defaults for a clock at a time-scale.
     pub fn defaults(clock: ClockMode, time_scale: f64) -> Self {
-        Self {
-            clock,
-            time_scale,
-            telemetry_every: 1,
-            audit_every: 4,
-            batch: 64,
-            history: 256,
-            refresh_after: 3,
-            tag_bytes: 4,
-            tag_every: 64,
-        }
+        Self { clock, time_scale, ..Self::DEFAULT }
     }
 }
 
