@@ -2,7 +2,8 @@
 //! Liang and Li, run as N player processes over TCP and measured.
 //!
 //! # Layout
-//! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches.
+//! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches,
+//!   and `bin/signals.rs` turns SIGINT/SIGTERM into the launcher's shutdown.
 //! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`], [`core::graph`],
 //!   [`core::id`] (player ids), [`core::sampling`] (time(k) and the bandwidth bound),
 //!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
@@ -15,8 +16,10 @@
 //!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
 //! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
-//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
-//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
+//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`], which
+//!   a [`net::launch::Shutdown`] stops: the binary owns the signals that drive it); the run's
+//!   settings in one shape ([`net::settings`]), the flags parse into it and the launcher passes it
+//!   on; [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
 //!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume;
 //!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
