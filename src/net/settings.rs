@@ -6,12 +6,15 @@
 
 use std::time::Duration;
 
+use serde::{Deserialize, Serialize};
+
 use super::proto::{ClockMode, RunParams};
 use super::timeouts;
 use crate::scenario::limits::TIME_SCALE;
 
 /// Everything a networked run is set up with besides its scenario and where its outputs go.
-#[derive(Debug, Clone, Copy, PartialEq, clap::Args)]
+/// Serialisable, so a record's header can hold it as one value.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, clap::Args)]
 pub struct RunSettings {
     /// The clock, telemetry, audit, replay, refresh and tag settings every player gets.
     #[command(flatten)]
