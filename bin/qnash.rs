@@ -10,6 +10,7 @@ use qnash::net::timeouts;
 use qnash::sweep::SweepConfig;
 
 mod cli;
+mod signals;
 use cli::*;
 
 fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Result<()> {
@@ -56,13 +57,13 @@ fn run() -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Run { common, net, reset_link, quiet, netns, checkpoint } => {
             let opts = RunOptions { net: net.options(common), resets: reset_link, progress: !quiet, netns, checkpoint };
-            runtime()?.block_on(app::run(opts)).context("qnash run")?;
+            runtime()?.block_on(app::run(opts, signals::shutdown())).context("qnash run")?;
         }
         Cmd::Player(p) => player(p)?,
         Cmd::Bench { which } => bench(which)?,
         Cmd::Chaos(c) => chaos(c)?,
         Cmd::Coordinator { common, net, listen, addr_file, secret_file, resume, quiet, checkpoint_players, launcher_fd } => {
-            let wait_bound = net.wait_bound.map(std::time::Duration::from_secs_f64);
+            let wait_bound = net.settings.wait_bound;
             let resume =
                 resume.map(|dir| ResumeOptions { dir, secret_file: secret_file.clone(), progress: !quiet, launcher_fd, wait_bound });
             let opts = CoordinatorOptions {

@@ -11,6 +11,7 @@
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;
 //! - [`checkpoint`]: a player's on-disk checkpoint, and why a restarted player refuses one;
 //! - [`garbage`]: the garbage fault's bad connections; [`netns`]: players in network namespaces;
+//! - [`settings`]: the run settings, in one shape the flags parse into and the launcher passes on;
 //! - [`retry`]: the one retry policy (backoff with seeded jitter); [`timeouts`]: every bound on a wait, by name; [`timer`]: absolute deadlines at the OS's precision;
 //! - [`fdlimit`]: the file descriptors a run needs, and the soft RLIMIT_NOFILE raised to them.
 
@@ -25,6 +26,7 @@ pub mod netns;
 pub mod node;
 pub mod proto;
 pub mod retry;
+pub mod settings;
 pub mod timeouts;
 pub mod timer;
 pub mod transport;
@@ -37,12 +39,12 @@ pub fn random_bytes<const N: usize>() -> [u8; N] {
     let mut out = [0u8; N];
     let mut filled = 0;
     while filled < N {
-        // SAFETY: writes at most N - filled bytes into the live buffer.
-        let rc = unsafe { libc::getrandom(out[filled..].as_mut_ptr() as *mut libc::c_void, N - filled, 0) };
-        if rc > 0 {
-            filled += rc as usize;
-        } else if std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted {
-            panic!("getrandom failed: {}", std::io::Error::last_os_error());
+        match rustix::rand::getrandom(&mut out[filled..], rustix::rand::GetRandomFlags::empty()) {
+            Ok(n) => filled += n,
+            Err(rustix::io::Errno::INTR) => {}
+            // Only on a kernel without getrandom(2) (before 3.17) or a seccomp filter that
+            // forbids it: nothing secret can be made then, and nothing should go on.
+            Err(e) => panic!("getrandom failed: {e}"),
         }
     }
     out

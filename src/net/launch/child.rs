@@ -1,23 +1,25 @@
 //! `qnash run` with the coordinator in its own child process (`qnash coordinator`), so that the
-//! schedule can kill it: the launcher starts it with one end of a socket pair as its fd 3,
-//! spawns the players once it has an address, carries out the process faults it asks for, and
+//! schedule can kill it: the launcher starts it with one end of a socket pair (its number in
+//! `--launcher-fd`), spawns the players once it has an address, carries out the process faults it asks for, and
 //! after its kill starts it again with `--resume` at the same address. The child writes and
 //! prints the run's outputs itself.
 
-use std::os::fd::{AsRawFd, OwnedFd};
+use std::os::fd::AsRawFd;
 use std::path::Path;
 use std::process::{ExitStatus, Stdio};
 
+use rustix::process::Signal;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use super::flock::{io, Flock};
 use super::process::Proc;
-use super::side::{self, CoordinatorLink, Down, Up, CHILD_FD};
+use super::side::{self, CoordinatorLink, Down, Up};
 use super::supervise::{exit_meaning, Ends};
-use super::{LaunchError, Ran, RunOptions};
+use super::{LaunchError, Ran, RunOptions, Shutdown};
 use crate::core::id::PlayerId;
 use crate::net::coordinator::{record, Entry, ProcFault};
+use crate::net::retry::{Backoff, Policy};
 use crate::net::timeouts;
 use crate::scenario::Setup;
 
@@ -34,20 +36,13 @@ impl ChildCoordinator {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(log).map_err(io("coordinator log"))?;
         let mut cmd = tokio::process::Command::new(&flock.exe);
         cmd.arg("coordinator").args(args).stdin(Stdio::null()).stderr(log).kill_on_drop(true);
-        let fd = theirs.as_raw_fd();
-        // SAFETY: runs in the forked child before exec; dup2, fcntl and prctl are
-        // async-signal-safe. The pair's end becomes fd 3 (dup2 clears close-on-exec).
-        unsafe {
-            cmd.pre_exec(move || {
-                if libc::dup2(fd, CHILD_FD) < 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
-                Ok(())
-            });
-        }
+        // The child finds its end at the same number: fork keeps descriptors where they are.
+        cmd.arg("--launcher-fd").arg(theirs.as_raw_fd().to_string());
+        super::process::die_with_launcher(&mut cmd, Some(theirs));
         let child = cmd.spawn().map_err(io("spawn the coordinator"))?;
-        drop::<OwnedFd>(theirs);
+        // The command holds the launcher's copy of the child's end: closed here, so the pair
+        // reads end-of-file once the child is gone.
+        drop(cmd);
         let proc = Proc::new(child.id().unwrap_or(0));
         Ok(Self { child, proc, link: CoordinatorLink::new(mine)? })
     }
@@ -56,7 +51,6 @@ impl ChildCoordinator {
 /// The flags of `qnash coordinator` for this run.
 fn coordinator_args(o: &RunOptions, out: &Path, secret: &Path, quiet: bool) -> Vec<String> {
     let mut a = vec!["--out".into(), out.display().to_string(), "--secret-file".into(), secret.display().to_string()];
-    a.extend(["--launcher-fd".into(), CHILD_FD.to_string()]);
     if quiet {
         a.push("--quiet".into());
     }
@@ -69,6 +63,7 @@ fn coordinator_args(o: &RunOptions, out: &Path, secret: &Path, quiet: bool) -> V
 /// Waits (bounded) for the child to write its address, or to exit.
 async fn address(file: &Path, c: &mut ChildCoordinator) -> Result<String, LaunchError> {
     let deadline = Instant::now() + timeouts::ADDR_FILE;
+    let mut backoff = Backoff::from_os(Policy::ADDR_FILE);
     loop {
         if let Ok(s) = std::fs::read_to_string(file) {
             if !s.trim().is_empty() {
@@ -81,7 +76,7 @@ async fn address(file: &Path, c: &mut ChildCoordinator) -> Result<String, Launch
         if Instant::now() > deadline {
             return Err(LaunchError::Usage(format!("the coordinator did not write {} within {:?}", file.display(), timeouts::ADDR_FILE)));
         }
-        tokio::time::sleep(timeouts::ADDR_FILE_POLL / 10).await;
+        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 
@@ -92,6 +87,7 @@ pub(super) async fn run(
     mut flock: Flock,
     bind: &str,
     mut ends: Ends,
+    shutdown: &mut Shutdown,
 ) -> Result<Ran, LaunchError> {
     let scenario = out.join("scenario.toml");
     std::fs::write(&scenario, &setup.scenario.text).map_err(io("write the run's scenario"))?;
@@ -100,7 +96,7 @@ pub(super) async fn run(
     let log = flock.logs.join("coordinator.log");
     let mut first =
         vec![scenario.display().to_string(), "--listen".into(), bind.into(), "--addr-file".into(), addr_file.display().to_string()];
-    first.extend(o.net.flags());
+    first.extend(o.net.settings.to_args());
     first.extend(coordinator_args(o, out, &flock.secret_file, !o.progress));
     let mut coord = ChildCoordinator::start(&flock, &first, &log)?;
     flock.addr = address(&addr_file, &mut coord).await?;
@@ -110,7 +106,7 @@ pub(super) async fn run(
         .into_iter()
         .chain(coordinator_args(o, out, &flock.secret_file, !o.progress))
         .collect();
-    let status = supervise(&mut flock, &mut ends, coord, &resume, &log).await;
+    let status = supervise(&mut flock, &mut ends, coord, &resume, &log, shutdown).await;
     if let Some(signal) = status.as_ref().ok().and_then(std::os::unix::process::ExitStatusExt::signal) {
         // Nobody resumes it: its players would only wait out their grace.
         flock.kill_all();
@@ -155,9 +151,9 @@ async fn supervise(
     first: ChildCoordinator,
     resume: &[String],
     log: &Path,
+    shutdown: &mut Shutdown,
 ) -> Result<std::process::ExitStatus, LaunchError> {
     let (respawn_tx, mut respawn_rx) = mpsc::unbounded_channel::<PlayerId>();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(io("SIGTERM handler"))?;
     let mut coord = Some(first);
     let mut restart: Option<Instant> = None;
     loop {
@@ -166,7 +162,7 @@ async fn supervise(
             line = up(&mut coord) => match line {
                 Some(Up::Fault(ProcFault::KillCoordinator { restart_after })) => {
                     let c = coord.take().expect("a coordinator sent it");
-                    c.proc.signal(libc::SIGKILL);
+                    c.proc.signal(Signal::KILL);
                     let st = wait(c).await;
                     tracing::warn!(?restart_after, %st, "fault: coordinator killed; it resumes from its record");
                     restart = Some(Instant::now() + restart_after);
@@ -185,8 +181,7 @@ async fn supervise(
             r = ends.resumes.recv() => { if let Some((id, pid)) = r { flock.unpause(id, pid) } None }
             Some(()) = ends.floods_done.recv() => { if let Some(c) = coord.as_mut() { c.link.send(&Down::FloodDone).await } None }
             e = ends.exits.recv() => exit_meaning(flock, e),
-            _ = tokio::signal::ctrl_c() => Some(LaunchError::Interrupted("SIGINT")),
-            _ = term.recv() => Some(LaunchError::Interrupted("SIGTERM")),
+            stop = shutdown.recv() => Some(LaunchError::Interrupted(stop)),
         };
         if let Some(why) = why {
             tracing::error!("{why}: ending the run");
@@ -223,7 +218,7 @@ async fn wait(mut c: ChildCoordinator) -> std::process::ExitStatus {
             st
         }
         _ => {
-            c.proc.signal(libc::SIGKILL);
+            c.proc.signal(Signal::KILL);
             c.child.wait().await.unwrap_or_else(|_| std::os::unix::process::ExitStatusExt::from_raw(9))
         }
     }

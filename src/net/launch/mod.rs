@@ -1,6 +1,7 @@
 //! `qnash run`: the coordinator in this process plus N `qnash player` children on 127.0.0.1,
-//! supervised: a child that dies ends the run with its exit status, and SIGINT/SIGTERM stop every
-//! child (each also has PR_SET_PDEATHSIG, so none outlives a killed launcher). `qnash coordinator`
+//! supervised: a child that dies ends the run with its exit status, and a [`Shutdown`] (the
+//! binary's SIGINT/SIGTERM) stops every child (each also has PR_SET_PDEATHSIG, so none outlives
+//! a killed launcher). `qnash coordinator`
 //! is the coordinator alone. Both return what was measured; writing and printing it is the
 //! report's job. `flock` owns the child processes.
 
@@ -8,10 +9,12 @@ mod alone;
 mod child;
 mod flock;
 mod process;
+mod shutdown;
 mod side;
 mod supervise;
 
 pub use alone::{coordinate, resume, CoordinatorOptions, ResumeOptions};
+pub use shutdown::{Interrupt, Shutdown};
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -22,7 +25,8 @@ use tokio::sync::mpsc;
 use self::flock::{io, Exit, Flock};
 use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
 use super::netns::Netns;
-use super::proto::{ClockMode, RunParams};
+use super::proto::ClockMode;
+use super::settings::RunSettings;
 use super::timeouts;
 use crate::core::id::PlayerId;
 use crate::core::ne::NeError;
@@ -43,7 +47,7 @@ pub enum LaunchError {
     #[error("player {id} (pid {pid}) exited unexpectedly: {status}")]
     PlayerDied { id: PlayerId, pid: u32, status: String },
     #[error("interrupted by {0}; every player process was stopped")]
-    Interrupted(&'static str),
+    Interrupted(Interrupt),
     #[error("{0}")]
     Usage(String),
     #[error(transparent)]
@@ -77,67 +81,20 @@ fn incomplete(setup: &Setup, out: &Path, reason: String, partial: Partial) -> La
     LaunchError::Incomplete(Box::new(Incomplete { reason, setup: setup.clone(), out: out.to_path_buf(), partial }))
 }
 
-/// What `qnash run` and `qnash coordinator` share: the scenario, the clock and the run's knobs.
+/// What `qnash run` and `qnash coordinator` share: the scenario, where the outputs go, and the
+/// run's settings.
 #[derive(Debug, Clone)]
 pub struct NetOptions {
     pub scenario: Option<PathBuf>,
     pub overrides: Vec<String>,
     pub out: Option<PathBuf>,
-    /// The clock, telemetry, audit, replay, refresh and tag settings every player gets.
-    pub params: RunParams,
-    /// Lockstep: ticks a grant reaches past the slowest player.
-    pub window: u64,
-    /// Real time: stretch the clock while a player is more than this many ticks behind.
-    pub max_lag: Option<u64>,
-    /// How long the run waits on a player beyond what its faults explain.
-    pub wait_bound: std::time::Duration,
+    pub settings: RunSettings,
 }
 
 impl NetOptions {
-    /// The same options as `qnash coordinator` flags (for a coordinator in its own process).
-    fn flags(&self) -> Vec<String> {
-        let p = &self.params;
-        let mut f: Vec<String> = vec![
-            "--clock".into(),
-            p.clock.as_str().into(),
-            "--time-scale".into(),
-            format!("{:?}", p.time_scale),
-            "--telemetry-every".into(),
-            p.telemetry_every.to_string(),
-            "--history".into(),
-            p.history.to_string(),
-            "--refresh-after".into(),
-            p.refresh_after.to_string(),
-            "--audit-every".into(),
-            p.audit_every.to_string(),
-            "--batch".into(),
-            p.batch.to_string(),
-            "--window".into(),
-            self.window.to_string(),
-            "--auth-tag".into(),
-            if p.tag_bytes == 0 { "off".into() } else { p.tag_bytes.to_string() },
-            "--tag-every".into(),
-            p.tag_every.to_string(),
-            "--wait-bound".into(),
-            format!("{:?}", self.wait_bound.as_secs_f64()),
-        ];
-        if let Some(l) = self.max_lag {
-            f.extend(["--max-lag".into(), l.to_string()]);
-        }
-        f
-    }
-
     /// The defaults of `qnash run`, for a scenario and clock.
     pub fn new(scenario: Option<PathBuf>, clock: ClockMode, time_scale: f64) -> Self {
-        Self {
-            scenario,
-            overrides: Vec::new(),
-            out: None,
-            params: RunParams::defaults(clock, time_scale),
-            window: 1024,
-            max_lag: None,
-            wait_bound: timeouts::WAIT_BOUND,
-        }
+        Self { scenario, overrides: Vec::new(), out: None, settings: RunSettings::new(clock, time_scale) }
     }
 }
 
@@ -151,7 +108,7 @@ pub struct Launched {
 impl NetOptions {
     /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
     fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
-        crate::scenario::limits::time_scale("--time-scale", self.params.time_scale).map_err(LaunchError::Usage)?;
+        crate::scenario::limits::time_scale("--time-scale", self.settings.params.time_scale).map_err(LaunchError::Usage)?;
         // A file with auto keys is tuned first; players get the tuned text (issue 12).
         let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {
@@ -163,12 +120,15 @@ impl NetOptions {
         Ok((setup, out))
     }
 
+    /// The coordinator's configuration for these settings: the one place a `CoordinatorConfig`
+    /// is made from them (the callers fill in what only they know).
     fn coordinator(&self, setup: &Setup, secret: Vec<u8>, out: &Path, progress: bool) -> CoordinatorConfig {
+        let s = &self.settings;
         CoordinatorConfig {
             setup: setup.clone(),
-            params: self.params,
-            window: self.window,
-            max_lag: self.max_lag,
+            params: s.params,
+            window: s.window,
+            max_lag: s.max_lag,
             secret,
             resets: Vec::new(),
             progress,
@@ -177,7 +137,7 @@ impl NetOptions {
             proc_faults: None,
             pending_floods: Default::default(),
             checkpoints: false,
-            wait_bound: self.wait_bound,
+            wait_bound: s.wait_bound(),
             record: Some(out.join("record")),
         }
     }
@@ -247,10 +207,10 @@ fn fd_budget(g: &crate::core::graph::Graph) -> Result<(), LaunchError> {
 /// kill's wall down time plus the wait bound.
 fn coordinator_grace(sc: &Scenario, net: &NetOptions) -> std::time::Duration {
     let down = sc.faults.iter().filter_map(|f| match f {
-        Fault::KillCoordinator { down, .. } => Some(crate::net::coordinator::wall(*down, net.params.time_scale)),
+        Fault::KillCoordinator { down, .. } => Some(crate::net::coordinator::wall(*down, net.settings.params.time_scale)),
         _ => None,
     });
-    down.map(|d| d.saturating_add(net.wait_bound)).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
+    down.map(|d| d.saturating_add(net.settings.wait_bound())).fold(timeouts::COORDINATOR_GRACE, std::time::Duration::max)
 }
 
 /// A kill that damages a checkpoint means nothing when players keep none: refused up front.
@@ -279,20 +239,21 @@ fn check_resets(o: &RunOptions, sc: &Scenario) -> Result<(), LaunchError> {
     Ok(())
 }
 
-pub async fn run(o: RunOptions) -> Result<Ran, LaunchError> {
+/// `qnash run`: until the run ends, a child dies, or `shutdown` says stop.
+pub async fn run(o: RunOptions, shutdown: Shutdown) -> Result<Ran, LaunchError> {
     let (setup, out) = o.net.prepare()?;
     damage_needs_checkpoints(&setup.scenario, o.checkpoint)?;
     check_resets(&o, &setup.scenario)?;
     fd_budget(&setup.scenario.graph)?;
     let secret_file = out.join(".secret");
-    let ran = launch(o, setup, out, secret_file.clone()).await;
+    let ran = launch(o, setup, out, secret_file.clone(), shutdown).await;
     // The secret is this run's alone: nothing after it needs the file, and it must not travel
     // with the results.
     let _ = std::fs::remove_file(&secret_file);
     ran
 }
 
-async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf) -> Result<Ran, LaunchError> {
+async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf, mut shutdown: Shutdown) -> Result<Ran, LaunchError> {
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).map_err(io(format!("create {}", logs.display())))?;
     let secret = super::write_secret(&secret_file).map_err(io("run secret"))?;
@@ -327,7 +288,7 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
     let (abort_tx, abort_rx) = mpsc::unbounded_channel();
     let ends = supervise::Ends { proc_rx, exits, resumes, floods_done, abort: abort_tx, pending: Default::default() };
     if setup.scenario.faults.iter().any(|f| matches!(f, Fault::KillCoordinator { .. })) {
-        return child::run(&o, &setup, &out, flock, &bind, ends).await;
+        return child::run(&o, &setup, &out, flock, &bind, ends, &mut shutdown).await;
     }
     let coord = Coordinator::bind(&bind).await.map_err(io("bind coordinator"))?;
     flock.addr = coord.local_addr().map_err(io("coordinator address"))?.to_string();
@@ -341,10 +302,9 @@ async fn launch(o: RunOptions, setup: Setup, out: PathBuf, secret_file: PathBuf)
         checkpoints: o.checkpoint,
         ..o.net.coordinator(&setup, secret, &out, o.progress)
     };
-    match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends).await {
+    match supervise::supervise(coord.run(cfg, Some(abort_rx)), &mut flock, ends, &mut shutdown).await {
         Ok(net) => Ok(Ran::Here(Box::new(o.net.launched(setup, out, net)))),
-        Err(supervise::Failed::Early(e)) => Err(e),
-        Err(supervise::Failed::Run { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
+        Err(supervise::Failed { reason, partial }) => Err(incomplete(&setup, &out, reason, *partial)),
     }
 }
 
@@ -358,7 +318,7 @@ mod tests {
         let sc = Scenario::load(None, &[kill]).unwrap();
         let net = NetOptions::new(None, ClockMode::Realtime, 0.5);
         // 20 s of simulated down time at half speed is 40 s of wall time, then the bound.
-        assert_eq!(coordinator_grace(&sc, &net), std::time::Duration::from_secs(40) + net.wait_bound);
+        assert_eq!(coordinator_grace(&sc, &net), std::time::Duration::from_secs(40) + net.settings.wait_bound());
         let plain = Scenario::load(None, &[]).unwrap();
         assert_eq!(coordinator_grace(&plain, &net), timeouts::COORDINATOR_GRACE);
     }
