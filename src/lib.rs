@@ -16,20 +16,14 @@
 //!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
 //! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
-<<<<<<< ours
-//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
-//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec. The
+//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`], which
+//!   a [`net::launch::Shutdown`] stops: the binary owns the signals that drive it); the run's
+//!   settings in one shape ([`net::settings`]), the flags parse into it and the launcher passes it
+//!   on; [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec. The
 //!   coordinator is a sans-IO core ([`net::coordinator::CoordinatorCore`]: inputs with their
 //!   run time in, outputs and its next deadline out, no sockets, clock or files) driven by a
 //!   shell that owns the port, the connections, the timer and the record; its append-only record
 //!   ([`net::coordinator::record`]) lets a new one resume by feeding it back into a fresh core;
-=======
-//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`], which
-//!   a [`net::launch::Shutdown`] stops: the binary owns the signals that drive it); the run's
-//!   settings in one shape ([`net::settings`]), the flags parse into it and the launcher passes it
-//!   on; [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
-//!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume;
->>>>>>> theirs
 //!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
 //!   and the verdict, derived from measured facts only ([`report::network`]), CSVs and plots.
