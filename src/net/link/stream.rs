@@ -181,7 +181,7 @@ impl<H: Host + 'static> Link<H> {
             };
             match item {
                 Item::Tag { k, tag } => {
-                    if mac.tag(k, self.spec.wire.tag_len()) != tag {
+                    if !mac.check(k, &tag, self.spec.wire.tag_len()) {
                         self.resync_needed = true;
                         self.host.borrow_mut().side(self.slot).stats.tampered += 1;
                         tracing::error!(peer = %self.spec.peer, k, "stream tag failed: the link was tampered with");

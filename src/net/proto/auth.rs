@@ -97,6 +97,19 @@ impl StreamMac {
         let full = std::mem::replace(&mut self.state, fresh).finalize().into_bytes();
         full[..len].to_vec()
     }
+
+    /// Whether `tag` is the tag at stream position k over everything since the last tag, of
+    /// `len` bytes, compared in constant time; the MAC starts over either way. With tags off
+    /// (`len` 0) only an empty tag passes, as [`StreamMac::tag`] would make it.
+    pub fn check(&mut self, k: u64, tag: &[u8], len: usize) -> bool {
+        self.state.update(&k.to_be_bytes());
+        let fresh = <Hmac<Sha256> as Mac>::new_from_slice(&self.key).expect("32-byte key");
+        let full = std::mem::replace(&mut self.state, fresh);
+        match len {
+            0 => tag.is_empty(),
+            _ => tag.len() == len && full.verify_truncated_left(tag).is_ok(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -135,5 +148,24 @@ mod tests {
         a.update(b"y");
         b.update(b"z");
         assert_ne!(a.tag(10, 4), b.tag(10, 4));
+    }
+
+    #[test]
+    fn a_stream_tag_is_checked_whole_and_the_mac_starts_over() {
+        let (mut a, mut b) = (StreamMac::new([1; 32]), StreamMac::new([1; 32]));
+        a.update(b"abc");
+        b.update(b"abc");
+        let t = a.tag(7, 4);
+        assert!(b.check(7, &t, 4));
+        a.update(b"d");
+        b.update(b"d");
+        let mut bad = a.tag(8, 4);
+        bad[3] ^= 1;
+        assert!(!b.check(8, &bad, 4), "a flipped bit");
+        a.update(b"e");
+        b.update(b"e");
+        let t = a.tag(9, 4);
+        assert!(!b.check(9, &t[..3], 4), "a short tag is not a prefix match");
+        assert!(!b.check(10, &[], 4), "an empty tag proves nothing");
     }
 }
