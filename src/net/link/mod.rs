@@ -9,14 +9,21 @@
 //! [`Host::deliver`] from the link's task. No channel sits between a frame and the socket.
 //! `outbox` is the replay decision, `handshake` the authentication, `stream` the connected phase.
 
+mod greet;
 mod handshake;
+mod machine;
+mod nonce;
 mod outbox;
+#[cfg(test)]
+mod pair;
 mod send;
+mod sender;
 mod stream;
 #[cfg(test)]
 mod tests;
 
 pub use handshake::{accept_loop, Accepted, Route};
+pub use machine::{LinkCore, LinkRefusals};
 pub use send::SendSide;
 
 use std::cell::RefCell;
@@ -49,8 +56,27 @@ pub struct OutItem {
     pub state: Arc<Resync>,
 }
 
+/// One socket, as the shell that owns it names it to the cores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct ConnId(pub u64);
+
+impl std::fmt::Display for ConnId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "conn {}", self.0)
+    }
+}
+
+/// Bytes to write, in order, on one connection.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Transmit {
+    pub conn: ConnId,
+    pub bytes: Vec<u8>,
+}
+
 #[derive(Debug)]
 pub enum LinkEvent {
+    /// An item of the peer's stream, in order (tags and the end are the link's own business).
+    Item(Item),
     /// The peer's stream ended: everything it will ever send has arrived.
     Ended,
     Up,
@@ -62,6 +88,18 @@ pub enum LinkEvent {
     Tampered {
         k: u64,
     },
+    /// [`LinkCore`] only: open a connection to `addr` and hand it to `connected` (or report
+    /// `dial_failed`).
+    Dial {
+        addr: String,
+    },
+    /// [`LinkCore`] only: close this connection; nothing more is read from or written to it.
+    Close {
+        conn: ConnId,
+    },
+    /// [`LinkCore`] only: the peer restarted at a new address; the node answers with
+    /// [`LinkCore::resume_peer_at`], where the peer's rebuilt stream goes on.
+    PeerRestarted,
 }
 
 /// Commands from the node that change a link's connection.
@@ -123,7 +161,7 @@ pub struct LinkStart {
 }
 
 impl LinkSpec {
-    fn dialer(&self) -> bool {
+    pub(super) fn dialer(&self) -> bool {
         self.me < self.peer
     }
 

@@ -79,13 +79,18 @@ impl Outbox {
                 }
             }
         }
+        if self.states.is_empty() {
+            // Nothing was ever produced, so there is nothing to resynchronise a distrustful
+            // peer to: it is where the stream is.
+            return Ok(Plan::Nothing);
+        }
         Ok(Plan::Resync(self.resyncs(resume)))
     }
 
     /// The kept states that bring the peer forward: from the one at the position it needs (or
     /// the oldest past it) to the newest; just the newest when it needs no particular one.
     fn resyncs(&self, resume: &Resume) -> Vec<Resync> {
-        let newest = self.states.back().expect("a position was produced, so its state is kept");
+        let Some(newest) = self.states.back() else { return Vec::new() };
         if resume.need == u64::MAX || resume.need >= newest.next_k {
             return vec![(**newest).clone()];
         }
@@ -181,6 +186,12 @@ mod tests {
         let o = outbox(4, 10);
         let resume = Resume { next_k: 10, need: u64::MAX, resync: true };
         assert_eq!(o.plan(&resume), Ok(Plan::Resync(vec![state(10)])));
+    }
+
+    #[test]
+    fn a_distrustful_peer_of_a_stream_with_no_positions_needs_nothing() {
+        let resume = Resume { next_k: 0, need: u64::MAX, resync: true };
+        assert_eq!(outbox(4, 0).plan(&resume), Ok(Plan::Nothing));
     }
 
     #[test]

@@ -205,6 +205,8 @@ impl Host for Shell {
             }
             LinkEvent::Down { reason } => tracing::warn!(%peer, %reason, "link down"),
             LinkEvent::Tampered { k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
+            // Only a LinkCore's; these links deliver and dial themselves.
+            LinkEvent::Item(_) | LinkEvent::Dial { .. } | LinkEvent::Close { .. } | LinkEvent::PeerRestarted => {}
         }
     }
 

@@ -1,0 +1,290 @@
+//! Two [`LinkCore`]s, a dialer and an acceptor, moving bytes in memory with a clock the test
+//! advances (quinn-proto's `Pair`): the handshake, a reconnect that replays what the peer
+//! missed, a resync once the replay window is gone, a tampered tag, a cut, and the redial backoff.
+
+use std::collections::{BTreeSet, VecDeque};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::time::Instant;
+
+use super::{ConnId, LinkCmd, LinkCore, LinkEvent, LinkSpec, LinkStart, OutItem, OutKind};
+use crate::core::id::PlayerId;
+use crate::core::quantizer::Epoch;
+use crate::net::proto::{LinkFault, Resync};
+use crate::net::wire::{Control, Item, Wire};
+use crate::player::LinkCodec;
+
+/// What one end was told.
+#[derive(Default)]
+struct Told {
+    items: Vec<Item>,
+    ups: usize,
+    downs: Vec<String>,
+    tampered: Vec<u64>,
+    ends: usize,
+    dials: usize,
+}
+
+struct Pair {
+    ends: [LinkCore; 2],
+    told: [Told; 2],
+    now: Instant,
+    open: BTreeSet<ConnId>,
+    next_conn: u64,
+    /// Bytes in flight: the connection, the receiving end (0 dialer, 1 acceptor), the bytes.
+    flight: VecDeque<(ConnId, usize, Vec<u8>)>,
+    /// Dials that fail before one connects.
+    refuse_dials: usize,
+    /// Flip this byte of the next transmit to the acceptor once the link is up.
+    tamper: Option<usize>,
+}
+
+fn id(n: u32) -> PlayerId {
+    PlayerId::from_number(n).expect("ids from 1")
+}
+
+fn spec(me: u32, peer: u32, history: usize, start: LinkStart) -> LinkSpec {
+    LinkSpec {
+        me: id(me),
+        peer: id(peer),
+        peer_addr: format!("player-{peer}"),
+        secret: Arc::from(&b"pair secret"[..]),
+        digest: "run".into(),
+        wire: Wire::new(LinkCodec::Float64 { n: 1 }, 4),
+        history,
+        tag_every: 2,
+        start,
+    }
+}
+
+fn data(k: u64) -> OutItem {
+    let state = Resync { next_k: k + 1, xhat: vec![k as f64], epoch: Epoch { k0: 0, scale: 1.0 } };
+    let bytes = crate::core::codec::encode_f64(&[k as f64]).into();
+    OutItem { k, kind: OutKind::Data { payload_bits: 64 }, bytes, state: Arc::new(state) }
+}
+
+impl Pair {
+    fn new(history: usize) -> Self {
+        let now = Instant::now();
+        let d = LinkCore::new(spec(1, 2, history, LinkStart::default()), [1; 32], now);
+        let a = LinkCore::new(spec(2, 1, history, LinkStart::default()), [2; 32], now);
+        Self {
+            ends: [d, a],
+            told: Default::default(),
+            now,
+            open: BTreeSet::new(),
+            next_conn: 0,
+            flight: VecDeque::new(),
+            refuse_dials: 0,
+            tamper: None,
+        }
+    }
+
+    fn events(&mut self, e: usize) -> bool {
+        let mut moved = false;
+        while let Some(ev) = self.ends[e].poll_event() {
+            moved = true;
+            let now = self.now;
+            match ev {
+                LinkEvent::Dial { .. } if self.refuse_dials > 0 => {
+                    self.refuse_dials -= 1;
+                    self.told[e].dials += 1;
+                    self.ends[e].dial_failed("refused", now);
+                }
+                LinkEvent::Dial { .. } => {
+                    self.told[e].dials += 1;
+                    self.next_conn += 1;
+                    let conn = ConnId(self.next_conn);
+                    self.open.insert(conn);
+                    self.ends[e].connected(conn, now);
+                    self.ends[1 - e].connected(conn, now);
+                }
+                LinkEvent::Close { conn } => {
+                    if self.open.remove(&conn) {
+                        self.flight.retain(|f| f.0 != conn);
+                        self.ends[1 - e].closed(conn, now);
+                    }
+                }
+                LinkEvent::Item(item) => self.told[e].items.push(item),
+                LinkEvent::Up => self.told[e].ups += 1,
+                LinkEvent::Down { reason } => self.told[e].downs.push(reason),
+                LinkEvent::Tampered { k } => self.told[e].tampered.push(k),
+                LinkEvent::Ended => self.told[e].ends += 1,
+                LinkEvent::PeerRestarted => self.ends[e].resume_peer_at(0),
+            }
+        }
+        while let Some(t) = self.ends[e].poll_transmit(self.now) {
+            moved = true;
+            let mut bytes = t.bytes;
+            if e == 0 && self.told[0].ups > 0 {
+                if let Some(i) = self.tamper.take() {
+                    bytes[i] ^= 1;
+                }
+            }
+            if self.open.contains(&t.conn) {
+                self.flight.push_back((t.conn, 1 - e, bytes));
+            }
+        }
+        moved
+    }
+
+    /// Moves everything until nothing moves at this instant.
+    fn settle(&mut self) {
+        loop {
+            let moved = self.events(0) | self.events(1);
+            match self.flight.pop_front() {
+                Some((conn, to, bytes)) => self.ends[to].received(conn, &bytes, self.now),
+                None if !moved => return,
+                None => {}
+            }
+        }
+    }
+
+    /// Settles, then lets time run to each timeout until `done` holds (or a bound passes).
+    fn run_until(&mut self, mut done: impl FnMut(&Self) -> bool) {
+        for _ in 0..1000 {
+            self.settle();
+            if done(self) {
+                return;
+            }
+            let next = self.ends.iter().filter_map(LinkCore::poll_timeout).min();
+            let Some(at) = next else { panic!("nothing left to happen") };
+            self.now = self.now.max(at);
+            let now = self.now;
+            self.ends.iter_mut().for_each(|l| l.timeout(now));
+        }
+        panic!("the pair did not get there");
+    }
+
+    fn up(&mut self) {
+        self.run_until(|p| p.ends[0].live_conn().is_some() && p.ends[1].live_conn().is_some());
+    }
+
+    /// Every connection breaks at once, with whatever was in flight lost.
+    fn sever(&mut self) {
+        self.flight.clear();
+        let now = self.now;
+        for conn in std::mem::take(&mut self.open) {
+            self.ends.iter_mut().for_each(|l| l.closed(conn, now));
+        }
+    }
+
+    fn send(&mut self, ks: std::ops::Range<u64>) {
+        let now = self.now;
+        ks.for_each(|k| self.ends[0].send(data(k), now));
+    }
+
+    fn data_ks(&self) -> Vec<u64> {
+        self.told[1].items.iter().filter_map(|i| if let Item::Data { k, .. } = i { Some(*k) } else { None }).collect()
+    }
+}
+
+#[test]
+fn the_handshake_brings_both_ends_up_and_items_cross_with_their_tags_verified() {
+    let mut p = Pair::new(8);
+    p.up();
+    assert_eq!((p.told[0].ups, p.told[1].ups), (1, 1));
+    assert!(p.ends[0].stats().handshake_bytes > 0 && p.ends[1].stats().handshake_bytes > 0);
+    p.send(0..5);
+    p.settle();
+    assert_eq!(p.data_ks(), vec![0, 1, 2, 3, 4]);
+    assert_eq!(p.ends[1].stats().tags_verified, 2, "tags at positions 2 and 4");
+    assert_eq!(p.ends[1].stats().frames_received, 5);
+    p.ends[0].end(p.now);
+    p.settle();
+    assert_eq!(p.told[1].ends, 1);
+}
+
+#[test]
+fn a_reconnect_replays_exactly_what_the_peer_missed() {
+    let mut p = Pair::new(8);
+    p.up();
+    p.send(0..4);
+    p.settle();
+    // Two frames go out and are lost with the connection.
+    p.send(4..6);
+    p.events(0);
+    p.sever();
+    p.up();
+    assert_eq!(p.told[0].downs.len(), 1, "the dialer saw it go");
+    assert_eq!(p.told[1].ups, 2);
+    assert_eq!(p.data_ks(), vec![0, 1, 2, 3, 4, 5], "each once, in order");
+    assert_eq!(p.ends[0].stats().frames_replayed, 2);
+    assert_eq!(p.ends[0].stats().controls_sent.resync, 0);
+}
+
+#[test]
+fn a_gap_older_than_the_history_is_resynchronised_to_the_newest_state() {
+    let mut p = Pair::new(2);
+    // Six frames before the link ever came up; only the last two are kept.
+    p.send(0..6);
+    p.up();
+    p.settle();
+    let got: Vec<_> = p.told[1]
+        .items
+        .iter()
+        .map(|i| if let Item::State { kind, state } = i { (*kind, state.next_k) } else { (Control::Tag, 0) })
+        .collect();
+    assert_eq!(got, vec![(Control::Resync, 6)]);
+    assert_eq!(p.ends[0].stats().controls_sent.resync, 1);
+    p.send(6..7);
+    p.settle();
+    assert_eq!(p.data_ks(), vec![6], "the stream goes on after the resync");
+}
+
+#[test]
+fn a_tampered_frame_fails_its_tag_and_the_copy_is_resynchronised() {
+    let mut p = Pair::new(8);
+    p.up();
+    // The last byte of frame 0 (a float's low bit: still a data frame) flips on the way.
+    p.tamper = Some(7);
+    p.send(0..2);
+    p.settle();
+    assert_eq!(p.told[1].tampered, vec![2]);
+    assert_eq!(p.ends[1].stats().tampered, 1);
+    p.up();
+    p.settle();
+    let resynced = p.told[1].items.iter().any(|i| matches!(i, Item::State { kind: Control::Resync, state } if state.next_k == 2));
+    assert!(resynced, "the distrusted copy was reset at full precision: {:?}", p.told[1].items);
+    p.send(2..3);
+    p.settle();
+    assert_eq!(p.data_ks().last(), Some(&2));
+}
+
+#[test]
+fn a_cut_closes_the_link_until_it_ends_and_then_it_comes_back() {
+    let mut p = Pair::new(8);
+    p.up();
+    let start = p.now;
+    let cut = LinkCmd::Fault(LinkFault::Cut { lasting: Duration::from_millis(300) });
+    p.ends[0].command(cut, p.now);
+    p.settle();
+    assert!(p.ends[0].live_conn().is_none() && p.ends[1].live_conn().is_none());
+    p.send(0..3);
+    p.up();
+    assert!(p.now >= start + Duration::from_millis(300), "no connection during the cut");
+    p.settle();
+    assert_eq!(p.data_ks(), vec![0, 1, 2]);
+}
+
+#[test]
+fn failed_dials_back_off_within_the_redial_policy() {
+    let mut p = Pair::new(8);
+    p.refuse_dials = 4;
+    let mut at = vec![];
+    for _ in 0..4 {
+        p.settle();
+        at.push(p.now);
+        let next = p.ends[0].poll_timeout().expect("a redial is scheduled");
+        p.now = next;
+        p.ends[0].timeout(next);
+    }
+    let waits: Vec<Duration> = at.windows(2).map(|w| w[1] - w[0]).collect();
+    let policy = crate::net::retry::Policy::REDIAL;
+    for (n, w) in waits.iter().enumerate() {
+        assert!(*w >= policy.window(n as u32) / 2 && *w <= policy.window(n as u32), "wait {n}: {w:?}");
+    }
+    p.up();
+    assert_eq!(p.told[0].dials, 5);
+}
