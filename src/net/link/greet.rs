@@ -62,7 +62,7 @@ impl Greeting {
 enum Next {
     Wait,
     Established {
-        macs: (StreamMac, StreamMac),
+        macs: Box<(StreamMac, StreamMac)>,
         peer: Resume,
     },
     /// The dialer's attempt failed (backoff follows).
@@ -115,7 +115,7 @@ impl LinkCore {
                 Next::Wait => {}
                 Next::Established { macs, peer } => {
                     let (conn, rest, written) = (g.conn, std::mem::take(&mut g.inbox), g.written);
-                    self.establish(conn, macs, peer, written, now);
+                    self.establish(conn, *macs, peer, written, now);
                     if !rest.is_empty() && self.live_conn() == Some(conn) {
                         self.stream_bytes(&rest, now);
                     }
@@ -158,7 +158,7 @@ impl LinkCore {
                 Next::Wait
             }
             (Step::Accept { session }, LinkMsg::Accept { resume, mac }) if session.check_accept(&resume, &mac) => {
-                Next::Established { macs: self.macs(&session), peer: resume }
+                Next::Established { macs: Box::new(self.macs(&session)), peer: resume }
             }
             (Step::Accept { .. }, LinkMsg::Accept { .. }) => Next::Failed(self.auth_failed()),
             (Step::Challenge { .. } | Step::Accept { .. }, LinkMsg::Refused { code }) => {
@@ -192,7 +192,7 @@ impl LinkCore {
                 let mine = self.resume();
                 let accept = LinkMsg::Accept { resume: mine, mac: session.accept_mac(&mine) };
                 self.write(g, &accept);
-                Next::Established { macs: self.macs(&session), peer: resume }
+                Next::Established { macs: Box::new(self.macs(&session)), peer: resume }
             }
             (Step::Hello | Step::Response { .. }, _) => Next::Refuse(Refusal::Malformed),
         }

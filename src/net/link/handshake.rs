@@ -87,7 +87,7 @@ pub async fn accept_loop(
 
 /// The acceptor's checks of a Hello before any MAC: protocol, run, addressee, neighbour, and
 /// that the lower id dials.
-pub(super) fn check_hello(
+pub fn check_hello(
     version: u32,
     digest: &str,
     from: PlayerId,

@@ -22,7 +22,7 @@ mod stream;
 #[cfg(test)]
 mod tests;
 
-pub use handshake::{accept_loop, Accepted, Route};
+pub use handshake::{accept_loop, check_hello, Accepted, Route};
 pub use machine::{LinkCore, LinkRefusals};
 pub use send::SendSide;
 

@@ -14,13 +14,10 @@ use tokio::sync::Notify;
 use tokio::time::Instant;
 
 use super::register::{self, Reply};
+use super::reports::Reports;
 use super::{NodeError, Shared};
-use crate::net::proto::{Batch, Continuing, Opener, Sealer, ToCoordinator, ToPlayer};
+use crate::net::proto::{Continuing, Opener, Sealer, ToCoordinator, ToPlayer};
 use crate::net::transport::{Reader, SharedWriter};
-
-/// Batches kept for a coordinator that may restart: about ten seconds of telemetry at the
-/// default batch size even at 100,000 ticks per second; older ones are given up, counted.
-const UNACKED_MAX: usize = 16_384;
 
 pub(super) struct CtlLink {
     out: Option<(Rc<SharedWriter>, Sealer)>,
@@ -30,11 +27,8 @@ pub(super) struct CtlLink {
     backlog: VecDeque<u8>,
     pub(super) busy: bool,
     pub(super) wake: Rc<Notify>,
-    /// Batches numbered in this process, and those not acknowledged yet.
-    seq: u64,
-    acked: u64,
-    unacked: VecDeque<Box<Batch>>,
-    pub(super) given_up: u64,
+    /// Batches numbered and kept until acknowledged.
+    reports: Reports,
     /// The run's Finish came: a lost connection now is the end, not something to wait out.
     pub(super) finishing: bool,
     /// Written on earlier connections (the telemetry bytes of the final report).
@@ -49,10 +43,7 @@ impl CtlLink {
             backlog: VecDeque::new(),
             busy: false,
             wake: Rc::new(Notify::new()),
-            seq: 0,
-            acked: 0,
-            unacked: VecDeque::new(),
-            given_up: 0,
+            reports: Reports::connected(),
             finishing: false,
             bytes_before: 0,
         }
@@ -64,17 +55,11 @@ impl CtlLink {
 
     /// Sends `msg` now, or queues its bytes behind what the socket has not taken. A batch is
     /// numbered and kept until acknowledged; without a connection it only waits.
-    pub(super) fn report(&mut self, mut msg: ToCoordinator) -> Result<(), String> {
-        if let ToCoordinator::Batch(b) = &mut msg {
-            self.seq += 1;
-            b.seq = self.seq;
-            if self.unacked.len() >= UNACKED_MAX {
-                self.unacked.pop_front();
-                self.given_up += 1;
-            }
-            self.unacked.push_back(b.clone());
+    pub(super) fn report(&mut self, msg: ToCoordinator) -> Result<(), String> {
+        match self.reports.report(msg) {
+            Some(msg) => self.write(&msg),
+            None => Ok(()),
         }
-        self.write(&msg)
     }
 
     /// Seals `msg` and writes what the socket takes now; the rest waits for the writer task,
@@ -97,10 +82,7 @@ impl CtlLink {
 
     /// The coordinator has batches up to `through` on disk.
     pub(super) fn ack(&mut self, through: u64) {
-        self.acked = self.acked.max(through);
-        while self.unacked.front().is_some_and(|b| b.seq <= self.acked) {
-            self.unacked.pop_front();
-        }
+        self.reports.ack(through);
     }
 
     /// The connection is gone: nothing more goes to it, and what it did not take is dropped
@@ -109,6 +91,7 @@ impl CtlLink {
         if let Some((w, _)) = self.out.take() {
             self.bytes_before += w.bytes_written();
         }
+        self.reports.lost();
         self.backlog.clear();
         self.busy = false;
     }
@@ -117,17 +100,16 @@ impl CtlLink {
     pub(super) fn reconnected(&mut self, writer: SharedWriter, sealer: Sealer, have: u64) -> Result<(), String> {
         self.out = Some((Rc::new(writer), sealer));
         self.gen += 1;
-        self.ack(have);
-        let again: Vec<Box<Batch>> = self.unacked.iter().cloned().collect();
+        let again = self.reports.reconnected(have);
         tracing::info!(have, again = again.len(), "control connection back: sending the unacknowledged batches again");
-        for b in again {
-            self.write(&ToCoordinator::Batch(b))?;
+        for msg in again {
+            self.write(&msg)?;
         }
         Ok(())
     }
 
     pub(super) fn acked(&self) -> u64 {
-        self.acked
+        self.reports.acked()
     }
 
     /// The bytes waiting, for the writer task (which marks itself busy meanwhile).

@@ -111,6 +111,12 @@ impl NodeCore {
         self.player.next_tick()
     }
 
+    /// When real-time telemetry is next due to go out even if nothing else happens (call
+    /// [`NodeCore::wake`] then).
+    pub fn poll_timeout(&self) -> Option<Instant> {
+        self.telemetry.next_flush(self.done())
+    }
+
     pub fn pop(&mut self) -> Option<Output> {
         self.out.pop_front()
     }

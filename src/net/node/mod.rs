@@ -12,11 +12,15 @@ mod harness;
 mod hostile;
 mod inbound;
 mod machine;
+mod port;
+mod process;
 mod register;
+mod reports;
 mod serve;
 mod telemetry;
 
 pub use self::machine::{lateness_bucket, NodeCore, Output};
+pub use self::process::{Input, Node, NodeOutput, NodeSetup};
 pub use register::{coordinator_address, resolve_id};
 
 use std::cell::RefCell;

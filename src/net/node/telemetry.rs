@@ -145,6 +145,13 @@ impl Telemetry {
         }
     }
 
+    /// Real time: when the last batch gets old, if there is news to send then (lockstep sends
+    /// only when batches fill or the coordinator must hear).
+    pub(super) fn next_flush(&self, done: u64) -> Option<Instant> {
+        let news = !self.rows.is_empty() || !self.digests.is_empty() || done > self.reported_done;
+        (self.params.clock == ClockMode::Realtime && news).then(|| self.last_flush + FLUSH_EVERY)
+    }
+
     pub(super) fn flush(&mut self, now: Instant, done: u64) -> Option<Batch> {
         if self.rows.is_empty() && self.digests.is_empty() && done <= self.reported_done {
             return None;
