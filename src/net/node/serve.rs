@@ -1,224 +1,259 @@
-//! The player's shell around its [`NodeCore`], on one thread: the link tasks and the control
-//! reader call into it (it is their [`Host`]); it carries out what the core asks at once: items
-//! onto the links' sockets, telemetry onto the control connection, all non-blocking. Only what
-//! must wait (a full socket) goes to a task.
+//! The player's shell around its sans-IO [`Node`], on one thread: it owns every socket (the
+//! port, each link connection, the control connection), the clock and the one timer, and its
+//! loop only waits for a socket event or the node's `poll_timeout()`, feeds the node, and
+//! carries out what it asked.
 
-use std::collections::HashSet;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::rc::Rc;
-use std::time::Duration;
 
-use tokio::sync::{mpsc, Notify};
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
-use super::control::{self, CtlLink};
-use super::machine::{NodeCore, Output};
-use super::register::RegArgs;
+use super::process::{Input, Node, NodeOutput};
+use super::register::{RegArgs, Registered, Reply};
+use super::sockets::{self, Event, Events, Sink, SinkId};
+use super::NodeError;
 use crate::core::id::PlayerId;
-use crate::net::checkpoint::{self, Checkpoint};
-use crate::net::link::{Host, LinkCmd, LinkEvent, SendSide};
-use crate::net::proto::{ClockMode, Continuing, ToCoordinator, ToPlayer};
-use crate::net::wire::Item;
-use crate::player::PlayerError;
+use crate::net::checkpoint;
+use crate::net::link::ConnId;
+use crate::net::proto::{Opener, Sealer, ToCoordinator};
+use crate::net::timeouts;
+use crate::net::transport::{Listener, Reader, TcpCounters, Writer};
+
+struct Conn {
+    sink: Sink,
+    reader: JoinHandle<()>,
+    /// The link it belongs to, once the node said.
+    peer: Option<PlayerId>,
+}
+
+struct Control {
+    sink: Sink,
+    sealer: Sealer,
+    reader: JoinHandle<()>,
+}
 
 pub(super) struct Shell {
-    pub(super) id: PlayerId,
-    pub(super) core: NodeCore,
-    pub(super) sides: Vec<SendSide>,
-    pub(super) links: Vec<mpsc::UnboundedSender<LinkCmd>>,
-    pub(super) ctl: CtlLink,
-    /// A write to the control connection failed inside a callback: the writer task, which can
-    /// reconnect, takes it from here.
-    pub(super) ctl_error: Option<String>,
-    /// How long to wait for a coordinator after the connection dropped, and how to register.
-    pub(super) grace: Duration,
-    pub(super) reg_args: Rc<RegArgs>,
+    id: PlayerId,
+    node: Node,
+    conns: BTreeMap<ConnId, Conn>,
+    next_conn: u64,
+    ctl: Option<Control>,
+    /// Bumped at every control connection, so a task of an old one cannot end the new one.
+    gen: u32,
+    /// Control bytes written on earlier connections, and TCP_INFO of closed link connections.
+    ctl_bytes_before: u64,
+    tcp_before: BTreeMap<PlayerId, TcpCounters>,
+    events: mpsc::UnboundedReceiver<Event>,
+    tx: Events,
+    acceptor: JoinHandle<()>,
+    reg_args: Rc<RegArgs>,
     checkpoint: Option<PathBuf>,
-    /// The run's scenario digest, which every checkpoint names.
     digest: String,
-    /// Links that came up at least once.
-    pub(super) up: HashSet<usize>,
-    /// A fatal error inside a callback, for the main task to return.
-    pub(super) fatal: Option<String>,
-    /// The final report is made: the links only serve the neighbours from here on.
-    pub(super) closed: bool,
-    /// Wakes the main task: links up, finished, fatal.
-    pub(super) news: Rc<Notify>,
+}
+
+impl Drop for Shell {
+    fn drop(&mut self) {
+        self.acceptor.abort();
+        self.conns.values().for_each(|c| c.reader.abort());
+        if let Some(c) = &self.ctl {
+            c.reader.abort();
+        }
+    }
 }
 
 impl Shell {
-    pub(super) fn new(core: NodeCore, sides: Vec<SendSide>, ctl: CtlLink, grace: Duration, reg_args: Rc<RegArgs>, digest: String) -> Self {
+    /// Around `node`, with the first registration's control connection and the player's port.
+    pub(super) fn new(
+        node: Node,
+        (reader, writer, sealer, opener): (Reader, Writer, Sealer, Opener),
+        listener: Listener,
+        reg_args: Rc<RegArgs>,
+        digest: String,
+    ) -> Self {
+        let (tx, events) = mpsc::unbounded_channel();
+        let acceptor = sockets::accept(listener, tx.clone());
+        let reader = sockets::read_control(0, reader, opener, tx.clone());
+        let ctl = Some(Control { sink: Sink::new(writer), sealer, reader });
         Self {
             id: reg_args.id,
-            core,
-            sides,
-            links: Vec::new(),
+            node,
+            conns: BTreeMap::new(),
+            next_conn: 0,
             ctl,
-            ctl_error: None,
-            grace,
+            gen: 0,
+            ctl_bytes_before: 0,
+            tcp_before: BTreeMap::new(),
+            events,
+            tx,
+            acceptor,
             checkpoint: reg_args.checkpoint.clone(),
-            digest,
             reg_args,
-            up: HashSet::new(),
-            fatal: None,
-            closed: false,
-            news: Rc::new(Notify::new()),
+            digest,
         }
     }
 
-    /// Where this player stands, to register again as a continuing player.
-    pub(super) fn continuing(&self) -> Continuing {
-        control::continuing(&self.core, &self.ctl)
-    }
-
-    fn fail(&mut self, e: PlayerError) {
-        tracing::error!("{e}");
-        self.fatal.get_or_insert(e.to_string());
-        self.news.notify_one();
-    }
-
-    pub(super) fn control(&mut self, msg: ToPlayer) {
-        match &msg {
-            ToPlayer::Abort { reason } => {
-                self.fatal.get_or_insert(format!("the coordinator aborted the run: {}", crate::net::printable(reason, 300)));
-                self.news.notify_one();
-                return;
+    /// Runs the player to its end.
+    pub(super) async fn run(mut self) -> Result<(), NodeError> {
+        loop {
+            if let Some(end) = self.carry_out() {
+                return self.finish(end).await;
             }
-            ToPlayer::Ack { through } => return self.ctl.ack(*through),
-            ToPlayer::Finish { .. } => self.ctl.finishing = true,
-            _ => {}
-        }
-        let now = Instant::now();
-        let r = self.core.control(msg, now);
-        self.after(r, now);
-    }
-
-    pub(super) fn wake(&mut self) {
-        let now = Instant::now();
-        let r = self.core.wake(now);
-        self.after(r, now);
-    }
-
-    /// Carries out what the core asked; `now` is when the event came. The core is told it is idle
-    /// at the time its work was done, which only real time reads (overruns).
-    fn after(&mut self, r: Result<(), PlayerError>, now: Instant) {
-        if let Err(e) = r {
-            self.fail(e);
-        }
-        self.flush();
-        self.core.idle(if self.realtime() { Instant::now() } else { now });
-        if self.core.finished() {
-            self.news.notify_one();
+            self.node.handle(Input::Idle, Instant::now());
+            if let Some(end) = self.carry_out() {
+                return self.finish(end).await;
+            }
+            let wake = self.node.poll_timeout();
+            let input = tokio::select! {
+                ev = self.events.recv() => ev.and_then(|ev| self.event(ev)),
+                _ = tokio::time::sleep_until(wake.unwrap_or_else(|| Instant::now() + timeouts::HANG_UP)), if wake.is_some() => Some(Input::Timeout),
+            };
+            if let Some(input) = input {
+                self.node.handle(input, Instant::now());
+            }
         }
     }
 
-    /// Carries out everything the core asked for, without waiting.
-    fn flush(&mut self) {
-        while let Some(o) = self.core.pop() {
+    /// The node ended: a good end waits (bounded) for the control bytes to go out.
+    async fn finish(&mut self, end: Result<(), NodeError>) -> Result<(), NodeError> {
+        end?;
+        let deadline = Instant::now() + timeouts::HANG_UP;
+        while self.ctl.as_ref().is_some_and(|c| c.sink.pending()) {
+            if Instant::now() > deadline {
+                return Err(NodeError::Setup { id: self.id, msg: "the final report did not go out".into() });
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+        }
+        tracing::info!(id = %self.id, "finished");
+        Ok(())
+    }
+
+    /// Carries out everything the node asked for, without waiting; its end if it ended.
+    fn carry_out(&mut self) -> Option<Result<(), NodeError>> {
+        while let Some(o) = self.node.poll() {
             match o {
-                Output::Send { to: None, item } => {
-                    for side in &mut self.sides {
-                        side.send(item.clone());
+                NodeOutput::Transmit(t) => self.write(t.conn, &t.bytes),
+                NodeOutput::Dial { peer, addr } => sockets::dial(peer, addr, self.tx.clone()),
+                NodeOutput::Close { conn } => self.close(conn),
+                NodeOutput::ToCoordinator(msg) => self.to_coordinator(msg),
+                NodeOutput::Register { continuing, within } => {
+                    sockets::register(self.reg_args.clone(), continuing, within, self.tx.clone())
+                }
+                NodeOutput::Checkpoint(c) => {
+                    if let Some(dir) = &self.checkpoint {
+                        checkpoint::store(dir, &c, &self.digest);
                     }
                 }
-                Output::Send { to: Some(peer), item } => {
-                    if let Some(i) = self.slot(peer) {
-                        self.sides[i].send(item);
-                    }
-                }
-                Output::Link { peer, cmd } => {
-                    if let Some(i) = self.slot(peer) {
-                        let _ = self.links[i].send(cmd);
-                    }
-                }
-                Output::EndLinks => self.sides.iter_mut().for_each(SendSide::end),
-                Output::Ticked => self.checkpoint(),
-                Output::Report(mut msg) => {
-                    if let ToCoordinator::Batch(b) = &mut msg {
-                        b.overhead_bytes = self.overhead();
-                    }
-                    self.report(msg);
-                }
+                NodeOutput::End(r) => return Some(r),
             }
         }
+        None
     }
 
-    fn slot(&self, peer: PlayerId) -> Option<usize> {
-        self.core.peers().iter().position(|&p| p == peer)
+    fn open(&mut self, r: Reader, w: Writer) -> ConnId {
+        self.next_conn += 1;
+        let conn = ConnId(self.next_conn);
+        let reader = sockets::read_conn(conn, r, self.tx.clone());
+        self.conns.insert(conn, Conn { sink: Sink::new(w), reader, peer: None });
+        conn
     }
 
-    /// A message to the coordinator; a failed write is handed to the writer task.
-    pub(super) fn report(&mut self, msg: ToCoordinator) {
-        if let Err(e) = self.ctl.report(msg) {
-            self.ctl_error.get_or_insert(e);
-            self.ctl.wake.notify_one();
+    fn write(&mut self, conn: ConnId, bytes: &[u8]) {
+        let Some(c) = self.conns.get_mut(&conn) else { return };
+        if c.peer.is_none() {
+            c.peer = self.node.conn_peer(conn);
+        }
+        if let Err(why) = c.sink.write(bytes, SinkId::Conn(conn), &self.tx) {
+            tracing::debug!(%conn, "{why}");
+            self.close(conn);
+            self.node.handle(Input::Closed { conn }, Instant::now());
         }
     }
 
-    /// Handshake, replay and control bytes per link so far.
-    fn overhead(&self) -> Vec<u64> {
-        self.sides.iter().map(|s| s.stats.handshake_bytes + s.stats.replay_bytes + s.stats.control_bytes.total()).collect()
-    }
-
-    fn checkpoint(&self) {
-        if let Some(dir) = &self.checkpoint {
-            let p = self.core.player();
-            let c = Checkpoint { id: self.id, x: p.state().to_vec(), time: p.time(), own: p.own_state() };
-            checkpoint::store(dir, &c, &self.digest);
+    /// Forgets a connection: what its writer holds still goes out, then the socket closes.
+    fn close(&mut self, conn: ConnId) {
+        let Some(c) = self.conns.remove(&conn) else { return };
+        c.reader.abort();
+        if let (Some(peer), Some(t)) = (c.peer, c.sink.w.tcp_counters()) {
+            let sum = self.tcp_before.entry(peer).or_default();
+            sum.bytes_sent += t.bytes_sent;
+            sum.segs_out += t.segs_out;
         }
     }
 
-    pub(super) fn realtime(&self) -> bool {
-        self.core.clock() == ClockMode::Realtime
+    /// TCP_INFO of every connection of `peer`'s link so far.
+    fn tcp(&self, peer: PlayerId) -> TcpCounters {
+        let live = self.conns.values().filter(|c| c.peer == Some(peer)).filter_map(|c| c.sink.w.tcp_counters());
+        live.fold(self.tcp_before.get(&peer).copied().unwrap_or_default(), |a, t| TcpCounters {
+            bytes_sent: a.bytes_sent + t.bytes_sent,
+            segs_out: a.segs_out + t.segs_out,
+        })
     }
-}
 
-impl Host for Shell {
-    fn side(&mut self, slot: usize) -> &mut SendSide {
-        &mut self.sides[slot]
+    fn to_coordinator(&mut self, mut msg: ToCoordinator) {
+        if let ToCoordinator::Final(r) = &mut msg {
+            // What only the OS knows.
+            r.peak_rss_kb = crate::net::peak_rss_kb();
+            r.telemetry_bytes = self.ctl_bytes_before + self.ctl.as_ref().map_or(0, |c| c.sink.w.bytes_written());
+            for l in &mut r.links {
+                let t = self.tcp(l.peer);
+                l.stats.tcp_bytes_sent = t.bytes_sent;
+                l.stats.tcp_segs_out = t.segs_out;
+            }
+        }
+        let Some(c) = &mut self.ctl else { return };
+        let bytes = c.sealer.seal(&msg);
+        if let Err(why) = c.sink.write(&bytes, SinkId::Control(self.gen), &self.tx) {
+            self.control_lost(self.gen, format!("control connection: {why}"));
+        }
     }
 
-    fn deliver(&mut self, slot: usize, item: Item) {
-        let (peer, now) = (self.core.peers()[slot], Instant::now());
-        // Only a neighbour catching up on our end reconnects now; what it sends again was
-        // applied before its own end, and nothing applied now would be in the final report.
-        if self.closed {
-            tracing::debug!(%peer, "item after the final report ignored");
+    /// The control connection of generation `gen` is gone (a stale one's news is ignored).
+    fn control_lost(&mut self, gen: u32, why: String) {
+        if gen != self.gen {
             return;
         }
-        let r = self.core.item(peer, item, now);
-        self.after(r, now);
+        let Some(c) = self.ctl.take() else { return };
+        c.reader.abort();
+        self.ctl_bytes_before += c.sink.w.bytes_written();
+        self.node.handle(Input::ControlLost { why }, Instant::now());
     }
 
-    fn event(&mut self, slot: usize, ev: LinkEvent) {
-        let peer = self.core.peers()[slot];
+    /// A socket event, as the node's input (None: nothing for the node).
+    fn event(&mut self, ev: Event) -> Option<Input> {
         match ev {
-            LinkEvent::Ended => {
-                let now = Instant::now();
-                let r = self.core.ended(peer, now);
-                self.after(r, now);
+            Event::Accepted(r, w) => Some(Input::Accepted { conn: self.open(r, w) }),
+            Event::Dialed { peer, result: Ok((r, w)) } => Some(Input::Dialed { peer, conn: self.open(r, w) }),
+            Event::Dialed { peer, result: Err(why) } => Some(Input::DialFailed { peer, why }),
+            Event::Read { conn, bytes } => self.conns.contains_key(&conn).then_some(Input::Received { conn, bytes }),
+            Event::Gone { conn } | Event::WriteFailed { id: SinkId::Conn(conn), .. } => {
+                let open = self.conns.contains_key(&conn);
+                self.close(conn);
+                open.then_some(Input::Closed { conn })
             }
-            LinkEvent::Up => {
-                tracing::info!(%peer, "link up");
-                self.up.insert(slot);
-                self.news.notify_one();
+            Event::WriteFailed { id: SinkId::Control(gen), why } | Event::ControlLost { gen, why } => {
+                self.control_lost(gen, why);
+                None
             }
-            LinkEvent::Down { reason } => tracing::warn!(%peer, %reason, "link down"),
-            LinkEvent::Tampered { k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
-            // Only a LinkCore's; these links deliver and dial themselves.
-            LinkEvent::Item(_) | LinkEvent::Dial { .. } | LinkEvent::Close { .. } | LinkEvent::PeerRestarted => {}
+            Event::Control { gen, msg } => (gen == self.gen && self.ctl.is_some()).then_some(Input::Control(msg)),
+            Event::Registered(r) => Some(self.registered(*r)),
         }
     }
 
-    fn need(&self) -> u64 {
-        match self.core.clock() {
-            ClockMode::Lockstep => self.core.next_tick(),
-            ClockMode::Realtime => u64::MAX,
+    fn registered(&mut self, r: Result<Registered, NodeError>) -> Input {
+        match r {
+            Ok(Registered { reply: Reply::Resumed { have }, reader, writer, sealer, opener, .. }) => {
+                self.gen += 1;
+                let reader = sockets::read_control(self.gen, reader, opener, self.tx.clone());
+                self.ctl = Some(Control { sink: Sink::new(writer), sealer, reader });
+                tracing::info!(have, "registered again with the coordinator");
+                Input::Registered { have }
+            }
+            Ok(_) => Input::RegisterFailed { why: "the coordinator welcomed this continuing player as a new one".into(), refused: true },
+            Err(e @ NodeError::Refused { .. }) => Input::RegisterFailed { why: e.to_string(), refused: true },
+            Err(e) => Input::RegisterFailed { why: e.to_string(), refused: false },
         }
-    }
-
-    fn peer_restarted(&mut self, slot: usize) -> u64 {
-        let peer = self.core.peers()[slot];
-        self.core.peer_restarted(peer)
     }
 }
