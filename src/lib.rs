@@ -14,9 +14,11 @@
 //!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), and [`scenario::Setup`],
 //!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
-//! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
-//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
-//!   [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec; the
+//! - [`net`]: the networked system: players as processes over TCP ([`net::node`]: the sans-IO
+//!   [`net::node::Node`], a player's `NodeCore`, its links' [`net::link::LinkCore`]s and its
+//!   control link composed, under a shell that owns every socket and the one timer), the
+//!   coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`]);
+//!   [`net::transport`] alone opens sockets, [`net::proto`] is the pure message codec; the
 //!   coordinator's append-only record ([`net::coordinator::record`]) lets a new one resume;
 //!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
 //! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures

@@ -2,10 +2,12 @@
 //! that keeps the sampling clock and collects telemetry.
 //!
 //! - [`proto`]: message types, framing and HMACs (pure bytes);
-//! - [`transport`]: the only owner of sockets;
+//! - [`transport`]: the only module that opens sockets;
 //! - [`wire`]: the data plane's stream format (data frames, escape-coded control frames), pure;
-//! - [`link`]: one graph edge's connection life: handshake, replay, resync, reconnects;
-//! - [`node`]: a player process around the sans-IO [`crate::player::Player`];
+//! - [`link`]: one graph edge's connection life as a sans-IO machine ([`link::LinkCore`]):
+//!   handshake, replay, resync, tags, faults, reconnects with backoff;
+//! - [`node`]: a player process: the sans-IO [`node::Node`] (the player's logic, its links, its
+//!   port and its control link) and the shell that owns its sockets;
 //! - [`coordinator`]: registration, the clock, faults, rejoins, telemetry, results;
 //! - [`launch`]: `qnash run`, which is the coordinator plus N supervised `qnash player` children;
 //! - [`audit`]: after the run, do all copies of every x_hat agree, and when did they again;

@@ -60,8 +60,3 @@ pub const POLL_FLOODS: Duration = Duration::from_millis(20);
 /// A garbage connection: waiting for a reply, and the whole attempt.
 pub const GARBAGE_REPLY: Duration = Duration::from_secs(2);
 pub const GARBAGE_ATTEMPT: Duration = Duration::from_secs(5);
-
-/// The dialer's backoff before attempt `n` (n >= 1): 10 ms doubling to at most 500 ms.
-pub fn redial_backoff(attempt: u32) -> Duration {
-    Duration::from_millis((10u64 << attempt.min(6)).min(500))
-}

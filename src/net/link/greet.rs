@@ -6,9 +6,9 @@
 
 use tokio::time::Instant;
 
-use super::handshake::check_hello;
 use super::machine::LinkCore;
 use super::{ConnId, LinkEvent, Transmit};
+use crate::core::id::PlayerId;
 use crate::net::proto::auth::StreamMac;
 use crate::net::proto::{self, caps, LinkMsg, LinkSession, Nonce, Refusal, Resume, PROTOCOL_VERSION};
 use crate::net::timeouts;
@@ -22,6 +22,32 @@ pub(super) enum Step {
     Hello,
     /// Acceptor: Challenge sent, the dialer's proof awaited.
     Response { session: Box<LinkSession>, resume: Resume },
+}
+
+/// The acceptor's checks of a Hello before any MAC: protocol, run, addressee, neighbour, and
+/// that the lower id dials.
+pub fn check_hello(
+    version: u32,
+    digest: &str,
+    from: PlayerId,
+    to: PlayerId,
+    me: PlayerId,
+    ours: &str,
+    neighbour: impl Fn(PlayerId) -> bool,
+) -> Result<(), Refusal> {
+    if version != PROTOCOL_VERSION {
+        Err(Refusal::Version)
+    } else if digest != ours {
+        Err(Refusal::Digest)
+    } else if to != me {
+        Err(Refusal::Addressee)
+    } else if !neighbour(from) {
+        Err(Refusal::NotNeighbour)
+    } else if from > me {
+        Err(Refusal::Direction)
+    } else {
+        Ok(())
+    }
 }
 
 /// One connection in its handshake.
@@ -208,5 +234,23 @@ impl LinkCore {
             self.refusals.bad_handshakes += 1;
             tracing::warn!(peer = %self.spec.peer, reason = %Refusal::Timeout, "refused data connection");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hello_is_checked_before_any_mac() {
+        let id = |n| PlayerId::from_number(n).unwrap();
+        let ring5 = |p: PlayerId| p == id(2) || p == id(4);
+        let ok = |v, d: &str, from, to| check_hello(v, d, id(from), id(to), id(3), "run", ring5);
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 2, 3), Ok(()));
+        assert_eq!(ok(PROTOCOL_VERSION + 1, "run", 2, 3), Err(Refusal::Version));
+        assert_eq!(ok(PROTOCOL_VERSION, "other", 2, 3), Err(Refusal::Digest));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 2, 4), Err(Refusal::Addressee));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 1, 3), Err(Refusal::NotNeighbour));
+        assert_eq!(ok(PROTOCOL_VERSION, "run", 4, 3), Err(Refusal::Direction));
     }
 }

@@ -198,6 +198,9 @@ impl LinkCore {
             let g = self.greetings.remove(i);
             if g.dialer() {
                 self.dial_attempt_failed("the connection closed during the handshake", now);
+            } else {
+                // The dialer left before it proved the secret: a failed handshake.
+                self.refusals.bad_handshakes += 1;
             }
         }
         self.drive(now);

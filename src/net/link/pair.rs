@@ -1,6 +1,7 @@
 //! Two [`LinkCore`]s, a dialer and an acceptor, moving bytes in memory with a clock the test
 //! advances (quinn-proto's `Pair`): the handshake, a reconnect that replays what the peer
-//! missed, a resync once the replay window is gone, a tampered tag, a cut, and the redial backoff.
+//! missed, a resync once the replay window is gone, a tampered tag, a cut, the redial backoff,
+//! and a stream's end owed to every connection after it.
 
 use std::collections::{BTreeSet, VecDeque};
 use std::sync::Arc;
@@ -66,9 +67,14 @@ fn data(k: u64) -> OutItem {
 
 impl Pair {
     fn new(history: usize) -> Self {
+        Self::with(history, LinkStart::default())
+    }
+
+    /// The acceptor starts its streams where `acceptor` says.
+    fn with(history: usize, acceptor: LinkStart) -> Self {
         let now = Instant::now();
         let d = LinkCore::new(spec(1, 2, history, LinkStart::default()), [1; 32], now);
-        let a = LinkCore::new(spec(2, 1, history, LinkStart::default()), [2; 32], now);
+        let a = LinkCore::new(spec(2, 1, history, acceptor), [2; 32], now);
         Self {
             ends: [d, a],
             told: Default::default(),
@@ -287,4 +293,50 @@ fn failed_dials_back_off_within_the_redial_policy() {
     }
     p.up();
     assert_eq!(p.told[0].dials, 5);
+}
+
+/// Six frames (the history keeps the last three) and the stream's end, all sent while the link
+/// was down; then the link comes up with the acceptor at `recv_next`. What the acceptor gets:
+/// the items, the tags it verified, and the ends.
+fn read_by_a_peer_resuming_at(recv_next: u64) -> (Vec<(&'static str, u64)>, u64, usize) {
+    let mut p = Pair::with(3, LinkStart { recv_next, ..LinkStart::default() });
+    p.send(0..6);
+    p.ends[0].end(p.now);
+    p.up();
+    p.settle();
+    let items = p.told[1]
+        .items
+        .iter()
+        .map(|i| match i {
+            Item::Data { k, .. } => ("data", *k),
+            Item::State { kind, state } => (kind.name(), state.next_k),
+            other => panic!("a link delivers data and states only: {other:?}"),
+        })
+        .collect();
+    (items, p.ends[1].stats().tags_verified, p.told[1].ends)
+}
+
+#[test]
+fn a_stream_that_ended_while_the_link_was_down_ends_on_the_next_connection() {
+    // Older than the history: resynchronised, tagged, then ended.
+    assert_eq!(read_by_a_peer_resuming_at(2), (vec![("resync", 6)], 1, 1));
+    // Inside it: replayed (data frames 4 and 5), tagged, then ended.
+    assert_eq!(read_by_a_peer_resuming_at(4), (vec![("data", 4), ("data", 5)], 1, 1));
+    // It has every frame; the end may have gone out on a connection that died before it arrived.
+    assert_eq!(read_by_a_peer_resuming_at(6), (vec![], 0, 1));
+}
+
+#[test]
+fn links_whose_streams_both_ended_still_come_up_and_end_again() {
+    let mut p = Pair::new(8);
+    p.up();
+    let now = p.now;
+    p.ends.iter_mut().for_each(|l| l.end(now));
+    p.settle();
+    assert_eq!((p.told[0].ends, p.told[1].ends), (1, 1));
+    // Both ends arrived; at the run's end a cut like this one can cost the peer the end still
+    // in flight, and only a new connection brings it.
+    p.ends[0].command(LinkCmd::Reset, now);
+    p.run_until(|p| p.told[0].ends == 2 && p.told[1].ends == 2);
+    assert!(p.told[0].downs.is_empty() && p.told[1].downs.is_empty(), "a hang-up after both ends is no news");
 }

@@ -76,11 +76,14 @@ impl Port {
         Some(Some(routed))
     }
 
-    /// True when `conn` was waiting here (it is forgotten).
-    pub(super) fn closed(&mut self, conn: ConnId) -> bool {
+    /// The peer left before its Hello was whole: a failed handshake, counted.
+    pub(super) fn closed(&mut self, conn: ConnId) {
         let before = self.waiting.len();
         self.waiting.retain(|w| w.conn != conn);
-        before != self.waiting.len()
+        if before != self.waiting.len() {
+            self.bad_handshakes += 1;
+            tracing::warn!(%conn, reason = %Refusal::Malformed, "data connection closed before its handshake");
+        }
     }
 
     /// The connections past their deadline, forgotten and counted.

@@ -237,7 +237,7 @@ impl Node {
             Input::Received { conn, bytes } => self.received(conn, &bytes, now),
             Input::Closed { conn } => match self.links.iter().position(|l| l.owns(conn)) {
                 Some(i) => self.links[i].closed(conn, now),
-                None => drop(self.port.closed(conn)),
+                None => self.port.closed(conn),
             },
             Input::Timeout => self.timeout(now),
             Input::Idle => self.core.idle(now),

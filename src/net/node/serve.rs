@@ -46,7 +46,7 @@ pub(super) struct Shell {
     /// Control bytes written on earlier connections, and TCP_INFO of closed link connections.
     ctl_bytes_before: u64,
     tcp_before: BTreeMap<PlayerId, TcpCounters>,
-    events: mpsc::UnboundedReceiver<Event>,
+    events: mpsc::Receiver<Event>,
     tx: Events,
     acceptor: JoinHandle<()>,
     reg_args: Rc<RegArgs>,
@@ -73,7 +73,7 @@ impl Shell {
         reg_args: Rc<RegArgs>,
         digest: String,
     ) -> Self {
-        let (tx, events) = mpsc::unbounded_channel();
+        let (tx, events) = mpsc::channel(sockets::EVENTS_QUEUED);
         let acceptor = sockets::accept(listener, tx.clone());
         let reader = sockets::read_control(0, reader, opener, tx.clone());
         let ctl = Some(Control { sink: Sink::new(writer), sealer, reader });
@@ -137,7 +137,7 @@ impl Shell {
                 NodeOutput::Transmit(t) => self.write(t.conn, &t.bytes),
                 NodeOutput::Dial { peer, addr } => sockets::dial(peer, addr, self.tx.clone()),
                 NodeOutput::Close { conn } => self.close(conn),
-                NodeOutput::ToCoordinator(msg) => self.to_coordinator(msg),
+                NodeOutput::ToCoordinator(msg) => self.tell_coordinator(msg),
                 NodeOutput::Register { continuing, within } => {
                     sockets::register(self.reg_args.clone(), continuing, within, self.tx.clone())
                 }
@@ -192,7 +192,7 @@ impl Shell {
         })
     }
 
-    fn to_coordinator(&mut self, mut msg: ToCoordinator) {
+    fn tell_coordinator(&mut self, mut msg: ToCoordinator) {
         if let ToCoordinator::Final(r) = &mut msg {
             // What only the OS knows.
             r.peak_rss_kb = crate::net::peak_rss_kb();

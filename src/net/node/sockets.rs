@@ -54,7 +54,11 @@ pub(super) enum Event {
     Registered(Box<Result<Registered, NodeError>>),
 }
 
-pub(super) type Events = mpsc::UnboundedSender<Event>;
+/// Events waiting for the shell's loop, at most. The readers wait when it lags, so what a peer
+/// floods the port with stays in the kernel's buffers, not ours.
+pub(super) const EVENTS_QUEUED: usize = 256;
+
+pub(super) type Events = mpsc::Sender<Event>;
 
 /// A socket's write half: bytes go straight out while nothing waits; what the socket did not
 /// take goes, in order, to a task that waits for room.
@@ -97,7 +101,7 @@ impl Sink {
 async fn write_queued(w: Rc<SharedWriter>, queued: Rc<Cell<usize>>, mut rx: mpsc::UnboundedReceiver<Vec<u8>>, id: SinkId, events: Events) {
     while let Some(b) = rx.recv().await {
         if let Err(e) = w.write_all(&b).await {
-            let _ = events.send(Event::WriteFailed { id, why: format!("write: {e}") });
+            let _ = events.send(Event::WriteFailed { id, why: format!("write: {e}") }).await;
             return;
         }
         queued.set(queued.get().saturating_sub(b.len()));
@@ -110,10 +114,10 @@ pub(super) fn read_conn(conn: ConnId, mut r: Reader, events: Events) -> JoinHand
         loop {
             let mut bytes = Vec::new();
             if r.read_some(&mut bytes, READ_CHUNK).await.is_err() {
-                let _ = events.send(Event::Gone { conn });
+                let _ = events.send(Event::Gone { conn }).await;
                 return;
             }
-            if events.send(Event::Read { conn, bytes }).is_err() {
+            if events.send(Event::Read { conn, bytes }).await.is_err() {
                 return;
             }
         }
@@ -126,12 +130,12 @@ pub(super) fn read_control(gen: u32, mut r: Reader, mut o: Opener, events: Event
         loop {
             match r.recv_sealed::<ToPlayer>(&mut o).await {
                 Ok(msg) => {
-                    if events.send(Event::Control { gen, msg }).is_err() {
+                    if events.send(Event::Control { gen, msg }).await.is_err() {
                         return;
                     }
                 }
                 Err(e) => {
-                    let _ = events.send(Event::ControlLost { gen, why: format!("control connection: {e}") });
+                    let _ = events.send(Event::ControlLost { gen, why: format!("control connection: {e}") }).await;
                     return;
                 }
             }
@@ -148,7 +152,7 @@ pub(super) fn accept(listener: Listener, events: Events) -> JoinHandle<()> {
             match listener.next(&gate).await {
                 Incoming::Admitted { reader, writer, pass, .. } => {
                     drop(pass);
-                    if events.send(Event::Accepted(reader, writer)).is_err() {
+                    if events.send(Event::Accepted(reader, writer)).await.is_err() {
                         return;
                     }
                 }
@@ -166,7 +170,7 @@ pub(super) fn dial(peer: PlayerId, addr: String, events: Events) {
             Ok(Err(e)) => Err(e.to_string()),
             Err(_) => Err(format!("no connection within {:?}", timeouts::HANDSHAKE)),
         };
-        let _ = events.send(Event::Dialed { peer, result });
+        let _ = events.send(Event::Dialed { peer, result }).await;
     });
 }
 
@@ -174,6 +178,6 @@ pub(super) fn dial(peer: PlayerId, addr: String, events: Events) {
 pub(super) fn register(args: Rc<RegArgs>, continuing: Continuing, within: std::time::Duration, events: Events) {
     tokio::task::spawn_local(async move {
         let r = register::register(&args, Some(continuing), within).await;
-        let _ = events.send(Event::Registered(Box::new(r)));
+        let _ = events.send(Event::Registered(Box::new(r))).await;
     });
 }
