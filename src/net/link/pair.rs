@@ -340,3 +340,34 @@ fn links_whose_streams_both_ended_still_come_up_and_end_again() {
     p.run_until(|p| p.told[0].ends == 2 && p.told[1].ends == 2);
     assert!(p.told[0].downs.is_empty() && p.told[1].downs.is_empty(), "a hang-up after both ends is no news");
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+    /// Whatever a peer sends, in the handshake or (holding the secret) on the live stream, the
+    /// link neither panics nor stops answering: it refuses, drops the connection or delivers.
+    #[test]
+    fn arbitrary_bytes_in_the_handshake_or_the_stream_never_panic_a_link(
+        chunks in proptest::collection::vec(proptest::collection::vec(proptest::prelude::any::<u8>(), 0..64), 0..12),
+        live in proptest::prelude::any::<bool>(),
+    ) {
+        let mut p = Pair::new(4);
+        let conn = if live {
+            p.up();
+            p.ends[1].live_conn().expect("up")
+        } else {
+            let conn = ConnId(99);
+            p.ends[1].connected(conn, p.now);
+            conn
+        };
+        for c in &chunks {
+            let now = p.now;
+            p.ends[1].received(conn, c, now);
+            while p.ends[1].poll_event().is_some() {}
+            while p.ends[1].poll_transmit(now).is_some() {}
+        }
+        let later = p.now + Duration::from_secs(10);
+        p.ends[1].timeout(later);
+        proptest::prop_assert!(p.ends[1].greeting_count() <= 1);
+    }
+}

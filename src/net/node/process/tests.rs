@@ -224,3 +224,24 @@ fn a_reset_and_a_cut_in_the_middle_of_the_run_lose_nothing() {
     let conns: u64 = w.finals[&0].links.iter().map(|l| l.stats.connections).sum();
     assert!(conns >= 4, "both links came back: {conns}");
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+    /// Bytes from anyone on a player's port, before any handshake: refused, timed out or waiting,
+    /// never a panic; and the run is unchanged.
+    #[test]
+    fn arbitrary_bytes_on_a_players_port_never_panic_it(
+        chunks in proptest::collection::vec(proptest::collection::vec(proptest::prelude::any::<u8>(), 0..96), 0..8),
+    ) {
+        let (mut w, _) = World::new(&["run.duration=1"], 1);
+        let conn = ConnId(1_000_000);
+        w.feed(0, Input::Accepted { conn });
+        for bytes in chunks {
+            w.feed(0, Input::Received { conn, bytes });
+        }
+        w.run(|_| {});
+        proptest::prop_assert_eq!(w.ended.len(), w.nodes.len());
+        proptest::prop_assert!(w.ended.values().all(Result::is_ok), "{:?}", w.ended);
+    }
+}
