@@ -28,6 +28,10 @@ struct World {
     ended: BTreeMap<usize, Result<(), String>>,
     ticks: u64,
     finished: bool,
+    /// Batch numbers the coordinator read, per node; and how many batches a coordinator that
+    /// comes back claims it lost (it answers a registration with `have` that much lower).
+    batches: BTreeMap<usize, Vec<u64>>,
+    forget: u64,
 }
 
 fn addr(i: usize) -> String {
@@ -36,6 +40,10 @@ fn addr(i: usize) -> String {
 
 impl World {
     fn new(overrides: &[&str], seed: u64) -> (Self, Setup) {
+        Self::with_grace(overrides, seed, Duration::ZERO)
+    }
+
+    fn with_grace(overrides: &[&str], seed: u64, grace: Duration) -> (Self, Setup) {
         let ov: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
         let setup = Setup::new(Scenario::load(None, &ov).unwrap()).unwrap();
         let params = RunParams { batch: 8, tag_every: 4, ..RunParams::defaults(ClockMode::Lockstep, 1.0) };
@@ -59,7 +67,7 @@ impl World {
                     welcome,
                     starts: BTreeMap::new(),
                     secret: std::sync::Arc::from(&b"world secret"[..]),
-                    grace: Duration::ZERO,
+                    grace,
                     checkpoint: false,
                     restarted: None,
                     seed: [i as u8; 32],
@@ -80,6 +88,8 @@ impl World {
             ended: BTreeMap::new(),
             ticks,
             finished: false,
+            batches: BTreeMap::new(),
+            forget: 0,
         };
         (w, setup)
     }
@@ -118,7 +128,12 @@ impl World {
                     }
                 }
                 NodeOutput::ToCoordinator(msg) => self.coordinator(i, msg),
-                NodeOutput::Register { .. } | NodeOutput::Checkpoint(_) => {}
+                NodeOutput::Register { continuing, .. } => {
+                    let have = self.batches.get(&i).and_then(|b| b.last()).map_or(0, |&s| s.saturating_sub(self.forget));
+                    assert!(continuing.acked <= have, "it claims acknowledgements it never got");
+                    self.feed(i, Input::Registered { have });
+                }
+                NodeOutput::Checkpoint(_) => {}
                 NodeOutput::End(r) => {
                     self.ended.insert(i, r.map_err(|e| e.to_string()));
                 }
@@ -141,6 +156,7 @@ impl World {
                     (0..self.nodes.len()).for_each(|j| self.feed(j, Input::Control(ToPlayer::Grant { until })));
                 }
             }
+            ToCoordinator::Batch(b) => self.batches.entry(i).or_default().push(b.seq),
             ToCoordinator::Final(r) => {
                 self.finals.insert(i, *r);
                 // The coordinator hangs up once it has the report.
@@ -223,6 +239,29 @@ fn a_reset_and_a_cut_in_the_middle_of_the_run_lose_nothing() {
     assert_eq!(got, crate::sim::simulate(&setup, false).final_states);
     let conns: u64 = w.finals[&0].links.iter().map(|l| l.stats.connections).sum();
     assert!(conns >= 4, "both links came back: {conns}");
+}
+
+#[test]
+fn a_player_that_loses_its_coordinator_registers_again_and_sends_what_the_new_one_lacks() {
+    let (mut w, setup) = World::with_grace(&["run.duration=3"], 2, Duration::from_secs(5));
+    w.forget = 2;
+    let mut lost = false;
+    w.run(|w| {
+        if !lost && w.batches.get(&0).map_or(0, Vec::len) >= 3 {
+            lost = true;
+            w.feed(0, Input::ControlLost { why: "the coordinator died".into() });
+        }
+    });
+    assert!(lost);
+    assert!(w.ended.values().all(Result::is_ok), "{:?}", w.ended);
+    // Numbered 1, 2, ... in the process; the two the new coordinator lacked came again, once.
+    let seqs = &w.batches[&0];
+    let again: Vec<u64> = seqs.windows(2).filter(|p| p[1] <= p[0]).map(|p| p[1]).collect();
+    assert_eq!(again.len(), 1, "one registration sent batches again: {seqs:?}");
+    let at = seqs.windows(2).position(|p| p[1] <= p[0]).unwrap() + 1;
+    assert_eq!(seqs[at], seqs[at - 1] - 1, "from the first the coordinator lacked: {seqs:?}");
+    let got: Vec<Vec<f64>> = w.finals.values().map(|r| r.state.clone()).collect();
+    assert_eq!(got, crate::sim::simulate(&setup, false).final_states);
 }
 
 proptest::proptest! {
