@@ -47,8 +47,6 @@ pub const FLOODS: Duration = Duration::from_secs(120);
 pub const FINAL_REPORTS: Duration = Duration::from_secs(60);
 /// A player applying the last frames still in flight before it reports.
 pub const DRAIN: Duration = Duration::from_secs(5);
-/// A link task finishing once the run is over.
-pub const LINK_CLOSE: Duration = Duration::from_secs(2);
 /// A player waiting for the coordinator to hang up after its final report.
 pub const HANG_UP: Duration = Duration::from_secs(10);
 /// The launcher waiting for a dead player's exit status, and for players to exit at the end.

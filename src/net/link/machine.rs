@@ -124,7 +124,7 @@ impl LinkCore {
 
     /// Acceptor handshakes in progress (they hold a slot of the node's port).
     pub fn greeting_count(&self) -> usize {
-        self.greetings.len()
+        self.greetings.iter().filter(|g| !g.dialer()).count()
     }
 
     /// The position a lockstep resync should aim at: the node's next tick (u64::MAX in real time).
