@@ -15,11 +15,13 @@
 //!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), and [`scenario::Setup`],
 //!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries.
-//! - [`net`]: the networked system: players as processes over TCP ([`net::node`]), the links
-//!   ([`net::link`]), the coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`], which
-//!   a [`net::launch::Shutdown`] stops: the binary owns the signals that drive it); the run's
+//! - [`net`]: the networked system: players as processes over TCP ([`net::node`]: the sans-IO
+//!   [`net::node::Node`], a player's `NodeCore`, its links' [`net::link::LinkCore`]s and its
+//!   control link composed, under a shell that owns every socket and the one timer), the
+//!   coordinator ([`net::coordinator`]), `qnash run` ([`net::launch`], which a
+//!   [`net::launch::Shutdown`] stops: the binary owns the signals that drive it); the run's
 //!   settings in one shape ([`net::settings`]), the flags parse into it and the launcher passes it
-//!   on; [`net::transport`] alone owns sockets, [`net::proto`] is the pure message codec. The
+//!   on; [`net::transport`] alone opens sockets, [`net::proto`] is the pure message codec. The
 //!   coordinator is a sans-IO core ([`net::coordinator::CoordinatorCore`]: inputs with their
 //!   run time in, outputs and its next deadline out, no sockets, clock or files) driven by a
 //!   shell that owns the port, the connections, the timer and the record; its append-only record

@@ -45,8 +45,6 @@ pub const FLOODS: Duration = Duration::from_secs(120);
 pub const FINAL_REPORTS: Duration = Duration::from_secs(60);
 /// A player applying the last frames still in flight before it reports.
 pub const DRAIN: Duration = Duration::from_secs(5);
-/// A link task finishing once the run is over.
-pub const LINK_CLOSE: Duration = Duration::from_secs(2);
 /// A player waiting for the coordinator to hang up after its final report.
 pub const HANG_UP: Duration = Duration::from_secs(10);
 /// The launcher waiting for a dead player's exit status, and for players to exit at the end.
@@ -58,8 +56,3 @@ pub const POLL_FLOODS: Duration = Duration::from_millis(20);
 /// A garbage connection: waiting for a reply, and the whole attempt.
 pub const GARBAGE_REPLY: Duration = Duration::from_secs(2);
 pub const GARBAGE_ATTEMPT: Duration = Duration::from_secs(5);
-
-/// The dialer's backoff before attempt `n` (n >= 1): 10 ms doubling to at most 500 ms.
-pub fn redial_backoff(attempt: u32) -> Duration {
-    Duration::from_millis((10u64 << attempt.min(6)).min(500))
-}
