@@ -335,4 +335,14 @@ pub struct ChaosArgs {
     pub bound: f64,
     #[arg(long, default_value = "results/chaos")]
     pub out: PathBuf,
+    /// Run the schedules in the deterministic world (the real cores in one process, on a
+    /// virtual clock) instead of as processes; each schedule draws its own clock.
+    #[arg(long)]
+    pub world: bool,
+    /// With --world: run only this schedule (a replay), and shrink it if it fails.
+    #[arg(long, requires = "world")]
+    pub only: Option<u64>,
+    /// With --world: worker threads (default: one per core).
+    #[arg(long, requires = "world", value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub workers: Option<u64>,
 }

@@ -52,6 +52,8 @@ fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match &cli.cmd {
         Cmd::Player(p) => init_tracing(p.log_file.as_deref(), "info")?,
+        // The world's faults are meant: their warnings, thousands a campaign, are no news.
+        Cmd::Chaos(c) if c.world => init_tracing(None, "off")?,
         _ => init_tracing(None, "warn")?,
     }
     match cli.cmd {
@@ -188,7 +190,10 @@ fn bench(which: BenchCmd) -> anyhow::Result<()> {
 }
 
 fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
-    let ChaosArgs { common, schedules, seed, clock, time_scale, bound, out } = c;
+    if c.world {
+        return world(c);
+    }
+    let ChaosArgs { common, schedules, seed, clock, time_scale, bound, out, .. } = c;
     let clocks = match clock {
         ChaosClock::Lockstep => vec![ClockMode::Lockstep],
         ChaosClock::Realtime => vec![ClockMode::Realtime],
@@ -211,6 +216,34 @@ fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
     println!("wrote {}", o.out.join("chaos.json").display());
     if c.failed > 0 {
         anyhow::bail!("{} of {} chaos runs failed", c.failed, c.runs);
+    }
+    Ok(())
+}
+
+fn world(c: ChaosArgs) -> anyhow::Result<()> {
+    let threads = c.workers.map_or_else(|| std::thread::available_parallelism().map_or(1, usize::from), |w| w as usize);
+    let o = qnash::world::WorldOptions {
+        scenario: c.common.scenario,
+        overrides: c.common.set,
+        schedules: c.schedules,
+        seed: c.seed,
+        only: c.only,
+        time_scales: c.time_scale,
+        out: c.out,
+        threads,
+        progress: c.only.is_some(),
+    };
+    let started = std::time::Instant::now();
+    let w = qnash::world::campaign(&o).context("qnash chaos --world")?;
+    print!("{}", w.report());
+    println!(
+        "{} schedules in {:.1} s on {threads} threads; wrote {}",
+        w.schedules,
+        started.elapsed().as_secs_f64(),
+        o.out.join("chaos.json").display()
+    );
+    if w.failed > 0 {
+        anyhow::bail!("{} of {} world schedules failed", w.failed, w.schedules);
     }
     Ok(())
 }

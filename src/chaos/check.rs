@@ -180,6 +180,10 @@ pub(crate) struct Facts<'a> {
     pub error: String,
     /// The clock started (run.json was written).
     pub started: bool,
+    /// Bytes of the data plane were changed on the way (the world's flips and forgeries): the
+    /// tags catch it, but only after the frames before the tag were applied, so the run is
+    /// repaired, not bit-identical.
+    pub tampered: bool,
 }
 
 /// A run's judgement: the invariants that failed, and what kind of pass it was.
@@ -208,7 +212,7 @@ pub(crate) fn judge(s: &Schedule, clock: ClockMode, f: &Facts, base: &Value) -> 
         // x^i lives only in its process: a killed player without a checkpoint comes back close
         // to, not exactly at, where it was.
         let rebuilt = s.faults.iter().any(|f| f.is_player_kill() && (!s.checkpoint || f.damages_checkpoint()));
-        exact = clock == ClockMode::Lockstep && !state_lost && !rebuilt;
+        exact = clock == ClockMode::Lockstep && !state_lost && !rebuilt && !f.tampered;
         damaged_never_restored(s, v, &mut fail);
         relative = match (v["final_error"].as_f64(), v["initial_error"].as_f64()) {
             (Some(f), Some(i)) if i > 0.0 => Some(f / i),
@@ -255,6 +259,7 @@ pub(super) fn outcome(
         stopped_after: ended.stopped_after,
         error: std::fs::read_to_string(dir.join("run.stderr")).unwrap_or_default(),
         started: dir.join("run.json").exists(),
+        tampered: false,
     };
     let mut j = judge(s, clock, &facts, base);
     if ended.status.is_none() {

@@ -22,8 +22,8 @@ pub enum Mischief {
     Flip { at: u64, from: PlayerId, to: PlayerId, seed: u64 },
     /// Bytes a forger wrote into the stream from `from` to `to`.
     Forge { at: u64, from: PlayerId, to: PlayerId, bytes: u32, seed: u64 },
-    /// Delivery on the link stops for `lasting` virtual seconds, then everything arrives: TCP
-    /// under a congested path, nothing lost.
+    /// Delivery on the link stops for `lasting` simulated seconds (wall seconds at the run's
+    /// time-scale), then everything arrives: TCP under a congested path, nothing lost.
     Hold { at: u64, from: PlayerId, to: PlayerId, lasting: f64 },
 }
 
@@ -90,6 +90,11 @@ impl WorldSchedule {
         let lo = Duration::from_micros(20 + below(200));
         let latency = (lo, lo + Duration::from_micros(below(800)));
         Self { index, clock, base, mischief, latency, world_seed: below(u64::MAX) }
+    }
+
+    /// Whether the schedule changes bytes of the data plane on the way.
+    pub fn tampers(&self) -> bool {
+        self.mischief.iter().any(|m| matches!(m, Mischief::Flip { .. } | Mischief::Forge { .. }))
     }
 
     /// Every fault of either kind, counted for shrinking.

@@ -22,6 +22,9 @@ struct Receiving {
     conn: ConnId,
     reader: StreamReader,
     mac: StreamMac,
+    /// The position up to which this connection's items are proven by a tag (its start, until
+    /// the first tag verifies): a stream found bad resumes from here, not from what it claimed.
+    verified: u64,
 }
 
 /// Connections this link refused or whose peer failed to authenticate.
@@ -341,7 +344,8 @@ impl LinkCore {
             }
             return;
         }
-        self.live = Some(Receiving { conn, reader: StreamReader::new(self.spec.wire.clone(), self.recv_next), mac: recv_mac });
+        let reader = StreamReader::new(self.spec.wire.clone(), self.recv_next);
+        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next });
         self.backoff.reset();
         self.events.push_back(LinkEvent::Up);
     }
@@ -373,7 +377,10 @@ impl LinkCore {
                 Ok(Some(item)) => item,
                 Ok(None) => return,
                 Err(e) => {
-                    // The stream cannot be trusted from here on: start over with a resync.
+                    // The stream cannot be trusted from its last tag on: forged bytes may have
+                    // parsed as frames and moved its position past the sender's, where no resync
+                    // could reach it. Start over from the last proven position, with a resync.
+                    self.recv_next = live.verified;
                     self.resync_needed = true;
                     let reason = format!("bad stream from player {}: {e}", self.spec.peer);
                     return self.lose_live(reason, true, now);
@@ -382,6 +389,7 @@ impl LinkCore {
             match item {
                 Item::Tag { k, tag } => {
                     if !live.mac.check(k, &tag, self.spec.wire.tag_len()) {
+                        self.recv_next = live.verified;
                         self.resync_needed = true;
                         self.sender.stats.tampered += 1;
                         tracing::error!(peer = %self.spec.peer, k, "stream tag failed: the link was tampered with");
@@ -389,6 +397,7 @@ impl LinkCore {
                         return self.lose_live(format!("tag at k = {k} failed"), true, now);
                     }
                     self.sender.stats.tags_verified += 1;
+                    live.verified = live.reader.position();
                 }
                 Item::End { .. } => {
                     self.peer_ended = true;

@@ -23,7 +23,7 @@ mod telemetry;
 
 pub use self::machine::{lateness_bucket, NodeCore, Output};
 pub use self::process::{Input, Node, NodeOutput, NodeSetup};
-pub use register::{coordinator_address, resolve_id};
+pub use register::{build_player, coordinator_address, resolve_id, Built};
 
 use std::path::PathBuf;
 use std::rc::Rc;
@@ -97,7 +97,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
     let register::Registered { reader, writer, sealer, opener, reply, found } =
         first_registration(&reg_args, args.connect_timeout, args.coordinator_grace).await?;
     let Reply::Welcome(welcome) = reply else { return Err(setup("the coordinator resumed a player it never welcomed".into())) };
-    let built = register::build_player(&args, &welcome, found)?;
+    let built = register::build_player(args.id, &welcome, found)?;
     let degree = built.player.config().neighbors.len();
     super::fdlimit::ensure(super::fdlimit::player_need(degree), &format!("a player with {degree} links"))
         .map_err(|e| setup(e.to_string()))?;

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 
-use super::{NodeArgs, NodeError};
+use super::NodeError;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::{self, CheckpointOutcome, Found};
 use crate::net::link::LinkStart;
@@ -158,16 +158,15 @@ fn refused(id: PlayerId, code: Refusal) -> NodeError {
 }
 
 /// The player and where each of its links' streams stand.
-pub(super) struct Built {
-    pub(super) player: Player,
-    pub(super) starts: HashMap<PlayerId, LinkStart>,
+pub struct Built {
+    pub player: Player,
+    pub starts: HashMap<PlayerId, LinkStart>,
     /// A restart: what became of its checkpoint.
-    pub(super) checkpoint: Option<CheckpointOutcome>,
+    pub checkpoint: Option<CheckpointOutcome>,
 }
 
 /// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
-pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> Result<Built, NodeError> {
-    let id = args.id;
+pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Built, NodeError> {
     let setup_err = |msg: String| NodeError::Setup { id, msg };
     // The scenario's errors quote the coordinator's text: only a short escaped prefix of them.
     let sc = Scenario::from_str(&welcome.scenario, &crate::net::printable(&welcome.source, 200), &[])

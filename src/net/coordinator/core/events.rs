@@ -193,6 +193,7 @@ impl CoordinatorCore {
                     self.repairing.push(pair);
                     self.telemetry.repairs.push(Repair { tick: c.tick, holder: c.holder, owner: c.owner });
                     self.send(c.owner, &ToPlayer::Repair { peer: c.holder });
+                    self.refresh_after_divergence();
                 }
                 Outcome::Diverged => {}
             }

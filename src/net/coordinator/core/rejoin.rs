@@ -155,6 +155,19 @@ impl CoordinatorCore {
         state
     }
 
+    /// A copy diverged (a tampered frame was applied before its tag, say): its holder integrated
+    /// estimates its owner never sent, so in lockstep, as after a lost stream, every player
+    /// refreshes on saturation from now on; the zoom-in scale could not follow the perturbation.
+    /// A replayed record finds the same divergences, so a resumed coordinator knows it too.
+    pub(super) fn refresh_after_divergence(&mut self) {
+        if self.refreshing || self.cfg.params.refresh_after == 0 || self.cfg.params.clock != ClockMode::Lockstep {
+            return;
+        }
+        self.refreshing = true;
+        let after = self.cfg.params.refresh_after;
+        self.broadcast(&ToPlayer::RefreshAfter { after });
+    }
+
     /// After a stream was lost, each player (as it comes back) refreshes on saturation: the
     /// restarted estimate is far from the others', and the zoom-in scale could not follow.
     pub(super) fn refresh_from_now(&mut self, id: PlayerId) {
