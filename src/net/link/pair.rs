@@ -24,7 +24,8 @@ struct Told {
     downs: Vec<String>,
     tampered: Vec<u64>,
     ends: usize,
-    dials: usize,
+    dials: Vec<String>,
+    restarts: usize,
 }
 
 struct Pair {
@@ -93,13 +94,13 @@ impl Pair {
             moved = true;
             let now = self.now;
             match ev {
-                LinkEvent::Dial { .. } if self.refuse_dials > 0 => {
+                LinkEvent::Dial { addr } if self.refuse_dials > 0 => {
                     self.refuse_dials -= 1;
-                    self.told[e].dials += 1;
+                    self.told[e].dials.push(addr);
                     self.ends[e].dial_failed("refused", now);
                 }
-                LinkEvent::Dial { .. } => {
-                    self.told[e].dials += 1;
+                LinkEvent::Dial { addr } => {
+                    self.told[e].dials.push(addr);
                     self.next_conn += 1;
                     let conn = ConnId(self.next_conn);
                     self.open.insert(conn);
@@ -117,7 +118,10 @@ impl Pair {
                 LinkEvent::Down { reason } => self.told[e].downs.push(reason),
                 LinkEvent::Tampered { k } => self.told[e].tampered.push(k),
                 LinkEvent::Ended => self.told[e].ends += 1,
-                LinkEvent::PeerRestarted => self.ends[e].resume_peer_at(0),
+                LinkEvent::PeerRestarted => {
+                    self.told[e].restarts += 1;
+                    self.ends[e].resume_peer_at(0);
+                }
             }
         }
         while let Some(t) = self.ends[e].poll_transmit(self.now) {
@@ -292,7 +296,42 @@ fn failed_dials_back_off_within_the_redial_policy() {
         assert!(*w >= policy.window(n as u32) / 2 && *w <= policy.window(n as u32), "wait {n}: {w:?}");
     }
     p.up();
-    assert_eq!(p.told[0].dials, 5);
+    assert_eq!(p.told[0].dials.len(), 5);
+}
+
+#[test]
+fn a_delay_fault_holds_every_frame_while_it_lasts_and_then_lets_them_go_at_once() {
+    let mut p = Pair::new(8);
+    p.up();
+    let start = p.now;
+    let delay = LinkFault::Delay { hold: Duration::from_millis(100), lasting: Duration::from_secs(1) };
+    p.ends[0].command(LinkCmd::Fault(delay), start);
+    p.send(0..2);
+    p.settle();
+    assert!(p.data_ks().is_empty(), "held");
+    p.run_until(|p| p.data_ks().len() == 2);
+    assert_eq!(p.now, start + Duration::from_millis(100));
+    // Past its end a frame goes out at the instant it is sent.
+    p.now = start + Duration::from_secs(2);
+    p.send(2..3);
+    p.settle();
+    assert_eq!(p.data_ks(), vec![0, 1, 2]);
+}
+
+#[test]
+fn a_redirect_makes_the_dialer_dial_the_new_address_and_a_reminder_changes_nothing() {
+    let mut p = Pair::new(8);
+    p.up();
+    let (now, conn) = (p.now, p.ends[0].live_conn());
+    p.ends[0].command(LinkCmd::Redirect("player-2".into()), now);
+    p.settle();
+    assert_eq!((p.ends[0].live_conn(), p.told[0].restarts), (conn, 0), "already there: nothing");
+    p.ends[0].command(LinkCmd::Redirect("player-2-again".into()), now);
+    p.up();
+    assert_eq!(p.told[0].restarts, 1);
+    assert_eq!(p.told[0].dials, vec!["player-2".to_string(), "player-2-again".to_string()]);
+    assert_ne!(p.ends[0].live_conn(), conn, "a new connection to the restarted peer");
+    assert!(p.ends[1].live_conn() == p.ends[0].live_conn(), "which the acceptor took");
 }
 
 /// Six frames (the history keeps the last three) and the stream's end, all sent while the link
