@@ -105,10 +105,13 @@ impl Shell {
             if let Some(end) = self.carry_out() {
                 return self.finish(end).await;
             }
+            // The one timer: the node says when it next needs the time (select! builds the
+            // sleep even when its branch is off, hence a stand-in deadline).
             let wake = self.node.poll_timeout();
+            let until = wake.unwrap_or_else(|| Instant::now() + timeouts::HANG_UP);
             let input = tokio::select! {
                 ev = self.events.recv() => ev.and_then(|ev| self.event(ev)),
-                _ = tokio::time::sleep_until(wake.unwrap_or_else(|| Instant::now() + timeouts::HANG_UP)), if wake.is_some() => Some(Input::Timeout),
+                _ = tokio::time::sleep_until(until), if wake.is_some() => Some(Input::Timeout),
             };
             if let Some(input) = input {
                 self.node.handle(input, Instant::now());
