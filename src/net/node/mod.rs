@@ -23,7 +23,7 @@ mod telemetry;
 
 pub use self::machine::{lateness_bucket, NodeCore, Output};
 pub use self::process::{Input, Node, NodeOutput, NodeSetup};
-pub use register::{coordinator_address, resolve_id};
+pub use register::{coordinator_address, rejoin, resolve_id};
 
 use std::path::PathBuf;
 use std::rc::Rc;
@@ -107,7 +107,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
         NodeSetup {
             player: built.player,
             welcome: *welcome,
-            starts: built.starts.into_iter().collect(),
+            starts: built.starts,
             secret: args.secret.clone().into(),
             grace: args.coordinator_grace,
             checkpoint: args.checkpoint.is_some(),

@@ -1,7 +1,7 @@
 //! A player's first steps: finding the coordinator, registering with it (HMAC both ways), and
 //! building the sans-IO player from the Welcome, rebuilt from its neighbours after a restart.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
@@ -12,11 +12,12 @@ use crate::core::id::PlayerId;
 use crate::net::checkpoint::{self, CheckpointOutcome, Found};
 use crate::net::link::LinkStart;
 use crate::net::proto::{
-    self, ClockMode, Continuing, ControlKeys, Opener, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, Welcome, PROTOCOL_VERSION,
+    self, ClockMode, Continuing, ControlKeys, Opener, Recovery, Refusal, Registration, Sealer, ToCoordinator, ToPlayer, Welcome,
+    PROTOCOL_VERSION,
 };
 use crate::net::transport::{self, Reader, Writer};
 use crate::net::{random_bytes, timeouts};
-use crate::player::{Player, Rebuild};
+use crate::player::{Player, PlayerError, Rebuild};
 use crate::scenario::{Mode, Scenario, Setup};
 
 /// The id from `--id`, else from Slurm's rank (rank 0 is the coordinator, rank r player r).
@@ -160,7 +161,7 @@ fn refused(id: PlayerId, code: Refusal) -> NodeError {
 /// The player and where each of its links' streams stand.
 pub(super) struct Built {
     pub(super) player: Player,
-    pub(super) starts: HashMap<PlayerId, LinkStart>,
+    pub(super) starts: BTreeMap<PlayerId, LinkStart>,
     /// A restart: what became of its checkpoint.
     pub(super) checkpoint: Option<CheckpointOutcome>,
 }
@@ -188,29 +189,41 @@ pub(super) fn build_player(args: &NodeArgs, welcome: &Welcome, found: Found) -> 
         cfg.refresh_after = Some(welcome.params.refresh_after);
     }
     let mut player = Player::new(cfg, setup.scenario.init[id.index()].clone());
-    let mut starts = HashMap::new();
-    let mut outcome = None;
-    if let Some(r) = &welcome.recovery {
-        for (peer, s) in &r.peers {
-            starts.insert(*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) });
+    let (starts, outcome) = match &welcome.recovery {
+        Some(r) => {
+            let (starts, o) = rejoin(&mut player, r, found).map_err(|e| setup_err(e.to_string()))?;
+            (starts, Some(o))
         }
-        let (checkpoint, o) = found.restore(&r.own, player.state().len());
-        match &o {
-            CheckpointOutcome::Restored => tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint"),
-            CheckpointOutcome::Refused(e) => {
-                tracing::warn!(%id, reason = %e, "restarted: the on-disk checkpoint was refused ({e}) and is not used")
-            }
-            CheckpointOutcome::None => {}
-        }
-        outcome = Some(o);
-        let rebuild =
-            Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time, reinit: r.reinit };
-        player.rebuild(rebuild).map_err(|e| setup_err(e.to_string()))?;
-        if r.reinit {
-            tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: no copy of this player's state survived; starting again from its initial estimate");
-        } else {
-            tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
-        }
-    }
+        None => (BTreeMap::new(), None),
+    };
     Ok(Built { player, starts, checkpoint: outcome })
+}
+
+/// A restarted player rebuilt from the coordinator's `Recovery`, with its on-disk checkpoint
+/// when that one is sound: where each link's streams stand, and what became of the checkpoint.
+/// No I/O, so a simulated restart rebuilds players with it too.
+pub fn rejoin(player: &mut Player, r: &Recovery, found: Found) -> Result<(BTreeMap<PlayerId, LinkStart>, CheckpointOutcome), PlayerError> {
+    let id = player.id();
+    let starts = r
+        .peers
+        .iter()
+        .map(|(peer, s)| (*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) }))
+        .collect();
+    let (checkpoint, outcome) = found.restore(&r.own, player.state().len());
+    match &outcome {
+        CheckpointOutcome::Restored => tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint"),
+        CheckpointOutcome::Refused(e) => {
+            tracing::warn!(%id, reason = %e, "restarted: the on-disk checkpoint was refused ({e}) and is not used")
+        }
+        CheckpointOutcome::None => {}
+    }
+    let rebuild =
+        Rebuild { own: r.own.clone(), checkpoint, peers: r.peers.clone(), next_tick: r.next_tick, time: r.time, reinit: r.reinit };
+    player.rebuild(rebuild)?;
+    if r.reinit {
+        tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: no copy of this player's state survived; starting again from its initial estimate");
+    } else {
+        tracing::warn!(%id, next_tick = r.next_tick, own_next_k = r.own.next_k, "restarted: state rebuilt from the neighbours' copies");
+    }
+    Ok((starts, outcome))
 }
