@@ -38,8 +38,9 @@ impl Node {
             return self.fail(why);
         }
         tracing::warn!(grace = ?self.grace, "{why}: keeping the state and waiting for a coordinator at the same address");
-        let seed = u64::from_be_bytes(self.seed[..8].try_into().unwrap_or_default());
-        let backoff = Backoff::new(Policy::REGISTER, seed ^ self.reports.acked());
+        // Jitter from the node's seed, apart from its links' draws.
+        let t = crate::net::proto::mac(&self.seed, "register", &[]);
+        let backoff = Backoff::new(Policy::REGISTER, u64::from_be_bytes([t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7]]));
         self.reconnect = Some(Reconnect { deadline: now + self.grace, retry_at: None, backoff });
         self.register(now);
     }
