@@ -15,13 +15,17 @@ impl World<'_> {
     pub(super) fn proc_fault(&mut self, f: ProcFault) {
         let now = self.q.now();
         match f {
+            // As the launcher does: a kill of a player already down is coalesced (its restart
+            // moves to the later time), and damage is done just before the one restart.
             ProcFault::Kill { id, restart_after, damage } => {
-                self.kill_player(id);
+                let due = now + restart_after;
                 let slot = &mut self.slots[id.index()];
-                if let Some(how) = damage {
-                    slot.checkpoint = slot.checkpoint.take().and_then(|bytes| crate::net::checkpoint::damage(bytes, how).ok());
+                if damage.is_some() {
+                    slot.damage = damage;
                 }
-                self.q.at(now + restart_after, Ev::Restart(id));
+                slot.down_until = Some(slot.down_until.map_or(due, |d| d.max(due)));
+                self.kill_player(id);
+                self.q.at(due, Ev::Restart(id));
             }
             ProcFault::KillCoordinator { restart_after } => {
                 let me = End::Coordinator(self.coord_incarnation);
@@ -48,6 +52,20 @@ impl World<'_> {
                 self.cut_until.push((i.min(j), i.max(j), until));
             }
         }
+    }
+
+    /// A restart that is due: the checkpoint damaged as the kill said, then a fresh process.
+    pub(super) fn restart(&mut self, id: PlayerId) {
+        let now = self.q.now();
+        let slot = &mut self.slots[id.index()];
+        if slot.down_until.is_some_and(|d| d > now) || slot.node.is_some() {
+            return;
+        }
+        slot.down_until = None;
+        if let Some(how) = slot.damage.take() {
+            slot.checkpoint = slot.checkpoint.take().and_then(|bytes| crate::net::checkpoint::damage(bytes, how).ok());
+        }
+        self.start_player(id, true);
     }
 
     /// The process is gone: its sockets close (its peers hear of it), its timers with it.

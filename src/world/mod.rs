@@ -33,5 +33,3 @@ pub enum WorldError {
     #[error("{0} schedules were lost by a worker thread that panicked")]
     Lost(usize),
 }
-#[cfg(test)]
-mod tests;

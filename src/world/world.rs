@@ -68,6 +68,9 @@ pub(super) struct Slot {
     pub(super) paused_until: Duration,
     /// Its last checkpoint (with --checkpoint), which outlives the process.
     pub(super) checkpoint: Option<Vec<u8>>,
+    /// Killed: when it restarts, and what its checkpoint suffers first.
+    pub(super) down_until: Option<Duration>,
+    pub(super) damage: Option<crate::scenario::faults::CheckpointDamage>,
 }
 
 pub(super) struct World<'a> {
@@ -101,7 +104,15 @@ const BOUND_BEYOND_RUN: Duration = Duration::from_secs(600);
 impl<'a> World<'a> {
     pub(super) fn new(setup: &'a Setup, s: &'a WorldSchedule) -> Self {
         let slots = (0..setup.scenario.graph.players())
-            .map(|_| Slot { node: None, incarnation: 0, armed: Armed::default(), paused_until: Duration::ZERO, checkpoint: None })
+            .map(|_| Slot {
+                node: None,
+                incarnation: 0,
+                armed: Armed::default(),
+                paused_until: Duration::ZERO,
+                checkpoint: None,
+                down_until: None,
+                damage: None,
+            })
             .collect();
         Self {
             setup,
@@ -213,7 +224,7 @@ impl<'a> World<'a> {
                     self.registered(conn, id, reg);
                 }
             }
-            Ev::Restart(id) => self.start_player(id, true),
+            Ev::Restart(id) => self.restart(id),
             Ev::ResumeCoordinator => self.resume_coordinator(),
             Ev::FloodDone => self.to_coordinator(Input::FloodDone),
         }
