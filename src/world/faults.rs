@@ -116,7 +116,7 @@ impl World<'_> {
         self.drain_coordinator();
         for i in 0..self.slots.len() {
             let id = PlayerId::from_index(i);
-            self.to_node(id, |n, _| n.coordinator_back());
+            self.feed_node(id, |n, _| n.coordinator_back());
         }
     }
 
@@ -156,6 +156,6 @@ impl World<'_> {
     }
 
     pub(super) fn registered(&mut self, conn: Conn, id: PlayerId, reg: Box<crate::net::proto::Registration>) {
-        self.to_coordinator(Input::Registered { conn: ConnId(conn.0), id, reg });
+        self.feed_coordinator(Input::Registered { conn: ConnId(conn.0), id, reg });
     }
 }

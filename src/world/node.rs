@@ -72,7 +72,7 @@ impl Process {
             version: proto::PROTOCOL_VERSION,
             id: self.id,
             listen: self.listen.clone(),
-            pid: 10_000 + self.id.number() as u32,
+            pid: 10_000 + self.id.number(),
             nonce: [0; 32],
             incarnation: self.incarnation,
             checkpoint,
@@ -177,9 +177,8 @@ impl Process {
 
     /// No coordinator listens: the registration failed (the node retries within its grace).
     pub(super) fn register_failed(&mut self, now: Instant) {
-        match self.node.is_some() {
-            true => self.feed(Input::RegisterFailed { why: "no coordinator listens".into(), refused: false }, now),
-            false => {}
+        if self.node.is_some() {
+            self.feed(Input::RegisterFailed { why: "no coordinator listens".into(), refused: false }, now);
         }
     }
 

@@ -32,7 +32,7 @@ impl World<'_> {
     }
 
     /// Feeds the player's process one input at the current time, then carries out its outputs.
-    pub(super) fn to_node(&mut self, id: PlayerId, f: impl FnOnce(&mut Process, Instant)) {
+    pub(super) fn feed_node(&mut self, id: PlayerId, f: impl FnOnce(&mut Process, Instant)) {
         let now = self.instant(self.q.now());
         let Some(n) = self.slots[id.index()].node.as_mut() else { return };
         f(n, now);
@@ -126,15 +126,15 @@ impl World<'_> {
             .map(PlayerId::from_index)
             .find(|&p| self.slots[p.index()].node.as_ref().is_some_and(|n| n.listen() == addr) && !self.os_cut(id, p));
         let Some((target, to)) = listening.and_then(|p| self.player_end(p).map(|e| (p, e))) else {
-            return self.to_node(id, |n, now| n.feed(Input::DialFailed { peer, why: "connection refused".into() }, now));
+            return self.feed_node(id, |n, now| n.feed(Input::DialFailed { peer, why: "connection refused".into() }, now));
         };
         let conn = self.pipes.open(from, to);
-        self.to_node(target, |n, now| n.feed(Input::Accepted { conn: ConnId(conn.0) }, now));
-        self.to_node(id, |n, now| n.feed(Input::Dialed { peer, conn: ConnId(conn.0) }, now));
+        self.feed_node(target, |n, now| n.feed(Input::Accepted { conn: ConnId(conn.0) }, now));
+        self.feed_node(id, |n, now| n.feed(Input::Dialed { peer, conn: ConnId(conn.0) }, now));
     }
 
     pub(super) fn accepted(&mut self, id: PlayerId, conn: Conn) {
-        self.to_node(id, |n, now| n.feed(Input::Accepted { conn: ConnId(conn.0) }, now));
+        self.feed_node(id, |n, now| n.feed(Input::Accepted { conn: ConnId(conn.0) }, now));
     }
 
     fn os_cut(&self, a: PlayerId, b: PlayerId) -> bool {

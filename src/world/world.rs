@@ -200,7 +200,7 @@ impl<'a> World<'a> {
                     return self.q.at(self.coord_paused_until, Ev::CoordTimer(g));
                 }
                 if self.coord_armed.fire(g) {
-                    self.to_coordinator(Input::Timeout);
+                    self.feed_coordinator(Input::Timeout);
                 }
             }
             Ev::NodeTimer(id, inc, g) => {
@@ -213,7 +213,7 @@ impl<'a> World<'a> {
                     return self.q.at(until, Ev::NodeTimer(id, inc, g));
                 }
                 if slot.armed.fire(g) {
-                    self.to_node(id, |n, now| n.feed(crate::net::node::Input::Timeout, now));
+                    self.feed_node(id, |n, now| n.feed(crate::net::node::Input::Timeout, now));
                 }
             }
             Ev::Chunk { conn, to, bytes } => self.chunk(conn, to, bytes),
@@ -226,7 +226,7 @@ impl<'a> World<'a> {
             }
             Ev::Restart(id) => self.restart(id),
             Ev::ResumeCoordinator => self.resume_coordinator(),
-            Ev::FloodDone => self.to_coordinator(Input::FloodDone),
+            Ev::FloodDone => self.feed_coordinator(Input::FloodDone),
         }
     }
 
@@ -256,17 +256,17 @@ impl<'a> World<'a> {
                     Ok(msg) => Input::Message { conn: ConnId(conn.0), msg },
                     Err(e) => Input::Closed { conn: ConnId(conn.0), reason: format!("undecodable control message: {e}") },
                 };
-                self.to_coordinator(input);
+                self.feed_coordinator(input);
             }
             End::Player(id, inc) if self.live(id, inc) => {
                 let c = crate::net::link::ConnId(conn.0);
                 if self.slots[id.index()].node.as_ref().is_some_and(|n| n.is_control(c)) {
                     match postcard::from_bytes::<ToPlayer>(&bytes) {
-                        Ok(msg) => self.to_node(id, |n, now| n.control(msg, now)),
-                        Err(_) => self.to_node(id, |n, now| n.control_lost(c, now)),
+                        Ok(msg) => self.feed_node(id, |n, now| n.control(msg, now)),
+                        Err(_) => self.feed_node(id, |n, now| n.control_lost(c, now)),
                     }
                 } else {
-                    self.to_node(id, |n, now| n.feed(crate::net::node::Input::Received { conn: c, bytes }, now));
+                    self.feed_node(id, |n, now| n.feed(crate::net::node::Input::Received { conn: c, bytes }, now));
                 }
             }
             _ => {}
@@ -277,14 +277,14 @@ impl<'a> World<'a> {
         let Some(Ev::Closed { conn, to }) = self.paused(to, Ev::Closed { conn, to }) else { return };
         match to {
             End::Coordinator(inc) if inc == self.coord_incarnation => {
-                self.to_coordinator(Input::Closed { conn: ConnId(conn.0), reason: "connection closed".into() })
+                self.feed_coordinator(Input::Closed { conn: ConnId(conn.0), reason: "connection closed".into() })
             }
             End::Player(id, inc) if self.live(id, inc) => {
                 let c = crate::net::link::ConnId(conn.0);
                 if self.slots[id.index()].node.as_ref().is_some_and(|n| n.is_control(c)) {
-                    self.to_node(id, |n, now| n.control_lost(c, now));
+                    self.feed_node(id, |n, now| n.control_lost(c, now));
                 } else {
-                    self.to_node(id, |n, now| n.feed(crate::net::node::Input::Closed { conn: c }, now));
+                    self.feed_node(id, |n, now| n.feed(crate::net::node::Input::Closed { conn: c }, now));
                 }
             }
             _ => {}
@@ -312,7 +312,7 @@ impl<'a> World<'a> {
         }
     }
 
-    pub(super) fn to_coordinator(&mut self, input: Input) {
+    pub(super) fn feed_coordinator(&mut self, input: Input) {
         let now = self.q.now();
         if let Some(c) = self.coord.as_mut() {
             c.handle(input, now);

@@ -1,0 +1,114 @@
+//! The deterministic world: the production cores (coordinator, nodes, links) under hundreds of
+//! seeded fault schedules in seconds, each replayable from (seed, index), one seed's campaign
+//! byte-identical twice; and the two bugs it found, each as a schedule that failed before its fix.
+
+use qnash::chaos::schedule::Limits;
+use qnash::net::proto::ClockMode;
+use qnash::world::run::{run, Ctx};
+use qnash::world::schedule::{Mischief, WorldSchedule};
+use qnash::world::{campaign, WorldOptions};
+
+fn options(schedules: u64, seed: u64, out: &std::path::Path) -> WorldOptions {
+    WorldOptions {
+        scenario: None,
+        overrides: vec![],
+        schedules,
+        seed,
+        only: None,
+        time_scales: vec![10.0, 100.0, 1000.0],
+        out: out.to_path_buf(),
+        threads: 2,
+        progress: false,
+    }
+}
+
+fn tempdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("qnash-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// What every schedule must do whatever else it finds: end within its bound, without a panic in
+/// any core, in both clocks, with the lockstep runs that lost nothing equal to `qnash sim`.
+#[test]
+fn five_hundred_world_schedules_end_without_a_panic_and_most_hold_every_invariant() {
+    let dir = tempdir("world-500");
+    let c = campaign(&options(500, 11, &dir)).expect("the campaign runs");
+    assert_eq!(c.schedules, 500);
+    assert!(c.lockstep > 150 && c.realtime > 150, "both clocks drawn: {} lockstep, {} real time", c.lockstep, c.realtime);
+    assert!(c.bit_identical > 30, "lockstep runs that lost no state match qnash sim bit for bit: {}", c.bit_identical);
+    for o in &c.outcomes {
+        let fatal = o.failures.iter().find(|f| f.starts_with("a core panicked") || f.starts_with("no end"));
+        assert!(fatal.is_none(), "schedule {} ({}): {fatal:?}", o.index, o.faults);
+        assert!(o.passed() || o.shrunk.is_some(), "schedule {} failed without a shrunk schedule", o.index);
+    }
+    // The open failures are listed in issue 18's note; they stay few while they are fixed.
+    assert!(c.failed * 20 <= c.schedules as usize, "{}", c.report());
+}
+
+#[test]
+fn one_seed_writes_one_chaos_json_byte_for_byte_and_a_replay_repeats_its_schedule() {
+    let (a, b) = (tempdir("world-a"), tempdir("world-b"));
+    let ca = campaign(&options(40, 5, &a)).expect("first");
+    campaign(&WorldOptions { threads: 1, ..options(40, 5, &b) }).expect("second, on one thread");
+    let read = |d: &std::path::Path| std::fs::read(d.join("chaos.json")).expect("chaos.json");
+    assert_eq!(read(&a), read(&b));
+    let one = tempdir("world-one");
+    let replay = campaign(&WorldOptions { only: Some(17), ..options(40, 5, &one) }).expect("replay");
+    let (x, y) = (&ca.outcomes[17], &replay.outcomes[0]);
+    assert_eq!((x.index, &x.faults, &x.verdict, x.events), (y.index, &y.faults, &y.verdict, y.events));
+    assert!(one.join("summary-17.json").exists(), "a replay keeps the run's summary");
+}
+
+/// A schedule with only `m` on it, in `clock`.
+fn only(ctx: &Ctx, clock: ClockMode, m: Mischief) -> WorldSchedule {
+    let lim = Limits { ticks: ctx.ticks(), os_partitions: true, period: ctx.period(), time_scales: &[10.0] };
+    let mut s = WorldSchedule::generate(1, 0, ctx.graph(), lim);
+    s.clock = clock;
+    s.base.faults.clear();
+    s.base.stop = None;
+    s.base.outlasts = false;
+    s.mischief = vec![m];
+    s
+}
+
+fn id(n: u32) -> qnash::core::id::PlayerId {
+    qnash::core::id::PlayerId::from_number(n).expect("ids from 1")
+}
+
+/// Forged bytes that parse as frames moved the receiver's stream past the sender's, where the
+/// sender's resync could not reach it: the link reconnected forever and lockstep stalled until
+/// its wait bound (world schedule 104 of seed 1). A bad stream now resumes from its last tag.
+#[test]
+fn a_forged_stream_resumes_from_its_last_proven_position_and_the_run_ends() {
+    let ctx = Ctx::new(None, &[]).expect("the default scenario");
+    let lim = Limits { ticks: ctx.ticks(), os_partitions: true, period: ctx.period(), time_scales: &[10.0, 100.0, 1000.0] };
+    // The campaign's schedule 104 of seed 1, shrunk: its forgery alone, at tick 0.
+    let s = WorldSchedule::generate(1, 104, ctx.graph(), lim);
+    let forged = s.mischief.iter().find_map(|m| match *m {
+        Mischief::Forge { from, to, bytes, seed, .. } => Some(Mischief::Forge { at: 0, from, to, bytes, seed }),
+        _ => None,
+    });
+    let mut shrunk = s.clone();
+    shrunk.base.faults.clear();
+    shrunk.base.stop = None;
+    shrunk.mischief = vec![forged.expect("schedule 104 forges")];
+    assert_eq!(shrunk.clock, ClockMode::Lockstep);
+    let r = run(&ctx, &shrunk);
+    assert_eq!(r.status, Some(0), "{} {}", r.error, r.summary["verdict_reasons"]);
+}
+
+/// A flipped bit is caught by its tag only after the frames before the tag were applied; the
+/// holder's copy diverges and is repaired, but in lockstep the perturbed players saturated and
+/// never converged again (final error 0.29 of the initial, world schedule 133 of seed 1). A
+/// divergence now turns on the refresh on saturation, as a lost stream does.
+#[test]
+fn a_flipped_bit_in_lockstep_is_repaired_and_the_run_still_converges() {
+    let ctx = Ctx::new(None, &[]).expect("the default scenario");
+    for seed in 0..6 {
+        let s = only(&ctx, ClockMode::Lockstep, Mischief::Flip { at: 0, from: id(3), to: id(2), seed });
+        let r = run(&ctx, &s);
+        let (f, i) = (r.summary["final_error"].as_f64().unwrap_or(f64::NAN), r.summary["initial_error"].as_f64().unwrap_or(f64::NAN));
+        assert!(f / i <= 1e-4, "flip seed {seed}: final/initial {} ({})", f / i, r.summary["verdict_reasons"]);
+    }
+}
