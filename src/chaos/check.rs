@@ -156,12 +156,16 @@ fn stop_seen(s: &Schedule, v: &Value, clock: &Clock, stopped_after: Option<Durat
     }
 }
 
-/// A damaged checkpoint is refused (or there was none to damage), never restored.
+/// A damaged checkpoint is refused (or there was none to damage), never restored. The rows are
+/// the schedule's faults in its order, so each kill is judged by its own row: a damaging kill
+/// coalesced into an earlier one at its tick restarts nothing, and the earlier kill's restart
+/// from a sound checkpoint is no failure.
 fn damaged_never_restored(s: &Schedule, v: &Value, fail: &mut Vec<String>) {
     let rows = v["faults"].as_array().cloned().unwrap_or_default();
-    for f in &s.faults {
+    for (i, f) in s.faults.iter().enumerate() {
         let super::schedule::Nemesis::Kill { at, player, damage: Some(_), .. } = *f else { continue };
-        let row = rows.iter().find(|r| r["kind"] == "kill" && r["at_tick"] == at && r["target"] == player.number());
+        let own = |r: &&Value| r["kind"] == "kill" && r["at_tick"] == at && r["target"] == player.number();
+        let row = if rows.len() == s.faults.len() { rows.get(i).filter(own) } else { rows.iter().find(own) };
         if row.is_some_and(|r| r["checkpoint"] == "restored") {
             fail.push(format!("{} restored a damaged checkpoint", super::schedule::describe_one(f)));
         }
@@ -231,7 +235,11 @@ pub(crate) fn judge(s: &Schedule, clock: ClockMode, f: &Facts, base: &Value) -> 
             })
         });
         let lost_at_end = state_lost && s.placement == super::schedule::Placement::End;
-        let time_left = !(lost_at_end || late_recovery && clock == ClockMode::Realtime);
+        // A copy repaired late perturbed its holder's dynamics late, as a lost state does.
+        let late_repair = v["audit"]["divergences"]
+            .as_array()
+            .is_some_and(|d| d.iter().any(|d| d["repaired_at"].as_f64().is_some_and(|t| t > 0.75 * ticks)));
+        let time_left = !(lost_at_end || late_repair || late_recovery && clock == ClockMode::Realtime);
         if !exact && c.kept() && time_left && !relative.is_some_and(|r| r <= 1e-4) {
             fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
         }

@@ -169,10 +169,15 @@ fn one(ctx: &Ctx, o: &WorldOptions, s: WorldSchedule) -> WorldOutcome {
     let (j, ran) = judged(ctx, &s);
     let shrunk = (!j.failures.is_empty()).then(|| shrink(ctx, &s));
     if o.only.is_some() {
-        // A replay keeps what the run would have written, for a closer look.
+        // A replay keeps what the run would have written, and the smallest failing run's, for a
+        // closer look.
         let _ = std::fs::create_dir_all(&o.out);
         let _ = crate::report::write_json(&o.out.join(format!("summary-{}.json", s.index)), &ran.summary);
+        if let Some((small, _)) = &shrunk {
+            let _ = crate::report::write_json(&o.out.join(format!("summary-{}-shrunk.json", s.index)), &run::run(ctx, small).summary);
+        }
     }
+    let shrunk = shrunk.map(|(_, m)| m);
     WorldOutcome {
         index: s.index,
         clock: s.clock,
@@ -192,9 +197,10 @@ fn one(ctx: &Ctx, o: &WorldOptions, s: WorldSchedule) -> WorldOutcome {
 }
 
 /// The smallest schedule that still fails, by delta debugging over world runs.
-fn shrink(ctx: &Ctx, s: &WorldSchedule) -> Shrunk {
+fn shrink(ctx: &Ctx, s: &WorldSchedule) -> (WorldSchedule, Shrunk) {
     let (at, failures, steps) = super::schedule::shrink(s, |c| Some(judged(ctx, c).0.failures).filter(|f| !f.is_empty()));
-    Shrunk { faults: at.describe(), failures, steps }
+    let m = Shrunk { faults: at.describe(), failures, steps };
+    (at, m)
 }
 
 fn repro(o: &WorldOptions, index: u64) -> String {
