@@ -112,3 +112,18 @@ fn a_flipped_bit_in_lockstep_is_repaired_and_the_run_still_converges() {
         assert!(f / i <= 1e-4, "flip seed {seed}: final/initial {} ({})", f / i, r.summary["verdict_reasons"]);
     }
 }
+
+/// A bit flipped in a stream's last bytes made the receiver parse its end as frames: no tag
+/// failed, the end never came, and the player failed at the drain bound without its final report
+/// (world schedule 689 of seed 7, shrunk to a kill and a flip at the end). At the drain bound a
+/// silent link now resumes from its last verified tag, and its end comes again.
+#[test]
+fn an_end_lost_to_a_flip_in_the_last_bytes_comes_again_and_the_run_ends_clean() {
+    let ctx = Ctx::new(None, &[]).expect("the default scenario");
+    let lim = Limits { ticks: ctx.ticks(), os_partitions: true, period: ctx.period(), time_scales: &[10.0, 100.0, 1000.0] };
+    let mut s = WorldSchedule::generate(7, 689, ctx.graph(), lim);
+    s.base.faults.retain(|f| f.is_player_kill());
+    s.base.faults = vec![s.base.faults[0].clone().starting_at(368)];
+    let r = run(&ctx, &s);
+    assert_eq!(r.status, Some(0), "{} {}", r.error, r.summary["verdict_reasons"]);
+}

@@ -222,6 +222,13 @@ impl LinkCore {
     /// [`LinkEvent::PeerRestarted`], which the node answers with [`LinkCore::resume_peer_at`].
     pub fn command(&mut self, cmd: LinkCmd, now: Instant) {
         match cmd {
+            LinkCmd::Distrust => {
+                if let Some(live) = &self.live {
+                    self.recv_next = live.verified;
+                    self.resync_needed = true;
+                    self.lose_live("its end never came: resuming from the last verified tag".into(), true, now);
+                }
+            }
             LinkCmd::Reset => {
                 if self.live.is_some() {
                     self.lose_live("closed by command or fault layer".into(), true, now);

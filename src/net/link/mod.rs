@@ -94,6 +94,9 @@ pub enum LinkEvent {
 pub enum LinkCmd {
     /// Close the current connection (the dialer reconnects).
     Reset,
+    /// The same, distrusting what arrived since the last verified tag: the stream resumes from
+    /// there with a resync (an end that never came may hide bytes changed on the way).
+    Distrust,
     /// The transport's fault layer: cut the link, or delay its frames.
     Fault(LinkFault),
     /// The peer restarted and listens here now (the dialer dials it there).

@@ -236,6 +236,11 @@ impl NodeCore {
         self.ended_links
     }
 
+    /// The neighbours whose stream's end has not arrived.
+    pub fn not_ended(&self) -> Vec<PlayerId> {
+        self.peers.iter().zip(&self.inbound).filter(|(_, l)| !l.ended).map(|(p, _)| *p).collect()
+    }
+
     /// Every neighbour's stream ended and every item it sent is applied.
     pub fn finished(&self) -> bool {
         self.ended_links && self.inbound.iter().all(|l| l.ended && l.queue.is_empty())

@@ -126,6 +126,8 @@ pub struct Node {
     ready: bool,
     links_by: Instant,
     drain_by: Option<Instant>,
+    /// The silent links were started over once at the drain bound.
+    drain_reset: bool,
     /// The Final went out: the links only serve neighbours until the coordinator hangs up.
     hang_up_by: Option<Instant>,
     /// The run's Finish came: a lost connection now is the end, not something to wait out.
@@ -173,6 +175,7 @@ impl Node {
             ready: false,
             links_by: now + timeouts::LINKS_UP,
             drain_by: None,
+            drain_reset: false,
             hang_up_by: None,
             finishing: false,
             reconnect: None,

@@ -102,7 +102,17 @@ impl Node {
             None if self.ready && self.core.finished() => self.final_report(now),
             None if self.core.ending() => {
                 let by = *self.drain_by.get_or_insert(now + timeouts::DRAIN);
-                if now >= by {
+                if now >= by && !self.drain_reset {
+                    // An end can be lost on a connection that looks alive (its bytes changed on
+                    // the way, so the reader waits for an item that never completes). The end is
+                    // owed to every new connection: start the silent ones over, once.
+                    self.drain_reset = true;
+                    self.drain_by = Some(now + timeouts::DRAIN);
+                    for peer in self.core.not_ended() {
+                        tracing::warn!(%peer, "no stream end from this neighbour at the drain bound: starting its link over");
+                        self.with_link(peer, |l| l.command(crate::net::link::LinkCmd::Distrust, now));
+                    }
+                } else if now >= by {
                     self.fail(format!("neighbours' streams did not end within {:?} of the run's end", timeouts::DRAIN));
                 }
             }
