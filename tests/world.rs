@@ -127,3 +127,29 @@ fn an_end_lost_to_a_flip_in_the_last_bytes_comes_again_and_the_run_ends_clean() 
     let r = run(&ctx, &s);
     assert_eq!(r.status, Some(0), "{} {}", r.error, r.summary["verdict_reasons"]);
 }
+
+/// Forged bytes that framed as a data frame but did not decode left the copy behind the link's
+/// position: every later frame on that connection was dropped as out of order, and the run's
+/// verdict was `diverged` with every copy agreeing (world schedule 815 of seed 7, shrunk to its
+/// forgery at tick 0, real time). A frame that does not decode now distrusts the link.
+#[test]
+fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() {
+    let ctx = Ctx::new(None, &[]).expect("the default scenario");
+    let lim = Limits { ticks: ctx.ticks(), os_partitions: true, period: ctx.period(), time_scales: &[10.0, 100.0, 1000.0] };
+    let mut s = WorldSchedule::generate(7, 815, ctx.graph(), lim);
+    assert_eq!(s.clock, ClockMode::Realtime);
+    s.base.faults.clear();
+    s.base.stop = None;
+    s.mischief.retain(|m| matches!(m, Mischief::Forge { .. }));
+    s.mischief = s
+        .mischief
+        .iter()
+        .map(|m| match *m {
+            Mischief::Forge { from, to, bytes, seed, .. } => Mischief::Forge { at: 0, from, to, bytes, seed },
+            ref other => other.clone(),
+        })
+        .collect();
+    let r = run(&ctx, &s);
+    assert_eq!(r.summary["messages_duplicated"], 0, "{}", r.summary["verdict_reasons"]);
+    assert_ne!(r.status, Some(3), "{}", r.summary["verdict_reasons"]);
+}

@@ -17,6 +17,9 @@ pub(super) struct Inbound {
     /// The last items applied, with the position each filled, so a stream set back can undo
     /// their counts.
     pub(super) applied: VecDeque<(u64, Applied)>,
+    /// A frame from this link did not decode: its stream is not trusted, and its frames are
+    /// dropped until the resync the link was told to get sets the copy again.
+    pub(super) distrusted: bool,
 }
 
 /// What applying one item counted.
@@ -49,5 +52,15 @@ impl Inbound {
                 }
             }
         }
+    }
+}
+
+/// [0 or early, 1, 2, 3, 4-7, 8-15, 16+] ticks late.
+pub fn lateness_bucket(late: u64) -> usize {
+    match late {
+        0..=3 => late as usize,
+        4..=7 => 4,
+        8..=15 => 5,
+        _ => 6,
     }
 }

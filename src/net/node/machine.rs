@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use tokio::time::Instant;
 
-use super::inbound::{Applied, Inbound};
+use super::inbound::{lateness_bucket, Applied, Inbound};
 use super::telemetry::Telemetry;
 use crate::core::id::PlayerId;
 use crate::net::link::{LinkCmd, OutItem, OutKind};
@@ -343,6 +343,7 @@ impl NodeCore {
         let expected = self.player.peer_next_k(peer).unwrap_or(0);
         let tick = self.player.next_tick();
         match item {
+            Item::Data { .. } if self.inbound[i].distrusted => return,
             Item::Data { k, bytes } => {
                 let st = &mut self.inbound[i].stats;
                 if k != expected {
@@ -355,8 +356,12 @@ impl NodeCore {
                     return;
                 }
                 if let Err(e) = self.player.on_frame(peer, &bytes, at) {
+                    // Changed on the way: the link starts over from its last verified tag with a
+                    // resync, and the frames until then are not trusted (nor counted).
                     self.decode_errors += 1;
-                    tracing::error!("{e}");
+                    tracing::error!("{e}: the link resumes from its last verified tag");
+                    self.inbound[i].distrusted = true;
+                    self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
                     return;
                 }
                 let st = &mut self.inbound[i].stats;
@@ -365,6 +370,7 @@ impl NodeCore {
                 self.inbound[i].remember(k, Applied::Frame);
             }
             Item::State { kind, state } => {
+                self.inbound[i].distrusted = false;
                 let next_k = state.next_k;
                 if let Err(e) = self.player.resync_peer(peer, state, at) {
                     tracing::error!("{e}");
@@ -482,14 +488,4 @@ pub struct Closing {
     pub overruns: u64,
     pub tick_span_s: f64,
     pub ticks_processed: u64,
-}
-
-/// [0 or early, 1, 2, 3, 4-7, 8-15, 16+] ticks late.
-pub fn lateness_bucket(late: u64) -> usize {
-    match late {
-        0..=3 => late as usize,
-        4..=7 => 4,
-        8..=15 => 5,
-        _ => 6,
-    }
 }

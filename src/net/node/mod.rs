@@ -21,7 +21,8 @@ mod serve;
 mod sockets;
 mod telemetry;
 
-pub use self::machine::{lateness_bucket, NodeCore, Output};
+pub use self::inbound::lateness_bucket;
+pub use self::machine::{NodeCore, Output};
 pub use self::process::{Input, Node, NodeOutput, NodeSetup};
 pub use register::{build_player, coordinator_address, rejoin, resolve_id, Built};
 
