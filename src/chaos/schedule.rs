@@ -223,7 +223,7 @@ pub fn generate(seed: u64, index: u64, graph: &Graph, lim: Limits) -> Schedule {
         let f = nemesis(&mut d, &faults, at, kinds, lim.period);
         faults.push(fit(f, (last - at) as f64 * lim.period));
     }
-    faults.sort_by_key(at);
+    faults.sort_by_key(Nemesis::at);
     let outlasts = placement == Placement::End && d.below(2) == 0 && outlast(&mut faults, last, lim.period);
     let time_scale = lim.time_scales[d.below(lim.time_scales.len() as u64) as usize];
     let stop = (d.below(6) == 0).then(|| Stop {
@@ -293,7 +293,7 @@ fn fit(mut f: Nemesis, room: f64) -> Nemesis {
 /// Makes the first fault with a duration reach one period past the last tick.
 fn outlast(faults: &mut [Nemesis], last: u64, period: f64) -> bool {
     let Some(f) = faults.iter_mut().find(|f| !matches!(f, Nemesis::Garbage { .. })) else { return false };
-    let past = (last - at(f)) as f64 * period + period - reach(f);
+    let past = (last - f.at()) as f64 * period + period - reach(f);
     match f {
         Nemesis::Kill { down: v, .. }
         | Nemesis::KillCoordinator { down: v, .. }
@@ -304,10 +304,6 @@ fn outlast(faults: &mut [Nemesis], last: u64, period: f64) -> bool {
         Nemesis::Garbage { .. } => {}
     }
     true
-}
-
-fn at(f: &Nemesis) -> u64 {
-    f.at()
 }
 
 impl Nemesis {
@@ -356,9 +352,9 @@ mod tests {
             assert!((1..=6).contains(&s.faults.len()));
             for f in &s.faults {
                 seen.insert(std::mem::discriminant(f));
-                assert!(at(f) < 400);
-                tick0 += (at(f) == 0) as u32;
-                last_ticks += (at(f) >= 360 && at(f) as f64 * 0.1 + reach(f) >= 39.0) as u32;
+                assert!(f.at() < 400);
+                tick0 += (f.at() == 0) as u32;
+                last_ticks += (f.at() >= 360 && f.at() as f64 * 0.1 + reach(f) >= 39.0) as u32;
             }
             // Every fault parses back as a scenario fault, unless one outlasts the run.
             let sc = crate::scenario::Scenario::load(None, &[s.set()]);
