@@ -197,7 +197,7 @@ fn one(ctx: &Ctx, o: &WorldOptions, s: WorldSchedule) -> WorldOutcome {
 }
 
 /// The smallest schedule that still fails, by delta debugging over world runs.
-fn shrink(ctx: &Ctx, s: &WorldSchedule) -> (WorldSchedule, Shrunk) {
+pub fn shrink(ctx: &Ctx, s: &WorldSchedule) -> (WorldSchedule, Shrunk) {
     let (at, failures, steps) = super::schedule::shrink(s, |c| Some(judged(ctx, c).0.failures).filter(|f| !f.is_empty()));
     let m = Shrunk { faults: at.describe(), failures, steps };
     (at, m)

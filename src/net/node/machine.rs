@@ -400,6 +400,12 @@ impl NodeCore {
         // Real time goes on while this player is down, or while its coordinator restarts: the
         // ticks it missed are skipped.
         if self.params.clock == ClockMode::Realtime && k > self.player.next_tick() {
+            // The first row is the audit's proof of the initial state: a first grant that came
+            // late (a coordinator killed before it arrived) runs tick 0 late, never skips it. A
+            // restarted process may hold a rebuilt state, not the initial one: it skips.
+            if self.player.next_tick() == 0 && !self.restarted {
+                self.tick(0, now)?;
+            }
             tracing::warn!(k, expected = self.player.next_tick(), restarted = self.restarted, "real time: skipping the ticks missed");
             self.player.skip_to(k);
         }

@@ -87,11 +87,13 @@ impl CoordinatorCore {
         Ok(())
     }
 
-    /// The tick a replayed run goes on from.
+    /// The tick a replayed run goes on from. Real time never goes back: past every player's
+    /// progress, and past every fault the record saw start (a player killed before its first row
+    /// reported nothing, but its kill's tick was reached).
     pub(super) fn replayed_tick(&self) -> u64 {
         match self.cfg.params.clock {
             ClockMode::Lockstep => self.telemetry.min_done(),
-            ClockMode::Realtime => self.telemetry.done.iter().copied().max().unwrap_or(0),
+            ClockMode::Realtime => self.telemetry.done.iter().copied().max().unwrap_or(0).max(self.events_done_to),
         }
     }
 
