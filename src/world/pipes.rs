@@ -1,7 +1,8 @@
 //! The world's connections: each a pair of ordered byte streams, as TCP gives them. A chunk
 //! written at t arrives after a latency drawn from the world's RNG, never before an earlier
 //! chunk of the same direction (TCP keeps order); a held direction delivers nothing until it is
-//! released, then everything; a closed connection delivers nothing more. Flips and forgeries
+//! released, then everything; a closed connection takes no more bytes, but those its closer wrote
+//! before still reach the far end (TCP sends them before its FIN). Flips and forgeries
 //! change bytes in flight, which TCP's checksum would not catch from an attacker on the path.
 
 use std::collections::BTreeMap;
@@ -37,6 +38,8 @@ struct Pipe<End> {
 #[derive(Debug)]
 pub struct Pipes<End> {
     open: BTreeMap<Conn, Pipe<End>>,
+    /// Connections closed by one end, until the close reaches the other: that far end.
+    draining: BTreeMap<Conn, End>,
     next: u64,
     latency: (Duration, Duration),
     rng: SplitMix64,
@@ -44,7 +47,7 @@ pub struct Pipes<End> {
 
 impl<End: Copy + PartialEq> Pipes<End> {
     pub fn new(latency: (Duration, Duration), seed: u64) -> Self {
-        Self { open: BTreeMap::new(), next: 1, latency, rng: SplitMix64::new(seed) }
+        Self { open: BTreeMap::new(), draining: BTreeMap::new(), next: 1, latency, rng: SplitMix64::new(seed) }
     }
 
     pub fn open(&mut self, dialer: End, acceptor: End) -> Conn {
@@ -58,9 +61,23 @@ impl<End: Copy + PartialEq> Pipes<End> {
         self.open.contains_key(&c)
     }
 
-    /// Closes `c`: nothing more is delivered on it. The ends, to tell them.
-    pub fn close(&mut self, c: Conn) -> Option<[End; 2]> {
-        self.open.remove(&c).map(|p| p.ends)
+    /// Closes `c` from `from`'s side: it takes no more bytes either way, and what `from` wrote
+    /// before still arrives, until the close reaches the far end. The ends, to tell them.
+    pub fn close(&mut self, c: Conn, from: End) -> Option<[End; 2]> {
+        let p = self.open.remove(&c)?;
+        self.draining.insert(c, if p.ends[0] == from { p.ends[1] } else { p.ends[0] });
+        Some(p.ends)
+    }
+
+    /// Whether a chunk in flight on `c` to `to` is delivered: on an open connection, or from the
+    /// end that closed it.
+    pub fn delivers(&self, c: Conn, to: End) -> bool {
+        self.open.contains_key(&c) || self.draining.get(&c) == Some(&to)
+    }
+
+    /// The close of `c` reached its far end: nothing more arrives on it.
+    pub fn close_arrived(&mut self, c: Conn) {
+        self.draining.remove(&c);
     }
 
     /// Every connection with `end` on one side.
@@ -129,7 +146,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn chunks_keep_their_order_a_hold_delays_all_and_a_closed_pipe_delivers_nothing() {
+    fn chunks_keep_their_order_a_hold_delays_all_and_a_closed_pipe_delivers_only_what_its_closer_wrote_before() {
         let ms = Duration::from_millis;
         let mut p: Pipes<u8> = Pipes::new((ms(1), ms(9)), 3);
         let c = p.open(1, 2);
@@ -142,8 +159,13 @@ mod tests {
         p.hold(c, 2, ms(100));
         assert!(p.send(c, 2, vec![0], ms(10)).unwrap().0 >= ms(100));
         assert!(p.send(c, 1, vec![0], ms(10)).unwrap().0 < ms(100));
-        assert_eq!(p.close(c), Some([1, 2]));
+        assert_eq!(p.close(c, 1), Some([1, 2]));
         assert!(p.send(c, 1, vec![0], ms(11)).is_none());
+        // What the closer wrote before still arrives; nothing the far end wrote does, and
+        // nothing once the close itself arrived.
+        assert!(p.delivers(c, 2) && !p.delivers(c, 1));
+        p.close_arrived(c);
+        assert!(!p.delivers(c, 2));
     }
 
     #[test]

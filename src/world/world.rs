@@ -247,7 +247,7 @@ impl<'a> World<'a> {
 
     pub(super) fn chunk(&mut self, conn: Conn, to: End, bytes: Vec<u8>) {
         let Some(Ev::Chunk { conn, to, bytes }) = self.paused(to, Ev::Chunk { conn, to, bytes }) else { return };
-        if !self.pipes.is_open(conn) {
+        if !self.pipes.delivers(conn, to) {
             return;
         }
         match to {
@@ -275,6 +275,7 @@ impl<'a> World<'a> {
 
     pub(super) fn closed(&mut self, conn: Conn, to: End) {
         let Some(Ev::Closed { conn, to }) = self.paused(to, Ev::Closed { conn, to }) else { return };
+        self.pipes.close_arrived(conn);
         match to {
             End::Coordinator(inc) if inc == self.coord_incarnation => {
                 self.feed_coordinator(Input::Closed { conn: ConnId(conn.0), reason: "connection closed".into() })
@@ -303,7 +304,7 @@ impl<'a> World<'a> {
         if let Some((at, _, _)) = self.pipes.send(conn, from, Vec::new(), self.q.now()) {
             self.q.at(at, Ev::Closed { conn, to });
         }
-        self.pipes.close(conn);
+        self.pipes.close(conn, from);
     }
 
     pub(super) fn write(&mut self, conn: Conn, from: End, bytes: Vec<u8>) {
