@@ -25,6 +25,11 @@ struct Receiving {
     /// The position up to which this connection's items are proven by a tag (its start, until
     /// the first tag verifies): a stream found bad resumes from here, not from what it claimed.
     verified: u64,
+    /// A full-precision state and every item after it, until the tag after them verifies. A
+    /// forged data frame moves a copy by at most L levels of the scale, but a forged state sets
+    /// it anywhere (random bytes are f64s up to 1e308): a state is applied only once proven. The
+    /// sender tags right after each state, so in an honest stream nothing waits.
+    held: Vec<Item>,
 }
 
 /// Connections this link refused or whose peer failed to authenticate.
@@ -352,7 +357,7 @@ impl LinkCore {
             return;
         }
         let reader = StreamReader::new(self.spec.wire.clone(), self.recv_next);
-        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next });
+        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next, held: Vec::new() });
         self.backoff.reset();
         self.events.push_back(LinkEvent::Up);
     }
@@ -371,6 +376,21 @@ impl LinkCore {
             self.events.push_back(LinkEvent::Down { reason });
         }
         self.next_dial = now;
+    }
+
+    /// An item proven (or not needing proof) goes to the node; the stream resumes after it.
+    fn deliver(&mut self, item: Item) {
+        self.recv_next = match &item {
+            Item::Data { k, .. } => k + 1,
+            Item::State { state, .. } => state.next_k,
+            Item::Tag { .. } | Item::End { .. } => self.recv_next,
+        };
+        match &item {
+            Item::Data { .. } => self.sender.stats.frames_received += 1,
+            Item::State { kind: Control::Resync, .. } => self.resync_needed = false,
+            _ => {}
+        }
+        self.events.push_back(LinkEvent::Item(item));
     }
 
     /// Bytes on the live connection: every whole item delivered in order, tags checked.
@@ -405,20 +425,17 @@ impl LinkCore {
                     }
                     self.sender.stats.tags_verified += 1;
                     live.verified = live.reader.position();
+                    let held = std::mem::take(&mut live.held);
+                    for item in held {
+                        self.deliver(item);
+                    }
                 }
                 Item::End { .. } => {
                     self.peer_ended = true;
                     self.events.push_back(LinkEvent::Ended);
                 }
-                item => {
-                    self.recv_next = live.reader.position();
-                    match &item {
-                        Item::Data { .. } => self.sender.stats.frames_received += 1,
-                        Item::State { kind: Control::Resync, .. } => self.resync_needed = false,
-                        _ => {}
-                    }
-                    self.events.push_back(LinkEvent::Item(item));
-                }
+                item if self.spec.tags() && (matches!(item, Item::State { .. }) || !live.held.is_empty()) => live.held.push(item),
+                item => self.deliver(item),
             }
         }
     }

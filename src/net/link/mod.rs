@@ -129,6 +129,11 @@ pub struct LinkStart {
 }
 
 impl LinkSpec {
+    /// Whether the streams carry tags (the sender's `tag_if_due` makes none otherwise).
+    pub fn tags(&self) -> bool {
+        self.tag_every > 0 && self.wire.tag_len() > 0
+    }
+
     pub(super) fn dialer(&self) -> bool {
         self.me < self.peer
     }

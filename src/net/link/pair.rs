@@ -66,6 +66,13 @@ fn data(k: u64) -> OutItem {
     OutItem { k, kind: OutKind::Data { payload_bits: 64 }, bytes, state: Arc::new(state) }
 }
 
+/// A refresh at position k setting the copy to `x`, as the node hands it to the link.
+fn refresh(k: u64, x: f64) -> OutItem {
+    let state = Resync { next_k: k + 1, xhat: vec![x], epoch: Epoch { k0: 0, scale: 1.0 } };
+    let bytes = Wire::new(LinkCodec::Float64 { n: 1 }, 4).encode_state(k, Control::Refresh, &state).into();
+    OutItem { k, kind: OutKind::State(Control::Refresh), bytes, state: Arc::new(state) }
+}
+
 impl Pair {
     fn new(history: usize) -> Self {
         Self::with(history, LinkStart::default())
@@ -260,6 +267,35 @@ fn a_tampered_frame_fails_its_tag_and_the_copy_is_resynchronised() {
     p.send(2..3);
     p.settle();
     assert_eq!(p.data_ks().last(), Some(&2));
+}
+
+#[test]
+fn a_state_is_delivered_only_once_the_tag_right_after_it_proves_it() {
+    let states = |p: &Pair| -> Vec<f64> {
+        p.told[1].items.iter().filter_map(|i| if let Item::State { state, .. } = i { Some(state.xhat[0]) } else { None }).collect()
+    };
+    let mut p = Pair::new(8);
+    p.up();
+    p.send(0..2);
+    p.settle();
+    let now = p.now;
+    // Honest: the tag goes out right after the state, so nothing waits for the next frame.
+    p.ends[0].send(refresh(2, 5.0), now);
+    p.settle();
+    assert_eq!(states(&p).last(), Some(&5.0), "{:?}", p.told[1].items);
+    // Changed on the way (the last byte of its value: still a state that parses): refused
+    // with its tag, never applied, and the stream starts over from its last proof.
+    let item = refresh(3, 7.0);
+    p.tamper = Some(item.bytes.len() - 1);
+    p.ends[0].send(item, now);
+    p.settle();
+    assert_eq!(p.told[1].tampered.len(), 1);
+    let forged = f64::from_bits(7.0f64.to_bits() ^ 1);
+    assert!(!states(&p).contains(&forged), "a state no tag proved was applied: {:?}", states(&p));
+    // The resync that follows brings the sender's own state.
+    p.up();
+    p.settle();
+    assert_eq!(states(&p).last(), Some(&7.0), "{:?}", p.told[1].items);
 }
 
 #[test]

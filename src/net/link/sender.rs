@@ -139,7 +139,8 @@ impl Sender {
                 self.stats.wire_frame_bytes += bytes.len() as u64;
             }
             self.emit(bytes, now);
-            self.tag_if_due(after, false, now);
+            // The peer applies a state only once a tag proves it: the tag goes right after.
+            self.tag_if_due(after, !data, now);
         }
     }
 
