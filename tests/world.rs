@@ -153,3 +153,22 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
     assert_eq!(r.summary["messages_duplicated"], 0, "{}", r.summary["verdict_reasons"]);
     assert_ne!(r.status, Some(3), "{}", r.summary["verdict_reasons"]);
 }
+
+/// Schedules of seed 1 that failed, each for a reason now fixed:
+/// - 409, 1662: a real-time coordinator killed in the first ticks resumed its clock behind the
+///   kills it had seen start, and players whose first grant came late skipped tick 0, so their
+///   t = 0 row was missing (verdict incomplete with nothing unverifiable);
+/// - 517, 1878: the world dropped the bytes a killed player had already written, which TCP
+///   delivers before its FIN: a neighbour had a frame whose owner's digest never came;
+/// - 732: forged bytes parsed as a full-precision state set a copy to about 1e142 before the tag
+///   after it failed, and the run never came back (a state now waits for its tag);
+/// - 1707: at time-scale 1000 the links were slower than a tick, frames applied late kept the
+///   run from converging, and the verdict was clean (late frames now count against the pace).
+#[test]
+fn schedules_that_failed_for_a_reason_now_fixed_pass() {
+    let dir = tempdir("world-fixed");
+    for index in [409, 517, 732, 1662, 1707, 1878] {
+        let c = campaign(&WorldOptions { only: Some(index), ..options(2000, 1, &dir) }).expect("replay");
+        assert_eq!(c.failed, 0, "{}", c.report());
+    }
+}

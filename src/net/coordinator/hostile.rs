@@ -37,6 +37,7 @@ fn row() -> impl Strategy<Value = Row> {
             frame_bytes,
             lateness_us,
             overran: false,
+            late_frames: 0,
         },
     )
 }

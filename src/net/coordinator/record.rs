@@ -20,7 +20,8 @@ use crate::net::proto::{Batch, RunParams};
 /// 5: [`Entry::Finished`]: a finished run is not resumed.
 /// 6: [`Entry::FaultEnded`], and the tick in [`Entry::Fault`]: a resumed coordinator knows
 ///    which faults were over, and when.
-pub const RECORD_VERSION: u32 = 6;
+/// 7: a batch's rows count the frames applied late (protocol 6).
+pub const RECORD_VERSION: u32 = 7;
 
 #[derive(Debug, Error)]
 pub enum RecordError {

@@ -366,7 +366,9 @@ impl NodeCore {
                 }
                 let st = &mut self.inbound[i].stats;
                 st.frames_applied += 1;
-                st.lateness_ticks[lateness_bucket(tick.saturating_sub(1).saturating_sub(k))] += 1;
+                let late = tick.saturating_sub(1).saturating_sub(k);
+                st.lateness_ticks[lateness_bucket(late)] += 1;
+                self.telemetry.late_frames = self.telemetry.late_frames.saturating_add(u32::from(late > 0));
                 self.inbound[i].remember(k, Applied::Frame);
             }
             Item::State { kind, state } => {

@@ -26,6 +26,8 @@ pub(super) struct Telemetry {
     current: Option<(u64, Instant)>,
     /// Whether the tick running now overran (its due came before the last tick's work was done).
     overran: bool,
+    /// Frames applied late since the last row.
+    pub(super) late_frames: u32,
     /// When the work of the last tick was done, and whether a tick ran since the last idle.
     work_done: Option<Instant>,
     ticked: bool,
@@ -47,6 +49,7 @@ impl Telemetry {
             schedule: None,
             current: None,
             overran: false,
+            late_frames: 0,
             work_done: None,
             ticked: false,
             overruns: 0,
@@ -107,6 +110,7 @@ impl Telemetry {
             frame_bytes: self.frame_bytes,
             lateness_us,
             overran: std::mem::take(&mut self.overran),
+            late_frames: std::mem::take(&mut self.late_frames),
         });
         self.frame_bytes += frame_len;
         self.first_tick.get_or_insert(now);

@@ -283,6 +283,9 @@ pub struct Row {
     pub lateness_us: Option<i64>,
     /// Real time only: this tick was due before the previous tick's work was done.
     pub overran: bool,
+    /// Frames this player applied a tick or more late since its previous row: the link did not
+    /// bring them before the tick after theirs (never in lockstep, whose grant waits for them).
+    pub late_frames: u32,
 }
 
 /// Telemetry since the last batch.

@@ -30,9 +30,9 @@ use crate::scenario::Setup;
 ///
 /// Held means: the slowest player ran its ticks at no less than 95% of the requested rate, and
 /// no player had more than 5% of its ticks overrun (due before the previous tick's work was
-/// done), not counting the overruns that a scheduled fault explains: those at ticks while a
-/// fault touching the player ran, and the unbroken streak of overruns right after it (the
-/// catch-up).
+/// done), nor more than 5% of them apply frames a tick or more late, not counting what a
+/// scheduled fault explains: the ticks while a fault touching the player ran, and the unbroken
+/// streak right after it (the catch-up).
 #[derive(Debug, Clone, Serialize)]
 pub struct Pace {
     pub requested_ticks_per_s: f64,
@@ -46,18 +46,23 @@ pub struct Pace {
     pub overruns: Vec<(PlayerId, u64)>,
     /// Of those, the ones a scheduled fault explains.
     pub overruns_explained: Vec<(PlayerId, u64)>,
+    /// Ticks at which a player applied frames a tick or more late: its links did not keep up
+    /// with the clock, and the dynamics ran on older estimates than the sampled-data scheme's.
+    pub late_frame_ticks: Vec<(PlayerId, u64)>,
+    /// Of those, the ones a scheduled fault explains (as for overruns).
+    pub late_frame_ticks_explained: Vec<(PlayerId, u64)>,
 }
 
 /// The share of a player's ticks that may overrun, and the share of the rate it must reach.
 const OVERRUN_SHARE: f64 = 0.05;
 const RATE_SHARE: f64 = 0.95;
 
-/// Overruns at ticks a fault touching the player explains: while it ran (from its tick to its
-/// end tick), and the unbroken streak of overruns that follows.
-fn explained(rows: &[Option<Row>], windows: &[(u64, u64)]) -> u64 {
+/// The rows `late` marks that a fault touching the player explains: while it ran (from its
+/// tick to its end tick), and the unbroken streak that follows.
+fn explained(rows: &[Option<Row>], windows: &[(u64, u64)], late: impl Fn(&Row) -> bool) -> u64 {
     let (mut n, mut streak) = (0, false);
     for (k, r) in rows.iter().enumerate() {
-        if !r.as_ref().is_some_and(|r| r.overran) {
+        if !r.as_ref().is_some_and(&late) {
             streak = false;
             continue;
         }
@@ -78,6 +83,9 @@ fn windows(faults: &[FaultReport], id: PlayerId, ticks: u64) -> Vec<(u64, u64)> 
         .collect()
 }
 
+/// A count per player.
+type PerPlayer = Vec<(PlayerId, u64)>;
+
 pub(super) fn pace(setup: &Setup, net: &NetRun) -> Pace {
     let ticks = setup.sampling().ticks;
     let requested = net.params.time_scale / setup.sampling().period;
@@ -90,22 +98,28 @@ pub(super) fn pace(setup: &Setup, net: &NetRun) -> Pace {
     // Counted from the rows, both sides: a restarted player's process counts only its own ticks,
     // and its rows are every process's.
     let rows = |id: PlayerId| net.rows.get(id.index()).map_or(&[][..], |r| &r[..]);
-    let overruns: Vec<(PlayerId, u64)> =
-        net.finals.iter().map(|f| (f.id, rows(f.id).iter().flatten().filter(|r| r.overran).count() as u64)).collect();
-    let explained: Vec<(PlayerId, u64)> =
-        net.finals.iter().map(|f| (f.id, explained(rows(f.id), &windows(&net.faults, f.id, ticks)))).collect();
-    let worst = overruns
-        .iter()
-        .zip(&explained)
-        .map(|(&(id, o), &(_, e))| o.saturating_sub(e) as f64 / rows(id).iter().flatten().count().max(1) as f64)
-        .fold(0.0, f64::max);
+    let count = |late: fn(&Row) -> bool| -> (PerPlayer, PerPlayer) {
+        let all = net.finals.iter().map(|f| (f.id, rows(f.id).iter().flatten().filter(|r| late(r)).count() as u64)).collect();
+        let explained = net.finals.iter().map(|f| (f.id, explained(rows(f.id), &windows(&net.faults, f.id, ticks), late))).collect();
+        (all, explained)
+    };
+    let worst = |(all, explained): &(PerPlayer, PerPlayer)| {
+        all.iter()
+            .zip(explained)
+            .map(|(&(id, o), &(_, e))| o.saturating_sub(e) as f64 / rows(id).iter().flatten().count().max(1) as f64)
+            .fold(0.0, f64::max)
+    };
+    let overruns = count(|r| r.overran);
+    let late_frames = count(|r| r.late_frames > 0);
     Pace {
         requested_ticks_per_s: requested,
         achieved_ticks_per_s: achieved,
-        held: achieved >= RATE_SHARE * requested && worst <= OVERRUN_SHARE,
+        held: achieved >= RATE_SHARE * requested && worst(&overruns) <= OVERRUN_SHARE && worst(&late_frames) <= OVERRUN_SHARE,
         achieved_period_s: net.achieved_period_s,
-        overruns,
-        overruns_explained: explained,
+        overruns: overruns.0,
+        overruns_explained: overruns.1,
+        late_frame_ticks: late_frames.0,
+        late_frame_ticks_explained: late_frames.1,
     }
 }
 
@@ -199,10 +213,14 @@ fn late(f: &Facts) -> Vec<String> {
     let mut why = Vec::new();
     let Some(p) = f.pace else { return why };
     if !p.held {
-        let unexplained: u64 = p.overruns.iter().zip(&p.overruns_explained).map(|(o, e)| o.1.saturating_sub(e.1)).sum();
+        let unexplained =
+            |all: &[(PlayerId, u64)], ex: &[(PlayerId, u64)]| -> u64 { all.iter().zip(ex).map(|(o, e)| o.1.saturating_sub(e.1)).sum() };
         why.push(format!(
-            "the clock was not held: requested {:.0} ticks/s, achieved {:.0} ticks/s, {unexplained} overruns no fault explains",
-            p.requested_ticks_per_s, p.achieved_ticks_per_s
+            "the clock was not held: requested {:.0} ticks/s, achieved {:.0} ticks/s, {} overruns and {} ticks with frames applied late that no fault explains",
+            p.requested_ticks_per_s,
+            p.achieved_ticks_per_s,
+            unexplained(&p.overruns, &p.overruns_explained),
+            unexplained(&p.late_frame_ticks, &p.late_frame_ticks_explained)
         ));
     }
     for s in f.stalls {
@@ -282,6 +300,8 @@ mod tests {
             achieved_period_s: None,
             overruns: vec![(PlayerId::from_index(0), 30)],
             overruns_explained: vec![(PlayerId::from_index(0), 10)],
+            late_frame_ticks: vec![(PlayerId::from_index(0), 0)],
+            late_frame_ticks_explained: vec![(PlayerId::from_index(0), 0)],
         };
         let stalls = [Stall { tick: 7, at_s: 1.0, seconds: 3.0 }];
         let mut f = facts(&a);
@@ -289,7 +309,11 @@ mod tests {
         f.stalls = &stalls;
         let (v, why) = verdict(&f);
         assert_eq!(v, Verdict::Late);
-        assert!(why[0].contains("20 overruns no fault explains") && why[1].contains("stalled for 3.000 s at tick 7"), "{why:?}");
+        assert!(
+            why[0].contains("20 overruns and 0 ticks with frames applied late that no fault explains")
+                && why[1].contains("stalled for 3.000 s at tick 7"),
+            "{why:?}"
+        );
         f.initial = Initial::Other(PlayerId::from_index(0));
         let (v, why) = verdict(&f);
         assert_eq!((v, why.len()), (Verdict::Diverged, 3), "{why:?}");
@@ -302,12 +326,13 @@ mod tests {
 
     #[test]
     fn overruns_in_a_fault_window_and_the_streak_after_it_are_explained_and_no_others() {
-        let row =
-            |k: u64, overran: bool| Some(Row { k, error: 0.0, state: None, saturations: 0, frame_bytes: 0, lateness_us: None, overran });
+        let row = |k: u64, overran: bool| {
+            Some(Row { k, error: 0.0, state: None, saturations: 0, frame_bytes: 0, lateness_us: None, overran, late_frames: 0 })
+        };
         let overran = [false, true, false, true, true, true, false, true];
         let rows: Vec<_> = overran.iter().enumerate().map(|(k, &o)| row(k as u64, o)).collect();
         // Fault over ticks 3-4: 3 and 4 in it, 5 the streak after it; 1 and 7 not explained.
-        assert_eq!(explained(&rows, &[(3, 4)]), 3);
-        assert_eq!(explained(&rows, &[]), 0);
+        assert_eq!(explained(&rows, &[(3, 4)], |r| r.overran), 3);
+        assert_eq!(explained(&rows, &[], |r| r.overran), 0);
     }
 }
