@@ -109,13 +109,7 @@ impl Auditor {
         match outcome {
             Outcome::Agreed => {
                 self.agreed += 1;
-                for s in
-                    self.seen.iter_mut().filter(|s| s.divergence.holder == holder && s.divergence.owner == owner && s.repaired_at.is_none())
-                {
-                    if next_k >= s.divergence.next_k {
-                        s.repaired_at = Some(tick);
-                    }
-                }
+                self.repaired(holder, owner, next_k, tick);
             }
             Outcome::Diverged => {
                 self.diverged += 1;
@@ -126,6 +120,14 @@ impl Auditor {
             }
         }
         Checked { holder, owner, next_k, tick, outcome }
+    }
+
+    /// `holder`'s copy of `owner` agreed at `next_k`: what diverged up to there is repaired.
+    fn repaired(&mut self, holder: PlayerId, owner: PlayerId, next_k: u64, tick: u64) {
+        let open = |s: &&mut Seen| s.divergence.holder == holder && s.divergence.owner == owner && s.repaired_at.is_none();
+        for s in self.seen.iter_mut().filter(open).filter(|s| next_k >= s.divergence.next_k) {
+            s.repaired_at = Some(tick);
+        }
     }
 
     /// `owner`'s own digest at a position; resolves the copies that waited for it.
@@ -164,15 +166,19 @@ impl Auditor {
         self.pending.retain(|_, w| !w.is_empty());
     }
 
-    /// The end: each copy must agree with its owner's final state and have caught up with it.
-    pub fn finish(&mut self, finals: &[FinalReport]) {
+    /// The end, after tick `end_tick`: each copy must agree with its owner's final state and
+    /// have caught up with it. A copy that does is repaired of what diverged before, as a later
+    /// agreeing check repairs it during the run (a divergence in the last ticks has no other).
+    pub fn finish(&mut self, finals: &[FinalReport], end_tick: u64) {
         let (mut checks, mut agreed) = (0u64, 0u64);
         for f in finals {
             for (owner, c) in &f.copies {
                 checks += 1;
                 let ok = finals.iter().find(|g| g.id == *owner).is_some_and(|g| g.own == *c);
                 agreed += ok as u64;
-                if !ok {
+                if ok {
+                    self.repaired(f.id, *owner, c.next_k, end_tick);
+                } else {
                     let d = Divergence { tick: None, holder: f.id, owner: *owner, next_k: c.next_k };
                     self.first.get_or_insert(d);
                     self.seen.push(Seen { divergence: d, repaired_at: None });
@@ -242,5 +248,33 @@ mod tests {
         assert_eq!(rep.first_divergence.unwrap().holder, id(2));
         assert_eq!(rep.divergences[0].repaired_at, Some(9));
         assert_eq!(rep.divergences[1].repaired_at, None);
+    }
+
+    #[test]
+    fn a_divergence_in_the_last_ticks_is_repaired_by_the_final_agreement_and_only_by_it() {
+        let report = |id_: u32, own: CopyDigest, copies: Vec<(PlayerId, CopyDigest)>| FinalReport {
+            id: id(id_),
+            state: vec![],
+            error: 0.0,
+            stats: Default::default(),
+            links: vec![],
+            peak_rss_kb: 0,
+            bad_handshakes: 0,
+            auth_failures: 0,
+            decode_errors: 0,
+            telemetry_bytes: 0,
+            own,
+            copies,
+            overruns: 0,
+            tick_span_s: 0.0,
+            ticks_processed: 0,
+        };
+        for (copy, repaired) in [(at(12, 120), Some(20)), (at(12, 7), None)] {
+            let mut a = Auditor::default();
+            a.owner(id(1), at(8, 80));
+            a.copy(id(2), id(1), at(8, 1), 19);
+            a.finish(&[report(1, at(12, 120), vec![]), report(2, at(0, 0), vec![(id(1), copy)])], 20);
+            assert_eq!(a.report().divergences[0].repaired_at, repaired, "final copy {copy:?}");
+        }
     }
 }

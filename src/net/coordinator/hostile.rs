@@ -109,7 +109,7 @@ proptest! {
             }
         }
         let finals: Vec<FinalReport> = t.finals.iter().flatten().cloned().collect();
-        t.auditor.finish(&finals);
+        t.auditor.finish(&finals, 10);
         let a = t.auditor.report();
         prop_assert!(a.decoder_agreement.is_finite() && a.agreed <= a.checks);
         if finals.len() == PLAYERS {

@@ -51,7 +51,7 @@ impl CoordinatorCore {
     pub(super) fn into_run(mut self) -> NetRun {
         let sampling = self.cfg.setup.sampling();
         let finals: Vec<_> = self.telemetry.finals.drain(..).flatten().collect();
-        self.telemetry.auditor.finish(&finals);
+        self.telemetry.auditor.finish(&finals, sampling.ticks);
         let agreement = self.telemetry.auditor.report();
         let all_agreed = agreement.final_agreed == agreement.final_checks;
         let (now, g) = (self.now_s(), &self.cfg.setup.scenario.graph);
