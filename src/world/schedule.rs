@@ -92,6 +92,21 @@ impl WorldSchedule {
         Self { index, clock, base, mischief, latency, world_seed: below(u64::MAX) }
     }
 
+    /// The latency the pipes draw from. In real time it is scaled down to at most half a wall
+    /// period: the world checks the protocol over links that keep up with the clock. Links
+    /// slower than the clock are a channel to model and report (their frames come late, which
+    /// the pace counts), not a protocol fault, and a frame's lateness is known only while its
+    /// stream's positions run with its sender's ticks.
+    pub fn pipe_latency(&self, period: f64) -> (Duration, Duration) {
+        let (lo, hi) = self.latency;
+        let most = Duration::from_secs_f64(period / self.base.time_scale / 2.0);
+        if self.clock == ClockMode::Lockstep || hi <= most {
+            return (lo, hi);
+        }
+        let f = most.as_secs_f64() / hi.as_secs_f64();
+        (lo.mul_f64(f), most)
+    }
+
     /// Whether the schedule changes bytes of the data plane on the way.
     pub fn tampers(&self) -> bool {
         self.mischief.iter().any(|m| matches!(m, Mischief::Flip { .. } | Mischief::Forge { .. }))

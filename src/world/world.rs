@@ -118,7 +118,7 @@ impl<'a> World<'a> {
             setup,
             s,
             q: Queue::default(),
-            pipes: Pipes::new(s.latency, s.world_seed),
+            pipes: Pipes::new(s.pipe_latency(setup.scenario.period), s.world_seed),
             coord: None,
             coord_incarnation: 0,
             coord_armed: Armed::default(),
