@@ -163,11 +163,18 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 /// - 732: forged bytes parsed as a full-precision state set a copy to about 1e142 before the tag
 ///   after it failed, and the run never came back (a state now waits for its tag);
 /// - 1707: at time-scale 1000 the links were slower than a tick, frames applied late kept the
-///   run from converging, and the verdict was clean (late frames now count against the pace).
+///   run from converging, and the verdict was clean (late frames now count against the pace,
+///   and the world's real-time links keep up with the clock);
+/// - 119, 962: in lockstep a tampered stream's holder saturated and never converged while the
+///   coordinator, stopped, could not order the refresh (the holder now turns it on itself);
+/// - 394: a divergence in the last ticks had no later check to repair it, though the copies
+///   agreed at the end (the final agreement now repairs it);
+/// - 985: digests of forged positions reached the coordinator after the copy's reset had, and
+///   stayed unverifiable (the node drops those it had not sent).
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    for index in [409, 517, 732, 1662, 1707, 1878] {
+    for index in [119, 394, 409, 517, 732, 962, 985, 1662, 1707, 1878] {
         let c = campaign(&WorldOptions { only: Some(index), ..options(2000, 1, &dir) }).expect("replay");
         assert_eq!(c.failed, 0, "{}", c.report());
     }

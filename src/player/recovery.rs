@@ -158,8 +158,11 @@ impl Player {
         Ok(())
     }
 
-    /// Real time, after a restart: the clock moved on while this player was down. Jump to tick k
-    /// without integrating the time it was not running; its stream keeps its own position.
+    /// Whether it refreshes on saturation.
+    pub fn refreshes(&self) -> bool {
+        self.cfg.refresh_after.is_some()
+    }
+
     /// Turns the zoom-out refresh on mid-run (a lockstep run after a stream was lost
     /// everywhere and started again far from where the others are: without it their encoders
     /// saturate and never catch up).
@@ -170,6 +173,8 @@ impl Player {
         }
     }
 
+    /// Real time, after a restart: the clock moved on while this player was down. Jump to tick k
+    /// without integrating the time it was not running; its stream keeps its own position.
     pub fn skip_to(&mut self, k: u64) {
         if k > self.next_tick {
             self.next_tick = k;

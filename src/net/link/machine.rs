@@ -409,6 +409,7 @@ impl LinkCore {
                     // could reach it. Start over from the last proven position, with a resync.
                     self.recv_next = live.verified;
                     self.resync_needed = true;
+                    self.events.push_back(LinkEvent::Tampered { k: live.reader.position() });
                     let reason = format!("bad stream from player {}: {e}", self.spec.peer);
                     return self.lose_live(reason, true, now);
                 }

@@ -70,8 +70,8 @@ pub enum LinkEvent {
     Down {
         reason: String,
     },
-    /// A tag did not verify at stream position k: the link was dropped and the copy will be
-    /// resynchronised.
+    /// Bytes changed on the way at stream position k (a tag did not verify, or they did not
+    /// parse as an item): the link was dropped and the copy will be resynchronised.
     Tampered {
         k: u64,
     },

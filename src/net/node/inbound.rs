@@ -20,6 +20,10 @@ pub(super) struct Inbound {
     /// A frame from this link did not decode: its stream is not trusted, and its frames are
     /// dropped until the resync the link was told to get sets the copy again.
     pub(super) distrusted: bool,
+    /// The stream's positions no longer run with its sender's ticks (a state item took a
+    /// position or jumped, the sender restarted, or this player skipped ticks): how late a
+    /// frame is, in ticks, is not known from its position any more.
+    pub(super) unaligned: bool,
 }
 
 /// What applying one item counted.

@@ -185,11 +185,30 @@ impl NodeCore {
         Some(queued.unwrap_or(copy))
     }
 
+    /// A link from `peer` was found changed on the way (a tag failed, its bytes did not parse or
+    /// a frame did not decode): this player's copy held estimates its owner never sent, so its
+    /// own state moved off the fault-free path by more than the zoom-in scale may follow.
+    pub fn tampered(&mut self, peer: PlayerId) {
+        self.refresh_from_now(peer, "its stream was tampered with");
+    }
+
+    /// In lockstep, refresh on saturation from now on, as the coordinator orders when it sees a
+    /// divergence; its order can come late (a stopped coordinator) or never. A neighbour's
+    /// refresh spreads it: this player follows the estimate that jumped.
+    fn refresh_from_now(&mut self, peer: PlayerId, why: &str) {
+        if self.params.clock == ClockMode::Lockstep && self.params.refresh_after > 0 && !self.player.refreshes() {
+            tracing::info!(%peer, why, "refreshing on saturation from now on");
+            self.player.enable_refresh(self.params.refresh_after);
+        }
+    }
+
     /// `peer` restarted and was rebuilt from the copies as applied: items its dead process sent
     /// that lockstep still held back are superseded. Returns where its stream goes on.
     pub fn peer_restarted(&mut self, peer: PlayerId) -> u64 {
         let next = self.player.peer_next_k(peer).unwrap_or(0);
         if let Some(i) = self.slot(peer) {
+            // Its new process went on from the clock's tick, its stream from where it stood.
+            self.inbound[i].unaligned = true;
             let held = self.inbound[i].queue.drain(..).filter(|it| matches!(it, Item::Data { .. } | Item::State { .. })).count();
             // Not counted: the accounts follow the stream's positions, and the rebuilt process
             // sends these positions again.
@@ -359,6 +378,7 @@ impl NodeCore {
                     // Changed on the way: the link starts over from its last verified tag with a
                     // resync, and the frames until then are not trusted (nor counted).
                     self.decode_errors += 1;
+                    self.tampered(peer);
                     tracing::error!("{e}: the link resumes from its last verified tag");
                     self.inbound[i].distrusted = true;
                     self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
@@ -368,11 +388,17 @@ impl NodeCore {
                 st.frames_applied += 1;
                 let late = tick.saturating_sub(1).saturating_sub(k);
                 st.lateness_ticks[lateness_bucket(late)] += 1;
-                self.telemetry.late_frames = self.telemetry.late_frames.saturating_add(u32::from(late > 0));
+                if !self.inbound[i].unaligned && late > 0 {
+                    self.telemetry.late_frames = self.telemetry.late_frames.saturating_add(1);
+                }
                 self.inbound[i].remember(k, Applied::Frame);
             }
             Item::State { kind, state } => {
                 self.inbound[i].distrusted = false;
+                self.inbound[i].unaligned = true;
+                if kind == Control::Refresh {
+                    self.refresh_from_now(peer, "a neighbour refreshed");
+                }
                 let next_k = state.next_k;
                 if let Err(e) = self.player.resync_peer(peer, state, at) {
                     tracing::error!("{e}");
@@ -381,6 +407,7 @@ impl NodeCore {
                 if next_k < expected {
                     self.inbound[i].set_back(next_k);
                     tracing::warn!(%peer, next_k, expected, "copy set back to the owner's rebuilt stream");
+                    self.telemetry.copy_set_back(peer, next_k);
                     self.out.push_back(Output::Report(ToCoordinator::CopyReset { owner: peer, from: next_k }));
                 }
                 let jumped = if kind == Control::Resync { next_k.saturating_sub(expected) } else { 0 };
@@ -410,6 +437,7 @@ impl NodeCore {
             }
             tracing::warn!(k, expected = self.player.next_tick(), restarted = self.restarted, "real time: skipping the ticks missed");
             self.player.skip_to(k);
+            self.inbound.iter_mut().for_each(|b| b.unaligned = true);
         }
         self.restarted = false;
         let t = self.player.config().sampling.time(k);

@@ -406,7 +406,10 @@ impl Node {
                 self.up.insert(i);
             }
             LinkEvent::Down { reason } => tracing::warn!(%peer, %reason, "link down"),
-            LinkEvent::Tampered { k } => tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised"),
+            LinkEvent::Tampered { k } => {
+                tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised");
+                self.core.tampered(peer);
+            }
             LinkEvent::Dial { addr } => self.out.push_back(NodeOutput::Dial { peer, addr }),
             LinkEvent::Close { conn } => {
                 // A refusal the link wrote goes out before the connection closes.

@@ -131,6 +131,13 @@ impl Telemetry {
         }
     }
 
+    /// The copy of `owner` went back to `from`: its digests from there on, not sent yet, were
+    /// of frames the owner's stream does not have. They are dropped here; the coordinator
+    /// forgets those it already has when the reset reaches it, which can be before this batch.
+    pub(super) fn copy_set_back(&mut self, owner: PlayerId, from: u64) {
+        self.digests.retain(|d| d.owner != owner || d.at.next_k < from);
+    }
+
     /// Its copy of `owner`'s stream reached position k, with this digest.
     pub(super) fn copy_moved(&mut self, owner: PlayerId, next_k: u64, digest: u64) {
         self.digests.push(PositionDigest { owner, at: CopyDigest { next_k, digest } });

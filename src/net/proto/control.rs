@@ -285,6 +285,8 @@ pub struct Row {
     pub overran: bool,
     /// Frames this player applied a tick or more late since its previous row: the link did not
     /// bring them before the tick after theirs (never in lockstep, whose grant waits for them).
+    /// Counted on a link while its positions run with its sender's ticks (until its first state
+    /// item or a restart), where a position says which tick a frame was due for.
     pub late_frames: u32,
 }
 
