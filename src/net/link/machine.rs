@@ -366,6 +366,11 @@ impl LinkCore {
     /// redials at once.
     pub(super) fn lose_live(&mut self, reason: String, close: bool, now: Instant) {
         let Some(live) = self.live.take() else { return };
+        if close {
+            if let Some((conn, bytes)) = self.sender.seal(now) {
+                self.transmits.push_back(Transmit { conn, bytes });
+            }
+        }
         self.sender.drop_live();
         if close {
             self.events.push_back(LinkEvent::Close { conn: live.conn });

@@ -211,6 +211,18 @@ impl Sender {
         (!out.is_empty()).then_some((conn, out))
     }
 
+    /// The connection is about to close from this end: a tag over what the peer has not seen
+    /// proven yet goes out first, so frames changed on the way are found now, not taken as good
+    /// by the next connection's replay. Not while a delay holds bytes back: the tag must follow
+    /// every byte its MAC covers. The bytes to write before the close.
+    pub(super) fn seal(&mut self, now: Instant) -> Option<(ConnId, Vec<u8>)> {
+        if self.queue.iter().all(|(due, _)| *due <= now) {
+            let at = self.outbox.produced();
+            self.tag_if_due(at, true, now);
+        }
+        self.poll_transmit(now)
+    }
+
     /// When held bytes are next due.
     pub(super) fn next_due(&self) -> Option<Instant> {
         self.queue.front().map(|(due, _)| *due)
