@@ -17,8 +17,9 @@ pub(super) struct Inbound {
     /// The last items applied, with the position each filled, so a stream set back can undo
     /// their counts.
     pub(super) applied: VecDeque<(u64, Applied)>,
-    /// A frame from this link did not decode: its stream is not trusted, and its frames are
-    /// dropped until the resync the link was told to get sets the copy again.
+    /// Bytes from this link were changed on the way (a tag failed, an item did not parse, a frame
+    /// did not decode): its stream is not trusted, its frames are dropped and its copy is shared
+    /// as unproven, until the resync the link gets sets the copy again.
     pub(super) distrusted: bool,
     /// The stream's positions no longer run with its sender's ticks (a state item took a
     /// position or jumped, the sender restarted, or this player skipped ticks): how late a

@@ -145,8 +145,9 @@ impl NodeCore {
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
             ToPlayer::ShareState { stream } => {
                 let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
+                let proven = self.slot(stream).is_none_or(|i| !self.inbound[i].distrusted);
                 match state {
-                    Some(state) => self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state })),
+                    Some(state) => self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state, proven })),
                     None => tracing::warn!(%stream, "asked to share the state of a stream this player does not hold"),
                 }
             }
@@ -188,7 +189,11 @@ impl NodeCore {
     /// A link from `peer` was found changed on the way (a tag failed, its bytes did not parse or
     /// a frame did not decode): this player's copy held estimates its owner never sent, so its
     /// own state moved off the fault-free path by more than the zoom-in scale may follow.
+    /// Its copy is not proven until the resync the link gets sets it again.
     pub fn tampered(&mut self, peer: PlayerId) {
+        if let Some(i) = self.slot(peer) {
+            self.inbound[i].distrusted = true;
+        }
         self.refresh_from_now(peer, "its stream was tampered with");
     }
 
@@ -279,7 +284,10 @@ impl NodeCore {
         loop {
             let mut moved = false;
             for i in 0..self.inbound.len() {
-                while self.inbound[i].queue.front().is_some_and(|item| self.allowed(item)) {
+                // A distrusted link waits for nothing: its frames are dropped, and the resync that
+                // ends the distrust is taken at once (it may be ahead of this player's tick, and
+                // the frames up to it will not come).
+                while self.inbound[i].queue.front().is_some_and(|item| self.inbound[i].distrusted || self.allowed(item)) {
                     let item = self.inbound[i].queue.pop_front().expect("front exists");
                     self.apply(i, item, now);
                     moved = true;
@@ -378,9 +386,8 @@ impl NodeCore {
                     // Changed on the way: the link starts over from its last verified tag with a
                     // resync, and the frames until then are not trusted (nor counted).
                     self.decode_errors += 1;
-                    self.tampered(peer);
                     tracing::error!("{e}: the link resumes from its last verified tag");
-                    self.inbound[i].distrusted = true;
+                    self.tampered(peer);
                     self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
                     return;
                 }

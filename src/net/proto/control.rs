@@ -232,10 +232,12 @@ pub enum ToCoordinator {
     Failed {
         reason: String,
     },
-    /// Reply to ShareState.
+    /// Reply to ShareState. Unproven: the holder's link from the stream's owner was found
+    /// tampered with and its resync has not come, so the copy may hold forged frames.
     StateShare {
         stream: PlayerId,
         state: StreamState,
+        proven: bool,
     },
     /// This player set its copy of `owner` back to `from` (it had applied frames of the
     /// owner's dead process that its rebuilt stream does not have): its digests of that copy at

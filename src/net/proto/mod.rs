@@ -23,7 +23,8 @@ use crate::player::StreamState;
 /// MAC covers), so a restarted player checks its checkpoint before it offers it; and a
 /// restarted player reports what became of its checkpoint ([`ToCoordinator::Restarted`]).
 /// 5: a telemetry row says whether its tick overran, so the pace can leave out what faults explain.
-/// 6: a telemetry row counts the frames applied late since the previous one.
+/// 6: a telemetry row counts the frames applied late since the previous one; a state share says
+///    whether the copy is proven.
 pub const PROTOCOL_VERSION: u32 = 6;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].

@@ -124,7 +124,7 @@ impl CoordinatorCore {
                     self.advance_rejoins();
                 }
             }
-            ToCoordinator::StateShare { stream, state } => self.state_share(id, stream, state),
+            ToCoordinator::StateShare { stream, state, proven } => self.state_share(id, stream, state, proven),
             ToCoordinator::Restarted { checkpoint } => self.checkpoint_used(id, checkpoint),
             ToCoordinator::Final(f) => self
                 .telemetry

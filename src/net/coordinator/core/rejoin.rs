@@ -54,7 +54,7 @@ impl CoordinatorCore {
     }
 
     /// A holder's answer for a stream some rejoin asked for.
-    pub(super) fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState) {
+    pub(super) fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState, proven: bool) {
         // A position past any the run reaches would win the "furthest along" choice and end the
         // rejoin in the restarted player's refusal.
         let max_position = self.cfg.setup.sampling().max_position();
@@ -63,7 +63,7 @@ impl CoordinatorCore {
             return;
         }
         self.share_bytes += proto::encode(&state).len() as u64;
-        self.roster.answer(from, stream, &state);
+        self.roster.answer(from, stream, &state, proven);
         self.advance_rejoins();
     }
 

@@ -7,7 +7,7 @@
 //! stream is lost and starts again at full precision. Kills can come in any number and order:
 //! the plan is made again whenever anyone's phase changes.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use super::core::ConnId;
@@ -42,6 +42,8 @@ pub(super) struct Rejoin {
     pub(super) asked: BTreeMap<PlayerId, Vec<PlayerId>>,
     /// Streams gathered (the answer furthest along wins), and those found lost.
     pub(super) got: BTreeMap<PlayerId, StreamState>,
+    /// Streams whose gathered state came from a holder that could not prove its copy.
+    pub(super) unproven: BTreeSet<PlayerId>,
     pub(super) lost: Vec<PlayerId>,
     pub(super) since: Duration,
     /// Control messages for it (link faults, repairs) that came before its Welcome: its process
@@ -54,7 +56,16 @@ pub(super) const HELD_MAX: usize = 256;
 
 impl Rejoin {
     pub(super) fn new(listen: String, checkpoint: Option<StreamState>, now: Duration) -> Self {
-        Self { listen, checkpoint, asked: BTreeMap::new(), got: BTreeMap::new(), lost: Vec::new(), since: now, held: Vec::new() }
+        Self {
+            listen,
+            checkpoint,
+            asked: BTreeMap::new(),
+            got: BTreeMap::new(),
+            unproven: BTreeSet::new(),
+            lost: Vec::new(),
+            since: now,
+            held: Vec::new(),
+        }
     }
 }
 
@@ -215,15 +226,29 @@ impl Roster {
 
     /// A holder answered for `stream`: every rejoin that asked it takes the answer (the one
     /// furthest along wins).
-    pub(super) fn answer(&mut self, from: PlayerId, stream: PlayerId, state: &StreamState) {
+    pub(super) fn answer(&mut self, from: PlayerId, stream: PlayerId, state: &StreamState, proven: bool) {
         for slot in &mut self.slots {
             let Phase::Rejoining(r) = &mut slot.phase else { continue };
             let Some(asked) = r.asked.get_mut(&stream) else { continue };
             let Some(at) = asked.iter().position(|&h| h == from) else { continue };
             asked.remove(at);
-            let better = r.got.get(&stream).is_none_or(|g| state.next_k > g.next_k);
+            // The furthest proven copy; an unproven one (forged frames move it past any honest
+            // position) only while no proven one came.
+            let better = match r.got.get(&stream) {
+                None => true,
+                Some(g) => match (proven, r.unproven.contains(&stream)) {
+                    (true, true) => true,
+                    (false, false) => false,
+                    _ => state.next_k > g.next_k,
+                },
+            };
             if better {
                 r.got.insert(stream, state.clone());
+                if proven {
+                    r.unproven.remove(&stream);
+                } else {
+                    r.unproven.insert(stream);
+                }
             }
         }
     }

@@ -71,14 +71,34 @@ fn answers_go_to_every_rejoin_that_asked_and_the_furthest_wins() {
     rejoining(&mut r, id(2), None);
     r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(3), id(4)]);
     r.rejoin_mut(id(2)).unwrap().asked.insert(id(3), vec![id(3)]);
-    r.answer(id(4), id(3), &state(7));
-    r.answer(id(3), id(3), &state(9));
-    r.answer(id(3), id(3), &state(1)); // a second answer from a holder no longer asked: ignored
+    r.answer(id(4), id(3), &state(7), true);
+    r.answer(id(3), id(3), &state(9), true);
+    r.answer(id(3), id(3), &state(1), true); // a second answer from a holder no longer asked: ignored
     for i in [id(1), id(2)] {
         let j = r.rejoin_mut(i).unwrap();
         assert_eq!(j.got[&id(3)], state(9));
         assert!(j.asked[&id(3)].is_empty());
     }
+}
+
+#[test]
+fn a_proven_copy_wins_over_an_unproven_one_however_far_along_and_an_unproven_one_serves_alone() {
+    for order in [[false, true], [true, false]] {
+        let mut r = roster(5);
+        rejoining(&mut r, id(1), None);
+        r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(2), id(4)]);
+        for (h, proven) in [id(2), id(4)].into_iter().zip(order) {
+            // The unproven copy is further along: forged frames moved it.
+            r.answer(h, id(3), &state(if proven { 5 } else { 20 }), proven);
+        }
+        let j = r.rejoin_mut(id(1)).unwrap();
+        assert_eq!((&j.got[&id(3)], j.unproven.contains(&id(3))), (&state(5), false), "answers {order:?}");
+    }
+    let mut r = roster(5);
+    rejoining(&mut r, id(1), None);
+    r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(2)]);
+    r.answer(id(2), id(3), &state(20), false);
+    assert_eq!(r.rejoin_mut(id(1)).unwrap().got[&id(3)], state(20), "no proven copy came: the unproven one serves");
 }
 
 #[test]
