@@ -170,7 +170,8 @@ pub fn store(dir: &Path, c: &Checkpoint, digest: &str) {
 }
 
 /// A file damaged on purpose, as the `checkpoint` option of a kill fault asks: one byte
-/// flipped in the middle, cut to half its length, one stream position back (a checkpoint a
+/// changed in the middle (by an addition, not an XOR, so a second damage of a file nobody
+/// rewrote damages it again instead of undoing the first), cut to half its length, one stream position back (a checkpoint a
 /// tick older would say so; checksum valid), or another run's (checksum valid). Stale and
 /// foreign need a sound file to rewrite.
 pub fn damage(mut bytes: Vec<u8>, how: CheckpointDamage) -> Result<Vec<u8>, CheckpointError> {
@@ -178,7 +179,7 @@ pub fn damage(mut bytes: Vec<u8>, how: CheckpointDamage) -> Result<Vec<u8>, Chec
     match how {
         CheckpointDamage::Flip => {
             if let Some(b) = bytes.get_mut(middle) {
-                *b ^= 0xff;
+                *b = b.wrapping_add(0x55);
             }
             Ok(bytes)
         }

@@ -169,6 +169,10 @@ fn each_damage_on_purpose_is_refused_for_the_reason_it_names() {
     };
     let refused = CheckpointOutcome::Refused;
     assert_eq!(refusal(CheckpointDamage::Flip), refused(CheckpointError::Checksum));
+    // Two kills that each damage a file nobody rewrote between them leave it damaged (a flip
+    // by XOR undid itself, and the second restart restored a sound checkpoint).
+    let twice = damage(damage(bytes.clone(), CheckpointDamage::Flip).unwrap(), CheckpointDamage::Flip).unwrap();
+    assert_eq!(decode(&twice, id(2), DIGEST).map(|_| ()), Err(CheckpointError::Checksum));
     assert_eq!(
         refusal(CheckpointDamage::Truncate),
         refused(CheckpointError::Truncated { len: bytes.len() as u64 / 2, need: bytes.len() as u64 })
