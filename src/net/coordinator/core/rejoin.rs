@@ -197,6 +197,9 @@ impl CoordinatorCore {
         for m in &r.held {
             self.send(i, m);
         }
+        // A repair ordered of its dead process, or with it as the holder, died with it: the next
+        // diverged check orders it again.
+        self.repairing.retain(|&(h, o)| h != i && o != i);
         self.refresh_from_now(i);
         // Its neighbours with a process learn where it listens; those still rejoining will find
         // it in their own Welcome.
