@@ -170,12 +170,23 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 /// - 394: a divergence in the last ticks had no later check to repair it, though the copies
 ///   agreed at the end (the final agreement now repairs it);
 /// - 985: digests of forged positions reached the coordinator after the copy's reset had, and
-///   stayed unverifiable (the node drops those it had not sent).
+///   stayed unverifiable (the node drops those it had not sent);
+/// - 613: a rebuild took a copy forged frames had moved furthest along (copies whose link was
+///   found tampered with are now unproven), and a distrusted link deadlocked lockstep;
+/// - 1717: a flipped frame was taken as good by the next connection's replay when the
+///   connection closed for a fault on the other direction (a closing link tags first);
+/// - 189, and 242 of seed 7: a repair ordered of a player killed before it carried it out was
+///   never ordered again, and a copy disagreed at the end;
+/// - 477 of seed 7: two checkpoint flips undid each other, and the campaign took the sound
+///   checkpoint restored for a damaged one.
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    for index in [119, 394, 409, 517, 732, 962, 985, 1662, 1707, 1878] {
-        let c = campaign(&WorldOptions { only: Some(index), ..options(2000, 1, &dir) }).expect("replay");
-        assert_eq!(c.failed, 0, "{}", c.report());
+    let fixed: [(u64, &[u64]); 2] = [(1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1662, 1707, 1717, 1878]), (7, &[242, 477])];
+    for (seed, indices) in fixed {
+        for &index in indices {
+            let c = campaign(&WorldOptions { only: Some(index), ..options(2000, seed, &dir) }).expect("replay");
+            assert_eq!(c.failed, 0, "seed {seed}: {}", c.report());
+        }
     }
 }
