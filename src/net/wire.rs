@@ -249,7 +249,8 @@ impl Wire {
             Control::Repair => s.next_k == k,
             _ => s.next_k >= k,
         };
-        if !want {
+        // A position with no next one (a forged u64::MAX) would overflow the reader's count.
+        if !want || s.next_k >= u64::MAX / 2 {
             return bad(format!("it moves the stream to k = {}", s.next_k));
         }
         if !(s.epoch.scale.is_finite() && s.epoch.scale >= 0.0) || s.epoch.k0 > s.next_k {

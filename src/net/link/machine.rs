@@ -30,6 +30,8 @@ struct Receiving {
     /// it anywhere (random bytes are f64s up to 1e308): a state is applied only once proven. The
     /// sender tags right after each state, so in an honest stream nothing waits.
     held: Vec<Item>,
+    /// Items since the last tag that verified (or the connection's start).
+    untagged: u64,
 }
 
 /// Connections this link refused or whose peer failed to authenticate.
@@ -357,7 +359,7 @@ impl LinkCore {
             return;
         }
         let reader = StreamReader::new(self.spec.wire.clone(), self.recv_next);
-        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next, held: Vec::new() });
+        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next, held: Vec::new(), untagged: 0 });
         self.backoff.reset();
         self.events.push_back(LinkEvent::Up);
     }
@@ -431,6 +433,7 @@ impl LinkCore {
                     }
                     self.sender.stats.tags_verified += 1;
                     live.verified = live.reader.position();
+                    live.untagged = 0;
                     let held = std::mem::take(&mut live.held);
                     for item in held {
                         self.deliver(item);
@@ -440,8 +443,25 @@ impl LinkCore {
                     self.peer_ended = true;
                     self.events.push_back(LinkEvent::Ended);
                 }
-                item if self.spec.tags() && (matches!(item, Item::State { .. }) || !live.held.is_empty()) => live.held.push(item),
-                item => self.deliver(item),
+                // An honest sender tags within a catch-up (at most its history) and a tag period:
+                // a longer stretch without one is bytes forged in or tags taken out, and what
+                // waits for a tag stays bounded.
+                _ if self.spec.tags() && live.untagged >= self.spec.untagged_bound() => {
+                    self.recv_next = live.verified;
+                    self.resync_needed = true;
+                    let k = live.reader.position();
+                    self.events.push_back(LinkEvent::Tampered { k });
+                    let reason = format!("no tag from player {} in the {} items before k = {k}", self.spec.peer, live.untagged);
+                    return self.lose_live(reason, true, now);
+                }
+                item if self.spec.tags() && (matches!(item, Item::State { .. }) || !live.held.is_empty()) => {
+                    live.untagged += 1;
+                    live.held.push(item);
+                }
+                item => {
+                    live.untagged += 1;
+                    self.deliver(item);
+                }
             }
         }
     }

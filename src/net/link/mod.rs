@@ -134,6 +134,12 @@ impl LinkSpec {
         self.tag_every > 0 && self.wire.tag_len() > 0
     }
 
+    /// The most items an honest sender puts between two tags: a catch-up of its history (and
+    /// its resync states), then a tag period.
+    pub fn untagged_bound(&self) -> u64 {
+        self.history as u64 + 2 * self.tag_every + 4
+    }
+
     pub(super) fn dialer(&self) -> bool {
         self.me < self.peer
     }

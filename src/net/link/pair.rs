@@ -299,6 +299,25 @@ fn a_state_is_delivered_only_once_the_tag_right_after_it_proves_it() {
 }
 
 #[test]
+fn a_state_never_followed_by_a_tag_is_forged_and_what_waits_behind_it_stays_bounded() {
+    let mut p = Pair::new(8);
+    p.up();
+    p.send(0..2);
+    p.settle();
+    // Bytes forged into the stream: a state, then frames without end and no tag.
+    let mut forged = refresh(2, 1e300).bytes.to_vec();
+    for k in 3..1000u64 {
+        forged.extend_from_slice(&crate::core::codec::encode_f64(&[k as f64]));
+    }
+    let (conn, now) = (p.ends[1].live_conn().expect("up"), p.now);
+    p.ends[1].received(conn, &forged, now);
+    p.settle();
+    assert_eq!(p.told[1].tampered.len(), 1, "{:?}", p.told[1].downs);
+    assert!(!p.told[1].items.iter().any(|i| matches!(i, Item::State { state, .. } if state.xhat[0] == 1e300)));
+    assert!(p.data_ks().iter().all(|&k| k < 3), "nothing behind the unproven state was delivered");
+}
+
+#[test]
 fn a_cut_closes_the_link_until_it_ends_and_then_it_comes_back() {
     let mut p = Pair::new(8);
     p.up();

@@ -67,6 +67,9 @@ impl NodeCore {
             .iter()
             .map(|&j| Inbound {
                 stats: LinkStats { start_position: player.peer_next_k(j).unwrap_or(0), ..Default::default() },
+                // A restarted process goes on from the clock's tick, its neighbours' streams
+                // from where its copies stood.
+                unaligned: restarted,
                 ..Default::default()
             })
             .collect();
@@ -190,9 +193,12 @@ impl NodeCore {
     /// a frame did not decode): this player's copy held estimates its owner never sent, so its
     /// own state moved off the fault-free path by more than the zoom-in scale may follow.
     /// Its copy is not proven until the resync the link gets sets it again.
+    /// What it holds back from that link (lockstep) is dropped: a state there, proven before,
+    /// would end the distrust with forged frames behind it, and the resync supersedes it all.
     pub fn tampered(&mut self, peer: PlayerId) {
         if let Some(i) = self.slot(peer) {
             self.inbound[i].distrusted = true;
+            self.inbound[i].queue.clear();
         }
         self.refresh_from_now(peer, "its stream was tampered with");
     }
