@@ -20,6 +20,8 @@ use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkStats, RunParams, ToCo
 use crate::net::wire::{Control, Item, Wire};
 use crate::player::{Arrival, Player, PlayerError, StreamState};
 
+mod recovery;
+
 /// What the core asks its shell to do.
 #[derive(Debug)]
 pub enum Output {
@@ -173,61 +175,6 @@ impl NodeCore {
             _ => tracing::warn!("unexpected control message ignored"),
         }
         self.advance(now)
-    }
-
-    /// This player's copy of `peer`'s stream, or the full-precision state waiting in its queue
-    /// when one is further along: lockstep holds a refresh or resync until its tick, but the
-    /// link already counts it as received, and a rebuilt owner must resume after it.
-    fn copy_with_queued(&self, peer: PlayerId) -> Option<StreamState> {
-        let copy = self.player.peer_state(peer)?;
-        let queued = self.slot(peer).and_then(|i| {
-            self.inbound[i].queue.iter().rev().find_map(|it| match it {
-                Item::State { state, .. } if state.next_k > copy.next_k => Some(state.clone()),
-                _ => None,
-            })
-        });
-        Some(queued.unwrap_or(copy))
-    }
-
-    /// A link from `peer` was found changed on the way (a tag failed, its bytes did not parse or
-    /// a frame did not decode): this player's copy held estimates its owner never sent, so its
-    /// own state moved off the fault-free path by more than the zoom-in scale may follow.
-    /// Its copy is not proven until the resync the link gets sets it again.
-    /// What it holds back from that link (lockstep) is dropped: a state there, proven before,
-    /// would end the distrust with forged frames behind it, and the resync supersedes it all.
-    pub fn tampered(&mut self, peer: PlayerId) {
-        if let Some(i) = self.slot(peer) {
-            self.inbound[i].distrusted = true;
-            self.inbound[i].queue.clear();
-        }
-        self.refresh_from_now(peer, "its stream was tampered with");
-    }
-
-    /// In lockstep, refresh on saturation from now on, as the coordinator orders when it sees a
-    /// divergence; its order can come late (a stopped coordinator) or never. A neighbour's
-    /// refresh spreads it: this player follows the estimate that jumped.
-    fn refresh_from_now(&mut self, peer: PlayerId, why: &str) {
-        if self.params.clock == ClockMode::Lockstep && self.params.refresh_after > 0 && !self.player.refreshes() {
-            tracing::info!(%peer, why, "refreshing on saturation from now on");
-            self.player.enable_refresh(self.params.refresh_after);
-        }
-    }
-
-    /// `peer` restarted and was rebuilt from the copies as applied: items its dead process sent
-    /// that lockstep still held back are superseded. Returns where its stream goes on.
-    pub fn peer_restarted(&mut self, peer: PlayerId) -> u64 {
-        let next = self.player.peer_next_k(peer).unwrap_or(0);
-        if let Some(i) = self.slot(peer) {
-            // Its new process went on from the clock's tick, its stream from where it stood.
-            self.inbound[i].unaligned = true;
-            let held = self.inbound[i].queue.drain(..).filter(|it| matches!(it, Item::Data { .. } | Item::State { .. })).count();
-            // Not counted: the accounts follow the stream's positions, and the rebuilt process
-            // sends these positions again.
-            if held > 0 {
-                tracing::warn!(%peer, held, next, "peer restarted: items of its old process not applied yet are dropped; it sends them again");
-            }
-        }
-        next
     }
 
     fn link(&mut self, peer: PlayerId, cmd: LinkCmd) {
