@@ -230,11 +230,7 @@ impl LinkCore {
     pub fn command(&mut self, cmd: LinkCmd, now: Instant) {
         match cmd {
             LinkCmd::Distrust => {
-                if let Some(live) = &self.live {
-                    self.recv_next = live.verified;
-                    self.resync_needed = true;
-                    self.lose_live("its end never came: resuming from the last verified tag".into(), true, now);
-                }
+                self.distrust(None, "its end never came: resuming from the last verified tag".into(), now);
             }
             LinkCmd::Reset => {
                 if self.live.is_some() {
@@ -385,6 +381,20 @@ impl LinkCore {
         self.next_dial = now;
     }
 
+    /// The live stream cannot be trusted from its last tag on: forged bytes may have moved its
+    /// position past the sender's, where no resync could reach it. The connection closes and
+    /// the next one starts over from the last proven position, with a resync; bytes found
+    /// changed at position k are told to the node as tampering.
+    fn distrust(&mut self, tampered_at: Option<u64>, reason: String, now: Instant) {
+        let Some(live) = &self.live else { return };
+        self.recv_next = live.verified;
+        self.resync_needed = true;
+        if let Some(k) = tampered_at {
+            self.events.push_back(LinkEvent::Tampered { k });
+        }
+        self.lose_live(reason, true, now);
+    }
+
     /// An item proven (or not needing proof) goes to the node; the stream resumes after it.
     fn deliver(&mut self, item: Item) {
         self.recv_next = match &item {
@@ -411,25 +421,16 @@ impl LinkCore {
                 Ok(Some(item)) => item,
                 Ok(None) => return,
                 Err(e) => {
-                    // The stream cannot be trusted from its last tag on: forged bytes may have
-                    // parsed as frames and moved its position past the sender's, where no resync
-                    // could reach it. Start over from the last proven position, with a resync.
-                    self.recv_next = live.verified;
-                    self.resync_needed = true;
-                    self.events.push_back(LinkEvent::Tampered { k: live.reader.position() });
-                    let reason = format!("bad stream from player {}: {e}", self.spec.peer);
-                    return self.lose_live(reason, true, now);
+                    let k = live.reader.position();
+                    return self.distrust(Some(k), format!("bad stream from player {}: {e}", self.spec.peer), now);
                 }
             };
             match item {
                 Item::Tag { k, tag } => {
                     if !live.mac.check(k, &tag, self.spec.wire.tag_len()) {
-                        self.recv_next = live.verified;
-                        self.resync_needed = true;
                         self.sender.stats.tampered += 1;
                         tracing::error!(peer = %self.spec.peer, k, "stream tag failed: the link was tampered with");
-                        self.events.push_back(LinkEvent::Tampered { k });
-                        return self.lose_live(format!("tag at k = {k} failed"), true, now);
+                        return self.distrust(Some(k), format!("tag at k = {k} failed"), now);
                     }
                     self.sender.stats.tags_verified += 1;
                     live.verified = live.reader.position();
@@ -447,12 +448,9 @@ impl LinkCore {
                 // a longer stretch without one is bytes forged in or tags taken out, and what
                 // waits for a tag stays bounded.
                 _ if self.spec.tags() && live.untagged >= self.spec.untagged_bound() => {
-                    self.recv_next = live.verified;
-                    self.resync_needed = true;
                     let k = live.reader.position();
-                    self.events.push_back(LinkEvent::Tampered { k });
                     let reason = format!("no tag from player {} in the {} items before k = {k}", self.spec.peer, live.untagged);
-                    return self.lose_live(reason, true, now);
+                    return self.distrust(Some(k), reason, now);
                 }
                 item if self.spec.tags() && (matches!(item, Item::State { .. }) || !live.held.is_empty()) => {
                     live.untagged += 1;
