@@ -240,11 +240,34 @@ pub(crate) fn judge(s: &Schedule, clock: ClockMode, f: &Facts, base: &Value) -> 
             .as_array()
             .is_some_and(|d| d.iter().any(|d| d["repaired_at"].as_f64().is_some_and(|t| t > 0.75 * ticks)));
         let time_left = !(lost_at_end || late_repair || late_recovery && clock == ClockMode::Realtime);
-        if !exact && c.kept() && time_left && !relative.is_some_and(|r| r <= 1e-4) {
-            fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
+        if !exact && c.kept() && time_left {
+            converged(v, relative, &mut fail);
         }
     }
     Judged { failures: fail, verdict, exact, relative, state_lost }
+}
+
+/// Convergence where the run had time after its faults. A forged frame is applied until the
+/// tag after it (up to `tag_every` positions): its holder integrated an estimate its owner
+/// never sent, off by as much as the quantizer's scale where it was forged, and the zoom-in
+/// follows that only through refreshes. How far the error then falls by the end depends on
+/// which symbol was forged and when, so such a run is held to a rate: over the fit window the
+/// error falls at a quarter of the zoom-in rate at least, and ends below 1% of the start.
+fn converged(v: &Value, relative: Option<f64>, fail: &mut Vec<String>) {
+    let diverged = v["audit"]["diverged"].as_u64().is_some_and(|d| d > 0);
+    if !diverged {
+        if !relative.is_some_and(|r| r <= 1e-4) {
+            fail.push(format!("final error relative to the start {relative:?} > 1e-4"));
+        }
+        return;
+    }
+    let (rate, decay) = (v["convergence_rate"].as_f64(), v["decay"].as_f64().unwrap_or(0.0));
+    if !rate.is_some_and(|r| r >= decay / 4.0) || !relative.is_some_and(|r| r <= 1e-2) {
+        fail.push(format!(
+            "a copy diverged and the run did not converge again: rate {rate:?} < {:.3} (a quarter of the zoom-in's) or final error relative to the start {relative:?} > 1e-2",
+            decay / 4.0
+        ));
+    }
 }
 
 /// Checks one process-level run from its folder.
@@ -345,5 +368,32 @@ impl Campaign {
             s += &format!("FAILED {} {} ({}): {}\n  reproduce: {}\n", o.index, o.clock.as_str(), o.faults, o.failures.join("; "), o.repro);
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::converged;
+    use serde_json::json;
+
+    fn failures(diverged: u64, rate: f64, relative: f64) -> usize {
+        let v = json!({ "audit": { "diverged": diverged }, "convergence_rate": rate, "decay": 0.6 });
+        let mut fail = Vec::new();
+        converged(&v, Some(relative), &mut fail);
+        fail.len()
+    }
+
+    #[test]
+    fn a_diverged_copy_is_held_to_a_rate_and_any_other_run_to_a_level() {
+        // No copy diverged: the level, whatever the rate.
+        assert_eq!(failures(0, 0.6, 5e-5), 0);
+        assert_eq!(failures(0, 0.6, 6.5e-4), 1);
+        // A copy diverged: converging again at a quarter of the zoom-in rate, under 1% of the start.
+        assert_eq!(failures(3, 0.20, 6.5e-4), 0);
+        assert_eq!(failures(3, 0.10, 6.5e-4), 1, "too slow");
+        assert_eq!(failures(3, 0.20, 0.05), 1, "too far from the equilibrium");
+        let mut fail = Vec::new();
+        converged(&json!({ "audit": { "diverged": 1 }, "decay": 0.6 }), Some(1e-6), &mut fail);
+        assert_eq!(fail.len(), 1, "no fitted rate is no proof of one");
     }
 }
