@@ -64,8 +64,10 @@ fn flood(addr: &str) -> Vec<TcpStream> {
 fn length_prefix_floods_before_authentication_leave_every_process_under_100_mb() {
     let d = tmpdir("sec-flood");
     // Two pauses hold the lockstep clock while the flood runs: player 5's, while the coordinator
-    // and players 1-4 are flooded, then player 1's, while player 5 is.
-    let faults = "faults=[{at=100,kind=\"pause\",target=5,duration=6},{at=101,kind=\"pause\",target=1,duration=6}]";
+    // and players 1-4 are flooded, then player 1's, while player 5 is. The second is 20 ticks
+    // later: a SIGSTOP lands a little after the tick that orders it, and a player that ran on
+    // meanwhile takes the clock a tick or two further (both pauses then ran at once).
+    let faults = "faults=[{at=100,kind=\"pause\",target=5,duration=6},{at=120,kind=\"pause\",target=1,duration=6}]";
     let set = ["--set", faults];
     run_ok(qnash().arg("sim").args(set).arg("--out").arg(d.join("sim")));
     let (child, info) = start(&d.join("run"), &set);
