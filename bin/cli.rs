@@ -100,6 +100,18 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
         ticks: u64,
     },
+    /// Peak RSS, wall time and output size of `qnash run` at each length (lockstep, the
+    /// embedded paper scenario), each in its own process, with the growth fitted over them.
+    Long {
+        #[arg(long, value_delimiter = ',', default_value = "10000,100000,1000000", value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
+        ticks: Vec<u64>,
+        /// Where the runs write (default: a fresh folder under the system's temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
         #[arg(long, value_delimiter = ',', default_value = "5,20,100", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
@@ -208,6 +220,10 @@ pub enum Cmd {
         /// Apply every frame one tick late, at (k+1)T, as in real time under load.
         #[arg(long)]
         one_tick_late: bool,
+        /// Keep every estimate in trajectory.csv every M ticks (errors every tick); auto: every
+        /// tick for a short run, and so that the estimates take about 30 MB for a long one.
+        #[arg(long, default_value = "auto", value_parser = qnash::net::settings::parse_every)]
+        telemetry_every: u64,
     },
     /// Theory of Section 3 and Theorems 1-3 for the scenario.
     Design {

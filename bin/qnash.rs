@@ -79,7 +79,7 @@ fn run() -> anyhow::Result<()> {
             };
             runtime()?.block_on(app::coordinate(opts, resume)).context("qnash coordinator")?;
         }
-        Cmd::Sim { common, out, compare, design, theory, one_tick_late } => {
+        Cmd::Sim { common, out, compare, design, theory, one_tick_late, telemetry_every } => {
             let opts = app::SimOptions {
                 scenario: common.scenario.as_deref(),
                 overrides: &common.set,
@@ -89,6 +89,7 @@ fn run() -> anyhow::Result<()> {
                 design_inputs: theory.inputs()?,
                 progress: true,
                 delivery: if one_tick_late { qnash::sim::Delivery::OneTickLate } else { qnash::sim::Delivery::OnTime },
+                estimates_every: (telemetry_every > 0).then_some(telemetry_every),
             };
             app::sim(&opts).context("qnash sim")?;
         }
@@ -164,6 +165,15 @@ fn bench(which: BenchCmd) -> anyhow::Result<()> {
             let c = runtime()?.block_on(qnash::bench::clock(std::time::Duration::from_secs_f64(period_ms / 1e3), ticks))?;
             for (name, j) in [("tokio sleep", c.tokio_sleep), ("timerfd deadline", c.timerfd), ("clock_nanosleep (OS floor)", c.os_floor)] {
                 println!("{name:>28}, {ticks} x {period_ms} ms: p50 {} ms, p99 {} ms, max {} ms", j.p50_ms, j.p99_ms, j.max_ms);
+            }
+        }
+        BenchCmd::Long { ticks, out, json } => {
+            let dir = qnash::bench::bench_dir(out)?;
+            let b = qnash::bench::long::long(&ticks, &dir).context("qnash bench long")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                print!("{}", qnash::bench::long::table(&b));
             }
         }
         BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } => {

@@ -12,9 +12,9 @@ use crate::record::RunRecord;
 use crate::report::figures::{self, SweepPoint};
 use crate::report::network::{self, NetFigures};
 use crate::report::summary::{summarize, Summary};
-use crate::report::{default_out, io_err, write_json, write_run, ReportError};
+use crate::report::{default_out, io_err, trajectory, write_json, write_run, ReportError};
 use crate::scenario::{Mode, Scenario, ScenarioError, Setup, Tunable};
-use crate::sim::{simulate_with, Delivery};
+use crate::sim::{simulate_into, simulate_with, Delivery};
 use crate::sweep::{self, SweepConfig};
 use crate::theory;
 use crate::tune::outputs::{self, TuneReport};
@@ -88,14 +88,23 @@ pub struct SimOptions<'a> {
     pub progress: bool,
     /// When frames take effect (every baseline of --compare too).
     pub delivery: Delivery,
+    /// Keep every estimate in the trajectory file every this many ticks (None: so that the
+    /// file stays small, [`trajectory::auto_every`]).
+    pub estimates_every: Option<u64>,
 }
 
 /// `qnash sim`: returns the summary of the scenario's own mode.
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let setup = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
     let out = o.out.clone().unwrap_or_else(|| default_out(&setup.scenario));
-    let rec = simulate_with(&setup, o.delivery, o.progress);
-    let summary = summarize(&setup, &rec);
+    std::fs::create_dir_all(&out).map_err(crate::report::io_err(&out))?;
+    let ticks = setup.sampling().ticks;
+    let blocks = setup.scenario.game().blocks();
+    let every = o.estimates_every.unwrap_or_else(|| trajectory::auto_every(ticks, blocks));
+    let mut file = trajectory::TrajectoryWriter::create(&out.join("trajectory.csv"), blocks, every, ticks)?;
+    let rec = simulate_into(&setup, o.delivery, o.progress, &mut file);
+    let mut summary = summarize(&setup, &rec);
+    summary.trajectory = Some(file.finish()?);
     write_run(&out, &setup, &rec, &summary)?;
     let mut runs = vec![(setup.mode, rec)];
     if o.compare {
@@ -119,10 +128,11 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
 pub fn net_outputs(l: &Launched) -> Result<Summary, AppError> {
     let mut summary = summarize(&l.setup, &l.net.record);
     summary.net = Some(network::figures(&l.setup, &l.net));
+    summary.trajectory = l.net.trajectory.clone();
     write_run(&l.out, &l.setup, &l.net.record, &summary)?;
     figures::fig4(&l.out, &[(l.setup.mode.as_str(), &l.net.record)])?;
     if l.setup.mode == Mode::Quantized {
-        network::bitrate_plot(&l.out, &l.setup, &l.net, 10.min(l.net.record.ticks as usize / 2).max(1))?;
+        network::bitrate_plot(&l.out, &l.setup, &l.net)?;
     }
     Ok(summary)
 }
@@ -201,10 +211,8 @@ fn write_incomplete(e: LaunchError) -> AppError {
     if let LaunchError::Incomplete(i) = &e {
         let reason = i.reason.clone();
         let s = network::incomplete(&i.setup, &reason, &i.partial);
-        let blocks = i.setup.scenario.game().blocks();
-        let written = crate::report::write_json(&i.out.join("summary.json"), &s)
-            .and_then(|_| crate::report::write_trajectory(&i.out.join("trajectory.csv"), &i.partial.record, blocks));
-        if let Err(w) = written {
+        // The trajectory file holds what was released before the end: the coordinator wrote it.
+        if let Err(w) = crate::report::write_json(&i.out.join("summary.json"), &s) {
             tracing::error!("writing what the incomplete run measured: {w}");
         }
     }

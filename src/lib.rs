@@ -24,10 +24,13 @@
 //!   on; [`net::transport`] alone opens sockets, [`net::proto`] is the pure message codec. The
 //!   coordinator is a sans-IO core ([`net::coordinator::CoordinatorCore`]: inputs with their
 //!   run time in, outputs and its next deadline out, no sockets, clock or files) driven by a
-//!   shell that owns the port, the connections, the timer and the record; its append-only record
+//!   shell that owns the port, the connections, the timer, the record and the trajectory file
+//!   (which it writes as the core releases samples); its append-only record
 //!   ([`net::coordinator::record`]) lets a new one resume by feeding it back into a fresh core;
 //!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
-//! - [`record`]: the shape of a run's results; [`report`]: summary.json, the network figures
+//! - [`record`]: the shape of a run's results, bounded at any length: samples stream to a
+//!   [`record::Sink`] (the trajectory file) and into a [`record::Series`] that keeps what the
+//!   reports need; [`report`]: summary.json, the network figures
 //!   and the verdict, derived from measured facts only ([`report::network`]), CSVs and plots.
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
 //!   `qnash bench clock` (the bare sleep loop under real-time jitter).

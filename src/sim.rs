@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use crate::core::dynamics::Continuous;
 use crate::core::id::PlayerId;
 use crate::player::{Arrival, Outgoing, Player};
-use crate::record::{EdgeCount, RunRecord, Trajectory};
+use crate::record::{Discard, EdgeCount, RunRecord, Sample, Series, Sink};
 use crate::scenario::{Mode, Setup};
 
 fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64, show: bool) {
@@ -25,8 +25,13 @@ fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64,
     }
 }
 
-fn sample(players: &[Player], t: f64, traj: &mut Trajectory) {
-    traj.push(t, players.iter().map(Player::error).collect(), players.iter().flat_map(|p| p.state().iter().cloned()).collect());
+/// Sample k of every player into the run's series and the caller's sink.
+fn sample(players: &[Player], k: u64, t: f64, series: &mut Series, sink: &mut dyn Sink) {
+    let errors: Vec<f64> = players.iter().map(Player::error).collect();
+    let estimates: Vec<f64> = players.iter().flat_map(|p| p.state().iter().cloned()).collect();
+    let s = Sample { k, t, player_errors: &errors, estimates: Some(&estimates) };
+    series.push(&s);
+    sink.sample(&s);
 }
 
 /// When a frame takes effect in the simulator.
@@ -47,9 +52,15 @@ pub fn simulate(setup: &Setup, show_progress: bool) -> RunRecord {
 
 /// [`simulate`] with a choice of frame delivery (continuous mode exchanges no frames).
 pub fn simulate_with(setup: &Setup, delivery: Delivery, show_progress: bool) -> RunRecord {
+    simulate_into(setup, delivery, show_progress, &mut Discard)
+}
+
+/// A run whose every sample also goes to `sink` as it is made (a trajectory file, or a
+/// [`crate::record::Trajectory`] kept in memory).
+pub fn simulate_into(setup: &Setup, delivery: Delivery, show_progress: bool, sink: &mut dyn Sink) -> RunRecord {
     match setup.mode {
-        Mode::Continuous => simulate_continuous(setup, show_progress),
-        _ => simulate_sampled(setup, delivery, show_progress),
+        Mode::Continuous => simulate_continuous(setup, show_progress, sink),
+        _ => simulate_sampled(setup, delivery, show_progress, sink),
     }
 }
 
@@ -62,14 +73,14 @@ fn deliver(players: &mut [Player], sc: &crate::scenario::Scenario, out: &[Outgoi
     }
 }
 
-fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool) -> RunRecord {
+fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink: &mut dyn Sink) -> RunRecord {
     let started = Instant::now();
     let sc = &setup.scenario;
     let sampling = setup.sampling();
     let mut players = setup.players();
     let big_n = players.len();
     let ticks = sampling.ticks;
-    let mut traj = Trajectory::default();
+    let mut series = Series::new(crate::report::summary::plan(setup));
     let mut edges: Vec<EdgeCount> = Vec::new();
     let mut edge_index = vec![Vec::new(); big_n];
     for i in 0..big_n {
@@ -87,7 +98,7 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool) -> R
         for p in players.iter_mut() {
             out.push(p.on_tick(k, now).expect("ticks are issued in order"));
         }
-        sample(&players, now, &mut traj);
+        sample(&players, k, now, &mut series, sink);
         match delivery {
             Delivery::OnTime => deliver(&mut players, sc, &out, Arrival::Sampled),
             Delivery::OneTickLate => deliver(&mut players, sc, &std::mem::replace(&mut late, out.clone()), Arrival::At(now)),
@@ -114,12 +125,12 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool) -> R
     }
     // The last late frames land at the end, where they no longer move anything.
     deliver(&mut players, sc, &late, Arrival::At(end));
-    sample(&players, end, &mut traj);
+    sample(&players, ticks, end, &mut series, sink);
     if let Some(pb) = bar {
         pb.finish_and_clear();
     }
     RunRecord {
-        trajectory: traj,
+        series,
         edges,
         saturations: players.iter().map(|p| p.stats().saturations).sum(),
         final_states: players.iter().map(|p| p.state().to_vec()).collect(),
@@ -147,7 +158,7 @@ fn step_check(players: &[Player], period: f64) -> f64 {
     diff / motion.max(f64::MIN_POSITIVE)
 }
 
-fn simulate_continuous(setup: &Setup, show_progress: bool) -> RunRecord {
+fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) -> RunRecord {
     let started = Instant::now();
     let (sc, ne, sampling) = (&setup.scenario, &setup.ne, setup.sampling());
     let sys = Continuous {
@@ -160,11 +171,17 @@ fn simulate_continuous(setup: &Setup, show_progress: bool) -> RunRecord {
     let steps = sc.substeps;
     let ticks = sampling.ticks;
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();
-    let mut traj = Trajectory::default();
+    let mut series = Series::new(crate::report::summary::plan(setup));
+    let mut put = |k: u64, xs: &[Vec<f64>], series: &mut Series| {
+        let (errors, flat): (Vec<f64>, Vec<f64>) = (err(xs), xs.iter().flatten().cloned().collect());
+        let s = Sample { k, t: sampling.time(k), player_errors: &errors, estimates: Some(&flat) };
+        series.push(&s);
+        sink.sample(&s);
+    };
     let mut bar = None;
     let mut check = None;
     for k in 0..ticks {
-        traj.push(sampling.time(k), err(&xs), xs.iter().flatten().cloned().collect());
+        put(k, &xs, &mut series);
         if k == 0 {
             let mut a = xs.clone();
             let mut b = xs.clone();
@@ -179,12 +196,12 @@ fn simulate_continuous(setup: &Setup, show_progress: bool) -> RunRecord {
         sys.integrate(&mut xs, sampling.period, steps);
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
-    traj.push(sampling.end(), err(&xs), xs.iter().flatten().cloned().collect());
+    put(ticks, &xs, &mut series);
     if let Some(pb) = bar {
         pb.finish_and_clear();
     }
     RunRecord {
-        trajectory: traj,
+        series,
         edges: Vec::new(),
         saturations: 0,
         final_states: xs,
@@ -203,8 +220,10 @@ mod tests {
     fn one_tick_late_frames_change_the_run_from_the_first_period_on() {
         let sc = Scenario::from_str(PAPER_ENERGY, "paper", &["run.duration=4.0".into()]).unwrap();
         let setup = Setup::new(sc).unwrap();
-        let (on, late) = (simulate(&setup, false), simulate_with(&setup, Delivery::OneTickLate, false));
-        let (a, b) = (on.trajectory.total_errors(), late.trajectory.total_errors());
+        let (mut ta, mut tb) = (crate::record::Trajectory::default(), crate::record::Trajectory::default());
+        let on = simulate_into(&setup, Delivery::OnTime, false, &mut ta);
+        let late = simulate_into(&setup, Delivery::OneTickLate, false, &mut tb);
+        let (a, b) = (ta.total_errors(), tb.total_errors());
         assert_eq!(a.len(), b.len());
         assert_eq!(a[0], b[0]);
         // On time, frame 0 drives [0, T); late, nobody has heard a neighbour before T.

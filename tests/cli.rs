@@ -70,6 +70,34 @@ fn sim_on_the_paper_scenario_meets_the_bar_and_writes_everything() {
 }
 
 #[test]
+fn a_long_run_keeps_every_tick_s_errors_estimates_every_m_ticks_and_figures_of_a_bounded_size() {
+    let dir = tmpdir("sim-long");
+    // 2 x 10^4 ticks, estimates every 7: 2858 rows keep them (k = 0, 7, ... and the end).
+    run_ok(qnash().arg("sim").args(["--set", "run.duration=2000", "--telemetry-every", "7", "--out"]).arg(&dir));
+    let s = json(&dir.join("summary.json"));
+    let t = &s["trajectory"];
+    assert_eq!((t["rows"].as_u64(), t["estimates_every"].as_u64(), t["format"].as_str()), (Some(20_001), Some(7), Some("csv")));
+    let text = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = text.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 20_001);
+    let with = rows.iter().filter(|r| !r[7].is_empty()).count();
+    assert_eq!((with as u64, t["estimate_rows"].as_u64().unwrap()), (20_000 / 7 + 2, with as u64));
+    assert!(rows.iter().all(|r| r.len() == 82 && !r[1].is_empty()), "every row has its t and errors");
+    // The figures are reduced to 600 columns: the same size whatever the length.
+    let short = tmpdir("sim-short");
+    run_ok(qnash().arg("sim").arg("--out").arg(&short));
+    for f in ["fig3_estimates.svg", "fig4_error.svg"] {
+        let (long, base) = (std::fs::metadata(dir.join(f)).unwrap().len(), std::fs::metadata(short.join(f)).unwrap().len());
+        assert!(long < 2 * base + 100_000, "{f}: {long} bytes against {base} for 400 ticks");
+    }
+    assert_eq!(s["plot_columns"], 600);
+    // Nothing else is a number of ticks.
+    let bad = qnash().args(["sim", "--telemetry-every", "0"]).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("--telemetry-every") && err.contains("at least 1"), "{err}");
+}
+
+#[test]
 fn sim_is_deterministic_and_overrides_take_effect() {
     let (a, b, c) = (tmpdir("det-a"), tmpdir("det-b"), tmpdir("det-c"));
     run_ok(qnash().arg("sim").arg("--out").arg(&a));

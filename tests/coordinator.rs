@@ -26,6 +26,23 @@ fn a_coordinator_killed_in_lockstep_resumes_and_changes_no_bit() {
     assert!(log.contains("registered again with the coordinator"));
 }
 
+/// The long-run case at a length the suite affords: killed at 90% of 2 x 10^4 ticks (after about
+/// 18,000 rows per player were in the file), the resumed coordinator writes the trajectory again
+/// from its record, every tick exactly once.
+#[test]
+fn a_coordinator_killed_late_in_a_long_run_leaves_every_tick_in_the_trajectory_once() {
+    let d = tmpdir("coord-long");
+    let long = ["--set", "run.duration=2000"];
+    let base = sim(&d.join("sim"), &long);
+    let s = run(&d.join("run"), &long, "{at=18000,kind=\"kill\",target=\"coordinator\",duration=0.5}");
+    survived(&s, &["kill"]);
+    assert_eq!(s["final_states"], base["final_states"]);
+    assert_eq!((s["trajectory"]["rows"].as_u64(), s["missing_samples"].as_u64()), (Some(20_001), Some(0)));
+    let a = std::fs::read(d.join("sim/trajectory.csv")).unwrap();
+    let b = std::fs::read(d.join("run/trajectory.csv")).unwrap();
+    assert!(a == b, "trajectory.csv is byte-identical to qnash sim's ({} and {} bytes)", a.len(), b.len());
+}
+
 #[test]
 fn a_coordinator_killed_in_real_time_resumes_with_players_and_kills_around_it() {
     let d = tmpdir("coord-realtime");

@@ -1,8 +1,10 @@
 //! `qnash bench net`: lockstep ticks per second of N player processes against the in-process
 //! simulation of the same scenario, in one run, with start-up time and per-player peak RSS;
-//! `realtime` finds the highest real-time rate that holds; `clock` is the bare timer's floor.
+//! `realtime` finds the highest real-time rate that holds; `clock` is the bare timer's floor;
+//! `long` what a run costs in memory and output as it gets longer.
 
 pub mod floor;
+pub mod long;
 pub mod realtime;
 
 use std::path::{Path, PathBuf};
@@ -13,7 +15,7 @@ use serde::Serialize;
 use crate::app::AppError;
 use crate::net::launch::{self, LaunchError, NetOptions, RunOptions};
 use crate::net::proto::ClockMode;
-use crate::report::network::{self, Jitter};
+use crate::report::network::{self, Jitter, Lateness};
 use crate::scenario::{Scenario, Setup};
 use crate::sim::simulate;
 
@@ -153,7 +155,7 @@ pub async fn clock(period: std::time::Duration, ticks: u64) -> std::io::Result<C
         tokio::time::sleep_until(due).await;
         late.push((tokio::time::Instant::now() - due).as_micros() as i64);
     }
-    let tokio_sleep = Jitter::of(&late);
+    let tokio_sleep = Jitter::of(&Lateness::of(&late));
     let timer = crate::net::timer::Deadline::new()?;
     let start = tokio::time::Instant::now();
     late.clear();
@@ -162,7 +164,7 @@ pub async fn clock(period: std::time::Duration, ticks: u64) -> std::io::Result<C
         timer.sleep_until(due).await?;
         late.push((tokio::time::Instant::now() - due).as_micros() as i64);
     }
-    let timerfd = Jitter::of(&late);
+    let timerfd = Jitter::of(&Lateness::of(&late));
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let floor = crate::net::timer::os_floor(period, stop, ticks as usize).join().unwrap_or_default();
     Ok(ClockBench { tokio_sleep, timerfd, os_floor: Jitter::of(&floor) })

@@ -40,7 +40,7 @@ async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, 
     });
     let l = launch::run(opts, launch::Shutdown::never()).await?.into_here()?;
     let x = network::figures(&l.setup, &l.net);
-    let final_error = l.net.record.trajectory.total_errors().last().copied().unwrap_or(f64::INFINITY);
+    let final_error = l.net.record.series.final_error().unwrap_or(f64::INFINITY);
     let pace = x.pace.clone();
     let requested = pace.as_ref().map_or(0.0, |p| p.requested_ticks_per_s);
     let t = Trial {

@@ -3,7 +3,7 @@
 //! digest at that position exists), and a divergence asks for a repair. `recovery` follows the
 //! faults until every copy touching them agrees again.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use serde::Serialize;
 
@@ -91,10 +91,19 @@ type Fast = std::hash::BuildHasherDefault<FastHash>;
 /// Copy digests waiting for their owner's: (owner, position) -> (holder, digest, tick).
 type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>, Fast>;
 
+/// Owner digests kept this many stream positions behind the last copy every holder reported:
+/// a copy set back (by a rebuild, and never further than a link holds unproven items) is
+/// checked again against the owner's digests, which the owner reports again from there.
+pub const KEPT_BEHIND: u64 = 4096;
+
 #[derive(Debug, Default)]
 pub struct Auditor {
-    /// Owner digests by (owner, position).
-    owners: HashMap<(PlayerId, u64), u64, Fast>,
+    /// Owner digests by owner, then position; only those a copy may still be checked against,
+    /// so that memory does not grow with the run.
+    owners: HashMap<PlayerId, BTreeMap<u64, u64>, Fast>,
+    /// Per owner: each holder's furthest copy position reported. The holders are the graph's
+    /// (`with_holders`), or those heard from.
+    reached: HashMap<PlayerId, Vec<(PlayerId, u64)>, Fast>,
     pending: Pending,
     agreed: u64,
     diverged: u64,
@@ -104,6 +113,37 @@ pub struct Auditor {
 }
 
 impl Auditor {
+    /// An auditor that knows who holds a copy of each owner's stream (`holders[o]`).
+    pub fn with_holders(holders: &[Vec<PlayerId>]) -> Self {
+        let mut a = Self::default();
+        for (o, hs) in holders.iter().enumerate() {
+            a.reached.insert(PlayerId::from_index(o), hs.iter().map(|&h| (h, 0)).collect());
+        }
+        a
+    }
+
+    /// Owner digests every holder's copy passed long ago are dropped.
+    fn prune(&mut self, owner: PlayerId) {
+        let Some(floor) = self.reached.get(&owner).and_then(|r| r.iter().map(|&(_, k)| k).min()) else { return };
+        if let Some(d) = self.owners.get_mut(&owner) {
+            *d = d.split_off(&floor.saturating_sub(KEPT_BEHIND));
+        }
+    }
+
+    fn copy_reached(&mut self, holder: PlayerId, owner: PlayerId, k: u64) {
+        let r = self.reached.entry(owner).or_default();
+        match r.iter_mut().find(|(h, _)| *h == holder) {
+            Some((_, at)) => *at = (*at).max(k),
+            None => r.push((holder, k)),
+        }
+        self.prune(owner);
+    }
+
+    /// Owner digests held now (bounded: see [`KEPT_BEHIND`]).
+    pub fn held(&self) -> usize {
+        self.owners.values().map(BTreeMap::len).sum()
+    }
+
     fn check(&mut self, holder: PlayerId, owner: PlayerId, next_k: u64, digest: u64, want: u64, tick: u64) -> Checked {
         let outcome = if digest == want { Outcome::Agreed } else { Outcome::Diverged };
         match outcome {
@@ -132,26 +172,30 @@ impl Auditor {
 
     /// `owner`'s own digest at a position; resolves the copies that waited for it.
     pub fn owner(&mut self, owner: PlayerId, at: CopyDigest) -> Vec<Checked> {
-        self.owners.insert((owner, at.next_k), at.digest);
+        self.owners.entry(owner).or_default().insert(at.next_k, at.digest);
         let waiting = self.pending.remove(&(owner, at.next_k)).unwrap_or_default();
         waiting.into_iter().map(|(holder, digest, tick)| self.check(holder, owner, at.next_k, digest, at.digest, tick)).collect()
     }
 
     /// `holder`'s copy of `owner` at a position, reported with tick `tick`.
     pub fn copy(&mut self, holder: PlayerId, owner: PlayerId, at: CopyDigest, tick: u64) -> Option<Checked> {
-        match self.owners.get(&(owner, at.next_k)).copied() {
+        let checked = match self.owners.get(&owner).and_then(|d| d.get(&at.next_k)).copied() {
             Some(want) => Some(self.check(holder, owner, at.next_k, at.digest, want, tick)),
             None => {
                 self.pending.entry((owner, at.next_k)).or_default().push((holder, at.digest, tick));
                 None
             }
-        }
+        };
+        self.copy_reached(holder, owner, at.next_k);
+        checked
     }
 
     /// `owner`'s stream starts again at `from`: what was said about its positions from there on
     /// belonged to a stream that no longer exists.
     pub fn forget(&mut self, owner: PlayerId, from: u64) {
-        self.owners.retain(|&(o, k), _| o != owner || k < from);
+        if let Some(d) = self.owners.get_mut(&owner) {
+            d.split_off(&from);
+        }
         self.pending.retain(|&(o, k), _| o != owner || k < from);
     }
 
@@ -164,6 +208,10 @@ impl Auditor {
             }
         }
         self.pending.retain(|_, w| !w.is_empty());
+        // It reports these positions again, and they are checked against the owner's digests.
+        if let Some((_, at)) = self.reached.get_mut(&owner).and_then(|r| r.iter_mut().find(|(h, _)| *h == holder)) {
+            *at = (*at).min(from);
+        }
     }
 
     /// The end, after tick `end_tick`: each copy must agree with its owner's final state and
@@ -217,6 +265,25 @@ mod tests {
 
     fn at(next_k: u64, digest: u64) -> CopyDigest {
         CopyDigest { next_k, digest }
+    }
+
+    #[test]
+    fn owner_digests_every_holder_passed_are_dropped_and_a_copy_set_back_is_still_checked() {
+        let mut a = Auditor::with_holders(&[vec![id(2), id(3)], vec![id(1)], vec![id(1)]]);
+        let owner = id(1);
+        for k in (0..1_000_000u64).step_by(4) {
+            a.owner(owner, at(k, k));
+            assert_eq!(a.copy(id(2), owner, at(k, k), k).unwrap().outcome, Outcome::Agreed);
+            // Holder 3 lags by 100 positions: the owner's digests wait for it.
+            if k >= 100 {
+                assert_eq!(a.copy(id(3), owner, at(k - 100, k - 100), k).unwrap().outcome, Outcome::Agreed);
+            }
+        }
+        assert!(a.held() <= (KEPT_BEHIND + 100) as usize / 4 + 2, "{} digests held", a.held());
+        // Set back by a rebuild to 999_000: it reports those positions again, and they check.
+        a.forget_copies(id(2), owner, 999_000);
+        assert_eq!(a.copy(id(2), owner, at(999_000, 999_000), 1).unwrap().outcome, Outcome::Agreed);
+        assert_eq!(a.report().unverifiable, 0);
     }
 
     #[test]

@@ -61,7 +61,7 @@ impl RunSettings {
             "--time-scale".into(),
             format!("{:?}", p.time_scale),
             "--telemetry-every".into(),
-            p.telemetry_every.to_string(),
+            if p.telemetry_every == 0 { "auto".into() } else { p.telemetry_every.to_string() },
             "--audit-every".into(),
             p.audit_every.to_string(),
             "--batch".into(),
@@ -100,6 +100,24 @@ pub fn parse_time_scale(s: &str) -> Result<f64, String> {
         .ok()
         .filter(|v| v.is_finite() && (lo..=hi).contains(v))
         .ok_or_else(|| format!("{s}: expected a number in [{lo}, {hi}]"))
+}
+
+/// `--telemetry-every auto` (0) or a number of ticks, at least 1.
+pub fn parse_every(s: &str) -> Result<u64, String> {
+    match s {
+        "auto" => Ok(0),
+        n => n.parse::<u64>().ok().filter(|&m| m >= 1).ok_or_else(|| format!("{s}: expected auto or a number of ticks, at least 1")),
+    }
+}
+
+/// The run's parameters with `auto` made a number for this scenario: how often states are sent
+/// and every estimate kept ([`crate::report::trajectory::auto_every`]).
+pub fn resolved(p: RunParams, setup: &crate::scenario::Setup) -> RunParams {
+    let every = match p.telemetry_every {
+        0 => crate::report::trajectory::auto_every(setup.sampling().ticks, setup.scenario.game().blocks()),
+        m => m,
+    };
+    RunParams { telemetry_every: every, ..p }
 }
 
 /// `--auth-tag off` or a number of bytes (1 to 32).

@@ -67,12 +67,12 @@ impl Deadline {
 
 /// The OS floor under a real-time clock: a thread sleeps to absolute deadlines `period` apart
 /// with `clock_nanosleep`, until `stop`, and returns how late each wake-up was, in µs.
-pub fn os_floor(period: Duration, stop: Arc<AtomicBool>, max: usize) -> std::thread::JoinHandle<Vec<i64>> {
+pub fn os_floor(period: Duration, stop: Arc<AtomicBool>, max: usize) -> std::thread::JoinHandle<crate::report::network::Lateness> {
     std::thread::spawn(move || {
         let start = monotonic_now();
-        let mut late = Vec::new();
+        let mut late = crate::report::network::Lateness::default();
         let mut k = 1u32;
-        while !stop.load(Ordering::Relaxed) && late.len() < max {
+        while !stop.load(Ordering::Relaxed) && late.len() < max as u64 {
             let due = add(start, period * k);
             // An interrupted sleep wakes early, and its lateness (negative) is measured as is.
             let _ = clock_nanosleep_absolute(ClockId::Monotonic, &due);

@@ -1,17 +1,25 @@
 //! What a run produced, in one shape whether it ran in memory or over the network.
+//!
+//! Memory never grows with the number of ticks here: a run's samples stream to the trajectory
+//! file ([`crate::report::trajectory`]) and into a [`Series`], which keeps what the reports
+//! need. A [`Trajectory`] holds every sample, for the callers that ask for one (the tuner's
+//! short runs, tests).
+
+pub mod envelope;
+pub mod series;
+
+pub use series::{Plan, Sample, Series};
 
 use serde::Serialize;
 
 use crate::core::id::PlayerId;
 
-/// Sampled at t = kT for k = 0..=ticks.
+/// Every sample's time and total error, in memory (16 bytes a tick): what a search over short
+/// runs reads at any target. Estimates are never kept here.
 #[derive(Debug, Clone, Default)]
 pub struct Trajectory {
     pub times: Vec<f64>,
-    /// Per sample: |x^i - x*| for each player.
-    pub player_errors: Vec<Vec<f64>>,
-    /// Per sample: every player's x^i, concatenated (N n values).
-    pub estimates: Vec<Vec<f64>>,
+    errors: Vec<f64>,
 }
 
 /// |x - 1 (x) x*| from the per-player errors; one formula so every driver computes the same bits.
@@ -19,15 +27,34 @@ pub fn total_error(player_errors: &[f64]) -> f64 {
     player_errors.iter().map(|e| e * e).sum::<f64>().sqrt()
 }
 
-impl Trajectory {
-    pub fn push(&mut self, t: f64, errors: Vec<f64>, estimates: Vec<f64>) {
-        self.times.push(t);
-        self.player_errors.push(errors);
-        self.estimates.push(estimates);
-    }
+/// Where a run's samples go, in tick order, as they are made.
+pub trait Sink {
+    fn sample(&mut self, s: &Sample);
+}
 
+impl Sink for Series {
+    fn sample(&mut self, s: &Sample) {
+        self.push(s);
+    }
+}
+
+impl Sink for Trajectory {
+    fn sample(&mut self, s: &Sample) {
+        self.times.push(s.t);
+        self.errors.push(total_error(s.player_errors));
+    }
+}
+
+/// Samples nobody keeps (a run whose reports need only its [`Series`]).
+pub struct Discard;
+
+impl Sink for Discard {
+    fn sample(&mut self, _: &Sample) {}
+}
+
+impl Trajectory {
     pub fn total_errors(&self) -> Vec<f64> {
-        self.player_errors.iter().map(|e| total_error(e)).collect()
+        self.errors.clone()
     }
 }
 
@@ -51,7 +78,7 @@ impl EdgeCount {
 
 #[derive(Debug, Clone)]
 pub struct RunRecord {
-    pub trajectory: Trajectory,
+    pub series: Series,
     pub edges: Vec<EdgeCount>,
     pub saturations: u64,
     pub final_states: Vec<Vec<f64>>,

@@ -4,10 +4,9 @@
 
 use serde::Serialize;
 
-use crate::record::{EdgeCount, RunRecord};
+use crate::record::{EdgeCount, RunRecord, Trajectory};
 
-/// The accuracies summary.json reports, as relative errors error(t)/error(0).
-pub const TARGETS: [f64; 3] = [1e-3, 1e-6, 1e-9];
+pub use crate::record::series::TARGETS;
 
 /// `bits_per_edge_to` in summary.json; null where the run never got there (or stayed there).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -21,8 +20,9 @@ pub struct BitsTo {
 }
 
 impl BitsTo {
+    /// From the run's series, which tracked when it settled under each target.
     pub fn of(rec: &RunRecord, period: f64) -> Self {
-        let [e3, e6, e9] = TARGETS.map(|t| bits_to(rec, period, t));
+        let [e3, e6, e9] = [0, 1, 2].map(|i| rec.series.settled_at(i).and_then(|t| bits_before(&rec.edges, t, period)));
         Self { e3, e6, e9 }
     }
 }
@@ -74,49 +74,61 @@ fn messages_before(t: f64, period: f64) -> f64 {
     (t / period).round()
 }
 
-/// Bits per edge (the most over directed edges) until the run settled below `target`: the
-/// payload of every message sent before the first sample of the settled stretch.
-pub fn bits_to(rec: &RunRecord, period: f64, target: f64) -> Option<u64> {
-    if rec.edges.is_empty() {
+/// Bits per edge (the most over directed edges) sent before time t.
+fn bits_before(edges: &[EdgeCount], t: f64, period: f64) -> Option<u64> {
+    if edges.is_empty() {
         return None;
     }
-    let k = settle_index(&rec.trajectory.total_errors(), target)?;
-    let m = messages_before(rec.trajectory.times[k], period);
-    Some(rec.edges.iter().map(|e| edge_bits(e, m)).fold(0.0, f64::max).round() as u64)
+    let m = messages_before(t, period);
+    Some(edges.iter().map(|e| edge_bits(e, m)).fold(0.0, f64::max).round() as u64)
+}
+
+/// Bits per edge (the most over directed edges) until the run settled below `target`: the
+/// payload of every message sent before the first sample of the settled stretch. For any
+/// target, from every sample (`traj`, which a caller kept).
+pub fn bits_to(rec: &RunRecord, traj: &Trajectory, period: f64, target: f64) -> Option<u64> {
+    let k = settle_index(&traj.total_errors(), target)?;
+    bits_before(&rec.edges, traj.times[k], period)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::core::id::PlayerId;
-    use crate::record::Trajectory;
+    use crate::record::{Sink, Trajectory};
 
-    fn record(errors: &[f64]) -> RunRecord {
-        let mut trajectory = Trajectory::default();
+    fn record(errors: &[f64]) -> (RunRecord, Trajectory) {
+        let plan = crate::record::Plan { t_end: errors.len() as f64 * 0.5, columns: 10, fit: (0.0, 1.0, 0.0), estimates: vec![] };
+        let (mut trajectory, mut series) = (Trajectory::default(), crate::record::Series::new(plan));
         for (k, e) in errors.iter().enumerate() {
-            trajectory.push(k as f64 * 0.5, vec![*e], vec![]);
+            let s = crate::record::Sample { k: k as u64, t: k as f64 * 0.5, player_errors: &[*e], estimates: None };
+            trajectory.sample(&s);
+            series.sample(&s);
         }
         let ticks = errors.len() as u64 - 1;
         let mut e = EdgeCount::new(PlayerId::from_index(0), PlayerId::from_index(1));
         (e.messages, e.steady_messages) = (ticks, ticks - 1);
         (e.payload_bits, e.steady_payload_bits) = (35 + 24 * (ticks - 1), 24 * (ticks - 1));
-        RunRecord { trajectory, edges: vec![e], saturations: 0, final_states: vec![], ticks, wall_seconds: 0.0, rk4_step_check: None }
+        (
+            RunRecord { series, edges: vec![e], saturations: 0, final_states: vec![], ticks, wall_seconds: 0.0, rk4_step_check: None },
+            trajectory,
+        )
     }
 
     #[test]
     fn bits_count_the_messages_before_the_error_settles_below_the_target() {
         // Relative errors 1, 0.1, 1e-4, 1e-2 (back up), 1e-4, 1e-7, 5e-10.
-        let rec = record(&[10.0, 1.0, 1e-3, 0.1, 1e-3, 1e-6, 5e-9]);
+        let (rec, t) = record(&[10.0, 1.0, 1e-3, 0.1, 1e-3, 1e-6, 5e-9]);
         // 1e-3 is first met at sample 2 but left again; it holds from sample 4: messages 0..=3.
-        assert_eq!(bits_to(&rec, 0.5, 1e-3), Some(35 + 3 * 24));
-        assert_eq!(bits_to(&rec, 0.5, 5e-7), Some(35 + 4 * 24));
+        assert_eq!(bits_to(&rec, &t, 0.5, 1e-3), Some(35 + 3 * 24));
+        assert_eq!(bits_to(&rec, &t, 0.5, 5e-7), Some(35 + 4 * 24));
         // Met at the last sample, it stayed to the end; a target never met has no bits.
-        assert_eq!(bits_to(&rec, 0.5, 1e-9), Some(35 + 5 * 24));
-        assert_eq!(bits_to(&rec, 0.5, 1e-10), None);
+        assert_eq!(bits_to(&rec, &t, 0.5, 1e-9), Some(35 + 5 * 24));
+        assert_eq!(bits_to(&rec, &t, 0.5, 1e-10), None);
+        // The series, which kept no sample, says the same for the reported targets.
         let b = BitsTo::of(&rec, 0.5);
         assert_eq!((b.e3, b.e6, b.e9), (Some(35 + 3 * 24), Some(35 + 4 * 24), Some(35 + 5 * 24)));
-        let mut diverged = record(&[10.0, 1.0, 1e-3, 0.1, 1e-3, 1e-6, 5e-9]);
-        *diverged.trajectory.player_errors.last_mut().unwrap() = vec![f64::NAN];
+        let (diverged, _) = record(&[10.0, 1.0, 1e-3, 0.1, 1e-3, 1e-6, f64::NAN]);
         assert_eq!(BitsTo::of(&diverged, 0.5).e3, None, "a run that ends diverged never stayed anywhere");
     }
 

@@ -7,42 +7,31 @@ use super::ReportError;
 use crate::record::RunRecord;
 
 /// Fig. 3: for each action dimension r, every player's estimate of every `x_j[r]` (colour = owner j),
-/// with `x*_j[r]` dashed.
+/// with `x*_j[r]` dashed; the lines the run's plan kept (see [`super::summary::plan`]).
 pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result<(), ReportError> {
-    let n: usize = blocks.iter().sum();
-    let big_n = blocks.len();
-    let offsets: Vec<usize> = blocks
-        .iter()
-        .scan(0, |a, &b| {
-            let o = *a;
-            *a += b;
-            Some(o)
-        })
-        .collect();
+    let offsets: Vec<usize> = blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect();
     let dims = blocks.iter().cloned().max().unwrap_or(0).min(6);
-    let t = &rec.trajectory.times;
-    let t_end = t.last().cloned().unwrap_or(1.0);
-    let mut panels = Vec::new();
-    for r in 0..dims {
-        let mut series = Vec::new();
-        for j in (0..big_n).filter(|&j| blocks[j] > r) {
-            let col = offsets[j] + r;
-            for i in 0..big_n {
-                let pts = t.iter().zip(&rec.trajectory.estimates).map(|(tt, est)| (*tt, est[i * n + col])).collect();
-                let label = (i == j).then(|| format!("x_{}[{}] (all players' estimates)", j + 1, r + 1));
-                series.push(Series { label, points: pts, color: color(j), dashed: false, width: if i == j { 2 } else { 1 } });
-            }
-            series.push(Series { label: None, points: vec![(0.0, ne[col]), (t_end, ne[col])], color: color(j), dashed: true, width: 1 });
-        }
-        panels.push(Panel {
+    let t_end = rec.series.t_end();
+    let mut panels: Vec<Panel> = (0..dims)
+        .map(|r| Panel {
             title: format!("Fig. 3: action dimension {} (dashed: x*)", r + 1),
             x_label: "t [s]".into(),
             y_label: "estimate".into(),
             log_y: false,
             // The converged lines run along the right edge; below the lowest one there is room.
             legend_low: true,
-            series,
-        });
+            series: Vec::new(),
+        })
+        .collect();
+    for ((i, j, r), points) in rec.series.estimates() {
+        let label = (i == j).then(|| format!("x_{}[{}] (all players' estimates)", j + 1, r + 1));
+        panels[r].series.push(Series { label, points, color: color(j), dashed: false, width: if i == j { 2 } else { 1 } });
+    }
+    for (j, &nj) in blocks.iter().enumerate() {
+        for (r, panel) in panels.iter_mut().enumerate().take(nj) {
+            let x = ne[offsets[j] + r];
+            panel.series.push(Series { label: None, points: vec![(0.0, x), (t_end, x)], color: color(j), dashed: true, width: 1 });
+        }
     }
     write(dir, "fig3_estimates", &panels)
 }
@@ -54,7 +43,7 @@ pub fn fig4(dir: &Path, runs: &[(&str, &RunRecord)]) -> Result<(), ReportError> 
         .enumerate()
         .map(|(idx, (label, rec))| Series {
             label: Some(label.to_string()),
-            points: rec.trajectory.times.iter().cloned().zip(rec.trajectory.total_errors()).collect(),
+            points: rec.series.total(),
             color: color(idx),
             dashed: false,
             width: 2,
@@ -123,13 +112,11 @@ pub fn fig5(dir: &Path, pts: &[SweepPoint]) -> Result<(), ReportError> {
 /// A run's relative error error(kT)/error(0) against the payload bits per edge sent before kT
 /// (the most over edges); sample 0 is left out, no bits having been sent.
 pub fn error_by_bits(rec: &RunRecord, period: f64) -> Vec<(f64, f64)> {
-    let errors = rec.trajectory.total_errors();
-    let e0 = errors.first().cloned().unwrap_or(f64::NAN);
-    rec.trajectory
-        .times
-        .iter()
-        .zip(&errors)
-        .skip(1)
+    let e0 = rec.series.initial_error().unwrap_or(f64::NAN);
+    rec.series
+        .total()
+        .into_iter()
+        .filter(|(t, _)| *t > 0.0)
         .map(|(t, e)| {
             let m = (t / period).round();
             (rec.edges.iter().map(|edge| super::bits::edge_bits(edge, m)).fold(0.0, f64::max), e / e0)

@@ -5,6 +5,7 @@ pub mod figures;
 pub mod network;
 pub mod plots;
 pub mod summary;
+pub mod trajectory;
 
 use std::path::{Path, PathBuf};
 
@@ -34,12 +35,12 @@ pub fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), ReportEr
     std::fs::write(path, text + "\n").map_err(io_err(path))
 }
 
-/// Writes summary.json, trajectory.csv, edges.csv and Fig. 3 for one run.
+/// Writes summary.json, edges.csv and Fig. 3 for one run (its trajectory file was written as it
+/// ran: [`trajectory::TrajectoryWriter`]).
 pub fn write_run(out: &Path, setup: &Setup, rec: &RunRecord, summary: &Summary) -> Result<(), ReportError> {
     let blocks = setup.scenario.game().blocks();
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     write_json(&out.join("summary.json"), summary)?;
-    write_trajectory(&out.join("trajectory.csv"), rec, blocks)?;
     write_edges(&out.join("edges.csv"), rec)?;
     figures::fig3(out, rec, blocks, &setup.ne)
 }
@@ -48,35 +49,8 @@ pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError 
     move |source| ReportError::Io { path: path.display().to_string(), source }
 }
 
-fn csv_err(path: &Path) -> impl Fn(csv::Error) -> ReportError + '_ {
+pub(crate) fn csv_err(path: &Path) -> impl Fn(csv::Error) -> ReportError + '_ {
     move |source| ReportError::Csv { path: path.display().to_string(), source }
-}
-
-/// trajectory.csv: t, total error, per-player errors, then every estimate `x^i_j[r]`.
-pub fn write_trajectory(path: &Path, rec: &RunRecord, blocks: &[usize]) -> Result<(), ReportError> {
-    let mut w = csv::Writer::from_path(path).map_err(csv_err(path))?;
-    let big_n = blocks.len();
-    let mut header = vec!["t".to_string(), "error".to_string()];
-    header.extend((1..=big_n).map(|i| format!("error_{i}")));
-    for i in 1..=big_n {
-        for (j, &nj) in blocks.iter().enumerate() {
-            header.extend((1..=nj).map(|r| format!("x{i}_{}_{r}", j + 1)));
-        }
-    }
-    w.write_record(&header).map_err(csv_err(path))?;
-    let totals = rec.trajectory.total_errors();
-    for (s, t) in rec.trajectory.times.iter().enumerate() {
-        let mut row = vec![fmt(*t), fmt(totals[s])];
-        row.extend(rec.trajectory.player_errors[s].iter().map(|v| fmt(*v)));
-        row.extend(rec.trajectory.estimates[s].iter().map(|v| fmt(*v)));
-        w.write_record(&row).map_err(csv_err(path))?;
-    }
-    w.flush().map_err(io_err(path))
-}
-
-/// Shortest text that parses back to the same f64.
-fn fmt(v: f64) -> String {
-    format!("{v:?}")
 }
 
 /// edges.csv: one row per directed edge.

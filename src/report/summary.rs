@@ -5,7 +5,7 @@ use serde::Serialize;
 use super::bits::BitsTo;
 use super::network::NetFigures;
 use crate::core::codec::Packer;
-use crate::record::{fit_rate, RunRecord};
+use crate::record::{Plan, RunRecord};
 use crate::scenario::{Mode, Setup};
 
 /// Errors below this are round-off, not convergence, and are left out of the rate fit.
@@ -52,18 +52,44 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Every random seed the run used, by what it seeded.
     pub seeds: Vec<(String, u64)>,
+    /// The trajectory file: its format and rows, and how often it keeps every estimate.
+    pub trajectory: Option<super::trajectory::TrajectoryInfo>,
+    /// Figures reduce a series to a min/max envelope of this many columns; Fig. 3 draws this many
+    /// of the estimates.
+    pub plot_columns: usize,
+    pub plotted_estimates: usize,
     /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter, the audit).
     #[serde(flatten)]
     pub net: Option<NetFigures>,
 }
 
+pub use crate::scenario::limits::PLOT_COLUMNS;
+/// Fig. 3 draws every player's estimate of every plotted action while there are at most this
+/// many lines; beyond, each player's own action only (for the first ones).
+pub const MAX_PLOTTED_ESTIMATES: usize = 400;
+
+/// What a run's [`crate::record::Series`] keeps for this scenario's reports.
+pub fn plan(setup: &Setup) -> Plan {
+    let end = setup.sampling().end();
+    let blocks = setup.scenario.game().blocks();
+    let (big_n, n) = (blocks.len(), blocks.iter().sum::<usize>());
+    let offsets: Vec<usize> = blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect();
+    let dims = blocks.iter().copied().max().unwrap_or(0).min(6);
+    let all: Vec<_> = (0..dims)
+        .flat_map(|r| (0..big_n).filter(move |&j| blocks[j] > r).map(move |j| (j, r)))
+        .flat_map(|(j, r)| (0..big_n).map(move |i| (i, j, r)))
+        .map(|(i, j, r)| (i, j, r, i * n + offsets[j] + r))
+        .collect();
+    let estimates =
+        if all.len() <= MAX_PLOTTED_ESTIMATES { all } else { all.into_iter().filter(|e| e.0 == e.1).take(MAX_PLOTTED_ESTIMATES).collect() };
+    Plan { t_end: end, columns: PLOT_COLUMNS, fit: (FIT_START * end, end, FIT_FLOOR), estimates }
+}
+
 pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
     let (sc, ne, mode) = (&setup.scenario, &setup.ne, setup.mode);
     let sampling = setup.sampling();
-    let errors = rec.trajectory.total_errors();
-    let end = sampling.end();
-    let window = [FIT_START * end, end];
-    let fit = fit_rate(&rec.trajectory.times, &errors, window[0], window[1], FIT_FLOOR);
+    let window = rec.series.fit_window();
+    let fit = rec.series.rate();
     let n = sc.game().dim();
     let (bits, bound) = match mode {
         Mode::Quantized => (Some(Packer::new(n, sc.levels).payload_bits()), Some(sampling.bound_bps())),
@@ -85,8 +111,8 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         players: sc.graph.players(),
         n,
         ne: ne.to_vec(),
-        initial_error: errors.first().cloned().unwrap_or(f64::NAN),
-        final_error: errors.last().cloned().unwrap_or(f64::NAN),
+        initial_error: rec.series.initial_error().unwrap_or(f64::NAN),
+        final_error: rec.series.final_error().unwrap_or(f64::NAN),
         convergence_rate: fit.map(|f| f.0),
         convergence_window: window,
         convergence_fit_points: fit.map_or(0, |f| f.1),
@@ -109,6 +135,9 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         final_states: rec.final_states.clone(),
         wall_seconds: rec.wall_seconds,
         seeds: sc.seeds.clone(),
+        trajectory: None,
+        plot_columns: PLOT_COLUMNS,
+        plotted_estimates: rec.series.estimates().count(),
         net: None,
     }
 }

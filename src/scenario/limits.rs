@@ -72,8 +72,9 @@ pub struct Memory {
     pub game: u64,
     /// Each player's x, its integrator's stages and its copies of its neighbours' x_hat.
     pub copies: u64,
-    /// The coordinator's rows (a state of n values per player per tick) or the simulator's
-    /// trajectory, and the CSV written from them.
+    /// The coordinator's rows held until every player reported their tick (at most
+    /// [`HELD_ROWS`], whatever the run's length) and the figures' envelopes. Samples stream to
+    /// the trajectory file; nothing keeps every tick.
     pub telemetry: u64,
     /// What each process costs whatever the scenario.
     pub base: u64,
@@ -85,6 +86,20 @@ impl Memory {
     }
 }
 
+/// The most rows (one player's telemetry for one tick) the coordinator holds while it waits for
+/// the other players' rows of their ticks; beyond, the oldest tick is released without the rows
+/// it lacks. At least 256 ticks are held.
+pub const HELD_ROWS: u64 = 1 << 18;
+
+/// Ticks held of a run of `players`.
+pub fn held_ticks(players: usize) -> u64 {
+    (HELD_ROWS / players.max(1) as u64).max(256)
+}
+
+/// Columns of a figure, and points of each of its series: two a column (see
+/// [`crate::record::envelope`]).
+pub const PLOT_COLUMNS: usize = 600;
+
 /// The memory estimate of a `qnash run` (the larger of run and sim) of `players` players with
 /// these degrees, dimension `n` and `ticks` ticks, every term saturating.
 pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64) -> Memory {
@@ -94,7 +109,12 @@ pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ti
     Memory {
         game: processes.saturating_mul(n.saturating_mul(n).saturating_mul(8)),
         copies,
-        telemetry: ticks.saturating_mul(big_n).saturating_mul(n.saturating_mul(8).saturating_add(96)),
+        telemetry: ticks
+            .min(held_ticks(players))
+            .saturating_mul(big_n)
+            .saturating_mul(n.saturating_mul(8).saturating_add(96))
+            // The plotted series (at most 400 estimates, a bit rate per player, the error).
+            .saturating_add((big_n.saturating_add(401)).saturating_mul(PLOT_COLUMNS as u64 * 2 * 48)),
         base: processes.saturating_mul(16 << 20),
     }
 }
@@ -112,8 +132,8 @@ mod tests {
     fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
         let paper = memory(5, [2; 5].into_iter(), 15, 400);
         assert!(paper.total() < 200 << 20, "{paper:?}");
-        // duration = 1e7 at T = 0.1: 1e8 ticks of telemetry.
-        assert!(memory(5, [2; 5].into_iter(), 15, 100_000_000).total() > MAX_MEMORY);
+        // duration = 1e7 at T = 0.1: 1e8 ticks, streamed; what is held does not grow with them.
+        assert_eq!(memory(5, [2; 5].into_iter(), 15, 100_000_000), memory(5, [2; 5].into_iter(), 15, 1_000_000));
         // 1,000 Cournot players on a complete graph: each holds 999 copies of 1,000 values.
         assert!(memory(1000, [999; 1000].into_iter(), 1000, 400).total() > MAX_MEMORY);
         assert!(memory(usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX).total() == u64::MAX);

@@ -11,9 +11,10 @@ use super::robust::{self, Variant};
 use super::space::{Params, Space};
 use super::TuneError;
 use crate::record::RunRecord;
+use crate::record::Trajectory;
 use crate::report::bits::{bits_to, edge_bits, settle_point, BitsTo};
 use crate::scenario::{Mode, Scenario, Setup};
-use crate::sim::{simulate_with, Delivery};
+use crate::sim::{simulate_into, Delivery};
 
 /// Every failure costs more than any success: runs are at most MAX_TICKS messages of at most a
 /// few kbit, far below this.
@@ -121,9 +122,11 @@ impl<'a> Problem<'a> {
         Ok(Setup { scenario: sc, ne: self.setup.ne.clone(), mode: Mode::Quantized })
     }
 
-    pub fn simulate(&self, setup: &Setup, delivery: Delivery) -> RunRecord {
+    /// A candidate's run, with every sample kept: the search reads its errors at any target.
+    pub fn simulate(&self, setup: &Setup, delivery: Delivery) -> (RunRecord, Trajectory) {
         let started = std::time::Instant::now();
-        let rec = simulate_with(setup, delivery, false);
+        let mut traj = Trajectory::default();
+        let rec = simulate_into(setup, delivery, false, &mut traj);
         let sc = &setup.scenario;
         tracing::debug!(
             ticks = rec.ticks,
@@ -139,19 +142,19 @@ impl<'a> Problem<'a> {
         );
         self.runs.fetch_add(1, Ordering::SeqCst);
         self.bar.inc(1);
-        rec
+        (rec, traj)
     }
 
     /// Runs `p` on time and, if that settled early enough, each screen variant in turn until
     /// one fails.
     pub fn evaluate(&self, p: &Params) -> Result<Outcome, TuneError> {
         let setup = self.setup_of(&self.text(p, true, |_| ()))?;
-        let rec = self.simulate(&setup, Delivery::OnTime);
-        let errors = rec.trajectory.total_errors();
+        let (rec, traj) = self.simulate(&setup, Delivery::OnTime);
+        let errors = traj.total_errors();
         let final_rel = errors.last().map_or(f64::NAN, |e| e / errors[0]);
         let by = rec.ticks.saturating_sub(self.space.stay(p.decay * p.period)) as f64;
         let settled = settle_point(&errors, self.target).filter(|&k| k <= by);
-        let bits = settled.and_then(|_| bits_to(&rec, p.period, self.target));
+        let bits = settled.and_then(|_| bits_to(&rec, &traj, p.period, self.target));
         let bits_to_all = BitsTo::of(&rec, p.period);
         let mut out = Outcome {
             params: p.clone(),

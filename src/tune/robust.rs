@@ -95,9 +95,9 @@ fn edit_for(v: Variant, p: &Params, prob: &Problem) -> impl FnOnce(&mut toml::Ta
 pub fn check(prob: &Problem, p: &Params, v: Variant) -> Result<Check, TuneError> {
     let setup = prob.setup_of(&prob.text(p, true, edit_for(v, p, prob)))?;
     let delivery = if v == Variant::OneTickLate { Delivery::OneTickLate } else { Delivery::OnTime };
-    let rec = prob.simulate(&setup, delivery);
-    let errors = rec.trajectory.total_errors();
-    let bits = bits_to(&rec, p.period, prob.target);
+    let (rec, traj) = prob.simulate(&setup, delivery);
+    let errors = traj.total_errors();
+    let bits = bits_to(&rec, &traj, p.period, prob.target);
     let seed = match v {
         Variant::Redraw(s) => Some(s),
         _ => None,

@@ -291,13 +291,13 @@ mod tests {
     use super::*;
     use crate::report::bits::BitsTo;
     use crate::scenario::PAPER_ENERGY;
-    use crate::sim::simulate;
 
     fn run(set: &[&str]) -> (BitsTo, Vec<f64>) {
         let sc = Scenario::from_str(PAPER_ENERGY, "paper", &set.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap();
         let setup = Setup::new(sc).unwrap();
-        let rec = simulate(&setup, false);
-        (BitsTo::of(&rec, setup.scenario.period), rec.trajectory.total_errors())
+        let mut traj = crate::record::Trajectory::default();
+        let rec = crate::sim::simulate_into(&setup, crate::sim::Delivery::OnTime, false, &mut traj);
+        (BitsTo::of(&rec, setup.scenario.period), traj.total_errors())
     }
 
     #[test]

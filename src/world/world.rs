@@ -323,6 +323,10 @@ impl<'a> World<'a> {
 
     pub(super) fn drain_coordinator(&mut self) {
         let me = End::Coordinator(self.coord_incarnation);
+        // The world writes no trajectory file; its runs are judged from the summary.
+        if let Some(c) = self.coord.as_mut() {
+            c.take_samples();
+        }
         while let Some(out) = self.coord.as_mut().and_then(CoordinatorCore::poll) {
             match out {
                 Output::Send { conn, msg } => {

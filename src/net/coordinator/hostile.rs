@@ -89,16 +89,15 @@ proptest! {
     ) {
         let g = Graph::ring(PLAYERS).unwrap();
         let sampling = Sampling { period: 0.1, ticks: TICKS, message_bits: 24.0 };
-        let mut t = Telemetry::new(&g, TICKS, DIM);
+        let plan = crate::record::Plan { t_end: sampling.end(), columns: 20, fit: (0.0, sampling.end(), 0.0), estimates: vec![(0, 0, 0, 0)] };
+        let mut t = Telemetry::new(&g, sampling, crate::record::Series::new(plan), DIM);
+        let mut released = Vec::new();
         for (from, b) in batches {
             // The connection says who sent it: ids in the batch are the liar's choice.
             let _ = t.batch(PlayerId::from_index(from), b);
+            released.extend(t.take_samples());
         }
         prop_assert!(t.done.iter().all(|&d| d <= TICKS), "progress past the run: {:?}", t.done);
-        prop_assert!(t.lateness_us.len() as u64 <= TICKS * PLAYERS as u64);
-        for k in 0..TICKS + 2 {
-            let _ = t.progress(k, &sampling);
-        }
         let _ = t.missing_samples();
         for (from, f) in finals {
             let from = PlayerId::from_index(from);
@@ -113,8 +112,14 @@ proptest! {
         let a = t.auditor.report();
         prop_assert!(a.decoder_agreement.is_finite() && a.agreed <= a.checks);
         if finals.len() == PLAYERS {
-            let rec = t.record(&sampling, 1, &finals, 1.0);
-            prop_assert!(rec.trajectory.estimates.iter().all(|s| s.len() == PLAYERS * DIM));
+            let rec = t.record(&sampling, &finals, 1.0);
+            released.extend(t.take_samples());
+            prop_assert_eq!(rec.series.samples(), released.len() as u64);
+            prop_assert!(t.missing_samples() <= TICKS * PLAYERS as u64);
         }
+        // Each tick once, in order, whatever the rows said; every estimate the run's size.
+        prop_assert!(released.windows(2).all(|w| w[0].k < w[1].k), "{:?}", released.iter().map(|s| s.k).collect::<Vec<_>>());
+        prop_assert!(released.iter().all(|s| s.k <= TICKS && s.player_errors.len() == PLAYERS));
+        prop_assert!(released.iter().filter_map(|s| s.estimates.as_ref()).all(|x| x.len() == PLAYERS * DIM));
     }
 }

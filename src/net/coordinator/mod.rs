@@ -15,6 +15,7 @@ mod intake;
 pub mod record;
 mod recovery;
 mod roster;
+pub mod samples;
 mod shell;
 mod telemetry;
 
@@ -36,10 +37,11 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use super::audit::Agreement;
-use super::proto::{FinalReport, Row, RunParams};
+use super::proto::{FinalReport, RunParams};
 use super::transport::Listener;
 use crate::core::id::PlayerId;
 use crate::record::RunRecord;
+use crate::report::network::Lateness;
 use crate::scenario::faults::{CheckpointDamage, Target};
 use crate::scenario::Setup;
 
@@ -61,6 +63,8 @@ pub enum CoordError {
     Aborted(String),
     #[error(transparent)]
     Record(#[from] record::RecordError),
+    #[error("trajectory {0}")]
+    Trajectory(String),
 }
 
 /// Close one link mid-run (test hook): once tick `at` is reached, `player` drops its link to `peer`.
@@ -149,6 +153,8 @@ pub struct CoordinatorConfig {
     pub wait_bound: Duration,
     /// The append-only record of the run (`<out>/record`), for a coordinator that must resume.
     pub record: Option<PathBuf>,
+    /// The trajectory file, written as ticks complete (from its start again after a resume).
+    pub trajectory: Option<PathBuf>,
 }
 
 /// Everything a networked run measured.
@@ -156,10 +162,15 @@ pub struct NetRun {
     pub params: RunParams,
     pub record: RunRecord,
     pub finals: Vec<FinalReport>,
-    pub rows: Vec<Vec<Option<Row>>>,
-    pub lateness_us: Vec<i64>,
-    pub coordinator_lateness_us: Vec<i64>,
-    pub clock_floor_us: Vec<i64>,
+    /// What each player's rows said (pace, the t = 0 state, the bit rate), kept as they came.
+    pub rows: Vec<samples::PlayerRows>,
+    /// Samples released when the run ended: the trajectory file's last rows.
+    pub tail: Vec<samples::OwnedSample>,
+    /// The trajectory file the shell wrote (None where it wrote none).
+    pub trajectory: Option<crate::report::trajectory::TrajectoryInfo>,
+    pub lateness_us: Lateness,
+    pub coordinator_lateness_us: Lateness,
+    pub clock_floor_us: Lateness,
     pub refused_registrations: u64,
     pub startup_seconds: f64,
     pub tick_wall_seconds: f64,
@@ -174,6 +185,22 @@ pub struct NetRun {
     pub coordinator_stalls: Vec<Stall>,
     /// Wall seconds the clock ran in this coordinator's process (not the finish).
     pub clock_wall_seconds: f64,
+}
+
+impl NetRun {
+    /// What a finished run measured, as an aborted one reports it (a run that could not write
+    /// its last outputs ends incomplete, with this).
+    pub fn partial(&self) -> Partial {
+        Partial {
+            reached: vec![self.record.ticks; self.finals.len()],
+            not_live: Vec::new(),
+            faults: self.faults.clone(),
+            repairs: self.repairs.clone(),
+            agreement: self.agreement.clone(),
+            record: self.record.clone(),
+            refused_registrations: self.refused_registrations,
+        }
+    }
 }
 
 pub struct Coordinator {

@@ -22,6 +22,8 @@ use super::{Aborted, CoordError, CoordinatorConfig, NetRun, Partial};
 use crate::core::id::PlayerId;
 use crate::net::proto::{ClockMode, Sealer, ToPlayer};
 use crate::net::transport::{Listener, Writer};
+use crate::record::Sink;
+use crate::report::trajectory::TrajectoryWriter;
 
 /// run.json: where everything listens, for tests and operators.
 #[derive(Debug, Serialize)]
@@ -74,7 +76,8 @@ struct Shell<'a> {
     own_addr: String,
     /// Garbage floods this shell handed to the launcher and has not reported done.
     floods: usize,
-    floor: Option<(Arc<AtomicBool>, std::thread::JoinHandle<Vec<i64>>)>,
+    floor: Option<(Arc<AtomicBool>, std::thread::JoinHandle<crate::report::network::Lateness>)>,
+    trajectory: Option<TrajectoryWriter>,
 }
 
 /// Runs a coordinator to its end on `listener`: a fresh run, or (`resume`) one whose coordinator died.
@@ -100,7 +103,19 @@ pub(super) async fn drive(
     let (in_tx, inbox) = mpsc::unbounded_channel();
     let bar = if cfg.progress { ProgressBar::new(cfg.setup.sampling().ticks) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
-    let mut sh = Shell { cfg, origin, conns: BTreeMap::new(), next_conn: 0, in_tx, record: None, bar, own_addr, floods: 0, floor: None };
+    // A resumed coordinator writes the file again from its start: the replay releases every
+    // sample the record holds, once.
+    let trajectory = match &cfg.trajectory {
+        Some(path) => {
+            let blocks = cfg.setup.scenario.game().blocks();
+            let every = crate::net::settings::resolved(cfg.params, &cfg.setup).telemetry_every;
+            let w = TrajectoryWriter::create(path, blocks, every, cfg.setup.sampling().ticks);
+            Some(w.map_err(|e| failed(CoordError::Trajectory(e.to_string())))?)
+        }
+        None => None,
+    };
+    let mut sh =
+        Shell { cfg, origin, conns: BTreeMap::new(), next_conn: 0, in_tx, record: None, bar, own_addr, floods: 0, floor: None, trajectory };
     let mut core = CoordinatorCore::new(CoreConfig::from_config(cfg, sh.own_addr.clone(), started_unix, lead), sh.now());
     if let Some((header, entries)) = resume {
         sh.replay(&mut core, header, entries);
@@ -121,16 +136,29 @@ pub(super) async fn drive(
     acceptor.abort();
     let floor = sh.stop_floor();
     let intake_refused = refused.load(Ordering::Relaxed);
+    sh.write_samples(&mut core);
+    let mut file = sh.trajectory.take();
     match core.outcome() {
         Ok(mut run) => {
             sh.bar.finish_and_clear();
             run.clock_floor_us = floor;
             run.refused_registrations += intake_refused;
+            if let Some(mut w) = file {
+                run.tail.iter().for_each(|s| w.sample(&s.sample()));
+                match w.finish() {
+                    Ok(info) => run.trajectory = Some(info),
+                    Err(e) => return Err(Box::new(Aborted { error: CoordError::Trajectory(e.to_string()), partial: run.partial() })),
+                }
+            }
             Ok(run)
         }
         Err(mut aborted) => {
             sh.bar.abandon();
             aborted.partial.refused_registrations += intake_refused;
+            // What the run measured until it ended stays readable.
+            if let Some(Err(e)) = file.take().map(TrajectoryWriter::finish) {
+                tracing::error!("{e}");
+            }
             Err(aborted)
         }
     }
@@ -186,6 +214,7 @@ impl Shell<'_> {
         for e in entries {
             core.handle(Input::Replay(e), now);
             while core.poll().is_some() {}
+            self.write_samples(core);
         }
         if let Some(path) = &self.cfg.record {
             match RecordWriter::resume(path) {
@@ -242,6 +271,9 @@ impl Shell<'_> {
                     failed.push(Input::Failed(e));
                 }
             }
+            if let Some(e) = self.write_samples(core) {
+                failed.push(Input::Failed(e));
+            }
             if failed.is_empty() {
                 return;
             }
@@ -250,6 +282,17 @@ impl Shell<'_> {
                 core.handle(i, now);
             }
         }
+    }
+
+    /// The samples the core released, to the trajectory file; the file's first failure, once.
+    fn write_samples(&mut self, core: &mut CoordinatorCore) -> Option<CoordError> {
+        let samples = core.take_samples();
+        let w = self.trajectory.as_mut()?;
+        let before = w.failed();
+        for s in &samples {
+            w.sample(&s.sample());
+        }
+        (!before).then(|| w.error()).flatten().map(CoordError::Trajectory)
     }
 
     fn append(&mut self, e: Entry) -> Result<(), CoordError> {
@@ -342,8 +385,8 @@ impl Shell<'_> {
         self.floor = Some((stop, thread));
     }
 
-    fn stop_floor(&mut self) -> Vec<i64> {
-        let Some((stop, thread)) = self.floor.take() else { return Vec::new() };
+    fn stop_floor(&mut self) -> crate::report::network::Lateness {
+        let Some((stop, thread)) = self.floor.take() else { return Default::default() };
         stop.store(true, Ordering::Relaxed);
         thread.join().unwrap_or_default()
     }

@@ -5,12 +5,14 @@
 use serde::Serialize;
 
 use super::recovery::FaultRecord;
+use super::samples::{Assembler, OwnedSample};
 use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
 use crate::core::sampling::Sampling;
 use crate::net::audit::{Auditor, Checked};
-use crate::net::proto::{Batch, FinalReport, Row};
-use crate::record::{total_error, EdgeCount, RunRecord, Trajectory};
+use crate::net::proto::{Batch, FinalReport};
+use crate::record::{EdgeCount, RunRecord, Series};
+use crate::report::network::Lateness;
 use crate::scenario::faults::Fault;
 
 /// A repair the coordinator ordered: `owner` sent `holder` its state at full precision.
@@ -22,14 +24,10 @@ pub struct Repair {
 }
 
 pub(super) struct Telemetry {
-    /// rows[i][k]: player i's telemetry for tick k.
-    pub(super) rows: Vec<Vec<Option<Row>>>,
-    pub(super) lateness_us: Vec<i64>,
-    pub(super) coordinator_lateness_us: Vec<i64>,
-    /// The OS floor measured during the ticks: a bare clock_nanosleep loop's lateness.
-    pub(super) clock_floor_us: Vec<i64>,
-    /// Wall seconds since the run began at which each tick was done (lockstep) or released.
-    pub(super) tick_wall: Vec<f64>,
+    /// The players' rows, assembled into samples tick by tick.
+    pub(super) samples: Assembler,
+    pub(super) lateness_us: Lateness,
+    pub(super) coordinator_lateness_us: Lateness,
     /// Each player's progress, and its latest cumulative overhead bytes per link.
     pub(super) done: Vec<u64>,
     /// The furthest position of each player's own stream any digest reported.
@@ -63,21 +61,20 @@ fn largest_count(v: &serde_json::Value) -> Option<u64> {
 }
 
 impl Telemetry {
-    pub(super) fn new(graph: &Graph, ticks: u64, dim: usize) -> Self {
+    pub(super) fn new(graph: &Graph, sampling: Sampling, series: Series, dim: usize) -> Self {
         let players = graph.players();
-        let neighbours = (0..players).map(|i| graph.neighbors(i).iter().map(|&(j, _)| PlayerId::from_index(j)).collect()).collect();
+        let neighbours: Vec<Vec<PlayerId>> =
+            (0..players).map(|i| graph.neighbors(i).iter().map(|&(j, _)| PlayerId::from_index(j)).collect()).collect();
         Self {
-            rows: vec![vec![None; ticks as usize]; players],
-            lateness_us: Vec::new(),
-            coordinator_lateness_us: Vec::new(),
-            clock_floor_us: Vec::new(),
-            tick_wall: Vec::new(),
+            samples: Assembler::new(sampling, players, series),
+            lateness_us: Lateness::default(),
+            coordinator_lateness_us: Lateness::default(),
             done: vec![0; players],
             positions: vec![0; players],
             overhead: (0..players).map(|i| vec![0; graph.degree(i)]).collect(),
             finals: (0..players).map(|_| None).collect(),
             faults: Vec::new(),
-            auditor: Auditor::default(),
+            auditor: Auditor::with_holders(&neighbours),
             repairs: Vec::new(),
             refused_rows: 0,
             neighbours,
@@ -86,7 +83,7 @@ impl Telemetry {
     }
 
     fn ticks(&self) -> u64 {
-        self.rows.first().map_or(0, |r| r.len() as u64)
+        self.samples.ticks()
     }
 
     /// Whether `from` holds a copy of `owner`'s stream (its own, or a neighbour's).
@@ -110,15 +107,14 @@ impl Telemetry {
                 self.refused_rows += 1;
                 continue;
             }
-            let Some(slot) = self.rows[i].get_mut(r.k as usize) else {
+            if r.k >= ticks {
                 self.refused_rows += 1;
                 continue;
-            };
-            // One lateness per row the run has room for, however often a row is sent.
-            if let Some(l) = r.lateness_us.filter(|_| (self.lateness_us.len() as u64) < ticks.saturating_mul(self.done.len() as u64)) {
+            }
+            if let Some(l) = r.lateness_us {
                 self.lateness_us.push(l);
             }
-            *slot = Some(r);
+            self.samples.row(i, r);
         }
         let mut checks = Vec::new();
         for d in b.digests {
@@ -205,42 +201,30 @@ impl Telemetry {
             .sum()
     }
 
-    /// Total error and wire bit rate at tick k, once every player reported it.
-    pub(super) fn progress(&self, k: u64, sampling: &Sampling) -> Option<(f64, f64)> {
-        let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v.get(k as usize).and_then(Option::as_ref)).collect();
-        let row = row?;
-        let errors: Vec<f64> = row.iter().map(|s| s.error).collect();
-        // Reported counters are the players' word: summed as floats, they cannot overflow.
-        let bytes: f64 = row.iter().map(|s| s.frame_bytes as f64).sum();
-        Some((total_error(&errors), bytes * 8.0 / sampling.time(k + 1)))
-    }
-
     /// The open kill record of `id`, closed when the restarted player is back.
     pub(super) fn kill_record(&mut self, id: PlayerId) -> Option<&mut FaultRecord> {
         self.faults.iter_mut().rev().find(|r| !r.coalesced && matches!(r.fault, Fault::Kill { player, .. } if player == id))
     }
 
     pub(super) fn missing_samples(&self) -> u64 {
-        self.rows.iter().flatten().filter(|s| s.is_none()).count() as u64
+        self.samples.missing_at_end()
     }
 
-    /// Every `every` ticks where all players reported a state.
-    pub(super) fn trajectory(&self, sampling: &Sampling, every: u64) -> Trajectory {
-        let mut traj = Trajectory::default();
-        for k in (0..sampling.ticks).step_by(every.max(1) as usize) {
-            let row: Option<Vec<&Row>> = self.rows.iter().map(|v| v[k as usize].as_ref()).collect();
-            let Some(row) = row else { continue };
-            let Some(states) = row.iter().map(|s| s.state.clone()).collect::<Option<Vec<_>>>() else { continue };
-            traj.push(sampling.time(k), row.iter().map(|s| s.error).collect(), states.concat());
-        }
-        traj
+    /// The samples released since the shell last took them.
+    pub(super) fn take_samples(&mut self) -> Vec<OwnedSample> {
+        std::mem::take(&mut self.samples.out)
     }
 
-    /// The trajectory (every `every` ticks where all players reported a state, then the finals),
+    /// The run's record: every tick still held released, then the finals' sample at the end;
     /// the edges' payload counts and the saturations.
-    pub(super) fn record(&self, sampling: &Sampling, every: u64, finals: &[FinalReport], wall: f64) -> RunRecord {
-        let mut traj = self.trajectory(sampling, every);
-        traj.push(sampling.end(), finals.iter().map(|f| f.error).collect(), finals.iter().flat_map(|f| f.state.iter().cloned()).collect());
+    pub(super) fn record(&mut self, sampling: &Sampling, finals: &[FinalReport], wall: f64) -> RunRecord {
+        self.samples.release(true);
+        self.samples.push(OwnedSample {
+            k: sampling.ticks,
+            t: sampling.end(),
+            player_errors: finals.iter().map(|f| f.error).collect(),
+            estimates: Some(finals.iter().flat_map(|f| f.state.iter().cloned()).collect()),
+        });
         let edges = finals
             .iter()
             .flat_map(|f| {
@@ -255,14 +239,9 @@ impl Telemetry {
             })
             .collect();
         // Saturations are cumulative per process; a restarted player's earlier count is in its rows.
-        let saturations = self
-            .rows
-            .iter()
-            .zip(finals)
-            .map(|(v, f)| v.iter().flatten().map(|s| s.saturations).max().unwrap_or(0).max(f.stats.saturations))
-            .sum();
+        let saturations = self.samples.players().iter().zip(finals).map(|(p, f)| p.saturations.max(f.stats.saturations)).sum();
         RunRecord {
-            trajectory: traj,
+            series: self.samples.series.clone(),
             edges,
             saturations,
             final_states: finals.iter().map(|f| f.state.clone()).collect(),

@@ -122,8 +122,10 @@ pub struct RunParams {
     /// Real time runs this many times faster than simulated time.
     #[arg(long, default_value_t = RunParams::DEFAULT.time_scale, value_parser = settings::parse_time_scale)]
     pub time_scale: f64,
-    /// Send each player's full state every M ticks (errors go every tick).
-    #[arg(long, default_value_t = RunParams::DEFAULT.telemetry_every)]
+    /// Send each player's full state every M ticks, and keep every estimate in the trajectory
+    /// file at those ticks (errors go every tick). auto (0 here): every tick for a short run, and
+    /// so that the estimates take about 30 MB of the file for a long one.
+    #[arg(long, default_value = "auto", value_parser = settings::parse_every)]
     pub telemetry_every: u64,
     /// Report copy digests for the audit at stream positions that are multiples of this.
     #[arg(long, default_value_t = RunParams::DEFAULT.audit_every)]
@@ -148,13 +150,13 @@ pub struct RunParams {
 
 impl RunParams {
     /// `qnash run`'s defaults, the one place they are written: the lockstep clock at time-scale
-    /// 1, telemetry every tick and a digest every 4 stream positions, in batches of 64 ticks,
+    /// 1, states as often as the trajectory file keeps them (auto) and a digest every 4 stream positions, in batches of 64 ticks,
     /// 256 items of replay history, a real-time refresh after 3 saturated messages, and a
     /// 4-byte tag every 64 positions (7 bytes every 64 x 24 bits: 3.6% of the paper's payload).
     pub const DEFAULT: RunParams = RunParams {
         clock: ClockMode::Lockstep,
         time_scale: 1.0,
-        telemetry_every: 1,
+        telemetry_every: 0,
         audit_every: 4,
         batch: 64,
         history: 256,

@@ -41,7 +41,7 @@ pub fn incomplete<'a>(setup: &'a Setup, error: &'a str, p: &'a Partial) -> Incom
         error,
         reached: p.reached.iter().enumerate().map(|(i, &k)| (PlayerId::from_index(i), k)).collect(),
         missing: &p.not_live,
-        trajectory_samples: p.record.trajectory.times.len(),
+        trajectory_samples: p.record.series.samples() as usize,
         audit: &p.agreement,
         faults: &p.faults,
         repairs: &p.repairs,

@@ -20,13 +20,6 @@ use crate::net::coordinator::{FaultReport, NetRun, Repair, Stall};
 use crate::net::proto::ClockMode;
 use crate::scenario::Setup;
 
-fn percentile(sorted: &[i64], p: f64) -> i64 {
-    if sorted.is_empty() {
-        return 0;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
 /// p50, p99 and max of |lateness|.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Jitter {
@@ -37,17 +30,43 @@ pub struct Jitter {
 }
 
 impl Jitter {
-    /// From lateness in microseconds.
-    pub fn of(v: &[i64]) -> Self {
-        let mut s: Vec<i64> = v.iter().map(|x| x.abs()).collect();
-        s.sort_unstable();
-        let ms = |us: i64| us as f64 / 1e3;
-        Jitter {
-            samples: s.len(),
-            p50_ms: ms(percentile(&s, 0.5)),
-            p99_ms: ms(percentile(&s, 0.99)),
-            max_ms: ms(s.last().copied().unwrap_or(0)),
-        }
+    pub fn of(l: &Lateness) -> Self {
+        let h = &l.0;
+        let ms = |us: u64| us as f64 / 1e3;
+        let at = |q: f64| if h.is_empty() { 0 } else { h.value_at_quantile(q) };
+        Jitter { samples: h.len() as usize, p50_ms: ms(at(0.5)), p99_ms: ms(at(0.99)), max_ms: ms(if h.is_empty() { 0 } else { h.max() }) }
+    }
+}
+
+/// |lateness| in microseconds, in memory bounded at any run length: a histogram to three
+/// significant digits.
+#[derive(Debug, Clone)]
+pub struct Lateness(hdrhistogram::Histogram<u64>);
+
+impl Default for Lateness {
+    fn default() -> Self {
+        Self(hdrhistogram::Histogram::new(3).expect("three significant digits is a valid precision"))
+    }
+}
+
+impl Lateness {
+    pub fn push(&mut self, us: i64) {
+        self.0.saturating_record(us.unsigned_abs());
+    }
+
+    pub fn len(&self) -> u64 {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// Lateness measured in microseconds, one value each.
+    pub fn of(values: &[i64]) -> Self {
+        let mut l = Self::default();
+        values.iter().for_each(|&v| l.push(v));
+        l
     }
 }
 

@@ -55,22 +55,15 @@ pub fn verdict_line(x: &NetFigures) -> String {
 
 /// Bit rate on the wire per player over time (window of `window` ticks) against the bound: every
 /// link of a player carries the same frames.
-pub fn bitrate_plot(dir: &std::path::Path, setup: &Setup, net: &NetRun, window: usize) -> Result<(), ReportError> {
+pub fn bitrate_plot(dir: &std::path::Path, setup: &Setup, net: &NetRun) -> Result<(), ReportError> {
     let sampling = setup.sampling();
     let bound = sampling.bound_bps();
+    let window = crate::net::coordinator::samples::bitrate_window(sampling.ticks);
     let mut series = Vec::new();
     for (p, rows) in net.rows.iter().enumerate() {
-        let bytes = |k: usize| rows.get(k).and_then(|s| s.as_ref()).map(|s| s.frame_bytes);
-        // A restarted player counts from zero again: the difference saturates rather than wrap.
-        let pts: Vec<(f64, f64)> = (window..rows.len())
-            .filter_map(|k| {
-                let bits = 8.0 * bytes(k)?.saturating_sub(bytes(k - window)?) as f64;
-                Some((sampling.time(k as u64), sampling.per_second(bits / window as f64)))
-            })
-            .collect();
         series.push(Series {
             label: (p == 0).then(|| "wire bit rate, one line per player's links".into()),
-            points: pts,
+            points: rows.bitrate.points(),
             color: color(p),
             dashed: false,
             width: 1,

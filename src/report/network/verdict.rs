@@ -22,8 +22,8 @@ use serde::Serialize;
 use super::{EdgeFigures, Verdict};
 use crate::core::id::PlayerId;
 use crate::net::audit::Agreement;
+use crate::net::coordinator::samples::{PlayerRows, Runs};
 use crate::net::coordinator::{FaultReport, NetRun, Stall};
-use crate::net::proto::Row;
 use crate::scenario::Setup;
 
 /// Real time: did the players keep the clock?
@@ -57,22 +57,6 @@ pub struct Pace {
 const OVERRUN_SHARE: f64 = 0.05;
 const RATE_SHARE: f64 = 0.95;
 
-/// The rows `late` marks that a fault touching the player explains: while it ran (from its
-/// tick to its end tick), and the unbroken streak that follows.
-fn explained(rows: &[Option<Row>], windows: &[(u64, u64)], late: impl Fn(&Row) -> bool) -> u64 {
-    let (mut n, mut streak) = (0, false);
-    for (k, r) in rows.iter().enumerate() {
-        if !r.as_ref().is_some_and(&late) {
-            streak = false;
-            continue;
-        }
-        let k = k as u64;
-        streak = streak || windows.iter().any(|&(a, b)| a <= k && k <= b);
-        n += streak as u64;
-    }
-    n
-}
-
 /// The tick windows of the faults that touch `id`: from the fault's tick until its copies
 /// agreed again (the run's end if they never did).
 fn windows(faults: &[FaultReport], id: PlayerId, ticks: u64) -> Vec<(u64, u64)> {
@@ -97,20 +81,21 @@ pub(super) fn pace(setup: &Setup, net: &NetRun) -> Pace {
     let achieved = if achieved.is_finite() { achieved } else { requested };
     // Counted from the rows, both sides: a restarted player's process counts only its own ticks,
     // and its rows are every process's.
-    let rows = |id: PlayerId| net.rows.get(id.index()).map_or(&[][..], |r| &r[..]);
-    let count = |late: fn(&Row) -> bool| -> (PerPlayer, PerPlayer) {
-        let all = net.finals.iter().map(|f| (f.id, rows(f.id).iter().flatten().filter(|r| late(r)).count() as u64)).collect();
-        let explained = net.finals.iter().map(|f| (f.id, explained(rows(f.id), &windows(&net.faults, f.id, ticks), late))).collect();
+    let rows = |id: PlayerId| net.rows.get(id.index());
+    let count = |late: fn(&PlayerRows) -> &Runs| -> (PerPlayer, PerPlayer) {
+        let all = net.finals.iter().map(|f| (f.id, rows(f.id).map_or(0, |r| late(r).count))).collect();
+        let explained =
+            net.finals.iter().map(|f| (f.id, rows(f.id).map_or(0, |r| late(r).explained(&windows(&net.faults, f.id, ticks))))).collect();
         (all, explained)
     };
     let worst = |(all, explained): &(PerPlayer, PerPlayer)| {
         all.iter()
             .zip(explained)
-            .map(|(&(id, o), &(_, e))| o.saturating_sub(e) as f64 / rows(id).iter().flatten().count().max(1) as f64)
+            .map(|(&(id, o), &(_, e))| o.saturating_sub(e) as f64 / rows(id).map_or(0, |r| r.rows).max(1) as f64)
             .fold(0.0, f64::max)
     };
-    let overruns = count(|r| r.overran);
-    let late_frames = count(|r| r.late_frames > 0);
+    let overruns = count(|r| &r.overran);
+    let late_frames = count(|r| &r.late_frames);
     Pace {
         requested_ticks_per_s: requested,
         achieved_ticks_per_s: achieved,
@@ -136,14 +121,14 @@ pub(super) fn initial_state(setup: &Setup, net: &NetRun) -> Initial {
     // In real time the rows a killed process had not sent yet die with it (missing_samples);
     // a restarted process goes on from the clock's tick and cannot send them again.
     let killed = |id: PlayerId| {
-        let rows = net.rows.get(id.index()).map_or(&[][..], |r| &r[..]);
+        let first = net.rows.get(id.index()).and_then(|r| r.first_k);
         let kills = net.faults.iter().filter(|f| f.kind == "kill" && f.target == crate::scenario::faults::Target::Player(id));
         // Only when its first process delivered no row before it was killed.
-        kills.map(|f| f.at_tick).min().is_some_and(|at| rows.iter().take(at as usize + 1).all(Option::is_none))
+        kills.map(|f| f.at_tick).min().is_some_and(|at| first.is_none_or(|k| k > at))
     };
     for (i, init) in setup.scenario.init.iter().enumerate() {
         let id = PlayerId::from_index(i);
-        match net.rows.get(i).and_then(|r| r.first()).and_then(|r| r.as_ref()).and_then(|r| r.state.as_ref()) {
+        match net.rows.get(i).and_then(|r| r.initial_state.as_ref()) {
             None if killed(id) => {}
             None => return Initial::Missing(id),
             Some(x) if x.iter().map(|v| v.to_bits()).ne(init.iter().map(|v| v.to_bits())) => return Initial::Other(id),
@@ -322,17 +307,5 @@ mod tests {
         let mut one = facts(&none);
         one.links = false;
         assert_eq!(verdict(&one).0, Verdict::Clean, "a game of one player has no copies to check");
-    }
-
-    #[test]
-    fn overruns_in_a_fault_window_and_the_streak_after_it_are_explained_and_no_others() {
-        let row = |k: u64, overran: bool| {
-            Some(Row { k, error: 0.0, state: None, saturations: 0, frame_bytes: 0, lateness_us: None, overran, late_frames: 0 })
-        };
-        let overran = [false, true, false, true, true, true, false, true];
-        let rows: Vec<_> = overran.iter().enumerate().map(|(k, &o)| row(k as u64, o)).collect();
-        // Fault over ticks 3-4: 3 and 4 in it, 5 the streak after it; 1 and 7 not explained.
-        assert_eq!(explained(&rows, &[(3, 4)], |r| r.overran), 3);
-        assert_eq!(explained(&rows, &[], |r| r.overran), 0);
     }
 }

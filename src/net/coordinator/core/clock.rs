@@ -42,7 +42,6 @@ impl CoordinatorCore {
         let ticks = self.cfg.setup.sampling().ticks;
         let done = self.telemetry.min_done();
         while self.next_tick < done {
-            self.telemetry.tick_wall.push(self.now_s());
             self.show(self.next_tick);
             self.next_tick += 1;
         }
@@ -139,7 +138,6 @@ impl CoordinatorCore {
             self.rt.last_watch = self.now;
             self.watch_bounds(false)?;
         }
-        self.telemetry.tick_wall.push(self.now_s());
         self.broadcast(&ToPlayer::Tick { k });
         self.show(k);
         self.next_rt_tick(k + 1)
@@ -178,7 +176,8 @@ impl CoordinatorCore {
         if !self.cfg.progress {
             return;
         }
-        let (error, bps) = self.telemetry.progress(k, &self.cfg.setup.sampling()).unzip();
+        // The latest tick every player reported, which trails the clock by a batch or so.
+        let (error, bps) = self.telemetry.samples.latest.map(|(_, e, b)| (e, b)).unzip();
         self.out.push_back(super::Output::Progress { tick: k, error, bps });
     }
 }

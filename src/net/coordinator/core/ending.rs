@@ -24,10 +24,15 @@ impl CoordinatorCore {
         }
     }
 
+    /// The samples released since the last call, in tick order, for the trajectory file. They
+    /// come during a replay too: a resumed coordinator writes the file again from its start.
+    pub fn take_samples(&mut self) -> Vec<crate::net::coordinator::samples::OwnedSample> {
+        self.telemetry.take_samples()
+    }
+
     /// What the run measured until now.
     pub fn partial(&self) -> Partial {
         let sampling = self.cfg.setup.sampling();
-        let trajectory = self.telemetry.trajectory(&sampling, self.cfg.params.telemetry_every);
         Partial {
             reached: self.telemetry.done.clone(),
             not_live: self.roster.not_live(),
@@ -35,7 +40,7 @@ impl CoordinatorCore {
             repairs: self.telemetry.repairs.clone(),
             agreement: self.telemetry.auditor.report(),
             record: crate::record::RunRecord {
-                trajectory,
+                series: self.telemetry.samples.series.clone(),
                 edges: Vec::new(),
                 saturations: 0,
                 final_states: Vec::new(),
@@ -59,17 +64,21 @@ impl CoordinatorCore {
             let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players(g.players())));
             r.at_end(all_agreed, sampling.ticks, now, overhead);
         }
-        let record = self.telemetry.record(&sampling, self.cfg.params.telemetry_every, &finals, now);
+        let record = self.telemetry.record(&sampling, &finals, now);
+        let missing_samples = self.telemetry.missing_samples();
+        let tail = self.telemetry.take_samples();
         let t = self.telemetry;
         NetRun {
             params: self.cfg.params,
             record,
-            missing_samples: t.missing_samples(),
+            missing_samples,
             finals,
-            rows: t.rows,
+            rows: t.samples.players().to_vec(),
+            tail,
+            trajectory: None,
             lateness_us: t.lateness_us,
             coordinator_lateness_us: t.coordinator_lateness_us,
-            clock_floor_us: t.clock_floor_us,
+            clock_floor_us: Default::default(),
             refused_registrations: self.refused,
             startup_seconds: self.startup_seconds,
             tick_wall_seconds: self.now.saturating_sub(self.tick_started).as_secs_f64(),

@@ -196,10 +196,12 @@ pub struct CoordinatorCore {
 }
 
 impl CoordinatorCore {
-    pub fn new(cfg: CoreConfig, now: Duration) -> Self {
+    pub fn new(mut cfg: CoreConfig, now: Duration) -> Self {
+        cfg.params = crate::net::settings::resolved(cfg.params, &cfg.setup);
         let graph = &cfg.setup.scenario.graph;
         let sampling = cfg.setup.sampling();
-        let telemetry = Telemetry::new(graph, sampling.ticks, cfg.setup.scenario.game().dim());
+        let series = crate::record::Series::new(crate::report::summary::plan(&cfg.setup));
+        let telemetry = Telemetry::new(graph, sampling, series, cfg.setup.scenario.game().dim());
         let mut core = Self {
             roster: Roster::new(graph.players()),
             heard: Heard::new(graph.players(), now),

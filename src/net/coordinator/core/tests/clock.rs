@@ -49,7 +49,8 @@ fn real_time_releases_tick_k_at_k_periods_and_max_lag_holds_it_for_the_slowest_p
     // Held for 80 ms, so the clock's origin moved by as much: tick 3 is due at 80 + 30 ms.
     assert_eq!(run.core.poll_timeout(), Some(Duration::from_millis(110)));
     assert_eq!(ticks(&run.fire()), vec![3]);
-    assert_eq!(run.core.telemetry.coordinator_lateness_us, vec![0, 0, 0, 0]);
+    let j = crate::report::network::Jitter::of(&run.core.telemetry.coordinator_lateness_us);
+    assert_eq!((j.samples, j.max_ms), (4, 0.0));
 }
 
 #[test]
