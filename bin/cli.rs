@@ -224,6 +224,9 @@ pub enum Cmd {
         /// tick for a short run, and so that the estimates take about 30 MB for a long one.
         #[arg(long, default_value = "auto", value_parser = qnash::net::settings::parse_every)]
         telemetry_every: u64,
+        /// The trajectory file's format: csv, parquet, or auto (csv up to 10^5 ticks).
+        #[arg(long, value_enum, default_value = "auto")]
+        trajectory: qnash::record::TrajectoryFormat,
     },
     /// Theory of Section 3 and Theorems 1-3 for the scenario.
     Design {

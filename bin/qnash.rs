@@ -79,7 +79,7 @@ fn run() -> anyhow::Result<()> {
             };
             runtime()?.block_on(app::coordinate(opts, resume)).context("qnash coordinator")?;
         }
-        Cmd::Sim { common, out, compare, design, theory, one_tick_late, telemetry_every } => {
+        Cmd::Sim { common, out, compare, design, theory, one_tick_late, telemetry_every, trajectory } => {
             let opts = app::SimOptions {
                 scenario: common.scenario.as_deref(),
                 overrides: &common.set,
@@ -90,6 +90,7 @@ fn run() -> anyhow::Result<()> {
                 progress: true,
                 delivery: if one_tick_late { qnash::sim::Delivery::OneTickLate } else { qnash::sim::Delivery::OnTime },
                 estimates_every: (telemetry_every > 0).then_some(telemetry_every),
+                trajectory,
             };
             app::sim(&opts).context("qnash sim")?;
         }

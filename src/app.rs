@@ -91,6 +91,7 @@ pub struct SimOptions<'a> {
     /// Keep every estimate in the trajectory file every this many ticks (None: so that the
     /// file stays small, [`trajectory::auto_every`]).
     pub estimates_every: Option<u64>,
+    pub trajectory: crate::record::TrajectoryFormat,
 }
 
 /// `qnash sim`: returns the summary of the scenario's own mode.
@@ -101,7 +102,7 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let ticks = setup.sampling().ticks;
     let blocks = setup.scenario.game().blocks();
     let every = o.estimates_every.unwrap_or_else(|| trajectory::auto_every(ticks, blocks));
-    let mut file = trajectory::TrajectoryWriter::create(&out.join("trajectory.csv"), blocks, every, ticks)?;
+    let mut file = trajectory::TrajectoryWriter::create(&out, o.trajectory, blocks, every, ticks)?;
     let rec = simulate_into(&setup, o.delivery, o.progress, &mut file);
     let mut summary = summarize(&setup, &rec);
     summary.trajectory = Some(file.finish()?);

@@ -131,7 +131,12 @@ fn ended_incomplete(mut child: std::process::Child, dir: &std::path::Path, stopp
     assert_eq!(s["verdict"], "incomplete");
     let err = s["error"].as_str().unwrap();
     assert!(err.contains(&format!("player {player}")), "{err}");
-    assert!(dir.join("trajectory.csv").exists(), "what it measured is written");
+    // What it measured is written: CSV for a short run, Parquet (beyond 10^5 ticks) closed with
+    // its footer although the run ended early.
+    match std::fs::read(dir.join("trajectory.parquet")) {
+        Ok(b) => assert!(b.starts_with(b"PAR1") && b.ends_with(b"PAR1") && b.len() > 8, "a torn Parquet file"),
+        Err(_) => assert!(dir.join("trajectory.csv").exists(), "what it measured is written"),
+    }
 }
 
 #[test]

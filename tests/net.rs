@@ -61,6 +61,20 @@ fn sampled_f64_mode_also_matches() {
     assert_eq!(r["payload_bits_per_message"], 64 * 15);
 }
 
+#[test]
+fn a_parquet_trajectory_is_byte_identical_to_the_simulation_s() {
+    let d = tmpdir("net-parquet");
+    let set = ["--trajectory", "parquet", "--telemetry-every", "3"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &set);
+    assert_eq!(s["final_states"], r["final_states"]);
+    assert_eq!((r["trajectory"]["format"].as_str(), r["trajectory"]["rows"].as_u64()), (Some("parquet"), Some(401)));
+    assert_eq!(r["trajectory"]["estimate_rows"], 400 / 3 + 2, "k = 0, 3, ..., 399 and the end");
+    let (a, b) = (std::fs::read(d.join("sim/trajectory.parquet")).unwrap(), std::fs::read(d.join("run/trajectory.parquet")).unwrap());
+    assert!(a == b && &a[..4] == b"PAR1", "{} and {} bytes", a.len(), b.len());
+    assert!(!d.join("run/trajectory.csv").exists());
+}
+
 /// A one-player game: the lone player's own gradient play, with no link and nothing to audit.
 const LONE: &str = "name = \"lone\"\n[game]\nkind = \"cournot\"\nplayers = 1\nintercept = 10.0\nslope = 1.0\nmarginal_cost = [1.0]\n\
 [graph]\nkind = \"complete\"\n[dynamics]\nalpha = 1.0\nepsilon = 1.0\n[quantizer]\nperiod = 0.1\nlevels = 1\nscale0 = 10.0\ndecay = 0.5\n\

@@ -96,6 +96,11 @@ type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>, Fast>;
 /// checked again against the owner's digests, which the owner reports again from there.
 pub const KEPT_BEHIND: u64 = 4096;
 
+/// The most digests of one owner held at once, and of copies waiting for theirs: far above what
+/// an honest run holds (KEPT_BEHIND / audit_every and a batch), a bound on what a lying peer can
+/// make the coordinator keep. Copies beyond it count as unverifiable.
+pub const MAX_HELD: usize = 1 << 16;
+
 #[derive(Debug, Default)]
 pub struct Auditor {
     /// Owner digests by owner, then position; only those a copy may still be checked against,
@@ -105,6 +110,9 @@ pub struct Auditor {
     /// (`with_holders`), or those heard from.
     reached: HashMap<PlayerId, Vec<(PlayerId, u64)>, Fast>,
     pending: Pending,
+    /// Copies in `pending`, and copies that found it full (unverifiable).
+    waiting: usize,
+    dropped: u64,
     agreed: u64,
     diverged: u64,
     first: Option<Divergence>,
@@ -172,8 +180,13 @@ impl Auditor {
 
     /// `owner`'s own digest at a position; resolves the copies that waited for it.
     pub fn owner(&mut self, owner: PlayerId, at: CopyDigest) -> Vec<Checked> {
-        self.owners.entry(owner).or_default().insert(at.next_k, at.digest);
+        let d = self.owners.entry(owner).or_default();
+        d.insert(at.next_k, at.digest);
+        if d.len() > MAX_HELD {
+            d.pop_first();
+        }
         let waiting = self.pending.remove(&(owner, at.next_k)).unwrap_or_default();
+        self.waiting -= waiting.len();
         waiting.into_iter().map(|(holder, digest, tick)| self.check(holder, owner, at.next_k, digest, at.digest, tick)).collect()
     }
 
@@ -181,7 +194,12 @@ impl Auditor {
     pub fn copy(&mut self, holder: PlayerId, owner: PlayerId, at: CopyDigest, tick: u64) -> Option<Checked> {
         let checked = match self.owners.get(&owner).and_then(|d| d.get(&at.next_k)).copied() {
             Some(want) => Some(self.check(holder, owner, at.next_k, at.digest, want, tick)),
+            None if self.waiting >= MAX_HELD => {
+                self.dropped += 1;
+                None
+            }
             None => {
+                self.waiting += 1;
                 self.pending.entry((owner, at.next_k)).or_default().push((holder, at.digest, tick));
                 None
             }
@@ -197,6 +215,7 @@ impl Auditor {
             d.split_off(&from);
         }
         self.pending.retain(|&(o, k), _| o != owner || k < from);
+        self.waiting = self.pending.values().map(Vec::len).sum();
     }
 
     /// `holder` set its copy of `owner` back to `from`: what it said about positions from there
@@ -208,6 +227,7 @@ impl Auditor {
             }
         }
         self.pending.retain(|_, w| !w.is_empty());
+        self.waiting = self.pending.values().map(Vec::len).sum();
         // It reports these positions again, and they are checked against the owner's digests.
         if let Some((_, at)) = self.reached.get_mut(&owner).and_then(|r| r.iter_mut().find(|(h, _)| *h == holder)) {
             *at = (*at).min(from);
@@ -237,7 +257,7 @@ impl Auditor {
     }
 
     pub fn report(&self) -> Agreement {
-        let unverifiable: u64 = self.pending.values().map(|v| v.len() as u64).sum();
+        let unverifiable: u64 = self.pending.values().map(|v| v.len() as u64).sum::<u64>() + self.dropped;
         let (final_checks, final_agreed) = self.finals.unwrap_or((0, 0));
         let checks = self.agreed + self.diverged + unverifiable + final_checks;
         let agreed = self.agreed + final_agreed;

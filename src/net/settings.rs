@@ -74,6 +74,8 @@ impl RunSettings {
             if p.tag_bytes == 0 { "off".into() } else { p.tag_bytes.to_string() },
             "--tag-every".into(),
             p.tag_every.to_string(),
+            "--trajectory".into(),
+            p.trajectory.as_str().into(),
             "--window".into(),
             self.window.to_string(),
         ];
@@ -110,14 +112,14 @@ pub fn parse_every(s: &str) -> Result<u64, String> {
     }
 }
 
-/// The run's parameters with `auto` made a number for this scenario: how often states are sent
-/// and every estimate kept ([`crate::report::trajectory::auto_every`]).
+/// The run's parameters with `auto` made a value for this scenario: how often states are sent
+/// and every estimate kept ([`crate::report::trajectory::auto_every`]), and the trajectory's format.
 pub fn resolved(p: RunParams, setup: &crate::scenario::Setup) -> RunParams {
     let every = match p.telemetry_every {
         0 => crate::report::trajectory::auto_every(setup.sampling().ticks, setup.scenario.game().blocks()),
         m => m,
     };
-    RunParams { telemetry_every: every, ..p }
+    RunParams { telemetry_every: every, trajectory: p.trajectory.resolved(setup.sampling().ticks), ..p }
 }
 
 /// `--auth-tag off` or a number of bytes (1 to 32).
@@ -167,6 +169,7 @@ mod tests {
             refresh_after: 0,
             tag_bytes: 0,
             tag_every: 5,
+            trajectory: crate::record::TrajectoryFormat::Parquet,
         };
         let s = RunSettings::recorded(params, 17, Some(4), Duration::from_millis(2500));
         assert_eq!(parse(&s.to_args()).unwrap(), s);

@@ -14,6 +14,47 @@ use serde::Serialize;
 
 use crate::core::id::PlayerId;
 
+/// The trajectory file's format. CSV is handy for a short run; Parquet (columnar, zstd) keeps a
+/// long one small, and pandas, polars, MATLAB and R read it as they read CSV. `auto` is CSV up to
+/// [`CSV_UP_TO`] ticks and Parquet beyond.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum TrajectoryFormat {
+    Auto,
+    Csv,
+    Parquet,
+}
+
+/// The longest run `auto` writes as CSV (about 50 MB of the paper scenario's).
+pub const CSV_UP_TO: u64 = 100_000;
+
+impl TrajectoryFormat {
+    /// `auto` made a format for a run of `ticks` ticks.
+    pub fn resolved(self, ticks: u64) -> Self {
+        match self {
+            Self::Auto if ticks <= CSV_UP_TO => Self::Csv,
+            Self::Auto => Self::Parquet,
+            f => f,
+        }
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Csv => "csv",
+            Self::Parquet => "parquet",
+        }
+    }
+
+    /// The file's name in the run's folder.
+    pub fn file_name(&self) -> &'static str {
+        match self {
+            Self::Parquet => "trajectory.parquet",
+            _ => "trajectory.csv",
+        }
+    }
+}
+
 /// Every sample's time and total error, in memory (16 bytes a tick): what a search over short
 /// runs reads at any target. Estimates are never kept here.
 #[derive(Debug, Clone, Default)]

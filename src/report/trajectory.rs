@@ -1,6 +1,7 @@
 //! The trajectory file, written as the samples come, in tick order: every sample's t, total
 //! error and per-player errors, and every estimate at the samples that keep them (each
-//! `estimates_every`-th tick and the end). Memory is the writer's buffer, at any run length.
+//! `estimates_every`-th tick and the end), as CSV or Parquet ([`super::columnar`]). Memory is
+//! the writer's buffer (a Parquet row group at most), at any run length.
 
 use std::fmt::Write as _;
 use std::fs::File;
@@ -9,8 +10,9 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use super::columnar::ParquetTrajectory;
 use super::{csv_err, io_err, ReportError};
-use crate::record::{total_error, Sample, Sink};
+use crate::record::{total_error, Sample, Sink, TrajectoryFormat};
 
 /// What summary.json says of the trajectory file.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -24,9 +26,15 @@ pub struct TrajectoryInfo {
     pub estimates_every: u64,
 }
 
+enum Backend {
+    Csv { w: Box<csv::Writer<BufWriter<File>>>, buf: String },
+    Parquet(Box<ParquetTrajectory>),
+}
+
 pub struct TrajectoryWriter {
     path: PathBuf,
-    w: csv::Writer<BufWriter<File>>,
+    format: TrajectoryFormat,
+    backend: Backend,
     every: u64,
     ticks: u64,
     width: usize,
@@ -34,60 +42,74 @@ pub struct TrajectoryWriter {
     estimate_rows: u64,
     /// The first write that failed; later samples are not written, and `finish` reports it.
     failed: Option<ReportError>,
-    buf: String,
+}
+
+/// The columns: t, error, error_i, then every estimate `x{i}_{j}_{r}`.
+fn header(blocks: &[usize]) -> Vec<String> {
+    let big_n = blocks.len();
+    let mut header = vec!["t".to_string(), "error".to_string()];
+    header.extend((1..=big_n).map(|i| format!("error_{i}")));
+    for i in 1..=big_n {
+        for (j, &nj) in blocks.iter().enumerate() {
+            header.extend((1..=nj).map(|r| format!("x{i}_{}_{r}", j + 1)));
+        }
+    }
+    header
 }
 
 impl TrajectoryWriter {
-    /// `blocks` are the players' action sizes; estimates are kept every `every` ticks of a run
-    /// of `ticks` ticks, and at its end.
-    pub fn create(path: &Path, blocks: &[usize], every: u64, ticks: u64) -> Result<Self, ReportError> {
-        let file = File::create(path).map_err(io_err(path))?;
-        let mut w = csv::WriterBuilder::new().flexible(false).from_writer(BufWriter::with_capacity(1 << 16, file));
-        let big_n = blocks.len();
-        let mut header = vec!["t".to_string(), "error".to_string()];
-        header.extend((1..=big_n).map(|i| format!("error_{i}")));
-        for i in 1..=big_n {
-            for (j, &nj) in blocks.iter().enumerate() {
-                header.extend((1..=nj).map(|r| format!("x{i}_{}_{r}", j + 1)));
+    /// `dir/trajectory.csv` or `dir/trajectory.parquet` (`format` resolved for `ticks`), for
+    /// players of action sizes `blocks`; estimates are kept every `every` ticks of a run of
+    /// `ticks` ticks, and at its end.
+    pub fn create(dir: &Path, format: TrajectoryFormat, blocks: &[usize], every: u64, ticks: u64) -> Result<Self, ReportError> {
+        let format = format.resolved(ticks);
+        let path = dir.join(format.file_name());
+        let file = File::create(&path).map_err(io_err(&path))?;
+        let header = header(blocks);
+        let backend = match format {
+            TrajectoryFormat::Parquet => {
+                let p = ParquetTrajectory::create(file, &header, blocks.len()).map_err(|e| parquet_err(&path, e))?;
+                Backend::Parquet(Box::new(p))
             }
-        }
-        w.write_record(&header).map_err(csv_err(path))?;
-        let width = big_n * blocks.iter().sum::<usize>();
-        Ok(Self {
-            path: path.to_path_buf(),
-            w,
-            every: every.max(1),
-            ticks,
-            width,
-            rows: 0,
-            estimate_rows: 0,
-            failed: None,
-            buf: String::new(),
-        })
+            _ => {
+                let mut w = csv::WriterBuilder::new().flexible(false).from_writer(BufWriter::with_capacity(1 << 16, file));
+                w.write_record(&header).map_err(csv_err(&path))?;
+                Backend::Csv { w: Box::new(w), buf: String::new() }
+            }
+        };
+        let width = blocks.len() * blocks.iter().sum::<usize>();
+        Ok(Self { path, format, backend, every: every.max(1), ticks, width, rows: 0, estimate_rows: 0, failed: None })
     }
 
-    fn field(&mut self, v: Option<f64>) -> Result<(), csv::Error> {
-        self.buf.clear();
-        if let Some(v) = v {
-            // The shortest text that parses back to the same f64.
-            let _ = write!(self.buf, "{v:?}");
-        }
-        self.w.write_field(&self.buf)
-    }
-
-    fn row(&mut self, s: &Sample) -> Result<(), csv::Error> {
-        self.field(Some(s.t))?;
-        self.field(Some(total_error(s.player_errors)))?;
-        for &e in s.player_errors {
-            self.field(Some(e))?;
-        }
+    fn row(&mut self, s: &Sample) -> Result<(), ReportError> {
         let keep = s.estimates.filter(|x| x.len() == self.width && (s.k % self.every == 0 || s.k >= self.ticks));
-        for c in 0..self.width {
-            self.field(keep.map(|x| x[c]))?;
+        let error = total_error(s.player_errors);
+        match &mut self.backend {
+            Backend::Csv { w, buf } => {
+                let mut field = |v: Option<f64>| {
+                    buf.clear();
+                    if let Some(v) = v {
+                        // The shortest text that parses back to the same f64.
+                        let _ = write!(buf, "{v:?}");
+                    }
+                    w.write_field(&*buf)
+                };
+                let mut row = || -> Result<(), csv::Error> {
+                    field(Some(s.t))?;
+                    field(Some(error))?;
+                    for &e in s.player_errors {
+                        field(Some(e))?;
+                    }
+                    (0..self.width).try_for_each(|c| field(keep.map(|x| x[c])))
+                };
+                row().map_err(csv_err(&self.path))?;
+                w.write_record(None::<&[u8]>).map_err(csv_err(&self.path))?;
+            }
+            Backend::Parquet(p) => p.row(s.t, error, s.player_errors, keep).map_err(|e| parquet_err(&self.path, e))?,
         }
         self.estimate_rows += keep.is_some() as u64;
         self.rows += 1;
-        self.w.write_record(None::<&[u8]>)
+        Ok(())
     }
 
     /// Whether a write failed.
@@ -100,24 +122,32 @@ impl TrajectoryWriter {
         self.failed.as_ref().map(ToString::to_string)
     }
 
-    /// Flushes what was written; the first failure, naming the file, if any write failed.
+    /// Flushes what was written (and a Parquet file's footer); the first failure, naming the
+    /// file, if any write failed.
     pub fn finish(mut self) -> Result<TrajectoryInfo, ReportError> {
         if let Some(e) = self.failed.take() {
             return Err(e);
         }
-        self.w.flush().map_err(io_err(&self.path))?;
+        match &mut self.backend {
+            Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path))?,
+            Backend::Parquet(p) => p.finish().map_err(|e| parquet_err(&self.path, e))?,
+        }
         Ok(self.info())
     }
 
     pub fn info(&self) -> TrajectoryInfo {
         TrajectoryInfo {
             file: self.path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default(),
-            format: "csv",
+            format: self.format.as_str(),
             rows: self.rows,
             estimate_rows: self.estimate_rows,
             estimates_every: self.every,
         }
     }
+}
+
+fn parquet_err(path: &Path, e: parquet::errors::ParquetError) -> ReportError {
+    ReportError::Io { path: path.display().to_string(), source: std::io::Error::other(e.to_string()) }
 }
 
 impl Sink for TrajectoryWriter {
@@ -126,7 +156,7 @@ impl Sink for TrajectoryWriter {
             return;
         }
         if let Err(e) = self.row(s) {
-            self.failed = Some(csv_err(&self.path)(e));
+            self.failed = Some(e);
         }
     }
 }
@@ -140,4 +170,39 @@ pub fn auto_every(ticks: u64, blocks: &[usize]) -> u64 {
     let width = (blocks.len() * blocks.iter().sum::<usize>()).max(1) as u64;
     let rows = (ESTIMATES_BUDGET / (20 * width)).max(1);
     ticks.div_ceil(rows).max(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::Field;
+
+    #[test]
+    fn a_parquet_trajectory_holds_every_row_once_in_order_with_estimates_every_m_ticks() {
+        let dir = std::env::temp_dir().join(format!("qnash-traj-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Two players of one action each: width 4. Enough rows for several row groups.
+        let ticks = 400_000u64;
+        let mut w = TrajectoryWriter::create(&dir, TrajectoryFormat::Parquet, &[1, 1], 1000, ticks).unwrap();
+        for k in 0..=ticks {
+            let (e, x) = ([k as f64, 1.0], [k as f64, 1.0, 2.0, 3.0]);
+            w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some(&x) });
+        }
+        let info = w.finish().unwrap();
+        assert_eq!((info.rows, info.estimate_rows, info.format), (ticks + 1, ticks / 1000 + 1, "parquet"));
+        let r = SerializedFileReader::new(File::open(dir.join("trajectory.parquet")).unwrap()).unwrap();
+        assert!(r.metadata().num_row_groups() > 1, "row groups are flushed as they fill");
+        assert_eq!(r.metadata().file_metadata().num_rows() as u64, ticks + 1);
+        for (k, row) in r.get_row_iter(None).unwrap().enumerate().step_by(997) {
+            let row = row.unwrap();
+            let cols: Vec<&Field> = row.get_column_iter().map(|c| c.1).collect();
+            assert_eq!(cols[0], &Field::Double(k as f64 * 0.1));
+            assert_eq!(cols[2], &Field::Double(k as f64));
+            let kept = k % 1000 == 0 || k as u64 == ticks;
+            let want = if kept { Field::Double(k as f64) } else { Field::Null };
+            assert_eq!(cols[4], &want, "row {k}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

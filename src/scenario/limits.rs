@@ -88,12 +88,13 @@ impl Memory {
 
 /// The most rows (one player's telemetry for one tick) the coordinator holds while it waits for
 /// the other players' rows of their ticks; beyond, the oldest tick is released without the rows
-/// it lacks. At least 256 ticks are held.
+/// it lacks (a player paused that long, or silent). At least 4096 ticks are held: more than a
+/// lockstep window and a batch behind the slowest player, at the defaults.
 pub const HELD_ROWS: u64 = 1 << 18;
 
 /// Ticks held of a run of `players`.
 pub fn held_ticks(players: usize) -> u64 {
-    (HELD_ROWS / players.max(1) as u64).max(256)
+    (HELD_ROWS / players.max(1) as u64).max(4096)
 }
 
 /// Columns of a figure, and points of each of its series: two a column (see

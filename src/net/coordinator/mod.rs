@@ -153,7 +153,8 @@ pub struct CoordinatorConfig {
     pub wait_bound: Duration,
     /// The append-only record of the run (`<out>/record`), for a coordinator that must resume.
     pub record: Option<PathBuf>,
-    /// The trajectory file, written as ticks complete (from its start again after a resume).
+    /// The folder of the trajectory file, written as ticks complete (from its start again after
+    /// a resume), in the format of the run's parameters.
     pub trajectory: Option<PathBuf>,
 }
 

@@ -21,7 +21,8 @@ use crate::net::proto::{Batch, RunParams};
 /// 6: [`Entry::FaultEnded`], and the tick in [`Entry::Fault`]: a resumed coordinator knows
 ///    which faults were over, and when.
 /// 7: a batch's rows count the frames applied late (protocol 6).
-pub const RECORD_VERSION: u32 = 7;
+/// 8: the header's parameters name the trajectory file's format (protocol 7).
+pub const RECORD_VERSION: u32 = 8;
 
 #[derive(Debug, Error)]
 pub enum RecordError {

@@ -130,7 +130,7 @@ pub(super) struct Assembler {
     pub(super) out: Vec<OwnedSample>,
     /// Rows that never came: a tick released without them.
     pub(super) missing: u64,
-    /// Rows that came after their tick was released (or for a tick beyond the bound ahead).
+    /// Rows that came after their tick was released.
     pub(super) stale: u64,
     /// The latest released sample's tick, total error and wire bit rate, for the progress bar.
     pub(super) latest: Option<(u64, f64, f64)>,
@@ -158,17 +158,36 @@ impl Assembler {
         self.sampling.ticks
     }
 
+    /// The furthest stream position this run can reach.
+    pub(super) fn max_position(&self) -> u64 {
+        self.sampling.max_position()
+    }
+
     /// The most ticks held at once: beyond, the oldest is released without the rows it lacks.
     pub(super) fn held_bound(&self) -> usize {
         crate::scenario::limits::held_ticks(self.reached.len()) as usize
     }
 
-    /// Player `i`'s row (the caller checked its tick and dimension).
+    /// Player `i`'s row (the caller checked its tick and dimension). A row for a tick past the
+    /// bound makes room by releasing the oldest ticks without the rows they lack; a row for a
+    /// tick released already is stale.
     pub(super) fn row(&mut self, i: usize, r: Row) {
-        let Some(at) = r.k.checked_sub(self.next).map(|a| a as usize).filter(|&a| a < self.held_bound()) else {
+        let Some(mut at) = r.k.checked_sub(self.next).map(|a| a as usize) else {
             self.stale += 1;
             return;
         };
+        let bound = self.held_bound();
+        while at >= bound {
+            match self.held.pop_front() {
+                Some(rows) => self.emit(rows),
+                None => {
+                    // Nothing held: the ticks up to this one had no row at all.
+                    self.missing += (at - bound + 1) as u64 * self.reached.len() as u64;
+                    self.next += (at - bound + 1) as u64;
+                }
+            }
+            at = (r.k - self.next) as usize;
+        }
         while self.held.len() <= at {
             self.held.push_back(vec![None; self.reached.len()]);
         }
@@ -183,7 +202,7 @@ impl Assembler {
         while let Some(front) = self.held.front() {
             let complete = front.iter().all(Option::is_some);
             let passed = self.reached.iter().all(|&r| r > self.next);
-            if !(complete || passed || all || self.held.len() > self.held_bound()) {
+            if !(complete || passed || all) {
                 break;
             }
             let rows = self.held.pop_front().expect("a front");
@@ -232,6 +251,34 @@ impl Assembler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn row(k: u64) -> Row {
+        Row { k, error: 1.0, state: None, saturations: 0, frame_bytes: 0, lateness_us: None, overran: false, late_frames: 0 }
+    }
+
+    #[test]
+    fn a_silent_player_never_makes_the_others_rows_lost_or_the_held_ticks_grow_past_the_bound() {
+        let players = 64;
+        let sampling = Sampling { period: 0.1, ticks: 100_000, message_bits: 24.0 };
+        let plan = crate::record::Plan { t_end: sampling.end(), columns: 10, fit: (0.0, 1.0, 0.0), estimates: vec![] };
+        let mut a = Assembler::new(sampling, players, Series::new(plan));
+        let bound = a.held_bound();
+        // Player 63 says nothing; the others report every tick.
+        for k in 0..20_000 {
+            for i in 0..players - 1 {
+                a.row(i, row(k));
+            }
+            assert!(a.held.len() <= bound);
+        }
+        let released = a.next;
+        assert_eq!(released, 20_000 - bound as u64, "the oldest ticks went out without its row");
+        assert_eq!(a.missing, released, "one row missing each");
+        assert_eq!(a.players()[0].rows, released, "every row the others sent was taken");
+        // Its row for a tick long released is stale; one for a held tick completes it.
+        a.row(players - 1, row(5));
+        a.row(players - 1, row(released));
+        assert_eq!((a.stale, a.next), (1, released + 1));
+    }
 
     #[test]
     fn runs_explain_from_the_first_tick_in_a_window_to_the_end_of_the_streak() {

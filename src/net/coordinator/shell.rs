@@ -106,10 +106,10 @@ pub(super) async fn drive(
     // A resumed coordinator writes the file again from its start: the replay releases every
     // sample the record holds, once.
     let trajectory = match &cfg.trajectory {
-        Some(path) => {
+        Some(dir) => {
             let blocks = cfg.setup.scenario.game().blocks();
-            let every = crate::net::settings::resolved(cfg.params, &cfg.setup).telemetry_every;
-            let w = TrajectoryWriter::create(path, blocks, every, cfg.setup.sampling().ticks);
+            let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
+            let w = TrajectoryWriter::create(dir, p.trajectory, blocks, p.telemetry_every, cfg.setup.sampling().ticks);
             Some(w.map_err(|e| failed(CoordError::Trajectory(e.to_string())))?)
         }
         None => None,
@@ -406,13 +406,33 @@ pub fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -
     // Never live, so never refused for want of a launcher.
     let core_cfg = CoreConfig { launcher: true, ..CoreConfig::from_config(cfg, String::new(), started_unix, Duration::ZERO) };
     let mut core = CoordinatorCore::new(core_cfg, now);
+    // The dead process's trajectory file stops where its buffers did (mid-row, perhaps): it is
+    // written again, from the samples the record holds, as a resume would.
+    let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
+    let ticks = cfg.setup.sampling().ticks;
+    let mut file = cfg.trajectory.as_ref().and_then(|dir| {
+        TrajectoryWriter::create(dir, p.trajectory, cfg.setup.scenario.game().blocks(), p.telemetry_every, ticks)
+            .map_err(|e| tracing::error!("{e}"))
+            .ok()
+    });
+    let mut write = |core: &mut CoordinatorCore| {
+        for s in core.take_samples() {
+            if let Some(w) = &mut file {
+                w.sample(&s.sample());
+            }
+        }
+    };
     if let Some((header, entries)) = record {
         core.handle(Input::Replay(Entry::Header(Box::new(header))), now);
         for e in entries {
             core.handle(Input::Replay(e), now);
             // Nothing is sent or recorded: the outputs are for nobody.
             while core.poll().is_some() {}
+            write(&mut core);
         }
+    }
+    if let Some(Err(e)) = file.map(TrajectoryWriter::finish) {
+        tracing::error!("{e}");
     }
     (core.partial(), core.tick())
 }

@@ -117,8 +117,9 @@ impl Telemetry {
             self.samples.row(i, r);
         }
         let mut checks = Vec::new();
+        let max_position = self.samples.max_position();
         for d in b.digests {
-            if !self.holds(from, d.owner) {
+            if !self.holds(from, d.owner) || d.at.next_k > max_position {
                 self.refused_rows += 1;
                 continue;
             }

@@ -139,7 +139,7 @@ impl NetOptions {
             checkpoints: false,
             wait_bound: s.wait_bound(),
             record: Some(out.join("record")),
-            trajectory: Some(out.join("trajectory.csv")),
+            trajectory: Some(out.to_path_buf()),
         }
     }
 

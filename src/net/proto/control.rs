@@ -146,6 +146,9 @@ pub struct RunParams {
     /// Stream positions between two tags (the detection delay in ticks).
     #[arg(long, default_value_t = RunParams::DEFAULT.tag_every, value_parser = clap::value_parser!(u32).range(1..))]
     pub tag_every: u32,
+    /// The trajectory file's format: csv, parquet, or auto (csv up to 10^5 ticks).
+    #[arg(long, value_enum, default_value_t = RunParams::DEFAULT.trajectory)]
+    pub trajectory: crate::record::TrajectoryFormat,
 }
 
 impl RunParams {
@@ -163,6 +166,7 @@ impl RunParams {
         refresh_after: 3,
         tag_bytes: 4,
         tag_every: 64,
+        trajectory: crate::record::TrajectoryFormat::Auto,
     };
 
     /// The defaults for a clock at a time-scale.

@@ -25,7 +25,8 @@ use crate::player::StreamState;
 /// 5: a telemetry row says whether its tick overran, so the pace can leave out what faults explain.
 /// 6: a telemetry row counts the frames applied late since the previous one; a state share says
 ///    whether the copy is proven.
-pub const PROTOCOL_VERSION: u32 = 6;
+/// 7: the run's parameters name the trajectory file's format.
+pub const PROTOCOL_VERSION: u32 = 7;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;
