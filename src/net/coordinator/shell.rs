@@ -105,15 +105,7 @@ pub(super) async fn drive(
     bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
     // A resumed coordinator writes the file again from its start: the replay releases every
     // sample the record holds, once.
-    let trajectory = match &cfg.trajectory {
-        Some(dir) => {
-            let blocks = cfg.setup.scenario.game().blocks();
-            let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
-            let w = TrajectoryWriter::create(dir, p.trajectory, blocks, p.telemetry_every, cfg.setup.sampling().ticks);
-            Some(w.map_err(|e| failed(CoordError::Trajectory(e.to_string())))?)
-        }
-        None => None,
-    };
+    let trajectory = trajectory_file(cfg).map_err(|e| failed(CoordError::Trajectory(e.to_string())))?;
     let mut sh =
         Shell { cfg, origin, conns: BTreeMap::new(), next_conn: 0, in_tx, record: None, bar, own_addr, floods: 0, floor: None, trajectory };
     let mut core = CoordinatorCore::new(CoreConfig::from_config(cfg, sh.own_addr.clone(), started_unix, lead), sh.now());
@@ -392,6 +384,14 @@ impl Shell<'_> {
     }
 }
 
+/// The run's trajectory file, created afresh in its folder (None: the run writes none), in the
+/// format and with the estimates its resolved parameters say.
+fn trajectory_file(cfg: &CoordinatorConfig) -> Result<Option<TrajectoryWriter>, crate::report::ReportError> {
+    let Some(dir) = &cfg.trajectory else { return Ok(None) };
+    let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
+    TrajectoryWriter::create(dir, p.trajectory, cfg.setup.scenario.game().blocks(), p.telemetry_every, cfg.setup.sampling().ticks).map(Some)
+}
+
 /// What a run measured before its core existed: nothing.
 fn empty_partial(cfg: &CoordinatorConfig) -> Partial {
     CoordinatorCore::new(CoreConfig::from_config(cfg, String::new(), 0.0, Duration::ZERO), Duration::ZERO).partial()
@@ -408,12 +408,9 @@ pub fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -
     let mut core = CoordinatorCore::new(core_cfg, now);
     // The dead process's trajectory file stops where its buffers did (mid-row, perhaps): it is
     // written again, from the samples the record holds, as a resume would.
-    let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
-    let ticks = cfg.setup.sampling().ticks;
-    let mut file = cfg.trajectory.as_ref().and_then(|dir| {
-        TrajectoryWriter::create(dir, p.trajectory, cfg.setup.scenario.game().blocks(), p.telemetry_every, ticks)
-            .map_err(|e| tracing::error!("{e}"))
-            .ok()
+    let mut file = trajectory_file(cfg).unwrap_or_else(|e| {
+        tracing::error!("{e}");
+        None
     });
     let mut write = |core: &mut CoordinatorCore| {
         for s in core.take_samples() {
