@@ -91,9 +91,10 @@ type Fast = std::hash::BuildHasherDefault<FastHash>;
 /// Copy digests waiting for their owner's: (owner, position) -> (holder, digest, tick).
 type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>, Fast>;
 
-/// Owner digests kept this many stream positions behind the last copy every holder reported:
-/// a copy set back (by a rebuild, and never further than a link holds unproven items) is
-/// checked again against the owner's digests, which the owner reports again from there.
+/// Owner digests kept at least this many stream positions behind the last copy every holder
+/// reported: a copy set back (by a rebuild, and never further than a link holds unproven items,
+/// see [`Auditor::with_holders`]) is checked again against the owner's digests, which the owner
+/// reports again from there.
 pub const KEPT_BEHIND: u64 = 4096;
 
 /// The most digests of one owner held at once, and of copies waiting for theirs: far above what
@@ -109,6 +110,8 @@ pub struct Auditor {
     /// Per owner: each holder's furthest copy position reported. The holders are the graph's
     /// (`with_holders`), or those heard from.
     reached: HashMap<PlayerId, Vec<(PlayerId, u64)>, Fast>,
+    /// Owner digests kept this far behind every holder (0: [`KEPT_BEHIND`]).
+    kept_behind: u64,
     pending: Pending,
     /// Copies in `pending`, and copies that found it full (unverifiable).
     waiting: usize,
@@ -121,9 +124,11 @@ pub struct Auditor {
 }
 
 impl Auditor {
-    /// An auditor that knows who holds a copy of each owner's stream (`holders[o]`).
-    pub fn with_holders(holders: &[Vec<PlayerId>]) -> Self {
-        let mut a = Self::default();
+    /// An auditor that knows who holds a copy of each owner's stream (`holders[o]`), and keeps
+    /// owner digests twice as far behind as a link's unproven items reach (`untagged`, at least
+    /// [`KEPT_BEHIND`]).
+    pub fn with_holders(holders: &[Vec<PlayerId>], untagged: u64) -> Self {
+        let mut a = Self { kept_behind: KEPT_BEHIND.max(untagged.saturating_mul(2)), ..Self::default() };
         for (o, hs) in holders.iter().enumerate() {
             a.reached.insert(PlayerId::from_index(o), hs.iter().map(|&h| (h, 0)).collect());
         }
@@ -134,7 +139,7 @@ impl Auditor {
     fn prune(&mut self, owner: PlayerId) {
         let Some(floor) = self.reached.get(&owner).and_then(|r| r.iter().map(|&(_, k)| k).min()) else { return };
         if let Some(d) = self.owners.get_mut(&owner) {
-            *d = d.split_off(&floor.saturating_sub(KEPT_BEHIND));
+            *d = d.split_off(&floor.saturating_sub(self.kept_behind.max(KEPT_BEHIND)));
         }
     }
 
@@ -289,7 +294,7 @@ mod tests {
 
     #[test]
     fn owner_digests_every_holder_passed_are_dropped_and_a_copy_set_back_is_still_checked() {
-        let mut a = Auditor::with_holders(&[vec![id(2), id(3)], vec![id(1)], vec![id(1)]]);
+        let mut a = Auditor::with_holders(&[vec![id(2), id(3)], vec![id(1)], vec![id(1)]], 0);
         let owner = id(1);
         for k in (0..1_000_000u64).step_by(4) {
             a.owner(owner, at(k, k));
@@ -304,6 +309,19 @@ mod tests {
         a.forget_copies(id(2), owner, 999_000);
         assert_eq!(a.copy(id(2), owner, at(999_000, 999_000), 1).unwrap().outcome, Outcome::Agreed);
         assert_eq!(a.report().unverifiable, 0);
+    }
+
+    #[test]
+    fn a_link_whose_unproven_items_reach_further_keeps_its_owner_digests_further_back() {
+        // --tag-every 8000: a copy may be set back 16,000 positions and must still be checked.
+        let mut a = Auditor::with_holders(&[vec![id(2)], vec![id(1)]], crate::net::link::untagged_bound(256, 8000));
+        for k in (0..40_000u64).step_by(4) {
+            a.owner(id(1), at(k, k));
+            a.copy(id(2), id(1), at(k, k), k);
+        }
+        a.forget_copies(id(2), id(1), 40_000 - 20_000);
+        assert_eq!(a.copy(id(2), id(1), at(20_000, 20_000), 1).unwrap().outcome, Outcome::Agreed);
+        assert!(a.held() <= 2 * 16_260 / 4 + 2);
     }
 
     #[test]

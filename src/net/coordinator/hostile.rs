@@ -90,7 +90,7 @@ proptest! {
         let g = Graph::ring(PLAYERS).unwrap();
         let sampling = Sampling { period: 0.1, ticks: TICKS, message_bits: 24.0 };
         let plan = crate::record::Plan { t_end: sampling.end(), columns: 20, fit: (0.0, sampling.end(), 0.0), estimates: vec![(0, 0, 0, 0)] };
-        let mut t = Telemetry::new(&g, sampling, crate::record::Series::new(plan), DIM);
+        let mut t = Telemetry::new(&g, sampling, crate::record::Series::new(plan), DIM, 0);
         let mut released = Vec::new();
         for (from, b) in batches {
             // The connection says who sent it: ids in the batch are the liar's choice.

@@ -61,7 +61,7 @@ fn largest_count(v: &serde_json::Value) -> Option<u64> {
 }
 
 impl Telemetry {
-    pub(super) fn new(graph: &Graph, sampling: Sampling, series: Series, dim: usize) -> Self {
+    pub(super) fn new(graph: &Graph, sampling: Sampling, series: Series, dim: usize, untagged: u64) -> Self {
         let players = graph.players();
         let neighbours: Vec<Vec<PlayerId>> =
             (0..players).map(|i| graph.neighbors(i).iter().map(|&(j, _)| PlayerId::from_index(j)).collect()).collect();
@@ -74,7 +74,7 @@ impl Telemetry {
             overhead: (0..players).map(|i| vec![0; graph.degree(i)]).collect(),
             finals: (0..players).map(|_| None).collect(),
             faults: Vec::new(),
-            auditor: Auditor::with_holders(&neighbours),
+            auditor: Auditor::with_holders(&neighbours, untagged),
             repairs: Vec::new(),
             refused_rows: 0,
             neighbours,

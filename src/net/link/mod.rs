@@ -128,6 +128,12 @@ pub struct LinkStart {
     pub latest: Option<Resync>,
 }
 
+/// The most items an honest sender puts between two tags on a link of this history and tag
+/// period: a catch-up of its history (and its resync states), then a tag period.
+pub fn untagged_bound(history: u64, tag_every: u64) -> u64 {
+    history + 2 * tag_every + 4
+}
+
 impl LinkSpec {
     /// Whether the streams carry tags (the sender's `tag_if_due` makes none otherwise).
     pub fn tags(&self) -> bool {
@@ -137,7 +143,7 @@ impl LinkSpec {
     /// The most items an honest sender puts between two tags: a catch-up of its history (and
     /// its resync states), then a tag period.
     pub fn untagged_bound(&self) -> u64 {
-        self.history as u64 + 2 * self.tag_every + 4
+        untagged_bound(self.history as u64, self.tag_every)
     }
 
     pub(super) fn dialer(&self) -> bool {

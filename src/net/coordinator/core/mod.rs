@@ -201,7 +201,8 @@ impl CoordinatorCore {
         let graph = &cfg.setup.scenario.graph;
         let sampling = cfg.setup.sampling();
         let series = crate::record::Series::new(crate::report::summary::plan(&cfg.setup));
-        let telemetry = Telemetry::new(graph, sampling, series, cfg.setup.scenario.game().dim());
+        let untagged = crate::net::link::untagged_bound(cfg.params.history as u64, cfg.params.tag_every as u64);
+        let telemetry = Telemetry::new(graph, sampling, series, cfg.setup.scenario.game().dim(), untagged);
         let mut core = Self {
             roster: Roster::new(graph.players()),
             heard: Heard::new(graph.players(), now),
