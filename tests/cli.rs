@@ -179,6 +179,15 @@ fn the_theory_scenario_satisfies_every_condition_and_converges() {
 }
 
 #[test]
+fn logs_to_a_redirected_stderr_carry_no_colour_codes() {
+    let dir = tmpdir("sim-log-colour");
+    let out = run_ok(qnash().env("RUST_LOG", "info").args(["sim", "--design", "theory", "--out"]).arg(&dir));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("theory design overrides"), "the log line is there: {err}");
+    assert!(!err.contains('\u{1b}'), "an escape code in a log that is not a terminal: {err:?}");
+}
+
+#[test]
 fn sim_design_theory_uses_the_design() {
     let dir = tmpdir("design-theory");
     run_ok(qnash().args(["sim", "--design", "theory", "--set", "run.duration=2"]).arg("--out").arg(&dir));
