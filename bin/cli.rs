@@ -34,10 +34,15 @@ pub struct Theory {
     /// alpha/epsilon for the theory (default: twice the least admissible ratio).
     #[arg(long)]
     pub ratio: Option<f64>,
+    /// beta in (0, 1) of Section 3: rho and the rate gamma = nu beta epsilon / 4 take it.
     #[arg(long, default_value_t = 0.5)]
     pub beta: f64,
+    /// a1 in (0, 1), condition (a1)'s bound, which sets the largest T:
+    /// (e^(alpha lambda_N T) - 1)(e^(gamma T) - 1) rho / epsilon <= a1.
     #[arg(long, default_value_t = 0.5)]
     a1: f64,
+    /// a2 > 0, condition (a2)'s, which sets the least L:
+    /// L >= sqrt(N n) e^((gamma + alpha lambda_N) T) / (2 a2) - 1/2.
     #[arg(long, default_value_t = 0.25)]
     a2: f64,
     /// rho_0 > 1 in Theorem 3's construction.
@@ -114,8 +119,10 @@ pub enum BenchCmd {
     },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
+        /// Ring sizes to measure, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "5,20,100", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
         players: Vec<u64>,
+        /// Ticks of each run (and of the floor's rounds).
         #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
         ticks: u64,
         /// realtime: find the highest time-scale at which the paper scenario holds its clock and
@@ -125,6 +132,7 @@ pub enum BenchCmd {
         /// Where the generated scenarios and run outputs go (default: a temporary folder).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print the rows as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -176,11 +184,14 @@ pub enum Cmd {
         common: Common,
         #[command(flatten)]
         net: NetFlags,
+        /// Where players register (host:port; port 0 picks a free one).
         #[arg(long, default_value = "127.0.0.1:0")]
         listen: String,
         /// Write the bound address here for `qnash player --coordinator-file`.
         #[arg(long)]
         addr_file: Option<PathBuf>,
+        /// File holding the hex run secret (else QNASH_SECRET_FILE or QNASH_SECRET); every
+        /// player must be given the same one.
         #[arg(long)]
         secret_file: Option<PathBuf>,
         /// Go on with the run in DIR whose coordinator died, from DIR/record, at the address it
@@ -232,6 +243,7 @@ pub enum Cmd {
     Design {
         #[command(flatten)]
         common: Common,
+        /// Print the design as JSON.
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -241,6 +253,7 @@ pub enum Cmd {
     Ne {
         #[command(flatten)]
         common: Common,
+        /// Print {"ne": [...], "residual": ...} as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -258,6 +271,7 @@ pub enum Cmd {
         /// Output folder (default results/<name>/tune/).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Simulations run at once (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
         /// Seeds of the redrawn initial estimates: SEED, SEED + 1, SEED + 2.
@@ -278,11 +292,14 @@ pub enum Cmd {
         /// Candidate periods T.
         #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0", value_parser = within(1e-6, MAX_PERIOD))]
         periods: Vec<f64>,
+        /// The largest L of the (T, L) grid.
         #[arg(long, default_value_t = 6)]
         max_levels: u32,
         /// Final error every accepted run must reach.
         #[arg(long, default_value_t = 1e-4, value_parser = within(f64::MIN_POSITIVE, f64::MAX))]
         tol: f64,
+        /// The longest run a gamma may take, in simulated seconds (each run lasts long enough for
+        /// the error to fall by the tolerance at rate gamma, up to this).
         #[arg(long, default_value_t = 400.0, value_parser = within(1e-6, 1e7))]
         max_duration: f64,
         /// Accept fitted rates down to (1 - slack) gamma.
@@ -291,8 +308,10 @@ pub enum Cmd {
         /// Keep the scenario's alpha and epsilon instead of scaling them with gamma.
         #[arg(long)]
         fixed_gains: bool,
+        /// Simulations run at once (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
+        /// Output folder (default results/<name>/sweep/).
         #[arg(long)]
         out: Option<PathBuf>,
         #[command(flatten)]
@@ -339,10 +358,13 @@ pub struct PlayerArgs {
 pub struct ChaosArgs {
     #[command(flatten)]
     pub common: Common,
+    /// Schedules to draw and run (each in both clocks with --clock both).
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     pub schedules: u64,
+    /// The campaign's seed: schedule I of seed S is the same on every machine.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// The clock each schedule runs in: lockstep, realtime, or both (each schedule twice).
     #[arg(long, value_enum, default_value = "both")]
     pub clock: ChaosClock,
     /// Each real-time run draws its time-scale (how many times faster than simulated time) from
@@ -352,6 +374,7 @@ pub struct ChaosArgs {
     /// Seconds after which a run that has not ended fails and is killed.
     #[arg(long, default_value_t = 120.0, value_parser = within(1.0, 86400.0))]
     pub bound: f64,
+    /// Where chaos.json and each run's folder go.
     #[arg(long, default_value = "results/chaos")]
     pub out: PathBuf,
     /// Run the schedules in the deterministic world (the real cores in one process, on a
