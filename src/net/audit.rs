@@ -97,9 +97,10 @@ type Pending = HashMap<(PlayerId, u64), Vec<(PlayerId, u64, u64)>, Fast>;
 /// reports again from there.
 pub const KEPT_BEHIND: u64 = 4096;
 
-/// The most digests of one owner held at once, and of copies waiting for theirs: far above what
-/// an honest run holds (KEPT_BEHIND / audit_every and a batch), a bound on what a lying peer can
-/// make the coordinator keep. Copies beyond it count as unverifiable.
+/// The most digests of one owner held at once (or twice its kept-behind window, if more), and
+/// of copies of one owner waiting for theirs: far above what an honest run holds (the window
+/// over audit_every, and a batch of each holder's), a bound on what a lying peer can make the
+/// coordinator keep. Copies beyond it count as unverifiable.
 pub const MAX_HELD: usize = 1 << 16;
 
 #[derive(Debug, Default)]
@@ -113,8 +114,8 @@ pub struct Auditor {
     /// Owner digests kept this far behind every holder (0: [`KEPT_BEHIND`]).
     kept_behind: u64,
     pending: Pending,
-    /// Copies in `pending`, and copies that found it full (unverifiable).
-    waiting: usize,
+    /// Copies in `pending` per owner, and copies that found their owner's full (unverifiable).
+    waiting: HashMap<PlayerId, usize, Fast>,
     dropped: u64,
     agreed: u64,
     diverged: u64,
@@ -152,6 +153,13 @@ impl Auditor {
         self.prune(owner);
     }
 
+    fn recount_waiting(&mut self) {
+        self.waiting.clear();
+        for ((o, _), w) in &self.pending {
+            *self.waiting.entry(*o).or_default() += w.len();
+        }
+    }
+
     /// Owner digests held now (bounded: see [`KEPT_BEHIND`]).
     pub fn held(&self) -> usize {
         self.owners.values().map(BTreeMap::len).sum()
@@ -185,13 +193,16 @@ impl Auditor {
 
     /// `owner`'s own digest at a position; resolves the copies that waited for it.
     pub fn owner(&mut self, owner: PlayerId, at: CopyDigest) -> Vec<Checked> {
+        let cap = MAX_HELD.max(2 * self.kept_behind as usize);
         let d = self.owners.entry(owner).or_default();
         d.insert(at.next_k, at.digest);
-        if d.len() > MAX_HELD {
+        if d.len() > cap {
             d.pop_first();
         }
         let waiting = self.pending.remove(&(owner, at.next_k)).unwrap_or_default();
-        self.waiting -= waiting.len();
+        if let Some(w) = self.waiting.get_mut(&owner) {
+            *w -= waiting.len();
+        }
         waiting.into_iter().map(|(holder, digest, tick)| self.check(holder, owner, at.next_k, digest, at.digest, tick)).collect()
     }
 
@@ -199,12 +210,12 @@ impl Auditor {
     pub fn copy(&mut self, holder: PlayerId, owner: PlayerId, at: CopyDigest, tick: u64) -> Option<Checked> {
         let checked = match self.owners.get(&owner).and_then(|d| d.get(&at.next_k)).copied() {
             Some(want) => Some(self.check(holder, owner, at.next_k, at.digest, want, tick)),
-            None if self.waiting >= MAX_HELD => {
+            None if self.waiting.get(&owner).is_some_and(|&w| w >= MAX_HELD) => {
                 self.dropped += 1;
                 None
             }
             None => {
-                self.waiting += 1;
+                *self.waiting.entry(owner).or_default() += 1;
                 self.pending.entry((owner, at.next_k)).or_default().push((holder, at.digest, tick));
                 None
             }
@@ -220,7 +231,7 @@ impl Auditor {
             d.split_off(&from);
         }
         self.pending.retain(|&(o, k), _| o != owner || k < from);
-        self.waiting = self.pending.values().map(Vec::len).sum();
+        self.recount_waiting();
     }
 
     /// `holder` set its copy of `owner` back to `from`: what it said about positions from there
@@ -232,7 +243,7 @@ impl Auditor {
             }
         }
         self.pending.retain(|_, w| !w.is_empty());
-        self.waiting = self.pending.values().map(Vec::len).sum();
+        self.recount_waiting();
         // It reports these positions again, and they are checked against the owner's digests.
         if let Some((_, at)) = self.reached.get_mut(&owner).and_then(|r| r.iter_mut().find(|(h, _)| *h == holder)) {
             *at = (*at).min(from);
@@ -322,6 +333,27 @@ mod tests {
         a.forget_copies(id(2), id(1), 40_000 - 20_000);
         assert_eq!(a.copy(id(2), id(1), at(20_000, 20_000), 1).unwrap().outcome, Outcome::Agreed);
         assert!(a.held() <= 2 * 16_260 / 4 + 2);
+    }
+
+    #[test]
+    fn copies_waiting_on_many_owners_at_once_are_all_checked() {
+        // 300 owners, each with 299 holders a batch (16 digests) ahead of it: 1.4 million
+        // copies wait at once, as on a complete graph of 300 players, and every one is checked.
+        let mut a = Auditor::default();
+        for o in 1..=300u32 {
+            for h in (1..=300u32).filter(|&h| h != o) {
+                for k in 0..16u64 {
+                    assert!(a.copy(id(h), id(o), at(4 * k, 7), 0).is_none());
+                }
+            }
+        }
+        for o in 1..=300u32 {
+            for k in 0..16u64 {
+                a.owner(id(o), at(4 * k, 7));
+            }
+        }
+        let r = a.report();
+        assert_eq!((r.unverifiable, r.agreed), (0, 300 * 299 * 16));
     }
 
     #[test]

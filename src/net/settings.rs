@@ -119,7 +119,9 @@ pub fn resolved(p: RunParams, setup: &crate::scenario::Setup) -> RunParams {
         0 => crate::report::trajectory::auto_every(setup.sampling().ticks, setup.scenario.game().blocks()),
         m => m,
     };
-    RunParams { telemetry_every: every, trajectory: p.trajectory.resolved(setup.sampling().ticks), ..p }
+    let blocks = setup.scenario.game().blocks();
+    let columns = 2 + blocks.len() * (1 + blocks.iter().sum::<usize>());
+    RunParams { telemetry_every: every, trajectory: p.trajectory.resolved(setup.sampling().ticks, columns), ..p }
 }
 
 /// `--auth-tag off` or a number of bytes (1 to 32).

@@ -16,7 +16,7 @@ use crate::core::id::PlayerId;
 
 /// The trajectory file's format. CSV is handy for a short run; Parquet (columnar, zstd) keeps a
 /// long one small, and pandas, polars, MATLAB and R read it as they read CSV. `auto` is CSV up to
-/// [`CSV_UP_TO`] ticks and Parquet beyond.
+/// [`CSV_UP_TO`] ticks and Parquet beyond (CSV for a file of very many columns).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum TrajectoryFormat {
@@ -29,10 +29,11 @@ pub enum TrajectoryFormat {
 pub const CSV_UP_TO: u64 = 100_000;
 
 impl TrajectoryFormat {
-    /// `auto` made a format for a run of `ticks` ticks.
-    pub fn resolved(self, ticks: u64) -> Self {
+    /// `auto` made a format for a run of `ticks` ticks whose file has `columns` columns (CSV
+    /// for a wide one too: see [`crate::report::columnar::MAX_COLUMNS`]).
+    pub fn resolved(self, ticks: u64, columns: usize) -> Self {
         match self {
-            Self::Auto if ticks <= CSV_UP_TO => Self::Csv,
+            Self::Auto if ticks <= CSV_UP_TO || columns > crate::report::columnar::MAX_COLUMNS => Self::Csv,
             Self::Auto => Self::Parquet,
             f => f,
         }

@@ -16,6 +16,11 @@ use parquet::schema::types::Type;
 /// The values one row group buffers at most, in bytes.
 pub const GROUP_BYTES: usize = 1 << 20;
 
+/// The most columns a Parquet trajectory has: its writer holds metadata for each column of each
+/// row group until the end, which would grow with the run for a wide one (N players' estimates
+/// of n actions are N n columns). `auto` writes CSV beyond it.
+pub const MAX_COLUMNS: usize = 1024;
+
 pub(super) struct ParquetTrajectory {
     w: Option<SerializedFileWriter<File>>,
     /// Columns t, error, error_1..N: one value a row.
@@ -39,11 +44,13 @@ impl ParquetTrajectory {
             .collect::<Result<Vec<_>, _>>()?;
         let schema = Arc::new(Type::group_type_builder("trajectory").with_fields(fields).build()?);
         // No dictionary: doubles rarely repeat, and each column would buffer one as it tries.
-        // Statistics per chunk only: a page index would keep an entry a page to the footer.
+        // Statistics per chunk and no offset index: the writer keeps what goes in the footer for
+        // every column of every row group until it closes the file.
         let props = WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(3)?))
             .set_dictionary_enabled(false)
             .set_statistics_enabled(EnabledStatistics::Chunk)
+            .set_offset_index_disabled(true)
             .build();
         let w = SerializedFileWriter::new(file, schema, Arc::new(props))?;
         Ok(Self {
@@ -100,10 +107,19 @@ impl ParquetTrajectory {
 
     /// The last row group and the footer.
     pub(super) fn finish(&mut self) -> Result<(), ParquetError> {
-        self.flush()?;
-        if let Some(w) = self.w.take() {
-            w.close()?;
+        let flushed = self.flush();
+        // Closed even when the last group failed: the groups written before stay readable.
+        let closed = self.w.take().map_or(Ok(()), |w| w.close().map(drop));
+        flushed.and(closed)
+    }
+}
+
+impl Drop for ParquetTrajectory {
+    /// A writer dropped unfinished (an error's early return, a panic unwinding) still leaves a
+    /// file with its footer.
+    fn drop(&mut self) {
+        if self.w.is_some() {
+            let _ = self.finish();
         }
-        Ok(())
     }
 }

@@ -62,10 +62,18 @@ impl TrajectoryWriter {
     /// players of action sizes `blocks`; estimates are kept every `every` ticks of a run of
     /// `ticks` ticks, and at its end.
     pub fn create(dir: &Path, format: TrajectoryFormat, blocks: &[usize], every: u64, ticks: u64) -> Result<Self, ReportError> {
-        let format = format.resolved(ticks);
-        let path = dir.join(format.file_name());
-        let file = File::create(&path).map_err(io_err(&path))?;
         let header = header(blocks);
+        let format = format.resolved(ticks, header.len());
+        let path = dir.join(format.file_name());
+        if format == TrajectoryFormat::Parquet && header.len() > super::columnar::MAX_COLUMNS {
+            let why = format!(
+                "{} columns (N n estimates) are more than the {} a Parquet trajectory holds: its writer keeps every column's metadata of every row group to the end; use --trajectory csv",
+                header.len(),
+                super::columnar::MAX_COLUMNS
+            );
+            return Err(ReportError::Io { path: path.display().to_string(), source: std::io::Error::other(why) });
+        }
+        let file = File::create(&path).map_err(io_err(&path))?;
         let backend = match format {
             TrajectoryFormat::Parquet => {
                 let p = ParquetTrajectory::create(file, &header, blocks.len()).map_err(|e| parquet_err(&path, e))?;
@@ -125,14 +133,16 @@ impl TrajectoryWriter {
     /// Flushes what was written (and a Parquet file's footer); the first failure, naming the
     /// file, if any write failed.
     pub fn finish(mut self) -> Result<TrajectoryInfo, ReportError> {
+        // Flushed (a Parquet file closed with its footer) even after a failed write, so that what
+        // was written before it stays readable.
+        let closed = match &mut self.backend {
+            Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path)),
+            Backend::Parquet(p) => p.finish().map_err(|e| parquet_err(&self.path, e)),
+        };
         if let Some(e) = self.failed.take() {
             return Err(e);
         }
-        match &mut self.backend {
-            Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path))?,
-            Backend::Parquet(p) => p.finish().map_err(|e| parquet_err(&self.path, e))?,
-        }
-        Ok(self.info())
+        closed.map(|()| self.info())
     }
 
     pub fn info(&self) -> TrajectoryInfo {
@@ -203,6 +213,28 @@ mod tests {
             let want = if kept { Field::Double(k as f64) } else { Field::Null };
             assert_eq!(cols[4], &want, "row {k}");
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_parquet_writer_dropped_unfinished_leaves_a_readable_file_and_a_wide_one_is_refused_or_csv() {
+        let dir = std::env::temp_dir().join(format!("qnash-traj-drop-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        {
+            let mut w = TrajectoryWriter::create(&dir, TrajectoryFormat::Parquet, &[1], 1, 10).unwrap();
+            for k in 0..7 {
+                w.sample(&Sample { k, t: k as f64, player_errors: &[1.0], estimates: Some(&[2.0]) });
+            }
+            // Dropped as a panic or an early return would drop it.
+        }
+        let r = SerializedFileReader::new(File::open(dir.join("trajectory.parquet")).unwrap()).unwrap();
+        assert_eq!(r.metadata().file_metadata().num_rows(), 7);
+        // 40 players of 40 actions: 2 + 40 + 40 x 1,600 = 64,042 columns.
+        let wide = [40usize; 40];
+        let err = TrajectoryWriter::create(&dir, TrajectoryFormat::Parquet, &wide, 1, 1_000_000).err().unwrap().to_string();
+        assert!(err.contains("64042 columns") && err.contains("--trajectory csv"), "{err}");
+        let auto = TrajectoryWriter::create(&dir, TrajectoryFormat::Auto, &wide, 1, 1_000_000).unwrap();
+        assert_eq!(auto.info().format, "csv");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -21,7 +21,7 @@ pub struct IncompleteSummary<'a> {
     pub reached: Vec<(PlayerId, u64)>,
     /// Players down, rejoining or never registered at the end.
     pub missing: &'a [PlayerId],
-    /// Ticks of trajectory.csv (those every player reported).
+    /// Rows of the trajectory file (ticks every player reported).
     pub trajectory_samples: usize,
     pub audit: &'a Agreement,
     pub faults: &'a [FaultReport],
