@@ -1,8 +1,9 @@
 //! The run's samples, assembled from the players' rows as they come. A tick is released, in
 //! order, once every player reported it, or once every player reported a later one (its row
 //! will never come: the process that would have sent it was killed). Only the ticks between the
-//! slowest and the fastest player are held, and at most [`crate::scenario::limits::held_ticks`] of them: memory
-//! does not grow with the run. What the reports need of the rows is kept per player as they go.
+//! slowest and the fastest player are held, and at most [`crate::scenario::limits::held_ticks`]
+//! of them: memory does not grow with the run. What the reports need of the rows is kept per
+//! player as they go.
 
 use std::collections::VecDeque;
 
@@ -130,10 +131,8 @@ pub(super) struct Assembler {
     pub(super) out: Vec<OwnedSample>,
     /// Rows that never came: a tick released without them.
     pub(super) missing: u64,
-    /// Rows that came after their tick was released.
-    pub(super) stale: u64,
-    /// The latest released sample's tick, total error and wire bit rate, for the progress bar.
-    pub(super) latest: Option<(u64, f64, f64)>,
+    /// The latest released sample's total error and wire bit rate, for the progress bar.
+    pub(super) latest: Option<(f64, f64)>,
 }
 
 impl Assembler {
@@ -149,7 +148,6 @@ impl Assembler {
             series,
             out: Vec::new(),
             missing: 0,
-            stale: 0,
             latest: None,
         }
     }
@@ -170,11 +168,10 @@ impl Assembler {
 
     /// Player `i`'s row (the caller checked its tick and dimension). A row for a tick past the
     /// bound makes room by releasing the oldest ticks without the rows they lack; a row for a
-    /// tick released already is stale.
-    pub(super) fn row(&mut self, i: usize, r: Row) {
+    /// tick released already is stale: false, and not taken.
+    pub(super) fn row(&mut self, i: usize, r: Row) -> bool {
         let Some(mut at) = r.k.checked_sub(self.next).map(|a| a as usize) else {
-            self.stale += 1;
-            return;
+            return false;
         };
         let bound = self.held_bound();
         while at >= bound {
@@ -194,6 +191,7 @@ impl Assembler {
         self.reached[i] = self.reached[i].max(r.k + 1);
         self.held[at][i] = Some(r);
         self.release(false);
+        true
     }
 
     /// Releases every tick that is complete or that nobody will complete; with `all`, every
@@ -226,7 +224,7 @@ impl Assembler {
         let errors: Vec<f64> = rows.iter().map(|r| r.error).collect();
         let estimates = rows.iter().map(|r| r.state.clone()).collect::<Option<Vec<_>>>().map(|v| v.concat());
         let bytes: f64 = rows.iter().map(|r| r.frame_bytes as f64).sum();
-        self.latest = Some((k, total_error(&errors), bytes * 8.0 / self.sampling.time(k + 1)));
+        self.latest = Some((total_error(&errors), bytes * 8.0 / self.sampling.time(k + 1)));
         self.push(OwnedSample { k, t: self.sampling.time(k), player_errors: errors, estimates });
     }
 
@@ -275,9 +273,9 @@ mod tests {
         assert_eq!(a.missing, released, "one row missing each");
         assert_eq!(a.players()[0].rows, released, "every row the others sent was taken");
         // Its row for a tick long released is stale; one for a held tick completes it.
-        a.row(players - 1, row(5));
-        a.row(players - 1, row(released));
-        assert_eq!((a.stale, a.next), (1, released + 1));
+        assert!(!a.row(players - 1, row(5)));
+        assert!(a.row(players - 1, row(released)));
+        assert_eq!(a.next, released + 1);
     }
 
     #[test]

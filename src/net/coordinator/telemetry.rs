@@ -111,10 +111,13 @@ impl Telemetry {
                 self.refused_rows += 1;
                 continue;
             }
-            if let Some(l) = r.lateness_us {
+            let late = r.lateness_us;
+            // A row of a tick already released (a lying or very late sender) is not taken.
+            if !self.samples.row(i, r) {
+                self.refused_rows += 1;
+            } else if let Some(l) = late {
                 self.lateness_us.push(l);
             }
-            self.samples.row(i, r);
         }
         let mut checks = Vec::new();
         let max_position = self.samples.max_position();
@@ -133,7 +136,7 @@ impl Telemetry {
             }
         }
         if self.refused_rows > refused {
-            tracing::warn!(%from, refused = self.refused_rows - refused, "telemetry that fits no tick, dimension or stream of this run ignored");
+            tracing::warn!(%from, refused = self.refused_rows - refused, "telemetry that fits no tick, dimension or stream of this run, or came after its tick was released, ignored");
         }
         checks
     }

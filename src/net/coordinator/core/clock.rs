@@ -177,7 +177,7 @@ impl CoordinatorCore {
             return;
         }
         // The latest tick every player reported, which trails the clock by a batch or so.
-        let (error, bps) = self.telemetry.samples.latest.map(|(_, e, b)| (e, b)).unzip();
+        let (error, bps) = self.telemetry.samples.latest.unzip();
         self.out.push_back(super::Output::Progress { tick: k, error, bps });
     }
 }
