@@ -26,7 +26,8 @@
 //!   run time in, outputs and its next deadline out, no sockets, clock or files) driven by a
 //!   shell that owns the port, the connections, the timer, the record and the trajectory file
 //!   (which it writes as the core releases samples); its append-only record
-//!   ([`net::coordinator::record`]) lets a new one resume by feeding it back into a fresh core;
+//!   ([`net::coordinator::record`]), started again from a snapshot of the core as it grows,
+//!   lets a new one resume by feeding it back into a fresh core;
 //!   [`net::checkpoint`] is a player's on-disk checkpoint and why a restart refuses one.
 //! - [`record`]: the shape of a run's results, bounded at any length: samples stream to a
 //!   [`record::Sink`] (the trajectory file) and into a [`record::Series`] that keeps what the

@@ -5,6 +5,7 @@
 mod common;
 use common::faulted::*;
 use common::*;
+use qnash::net::coordinator::Entry;
 
 const KILL: &str = "{at=100,kind=\"kill\",target=\"coordinator\",duration=0.5}";
 
@@ -26,21 +27,33 @@ fn a_coordinator_killed_in_lockstep_resumes_and_changes_no_bit() {
     assert!(log.contains("registered again with the coordinator"));
 }
 
-/// The long-run case at a length the suite affords: killed at 90% of 2 x 10^4 ticks (after about
-/// 18,000 rows per player were in the file), the resumed coordinator writes the trajectory again
-/// from its record, every tick exactly once.
+/// The long-run case at a length the suite affords: killed at 90% of 2 x 10^4 ticks, after the
+/// record started again from a snapshot more than once (its size stays bounded), the resumed
+/// coordinator cuts the trajectory back to what its last snapshot vouches for and writes on
+/// from the record's tail: every tick exactly once, in either format.
 #[test]
 fn a_coordinator_killed_late_in_a_long_run_leaves_every_tick_in_the_trajectory_once() {
     let d = tmpdir("coord-long");
-    let long = ["--set", "run.duration=2000"];
-    let base = sim(&d.join("sim"), &long);
-    let s = run(&d.join("run"), &long, "{at=18000,kind=\"kill\",target=\"coordinator\",duration=0.5}");
-    survived(&s, &["kill"]);
-    assert_eq!(s["final_states"], base["final_states"]);
-    assert_eq!((s["trajectory"]["rows"].as_u64(), s["missing_samples"].as_u64()), (Some(20_001), Some(0)));
-    let a = std::fs::read(d.join("sim/trajectory.csv")).unwrap();
-    let b = std::fs::read(d.join("run/trajectory.csv")).unwrap();
-    assert!(a == b, "trajectory.csv is byte-identical to qnash sim's ({} and {} bytes)", a.len(), b.len());
+    for format in ["csv", "parquet"] {
+        let long = ["--set", "run.duration=2000", "--trajectory", format];
+        let base = sim(&d.join(format!("sim-{format}")), &long);
+        let out = d.join(format!("run-{format}"));
+        let s = run(&out, &long, "{at=18000,kind=\"kill\",target=\"coordinator\",duration=0.5}");
+        survived(&s, &["kill"]);
+        assert_eq!(s["final_states"], base["final_states"]);
+        assert_eq!((s["trajectory"]["rows"].as_u64(), s["missing_samples"].as_u64()), (Some(20_001), Some(0)));
+        let file = format!("trajectory.{format}");
+        let a = std::fs::read(d.join(format!("sim-{format}")).join(&file)).unwrap();
+        let b = std::fs::read(out.join(&file)).unwrap();
+        assert!(a == b, "{file} is byte-identical to qnash sim's ({} and {} bytes)", a.len(), b.len());
+        assert!(!out.join("trajectory.spool").exists(), "the spool became the Parquet file");
+        // The coordinator died after its record had started again from a snapshot: only the
+        // snapshot and the tail after it were left to resume from.
+        let (_, entries) = qnash::net::coordinator::record::read(&out.join("record")).unwrap();
+        assert!(matches!(entries.first(), Some(Entry::Snapshot { .. })), "the record starts from a snapshot");
+        let rows: usize = entries.iter().map(|e| if let Entry::Batch { batch, .. } = e { batch.rows.len() } else { 0 }).sum();
+        assert!(rows < 5 * 20_001 / 2, "{rows} rows are left in the record, of the run's 100,005");
+    }
 }
 
 #[test]

@@ -2,9 +2,9 @@
 //! simulator, the players, the coordinator, the reports) takes both from here, so the same tick
 //! always maps to the same f64 time and the bound has one formula.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Sampling {
     /// T, in simulated seconds.
     pub period: f64,

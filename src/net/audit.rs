@@ -5,12 +5,12 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::core::id::PlayerId;
 use crate::net::proto::{CopyDigest, FinalReport};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Divergence {
     /// The tick at which it was seen (None: at the end).
     pub tick: Option<u64>,
@@ -103,25 +103,53 @@ pub const KEPT_BEHIND: u64 = 4096;
 /// coordinator keep. Copies beyond it count as unverifiable.
 pub const MAX_HELD: usize = 1 << 16;
 
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Serialize, Deserialize)]
 pub struct Auditor {
     /// Owner digests by owner, then position; only those a copy may still be checked against,
     /// so that memory does not grow with the run.
+    #[serde(serialize_with = "sorted")]
     owners: HashMap<PlayerId, BTreeMap<u64, u64>, Fast>,
     /// Per owner: each holder's furthest copy position reported. The holders are the graph's
     /// (`with_holders`), or those heard from.
+    #[serde(serialize_with = "sorted")]
     reached: HashMap<PlayerId, Vec<(PlayerId, u64)>, Fast>,
     /// Owner digests kept this far behind every holder (0: [`KEPT_BEHIND`]).
     kept_behind: u64,
+    #[serde(serialize_with = "sorted")]
     pending: Pending,
     /// Copies in `pending` per owner, and copies that found their owner's full (unverifiable).
+    #[serde(serialize_with = "sorted")]
     waiting: HashMap<PlayerId, usize, Fast>,
     dropped: u64,
     agreed: u64,
     diverged: u64,
     first: Option<Divergence>,
+    /// As (divergence, repaired_at) in a snapshot: the reports' flattened form is not one
+    /// postcard can write.
+    #[serde(with = "seen_pairs")]
     seen: Vec<Seen>,
     finals: Option<(u64, u64)>,
+}
+
+/// A map in key order: two auditors that hold the same serialise alike, whatever order their
+/// tables grew in.
+fn sorted<K: Ord + Serialize, V: Serialize, S: serde::Serializer>(m: &HashMap<K, V, Fast>, s: S) -> Result<S::Ok, S::Error> {
+    m.iter().collect::<BTreeMap<_, _>>().serialize(s)
+}
+
+mod seen_pairs {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::{Divergence, Seen};
+
+    pub fn serialize<S: Serializer>(seen: &[Seen], s: S) -> Result<S::Ok, S::Error> {
+        seen.iter().map(|x| (x.divergence, x.repaired_at)).collect::<Vec<_>>().serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Seen>, D::Error> {
+        let pairs = Vec::<(Divergence, Option<u64>)>::deserialize(d)?;
+        Ok(pairs.into_iter().map(|(divergence, repaired_at)| Seen { divergence, repaired_at }).collect())
+    }
 }
 
 impl Auditor {
@@ -202,6 +230,10 @@ impl Auditor {
         let waiting = self.pending.remove(&(owner, at.next_k)).unwrap_or_default();
         if let Some(w) = self.waiting.get_mut(&owner) {
             *w -= waiting.len();
+            // None waiting is no entry, as a recount leaves it (and as a snapshot compares it).
+            if *w == 0 {
+                self.waiting.remove(&owner);
+            }
         }
         waiting.into_iter().map(|(holder, digest, tick)| self.check(holder, owner, at.next_k, digest, at.digest, tick)).collect()
     }

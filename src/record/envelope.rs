@@ -6,7 +6,7 @@
 /// A point (t, value).
 pub type Point = (f64, f64);
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Envelope {
     t_end: f64,
     /// Per column: its lowest and its highest point (one point twice while it has one).

@@ -20,7 +20,7 @@ pub struct Sample<'a> {
 }
 
 /// What a [`Series`] keeps: the figures' columns, the fit window and the estimates to plot.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Plan {
     pub t_end: f64,
     pub columns: usize,
@@ -32,7 +32,7 @@ pub struct Plan {
 
 /// Least squares of ln(error) on t, one point at a time (t shifted by the window's start, so the
 /// sums stay well conditioned at any length).
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 struct Fit {
     n: u64,
     st: f64,
@@ -62,7 +62,7 @@ impl Fit {
     }
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Series {
     plan: Plan,
     samples: u64,

@@ -5,6 +5,7 @@ pub mod columnar;
 pub mod figures;
 pub mod network;
 pub mod plots;
+mod spool;
 pub mod summary;
 pub mod trajectory;
 

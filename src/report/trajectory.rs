@@ -1,16 +1,18 @@
 //! The trajectory file, written as the samples come, in tick order: every sample's t, total
 //! error and per-player errors, and every estimate at the samples that keep them (each
-//! `estimates_every`-th tick and the end), as CSV or Parquet ([`super::columnar`]). Memory is
-//! the writer's buffer (a Parquet row group at most), at any run length.
+//! `estimates_every`-th tick and the end), as CSV or Parquet ([`super::columnar`], through a
+//! spool while the run goes). Memory is the writer's buffer (a Parquet row group at most), at
+//! any run length. A resumed run goes on from what its record's snapshot vouches for ([`Mark`]).
 
 use std::fmt::Write as _;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::columnar::ParquetTrajectory;
+use super::spool::{self, Spool};
 use super::{csv_err, io_err, ReportError};
 use crate::record::{total_error, Sample, Sink, TrajectoryFormat};
 
@@ -26,9 +28,26 @@ pub struct TrajectoryInfo {
     pub estimates_every: u64,
 }
 
+/// How much of the trajectory a snapshot of the record vouches for: the file's (or the spool's)
+/// first `bytes`, which hold `rows` rows, `estimate_rows` of them with every estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Mark {
+    pub bytes: u64,
+    pub rows: u64,
+    pub estimate_rows: u64,
+}
+
 enum Backend {
-    Csv { w: Box<csv::Writer<BufWriter<File>>>, buf: String },
-    Parquet(Box<ParquetTrajectory>),
+    Csv {
+        w: Box<csv::Writer<BufWriter<File>>>,
+        buf: String,
+    },
+    /// Rows go to the spool as they come, and become the Parquet file at the end.
+    Parquet {
+        spool: Spool,
+        header: Vec<String>,
+        players: usize,
+    },
 }
 
 pub struct TrajectoryWriter {
@@ -42,6 +61,8 @@ pub struct TrajectoryWriter {
     estimate_rows: u64,
     /// The first write that failed; later samples are not written, and `finish` reports it.
     failed: Option<ReportError>,
+    /// Closed: a Parquet file made from its spool.
+    closed: bool,
 }
 
 /// The columns: t, error, error_i, then every estimate `x{i}_{j}_{r}`.
@@ -62,6 +83,19 @@ impl TrajectoryWriter {
     /// players of action sizes `blocks`; estimates are kept every `every` ticks of a run of
     /// `ticks` ticks, and at its end.
     pub fn create(dir: &Path, format: TrajectoryFormat, blocks: &[usize], every: u64, ticks: u64) -> Result<Self, ReportError> {
+        Self::open(dir, format, blocks, every, ticks, None)
+    }
+
+    /// The same file continued after `mark` (a resumed run's): what was written past it is cut
+    /// off, and rows go on from there. None: a new file.
+    pub fn open(
+        dir: &Path,
+        format: TrajectoryFormat,
+        blocks: &[usize],
+        every: u64,
+        ticks: u64,
+        mark: Option<Mark>,
+    ) -> Result<Self, ReportError> {
         let header = header(blocks);
         let format = format.resolved(ticks, header.len());
         let path = dir.join(format.file_name());
@@ -73,27 +107,32 @@ impl TrajectoryWriter {
             );
             return Err(ReportError::Io { path: path.display().to_string(), source: std::io::Error::other(why) });
         }
-        let file = File::create(&path).map_err(io_err(&path))?;
+        let keep = mark.map(|m| m.bytes);
         let backend = match format {
             TrajectoryFormat::Parquet => {
-                let p = ParquetTrajectory::create(file, &header, blocks.len()).map_err(|e| parquet_err(&path, e))?;
-                Backend::Parquet(Box::new(p))
+                let spool_path = dir.join(SPOOL);
+                let spool = Spool::open(&spool_path, keep).map_err(io_err(&spool_path))?;
+                Backend::Parquet { spool, header, players: blocks.len() }
             }
             _ => {
+                let file = spool::open_at(&path, keep).map_err(io_err(&path))?;
                 let mut w = csv::WriterBuilder::new().flexible(false).from_writer(BufWriter::with_capacity(1 << 16, file));
-                w.write_record(&header).map_err(csv_err(&path))?;
+                if mark.is_none() {
+                    w.write_record(&header).map_err(csv_err(&path))?;
+                }
                 Backend::Csv { w: Box::new(w), buf: String::new() }
             }
         };
         let width = blocks.len() * blocks.iter().sum::<usize>();
-        Ok(Self { path, format, backend, every: every.max(1), ticks, width, rows: 0, estimate_rows: 0, failed: None })
+        let (rows, estimate_rows) = mark.map_or((0, 0), |m| (m.rows, m.estimate_rows));
+        Ok(Self { path, format, backend, every: every.max(1), ticks, width, rows, estimate_rows, failed: None, closed: false })
     }
 
     fn row(&mut self, s: &Sample) -> Result<(), ReportError> {
         let keep = s.estimates.filter(|x| x.len() == self.width && (s.k % self.every == 0 || s.k >= self.ticks));
-        let error = total_error(s.player_errors);
         match &mut self.backend {
             Backend::Csv { w, buf } => {
+                let error = total_error(s.player_errors);
                 let mut field = |v: Option<f64>| {
                     buf.clear();
                     if let Some(v) = v {
@@ -113,11 +152,26 @@ impl TrajectoryWriter {
                 row().map_err(csv_err(&self.path))?;
                 w.write_record(None::<&[u8]>).map_err(csv_err(&self.path))?;
             }
-            Backend::Parquet(p) => p.row(s.t, error, s.player_errors, keep).map_err(|e| parquet_err(&self.path, e))?,
+            Backend::Parquet { spool, .. } => spool.row(s.t, s.player_errors, keep).map_err(io_err(&spool.path))?,
         }
         self.estimate_rows += keep.is_some() as u64;
         self.rows += 1;
         Ok(())
+    }
+
+    /// Hands every row written to the kernel, and says how far they reach: what a snapshot of
+    /// the record vouches for. A write that failed before fails this.
+    pub fn mark(&mut self) -> Result<Mark, ReportError> {
+        if let Some(e) = &self.failed {
+            return Err(ReportError::Io { path: self.path.display().to_string(), source: std::io::Error::other(e.to_string()) });
+        }
+        let bytes = match &mut self.backend {
+            Backend::Csv { w, .. } => {
+                w.flush().and_then(|()| w.get_ref().get_ref().metadata()).map(|m| m.len()).map_err(io_err(&self.path))?
+            }
+            Backend::Parquet { spool, .. } => spool.flush().map_err(io_err(&spool.path))?,
+        };
+        Ok(Mark { bytes, rows: self.rows, estimate_rows: self.estimate_rows })
     }
 
     /// Whether a write failed.
@@ -130,19 +184,31 @@ impl TrajectoryWriter {
         self.failed.as_ref().map(ToString::to_string)
     }
 
-    /// Flushes what was written (and a Parquet file's footer); the first failure, naming the
-    /// file, if any write failed.
+    /// Flushes what was written (a Parquet file made from its spool); the first failure, naming
+    /// the file, if any write failed.
     pub fn finish(mut self) -> Result<TrajectoryInfo, ReportError> {
-        // Flushed (a Parquet file closed with its footer) even after a failed write, so that what
-        // was written before it stays readable.
-        let closed = match &mut self.backend {
-            Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path)),
-            Backend::Parquet(p) => p.finish().map_err(|e| parquet_err(&self.path, e)),
-        };
+        // Closed even after a failed write, so that what was written before it stays readable.
+        let closed = self.close();
         if let Some(e) = self.failed.take() {
             return Err(e);
         }
         closed.map(|()| self.info())
+    }
+
+    fn close(&mut self) -> Result<(), ReportError> {
+        self.closed = true;
+        match &mut self.backend {
+            Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path)),
+            Backend::Parquet { spool, header, players } => {
+                spool.flush().map_err(io_err(&spool.path))?;
+                let made = to_parquet(&spool.path, &self.path, header, *players, self.width);
+                // The spool stays where the Parquet file could not be made: the rows are there.
+                if made.is_ok() {
+                    let _ = std::fs::remove_file(&spool.path);
+                }
+                made
+            }
+        }
     }
 
     pub fn info(&self) -> TrajectoryInfo {
@@ -152,6 +218,30 @@ impl TrajectoryWriter {
             rows: self.rows,
             estimate_rows: self.estimate_rows,
             estimates_every: self.every,
+        }
+    }
+}
+
+/// A Parquet run's rows, while it goes (see [`super::spool`]).
+pub const SPOOL: &str = "trajectory.spool";
+
+/// The spool's rows, in order, as a Parquet file at `path`.
+fn to_parquet(spool: &Path, path: &Path, header: &[String], players: usize, width: usize) -> Result<(), ReportError> {
+    let mut rows = spool::Rows::open(spool, players, width).map_err(io_err(spool))?;
+    let file = File::create(path).map_err(io_err(path))?;
+    let mut p = ParquetTrajectory::create(file, header, players).map_err(|e| parquet_err(path, e))?;
+    while let Some((t, errors, estimates)) = rows.next_row().map_err(io_err(spool))? {
+        p.row(t, total_error(errors), errors, estimates).map_err(|e| parquet_err(path, e))?;
+    }
+    p.finish().map_err(|e| parquet_err(path, e))
+}
+
+impl Drop for TrajectoryWriter {
+    /// A writer dropped unfinished (an early return, a panic unwinding) still leaves a readable
+    /// file: a Parquet one is made from its spool.
+    fn drop(&mut self) {
+        if !self.closed {
+            let _ = self.close();
         }
     }
 }
@@ -236,5 +326,46 @@ mod tests {
         let auto = TrajectoryWriter::create(&dir, TrajectoryFormat::Auto, &wide, 1, 1_000_000).unwrap();
         assert_eq!(auto.info().format, "csv");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A run whose writer died after a mark (its buffers lost, rows past the mark half written),
+    /// continued from the mark, leaves the same file as a run that never died, in both formats.
+    #[test]
+    fn a_trajectory_continued_from_a_mark_is_the_file_of_a_run_that_never_died() {
+        let dir = std::env::temp_dir().join(format!("qnash-traj-mark-{}", std::process::id()));
+        for format in [TrajectoryFormat::Csv, TrajectoryFormat::Parquet] {
+            let (whole, cut) = (dir.join("whole"), dir.join("cut"));
+            for d in [&whole, &cut] {
+                std::fs::create_dir_all(d).unwrap();
+            }
+            let ticks = 3000u64;
+            let sample = |w: &mut TrajectoryWriter, k: u64| {
+                let (e, x) = ([k as f64, 0.5 / (k + 1) as f64], [k as f64, -1.0, 2.0, 3.0]);
+                w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some(&x) });
+            };
+            let mut w = TrajectoryWriter::create(&whole, format, &[1, 1], 7, ticks).unwrap();
+            (0..=ticks).for_each(|k| sample(&mut w, k));
+            let info = w.finish().unwrap();
+            let mut w = TrajectoryWriter::create(&cut, format, &[1, 1], 7, ticks).unwrap();
+            (0..1200).for_each(|k| sample(&mut w, k));
+            let mark = w.mark().unwrap();
+            // Rows past the mark, some of them flushed: the crash comes, and no Drop runs.
+            (1200..1900).for_each(|k| sample(&mut w, k));
+            let _ = w.mark();
+            (1900..1950).for_each(|k| sample(&mut w, k));
+            std::mem::forget(w);
+            let mut w = TrajectoryWriter::open(&cut, format, &[1, 1], 7, ticks, Some(mark)).unwrap();
+            (1200..=ticks).for_each(|k| sample(&mut w, k));
+            assert_eq!(w.finish().unwrap(), info);
+            let name = format.resolved(ticks, 8).file_name();
+            assert!(std::fs::read(whole.join(name)).unwrap() == std::fs::read(cut.join(name)).unwrap(), "{name}");
+            // A file shorter than its mark lost rows (a Parquet run's spool is gone once the file
+            // is made): refused, naming the file.
+            let short = Mark { bytes: mark.bytes * 100, ..mark };
+            let e = TrajectoryWriter::open(&cut, format, &[1, 1], 7, ticks, Some(short)).err().unwrap().to_string();
+            let (file, why) = if format == TrajectoryFormat::Csv { (name, "the rows between are gone") } else { (SPOOL, "No such file") };
+            assert!(e.contains(file) && e.contains(why), "{e}");
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
     }
 }

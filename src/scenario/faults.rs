@@ -120,7 +120,7 @@ impl CheckpointDamage {
 }
 
 /// A graph edge, the lower id first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Edge(pub PlayerId, pub PlayerId);
 
 /// What a fault hits, as reports show it: a player id, or a link `[i, j]`.
@@ -152,7 +152,7 @@ impl std::fmt::Display for Target {
 }
 
 /// One scheduled fault. Durations are simulated time; the wall time is that over the time-scale.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Fault {
     /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours
     /// (or its checkpoint, which `checkpoint` damages in between).

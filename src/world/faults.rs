@@ -106,12 +106,22 @@ impl World<'_> {
     pub(super) fn resume_coordinator(&mut self) {
         self.coord_incarnation += 1;
         let now = self.q.now();
-        let mut core = CoordinatorCore::new(self.core_config(), now);
-        for e in self.record.clone() {
-            core.handle(Input::Replay(e), now);
-            while core.poll().is_some() {}
+        let replayed = |record: &[crate::net::coordinator::Entry]| {
+            let mut core = CoordinatorCore::new(self.core_config(), now);
+            for e in record.iter().cloned() {
+                core.handle(Input::Replay(e), now);
+                while core.poll().is_some() {}
+            }
+            core.handle(Input::Resume, now);
+            core.take_samples();
+            core
+        };
+        let core = replayed(&self.record);
+        if core.snapshot() != replayed(&self.whole_record).snapshot() {
+            let at = now.as_secs_f64();
+            self.failures
+                .push(format!("at {at:.3} s a resume from the compacted record built another state than one from the whole record"));
         }
-        core.handle(Input::Resume, now);
         self.coord = Some(core);
         self.drain_coordinator();
         for i in 0..self.slots.len() {
@@ -143,7 +153,7 @@ impl World<'_> {
             error,
             started: self.clock_started.is_some(),
             stopped_after: self.stopped_after,
-            failures: Vec::new(),
+            failures: std::mem::take(&mut self.failures),
             virtual_s: self.q.now().as_secs_f64(),
             events: self.events,
         }

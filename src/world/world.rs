@@ -82,7 +82,13 @@ pub(super) struct World<'a> {
     pub(super) coord_incarnation: u32,
     pub(super) coord_armed: Armed,
     pub(super) coord_paused_until: Duration,
+    /// The record as the shell keeps it: started again from a snapshot every
+    /// [`COMPACT_ENTRIES`] entries.
     pub(super) record: Vec<Entry>,
+    /// The same record never compacted: a resume from either must build the same state.
+    pub(super) whole_record: Vec<Entry>,
+    /// Broken invariants the world saw as it ran (the run's judge adds its own).
+    pub(super) failures: Vec<String>,
     pub(super) slots: Vec<Slot>,
     /// The coordinator's stop from outside: when it came, once the clock started.
     pub(super) clock_started: Option<Duration>,
@@ -100,6 +106,10 @@ pub(super) struct World<'a> {
 /// length at its time-scale, did not end within its bound.
 const MAX_EVENTS: u64 = 20_000_000;
 const BOUND_BEYOND_RUN: Duration = Duration::from_secs(600);
+
+/// The world compacts its record far more often than a shell does (by bytes, every MiB), so
+/// that every resume it runs starts from a snapshot taken mid-run.
+const COMPACT_ENTRIES: usize = 256;
 
 impl<'a> World<'a> {
     pub(super) fn new(setup: &'a Setup, s: &'a WorldSchedule) -> Self {
@@ -124,6 +134,8 @@ impl<'a> World<'a> {
             coord_armed: Armed::default(),
             coord_paused_until: Duration::ZERO,
             record: Vec::new(),
+            whole_record: Vec::new(),
+            failures: Vec::new(),
             slots,
             clock_started: None,
             stopped_after: None,
@@ -186,7 +198,10 @@ impl<'a> World<'a> {
             error: String::new(),
             started: self.clock_started.is_some(),
             stopped_after: self.stopped_after,
-            failures: vec![format!("no end: {} events, {:.1} virtual s, {} queued", self.events, self.q.now().as_secs_f64(), self.q.len())],
+            failures: [format!("no end: {} events, {:.1} virtual s, {} queued", self.events, self.q.now().as_secs_f64(), self.q.len())]
+                .into_iter()
+                .chain(self.failures.iter().cloned())
+                .collect(),
             virtual_s: self.q.now().as_secs_f64(),
             events: self.events,
         }
@@ -321,6 +336,17 @@ impl<'a> World<'a> {
         }
     }
 
+    /// The record starts again from a snapshot, as the shell's does, once it holds
+    /// [`COMPACT_ENTRIES`] entries (and the core can take one).
+    fn compact(&mut self) {
+        if self.record.len() <= COMPACT_ENTRIES {
+            return;
+        }
+        let Some(state) = self.coord.as_ref().and_then(CoordinatorCore::snapshot) else { return };
+        let header = self.record[0].clone();
+        self.record = vec![header, Entry::Snapshot { t: self.q.now().as_secs_f64(), trajectory: None, state }];
+    }
+
     pub(super) fn drain_coordinator(&mut self) {
         let me = End::Coordinator(self.coord_incarnation);
         // The world writes no trajectory file; its runs are judged from the summary.
@@ -335,8 +361,14 @@ impl<'a> World<'a> {
                 }
                 Output::Close { conn } => self.close(Conn(conn.0), me),
                 // As the shell does: a header starts the record afresh; nothing is kept before it.
-                Output::Record(e @ Entry::Header(_)) => self.record = vec![e],
-                Output::Record(e) if !self.record.is_empty() => self.record.push(e),
+                Output::Record(e @ Entry::Header(_)) => {
+                    self.whole_record = vec![e.clone()];
+                    self.record = vec![e];
+                }
+                Output::Record(e) if !self.record.is_empty() => {
+                    self.whole_record.push(e.clone());
+                    self.record.push(e);
+                }
                 Output::Record(_) => {}
                 Output::Proc(f) => self.proc_fault(f),
                 Output::Progress { tick, .. } => self.progress(tick),
@@ -346,6 +378,7 @@ impl<'a> World<'a> {
                 Output::Ended => self.ended = true,
             }
         }
+        self.compact();
         let deadline = self.coord.as_ref().and_then(CoordinatorCore::poll_timeout);
         if let (Some(g), Some(d)) = (self.coord_armed.set(deadline), deadline) {
             self.q.at(d, Ev::CoordTimer(g));

@@ -9,6 +9,7 @@
 
 pub mod core;
 mod faults;
+mod files;
 #[cfg(test)]
 mod hostile;
 mod intake;
@@ -22,9 +23,9 @@ mod telemetry;
 pub use self::core::stall::Stall;
 pub use self::core::{ConnId, CoordinatorCore, CoreConfig, Input, Output};
 pub use faults::wall;
+pub use files::measured;
 pub use record::{Entry, Header, RecordError};
 pub use recovery::{fault_end_s, FaultRecord, FaultReport};
-pub use shell::measured;
 pub use telemetry::Repair;
 
 use std::path::PathBuf;

@@ -1,7 +1,7 @@
 //! Following each executed fault until it is over and every copy touching its players agreed
 //! with its owner again, at a position past the fault's end; and the bits it cost.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::core::graph::Graph;
 use crate::core::id::PlayerId;
@@ -10,7 +10,7 @@ use crate::net::checkpoint::CheckpointOutcome;
 use crate::scenario::faults::{Fault, Target};
 
 /// What the coordinator knows of one executed fault.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FaultRecord {
     pub fault: Fault,
     /// Wall seconds since the run began.

@@ -33,7 +33,7 @@ pub fn bitrate_window(ticks: u64) -> u64 {
 }
 
 /// Ticks a flag marked, as runs of consecutive ticks (a missing row ends a run).
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Runs {
     runs: Vec<(u64, u64)>,
     pub count: u64,
@@ -61,7 +61,7 @@ impl Runs {
 }
 
 /// What one player's rows said, over every process it ran as.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PlayerRows {
     pub rows: u64,
     /// The earliest tick it sent a row for.
@@ -116,6 +116,9 @@ impl PlayerRows {
     }
 }
 
+/// Serialised whole into a snapshot, but for the samples the shell has not taken (a snapshot is
+/// taken only once it took them).
+#[derive(serde::Serialize, serde::Deserialize)]
 pub(super) struct Assembler {
     sampling: Sampling,
     /// The next tick to release.
@@ -128,6 +131,7 @@ pub(super) struct Assembler {
     window: u64,
     pub(super) series: Series,
     /// Released samples the shell has not taken yet.
+    #[serde(skip)]
     pub(super) out: Vec<OwnedSample>,
     /// Rows that never came: a tick released without them.
     pub(super) missing: u64,

@@ -18,7 +18,7 @@ use tokio::time::Instant;
 use super::core::{ConnId, CoordinatorCore, CoreConfig, Input, Output};
 use super::intake::{accept_registrations, forward, Inbound, Registered, RunShape};
 use super::record::{Entry, Header, RecordWriter};
-use super::{Aborted, CoordError, CoordinatorConfig, NetRun, Partial};
+use super::{files, Aborted, CoordError, CoordinatorConfig, NetRun};
 use crate::core::id::PlayerId;
 use crate::net::proto::{ClockMode, Sealer, ToPlayer};
 use crate::net::transport::{Listener, Writer};
@@ -55,7 +55,7 @@ impl Drop for Conn {
 }
 
 /// Unix seconds now.
-fn unix_now() -> f64 {
+pub(super) fn unix_now() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }
 
@@ -78,6 +78,8 @@ struct Shell<'a> {
     floods: usize,
     floor: Option<(Arc<AtomicBool>, std::thread::JoinHandle<crate::report::network::Lateness>)>,
     trajectory: Option<TrajectoryWriter>,
+    /// The size of the record's last snapshot.
+    snapshot_bytes: u64,
 }
 
 /// Runs a coordinator to its end on `listener`: a fresh run, or (`resume`) one whose coordinator died.
@@ -87,7 +89,7 @@ pub(super) async fn drive(
     abort: Option<mpsc::UnboundedReceiver<String>>,
     resume: Option<(Header, Vec<Entry>)>,
 ) -> Result<NetRun, Box<Aborted>> {
-    let failed = |error: CoordError| Box::new(Aborted { error, partial: empty_partial(cfg) });
+    let failed = |error: CoordError| Box::new(Aborted { error, partial: files::empty_partial(cfg) });
     let own_addr = listener.local_addr().map_err(|e| failed(CoordError::Io(e)))?.to_string();
     let timer = crate::net::timer::Deadline::new().map_err(|e| failed(CoordError::Io(e)))?;
     let (origin, started_unix) = match &resume {
@@ -103,11 +105,13 @@ pub(super) async fn drive(
     let (in_tx, inbox) = mpsc::unbounded_channel();
     let bar = if cfg.progress { ProgressBar::new(cfg.setup.sampling().ticks) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("{bar:30} tick {pos}/{len} {msg} {elapsed}").expect("static template"));
-    // A resumed coordinator writes the file again from its start: the replay releases every
-    // sample the record holds, once.
-    let trajectory = trajectory_file(cfg).map_err(|e| failed(CoordError::Trajectory(e.to_string())))?;
-    let mut sh =
-        Shell { cfg, origin, conns: BTreeMap::new(), next_conn: 0, in_tx, record: None, bar, own_addr, floods: 0, floor: None, trajectory };
+    // A resumed coordinator cuts the file back to what the record vouches for: the replay
+    // releases every sample after it, once.
+    let mark = resume.as_ref().map_or(Ok(None), |(_, entries)| files::resumed_mark(cfg, entries)).map_err(failed)?;
+    let trajectory = files::trajectory_file(cfg, mark).map_err(failed)?;
+    let (next_conn, floods, floor, snapshot_bytes) = (0, 0, None, 0);
+    let conns = BTreeMap::new();
+    let mut sh = Shell { cfg, origin, conns, next_conn, in_tx, record: None, bar, own_addr, floods, floor, trajectory, snapshot_bytes };
     let mut core = CoordinatorCore::new(CoreConfig::from_config(cfg, sh.own_addr.clone(), started_unix, lead), sh.now());
     if let Some((header, entries)) = resume {
         sh.replay(&mut core, header, entries);
@@ -118,6 +122,12 @@ pub(super) async fn drive(
         sh.carry_out(&mut core).await;
         if core.is_ended() {
             break;
+        }
+        if let Some(record) = &mut sh.record {
+            if let Err(e) = files::compact(record, sh.trajectory.as_mut(), &core, sh.origin.elapsed(), &mut sh.snapshot_bytes) {
+                core.handle(Input::Failed(e), sh.now());
+                continue;
+            }
         }
         let due = core.poll_timeout().map(|d| origin + d);
         if let Some(input) = events.next(&mut sh, due).await {
@@ -382,54 +392,4 @@ impl Shell<'_> {
         stop.store(true, Ordering::Relaxed);
         thread.join().unwrap_or_default()
     }
-}
-
-/// The run's trajectory file, created afresh in its folder (None: the run writes none), in the
-/// format and with the estimates its resolved parameters say.
-fn trajectory_file(cfg: &CoordinatorConfig) -> Result<Option<TrajectoryWriter>, crate::report::ReportError> {
-    let Some(dir) = &cfg.trajectory else { return Ok(None) };
-    let p = crate::net::settings::resolved(cfg.params, &cfg.setup);
-    TrajectoryWriter::create(dir, p.trajectory, cfg.setup.scenario.game().blocks(), p.telemetry_every, cfg.setup.sampling().ticks).map(Some)
-}
-
-/// What a run measured before its core existed: nothing.
-fn empty_partial(cfg: &CoordinatorConfig) -> Partial {
-    CoordinatorCore::new(CoreConfig::from_config(cfg, String::new(), 0.0, Duration::ZERO), Duration::ZERO).partial()
-}
-
-/// What a run whose coordinator died had measured, read from its record (`None`: it died
-/// before the record began) by the replay a resumed coordinator does, with nothing sent; and
-/// the tick the run was at.
-pub fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -> (Partial, u64) {
-    let started_unix = record.as_ref().map_or(0.0, |(h, _)| h.started_unix);
-    let now = Duration::try_from_secs_f64((unix_now() - started_unix).max(0.0)).unwrap_or_default();
-    // Never live, so never refused for want of a launcher.
-    let core_cfg = CoreConfig { launcher: true, ..CoreConfig::from_config(cfg, String::new(), started_unix, Duration::ZERO) };
-    let mut core = CoordinatorCore::new(core_cfg, now);
-    // The dead process's trajectory file stops where its buffers did (mid-row, perhaps): it is
-    // written again, from the samples the record holds, as a resume would.
-    let mut file = trajectory_file(cfg).unwrap_or_else(|e| {
-        tracing::error!("{e}");
-        None
-    });
-    let mut write = |core: &mut CoordinatorCore| {
-        for s in core.take_samples() {
-            if let Some(w) = &mut file {
-                w.sample(&s.sample());
-            }
-        }
-    };
-    if let Some((header, entries)) = record {
-        core.handle(Input::Replay(Entry::Header(Box::new(header))), now);
-        for e in entries {
-            core.handle(Input::Replay(e), now);
-            // Nothing is sent or recorded: the outputs are for nobody.
-            while core.poll().is_some() {}
-            write(&mut core);
-        }
-    }
-    if let Some(Err(e)) = file.map(TrajectoryWriter::finish) {
-        tracing::error!("{e}");
-    }
-    (core.partial(), core.tick())
 }

@@ -2,7 +2,7 @@
 //! link overhead, the audit's checks, the executed faults and repairs, and the final reports;
 //! and the run record built from them.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::recovery::FaultRecord;
 use super::samples::{Assembler, OwnedSample};
@@ -16,17 +16,21 @@ use crate::report::network::Lateness;
 use crate::scenario::faults::Fault;
 
 /// A repair the coordinator ordered: `owner` sent `holder` its state at full precision.
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub struct Repair {
     pub tick: u64,
     pub holder: PlayerId,
     pub owner: PlayerId,
 }
 
+#[derive(Serialize, Deserialize)]
 pub(super) struct Telemetry {
     /// The players' rows, assembled into samples tick by tick.
     pub(super) samples: Assembler,
     pub(super) lateness_us: Lateness,
+    /// Measured by this process's own clock: a replay does not rebuild it, and a snapshot
+    /// (which holds what a replay builds) leaves it out.
+    #[serde(skip)]
     pub(super) coordinator_lateness_us: Lateness,
     /// Each player's progress, and its latest cumulative overhead bytes per link.
     pub(super) done: Vec<u64>,
@@ -61,6 +65,14 @@ fn largest_count(v: &serde_json::Value) -> Option<u64> {
 }
 
 impl Telemetry {
+    /// Whether it was built for this graph and game (a snapshot's, before it is taken back).
+    pub(super) fn fits(&self, graph: &Graph, dim: usize) -> bool {
+        let players = graph.players();
+        self.dim == dim
+            && self.neighbours.len() == players
+            && (0..players).all(|i| self.neighbours[i].iter().map(|p| p.index()).eq(graph.neighbors(i).iter().map(|&(j, _)| j)))
+    }
+
     pub(super) fn new(graph: &Graph, sampling: Sampling, series: Series, dim: usize, untagged: u64) -> Self {
         let players = graph.players();
         let neighbours: Vec<Vec<PlayerId>> =

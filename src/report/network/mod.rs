@@ -49,6 +49,25 @@ impl Default for Lateness {
     }
 }
 
+/// Kept in a snapshot as (value, count) per non-empty bucket: a restored histogram answers
+/// every quantile as the original did.
+impl Serialize for Lateness {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let buckets: Vec<(u64, u64)> = self.0.iter_recorded().map(|v| (v.value_iterated_to(), v.count_at_value())).collect();
+        buckets.serialize(s)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Lateness {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let mut l = Self::default();
+        for (value, count) in Vec::<(u64, u64)>::deserialize(d)? {
+            l.0.saturating_record_n(value, count);
+        }
+        Ok(l)
+    }
+}
+
 impl Lateness {
     pub fn push(&mut self, us: i64) {
         self.0.saturating_record(us.unsigned_abs());

@@ -138,7 +138,10 @@ impl CoordinatorCore {
                 waiting_on.truncate(g.degree(id.index()));
                 self.heard.alive(id, seq, done, waiting_on)
             }
-            ToCoordinator::CopyReset { owner, from } => self.telemetry.auditor.forget_copies(id, owner, from),
+            ToCoordinator::CopyReset { owner, from } => {
+                self.log(Entry::CopyReset { holder: id, owner, from });
+                self.telemetry.auditor.forget_copies(id, owner, from);
+            }
             ToCoordinator::Register { .. } => tracing::warn!(%id, "registration on an open connection ignored"),
         }
         Ok(())

@@ -6,8 +6,8 @@
 //!
 //! `stage` is where the run is (registration, the clock, the finish), `events` what a player's
 //! message does, `clock` the two clocks, `schedule` the faults at their ticks, `rejoin` restarted
-//! players, `resume` the replay, `watch` the bounds, `stall` the core's own stalls, `ending` what
-//! the run measured.
+//! players, `resume` the replay, `snapshot` the state a replay may start from, `watch` the
+//! bounds, `stall` the core's own stalls, `ending` what the run measured.
 
 mod clock;
 mod ending;
@@ -15,6 +15,7 @@ mod events;
 mod rejoin;
 mod resume;
 mod schedule;
+mod snapshot;
 mod stage;
 pub mod stall;
 #[cfg(test)]

@@ -27,11 +27,11 @@ impl CoordinatorCore {
             return Ok(());
         }
         let was_resuming = matches!(self.roster.slot(id).phase, Phase::Resuming);
-        let i = id.index();
         // Its word, bounded by the run: progress past the end would end the clock at once.
         let sampling = self.cfg.setup.sampling();
-        self.telemetry.done[i] = self.telemetry.done[i].max(c.done.min(sampling.ticks));
-        self.telemetry.positions[i] = self.telemetry.positions[i].max(c.own_next_k.min(sampling.max_position()));
+        let (done, position) = (c.done.min(sampling.ticks), c.own_next_k.min(sampling.max_position()));
+        self.log(Entry::Continued { id, done, position });
+        self.progress_of(id, done, position);
         self.attach(conn, id, reg.listen, reg.pid, reg.incarnation);
         let slot = self.roster.slot_mut(id);
         slot.phase = Phase::Live;
@@ -62,6 +62,13 @@ impl CoordinatorCore {
         }
         self.advance_rejoins();
         Ok(())
+    }
+
+    /// How far a continuing player says it got.
+    fn progress_of(&mut self, id: PlayerId, done: u64, position: u64) {
+        let i = id.index();
+        self.telemetry.done[i] = self.telemetry.done[i].max(done);
+        self.telemetry.positions[i] = self.telemetry.positions[i].max(position);
     }
 
     /// Every player the record knew is back: the coordinator's kills are over.
@@ -170,6 +177,12 @@ impl CoordinatorCore {
                     f.checkpoint = Some(outcome);
                 }
             }
+            Entry::Snapshot { state, .. } => self.restore(&state)?,
+            Entry::Continued { id, done, position } => self.progress_of(id, done, position),
+            Entry::CopyReset { holder, owner, from } if owner.index() < self.sc().graph.players() => {
+                self.telemetry.auditor.forget_copies(holder, owner, from)
+            }
+            Entry::CopyReset { .. } => {}
             Entry::Rejoined { id, tick, .. } => self.rejoined_at(id, tick),
             Entry::FaultEnded { record, tick, .. } => self.end_fault(record as usize, tick),
             Entry::Lost { stream, position } => {

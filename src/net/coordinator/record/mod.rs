@@ -14,6 +14,7 @@ use thiserror::Error;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::proto::{Batch, RunParams};
+use crate::report::trajectory::Mark;
 
 /// 3: [`Entry::Checkpoint`].
 /// 4: a telemetry row says whether its tick overran.
@@ -22,7 +23,15 @@ use crate::net::proto::{Batch, RunParams};
 ///    which faults were over, and when.
 /// 7: a batch's rows count the frames applied late (protocol 6).
 /// 8: the header's parameters name the trajectory file's format (protocol 7).
-pub const RECORD_VERSION: u32 = 8;
+/// 9: [`Entry::Snapshot`]: the record starts again from one, and stays bounded; and
+///    [`Entry::Continued`] and [`Entry::CopyReset`], whose effects a snapshot holds, so a replay
+///    builds them too.
+pub const RECORD_VERSION: u32 = 9;
+
+/// The record starts again from a snapshot once this much was appended after the last one, or
+/// twice the snapshot's size if that is more: it stays under its header, a snapshot and this
+/// (or two more snapshots' worth) at any run length.
+pub const COMPACT_AFTER: u64 = 1 << 20;
 
 #[derive(Debug, Error)]
 pub enum RecordError {
@@ -114,6 +123,28 @@ pub enum Entry {
         t: f64,
         tick: u64,
     },
+    /// A running player registered again with its state, saying how far it got (bounded by the
+    /// run already).
+    Continued {
+        id: PlayerId,
+        done: u64,
+        position: u64,
+    },
+    /// A player set its copy of `owner`'s stream back to `from` (what it said of later positions
+    /// is not checked).
+    CopyReset {
+        holder: PlayerId,
+        owner: PlayerId,
+        from: u64,
+    },
+    /// What every entry before it built (the coordinator's own encoding), and how much of the
+    /// trajectory file holds the samples released until then (None: the run writes none). The
+    /// record starts again from it: header, snapshot, and what comes after.
+    Snapshot {
+        t: f64,
+        trajectory: Option<Mark>,
+        state: Vec<u8>,
+    },
 }
 
 impl Entry {
@@ -126,8 +157,9 @@ impl Entry {
             | Entry::Rejoined { t, .. }
             | Entry::Resumed { t }
             | Entry::FaultEnded { t, .. }
+            | Entry::Snapshot { t, .. }
             | Entry::Finished { t, .. } => Some(t),
-            Entry::Header(_) | Entry::Lost { .. } | Entry::Checkpoint { .. } => None,
+            Entry::Header(_) | Entry::Lost { .. } | Entry::Checkpoint { .. } | Entry::Continued { .. } | Entry::CopyReset { .. } => None,
         }
     }
 
@@ -135,9 +167,17 @@ impl Entry {
     pub fn player(&self) -> Option<PlayerId> {
         match *self {
             Entry::Batch { from, .. } => Some(from),
-            Entry::Welcomed { id, .. } | Entry::Rejoined { id, .. } | Entry::Checkpoint { id, .. } => Some(id),
+            Entry::Welcomed { id, .. } | Entry::Rejoined { id, .. } | Entry::Checkpoint { id, .. } | Entry::Continued { id, .. } => {
+                Some(id)
+            }
             Entry::Lost { stream, .. } => Some(stream),
-            Entry::Header(_) | Entry::Fault { .. } | Entry::FaultEnded { .. } | Entry::Resumed { .. } | Entry::Finished { .. } => None,
+            Entry::CopyReset { holder, .. } => Some(holder),
+            Entry::Header(_)
+            | Entry::Fault { .. }
+            | Entry::FaultEnded { .. }
+            | Entry::Resumed { .. }
+            | Entry::Finished { .. }
+            | Entry::Snapshot { .. } => None,
         }
     }
 }
@@ -152,6 +192,10 @@ enum EntryRef<'a> {
 pub struct RecordWriter {
     path: PathBuf,
     w: BufWriter<File>,
+    /// The header as written (a compacted record starts with it again).
+    header: Option<Vec<u8>>,
+    /// Bytes appended since the record started, or started again from a snapshot.
+    appended: u64,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
@@ -163,19 +207,53 @@ impl RecordWriter {
     /// is cut off first, or what follows it would be read as part of it.
     pub fn resume(path: &Path) -> Result<Self, RecordError> {
         let bytes = std::fs::read(path).map_err(io(path))?;
-        let whole = whole_entries(&bytes).1;
+        let (bodies, whole) = whole_entries(&bytes);
+        let header = bodies.first().map(|(_, b)| b.to_vec());
         OpenOptions::new().write(true).open(path).and_then(|f| f.set_len(whole as u64)).map_err(io(path))?;
-        Self::open(path)
+        Ok(Self { header, appended: whole as u64, ..Self::open(path)? })
     }
 
     /// Appends to `path`.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let f = OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
-        Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f) })
+        Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f), header: None, appended: 0 })
     }
 
     fn put(&mut self, bytes: &[u8]) -> Result<(), RecordError> {
-        self.w.write_all(&(bytes.len() as u32).to_be_bytes()).and_then(|_| self.w.write_all(bytes)).map_err(io(&self.path))
+        self.appended += 4 + bytes.len() as u64;
+        put(&mut self.w, bytes).map_err(io(&self.path))
+    }
+
+    /// Bytes appended since the record started, or started again from a snapshot.
+    pub fn appended(&self) -> u64 {
+        self.appended
+    }
+
+    /// The record starts again from `snapshot` (an [`Entry::Snapshot`] of everything appended so
+    /// far): its header and the snapshot go to a new file, which is synced and then renamed over
+    /// the record, so that a crash at any point leaves one whole record or the other.
+    pub fn compact(&mut self, snapshot: &Entry) -> Result<(), RecordError> {
+        let Some(header) = self.header.clone() else { return Ok(()) };
+        self.flush()?;
+        let mut name = self.path.file_name().unwrap_or_default().to_os_string();
+        name.push(".new");
+        let new = self.path.with_file_name(name);
+        let body = postcard::to_stdvec(snapshot).expect("entries serialise");
+        let written = File::create(&new).and_then(|f| {
+            let mut w = BufWriter::new(f);
+            put(&mut w, &header)?;
+            put(&mut w, &body)?;
+            w.into_inner().map_err(|e| e.into_error())?.sync_all()
+        });
+        written.and_then(|()| std::fs::rename(&new, &self.path)).map_err(io(&new))?;
+        // The rename itself is durable once the folder is.
+        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+        }
+        let f = OpenOptions::new().append(true).open(&self.path).map_err(io(&self.path))?;
+        self.w = BufWriter::with_capacity(1 << 16, f);
+        self.appended = 0;
+        Ok(())
     }
 
     pub fn append(&mut self, e: &Entry) -> Result<(), RecordError> {
@@ -183,7 +261,10 @@ impl RecordWriter {
     }
 
     pub fn header(&mut self, h: &Header) -> Result<(), RecordError> {
-        self.put(&postcard::to_stdvec(&EntryRef::Header(h)).expect("entries serialise"))
+        let body = postcard::to_stdvec(&EntryRef::Header(h)).expect("entries serialise");
+        self.put(&body)?;
+        self.header = Some(body);
+        Ok(())
     }
 
     pub fn batch(&mut self, from: PlayerId, incarnation: u64, t: f64, batch: &Batch) -> Result<(), RecordError> {
@@ -194,6 +275,11 @@ impl RecordWriter {
     pub fn flush(&mut self) -> Result<(), RecordError> {
         self.w.flush().map_err(io(&self.path))
     }
+}
+
+/// One entry: its length, then its body.
+fn put(w: &mut impl Write, body: &[u8]) -> std::io::Result<()> {
+    w.write_all(&(body.len() as u32).to_be_bytes()).and_then(|()| w.write_all(body))
 }
 
 /// The entries' bodies, and the length of the whole entries: bounded by the file, an entry
@@ -272,84 +358,4 @@ pub fn utc(unix: f64) -> String {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::net::proto::ClockMode;
-
-    fn header() -> Header {
-        Header {
-            version: RECORD_VERSION,
-            scenario: "s".into(),
-            source: "f".into(),
-            digest: "d".into(),
-            params: RunParams::defaults(ClockMode::Lockstep, 1.0),
-            window: 8,
-            max_lag: None,
-            wait_bound_ms: 1000,
-            checkpoints: false,
-            addr: "127.0.0.1:1".into(),
-            started_unix: 1.5,
-            startup_seconds: 0.1,
-            players: vec![("a".into(), 7, 9)],
-        }
-    }
-
-    #[test]
-    fn a_record_of_an_older_version_is_refused_by_its_version() {
-        let path = std::env::temp_dir().join(format!("qnash-record-v5-{}", std::process::id()));
-        let _ = std::fs::remove_file(&path);
-        let mut w = RecordWriter::open(&path).unwrap();
-        w.header(&Header { version: 5, ..header() }).unwrap();
-        // An entry this version would read otherwise (or not at all): never looked at.
-        w.put(&[9, 9, 9]).unwrap();
-        w.flush().unwrap();
-        let e = read(&path).unwrap_err().to_string();
-        assert!(e.contains("record version 5") && e.contains(&format!("reads version {RECORD_VERSION} only")), "{e}");
-        std::fs::remove_file(&path).unwrap();
-    }
-
-    #[test]
-    fn utc_dates_are_the_calendar_s() {
-        assert_eq!(utc(0.0), "1970-01-01 00:00:00 UTC");
-        assert_eq!(utc(951_782_400.0), "2000-02-29 00:00:00 UTC");
-        assert_eq!(utc(1_700_000_000.5), "2023-11-14 22:13:20 UTC");
-    }
-
-    #[test]
-    fn borrowed_and_owned_entries_read_back_alike_and_a_torn_tail_is_ignored_then_cut_off() {
-        let dir = std::env::temp_dir().join(format!("qnash-record-{}", std::process::id()));
-        let _ = std::fs::remove_file(&dir);
-        let mut w = RecordWriter::open(&dir).unwrap();
-        w.header(&header()).unwrap();
-        let b = Batch { seq: 3, done: 5, rows: vec![], digests: vec![], overhead_bytes: vec![1, 2] };
-        let id = PlayerId::from_number(2).unwrap();
-        w.batch(id, 9, 0.5, &b).unwrap();
-        w.append(&Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true }).unwrap();
-        let refused = CheckpointOutcome::Refused(crate::net::checkpoint::CheckpointError::Stale { have: 3, want: 4 });
-        w.append(&Entry::Checkpoint { id, outcome: refused.clone() }).unwrap();
-        w.flush().unwrap();
-        drop(w);
-        // A torn entry at the end: a length with half its bytes.
-        let mut f = OpenOptions::new().append(true).open(&dir).unwrap();
-        f.write_all(&[0, 0, 0, 9, 1, 2]).unwrap();
-        let (h, e) = read(&dir).unwrap();
-        assert_eq!(h, header());
-        assert_eq!(
-            e,
-            vec![
-                Entry::Batch { from: id, incarnation: 9, t: 0.5, batch: Box::new(b.clone()) },
-                Entry::Fault { index: 1, t: 0.6, tick: 4, coalesced: true },
-                Entry::Checkpoint { id, outcome: refused }
-            ]
-        );
-        // A resumed coordinator cuts the torn tail off before it appends, so a second resume
-        // reads what the first one wrote.
-        let mut w = RecordWriter::resume(&dir).unwrap();
-        w.append(&Entry::Resumed { t: 2.0 }).unwrap();
-        w.flush().unwrap();
-        let (_, e) = read(&dir).unwrap();
-        assert_eq!(e.last(), Some(&Entry::Resumed { t: 2.0 }));
-        assert_eq!(e.len(), 4);
-        std::fs::remove_file(&dir).unwrap();
-    }
-}
+mod tests;
