@@ -95,6 +95,10 @@ fn a_long_run_keeps_every_tick_s_errors_estimates_every_m_ticks_and_figures_of_a
     let bad = qnash().args(["sim", "--telemetry-every", "0"]).output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("--telemetry-every") && err.contains("at least 1"), "{err}");
+    // A lockstep window wider than the rows the coordinator holds would lose honest rows.
+    let bad = qnash().args(["run", "--quiet", "--window", "1000000"]).arg("--out").arg(tmpdir("wide-window")).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("--window 1000000") && err.contains("26214"), "{err}");
 }
 
 #[test]

@@ -97,6 +97,21 @@ pub fn held_ticks(players: usize) -> u64 {
     (HELD_ROWS / players.max(1) as u64).max(4096)
 }
 
+/// A lockstep window for a run of `players`: the fastest player may run that far ahead of the
+/// slowest, and the coordinator holds the rows between. At most half the ticks held, so that
+/// rows of honest players are never released before the slowest one's came.
+pub fn window(players: usize, window: u64) -> Result<u64, String> {
+    let most = held_ticks(players) / 2;
+    if window <= most {
+        Ok(window)
+    } else {
+        Err(format!(
+            "--window {window} is more than a run of {players} players allows ({most}: half the {} ticks the coordinator holds rows of); the faster players' rows would be released before the slowest one's came",
+            held_ticks(players)
+        ))
+    }
+}
+
 /// Columns of a figure, and points of each of its series: two a column (see
 /// [`crate::record::envelope`]).
 pub const PLOT_COLUMNS: usize = 600;

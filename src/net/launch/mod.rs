@@ -115,6 +115,7 @@ impl NetOptions {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
         let out = self.out.clone().unwrap_or_else(|| default_out(&sc));
+        crate::scenario::limits::window(sc.graph.players(), self.settings.window).map_err(LaunchError::Usage)?;
         let setup = Setup::new(sc)?;
         std::fs::create_dir_all(&out).map_err(io(format!("create {}", out.display())))?;
         Ok((setup, out))
