@@ -21,7 +21,10 @@ pub(super) struct Spool {
 /// shorter than `keep` is refused: rows the snapshot counts would be gone.
 pub(super) fn open_at(path: &Path, keep: Option<u64>) -> std::io::Result<File> {
     let Some(keep) = keep else { return File::create(path) };
-    let f = OpenOptions::new().write(true).open(path)?;
+    let f = OpenOptions::new().write(true).open(path).map_err(|e| {
+        let why = format!("{e}: it held the rows up to the record's snapshot (a Parquet run's spool goes once the run finished)");
+        std::io::Error::new(e.kind(), why)
+    })?;
     let len = f.metadata()?.len();
     if len < keep {
         let why = format!("it holds {len} bytes, and the record's snapshot says {keep} were written: the rows between are gone");
@@ -45,9 +48,13 @@ impl Spool {
         Ok(())
     }
 
-    /// Everything written handed to the kernel; the spool's length.
-    pub(super) fn flush(&mut self) -> std::io::Result<u64> {
+    /// Everything written handed to the kernel (and, with `sync`, to the disk); the spool's
+    /// length.
+    pub(super) fn flush(&mut self, sync: bool) -> std::io::Result<u64> {
         self.w.flush()?;
+        if sync {
+            self.w.get_ref().sync_data()?;
+        }
         self.w.get_ref().metadata().map(|m| m.len())
     }
 }

@@ -159,17 +159,19 @@ impl TrajectoryWriter {
         Ok(())
     }
 
-    /// Hands every row written to the kernel, and says how far they reach: what a snapshot of
-    /// the record vouches for. A write that failed before fails this.
+    /// Hands every row written to the disk, and says how far they reach: what a snapshot of the
+    /// record vouches for (synced, since the record it replaces could have written them again).
+    /// A write that failed before fails this.
     pub fn mark(&mut self) -> Result<Mark, ReportError> {
         if let Some(e) = &self.failed {
             return Err(ReportError::Io { path: self.path.display().to_string(), source: std::io::Error::other(e.to_string()) });
         }
         let bytes = match &mut self.backend {
             Backend::Csv { w, .. } => {
-                w.flush().and_then(|()| w.get_ref().get_ref().metadata()).map(|m| m.len()).map_err(io_err(&self.path))?
+                let synced = w.flush().and_then(|()| w.get_ref().get_ref().sync_data());
+                synced.and_then(|()| w.get_ref().get_ref().metadata()).map(|m| m.len()).map_err(io_err(&self.path))?
             }
-            Backend::Parquet { spool, .. } => spool.flush().map_err(io_err(&spool.path))?,
+            Backend::Parquet { spool, .. } => spool.flush(true).map_err(io_err(&spool.path))?,
         };
         Ok(Mark { bytes, rows: self.rows, estimate_rows: self.estimate_rows })
     }
@@ -184,26 +186,36 @@ impl TrajectoryWriter {
         self.failed.as_ref().map(ToString::to_string)
     }
 
-    /// Flushes what was written (a Parquet file made from its spool); the first failure, naming
-    /// the file, if any write failed.
-    pub fn finish(mut self) -> Result<TrajectoryInfo, ReportError> {
+    /// Flushes what was written (a Parquet file made from its spool, which goes); the first
+    /// failure, naming the file, if any write failed.
+    pub fn finish(self) -> Result<TrajectoryInfo, ReportError> {
+        self.finish_as(true)
+    }
+
+    /// The same for a run that ended early: a Parquet file is made, and the spool stays, so a
+    /// resume can still cut it back and go on.
+    pub fn finish_unfinished(self) -> Result<TrajectoryInfo, ReportError> {
+        self.finish_as(false)
+    }
+
+    fn finish_as(mut self, finished: bool) -> Result<TrajectoryInfo, ReportError> {
         // Closed even after a failed write, so that what was written before it stays readable.
-        let closed = self.close();
+        let closed = self.close(finished);
         if let Some(e) = self.failed.take() {
             return Err(e);
         }
         closed.map(|()| self.info())
     }
 
-    fn close(&mut self) -> Result<(), ReportError> {
+    fn close(&mut self, finished: bool) -> Result<(), ReportError> {
         self.closed = true;
         match &mut self.backend {
             Backend::Csv { w, .. } => w.flush().map_err(io_err(&self.path)),
             Backend::Parquet { spool, header, players } => {
-                spool.flush().map_err(io_err(&spool.path))?;
+                spool.flush(false).map_err(io_err(&spool.path))?;
                 let made = to_parquet(&spool.path, &self.path, header, *players, self.width);
                 // The spool stays where the Parquet file could not be made: the rows are there.
-                if made.is_ok() {
+                if made.is_ok() && finished {
                     let _ = std::fs::remove_file(&spool.path);
                 }
                 made
@@ -238,10 +250,10 @@ fn to_parquet(spool: &Path, path: &Path, header: &[String], players: usize, widt
 
 impl Drop for TrajectoryWriter {
     /// A writer dropped unfinished (an early return, a panic unwinding) still leaves a readable
-    /// file: a Parquet one is made from its spool.
+    /// file: a Parquet one is made from its spool, which stays.
     fn drop(&mut self) {
         if !self.closed {
-            let _ = self.close();
+            let _ = self.close(false);
         }
     }
 }
@@ -363,7 +375,11 @@ mod tests {
             // is made): refused, naming the file.
             let short = Mark { bytes: mark.bytes * 100, ..mark };
             let e = TrajectoryWriter::open(&cut, format, &[1, 1], 7, ticks, Some(short)).err().unwrap().to_string();
-            let (file, why) = if format == TrajectoryFormat::Csv { (name, "the rows between are gone") } else { (SPOOL, "No such file") };
+            let (file, why) = if format == TrajectoryFormat::Csv {
+                (name, "the rows between are gone")
+            } else {
+                (SPOOL, "spool goes once the run finished")
+            };
             assert!(e.contains(file) && e.contains(why), "{e}");
             std::fs::remove_dir_all(&dir).unwrap();
         }

@@ -1,12 +1,12 @@
 //! The coordinator's two files, as the shell keeps them: the trajectory (opened afresh, or
 //! continued from where the record's snapshot says it reached) and the record, which starts
-//! again from a snapshot of the core whenever it grew by [`COMPACT_AFTER`]; and what a dead
-//! coordinator's record says the run measured.
+//! again from a snapshot of the core whenever it grew enough; and what a dead coordinator's
+//! record says the run measured.
 
 use std::time::Duration;
 
 use super::core::{CoordinatorCore, CoreConfig, Input};
-use super::record::{Entry, Header, RecordWriter, COMPACT_AFTER};
+use super::record::{Entry, Header, RecordWriter};
 use super::{CoordError, CoordinatorConfig, Partial};
 use crate::record::Sink;
 use crate::report::trajectory::{Mark, TrajectoryWriter};
@@ -39,18 +39,17 @@ pub(super) fn resumed_mark(cfg: &CoordinatorConfig, entries: &[Entry]) -> Result
     }
 }
 
-/// Starts the record again from a snapshot of `core` once it grew by [`COMPACT_AFTER`] (or by
-/// twice the last snapshot, if more): the trajectory is flushed first, and the snapshot says
-/// how far it reached. `last` is the last snapshot's size. Nothing happens while the core
-/// cannot take one, or while the trajectory file is failing (that failure is reported already).
+/// Starts the record again from a snapshot of `core` once it is due ([`RecordWriter::due`]):
+/// the trajectory is synced first, and the snapshot says how far it reached. Nothing happens
+/// while the core cannot take one, or while the trajectory file is failing (that failure is
+/// reported already).
 pub(super) fn compact(
     record: &mut RecordWriter,
     trajectory: Option<&mut TrajectoryWriter>,
     core: &CoordinatorCore,
     now: Duration,
-    last: &mut u64,
 ) -> Result<(), CoordError> {
-    if record.appended() < COMPACT_AFTER.max(2 * *last) {
+    if !record.due() {
         return Ok(());
     }
     let Some(state) = core.snapshot() else { return Ok(()) };
@@ -59,7 +58,6 @@ pub(super) fn compact(
         Some(Ok(m)) => Some(m),
         None => None,
     };
-    *last = state.len() as u64;
     tracing::debug!(bytes = state.len(), tick = core.tick(), "the record starts again from a snapshot");
     Ok(record.compact(&Entry::Snapshot { t: now.as_secs_f64(), trajectory: mark, state })?)
 }
@@ -99,7 +97,7 @@ pub fn measured(cfg: &CoordinatorConfig, record: Option<(Header, Vec<Entry>)>) -
             }
         }
     }
-    if let Some(Err(e)) = file.map(TrajectoryWriter::finish) {
+    if let Some(Err(e)) = file.map(TrajectoryWriter::finish_unfinished) {
         tracing::error!("{e}");
     }
     (core.partial(), core.tick())

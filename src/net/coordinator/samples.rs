@@ -156,6 +156,11 @@ impl Assembler {
         }
     }
 
+    /// Whether it holds a table for each of `players` (a snapshot's, before it is taken back).
+    pub(super) fn fits(&self, players: usize) -> bool {
+        self.reached.len() == players && self.players.len() == players && self.held.iter().all(|t| t.len() == players)
+    }
+
     pub(super) fn ticks(&self) -> u64 {
         self.sampling.ticks
     }

@@ -78,8 +78,6 @@ struct Shell<'a> {
     floods: usize,
     floor: Option<(Arc<AtomicBool>, std::thread::JoinHandle<crate::report::network::Lateness>)>,
     trajectory: Option<TrajectoryWriter>,
-    /// The size of the record's last snapshot.
-    snapshot_bytes: u64,
 }
 
 /// Runs a coordinator to its end on `listener`: a fresh run, or (`resume`) one whose coordinator died.
@@ -109,9 +107,8 @@ pub(super) async fn drive(
     // releases every sample after it, once.
     let mark = resume.as_ref().map_or(Ok(None), |(_, entries)| files::resumed_mark(cfg, entries)).map_err(failed)?;
     let trajectory = files::trajectory_file(cfg, mark).map_err(failed)?;
-    let (next_conn, floods, floor, snapshot_bytes) = (0, 0, None, 0);
-    let conns = BTreeMap::new();
-    let mut sh = Shell { cfg, origin, conns, next_conn, in_tx, record: None, bar, own_addr, floods, floor, trajectory, snapshot_bytes };
+    let (next_conn, floods, floor, conns) = (0, 0, None, BTreeMap::new());
+    let mut sh = Shell { cfg, origin, conns, next_conn, in_tx, record: None, bar, own_addr, floods, floor, trajectory };
     let mut core = CoordinatorCore::new(CoreConfig::from_config(cfg, sh.own_addr.clone(), started_unix, lead), sh.now());
     if let Some((header, entries)) = resume {
         sh.replay(&mut core, header, entries);
@@ -124,7 +121,7 @@ pub(super) async fn drive(
             break;
         }
         if let Some(record) = &mut sh.record {
-            if let Err(e) = files::compact(record, sh.trajectory.as_mut(), &core, sh.origin.elapsed(), &mut sh.snapshot_bytes) {
+            if let Err(e) = files::compact(record, sh.trajectory.as_mut(), &core, sh.origin.elapsed()) {
                 core.handle(Input::Failed(e), sh.now());
                 continue;
             }
@@ -158,7 +155,7 @@ pub(super) async fn drive(
             sh.bar.abandon();
             aborted.partial.refused_registrations += intake_refused;
             // What the run measured until it ended stays readable.
-            if let Some(Err(e)) = file.take().map(TrajectoryWriter::finish) {
+            if let Some(Err(e)) = file.take().map(TrajectoryWriter::finish_unfinished) {
                 tracing::error!("{e}");
             }
             Err(aborted)

@@ -68,7 +68,11 @@ impl Telemetry {
     /// Whether it was built for this graph and game (a snapshot's, before it is taken back).
     pub(super) fn fits(&self, graph: &Graph, dim: usize) -> bool {
         let players = graph.players();
+        let per_player = [self.done.len(), self.positions.len(), self.overhead.len(), self.finals.len()];
         self.dim == dim
+            && per_player.iter().all(|&l| l == players)
+            && (0..players).all(|i| self.overhead[i].len() == graph.degree(i))
+            && self.samples.fits(players)
             && self.neighbours.len() == players
             && (0..players).all(|i| self.neighbours[i].iter().map(|p| p.index()).eq(graph.neighbors(i).iter().map(|&(j, _)| j)))
     }

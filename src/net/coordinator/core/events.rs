@@ -71,6 +71,7 @@ impl CoordinatorCore {
     /// acts on it (the shell flushes before any later output): one killed right after a Welcome
     /// still knows the process it welcomed, and where that process listens.
     pub(super) fn log(&mut self, e: Entry) {
+        self.note(&e);
         if self.cfg.record {
             self.out.push_back(Output::Record(e));
         }
@@ -160,7 +161,9 @@ impl CoordinatorCore {
         let t = self.now_s();
         let checks = if self.cfg.record {
             let checks = self.telemetry.batch(id, (*b).clone());
-            self.out.push_back(Output::Record(Entry::Batch { from: id, incarnation, t, batch: b }));
+            let e = Entry::Batch { from: id, incarnation, t, batch: b };
+            self.note(&e);
+            self.out.push_back(Output::Record(e));
             checks
         } else {
             self.telemetry.batch(id, *b)

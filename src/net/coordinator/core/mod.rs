@@ -173,6 +173,8 @@ pub struct CoordinatorCore {
     refreshing: bool,
     /// Copies (holder, owner) with a repair ordered and no agreeing check since.
     repairing: Vec<(PlayerId, PlayerId)>,
+    /// Each player as the record knows it (what a snapshot keeps of the roster).
+    recorded: Vec<snapshot::Recorded>,
     achieved_period_s: Option<f64>,
     stalls: StallWatch,
     /// Seconds the clock ran in this core (its stalls are looked for only then).
@@ -218,6 +220,7 @@ impl CoordinatorCore {
             granted: 0,
             refreshing: false,
             repairing: Vec::new(),
+            recorded: vec![Default::default(); graph.players()],
             achieved_period_s: None,
             stalls: StallWatch::default(),
             clock_seconds: 0.0,

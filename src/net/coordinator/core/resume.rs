@@ -85,6 +85,7 @@ impl CoordinatorCore {
 
     /// The record's header: the players as they registered, each expected back.
     pub(super) fn replay_header(&mut self, header: &Header) -> Result<(), CoordError> {
+        self.note_header(header);
         for (i, (listen, pid, incarnation)) in header.players.iter().enumerate().take(self.sc().graph.players()) {
             let slot = self.roster.slot_mut(PlayerId::from_index(i));
             (slot.listen, slot.pid, slot.incarnation, slot.phase) = (listen.clone(), *pid, *incarnation, Phase::Resuming);
@@ -144,6 +145,10 @@ impl CoordinatorCore {
             tracing::warn!(%id, "record entry for a player this run does not have ignored");
             return Ok(());
         }
+        // A batch notes itself as it is taken (`batch`), as it does live.
+        if !matches!(e, Entry::Batch { .. }) {
+            self.note(&e);
+        }
         match e {
             // A finished record is refused before it is replayed (`launch::resume`).
             Entry::Header(_) | Entry::Resumed { .. } | Entry::Finished { .. } => {}
@@ -171,6 +176,8 @@ impl CoordinatorCore {
                 if slot.incarnation != incarnation {
                     (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
                 }
+                // As its welcome did: repairs ordered of its dead process died with it.
+                self.repairing.retain(|&(h, o)| h != id && o != id);
             }
             Entry::Checkpoint { id, outcome } => {
                 if let Some(f) = self.telemetry.kill_record(id) {

@@ -12,28 +12,31 @@ use serde::{Deserialize, Serialize};
 use super::stage::Stage;
 use super::CoordinatorCore;
 use crate::core::id::PlayerId;
+use crate::net::coordinator::record::{Entry, Header};
 use crate::net::coordinator::roster::Phase;
 use crate::net::coordinator::telemetry::Telemetry;
 use crate::net::coordinator::CoordError;
 use crate::player::StreamState;
+use crate::scenario::faults::Fault;
 
-/// One player as the record knows it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Registered {
+/// One player as the record knows it: what a replay of the entries so far sets its slot to,
+/// kept as the entries are made (a live slot may know more: a rejoining player's new process,
+/// a connection that dropped).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub(super) struct Recorded {
     listen: String,
     pid: u32,
     incarnation: u64,
     batches_seen: u64,
     /// Killed and not welcomed back since: a replay leaves it down, expected back fresh.
-    down: bool,
+    killed: bool,
 }
 
 /// Field for field the same as [`Snapshot`], borrowed, so that taking one copies nothing.
 #[derive(Serialize)]
 struct SnapshotRef<'a> {
     telemetry: &'a Telemetry,
-    players: Vec<Registered>,
-    events_done_to: u64,
+    players: &'a [Recorded],
     restarted: &'a BTreeMap<PlayerId, StreamState>,
     refreshing: bool,
     repairing: &'a [(PlayerId, PlayerId)],
@@ -43,8 +46,7 @@ struct SnapshotRef<'a> {
 #[derive(Deserialize)]
 struct Snapshot {
     telemetry: Telemetry,
-    players: Vec<Registered>,
-    events_done_to: u64,
+    players: Vec<Recorded>,
     restarted: BTreeMap<PlayerId, StreamState>,
     refreshing: bool,
     repairing: Vec<(PlayerId, PlayerId)>,
@@ -63,19 +65,9 @@ impl CoordinatorCore {
         if !(self.cfg.record && live && self.telemetry.samples.out.is_empty()) {
             return None;
         }
-        let players = self
-            .roster
-            .ids()
-            .map(|id| {
-                let s = self.roster.slot(id);
-                let down = matches!(s.phase, Phase::Dying | Phase::Down | Phase::Rejoining(_));
-                Registered { listen: s.listen.clone(), pid: s.pid, incarnation: s.incarnation, batches_seen: s.batches_seen, down }
-            })
-            .collect();
         let snap = SnapshotRef {
             telemetry: &self.telemetry,
-            players,
-            events_done_to: self.events_done_to,
+            players: &self.recorded,
             restarted: &self.restarted,
             refreshing: self.refreshing,
             repairing: &self.repairing,
@@ -92,15 +84,57 @@ impl CoordinatorCore {
         if s.players.len() != players || !s.telemetry.fits(&self.sc().graph, self.sc().game().dim()) {
             return Err(bad(format!("it is of a run of {} players, or of another game, and this run has {players}", s.players.len())));
         }
-        for (id, p) in PlayerId::all(players).zip(s.players) {
+        for (id, p) in PlayerId::all(players).zip(&s.players) {
             let slot = self.roster.slot_mut(id);
-            (slot.listen, slot.pid, slot.incarnation) = (p.listen, p.pid, p.incarnation);
+            (slot.listen, slot.pid, slot.incarnation) = (p.listen.clone(), p.pid, p.incarnation);
             slot.batches_seen = p.batches_seen;
-            slot.phase = if p.down { Phase::Down } else { Phase::Resuming };
+            slot.phase = if p.killed { Phase::Down } else { Phase::Resuming };
         }
+        self.recorded = s.players;
         self.telemetry = s.telemetry;
-        (self.events_done_to, self.refreshing) = (s.events_done_to, s.refreshing);
+        // As a replay leaves it: past every fault the record saw start (live, the real-time clock
+        // moves it on every tick).
+        self.events_done_to = self.telemetry.faults.iter().map(|r| r.fault.at() + 1).max().unwrap_or(0);
+        self.refreshing = s.refreshing;
         (self.restarted, self.repairing, self.startup_seconds) = (s.restarted, s.repairing, s.startup_seconds);
         Ok(())
+    }
+
+    /// The players as they registered.
+    pub(super) fn note_header(&mut self, h: &Header) {
+        for (r, (listen, pid, incarnation)) in self.recorded.iter_mut().zip(&h.players) {
+            *r = Recorded { listen: listen.clone(), pid: *pid, incarnation: *incarnation, ..Recorded::default() };
+        }
+    }
+
+    /// What an entry made (live) or replayed does to the record's view of its player, as
+    /// `replay` does it to the slot.
+    pub(super) fn note(&mut self, e: &Entry) {
+        match e {
+            Entry::Header(h) => self.note_header(h),
+            Entry::Batch { from, incarnation, batch, .. } => {
+                let Some(r) = self.recorded.get_mut(from.index()) else { return };
+                r.incarnation = *incarnation;
+                if batch.seq == 0 || batch.seq > r.batches_seen {
+                    r.batches_seen = r.batches_seen.max(batch.seq);
+                }
+            }
+            Entry::Fault { index, coalesced: false, .. } => {
+                if let Some(Fault::Kill { player, .. }) = self.sc().faults.get(*index as usize) {
+                    let p = *player;
+                    if let Some(r) = self.recorded.get_mut(p.index()) {
+                        r.killed = true;
+                    }
+                }
+            }
+            Entry::Welcomed { id, incarnation, listen, pid, .. } => {
+                let Some(r) = self.recorded.get_mut(id.index()) else { return };
+                (r.listen, r.pid, r.killed) = (listen.clone(), *pid, false);
+                if r.incarnation != *incarnation {
+                    (r.incarnation, r.batches_seen) = (*incarnation, 0);
+                }
+            }
+            _ => {}
+        }
     }
 }

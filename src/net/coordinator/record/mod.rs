@@ -26,6 +26,9 @@ use crate::report::trajectory::Mark;
 /// 9: [`Entry::Snapshot`]: the record starts again from one, and stays bounded; and
 ///    [`Entry::Continued`] and [`Entry::CopyReset`], whose effects a snapshot holds, so a replay
 ///    builds them too.
+///
+/// A snapshot is the coordinator's own types as postcard: a change to any of them (the
+/// telemetry, the audit, the series, a fault) changes the record, and this goes up with it.
 pub const RECORD_VERSION: u32 = 9;
 
 /// The record starts again from a snapshot once this much was appended after the last one, or
@@ -196,6 +199,8 @@ pub struct RecordWriter {
     header: Option<Vec<u8>>,
     /// Bytes appended since the record started, or started again from a snapshot.
     appended: u64,
+    /// The size of the snapshot it started again from (0: none).
+    snapshot_bytes: u64,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
@@ -209,14 +214,17 @@ impl RecordWriter {
         let bytes = std::fs::read(path).map_err(io(path))?;
         let (bodies, whole) = whole_entries(&bytes);
         let header = bodies.first().map(|(_, b)| b.to_vec());
+        // A compacted record's snapshot is its second entry: what grew since is what comes after.
+        let snapshot = bodies.get(1).filter(|(_, b)| matches!(postcard::from_bytes(b), Ok(Entry::Snapshot { .. })));
+        let (after, snapshot_bytes) = snapshot.map_or((0, 0), |(at, b)| (at + 4 + b.len(), b.len() as u64));
         OpenOptions::new().write(true).open(path).and_then(|f| f.set_len(whole as u64)).map_err(io(path))?;
-        Ok(Self { header, appended: whole as u64, ..Self::open(path)? })
+        Ok(Self { header, appended: (whole - after) as u64, snapshot_bytes, ..Self::open(path)? })
     }
 
     /// Appends to `path`.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let f = OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
-        Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f), header: None, appended: 0 })
+        Ok(Self { path: path.to_path_buf(), w: BufWriter::with_capacity(1 << 16, f), header: None, appended: 0, snapshot_bytes: 0 })
     }
 
     fn put(&mut self, bytes: &[u8]) -> Result<(), RecordError> {
@@ -229,6 +237,13 @@ impl RecordWriter {
         self.appended
     }
 
+    /// Whether it grew enough to start again from a snapshot: by [`COMPACT_AFTER`], or by twice
+    /// its last snapshot if that is more (so that writing snapshots costs at most half again
+    /// what the entries cost).
+    pub fn due(&self) -> bool {
+        self.appended >= COMPACT_AFTER.max(2 * self.snapshot_bytes)
+    }
+
     /// The record starts again from `snapshot` (an [`Entry::Snapshot`] of everything appended so
     /// far): its header and the snapshot go to a new file, which is synced and then renamed over
     /// the record, so that a crash at any point leaves one whole record or the other.
@@ -239,6 +254,7 @@ impl RecordWriter {
         name.push(".new");
         let new = self.path.with_file_name(name);
         let body = postcard::to_stdvec(snapshot).expect("entries serialise");
+        self.snapshot_bytes = body.len() as u64;
         let written = File::create(&new).and_then(|f| {
             let mut w = BufWriter::new(f);
             put(&mut w, &header)?;
