@@ -178,11 +178,15 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 /// - 189, and 242 of seed 7: a repair ordered of a player killed before it carried it out was
 ///   never ordered again, and a copy disagreed at the end;
 /// - 477 of seed 7: two checkpoint flips undid each other, and the campaign took the sound
-///   checkpoint restored for a damaged one.
+///   checkpoint restored for a damaged one;
+/// - 1496 of seed 3 and 120 of seed 2: forged frames moved a copy past its sender's stream, and
+///   the resync that sets such a copy back was refused by the reader as moving the stream the
+///   wrong way; the link redialled forever and lockstep stalled.
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    let fixed: [(u64, &[u64]); 2] = [(1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1662, 1707, 1717, 1878]), (7, &[242, 477])];
+    let fixed: [(u64, &[u64]); 4] =
+        [(1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1662, 1707, 1717, 1878]), (7, &[242, 477]), (3, &[1496]), (2, &[120])];
     for (seed, indices) in fixed {
         for &index in indices {
             let c = campaign(&WorldOptions { only: Some(index), ..options(2000, seed, &dir) }).expect("replay");

@@ -247,7 +247,10 @@ impl Wire {
         let want = match kind {
             Control::Refresh => s.next_k == k + 1,
             Control::Repair => s.next_k == k,
-            _ => s.next_k >= k,
+            // Also backwards: a reader whose copy ran ahead of the sender's stream (frames forged
+            // in and never proven, or a dead process's last frames its rebuilt owner does not
+            // have) is set back to it. The tag right after the state proves it.
+            _ => true,
         };
         // A position with no next one (a forged u64::MAX) would overflow the reader's count.
         if !want || s.next_k >= u64::MAX / 2 {

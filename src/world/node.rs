@@ -62,6 +62,11 @@ impl Process {
         p
     }
 
+    /// Every process logs into one stream here: its lines name it, as a process's own log would.
+    fn span(&self) -> tracing::Span {
+        tracing::info_span!("player", id = %self.id, inc = self.incarnation)
+    }
+
     pub(super) fn listen(&self) -> &str {
         &self.listen
     }
@@ -82,6 +87,7 @@ impl Process {
     }
 
     pub(super) fn pop(&mut self) -> Option<ProcOut> {
+        let _player = self.span().entered();
         if let Some(o) = self.out.pop_front() {
             return Some(o);
         }
@@ -94,6 +100,7 @@ impl Process {
 
     /// One input to the node, then `Idle`: the world carries every output out at once.
     pub(super) fn feed(&mut self, input: Input, now: Instant) {
+        let _player = self.span().entered();
         match self.node.as_mut() {
             Some(n) => n.handle(input, now),
             // The port is bound from the start: connections wait in its backlog, bounded as
@@ -108,6 +115,7 @@ impl Process {
     }
 
     pub(super) fn idle(&mut self, now: Instant) {
+        let _player = self.span().entered();
         if let Some(n) = self.node.as_mut() {
             n.handle(Input::Idle, now);
         }
@@ -128,6 +136,7 @@ impl Process {
     }
 
     fn welcome(&mut self, w: crate::net::proto::Welcome, now: Instant) {
+        let _player = self.span().entered();
         let found = self.found.take().unwrap_or(Found::Absent);
         let built = match build_player(self.id, &w, found) {
             Ok(b) => b,

@@ -147,8 +147,10 @@ impl Pair {
     }
 
     /// Moves everything until nothing moves at this instant.
+    /// Carries bytes and events until nothing moves; two links that redial each other forever
+    /// (a catch-up the reader refuses, say) fail the test instead of hanging it.
     fn settle(&mut self) {
-        loop {
+        for _ in 0..100_000 {
             let moved = self.events(0) | self.events(1);
             match self.flight.pop_front() {
                 Some((conn, to, bytes)) => self.ends[to].received(conn, &bytes, self.now),
@@ -156,6 +158,7 @@ impl Pair {
                 None => {}
             }
         }
+        panic!("the pair never settled: {:?} and {:?}", self.told[0].downs.last(), self.told[1].downs.last());
     }
 
     /// Settles, then lets time run to each timeout until `done` holds (or a bound passes).
@@ -418,6 +421,9 @@ fn a_stream_that_ended_while_the_link_was_down_ends_on_the_next_connection() {
     assert_eq!(read_by_a_peer_resuming_at(4), (vec![("data", 4), ("data", 5)], 1, 1));
     // It has every frame; the end may have gone out on a connection that died before it arrived.
     assert_eq!(read_by_a_peer_resuming_at(6), (vec![], 0, 1));
+    // Ahead of it (forged frames it never proved, or copies of a dead process this one was not
+    // rebuilt from): set back to the stream at its newest state, and tagged.
+    assert_eq!(read_by_a_peer_resuming_at(9), (vec![("resync", 6)], 1, 1));
 }
 
 #[test]

@@ -161,11 +161,16 @@ fn a_control_header_with_other_bits_set_is_refused() {
 fn states_that_move_the_stream_the_wrong_way_are_refused() {
     let wire = Wire::new(quantized(15, 1, 2), 4);
     let mut rng = SplitMix64::new(1);
-    for (kind, next_k) in [(Control::Refresh, 5), (Control::Repair, 6), (Control::Resync, 3)] {
+    for (kind, next_k) in [(Control::Refresh, 5), (Control::Repair, 6), (Control::Resync, u64::MAX - 1)] {
         let mut r = StreamReader::new(wire.clone(), 5);
         r.push(&wire.encode_state(5, kind, &state(next_k, 15, &mut rng)));
         assert!(matches!(r.next(|_| {}), Err(WireError::BadState { .. })), "{kind:?} to {next_k}");
     }
+    // A resync may set a copy that ran ahead of its sender back: the reader goes back with it.
+    let mut r = StreamReader::new(wire.clone(), 5);
+    r.push(&wire.encode_state(5, Control::Resync, &state(3, 15, &mut rng)));
+    assert!(matches!(r.next(|_| {}), Ok(Some(Item::State { kind: Control::Resync, ref state })) if state.next_k == 3));
+    assert_eq!(r.position(), 3);
     let mut nan = state(5, 15, &mut rng);
     nan.xhat[3] = f64::NAN;
     let mut r = StreamReader::new(wire.clone(), 5);
