@@ -42,8 +42,9 @@ fn five_hundred_world_schedules_end_without_a_panic_and_most_hold_every_invarian
         assert!(fatal.is_none(), "schedule {} ({}): {fatal:?}", o.index, o.faults);
         assert!(o.passed() || o.shrunk.is_some(), "schedule {} failed without a shrunk schedule", o.index);
     }
-    // The open failures are listed in issue 18's note; they stay few while they are fixed.
-    assert!(c.failed * 20 <= c.schedules as usize, "{}", c.report());
+    // The world is deterministic: these 500 all passed when this was written, and any failure
+    // now is a change that broke one.
+    assert_eq!(c.failed, 0, "{}", c.report());
 }
 
 #[test]
@@ -181,12 +182,26 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 ///   checkpoint restored for a damaged one;
 /// - 1496 of seed 3 and 120 of seed 2: forged frames moved a copy past its sender's stream, and
 ///   the resync that sets such a copy back was refused by the reader as moving the stream the
-///   wrong way; the link redialled forever and lockstep stalled.
+///   wrong way; the link redialled forever and lockstep stalled;
+/// - 1492 of seed 1 and 1940 of seed 2: bytes forged into a stream just before its owner was
+///   killed, where no tag could catch them, became the rebuilt stream (a copy now wins over one
+///   behind it only where a tag proved its lead, and the owner's checkpoint over copies all found
+///   tampered with);
+/// - 214 and 929 of seed 2: a stale checkpoint, the only source of its stream left, was restored
+///   and reported as checked (it is now `restored unchecked`, also when a neighbour's copy of it,
+///   handed out from that same checkpoint, is all there is to compare it with);
+/// - 494 of seed 11: a flip turned the tag before a stream's end into frames, and the end was
+///   taken with them unproven (an end after untagged items is now tampering).
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    let fixed: [(u64, &[u64]); 4] =
-        [(1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1662, 1707, 1717, 1878]), (7, &[242, 477]), (3, &[1496]), (2, &[120])];
+    let fixed: [(u64, &[u64]); 5] = [
+        (1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1492, 1662, 1707, 1717, 1878]),
+        (7, &[242, 477]),
+        (3, &[1496]),
+        (2, &[120, 214, 929, 1940]),
+        (11, &[494]),
+    ];
     for (seed, indices) in fixed {
         for &index in indices {
             let c = campaign(&WorldOptions { only: Some(index), ..options(2000, seed, &dir) }).expect("replay");

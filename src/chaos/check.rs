@@ -8,7 +8,9 @@ use serde::Serialize;
 use serde_json::Value;
 
 use super::schedule::Schedule;
+use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::proto::ClockMode;
+use crate::scenario::faults::CheckpointDamage;
 
 /// One schedule in one clock, checked.
 #[derive(Debug, Clone, Serialize)]
@@ -156,18 +158,22 @@ fn stop_seen(s: &Schedule, v: &Value, clock: &Clock, stopped_after: Option<Durat
     }
 }
 
-/// A damaged checkpoint is refused (or there was none to damage), never restored. The rows are
-/// the schedule's faults in its order, so each kill is judged by its own row: a damaging kill
-/// coalesced into an earlier one at its tick restarts nothing, and the earlier kill's restart
-/// from a sound checkpoint is no failure.
+/// A damaged checkpoint is refused (or there was none to damage), never restored as checked.
+/// Only a stale one (sound, a position old) may come back unchecked, and say so: where no copy
+/// of the stream survived, nothing can tell it from a checkpoint whose last write was lost. The
+/// rows are the schedule's faults in its order, so each kill is judged by its own row: a
+/// damaging kill coalesced into an earlier one at its tick restarts nothing, and the earlier
+/// kill's restart from a sound checkpoint is no failure.
 fn damaged_never_restored(s: &Schedule, v: &Value, fail: &mut Vec<String>) {
     let rows = v["faults"].as_array().cloned().unwrap_or_default();
     for (i, f) in s.faults.iter().enumerate() {
-        let super::schedule::Nemesis::Kill { at, player, damage: Some(_), .. } = *f else { continue };
+        let super::schedule::Nemesis::Kill { at, player, damage: Some(how), .. } = *f else { continue };
         let own = |r: &&Value| r["kind"] == "kill" && r["at_tick"] == at && r["target"] == player.number();
         let row = if rows.len() == s.faults.len() { rows.get(i).filter(own) } else { rows.iter().find(own) };
-        if row.is_some_and(|r| r["checkpoint"] == "restored") {
-            fail.push(format!("{} restored a damaged checkpoint", super::schedule::describe_one(f)));
+        let said = row.and_then(|r| r["checkpoint"].as_str()).unwrap_or("");
+        let unchecked = said == CheckpointOutcome::Unchecked.to_string();
+        if said == CheckpointOutcome::Restored.to_string() || (unchecked && how != CheckpointDamage::Stale) {
+            fail.push(format!("{} restored a damaged checkpoint ({said})", super::schedule::describe_one(f)));
         }
     }
 }

@@ -78,14 +78,18 @@ impl CheckpointError {
     }
 }
 
-/// What a restarted player did with its checkpoint; a fault row shows it as `none`, `restored`
-/// or `refused: <reason>`.
+/// What a restarted player did with its checkpoint; a fault row shows it as `none`, `restored`,
+/// `restored unchecked: …` or `refused: <reason>`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub enum CheckpointOutcome {
     /// It keeps none (no `--checkpoint`), or found no file.
     None,
-    /// x^i came back exactly from it.
+    /// x^i came back exactly from it, its stream state equal to a copy a neighbour held.
     Restored,
+    /// x^i came back from it, but no sound copy of its stream was left to check it against
+    /// (every holder died with it, or every copy left was found tampered with): a checkpoint a
+    /// tick old (its last write lost) would have been taken too.
+    Unchecked,
     Refused(CheckpointError),
 }
 
@@ -94,6 +98,7 @@ impl std::fmt::Display for CheckpointOutcome {
         match self {
             Self::None => write!(f, "none"),
             Self::Restored => write!(f, "restored"),
+            Self::Unchecked => write!(f, "restored unchecked: no sound copy of its stream was left to check it against"),
             Self::Refused(e) => write!(f, "refused: {e}"),
         }
     }
@@ -124,16 +129,18 @@ impl Found {
         }
     }
 
-    /// A restart whose rejoin has the player's own stream at `own`: x^i from the checkpoint when
-    /// it is of dimension `dim` and at that same stream state, and what became of it.
-    pub fn restore(self, own: &StreamState, dim: usize) -> (Option<Vec<f64>>, CheckpointOutcome) {
+    /// A restart whose rejoin has the player's own stream at `own` (`checked` against a copy, or
+    /// the checkpoint's own with nothing to check it): x^i from the checkpoint when it is of
+    /// dimension `dim` and at that same stream state, and what became of it.
+    pub fn restore(self, own: &StreamState, dim: usize, checked: bool) -> (Option<Vec<f64>>, CheckpointOutcome) {
         let refused = |e| (None, CheckpointOutcome::Refused(e));
         match self {
             Self::Absent => (None, CheckpointOutcome::None),
             Self::Refused(e) => refused(e),
             Self::Valid(c) if c.x.len() != dim => refused(CheckpointError::Dimension { found: c.x.len() as u64, expect: dim as u64 }),
             Self::Valid(c) if c.own != *own => refused(CheckpointError::Stale { have: c.own.next_k, want: own.next_k }),
-            Self::Valid(c) => (Some(c.x), CheckpointOutcome::Restored),
+            Self::Valid(c) if checked => (Some(c.x), CheckpointOutcome::Restored),
+            Self::Valid(c) => (Some(c.x), CheckpointOutcome::Unchecked),
         }
     }
 }

@@ -91,19 +91,21 @@ fn a_header_claiming_a_huge_dimension_or_a_huge_file_is_refused_before_reading_v
 fn a_restart_takes_x_only_from_a_checkpoint_at_its_rejoin_s_stream_state() {
     let c = sample(4);
     let own = c.own.clone();
-    assert_eq!(Found::Valid(c.clone()).restore(&own, 4), (Some(c.x.clone()), CheckpointOutcome::Restored));
+    assert_eq!(Found::Valid(c.clone()).restore(&own, 4, true), (Some(c.x.clone()), CheckpointOutcome::Restored));
+    // No copy was left to check it: restored, and said so.
+    assert_eq!(Found::Valid(c.clone()).restore(&own, 4, false), (Some(c.x.clone()), CheckpointOutcome::Unchecked));
     let mut later = own.clone();
     later.next_k += 1;
     let stale = CheckpointError::Stale { have: 101, want: 102 };
-    assert_eq!(Found::Valid(c.clone()).restore(&later, 4), (None, CheckpointOutcome::Refused(stale)));
+    assert_eq!(Found::Valid(c.clone()).restore(&later, 4, true), (None, CheckpointOutcome::Refused(stale)));
     let mut moved = own.clone();
     moved.xhat[0] += 1.0;
-    let (x, o) = Found::Valid(c.clone()).restore(&moved, 4);
+    let (x, o) = Found::Valid(c.clone()).restore(&moved, 4, true);
     assert!(x.is_none() && o.to_string() == "refused: stale: its stream state at position 101 is not the one the rejoin has", "{o}");
-    let (x, o) = Found::Valid(c).restore(&own, 5);
+    let (x, o) = Found::Valid(c).restore(&own, 5, true);
     assert_eq!((x, o), (None, CheckpointOutcome::Refused(CheckpointError::Dimension { found: 4, expect: 5 })));
-    assert_eq!(Found::Absent.restore(&own, 4), (None, CheckpointOutcome::None));
-    let (x, o) = Found::Refused(CheckpointError::Checksum).restore(&own, 4);
+    assert_eq!(Found::Absent.restore(&own, 4, true), (None, CheckpointOutcome::None));
+    let (x, o) = Found::Refused(CheckpointError::Checksum).restore(&own, 4, true);
     assert!(x.is_none() && o.to_string() == "refused: checksum mismatch", "{o}");
 }
 
@@ -165,7 +167,7 @@ fn each_damage_on_purpose_is_refused_for_the_reason_it_names() {
     let refusal = |how| {
         let damaged = damage(bytes.clone(), how).unwrap();
         let found = decode(&damaged, id(2), DIGEST).map_or_else(Found::Refused, Found::Valid);
-        found.restore(&c.own, 15).1
+        found.restore(&c.own, 15, true).1
     };
     let refused = CheckpointOutcome::Refused;
     assert_eq!(refusal(CheckpointDamage::Flip), refused(CheckpointError::Checksum));

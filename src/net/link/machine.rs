@@ -32,6 +32,10 @@ struct Receiving {
     held: Vec<Item>,
     /// Items since the last tag that verified (or the connection's start).
     untagged: u64,
+    /// The connection started past the last position a tag proved (the one before it closed
+    /// with frames delivered and not proven): its tags prove the stream only from a
+    /// full-precision state on, which replaces what came before.
+    gap: bool,
 }
 
 /// Connections this link refused or whose peer failed to authenticate.
@@ -52,6 +56,8 @@ pub struct LinkCore {
     live: Option<Receiving>,
     /// The next stream position expected from the peer: every item before it was delivered.
     recv_next: u64,
+    /// How far a tag proved the peer's stream, across connections (told to the node).
+    proven: u64,
     /// The copy cannot be trusted (a tag failed): the next connection asks for a resync.
     resync_needed: bool,
     /// The peer's stream ended: once ours did too, a hang-up is most likely the run's end.
@@ -82,6 +88,7 @@ impl LinkCore {
             greetings: Vec::new(),
             live: None,
             recv_next,
+            proven: recv_next,
             resync_needed: false,
             peer_ended: false,
             need: u64::MAX,
@@ -145,6 +152,8 @@ impl LinkCore {
     /// The peer restarted and its stream goes on from `k` (after [`LinkEvent::PeerRestarted`]).
     pub fn resume_peer_at(&mut self, k: u64) {
         self.recv_next = k;
+        // Its dead process's tags proved nothing past where the new one goes on.
+        self.proven = self.proven.min(k);
     }
 
     /// Where this end resumes the peer's stream.
@@ -355,7 +364,8 @@ impl LinkCore {
             return;
         }
         let reader = StreamReader::new(self.spec.wire.clone(), self.recv_next);
-        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next, held: Vec::new(), untagged: 0 });
+        let gap = self.recv_next != self.proven;
+        self.live = Some(Receiving { conn, reader, mac: recv_mac, verified: self.recv_next, held: Vec::new(), untagged: 0, gap });
         self.backoff.reset();
         self.events.push_back(LinkEvent::Up);
     }
@@ -435,10 +445,23 @@ impl LinkCore {
                     self.sender.stats.tags_verified += 1;
                     live.verified = live.reader.position();
                     live.untagged = 0;
-                    let held = std::mem::take(&mut live.held);
+                    let (held, k) = (std::mem::take(&mut live.held), live.verified);
+                    live.gap &= !held.iter().any(|i| matches!(i, Item::State { .. }));
+                    let proves = !live.gap;
                     for item in held {
                         self.deliver(item);
                     }
+                    if proves {
+                        self.proven = k;
+                        self.events.push_back(LinkEvent::Proven { k });
+                    }
+                }
+                // An honest sender tags right before its end: items no tag proved before it are
+                // bytes changed on the way (a flipped tag read as frames, say).
+                Item::End { k } if self.spec.tags() && live.untagged > 0 => {
+                    let reason =
+                        format!("the end of player {}'s stream at k = {k} came with {} items no tag proved", self.spec.peer, live.untagged);
+                    return self.distrust(Some(k), reason, now);
                 }
                 Item::End { .. } => {
                     self.peer_ended = true;

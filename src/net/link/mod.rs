@@ -75,6 +75,10 @@ pub enum LinkEvent {
     Tampered {
         k: u64,
     },
+    /// A tag proved the peer's stream up to position k (the items before it are delivered).
+    Proven {
+        k: u64,
+    },
     /// Open a connection to `addr` and hand it to `connected` (or report
     /// `dial_failed`).
     Dial {

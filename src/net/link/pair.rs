@@ -23,6 +23,8 @@ struct Told {
     ups: usize,
     downs: Vec<String>,
     tampered: Vec<u64>,
+    /// The position the last tag proved.
+    proven: Option<u64>,
     ends: usize,
     dials: Vec<String>,
     restarts: usize,
@@ -124,6 +126,7 @@ impl Pair {
                 LinkEvent::Up => self.told[e].ups += 1,
                 LinkEvent::Down { reason } => self.told[e].downs.push(reason),
                 LinkEvent::Tampered { k } => self.told[e].tampered.push(k),
+                LinkEvent::Proven { k } => self.told[e].proven = Some(k),
                 LinkEvent::Ended => self.told[e].ends += 1,
                 LinkEvent::PeerRestarted => {
                     self.told[e].restarts += 1;
@@ -270,6 +273,25 @@ fn a_tampered_frame_fails_its_tag_and_the_copy_is_resynchronised() {
     p.send(2..3);
     p.settle();
     assert_eq!(p.data_ks().last(), Some(&2));
+}
+
+#[test]
+fn an_end_after_items_no_tag_proved_is_tampering_and_the_copy_is_resynchronised() {
+    let mut p = Pair::new(8);
+    p.up();
+    // Two frames and the end, with the tag an honest sender writes before its end gone (a flip
+    // that turned it into frames, say).
+    let wire = Wire::new(LinkCodec::Float64 { n: 1 }, 4);
+    let mut bytes: Vec<u8> = (0..2).flat_map(|k| data(k).bytes.to_vec()).collect();
+    bytes.extend(wire.encode_end(2));
+    let conn = p.ends[0].live_conn().expect("up");
+    p.flight.push_back((conn, 1, bytes));
+    p.settle();
+    assert_eq!((p.told[1].tampered.clone(), p.told[1].ends), (vec![2], 0), "the end is not taken");
+    // The honest sender's own end, after the resync its distrust asks for, is.
+    p.send(0..2);
+    p.ends[0].end(p.now);
+    p.run_until(|p| p.told[1].ends == 1);
 }
 
 #[test]

@@ -25,6 +25,9 @@ pub(super) struct Inbound {
     /// position or jumped, the sender restarted, or this player skipped ticks): how late a
     /// frame is, in ticks, is not known from its position any more.
     pub(super) unaligned: bool,
+    /// How far the last tag proved this stream: applied frames past it are the sender's only if
+    /// nothing changed them on the way, which a rebuild must not take on trust.
+    pub(super) proven_to: u64,
 }
 
 /// What applying one item counted.

@@ -72,10 +72,18 @@ impl NodeCore {
                 // A restarted process goes on from the clock's tick, its neighbours' streams
                 // from where its copies stood.
                 unaligned: restarted,
+                // Where it starts, the coordinator chose (or the run began).
+                proven_to: player.peer_next_k(j).unwrap_or(0),
                 ..Default::default()
             })
             .collect();
-        let telemetry = Telemetry::new(params, now);
+        let mut telemetry = Telemetry::new(params, now);
+        if restarted {
+            // A rebuilt stream starts at a position its dead process may never have moved to
+            // (0, where a holder ahead is set back to): the audit checks a holder there against
+            // this.
+            telemetry.own_moved(id, &player.own_state());
+        }
         Self {
             id,
             player,
@@ -152,7 +160,11 @@ impl NodeCore {
                 let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
                 let proven = self.slot(stream).is_none_or(|i| !self.inbound[i].distrusted);
                 match state {
-                    Some(state) => self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state, proven })),
+                    Some(state) => {
+                        // Its own stream it knows; a copy is proven as far as the last tag.
+                        let proven_to = self.slot(stream).map_or(state.next_k, |i| self.inbound[i].proven_to.min(state.next_k));
+                        self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state, proven, proven_to }))
+                    }
                     None => tracing::warn!(%stream, "asked to share the state of a stream this player does not hold"),
                 }
             }
@@ -366,6 +378,7 @@ impl NodeCore {
                 }
                 if next_k < expected {
                     self.inbound[i].set_back(next_k);
+                    self.inbound[i].proven_to = self.inbound[i].proven_to.min(next_k);
                     tracing::warn!(%peer, next_k, expected, "copy set back to the owner's rebuilt stream");
                     self.telemetry.copy_set_back(peer, next_k);
                     self.out.push_back(Output::Report(ToCoordinator::CopyReset { owner: peer, from: next_k }));

@@ -160,7 +160,10 @@ impl Node {
             };
             links.push(LinkCore::new(spec, proto::mac(&seed, "link", &[&id_bytes(peer)]), now));
         }
-        let core = NodeCore::new(player, params, wire, welcome.recovery.is_some(), now);
+        let mut core = NodeCore::new(player, params, wire, welcome.recovery.is_some(), now);
+        if let Some(r) = &welcome.recovery {
+            core.vouched(&r.peers_proven);
+        }
         let mut node = Self {
             id,
             core,
@@ -410,6 +413,7 @@ impl Node {
                 tracing::error!(%peer, k, "tampered stream: link dropped, the copy will be resynchronised");
                 self.core.tampered(peer);
             }
+            LinkEvent::Proven { k } => self.core.proven(peer, k),
             LinkEvent::Dial { addr } => self.out.push_back(NodeOutput::Dial { peer, addr }),
             LinkEvent::Close { conn } => {
                 // A refusal the link wrote goes out before the connection closes.

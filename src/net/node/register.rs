@@ -208,9 +208,12 @@ pub fn rejoin(player: &mut Player, r: &Recovery, found: Found) -> Result<(BTreeM
         .iter()
         .map(|(peer, s)| (*peer, LinkStart { recv_next: s.next_k, produced: r.own.next_k, latest: Some(r.own.clone()) }))
         .collect();
-    let (checkpoint, outcome) = found.restore(&r.own, player.state().len());
+    let (checkpoint, outcome) = found.restore(&r.own, player.state().len(), r.own_checked);
     match &outcome {
         CheckpointOutcome::Restored => tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint"),
+        CheckpointOutcome::Unchecked => {
+            tracing::warn!(%id, "restarted: x^i restored from the on-disk checkpoint, which no copy was left to check")
+        }
         CheckpointOutcome::Refused(e) => {
             tracing::warn!(%id, reason = %e, "restarted: the on-disk checkpoint was refused ({e}) and is not used")
         }

@@ -109,6 +109,13 @@ pub struct Recovery {
     pub time: f64,
     /// Its own stream was lost everywhere and starts again: x^i stays at its initial estimate.
     pub reinit: bool,
+    /// Its own stream was checked against a copy a neighbour held; false where it is the one
+    /// its checkpoint offered and no copy was left to check it against (or every copy left was
+    /// found tampered with).
+    pub own_checked: bool,
+    /// Neighbours' streams taken from a copy a tag proved only this far (the rest of the copy
+    /// is no more proven for being handed on).
+    pub peers_proven: Vec<(PlayerId, u64)>,
 }
 
 /// How a run's links and telemetry are set up; the same for every player. The flags of
@@ -244,6 +251,10 @@ pub enum ToCoordinator {
         stream: PlayerId,
         state: StreamState,
         proven: bool,
+        /// The position up to which a tag proved the copy (its owner's own: all of it). Frames
+        /// past it were forged in if bytes changed on the way since, which the owner, dead,
+        /// can no longer tell.
+        proven_to: u64,
     },
     /// This player set its copy of `owner` back to `from` (it had applied frames of the
     /// owner's dead process that its rebuilt stream does not have): its digests of that copy at

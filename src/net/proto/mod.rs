@@ -26,7 +26,8 @@ use crate::player::StreamState;
 /// 6: a telemetry row counts the frames applied late since the previous one; a state share says
 ///    whether the copy is proven.
 /// 7: the run's parameters name the trajectory file's format.
-pub const PROTOCOL_VERSION: u32 = 7;
+/// 8: a state share says how far a tag proved the copy.
+pub const PROTOCOL_VERSION: u32 = 8;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;

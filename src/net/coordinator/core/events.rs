@@ -125,7 +125,7 @@ impl CoordinatorCore {
                     self.advance_rejoins();
                 }
             }
-            ToCoordinator::StateShare { stream, state, proven } => self.state_share(id, stream, state, proven),
+            ToCoordinator::StateShare { stream, state, proven, proven_to } => self.state_share(id, stream, state, proven, proven_to),
             ToCoordinator::Restarted { checkpoint } => self.checkpoint_used(id, checkpoint),
             ToCoordinator::Final(f) => self
                 .telemetry

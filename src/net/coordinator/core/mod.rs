@@ -166,6 +166,10 @@ pub struct CoordinatorCore {
     share_bytes: u64,
     /// Streams lost everywhere and started again, by owner: every rejoin gets the same state.
     restarted: BTreeMap<PlayerId, StreamState>,
+    /// Streams handed out from their owner's checkpoint while no copy was left to check it, by
+    /// owner, until the owner is welcomed: a neighbour's copy equal to it then vouches for
+    /// nothing.
+    unchecked: BTreeMap<PlayerId, StreamState>,
     heard: Heard,
     /// Lockstep: the highest grant sent.
     granted: u64,
@@ -217,6 +221,7 @@ impl CoordinatorCore {
             events_done_to: 0,
             share_bytes: 0,
             restarted: BTreeMap::new(),
+            unchecked: BTreeMap::new(),
             granted: 0,
             refreshing: false,
             repairing: Vec::new(),

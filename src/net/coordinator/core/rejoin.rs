@@ -7,7 +7,7 @@ use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::coordinator::record::Entry;
-use crate::net::coordinator::roster::{self, Phase, Rejoin, Source};
+use crate::net::coordinator::roster::{self, Offer, Phase, Rejoin, Source};
 use crate::net::coordinator::CoordError;
 use crate::net::proto::{self, ClockMode, Refusal, Registration, ToPlayer};
 use crate::net::timeouts;
@@ -54,7 +54,7 @@ impl CoordinatorCore {
     }
 
     /// A holder's answer for a stream some rejoin asked for.
-    pub(super) fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState, proven: bool) {
+    pub(super) fn state_share(&mut self, from: PlayerId, stream: PlayerId, state: StreamState, proven: bool, proven_to: u64) {
         // A position past any the run reaches would win the "furthest along" choice and end the
         // rejoin in the restarted player's refusal.
         let max_position = self.cfg.setup.sampling().max_position();
@@ -63,7 +63,8 @@ impl CoordinatorCore {
             return;
         }
         self.share_bytes += proto::encode(&state).len() as u64;
-        self.roster.answer(from, stream, &state, proven);
+        let proven_to = proven_to.min(state.next_k);
+        self.roster.answer(&Offer { holder: from, state, proven, proven_to }, stream);
         self.advance_rejoins();
     }
 
@@ -107,6 +108,8 @@ impl CoordinatorCore {
                     }
                 }
                 Source::Checkpoint(state) => {
+                    r.own_unchecked |= s == i;
+                    r.from_checkpoint.push(s);
                     r.got.insert(s, state);
                 }
                 Source::Wait if waited < timeouts::REJOIN_WAIT => {}
@@ -177,20 +180,32 @@ impl CoordinatorCore {
         }
     }
 
+    /// Player `i` is welcomed with `handed`, streams from their owners' checkpoints: they stay
+    /// unchecked until their owners are welcomed, and its own is checked from now on.
+    pub(super) fn handed_out(&mut self, i: PlayerId, handed: &[(PlayerId, StreamState)]) {
+        self.unchecked.remove(&i);
+        self.unchecked.extend(handed.iter().cloned());
+    }
+
     fn welcome_rejoined(&mut self, i: PlayerId) {
         let Phase::Rejoining(r) = std::mem::replace(&mut self.roster.slot_mut(i).phase, Phase::Welcomed) else { return };
         // Its own stream was started again while it was down (a neighbour's rejoin found it lost
         // everywhere) if the copy gathered is still that restarted state: then it starts again too.
         let lost = r.lost.contains(&i) || self.restarted.get(&i).is_some_and(|st| r.got.get(&i) == Some(st));
-        let recovery = roster::recovery(i, &r.got, lost, self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
+        // A neighbour's copy equal to its own checkpoint came from that checkpoint if the stream
+        // was handed out from it since: it vouches for nothing.
+        let unchecked = r.own_unchecked || self.unchecked.get(&i).is_some_and(|st| r.got.get(&i) == Some(st));
+        let recovery = roster::recovery(i, &r, lost, !unchecked, self.cfg.params.clock, self.next_tick, &self.cfg.setup.sampling());
+        let handed: Vec<(PlayerId, StreamState)> = r.from_checkpoint.iter().filter(|&&s| s != i).map(|&s| (s, r.got[&s].clone())).collect();
+        self.handed_out(i, &handed);
         let moved = std::mem::take(&mut self.share_bytes) + proto::encode(&recovery).len() as u64;
         if let Some(f) = self.telemetry.kill_record(i) {
             f.state_bytes += moved;
         }
         tracing::info!(id = %i, lost = ?r.lost, "welcoming a restarted player");
         let slot = self.roster.slot(i);
-        let entry =
-            Entry::Welcomed { id: i, incarnation: slot.incarnation, listen: slot.listen.clone(), pid: slot.pid, t: self.now_s(), moved };
+        let (incarnation, listen, pid, t) = (slot.incarnation, slot.listen.clone(), slot.pid, self.now_s());
+        let entry = Entry::Welcomed { id: i, incarnation, listen, pid, t, moved, unchecked: handed };
         self.log(entry);
         let w = self.welcome(i, Some(recovery));
         self.send(i, &ToPlayer::Welcome(Box::new(w)));

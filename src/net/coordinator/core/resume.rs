@@ -16,6 +16,7 @@ use crate::net::coordinator::roster::{self, Phase};
 use crate::net::coordinator::CoordError;
 use crate::net::proto::{ClockMode, Continuing, Refusal, Registration, ToPlayer};
 use crate::net::timeouts;
+use crate::player::StreamState;
 use crate::scenario::faults::Fault;
 
 impl CoordinatorCore {
@@ -167,10 +168,14 @@ impl CoordinatorCore {
                 self.fault_record(f, t, coalesced, tick);
             }
             // Its new process holds its streams from its Welcome on: it comes back continuing.
-            Entry::Welcomed { id, incarnation, listen, pid, moved, .. } => {
+            Entry::Welcomed { id, incarnation, listen, pid, moved, unchecked, .. } => {
                 if let Some(f) = self.telemetry.kill_record(id) {
                     f.state_bytes += moved;
                 }
+                let fits =
+                    |(s, st): &(PlayerId, StreamState)| s.index() < self.sc().graph.players() && st.xhat.len() == self.sc().game().dim();
+                let unchecked: Vec<_> = unchecked.into_iter().filter(fits).collect();
+                self.handed_out(id, &unchecked);
                 let slot = self.roster.slot_mut(id);
                 (slot.listen, slot.pid, slot.phase) = (listen, pid, Phase::Resuming);
                 if slot.incarnation != incarnation {

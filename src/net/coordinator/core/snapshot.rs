@@ -38,6 +38,7 @@ struct SnapshotRef<'a> {
     telemetry: &'a Telemetry,
     players: &'a [Recorded],
     restarted: &'a BTreeMap<PlayerId, StreamState>,
+    unchecked: &'a BTreeMap<PlayerId, StreamState>,
     refreshing: bool,
     repairing: &'a [(PlayerId, PlayerId)],
     startup_seconds: f64,
@@ -48,6 +49,7 @@ struct Snapshot {
     telemetry: Telemetry,
     players: Vec<Recorded>,
     restarted: BTreeMap<PlayerId, StreamState>,
+    unchecked: BTreeMap<PlayerId, StreamState>,
     refreshing: bool,
     repairing: Vec<(PlayerId, PlayerId)>,
     startup_seconds: f64,
@@ -69,6 +71,7 @@ impl CoordinatorCore {
             telemetry: &self.telemetry,
             players: &self.recorded,
             restarted: &self.restarted,
+            unchecked: &self.unchecked,
             refreshing: self.refreshing,
             repairing: &self.repairing,
             startup_seconds: self.startup_seconds,
@@ -96,7 +99,8 @@ impl CoordinatorCore {
         // moves it on every tick).
         self.events_done_to = self.telemetry.faults.iter().map(|r| r.fault.at() + 1).max().unwrap_or(0);
         self.refreshing = s.refreshing;
-        (self.restarted, self.repairing, self.startup_seconds) = (s.restarted, s.repairing, s.startup_seconds);
+        (self.restarted, self.unchecked) = (s.restarted, s.unchecked);
+        (self.repairing, self.startup_seconds) = (s.repairing, s.startup_seconds);
         Ok(())
     }
 

@@ -14,6 +14,7 @@ use thiserror::Error;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::proto::{Batch, RunParams};
+use crate::player::StreamState;
 use crate::report::trajectory::Mark;
 
 /// 3: [`Entry::Checkpoint`].
@@ -26,10 +27,12 @@ use crate::report::trajectory::Mark;
 /// 9: [`Entry::Snapshot`]: the record starts again from one, and stays bounded; and
 ///    [`Entry::Continued`] and [`Entry::CopyReset`], whose effects a snapshot holds, so a replay
 ///    builds them too.
+/// 10: [`CheckpointOutcome::Unchecked`] (protocol 8), and the streams a welcome handed out
+///     from their owners' checkpoints.
 ///
 /// A snapshot is the coordinator's own types as postcard: a change to any of them (the
 /// telemetry, the audit, the series, a fault) changes the record, and this goes up with it.
-pub const RECORD_VERSION: u32 = 9;
+pub const RECORD_VERSION: u32 = 10;
 
 /// The record starts again from a snapshot once this much was appended after the last one, or
 /// twice the snapshot's size if that is more: it stays under its header, a snapshot and this
@@ -92,6 +95,8 @@ pub enum Entry {
         t: f64,
         /// Bytes of state gathered to rebuild it (its kill's recovery bits count them).
         moved: u64,
+        /// The streams it got from their owners' checkpoints, with no copy to check them.
+        unchecked: Vec<(PlayerId, StreamState)>,
     },
     /// A restarted player is back (its links are up) at tick `tick`: its kill is over.
     Rejoined {

@@ -7,7 +7,7 @@
 //! stream is lost and starts again at full precision. Kills can come in any number and order:
 //! the plan is made again whenever anyone's phase changes.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::time::Duration;
 
 use super::core::ConnId;
@@ -17,6 +17,10 @@ use crate::core::quantizer::Epoch;
 use crate::core::sampling::Sampling;
 use crate::net::proto::{ClockMode, Recovery, ToPlayer};
 use crate::player::StreamState;
+
+mod choice;
+use choice::Choice;
+pub(super) use choice::Offer;
 
 #[derive(Debug)]
 pub(super) enum Phase {
@@ -40,10 +44,17 @@ pub(super) struct Rejoin {
     pub(super) checkpoint: Option<StreamState>,
     /// Streams asked for: stream -> holders asked and not answered yet.
     pub(super) asked: BTreeMap<PlayerId, Vec<PlayerId>>,
-    /// Streams gathered (the answer furthest along wins), and those found lost.
+    /// Streams gathered (from the offers, see [`choice`]), and those found lost.
     pub(super) got: BTreeMap<PlayerId, StreamState>,
-    /// Streams whose gathered state came from a holder that could not prove its copy.
-    pub(super) unproven: BTreeSet<PlayerId>,
+    /// Every holder's answer so far, per stream.
+    pub(super) offers: BTreeMap<PlayerId, Vec<Offer>>,
+    /// Its own stream is the one its checkpoint offered, and no copy a tag proved was left to
+    /// check it against: the restore is reported as unchecked.
+    pub(super) own_unchecked: bool,
+    /// The streams taken from their owners' checkpoints.
+    pub(super) from_checkpoint: Vec<PlayerId>,
+    /// Streams taken from a copy a tag proved only this far.
+    pub(super) proven: BTreeMap<PlayerId, u64>,
     pub(super) lost: Vec<PlayerId>,
     pub(super) since: Duration,
     /// Control messages for it (link faults, repairs) that came before its Welcome: its process
@@ -61,7 +72,10 @@ impl Rejoin {
             checkpoint,
             asked: BTreeMap::new(),
             got: BTreeMap::new(),
-            unproven: BTreeSet::new(),
+            offers: BTreeMap::new(),
+            own_unchecked: false,
+            from_checkpoint: Vec::new(),
+            proven: BTreeMap::new(),
             lost: Vec::new(),
             since: now,
             held: Vec::new(),
@@ -224,31 +238,29 @@ impl Roster {
         }
     }
 
-    /// A holder answered for `stream`: every rejoin that asked it takes the answer (the one
-    /// furthest along wins).
-    pub(super) fn answer(&mut self, from: PlayerId, stream: PlayerId, state: &StreamState, proven: bool) {
-        for slot in &mut self.slots {
+    /// A holder answered for `stream`: every rejoin that asked it takes the answer, and gathers
+    /// the copy [`choice::choose`] picks of all it got.
+    pub(super) fn answer(&mut self, offer: &Offer, stream: PlayerId) {
+        for (i, slot) in self.slots.iter_mut().enumerate() {
             let Phase::Rejoining(r) = &mut slot.phase else { continue };
             let Some(asked) = r.asked.get_mut(&stream) else { continue };
-            let Some(at) = asked.iter().position(|&h| h == from) else { continue };
+            let Some(at) = asked.iter().position(|&h| h == offer.holder) else { continue };
             asked.remove(at);
-            // The furthest proven copy; an unproven one (forged frames move it past any honest
-            // position) only while no proven one came.
-            let better = match r.got.get(&stream) {
-                None => true,
-                Some(g) => match (proven, r.unproven.contains(&stream)) {
-                    (true, true) => true,
-                    (false, false) => false,
-                    _ => state.next_k > g.next_k,
-                },
-            };
-            if better {
-                r.got.insert(stream, state.clone());
-                if proven {
-                    r.unproven.remove(&stream);
-                } else {
-                    r.unproven.insert(stream);
+            let offers = r.offers.entry(stream).or_default();
+            offers.push(offer.clone());
+            let own = (stream == PlayerId::from_index(i)).then_some(r.checkpoint.as_ref()).flatten();
+            match choice::choose(offers, own) {
+                Some(Choice::Copy(o)) => {
+                    r.got.insert(stream, o.state.clone());
+                    r.own_unchecked &= stream != PlayerId::from_index(i);
+                    r.proven.insert(stream, o.proven_to);
                 }
+                Some(Choice::Checkpoint(c)) => {
+                    r.got.insert(stream, c.clone());
+                    r.own_unchecked = true;
+                    r.proven.remove(&stream);
+                }
+                None => {}
             }
         }
     }
@@ -274,12 +286,14 @@ pub(super) fn restarted_stream(init: &[f64], position: u64, scale0: f64) -> Stre
 /// The recovery a restarted player is welcomed with.
 pub(super) fn recovery(
     me: PlayerId,
-    got: &BTreeMap<PlayerId, StreamState>,
+    r: &Rejoin,
     lost: bool,
+    own_checked: bool,
     clock: ClockMode,
     next_tick: u64,
     sampling: &Sampling,
 ) -> Recovery {
+    let (got, proven) = (&r.got, &r.proven);
     let own = got[&me].clone();
     let time = match clock {
         ClockMode::Lockstep => sampling.time(own.next_k.saturating_sub(1).min(next_tick.saturating_sub(1))),
@@ -288,7 +302,8 @@ pub(super) fn recovery(
     };
     let mut peers: Vec<(PlayerId, StreamState)> = got.iter().filter(|(s, _)| **s != me).map(|(s, st)| (*s, st.clone())).collect();
     peers.sort_by_key(|p| p.0);
-    Recovery { own, peers, next_tick, time, reinit: lost }
+    let peers_proven = proven.iter().filter(|(s, _)| **s != me).map(|(s, k)| (*s, *k)).collect();
+    Recovery { own, peers, next_tick, time, reinit: lost, own_checked, peers_proven }
 }
 
 #[cfg(test)]

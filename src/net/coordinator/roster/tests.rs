@@ -65,20 +65,25 @@ fn a_welcomed_player_holds_its_streams_and_a_dying_one_does_not() {
 }
 
 #[test]
-fn answers_go_to_every_rejoin_that_asked_and_the_furthest_wins() {
+fn answers_go_to_every_rejoin_that_asked_and_the_furthest_proven_wins() {
     let mut r = roster(5);
     rejoining(&mut r, id(1), None);
     rejoining(&mut r, id(2), None);
     r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(3), id(4)]);
     r.rejoin_mut(id(2)).unwrap().asked.insert(id(3), vec![id(3)]);
-    r.answer(id(4), id(3), &state(7), true);
-    r.answer(id(3), id(3), &state(9), true);
-    r.answer(id(3), id(3), &state(1), true); // a second answer from a holder no longer asked: ignored
+    r.answer(&offer(id(4), 7, true), id(3));
+    // The owner's own copy: proven all the way.
+    r.answer(&offer(id(3), 9, true), id(3));
+    r.answer(&offer(id(3), 1, true), id(3)); // a second answer from a holder no longer asked: ignored
     for i in [id(1), id(2)] {
         let j = r.rejoin_mut(i).unwrap();
         assert_eq!(j.got[&id(3)], state(9));
         assert!(j.asked[&id(3)].is_empty());
     }
+}
+
+fn offer(holder: PlayerId, next_k: u64, proven: bool) -> Offer {
+    Offer { holder, state: state(next_k), proven, proven_to: next_k }
 }
 
 #[test]
@@ -89,16 +94,27 @@ fn a_proven_copy_wins_over_an_unproven_one_however_far_along_and_an_unproven_one
         r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(2), id(4)]);
         for (h, proven) in [id(2), id(4)].into_iter().zip(order) {
             // The unproven copy is further along: forged frames moved it.
-            r.answer(h, id(3), &state(if proven { 5 } else { 20 }), proven);
+            r.answer(&offer(h, if proven { 5 } else { 20 }, proven), id(3));
         }
         let j = r.rejoin_mut(id(1)).unwrap();
-        assert_eq!((&j.got[&id(3)], j.unproven.contains(&id(3))), (&state(5), false), "answers {order:?}");
+        assert_eq!(&j.got[&id(3)], &state(5), "answers {order:?}");
     }
     let mut r = roster(5);
     rejoining(&mut r, id(1), None);
     r.rejoin_mut(id(1)).unwrap().asked.insert(id(3), vec![id(2)]);
-    r.answer(id(2), id(3), &state(20), false);
+    r.answer(&offer(id(2), 20, false), id(3));
     assert_eq!(r.rejoin_mut(id(1)).unwrap().got[&id(3)], state(20), "no proven copy came: the unproven one serves");
+}
+
+#[test]
+fn a_rejoin_takes_a_copy_that_forged_frames_moved_past_another_only_where_a_tag_proved_its_lead() {
+    let mut r = roster(5);
+    rejoining(&mut r, id(1), None);
+    r.rejoin_mut(id(1)).unwrap().asked.insert(id(1), vec![id(2), id(5)]);
+    r.answer(&Offer { proven_to: 64, ..offer(id(2), 128, true) }, id(1));
+    assert_eq!(r.rejoin_mut(id(1)).unwrap().got[&id(1)], state(128), "one answer so far");
+    r.answer(&Offer { proven_to: 64, ..offer(id(5), 122, true) }, id(1));
+    assert_eq!(r.rejoin_mut(id(1)).unwrap().got[&id(1)], state(122));
 }
 
 #[test]

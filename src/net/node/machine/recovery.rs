@@ -9,14 +9,15 @@ use crate::player::StreamState;
 use super::NodeCore;
 
 impl NodeCore {
-    /// This player's copy of `peer`'s stream, or the full-precision state waiting in its queue
-    /// when one is further along: lockstep holds a refresh or resync until its tick, but the
-    /// link already counts it as received, and a rebuilt owner must resume after it.
+    /// This player's copy of `peer`'s stream, or the last full-precision state waiting in its
+    /// queue: lockstep holds a refresh or resync until its tick (one that sets the copy back,
+    /// too), but the link already counts it as received, and a rebuilt owner must resume after
+    /// it.
     pub(super) fn copy_with_queued(&self, peer: PlayerId) -> Option<StreamState> {
         let copy = self.player.peer_state(peer)?;
         let queued = self.slot(peer).and_then(|i| {
             self.inbound[i].queue.iter().rev().find_map(|it| match it {
-                Item::State { state, .. } if state.next_k > copy.next_k => Some(state.clone()),
+                Item::State { state, .. } => Some(state.clone()),
                 _ => None,
             })
         });
@@ -37,6 +38,23 @@ impl NodeCore {
         self.refresh_from_now(peer, "its stream was tampered with");
     }
 
+    /// A tag proved `peer`'s stream up to position k.
+    pub fn proven(&mut self, peer: PlayerId, k: u64) {
+        if let Some(i) = self.slot(peer) {
+            self.inbound[i].proven_to = k;
+        }
+    }
+
+    /// A restarted player's copies, as the coordinator took them: proven only as far as the
+    /// copy each came from was (the rest of the copy is no more proven for being handed on).
+    pub fn vouched(&mut self, proven: &[(PlayerId, u64)]) {
+        for &(peer, k) in proven {
+            if let Some(i) = self.slot(peer) {
+                self.inbound[i].proven_to = self.inbound[i].proven_to.min(k);
+            }
+        }
+    }
+
     /// In lockstep, refresh on saturation from now on, as the coordinator orders when it sees a
     /// divergence; its order can come late (a stopped coordinator) or never. A neighbour's
     /// refresh spreads it: this player follows the estimate that jumped.
@@ -52,6 +70,8 @@ impl NodeCore {
     pub fn peer_restarted(&mut self, peer: PlayerId) -> u64 {
         let next = self.player.peer_next_k(peer).unwrap_or(0);
         if let Some(i) = self.slot(peer) {
+            // Its dead process's tags proved nothing of what its new one sends.
+            self.inbound[i].proven_to = self.inbound[i].proven_to.min(next);
             // Its new process went on from the clock's tick, its stream from where it stood.
             self.inbound[i].unaligned = true;
             let held = self.inbound[i].queue.drain(..).filter(|it| matches!(it, Item::Data { .. } | Item::State { .. })).count();

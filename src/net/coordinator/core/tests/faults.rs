@@ -42,10 +42,10 @@ fn a_restarted_player_gathers_its_streams_from_its_neighbours_and_its_kill_ends_
     // Its own stream from both neighbours that hold a copy; each neighbour's from its owner.
     assert_eq!(asked, vec![(id(2), id(3)), (id(4), id(3)), (id(2), id(2)), (id(4), id(4))]);
     assert_eq!(run.phases()[2], "rejoining");
-    run.say(2, ToCoordinator::StateShare { stream: id(3), state: state(9), proven: true });
-    run.say(2, ToCoordinator::StateShare { stream: id(2), state: state(10), proven: true });
-    run.say(4, ToCoordinator::StateShare { stream: id(4), state: state(10), proven: true });
-    let out = run.say(4, ToCoordinator::StateShare { stream: id(3), state: state(10), proven: true });
+    run.say(2, ToCoordinator::StateShare { stream: id(3), state: state(9), proven: true, proven_to: u64::MAX });
+    run.say(2, ToCoordinator::StateShare { stream: id(2), state: state(10), proven: true, proven_to: u64::MAX });
+    run.say(4, ToCoordinator::StateShare { stream: id(4), state: state(10), proven: true, proven_to: u64::MAX });
+    let out = run.say(4, ToCoordinator::StateShare { stream: id(3), state: state(10), proven: true, proven_to: u64::MAX });
     let welcome = sent(&run, &out).into_iter().find_map(|(to, m)| match m {
         ToPlayer::Welcome(w) if to == id(3) => w.recovery,
         _ => None,

@@ -40,7 +40,7 @@ fn message() -> impl Strategy<Value = ToCoordinator> {
     prop_oneof![
         3 => Just(ToCoordinator::Ready { peers: 2 }),
         4 => batch().prop_map(|b| ToCoordinator::Batch(Box::new(b))),
-        2 => (any_id(), state).prop_map(|(stream, state)| ToCoordinator::StateShare { stream, state, proven: true }),
+        2 => (any_id(), state).prop_map(|(stream, state)| ToCoordinator::StateShare { stream, state, proven: true, proven_to: u64::MAX }),
         1 => final_report().prop_map(|f| ToCoordinator::Final(Box::new(f))),
         1 => (any::<u32>(), tick(), proptest::collection::vec(any_id(), 0..4))
             .prop_map(|(seq, done, waiting_on)| ToCoordinator::Alive { seq, done, waiting_on }),

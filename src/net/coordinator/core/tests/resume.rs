@@ -45,7 +45,7 @@ fn a_replayed_record_arrives_at_the_live_cores_tick_phases_and_fault_records() {
         |k| crate::player::StreamState { next_k: k, xhat: vec![0.0; 15], epoch: crate::core::quantizer::Epoch { k0: 0, scale: 1.0 } };
     run.register(3, 33);
     for (from, stream) in [(2, 3), (2, 2), (4, 4), (4, 3)] {
-        run.say(from, ToCoordinator::StateShare { stream: id(stream), state: state(10), proven: true });
+        run.say(from, ToCoordinator::StateShare { stream: id(stream), state: state(10), proven: true, proven_to: u64::MAX });
     }
     run.now = Duration::from_millis(200);
     run.say(3, ToCoordinator::Ready { peers: 2 });
