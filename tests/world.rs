@@ -191,16 +191,21 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 ///   and reported as checked (it is now `restored unchecked`, also when a neighbour's copy of it,
 ///   handed out from that same checkpoint, is all there is to compare it with);
 /// - 494 of seed 11: a flip turned the tag before a stream's end into frames, and the end was
-///   taken with them unproven (an end after untagged items is now tampering).
+///   taken with them unproven (an end after untagged items is now tampering);
+/// - 700 and 797 of seed 4: a repair queued while its link was down was never sent to a peer
+///   with every frame (a repair takes no position), and a copy the audit saw diverge was taken
+///   for a rebuild and never repaired after it; an acceptor's live connection to a restarted
+///   peer's new process had its items dropped as the old one's, and lockstep stalled.
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    let fixed: [(u64, &[u64]); 5] = [
+    let fixed: [(u64, &[u64]); 6] = [
         (1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1492, 1662, 1707, 1717, 1878]),
         (7, &[242, 477]),
         (3, &[1496]),
         (2, &[120, 214, 929, 1940]),
         (11, &[494]),
+        (4, &[700, 797]),
     ];
     for (seed, indices) in fixed {
         for &index in indices {

@@ -219,6 +219,12 @@ impl Auditor {
         }
     }
 
+    /// `holder`'s copy of `owner` diverged and no agreeing check came after: a rebuild must not
+    /// take it on trust (a flip the tags did not catch yet).
+    pub fn unrepaired(&self, holder: PlayerId, owner: PlayerId) -> bool {
+        self.seen.iter().any(|s| s.divergence.holder == holder && s.divergence.owner == owner && s.repaired_at.is_none())
+    }
+
     /// `owner`'s own digest at a position; resolves the copies that waited for it.
     pub fn owner(&mut self, owner: PlayerId, at: CopyDigest) -> Vec<Checked> {
         let cap = MAX_HELD.max(2 * self.kept_behind as usize);
@@ -402,6 +408,11 @@ mod tests {
         let rep = a.report();
         assert_eq!((rep.checks, rep.agreed, rep.diverged, rep.unverifiable), (4, 2, 1, 1));
         assert_eq!(rep.decoder_agreement, 0.5);
+        // Holder 3's copy diverged and nothing agreed since; holder 2's never did.
+        assert!(a.unrepaired(id(3), id(1)) && !a.unrepaired(id(2), id(1)));
+        a.owner(id(1), at(8, 80));
+        a.copy(id(3), id(1), at(8, 80), 8);
+        assert!(!a.unrepaired(id(3), id(1)), "an agreeing check repairs it");
     }
 
     #[test]

@@ -272,11 +272,13 @@ impl LinkCore {
         self.spec.peer_addr = addr;
         self.events.push_back(LinkEvent::PeerRestarted);
         // The peer restarted: a dialer's connection is dead to it, and it dials the new address
-        // now; an acceptor waits for the peer's new connection.
+        // now; an acceptor waits for the peer's new connection. An acceptor's live connection
+        // may already be the new process's, whose items the node drops with the old one's (it
+        // cannot tell them apart): it goes too, and the next one resumes where the copy stands.
+        if self.live.is_some() {
+            self.lose_live("the peer restarted: its stream resumes where this copy stands".into(), true, now);
+        }
         if self.dialer() {
-            if self.live.is_some() {
-                self.lose_live("closed by command or fault layer".into(), true, now);
-            }
             for g in std::mem::take(&mut self.greetings) {
                 self.events.push_back(LinkEvent::Close { conn: g.conn });
             }

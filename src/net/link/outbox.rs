@@ -69,7 +69,10 @@ impl Outbox {
         }
         if !resume.resync {
             if resume.next_k == self.produced {
-                return Ok(Plan::Nothing);
+                // A repair takes no position of its own: one queued while the link was down is
+                // still owed to a peer that has every frame.
+                let owed = self.items.iter().position(|it| it.k >= resume.next_k);
+                return Ok(owed.map_or(Plan::Nothing, Plan::Replay));
             }
             // Replay from the first kept item at the peer's position: the stream from there on
             // is exactly what it missed.
@@ -179,6 +182,19 @@ mod tests {
         assert_eq!(o.produced(), 5);
         assert_eq!(o.plan(&realtime(2)), Ok(Plan::Replay(2)));
         assert_eq!(o.replay_from(2).map(|f| f.k).collect::<Vec<_>>(), vec![2, 3, 4]);
+    }
+
+    #[test]
+    fn a_repair_queued_while_the_link_was_down_is_owed_to_a_peer_that_has_every_frame() {
+        let mut o = outbox(16, 10);
+        // A repair takes no position: at 10, the stream still at 10.
+        let mut repair = data(10);
+        repair.kind = OutKind::State(Control::Repair);
+        repair.state = Arc::new(state(10));
+        o.push(repair);
+        assert_eq!(o.produced(), 10);
+        assert_eq!(o.plan(&realtime(10)), Ok(Plan::Replay(10)));
+        assert_eq!(o.replay_from(10).map(|f| f.k).collect::<Vec<_>>(), vec![10]);
     }
 
     #[test]

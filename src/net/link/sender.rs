@@ -64,9 +64,14 @@ impl Sender {
     /// Catches the peer up from where it said it stands (a replay or resyncs, never delayed),
     /// then goes live on `conn`: from here items go straight into its queue.
     pub(super) fn go_live(&mut self, conn: ConnId, mut mac: StreamMac, peer: Resume, now: Instant) -> Result<(), String> {
-        let (mut want, mut sent) = (peer, false);
+        let (mut want, mut sent, mut replayed) = (peer, false, false);
         for _ in 0..CATCH_UP_ROUNDS {
-            let batch: Vec<Arc<[u8]>> = match self.outbox.plan(&want)? {
+            let plan = match self.outbox.plan(&want)? {
+                // What is owed at the peer's position went out with the replay.
+                Plan::Replay(_) if replayed => Plan::Nothing,
+                p => p,
+            };
+            let batch: Vec<Arc<[u8]>> = match plan {
                 Plan::Nothing => {
                     self.live = Some(Live { conn, mac, last_tag: want.next_k, pending: sent });
                     self.tag_if_due(want.next_k, true, now);
@@ -82,6 +87,7 @@ impl Sender {
                     self.stats.frames_replayed += b.len() as u64;
                     self.stats.replay_bytes += b.iter().map(|x| x.len() as u64).sum::<u64>();
                     want.next_k = self.outbox.produced();
+                    replayed = true;
                     b
                 }
                 Plan::Resync(states) => {

@@ -64,6 +64,9 @@ impl CoordinatorCore {
         }
         self.share_bytes += proto::encode(&state).len() as u64;
         let proven_to = proven_to.min(state.next_k);
+        // The audit saw this copy diverge, and nothing agreed since: forged or flipped frames
+        // the tags had not caught yet.
+        let proven = proven && !self.telemetry.auditor.unrepaired(from, stream);
         self.roster.answer(&Offer { holder: from, state, proven, proven_to }, stream);
         self.advance_rejoins();
     }
@@ -180,6 +183,22 @@ impl CoordinatorCore {
         }
     }
 
+    /// A repair ordered of `i`'s dead process, or with it as the holder, died with it. A
+    /// neighbour's copy of its stream that the audit saw diverge, with nothing agreeing since,
+    /// is repaired by its new process now: the next check that would order it may never come
+    /// (the run can end first). Its own copies are new.
+    pub(super) fn repairs_after_restart(&mut self, i: PlayerId) {
+        self.repairing.retain(|&(h, o)| h != i && o != i);
+        for &(j, _) in self.sc().graph.neighbors(i.index()).to_vec().iter() {
+            let j = PlayerId::from_index(j);
+            if self.telemetry.auditor.unrepaired(j, i) {
+                tracing::warn!(holder = %j, owner = %i, "a copy of a restarted player's stream diverged before: ordering its repair");
+                self.repairing.push((j, i));
+                self.send(i, &ToPlayer::Repair { peer: j });
+            }
+        }
+    }
+
     /// Player `i` is welcomed with `handed`, streams from their owners' checkpoints: they stay
     /// unchecked until their owners are welcomed, and its own is checked from now on.
     pub(super) fn handed_out(&mut self, i: PlayerId, handed: &[(PlayerId, StreamState)]) {
@@ -212,9 +231,7 @@ impl CoordinatorCore {
         for m in &r.held {
             self.send(i, m);
         }
-        // A repair ordered of its dead process, or with it as the holder, died with it: the next
-        // diverged check orders it again.
-        self.repairing.retain(|&(h, o)| h != i && o != i);
+        self.repairs_after_restart(i);
         self.refresh_from_now(i);
         // Its neighbours with a process learn where it listens; those still rejoining will find
         // it in their own Welcome.

@@ -181,8 +181,8 @@ impl CoordinatorCore {
                 if slot.incarnation != incarnation {
                     (slot.incarnation, slot.batches_seen, slot.acked_sent) = (incarnation, 0, 0);
                 }
-                // As its welcome did: repairs ordered of its dead process died with it.
-                self.repairing.retain(|&(h, o)| h != id && o != id);
+                // As its welcome did.
+                self.repairs_after_restart(id);
             }
             Entry::Checkpoint { id, outcome } => {
                 if let Some(f) = self.telemetry.kill_record(id) {
