@@ -195,17 +195,21 @@ fn a_frame_that_does_not_decode_distrusts_its_link_and_nothing_counts_as_lost() 
 /// - 700 and 797 of seed 4: a repair queued while its link was down was never sent to a peer
 ///   with every frame (a repair takes no position), and a copy the audit saw diverge was taken
 ///   for a rebuild and never repaired after it; an acceptor's live connection to a restarted
-///   peer's new process had its items dropped as the old one's, and lockstep stalled.
+///   peer's new process had its items dropped as the old one's, and lockstep stalled;
+/// - 1894 and 1185 of seed 9: a copy handed to a restarted player from one found tampered with
+///   was shared on as proven and won a later rebuild; and a copy set back below where a restarted
+///   player's started left its edge's accounts open.
 #[test]
 fn schedules_that_failed_for_a_reason_now_fixed_pass() {
     let dir = tempdir("world-fixed");
-    let fixed: [(u64, &[u64]); 6] = [
+    let fixed: [(u64, &[u64]); 7] = [
         (1, &[119, 189, 394, 409, 517, 613, 732, 962, 985, 1492, 1662, 1707, 1717, 1878]),
         (7, &[242, 477]),
         (3, &[1496]),
         (2, &[120, 214, 929, 1940]),
         (11, &[494]),
         (4, &[700, 797]),
+        (9, &[1185, 1894]),
     ];
     for (seed, indices) in fixed {
         for &index in indices {

@@ -28,6 +28,9 @@ pub(super) struct Inbound {
     /// How far the last tag proved this stream: applied frames past it are the sender's only if
     /// nothing changed them on the way, which a rebuild must not take on trust.
     pub(super) proven_to: u64,
+    /// The copy was handed to this restarted player from one found tampered with: shared as
+    /// unproven until a state from its owner sets it.
+    pub(super) handed_unproven: bool,
 }
 
 /// What applying one item counted.
@@ -48,8 +51,10 @@ impl Inbound {
         self.applied.push_back((position, a));
     }
 
-    /// The stream goes back to position `to`: what was applied from there on never counted.
+    /// The stream goes back to position `to`: what was applied from there on never counted, and
+    /// a start past it (a copy handed to a restarted player) covers only the positions before.
     pub(super) fn set_back(&mut self, to: u64) {
+        self.stats.start_position = self.stats.start_position.min(to);
         while let Some(&(_, a)) = self.applied.back().filter(|(p, _)| *p >= to) {
             self.applied.pop_back();
             match a {

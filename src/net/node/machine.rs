@@ -158,7 +158,7 @@ impl NodeCore {
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
             ToPlayer::ShareState { stream } => {
                 let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
-                let proven = self.slot(stream).is_none_or(|i| !self.inbound[i].distrusted);
+                let proven = self.slot(stream).is_none_or(|i| !self.inbound[i].distrusted && !self.inbound[i].handed_unproven);
                 match state {
                     Some(state) => {
                         // Its own stream it knows; a copy is proven as far as the last tag.
@@ -367,6 +367,7 @@ impl NodeCore {
             }
             Item::State { kind, state } => {
                 self.inbound[i].distrusted = false;
+                self.inbound[i].handed_unproven = false;
                 self.inbound[i].unaligned = true;
                 if kind == Control::Refresh {
                     self.refresh_from_now(peer, "a neighbour refreshed");

@@ -113,9 +113,10 @@ pub struct Recovery {
     /// its checkpoint offered and no copy was left to check it against (or every copy left was
     /// found tampered with).
     pub own_checked: bool,
-    /// Neighbours' streams taken from a copy a tag proved only this far (the rest of the copy
-    /// is no more proven for being handed on).
-    pub peers_proven: Vec<(PlayerId, u64)>,
+    /// Neighbours' streams taken from a copy a tag proved only this far, and whether that
+    /// copy's link was trusted (the rest of the copy, or a copy found tampered with, is no more
+    /// proven for being handed on).
+    pub peers_proven: Vec<(PlayerId, u64, bool)>,
 }
 
 /// How a run's links and telemetry are set up; the same for every player. The flags of

@@ -53,8 +53,9 @@ pub(super) struct Rejoin {
     pub(super) own_unchecked: bool,
     /// The streams taken from their owners' checkpoints.
     pub(super) from_checkpoint: Vec<PlayerId>,
-    /// Streams taken from a copy a tag proved only this far.
-    pub(super) proven: BTreeMap<PlayerId, u64>,
+    /// Streams taken from a copy a tag proved only this far, and whether that copy's link was
+    /// trusted (not found tampered with).
+    pub(super) proven: BTreeMap<PlayerId, (u64, bool)>,
     pub(super) lost: Vec<PlayerId>,
     pub(super) since: Duration,
     /// Control messages for it (link faults, repairs) that came before its Welcome: its process
@@ -253,7 +254,7 @@ impl Roster {
                 Some(Choice::Copy(o)) => {
                     r.got.insert(stream, o.state.clone());
                     r.own_unchecked &= stream != PlayerId::from_index(i);
-                    r.proven.insert(stream, o.proven_to);
+                    r.proven.insert(stream, (o.proven_to, o.proven));
                 }
                 Some(Choice::Checkpoint(c)) => {
                     r.got.insert(stream, c.clone());
@@ -302,7 +303,7 @@ pub(super) fn recovery(
     };
     let mut peers: Vec<(PlayerId, StreamState)> = got.iter().filter(|(s, _)| **s != me).map(|(s, st)| (*s, st.clone())).collect();
     peers.sort_by_key(|p| p.0);
-    let peers_proven = proven.iter().filter(|(s, _)| **s != me).map(|(s, k)| (*s, *k)).collect();
+    let peers_proven = proven.iter().filter(|(s, _)| **s != me).map(|(s, &(k, trusted))| (*s, k, trusted)).collect();
     Recovery { own, peers, next_tick, time, reinit: lost, own_checked, peers_proven }
 }
 

@@ -46,11 +46,13 @@ impl NodeCore {
     }
 
     /// A restarted player's copies, as the coordinator took them: proven only as far as the
-    /// copy each came from was (the rest of the copy is no more proven for being handed on).
-    pub fn vouched(&mut self, proven: &[(PlayerId, u64)]) {
-        for &(peer, k) in proven {
+    /// copy each came from was, and shared as unproven until a state sets them where that copy
+    /// was found tampered with (neither is more proven for being handed on).
+    pub fn vouched(&mut self, proven: &[(PlayerId, u64, bool)]) {
+        for &(peer, k, trusted) in proven {
             if let Some(i) = self.slot(peer) {
                 self.inbound[i].proven_to = self.inbound[i].proven_to.min(k);
+                self.inbound[i].handed_unproven = !trusted;
             }
         }
     }

@@ -139,6 +139,8 @@ impl Node {
                 l.frames_duplicated = recv.frames_duplicated;
                 l.frames_out_of_order = recv.frames_out_of_order;
                 l.superseded_by_resync = recv.superseded_by_resync;
+                // Lowered where the copy was set back below where this process's started.
+                l.start_position = recv.start_position;
                 l.lateness_ticks = recv.lateness_ticks;
                 LinkReport { peer: link.peer(), stats: l }
             })
