@@ -156,18 +156,7 @@ impl NodeCore {
             ToPlayer::Tick { k } if k >= self.player.next_tick() => self.due.push_back(k),
             ToPlayer::Tick { .. } => {}
             ToPlayer::Finish { ticks } => self.finish = Some(ticks),
-            ToPlayer::ShareState { stream } => {
-                let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
-                let proven = self.slot(stream).is_none_or(|i| !self.inbound[i].distrusted && !self.inbound[i].handed_unproven);
-                match state {
-                    Some(state) => {
-                        // Its own stream it knows; a copy is proven as far as the last tag.
-                        let proven_to = self.slot(stream).map_or(state.next_k, |i| self.inbound[i].proven_to.min(state.next_k));
-                        self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state, proven, proven_to }))
-                    }
-                    None => tracing::warn!(%stream, "asked to share the state of a stream this player does not hold"),
-                }
-            }
+            ToPlayer::ShareState { stream } => self.share_state(stream),
             ToPlayer::Repair { peer } if self.slot(peer).is_some() => {
                 let s = self.player.own_state();
                 tracing::warn!(%peer, next_k = s.next_k, "ordered to repair a neighbour's copy at full precision");

@@ -2,11 +2,11 @@
 //! rebuild asking for a copy.
 
 use crate::core::id::PlayerId;
-use crate::net::proto::ClockMode;
+use crate::net::proto::{ClockMode, ToCoordinator};
 use crate::net::wire::Item;
 use crate::player::StreamState;
 
-use super::NodeCore;
+use super::{NodeCore, Output};
 
 impl NodeCore {
     /// This player's copy of `peer`'s stream, or the last full-precision state waiting in its
@@ -36,6 +36,20 @@ impl NodeCore {
             self.inbound[i].queue.clear();
         }
         self.refresh_from_now(peer, "its stream was tampered with");
+    }
+
+    /// The coordinator asks for its copy of `stream` (its own, or a neighbour's) for a rebuild:
+    /// proven if its link was never found tampered with, and as far as the last tag.
+    pub(super) fn share_state(&mut self, stream: PlayerId) {
+        let state = if stream == self.id { Some(self.player.own_state()) } else { self.copy_with_queued(stream) };
+        let Some(state) = state else {
+            return tracing::warn!(%stream, "asked to share the state of a stream this player does not hold");
+        };
+        let (proven, proven_to) = match self.slot(stream) {
+            Some(i) => (!self.inbound[i].distrusted && !self.inbound[i].handed_unproven, self.inbound[i].proven_to.min(state.next_k)),
+            None => (true, state.next_k),
+        };
+        self.out.push_back(Output::Report(ToCoordinator::StateShare { stream, state, proven, proven_to }));
     }
 
     /// A tag proved `peer`'s stream up to position k.
