@@ -26,7 +26,21 @@ pub struct Common {
     pub scenario: Option<PathBuf>,
     /// Override a scenario key, e.g. --set quantizer.levels=2 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    set: Vec<String>,
+    /// How players step between samples: exact (the closed form, the default for the built-in
+    /// affine games) or rk4 (any game, and the cross-check); the same as
+    /// --set dynamics.integrator=...
+    #[arg(long, value_parser = ["exact", "rk4"])]
+    integrator: Option<String>,
+}
+
+impl Common {
+    /// The --set overrides, with --integrator last so that it wins.
+    pub fn overrides(&self) -> Vec<String> {
+        let mut all = self.set.clone();
+        all.extend(self.integrator.iter().map(|i| format!("dynamics.integrator=\"{i}\"")));
+        all
+    }
 }
 
 #[derive(Args, Clone)]
@@ -52,7 +66,7 @@ pub struct Theory {
 
 impl NetFlags {
     pub fn options(self, common: Common) -> NetOptions {
-        NetOptions { scenario: common.scenario, overrides: common.set, out: self.out, settings: self.settings }
+        NetOptions { overrides: common.overrides(), scenario: common.scenario, out: self.out, settings: self.settings }
     }
 }
 

@@ -86,7 +86,7 @@ fn run() -> anyhow::Result<()> {
         Cmd::Sim { common, out, compare, design, theory, one_tick_late, telemetry_every, trajectory } => {
             let opts = app::SimOptions {
                 scenario: common.scenario.as_deref(),
-                overrides: &common.set,
+                overrides: &common.overrides(),
                 out,
                 compare,
                 design,
@@ -99,7 +99,7 @@ fn run() -> anyhow::Result<()> {
             app::sim(&opts).context("qnash sim")?;
         }
         Cmd::Design { common, json, theory } => {
-            let d = app::design(common.scenario.as_deref(), &common.set, &theory.inputs()?).context("qnash design")?;
+            let d = app::design(common.scenario.as_deref(), &common.overrides(), &theory.inputs()?).context("qnash design")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&d)?);
             } else {
@@ -107,7 +107,7 @@ fn run() -> anyhow::Result<()> {
             }
         }
         Cmd::Ne { common, json } => {
-            let eq = app::ne(common.scenario.as_deref(), &common.set).context("qnash ne")?;
+            let eq = app::ne(common.scenario.as_deref(), &common.overrides()).context("qnash ne")?;
             if json {
                 println!("{}", serde_json::json!({ "ne": eq.ne, "residual": eq.residual, "method": eq.method }));
             } else {
@@ -117,7 +117,7 @@ fn run() -> anyhow::Result<()> {
         Cmd::Tune { common, target, budget, out, threads, seed, no_late_check } => {
             let mut o = qnash::tune::TuneOptions { target, budget, seed, late_frames: !no_late_check, ..Default::default() };
             o.threads = threads.unwrap_or(o.threads);
-            app::tune(common.scenario.as_deref(), &common.set, out, &o).context("qnash tune")?;
+            app::tune(common.scenario.as_deref(), &common.overrides(), out, &o).context("qnash tune")?;
         }
         Cmd::Sweep { common, gamma, periods, max_levels, tol, max_duration, rate_slack, fixed_gains, threads, out, theory } => {
             let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -128,7 +128,7 @@ fn run() -> anyhow::Result<()> {
                 tolerance: tol,
                 max_duration,
                 threads,
-                overrides: common.set.clone(),
+                overrides: common.overrides(),
                 design: theory.inputs()?,
                 rate_slack,
                 scale_gains: !fixed_gains,
@@ -215,8 +215,8 @@ fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
         ChaosClock::Both => vec![ClockMode::Lockstep, ClockMode::Realtime],
     };
     let o = qnash::chaos::ChaosOptions {
+        overrides: common.overrides(),
         scenario: common.scenario,
-        overrides: common.set,
         schedules,
         seed,
         clocks,
@@ -238,8 +238,8 @@ fn chaos(c: ChaosArgs) -> anyhow::Result<()> {
 fn world(c: ChaosArgs) -> anyhow::Result<()> {
     let threads = c.workers.map_or_else(|| std::thread::available_parallelism().map_or(1, usize::from), |w| w as usize);
     let o = qnash::world::WorldOptions {
+        overrides: c.common.overrides(),
         scenario: c.common.scenario,
-        overrides: c.common.set,
         schedules: c.schedules,
         seed: c.seed,
         only: c.only,

@@ -4,10 +4,12 @@
 //! # Layout
 //! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches,
 //!   and `bin/signals.rs` turns SIGINT/SIGTERM into the launcher's shutdown.
-//! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`], [`core::graph`],
+//! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`] (the `Game` and `Affine`
+//!   traits; the built-in games held by their structure, with closed forms in
+//!   [`core::game::structure`]), [`core::graph`],
 //!   [`core::id`] (player ids), [`core::sampling`] (time(k) and the bandwidth bound),
 //!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
-//!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows),
+//!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows), [`core::exact`] (the exact step for affine games),
 //!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`], [`core::rng`] (seeded SplitMix64).
 //! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out;
 //!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).

@@ -7,8 +7,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::core::dynamics::Continuous;
 use crate::core::id::PlayerId;
-use crate::player::{Arrival, Outgoing, Player};
-use crate::record::{Discard, EdgeCount, RunRecord, Sample, Series, Sink};
+use crate::player::{Arrival, Outgoing, Player, Stepping};
+use crate::record::{Discard, EdgeCount, Estimates, RunRecord, Sample, Series, Sink};
 use crate::scenario::{Mode, Setup};
 
 fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64, show: bool) {
@@ -25,13 +25,37 @@ fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64,
     }
 }
 
-/// Sample k of every player into the run's series and the caller's sink.
-fn sample(players: &[Player], k: u64, t: f64, series: &mut Series, sink: &mut dyn Sink) {
-    let errors: Vec<f64> = players.iter().map(Player::error).collect();
-    let estimates: Vec<f64> = players.iter().flat_map(|p| p.state().iter().cloned()).collect();
-    let s = Sample { k, t, player_errors: &errors, estimates: Some(&estimates) };
-    series.push(&s);
-    sink.sample(&s);
+/// Sample k of every player into the run's series and the caller's sink, through buffers kept
+/// from tick to tick (N n estimates a tick).
+#[derive(Default)]
+struct Sampler {
+    errors: Vec<f64>,
+}
+
+impl Sampler {
+    fn sample(&mut self, players: &[Player], k: u64, t: f64, series: &mut Series, sink: &mut dyn Sink) {
+        self.errors.clear();
+        self.errors.extend(players.iter().map(Player::error));
+        let rows: Vec<&[f64]> = players.iter().map(Player::state).collect();
+        let s = Sample { k, t, player_errors: &self.errors, estimates: Some(Estimates::Rows(&rows)) };
+        series.push(&s);
+        sink.sample(&s);
+    }
+}
+
+/// A sink that counts the time its writes take, so that `wall_seconds` is the simulation's
+/// alone, not the writing of its outputs.
+struct Timed<'a> {
+    inner: &'a mut dyn Sink,
+    spent: Duration,
+}
+
+impl Sink for Timed<'_> {
+    fn sample(&mut self, s: &Sample) {
+        let t0 = Instant::now();
+        self.inner.sample(s);
+        self.spent += t0.elapsed();
+    }
 }
 
 /// When a frame takes effect in the simulator.
@@ -57,11 +81,15 @@ pub fn simulate_with(setup: &Setup, delivery: Delivery, show_progress: bool) -> 
 
 /// A run whose every sample also goes to `sink` as it is made (a trajectory file, or a
 /// [`crate::record::Trajectory`] kept in memory).
+/// Its `wall_seconds` leave out the time the sink took.
 pub fn simulate_into(setup: &Setup, delivery: Delivery, show_progress: bool, sink: &mut dyn Sink) -> RunRecord {
-    match setup.mode {
-        Mode::Continuous => simulate_continuous(setup, show_progress, sink),
-        _ => simulate_sampled(setup, delivery, show_progress, sink),
-    }
+    let mut timed = Timed { inner: sink, spent: Duration::ZERO };
+    let mut rec = match setup.mode {
+        Mode::Continuous => simulate_continuous(setup, show_progress, &mut timed),
+        _ => simulate_sampled(setup, delivery, show_progress, &mut timed),
+    };
+    rec.wall_seconds = (rec.wall_seconds - timed.spent.as_secs_f64()).max(0.0);
+    rec
 }
 
 /// Hands every player's frame to each of its neighbours, in player then neighbour order.
@@ -92,13 +120,14 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
     let mut bar = None;
     let mut rk4_check = None;
     let mut late: Vec<Outgoing> = Vec::new();
+    let mut sampler = Sampler::default();
     for k in 0..ticks {
         let now = sampling.time(k);
         let mut out = Vec::with_capacity(big_n);
         for p in players.iter_mut() {
             out.push(p.on_tick(k, now).expect("ticks are issued in order"));
         }
-        sample(&players, k, now, &mut series, sink);
+        sampler.sample(&players, k, now, &mut series, sink);
         match delivery {
             Delivery::OnTime => deliver(&mut players, sc, &out, Arrival::Sampled),
             Delivery::OneTickLate => deliver(&mut players, sc, &std::mem::replace(&mut late, out.clone()), Arrival::At(now)),
@@ -115,7 +144,7 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
             }
         }
         if k == 0 {
-            rk4_check = Some(step_check(&players, sampling.period));
+            rk4_check = Some(step_check(&players, sampling.period, sc.substeps()));
         }
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
@@ -125,7 +154,7 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
     }
     // The last late frames land at the end, where they no longer move anything.
     deliver(&mut players, sc, &late, Arrival::At(end));
-    sample(&players, ticks, end, &mut series, sink);
+    sampler.sample(&players, ticks, end, &mut series, sink);
     if let Some(pb) = bar {
         pb.finish_and_clear();
     }
@@ -136,18 +165,21 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
         final_states: players.iter().map(|p| p.state().to_vec()).collect(),
         ticks,
         wall_seconds: started.elapsed().as_secs_f64(),
-        rk4_step_check: rk4_check,
+        step_check: rk4_check,
     }
 }
 
-/// Integrates the first period with n and with 2n sub-steps on copies and returns the largest
-/// difference relative to the largest motion over that period: the measured form of the "step
-/// error is negligible" claim. The first period moves fastest, so it bounds the later ones.
-fn step_check(players: &[Player], period: f64) -> f64 {
+/// Integrates the first period on copies, as the run does and with RK4 at twice the sub-steps,
+/// and returns the largest difference relative to the largest motion over that period: the
+/// measured form of the "step error is negligible" claim. The first period moves fastest, so it
+/// bounds the later ones. For RK4 this is n against 2n sub-steps; for the exact step, the
+/// closed form against an independent integrator.
+fn step_check(players: &[Player], period: f64, substeps: usize) -> f64 {
     let (mut diff, mut motion): (f64, f64) = (0.0, 0.0);
+    let fine = Stepping::Rk4 { substeps: 2 * substeps };
     for p in players {
         let (mut a, mut b) = (p.clone(), p.clone());
-        b.set_substeps(2 * p.config().substeps);
+        b.set_stepping(fine).expect("RK4 steps any game");
         a.advance_to(period);
         b.advance_to(period);
         for ((u, v), x0) in a.state().iter().zip(b.state()).zip(p.state()) {
@@ -168,13 +200,13 @@ fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) 
         epsilon: sc.epsilon,
     };
     let mut xs = sc.init.clone();
-    let steps = sc.substeps;
+    let steps = sc.substeps();
     let ticks = sampling.ticks;
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();
     let mut series = Series::new(crate::report::summary::plan(setup));
     let mut put = |k: u64, xs: &[Vec<f64>], series: &mut Series| {
         let (errors, flat): (Vec<f64>, Vec<f64>) = (err(xs), xs.iter().flatten().cloned().collect());
-        let s = Sample { k, t: sampling.time(k), player_errors: &errors, estimates: Some(&flat) };
+        let s = Sample { k, t: sampling.time(k), player_errors: &errors, estimates: Some((&flat[..]).into()) };
         series.push(&s);
         sink.sample(&s);
     };
@@ -207,7 +239,7 @@ fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) 
         final_states: xs,
         ticks,
         wall_seconds: started.elapsed().as_secs_f64(),
-        rk4_step_check: check,
+        step_check: check,
     }
 }
 

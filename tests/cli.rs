@@ -54,7 +54,7 @@ fn sim_on_the_paper_scenario_meets_the_bar_and_writes_everything() {
     assert!((s["measured_bandwidth_bps"].as_f64().unwrap() - 240.0).abs() < 1e-9);
     assert!(s["final_error"].as_f64().unwrap() <= 1e-4, "final error {}", s["final_error"]);
     assert!(s["saturations"].is_u64());
-    assert!(s["rk4_step_check"].as_f64().unwrap() < 1e-6, "RK4 sub-steps not negligible: {}", s["rk4_step_check"]);
+    assert!(s["step_check"].as_f64().unwrap() < 1e-6, "RK4 sub-steps not negligible: {}", s["step_check"]);
     // Trajectory: header t, error, 5 per-player errors, 5 x 15 estimates; ticks + 1 rows.
     let traj = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
     let mut lines = traj.lines();

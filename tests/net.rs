@@ -33,6 +33,7 @@ fn lockstep_run_equals_the_simulation_bit_for_bit() {
         std::fs::read_to_string(d.join("run/trajectory.csv")).unwrap()
     );
     assert_eq!(r["clock"], "lockstep");
+    assert_eq!((&s["integrator"], &r["integrator"]), (&"exact".into(), &"exact".into()), "the exact step is the default");
     assert_eq!(r["payload_bits_per_message"], 24);
     assert_eq!(r["messages_lost"], 0);
     assert_eq!(r["messages_duplicated"], 0);
@@ -49,6 +50,29 @@ fn lockstep_run_equals_the_simulation_bit_for_bit() {
     }
     // The run's secret does not travel with its results.
     assert!(!d.join("run/.secret").exists(), "the secret stayed in the results folder");
+}
+
+#[test]
+fn rk4_lockstep_also_matches_and_stays_close_to_the_exact_step() {
+    let d = tmpdir("net-rk4");
+    let set = ["--integrator", "rk4", "--set", "run.duration=5"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &set);
+    assert_eq!(s["final_states"], r["final_states"]);
+    assert_eq!(r["integrator"], "rk4");
+    let exact = sim(&d.join("exact"), &["--set", "run.duration=5"]);
+    let flat = |v: &serde_json::Value| {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    };
+    let (a, b) = (flat(&exact["final_states"]), flat(&s["final_states"]));
+    assert_ne!(a, b, "two integrators that agree to the bit are one integrator");
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() <= 1e-8 * x.abs().max(1.0), "exact {x} against rk4 {y}");
+    }
 }
 
 #[test]

@@ -153,8 +153,11 @@ fn hostile_sizes_are_refused_naming_the_key_and_the_limit() {
     let big = format!("{}\n# {}\n", base(), "x".repeat(5 << 20));
     let err = refused_within_4gb(&["sim", write(&dir, "big.toml", &big).to_str().unwrap()]);
     assert!(err.contains("more than the limit of 4194304 bytes"), "{err}");
-    let err = refused_within_4gb(&["sim", "--set", "dynamics.alpha=1e12"]);
+    // RK4's sub-steps have a limit; the exact step needs none.
+    let err = refused_within_4gb(&["sim", "--integrator", "rk4", "--set", "dynamics.alpha=1e12"]);
     assert!(err.contains("dynamics.alpha") && err.contains("limit of 100000"), "{err}");
+    let err = refused_within_4gb(&["sim", "--set", "dynamics.integrator=euler"]);
+    assert!(err.contains("dynamics.integrator") && err.contains("\"exact\" or \"rk4\"") && err.contains("euler"), "{err}");
     let err = refused_within_4gb(&["sim", "--set", "quantizer.period=1e300"]);
     assert!(err.contains("quantizer.period") && err.contains("limit of 3600 s"), "{err}");
 }

@@ -30,6 +30,7 @@ pub struct Packer {
     /// (digits, bits, base^digits) for each chunk, in order.
     chunks: Vec<(usize, usize, u128)>,
     payload_bits: usize,
+    group: Groups,
 }
 
 fn bitlen(v: u128) -> usize {
@@ -55,7 +56,7 @@ impl Packer {
             left -= m;
         }
         let payload_bits = chunks.iter().map(|c| c.1).sum();
-        Self { n, levels, base, chunks, payload_bits }
+        Self { n, levels, base, chunks, payload_bits, group: Groups::new(base as u64, levels) }
     }
 
     pub fn symbols(&self) -> usize {
@@ -128,6 +129,14 @@ impl Packer {
     }
 
     pub fn decode(&self, frame: &[u8]) -> Result<Vec<i32>, DecodeError> {
+        let mut out = vec![0i32; self.n];
+        self.decode_into(frame, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Packer::decode`] into `out` (length n), which is left unspecified on an error.
+    pub fn decode_into(&self, frame: &[u8], out: &mut [i32]) -> Result<(), DecodeError> {
+        assert_eq!(out.len(), self.n, "one symbol per component");
         let need = self.frame_len();
         if frame.len() < need {
             return Err(DecodeError::Short { need, got: frame.len() });
@@ -139,23 +148,99 @@ impl Packer {
         if bits[self.payload_bits..].any() {
             return Err(DecodeError::Padding);
         }
-        let mut out = vec![0i32; self.n];
         let mut pos = 0;
         let mut idx = 0;
         for (c, &(m, nbits, range)) in self.chunks.iter().enumerate() {
-            let mut v: u128 = bits[pos..pos + nbits].load_be::<u128>();
+            let v: u128 = bits[pos..pos + nbits].load_be::<u128>();
             pos += nbits;
             if v >= range {
                 return Err(DecodeError::OutOfRange { chunk: c, value: v, digits: m, base: self.base as u64 });
             }
-            for slot in out[idx..idx + m].iter_mut().rev() {
-                *slot = (v % self.base) as i32 - self.levels as i32;
-                v /= self.base;
-            }
+            self.digits(v, &mut out[idx..idx + m]);
             idx += m;
         }
-        Ok(out)
+        Ok(())
     }
+}
+
+impl Packer {
+    /// The base-B digits of a chunk's value, as symbols, least significant last. A u128
+    /// division costs several times a u64 one, so the value is split into u64 pieces of as many
+    /// digits as a u64 holds, with one u128 division each; each piece gives up `group` digits
+    /// at a time, read from a table, so a division yields several symbols.
+    fn digits(&self, mut v: u128, out: &mut [i32]) {
+        let (per_word, word) = word_digits(self.base as u64);
+        let mut end = out.len();
+        while v > u64::MAX as u128 {
+            let piece = (v % word as u128) as u64;
+            v /= word as u128;
+            let start = end.saturating_sub(per_word);
+            self.emit(piece, &mut out[start..end]);
+            end = start;
+        }
+        // What is left fits a u64, and holds every remaining digit (leading zeros included).
+        self.emit(v as u64, &mut out[..end]);
+    }
+
+    /// The last `out.len()` digits of `piece`, least significant in the last slot.
+    fn emit(&self, mut piece: u64, out: &mut [i32]) {
+        let (k, span, table) = (self.group.digits, self.group.span, &self.group.table);
+        if table.is_empty() {
+            let (base, levels) = (self.base as u64, self.levels as i32);
+            for slot in out.iter_mut().rev() {
+                *slot = (piece % base) as i32 - levels;
+                piece /= base;
+            }
+            return;
+        }
+        let mut end = out.len();
+        while end > 0 {
+            let g = (piece % span) as usize;
+            piece /= span;
+            let take = end.min(k);
+            // A few symbols: a loop, where copy_from_slice would call memcpy.
+            for (o, &d) in out[end - take..end].iter_mut().zip(&table[(g + 1) * k - take..(g + 1) * k]) {
+                *o = d;
+            }
+            end -= take;
+        }
+    }
+}
+
+/// Groups of base-B digits as symbols: entry g holds the `digits` symbols of g < span = B^digits,
+/// most significant first. At most 1024 entries (one digit a group when B is larger).
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Groups {
+    digits: usize,
+    span: u64,
+    table: Vec<i32>,
+}
+
+impl Groups {
+    fn new(base: u64, levels: u32) -> Self {
+        let mut digits = 1;
+        while base.checked_pow(digits as u32 + 1).is_some_and(|s| s <= 1024) {
+            digits += 1;
+        }
+        let span = base.pow(digits as u32);
+        // One digit a group for a large base: the table would be the size of the base itself.
+        let table = if span <= 1024 {
+            (0..span).flat_map(|g| (0..digits).rev().map(move |p| (g / base.pow(p as u32) % base) as i32 - levels as i32)).collect()
+        } else {
+            Vec::new()
+        };
+        Self { digits, span, table }
+    }
+}
+
+/// The most base-B digits a u64 holds, and B to that power.
+fn word_digits(base: u64) -> (usize, u64) {
+    let (mut digits, mut word) = (0, 1u64);
+    while let Some(next) = word.checked_mul(base) {
+        word = next;
+        digits += 1;
+    }
+    (digits, word)
 }
 
 /// The sampled-f64 baseline's wire form: each element as 64 big-endian bits. Every NaN is sent as
@@ -218,7 +303,7 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(400))]
         #[test]
-        fn round_trip_and_bit_budget(levels in 1u32..=1000, n in 1usize..=2000, seed in any::<u64>()) {
+        fn round_trip_and_bit_budget(levels in prop_oneof![1u32..=1000, (1u32 << 19)..=(1u32 << 20)], n in 1usize..=2000, seed in any::<u64>()) {
             let p = Packer::new(n, levels);
             let mut rng = crate::core::rng::SplitMix64::new(seed);
             let syms: Vec<i32> = (0..n).map(|_| (rng.next_u64() % (2 * levels as u64 + 1)) as i32 - levels as i32).collect();

@@ -5,7 +5,7 @@ use super::game::Game;
 
 /// Default RK4 sub-steps per period: enough that h times the flow's largest rate is at most 0.05,
 /// where RK4's local error factor (h lambda)^5 / 120 is about 3e-9. `qnash sim` reports the measured
-/// difference against twice as many steps (`rk4_step_check`) so the claim is checked per run.
+/// difference against twice as many steps (`step_check`) so the claim is checked per run.
 pub fn default_substeps(period: f64, rate_bound: f64) -> usize {
     ((period * rate_bound / 0.05).ceil() as usize).max(4)
 }

@@ -3,6 +3,7 @@
 pub mod codec;
 pub mod design;
 pub mod dynamics;
+pub mod exact;
 pub mod game;
 pub mod graph;
 pub mod id;

@@ -31,8 +31,16 @@ pub fn residual(game: &dyn Game, x: &[f64]) -> f64 {
 /// x <- x - (mu / theta_F^2) F(x), a contraction with factor sqrt(1 - mu^2/theta_F^2) for a
 /// mu-strongly monotone, theta_F-Lipschitz F, started at `start`.
 pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
-    if let Some((h, hv)) = game.affine() {
-        let x = h.clone().lu().solve(&(-hv)).ok_or(NeError::Singular)?;
+    if let Some(affine) = game.as_affine() {
+        if let Some(ne) = affine.structured_ne() {
+            return Ok(Equilibrium {
+                residual: residual(game, &ne),
+                ne,
+                method: "closed form (aggregative game: Sherman-Morrison per component)",
+            });
+        }
+        let (h, hv) = affine.dense();
+        let x = h.lu().solve(&(-hv)).ok_or(NeError::Singular)?;
         let ne: Vec<f64> = x.iter().cloned().collect();
         return Ok(Equilibrium { residual: residual(game, &ne), ne, method: "LU solve of H x = -h" });
     }

@@ -10,11 +10,13 @@ pub fn quantize(v: f64, levels: u32) -> i32 {
     let l = levels as f64;
     let mag = v.abs();
     // NaN compares false everywhere and maps to 0, so a non-finite input can never leave the range.
-    let q = if mag < 0.5 || mag.is_nan() { 0.0 } else { (mag + 0.5).floor().min(l) };
+    // floor(m + 1/2) capped at L, as a truncation: m + 1/2 >= 0, and L is an integer, so
+    // min before the cast is the same as after it, and needs no call to the host's floor.
+    let q = if mag < 0.5 || mag.is_nan() { 0 } else { (mag + 0.5).min(l) as i32 };
     if v < 0.0 {
-        -(q as i32)
+        -q
     } else {
-        q as i32
+        q
     }
 }
 
@@ -56,7 +58,8 @@ impl Schedule {
     }
 
     pub fn scale_in(&self, e: &Epoch, k: u64) -> f64 {
-        e.scale * (-(self.decay * self.period) * k.saturating_sub(e.k0) as f64).exp()
+        // The portable exp: every host's decoders must agree on s(k) to the bit.
+        e.scale * libm::exp(-(self.decay * self.period) * k.saturating_sub(e.k0) as f64)
     }
 
     pub fn levels_at(&self, k: u64) -> u32 {

@@ -8,6 +8,7 @@ use thiserror::Error;
 
 use crate::core::codec::{decode_f64, encode_f64, DecodeError, Packer};
 use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
+use crate::core::exact::{ExactError, ExactStep, Integrator};
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::core::quantizer::{Decoder, Encoder, Schedule};
@@ -30,9 +31,37 @@ pub enum PlayerError {
     Position { me: PlayerId, from: PlayerId, k: u64, max: u64 },
     #[error("player {me}: control message refused: {what}")]
     BadControl { me: PlayerId, what: String },
+    #[error("player {me}: {source}")]
+    Stepping { me: PlayerId, source: ExactError },
+}
+
+/// How a player integrates its flow between samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Stepping {
+    /// The closed form of [`crate::core::exact`]: affine games.
+    Exact,
+    /// RK4 with this many sub-steps a period: any game.
+    Rk4 { substeps: usize },
+}
+
+impl Stepping {
+    pub fn integrator(self) -> Integrator {
+        match self {
+            Self::Exact => Integrator::Exact,
+            Self::Rk4 { .. } => Integrator::Rk4,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Stepper {
+    Exact(ExactStep),
+    Rk4 { rk: Rk4, substeps: usize },
 }
 
 /// How a link's messages are formed.
+// One per player, built once and never moved on a hot path: boxing would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum LinkCodec {
     /// The paper's scheme: differential, zoom-in, 2L+1 levels, mixed-radix packed.
@@ -73,7 +102,7 @@ pub struct PlayerConfig {
     pub epsilon: f64,
     /// The sampling instants kT.
     pub sampling: Sampling,
-    pub substeps: usize,
+    pub stepping: Stepping,
     pub codec: LinkCodec,
     /// x*, for reporting the player's own error only.
     pub ne: Vec<f64>,
@@ -162,8 +191,10 @@ pub struct Player {
     next_tick: u64,
     own: OwnCopy,
     peers: Vec<PeerCopy>,
-    rk: Rk4,
+    stepper: Stepper,
     drive: Vec<f64>,
+    /// A received frame's symbols, decoded here so that a frame allocates nothing.
+    symbols: Vec<i32>,
     stats: PlayerStats,
     /// Float64 streams count frames; a rebuilt player starts from its neighbours' count.
     float_base: u64,
@@ -173,8 +204,10 @@ pub struct Player {
 }
 
 impl Player {
-    pub fn new(cfg: PlayerConfig, x0: Vec<f64>) -> Self {
+    /// A player at x0; refused where the exact step cannot integrate its game.
+    pub fn new(cfg: PlayerConfig, x0: Vec<f64>) -> Result<Self, PlayerError> {
         let n = x0.len();
+        let stepper = Self::stepper(&cfg, n)?;
         let own = match cfg.codec {
             LinkCodec::Quantized { .. } => OwnCopy::Quantized(Encoder::new(n)),
             LinkCodec::Float64 { .. } => OwnCopy::Float64(vec![0.0; n]),
@@ -187,9 +220,10 @@ impl Player {
                 LinkCodec::Float64 { .. } => PeerCopy::Float64 { xhat: vec![0.0; n], next_k: 0 },
             })
             .collect();
-        Self {
-            rk: Rk4::new(n),
+        Ok(Self {
+            stepper,
             drive: vec![0.0; n],
+            symbols: Vec::new(),
             x: x0,
             t: 0.0,
             next_tick: 0,
@@ -200,6 +234,23 @@ impl Player {
             float_base: 0,
             sat_streak: 0,
             last_sample: Vec::new(),
+        })
+    }
+
+    fn stepper(cfg: &PlayerConfig, n: usize) -> Result<Stepper, PlayerError> {
+        let me = cfg.id;
+        match cfg.stepping {
+            Stepping::Rk4 { substeps } => Ok(Stepper::Rk4 { rk: Rk4::new(n), substeps: substeps.max(1) }),
+            Stepping::Exact => {
+                let game = cfg.game.as_ref();
+                let affine = game
+                    .as_affine()
+                    .ok_or_else(|| PlayerError::Stepping { me, source: ExactError::NotAffine { game: game.name().to_string() } })?;
+                let i = me.index();
+                let step = ExactStep::new(affine, i, game.offset(i), game.blocks()[i], cfg.epsilon)
+                    .map_err(|source| PlayerError::Stepping { me, source })?;
+                Ok(Stepper::Exact(step))
+            }
         }
     }
 
@@ -220,9 +271,11 @@ impl Player {
         self.t
     }
 
-    /// Only for the step-size check: the same player with a different RK4 resolution.
-    pub fn set_substeps(&mut self, substeps: usize) {
-        self.cfg.substeps = substeps.max(1);
+    /// Only for the step check: the same player integrated another way.
+    pub fn set_stepping(&mut self, stepping: Stepping) -> Result<(), PlayerError> {
+        self.cfg.stepping = stepping;
+        self.stepper = Self::stepper(&self.cfg, self.x.len())?;
+        Ok(())
     }
 
     pub fn stats(&self) -> &PlayerStats {
@@ -278,11 +331,20 @@ impl Player {
         };
         let heard = self.cfg.neighbors.iter().zip(&self.peers).filter(|(_, p)| p.next_k() > 0);
         consensus_drive(self.cfg.alpha, own, heard.map(|(&(_, w), p)| (w, p.xhat())), &mut self.drive);
-        let h = self.cfg.sampling.period / self.cfg.substeps as f64;
-        let ratio = dt / h;
-        let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
-        let flow = HeldFlow { game: self.cfg.game.as_ref(), player: self.cfg.id.index(), epsilon: self.cfg.epsilon, drive: &self.drive };
-        self.rk.player(&flow, &mut self.x, dt, steps);
+        let game = self.cfg.game.as_ref();
+        match &mut self.stepper {
+            Stepper::Rk4 { rk, substeps } => {
+                let h = self.cfg.sampling.period / *substeps as f64;
+                let ratio = dt / h;
+                let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
+                let flow = HeldFlow { game, player: self.cfg.id.index(), epsilon: self.cfg.epsilon, drive: &self.drive };
+                rk.player(&flow, &mut self.x, dt, steps);
+            }
+            Stepper::Exact(step) => {
+                let affine = game.as_affine().expect("Player::new built the exact step from this game's affine form");
+                step.step(affine, &self.drive, &mut self.x, dt);
+            }
+        }
         self.t = now;
     }
 
@@ -332,21 +394,25 @@ impl Player {
         let p = self.peer_index(from).ok_or(PlayerError::UnknownPeer { me, from })?;
         let k = self.peers[p].next_k();
         // Decode before touching any state, so a bad frame changes nothing.
-        let decoded = match &self.cfg.codec {
-            LinkCodec::Quantized { first, rest, .. } => if k == 0 { first } else { rest }.decode(frame).map(Decoded::Symbols),
-            LinkCodec::Float64 { n } => decode_f64(frame, *n).map(Decoded::Values),
-        }
-        .map_err(|source| PlayerError::Decode { me, from, k, source })?;
+        let decode = |e| PlayerError::Decode { me, from, k, source: e };
+        let values = match &self.cfg.codec {
+            LinkCodec::Quantized { first, rest, .. } => {
+                self.symbols.resize(self.x.len(), 0);
+                if k == 0 { first } else { rest }.decode_into(frame, &mut self.symbols).map_err(decode)?;
+                None
+            }
+            LinkCodec::Float64 { n } => Some(decode_f64(frame, *n).map_err(decode)?),
+        };
         let now = match at {
             Arrival::Sampled => self.cfg.sampling.time(k),
             Arrival::At(t) => t,
         };
         self.advance_to(now);
-        match (&mut self.peers[p], decoded, &self.cfg.codec) {
-            (PeerCopy::Quantized(d), Decoded::Symbols(s), LinkCodec::Quantized { schedule, .. }) => {
-                d.apply(&s, schedule);
+        match (&mut self.peers[p], values, &self.cfg.codec) {
+            (PeerCopy::Quantized(d), None, LinkCodec::Quantized { schedule, .. }) => {
+                d.apply(&self.symbols, schedule);
             }
-            (PeerCopy::Float64 { xhat, next_k }, Decoded::Values(v), _) => {
+            (PeerCopy::Float64 { xhat, next_k }, Some(v), _) => {
                 *xhat = v;
                 *next_k += 1;
             }
@@ -355,9 +421,4 @@ impl Player {
         self.stats.frames_applied += 1;
         Ok(k)
     }
-}
-
-enum Decoded {
-    Symbols(Vec<i32>),
-    Values(Vec<f64>),
 }

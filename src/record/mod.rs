@@ -8,7 +8,7 @@
 pub mod envelope;
 pub mod series;
 
-pub use series::{Plan, Sample, Series};
+pub use series::{Estimates, Plan, Sample, Series};
 
 use serde::Serialize;
 
@@ -127,7 +127,7 @@ pub struct RunRecord {
     pub ticks: u64,
     pub wall_seconds: f64,
     /// Over the first period: max |x(n substeps) - x(2n substeps)| / max |x(2n) - x(0)|.
-    pub rk4_step_check: Option<f64>,
+    pub step_check: Option<f64>,
 }
 
 /// Least-squares slope of ln(error) on [from, to], negated, with samples under `floor` left out

@@ -15,8 +15,56 @@ pub struct Sample<'a> {
     pub k: u64,
     pub t: f64,
     pub player_errors: &'a [f64],
-    /// Every player's x^i, concatenated (N n values), where this sample keeps them.
-    pub estimates: Option<&'a [f64]>,
+    /// Every player's x^i (N n values), where this sample keeps them.
+    pub estimates: Option<Estimates<'a>>,
+}
+
+/// Every player's x^i: concatenated, or one slice a player (which spares the simulator a copy of
+/// N n values a tick).
+#[derive(Debug, Clone, Copy)]
+pub enum Estimates<'a> {
+    Flat(&'a [f64]),
+    /// Rows of equal length n.
+    Rows(&'a [&'a [f64]]),
+}
+
+impl<'a> From<&'a [f64]> for Estimates<'a> {
+    fn from(x: &'a [f64]) -> Self {
+        Self::Flat(x)
+    }
+}
+
+impl Estimates<'_> {
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Flat(x) => x.len(),
+            Self::Rows(r) => r.iter().map(|x| x.len()).sum(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Value `at` of the concatenation.
+    pub fn get(&self, at: usize) -> Option<f64> {
+        match self {
+            Self::Flat(x) => x.get(at).copied(),
+            Self::Rows(r) => {
+                let n = r.first()?.len().max(1);
+                r.get(at / n).and_then(|x| x.get(at % n)).copied()
+            }
+        }
+    }
+
+    /// The concatenation, into `out` (cleared first).
+    pub fn flatten_into(&self, out: &mut Vec<f64>) {
+        out.clear();
+        match self {
+            Self::Flat(x) => out.extend_from_slice(x),
+            Self::Rows(r) => r.iter().for_each(|x| out.extend_from_slice(x)),
+        }
+    }
 }
 
 /// What a [`Series`] keeps: the figures' columns, the fit window and the estimates to plot.
@@ -112,7 +160,7 @@ impl Series {
             self.estimate_samples += 1;
             for (env, &(_, _, _, at)) in self.estimates.iter_mut().zip(&self.plan.estimates) {
                 if let Some(v) = x.get(at) {
-                    env.push(s.t, *v);
+                    env.push(s.t, v);
                 }
             }
         }
@@ -178,7 +226,7 @@ mod tests {
         let errors: Vec<f64> = times.iter().map(|t| 3.0 * (-0.02 * t).exp() * (1.0 + 0.1 * (7.0 * t).sin())).collect();
         let mut s = Series::new(plan(1000.0));
         for (t, e) in times.iter().zip(&errors) {
-            s.push(&Sample { k: 0, t: *t, player_errors: &[*e], estimates: Some(&[*e]) });
+            s.push(&Sample { k: 0, t: *t, player_errors: &[*e], estimates: Some((&[*e][..]).into()) });
         }
         let (a, n) = s.rate().unwrap();
         let (b, m) = super::super::fit_rate(&times, &errors, 200.0, 1000.0, 1e-12).unwrap();

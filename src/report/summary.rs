@@ -38,8 +38,12 @@ pub struct Summary {
     pub decay: f64,
     pub alpha: f64,
     pub epsilon: f64,
+    /// How players stepped between samples: exact or rk4.
+    pub integrator: &'static str,
+    /// RK4 sub-steps per period (for an exact run: the step check's, at twice this).
     pub substeps: usize,
-    pub rk4_step_check: Option<f64>,
+    /// The first period's step against RK4 at twice the sub-steps, relative to the motion.
+    pub step_check: Option<f64>,
     pub payload_bits_per_message: Option<usize>,
     pub theoretical_bits_per_message: Option<f64>,
     pub bandwidth_bound_bps: Option<f64>,
@@ -124,8 +128,9 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         decay: sc.decay,
         alpha: sc.alpha,
         epsilon: sc.epsilon,
-        substeps: sc.substeps,
-        rk4_step_check: rec.rk4_step_check,
+        integrator: sc.integrator.as_str(),
+        substeps: sc.substeps(),
+        step_check: rec.step_check,
         payload_bits_per_message: bits,
         theoretical_bits_per_message: bits.map(|_| sampling.message_bits),
         bandwidth_bound_bps: bound,

@@ -63,6 +63,8 @@ pub struct TrajectoryWriter {
     failed: Option<ReportError>,
     /// Closed: a Parquet file made from its spool.
     closed: bool,
+    /// The kept estimates, concatenated.
+    flat: Vec<f64>,
 }
 
 /// The columns: t, error, error_i, then every estimate `x{i}_{j}_{r}`.
@@ -125,11 +127,27 @@ impl TrajectoryWriter {
         };
         let width = blocks.len() * blocks.iter().sum::<usize>();
         let (rows, estimate_rows) = mark.map_or((0, 0), |m| (m.rows, m.estimate_rows));
-        Ok(Self { path, format, backend, every: every.max(1), ticks, width, rows, estimate_rows, failed: None, closed: false })
+        Ok(Self {
+            path,
+            format,
+            backend,
+            every: every.max(1),
+            ticks,
+            width,
+            rows,
+            estimate_rows,
+            failed: None,
+            closed: false,
+            flat: Vec::new(),
+        })
     }
 
     fn row(&mut self, s: &Sample) -> Result<(), ReportError> {
-        let keep = s.estimates.filter(|x| x.len() == self.width && (s.k % self.every == 0 || s.k >= self.ticks));
+        let mut flat = std::mem::take(&mut self.flat);
+        let keep = s.estimates.filter(|x| x.len() == self.width && (s.k % self.every == 0 || s.k >= self.ticks)).map(|x| {
+            x.flatten_into(&mut flat);
+            &flat[..]
+        });
         match &mut self.backend {
             Backend::Csv { w, buf } => {
                 let error = total_error(s.player_errors);
@@ -155,6 +173,7 @@ impl TrajectoryWriter {
             Backend::Parquet { spool, .. } => spool.row(s.t, s.player_errors, keep).map_err(io_err(&spool.path))?,
         }
         self.estimate_rows += keep.is_some() as u64;
+        self.flat = flat;
         self.rows += 1;
         Ok(())
     }
@@ -299,7 +318,7 @@ mod tests {
         let mut w = TrajectoryWriter::create(&dir, TrajectoryFormat::Parquet, &[1, 1], 1000, ticks).unwrap();
         for k in 0..=ticks {
             let (e, x) = ([k as f64, 1.0], [k as f64, 1.0, 2.0, 3.0]);
-            w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some(&x) });
+            w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some((&x[..]).into()) });
         }
         let info = w.finish().unwrap();
         assert_eq!((info.rows, info.estimate_rows, info.format), (ticks + 1, ticks / 1000 + 1, "parquet"));
@@ -325,7 +344,7 @@ mod tests {
         {
             let mut w = TrajectoryWriter::create(&dir, TrajectoryFormat::Parquet, &[1], 1, 10).unwrap();
             for k in 0..7 {
-                w.sample(&Sample { k, t: k as f64, player_errors: &[1.0], estimates: Some(&[2.0]) });
+                w.sample(&Sample { k, t: k as f64, player_errors: &[1.0], estimates: Some((&[2.0][..]).into()) });
             }
             // Dropped as a panic or an early return would drop it.
         }
@@ -353,7 +372,7 @@ mod tests {
             let ticks = 3000u64;
             let sample = |w: &mut TrajectoryWriter, k: u64| {
                 let (e, x) = ([k as f64, 0.5 / (k + 1) as f64], [k as f64, -1.0, 2.0, 3.0]);
-                w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some(&x) });
+                w.sample(&Sample { k, t: k as f64 * 0.1, player_errors: &e, estimates: Some((&x[..]).into()) });
             };
             let mut w = TrajectoryWriter::create(&whole, format, &[1, 1], 7, ticks).unwrap();
             (0..=ticks).for_each(|k| sample(&mut w, k));

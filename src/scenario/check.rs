@@ -6,6 +6,8 @@ use super::limits::{self, MAX_LEVELS, MAX_NAME_BYTES, MAX_PERIOD, MAX_SUBSTEPS, 
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
 use crate::core::dynamics::default_substeps;
+use crate::core::exact::{ExactError, Integrator};
+use crate::core::game::Game;
 
 /// The line of `key` ("table.key") in a TOML text, by a scan of table headers and assignments.
 pub fn key_line(text: &str, key: &str) -> Option<usize> {
@@ -177,6 +179,20 @@ fn positive_param(cx: &Ctx, which: Tunable, p: Option<&Param>, auto: &mut Vec<Tu
         Some(v) => cx.positive(which.key(), v),
         None => Ok(which.placeholder()),
     }
+}
+
+/// `dynamics.integrator`: exact by default, since every built-in game is affine.
+/// Exact is refused for a game that is not affine, naming the game.
+pub(super) fn integrator(d: &RawDynamics, game: &dyn Game, cx: &Ctx) -> Result<Integrator, ScenarioError> {
+    let chosen = match d.integrator.as_deref() {
+        None => return Ok(if game.as_affine().is_some() { Integrator::Exact } else { Integrator::Rk4 }),
+        Some(s) => Integrator::parse(s)
+            .ok_or_else(|| cx.err("dynamics.integrator", format!("must be \"exact\" or \"rk4\", got \"{}\"", s.escape_debug())))?,
+    };
+    if chosen == Integrator::Exact && game.as_affine().is_none() {
+        return Err(cx.err("dynamics.integrator", ExactError::NotAffine { game: game.name().into() }.to_string()));
+    }
+    Ok(chosen)
 }
 
 /// (alpha, epsilon, explicit substeps).

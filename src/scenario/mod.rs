@@ -15,7 +15,7 @@ pub use check::{apply_override, key_line};
 pub use setup::Setup;
 
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
@@ -25,6 +25,8 @@ use self::check::Ctx;
 use self::faults::Fault;
 use self::raw::RawScenario;
 use crate::core::codec::Packer;
+use crate::core::dynamics::default_substeps;
+use crate::core::exact::Integrator;
 use crate::core::game::{constants, AffineGame, Game};
 use crate::core::graph::Graph;
 use crate::core::quantizer::Schedule;
@@ -79,9 +81,10 @@ pub struct Scenario {
     pub init: Vec<Vec<f64>>,
     pub alpha: f64,
     pub epsilon: f64,
-    /// RK4 sub-steps per period: `dynamics.substeps`, else [`default_substeps`] from the flow's
-    /// largest rate, resolved once here.
-    pub substeps: usize,
+    /// `dynamics.integrator`: how players step between samples.
+    pub integrator: Integrator,
+    /// RK4 sub-steps per period (see [`Scenario::substeps`]).
+    substeps: OnceLock<usize>,
     pub period: f64,
     pub levels: u32,
     /// None means "auto" (computed from the initial states).
@@ -116,6 +119,14 @@ fn check_memory(graph: &Graph, n: usize, ticks: u64, cx: &Ctx) -> Result<(), Sce
         limits::gib(limits::MAX_MEMORY)
     );
     Err(cx.err(key, msg))
+}
+
+/// The flow's largest rate: continuous couples all players, so the bound covers consensus and
+/// gradient together.
+fn flow_rate(game: &dyn Game, graph: &Graph, center: &[f64], alpha: f64, epsilon: f64) -> f64 {
+    let k = constants(game, center, 1.0);
+    let (_, lambda_n) = graph.lambda2_lambda_n();
+    alpha * lambda_n + epsilon * k.theta_f
 }
 
 /// A scenario without `name` is called after its file.
@@ -176,6 +187,7 @@ impl Scenario {
         let init = check::init(raw.init, big_n, n, cx)?;
         let mut auto = Vec::new();
         let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx, &mut auto)?;
+        let integrator = check::integrator(&raw.dynamics, &game, cx)?;
         let q = check::quantizer(&raw.quantizer, cx, &mut auto)?;
         let duration = check::duration(raw.run.duration.as_ref(), q.period, cx, &mut auto)?;
         auto.sort();
@@ -184,16 +196,14 @@ impl Scenario {
         if q.initial_levels.is_none() && !auto.contains(&Tunable::Scale0) {
             check::auto_initial_levels(&init, q.scale0, cx)?;
         }
-        // Continuous couples all players, so the bound covers consensus and gradient together.
-        let rate = || {
-            let k = constants(&game, &init[0], 1.0);
-            let (_, lambda_n) = graph.lambda2_lambda_n();
-            alpha * lambda_n + epsilon * k.theta_f
-        };
-        let substeps = match substeps {
-            Some(s) => s,
-            None => check::substeps(q.period, rate(), cx)?,
-        };
+        // The default sub-steps need the graph's spectrum, O(N^3): an exact run resolves them
+        // only if the step check asks.
+        let resolved = OnceLock::new();
+        if let Some(s) = substeps {
+            resolved.set(s).expect("a new cell is empty");
+        } else if integrator == Integrator::Rk4 || raw.run.mode == Mode::Continuous {
+            resolved.set(check::substeps(q.period, flow_rate(&game, &graph, &init[0], alpha, epsilon), cx)?).expect("a new cell is empty");
+        }
         let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
         let mut seeds: Vec<(String, u64)> =
             raw.graph.seed.filter(|_| raw.graph.kind.as_deref() == Some("random")).map(|s| ("graph".to_string(), s)).into_iter().collect();
@@ -213,7 +223,8 @@ impl Scenario {
             init,
             alpha,
             epsilon,
-            substeps,
+            integrator,
+            substeps: resolved,
             period: q.period,
             levels: q.levels,
             initial_levels: q.initial_levels,
@@ -224,6 +235,21 @@ impl Scenario {
             faults,
             seeds,
             auto,
+        })
+    }
+
+    /// RK4 sub-steps per period: `dynamics.substeps`, else [`default_substeps`] from the flow's
+    /// largest rate (at most [`limits::MAX_SUBSTEPS`]). Resolved at load for RK4 and continuous
+    /// runs; an exact run needs them only for its step check, and resolves them when asked.
+    pub fn substeps(&self) -> usize {
+        *self.substeps.get_or_init(|| {
+            let rate = flow_rate(self.game(), &self.graph, &self.init[0], self.alpha, self.epsilon);
+            let s = self.period * rate / 0.05;
+            if s.is_finite() && s <= limits::MAX_SUBSTEPS as f64 {
+                default_substeps(self.period, rate)
+            } else {
+                limits::MAX_SUBSTEPS
+            }
         })
     }
 

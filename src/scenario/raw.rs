@@ -95,6 +95,7 @@ pub(super) struct RawDynamics {
     pub(super) alpha: Option<Param>,
     pub(super) epsilon: Option<Param>,
     pub(super) substeps: Option<usize>,
+    pub(super) integrator: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -5,11 +5,12 @@
 use std::sync::Arc;
 
 use super::{Mode, Scenario};
+use crate::core::exact::Integrator;
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::core::ne::{self, NeError};
 use crate::core::sampling::Sampling;
-use crate::player::{LinkCodec, Player, PlayerConfig};
+use crate::player::{LinkCodec, Player, PlayerConfig, Stepping};
 
 #[derive(Debug, Clone)]
 pub struct Setup {
@@ -53,7 +54,10 @@ impl Setup {
             alpha: sc.alpha,
             epsilon: sc.epsilon,
             sampling: self.sampling(),
-            substeps: sc.substeps,
+            stepping: match sc.integrator {
+                Integrator::Exact => Stepping::Exact,
+                Integrator::Rk4 => Stepping::Rk4 { substeps: sc.substeps() },
+            },
             codec: self.codec(),
             ne: self.ne.clone(),
             refresh_after: None,
@@ -63,7 +67,10 @@ impl Setup {
     /// Every player at its initial state.
     pub fn players(&self) -> Vec<Player> {
         PlayerId::all(self.scenario.graph.players())
-            .map(|id| Player::new(self.player_config(id), self.scenario.init[id.index()].clone()))
+            .map(|id| {
+                Player::new(self.player_config(id), self.scenario.init[id.index()].clone())
+                    .expect("a scenario is accepted only with an integrator that steps its game")
+            })
             .collect()
     }
 }

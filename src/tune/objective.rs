@@ -130,7 +130,7 @@ impl<'a> Problem<'a> {
         let sc = &setup.scenario;
         tracing::debug!(
             ticks = rec.ticks,
-            substeps = sc.substeps,
+            integrator = sc.integrator.as_str(),
             wall = started.elapsed().as_secs_f64(),
             alpha = sc.alpha,
             epsilon = sc.epsilon,

@@ -23,7 +23,7 @@ pub struct OwnedSample {
 
 impl OwnedSample {
     pub fn sample(&self) -> Sample<'_> {
-        Sample { k: self.k, t: self.t, player_errors: &self.player_errors, estimates: self.estimates.as_deref() }
+        Sample { k: self.k, t: self.t, player_errors: &self.player_errors, estimates: self.estimates.as_deref().map(Into::into) }
     }
 }
 

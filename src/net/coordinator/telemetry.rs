@@ -267,7 +267,7 @@ impl Telemetry {
             final_states: finals.iter().map(|f| f.state.clone()).collect(),
             ticks: sampling.ticks,
             wall_seconds: wall,
-            rk4_step_check: None,
+            step_check: None,
         }
     }
 }

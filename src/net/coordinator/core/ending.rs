@@ -46,7 +46,7 @@ impl CoordinatorCore {
                 final_states: Vec::new(),
                 ticks: sampling.ticks,
                 wall_seconds: self.now_s(),
-                rk4_step_check: None,
+                step_check: None,
             },
             refused_registrations: self.refused,
         }

@@ -7,6 +7,11 @@
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use thiserror::Error;
 
+mod affine;
+pub mod structure;
+
+pub use affine::AffineGame;
+
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum GameError {
     #[error(
@@ -19,14 +24,19 @@ pub enum GameError {
 
 /// What the dynamics and the theory need from a noncooperative game.
 pub trait Game: Send + Sync + std::fmt::Debug {
+    /// What the game is called in messages.
+    fn name(&self) -> &str {
+        std::any::type_name::<Self>()
+    }
     /// Block sizes n_i; N is their count and n their sum.
     fn blocks(&self) -> &[usize];
     /// J_i(x) for the full action profile x (length n).
     fn cost(&self, i: usize, x: &[f64]) -> f64;
     /// The own-action gradient grad_i J_i(x), written into `out` (length n_i).
     fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]);
-    /// F(x) = H x + h when the pseudo-gradient is affine.
-    fn affine(&self) -> Option<(&DMatrix<f64>, &DVector<f64>)> {
+    /// The game's affine structure, when its pseudo-gradient is F(x) = H x + h: what the exact
+    /// step, the closed-form constants and the direct equilibrium solve need.
+    fn as_affine(&self) -> Option<&dyn Affine> {
         None
     }
     fn players(&self) -> usize {
@@ -49,197 +59,24 @@ pub trait Game: Send + Sync + std::fmt::Debug {
     }
 }
 
-/// Which closed form a built-in affine game's costs take.
-#[derive(Debug, Clone)]
-enum CostForm {
-    /// J_i = a_i |x_i - b_i|^2 + x_i^T (c sum_j x_j + d).
-    Energy { a: Vec<f64>, b: Vec<Vec<f64>>, c: f64, d: Vec<f64> },
-    /// J_i = 1/2 x_i^T H_ii x_i + x_i^T (sum_{j != i} H_ij x_j + h_i).
-    Quadratic,
-    /// J_i = c_i x_i - x_i (P0 - slope sum_j x_j).
-    Cournot { intercept: f64, slope: f64, cost: Vec<f64> },
-}
-
-/// A game whose pseudo-gradient is F(x) = H x + h, with the cost in one of the built-in forms.
-#[derive(Debug, Clone)]
-pub struct AffineGame {
-    kind: &'static str,
-    blocks: Vec<usize>,
-    offsets: Vec<usize>,
-    h_mat: DMatrix<f64>,
-    h_vec: DVector<f64>,
-    form: CostForm,
-}
-
-fn shape(key: &str, msg: impl Into<String>) -> GameError {
-    GameError::Shape { key: key.into(), msg: msg.into() }
-}
-
-impl AffineGame {
-    fn build(kind: &'static str, blocks: Vec<usize>, h_mat: DMatrix<f64>, h_vec: DVector<f64>, form: CostForm) -> Result<Self, GameError> {
-        let offsets = blocks
-            .iter()
-            .scan(0, |acc, &b| {
-                let o = *acc;
-                *acc += b;
-                Some(o)
-            })
-            .collect();
-        let g = Self { kind, blocks, offsets, h_mat, h_vec, form };
-        let lambda_min = sym_lambda_min(&g.h_mat);
-        if lambda_min.is_nan() || lambda_min <= 0.0 {
-            return Err(GameError::NotStronglyMonotone { lambda_min });
-        }
-        Ok(g)
+/// A game with an affine pseudo-gradient, F(x) = H x + h, seen block by block: player i's own
+/// gradient is H_ii x_i + sum_{j != i} H_ij x_j + h_i.
+pub trait Affine: Send + Sync {
+    /// H_ii, row-major, n_i x n_i.
+    fn own_block(&self, i: usize) -> Vec<f64>;
+    /// h_i.
+    fn own_offset(&self, i: usize) -> Vec<f64>;
+    /// sum_{j != i} H_ij v_j into `out` (length n_i), for any v of length n (v_i is ignored).
+    fn coupling(&self, i: usize, v: &[f64], out: &mut [f64]);
+    /// H and h written out: n^2 numbers, for games that have no closed forms.
+    fn dense(&self) -> (DMatrix<f64>, DVector<f64>);
+    /// The constants in closed form, where the structure gives them.
+    fn structured_constants(&self) -> Option<Constants> {
+        None
     }
-
-    /// The paper's HVAC energy game (Section 5, corrected per ERRATA.md).
-    pub fn energy(a: Vec<f64>, b: Vec<Vec<f64>>, c: f64, d: Vec<f64>) -> Result<Self, GameError> {
-        let big_n = a.len();
-        if big_n == 0 {
-            return Err(shape("game.a", "needs one weight per player, got none"));
-        }
-        if b.len() != big_n {
-            return Err(shape("game.b", format!("needs {big_n} rows (one per player, as game.a has), got {}", b.len())));
-        }
-        let ni = d.len();
-        if ni == 0 {
-            return Err(shape("game.d", "must have n_i >= 1 values"));
-        }
-        if let Some((i, row)) = b.iter().enumerate().find(|(_, r)| r.len() != ni) {
-            return Err(shape("game.b", format!("row {} has {} values, but game.d has n_i = {ni}", i + 1, row.len())));
-        }
-        let n = big_n * ni;
-        let mut h = DMatrix::zeros(n, n);
-        let mut hv = DVector::zeros(n);
-        for i in 0..big_n {
-            for r in 0..ni {
-                let row = i * ni + r;
-                for j in 0..big_n {
-                    h[(row, j * ni + r)] += c;
-                }
-                h[(row, row)] += 2.0 * a[i] + c;
-                hv[row] = -2.0 * a[i] * b[i][r] + d[r];
-            }
-        }
-        Self::build("energy", vec![ni; big_n], h, hv, CostForm::Energy { a, b, c, d })
-    }
-
-    /// A game given directly by its affine pseudo-gradient. Each diagonal block H_ii must be
-    /// symmetric, since otherwise no cost J_i has H_i x + h_i as its own gradient.
-    pub fn quadratic(blocks: Vec<usize>, h_rows: Vec<Vec<f64>>, h: Vec<f64>) -> Result<Self, GameError> {
-        if blocks.is_empty() || blocks.contains(&0) {
-            return Err(shape("game.blocks", "needs at least one player and every n_i >= 1"));
-        }
-        let n: usize = blocks.iter().sum();
-        if h_rows.len() != n {
-            return Err(shape("game.H", format!("needs n = {n} rows (sum of game.blocks), got {}", h_rows.len())));
-        }
-        if let Some((r, row)) = h_rows.iter().enumerate().find(|(_, r)| r.len() != n) {
-            return Err(shape("game.H", format!("row {} has {} values, expected n = {n}", r + 1, row.len())));
-        }
-        if h.len() != n {
-            return Err(shape("game.h", format!("needs n = {n} values, got {}", h.len())));
-        }
-        let hm = DMatrix::from_fn(n, n, |r, c| h_rows[r][c]);
-        let mut off = 0;
-        for (i, &ni) in blocks.iter().enumerate() {
-            for r in off..off + ni {
-                for c in off..off + ni {
-                    if (hm[(r, c)] - hm[(c, r)]).abs() > 1e-12 * (1.0 + hm[(r, c)].abs()) {
-                        return Err(shape(
-                            "game.H",
-                            format!(
-                                "diagonal block of player {} is not symmetric (H[{}][{}] != H[{}][{}]), so it is no player's cost gradient",
-                                i + 1,
-                                r + 1,
-                                c + 1,
-                                c + 1,
-                                r + 1
-                            ),
-                        ));
-                    }
-                }
-            }
-            off += ni;
-        }
-        Self::build("quadratic", blocks, hm, DVector::from_vec(h), CostForm::Quadratic)
-    }
-
-    /// Cournot oligopoly with linear inverse demand P = P0 - slope * sum_j x_j.
-    pub fn cournot(players: usize, intercept: f64, slope: f64, cost: Vec<f64>) -> Result<Self, GameError> {
-        if players == 0 {
-            return Err(shape("game.players", "must be >= 1"));
-        }
-        if cost.len() != players {
-            return Err(shape("game.marginal_cost", format!("needs {players} values (game.players), got {}", cost.len())));
-        }
-        let h = DMatrix::from_fn(players, players, |r, c| if r == c { 2.0 * slope } else { slope });
-        let hv = DVector::from_fn(players, |i, _| cost[i] - intercept);
-        Self::build("cournot", vec![1; players], h, hv, CostForm::Cournot { intercept, slope, cost })
-    }
-
-    pub fn kind(&self) -> &'static str {
-        self.kind
-    }
-}
-
-impl Game for AffineGame {
-    fn blocks(&self) -> &[usize] {
-        &self.blocks
-    }
-
-    fn offset(&self, i: usize) -> usize {
-        self.offsets[i]
-    }
-
-    fn cost(&self, i: usize, x: &[f64]) -> f64 {
-        let off = self.offsets[i];
-        let ni = self.blocks[i];
-        let xi = &x[off..off + ni];
-        match &self.form {
-            CostForm::Energy { a, b, c, d } => {
-                let mut total = 0.0;
-                for r in 0..ni {
-                    let sum: f64 = (0..self.blocks.len()).map(|j| x[j * ni + r]).sum();
-                    total += a[i] * (xi[r] - b[i][r]).powi(2) + xi[r] * (c * sum + d[r]);
-                }
-                total
-            }
-            CostForm::Quadratic => {
-                let mut total = 0.0;
-                for r in 0..ni {
-                    let row = off + r;
-                    let mut lin = self.h_vec[row];
-                    for c in 0..x.len() {
-                        let w = if (off..off + ni).contains(&c) { 0.5 } else { 1.0 };
-                        lin += w * self.h_mat[(row, c)] * x[c];
-                    }
-                    total += xi[r] * lin;
-                }
-                total
-            }
-            CostForm::Cournot { intercept, slope, cost } => {
-                let sum: f64 = x.iter().sum();
-                cost[i] * xi[0] - xi[0] * (intercept - slope * sum)
-            }
-        }
-    }
-
-    fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]) {
-        let off = self.offsets[i];
-        for (r, o) in out.iter_mut().enumerate() {
-            let row = off + r;
-            let mut acc = self.h_vec[row];
-            for (c, xc) in x.iter().enumerate() {
-                acc += self.h_mat[(row, c)] * xc;
-            }
-            *o = acc;
-        }
-    }
-
-    fn affine(&self) -> Option<(&DMatrix<f64>, &DVector<f64>)> {
-        Some((&self.h_mat, &self.h_vec))
+    /// x* in closed form, where the structure gives it.
+    fn structured_ne(&self) -> Option<Vec<f64>> {
+        None
     }
 }
 
@@ -298,20 +135,25 @@ fn constants_from_jacobian(blocks: &[usize], h: &DMatrix<f64>) -> (f64, Vec<f64>
     (sym_lambda_min(h), own, others, theta_f)
 }
 
-/// Exact constants for affine games; for others, [`estimate_constants`] around `center`.
+impl Constants {
+    pub fn new(mu: f64, theta_own: Vec<f64>, theta_others: Vec<f64>, theta_f: f64, method: &'static str) -> Self {
+        let theta = theta_own.iter().zip(&theta_others).map(|(a, b)| (a * a + b * b).sqrt()).fold(0.0, f64::max);
+        Self { mu, theta_own, theta_others, theta, theta_f, method }
+    }
+}
+
+/// Exact constants for affine games (closed forms where the structure has them, else matrix
+/// norms of H); for others, [`estimate_constants`] around `center`.
 pub fn constants(game: &dyn Game, center: &[f64], radius: f64) -> Constants {
-    let (mu, own, others, theta_f, method) = match game.affine() {
-        Some((h, _)) => {
-            let (mu, own, others, tf) = constants_from_jacobian(game.blocks(), h);
-            (mu, own, others, tf, "exact (affine pseudo-gradient: matrix norms of H)")
+    if let Some(affine) = game.as_affine() {
+        if let Some(k) = affine.structured_constants() {
+            return k;
         }
-        None => {
-            let (mu, own, others, tf) = estimate_constants(game, center, radius, 64, 0x5eed);
-            (mu, own, others, tf, "estimated: central-difference Jacobians at 64 seeded points in a box of the given radius (min lambda_min of sym part, max of block norms)")
-        }
-    };
-    let theta = own.iter().zip(&others).map(|(a, b)| (a * a + b * b).sqrt()).fold(0.0, f64::max);
-    Constants { mu, theta_own: own, theta_others: others, theta, theta_f, method }
+        let (mu, own, others, tf) = constants_from_jacobian(game.blocks(), &affine.dense().0);
+        return Constants::new(mu, own, others, tf, "exact (affine pseudo-gradient: matrix norms of H)");
+    }
+    let (mu, own, others, tf) = estimate_constants(game, center, radius, 64, 0x5eed);
+    Constants::new(mu, own, others, tf, "estimated: central-difference Jacobians at 64 seeded points in a box of the given radius (min lambda_min of sym part, max of block norms)")
 }
 
 /// Central-difference Jacobian of F at x with step 1e-6 * (1 + |x|).
@@ -427,6 +269,47 @@ mod tests {
         // Off-diagonal row block is c [I I I I] (4 copies of I): norm 2c.
         assert!((k.theta_others[0] - 0.002).abs() < 1e-12);
         assert!(k.mu > 1.5 && k.mu < 2.0 * 0.76 + 0.01);
+    }
+
+    #[test]
+    fn structured_forms_agree_with_the_dense_matrix() {
+        let cournot = AffineGame::cournot(6, 10.0, 0.5, vec![1.0, 2.0, 1.5, 0.5, 3.0, 2.5]).unwrap();
+        let quad =
+            AffineGame::quadratic(vec![2, 1], vec![vec![3.0, 0.5, 0.2], vec![0.5, 2.0, -0.1], vec![0.3, 0.1, 4.0]], vec![1.0, -2.0, 0.5])
+                .unwrap();
+        for g in [&paper(), &cournot, &quad] {
+            let a = g.as_affine().unwrap();
+            let (h, hv) = a.dense();
+            let n = g.dim();
+            let x: Vec<f64> = (0..n).map(|k| (k as f64 * 1.3).cos() * 4.0).collect();
+            for i in 0..g.players() {
+                let (off, ni) = (g.offset(i), g.blocks()[i]);
+                let (mut grad, mut coupled) = (vec![0.0; ni], vec![0.0; ni]);
+                g.own_gradient(i, &x, &mut grad);
+                a.coupling(i, &x, &mut coupled);
+                let (own, h_i) = (a.own_block(i), a.own_offset(i));
+                for r in 0..ni {
+                    let dense: f64 = hv[off + r] + (0..n).map(|c| h[(off + r, c)] * x[c]).sum::<f64>();
+                    let split = h_i[r] + coupled[r] + (0..ni).map(|c| own[r * ni + c] * x[off + c]).sum::<f64>();
+                    assert!(
+                        (grad[r] - dense).abs() < 1e-12 && (split - dense).abs() < 1e-12,
+                        "{}: {} {} {}",
+                        g.kind(),
+                        grad[r],
+                        split,
+                        dense
+                    );
+                }
+            }
+            let structured = constants(g, &x, 1.0);
+            let (mu, own, others, tf) = constants_from_jacobian(g.blocks(), &h);
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-10 * b.abs().max(1.0);
+            assert!(close(structured.mu, mu) && close(structured.theta_f, tf), "{}: {structured:?}", g.kind());
+            assert!(structured.theta_own.iter().zip(&own).chain(structured.theta_others.iter().zip(&others)).all(|(a, b)| close(*a, *b)));
+            let lu = h.clone().lu().solve(&(-&hv)).unwrap();
+            let ne = crate::core::ne::solve(g, &x).unwrap().ne;
+            assert!(ne.iter().zip(lu.iter()).all(|(a, b)| close(*a, *b)), "{}", g.kind());
+        }
     }
 
     /// A game with a cubic term, so constants must be estimated.
