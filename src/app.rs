@@ -268,7 +268,7 @@ pub async fn coordinate(o: CoordinatorOptions, resume: Option<ResumeOptions>) ->
 /// `qnash ne`.
 pub fn ne(scenario: Option<&Path>, overrides: &[String]) -> Result<crate::core::ne::Equilibrium, AppError> {
     let sc = Scenario::load(scenario, overrides)?;
-    Ok(crate::core::ne::solve(sc.game(), &sc.init[0])?)
+    Ok(crate::core::ne::solve(sc.game(), &sc.init.row(0))?)
 }
 
 /// `qnash design`: needs only the game and the graph, so a bare file is not tuned first.

@@ -177,7 +177,10 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
 fn step_check(players: &[Player], period: f64, substeps: usize) -> f64 {
     let (mut diff, mut motion): (f64, f64) = (0.0, 0.0);
     let fine = Stepping::Rk4 { substeps: 2 * substeps };
-    for p in players {
+    // At most 32 players, spread over the ids: RK4 at twice the sub-steps costs a thousand
+    // players more than their whole exact run of 50 ticks.
+    let every = players.len().div_ceil(32);
+    for p in players.iter().step_by(every) {
         let (mut a, mut b) = (p.clone(), p.clone());
         b.set_stepping(fine).expect("RK4 steps any game");
         a.advance_to(period);
@@ -199,7 +202,7 @@ fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) 
         alpha: sc.alpha,
         epsilon: sc.epsilon,
     };
-    let mut xs = sc.init.clone();
+    let mut xs: Vec<Vec<f64>> = sc.init.rows().map(|r| r.into_owned()).collect();
     let steps = sc.substeps();
     let ticks = sampling.ticks;
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();

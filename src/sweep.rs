@@ -55,7 +55,7 @@ fn point(setup: &Setup, cfg: &SweepConfig, gamma: f64) -> Result<SweepPoint, Sce
         });
     }
     let n = base.game().dim();
-    let e0 = base.init.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()).sum::<f64>().sqrt();
+    let e0 = base.init.rows().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()).sum::<f64>().sqrt();
     let duration = duration_for(base.duration, e0, cfg.tolerance, gamma, cfg.max_duration);
     let mut cands: Vec<(f64, f64, u32)> =
         cfg.periods.iter().flat_map(|&t| (1..=cfg.max_levels).map(move |l| (bound(n, l, t), t, l))).collect();

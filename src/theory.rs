@@ -18,7 +18,7 @@ pub struct Context {
 
 pub fn context(sc: &Scenario, ne: &[f64]) -> Context {
     let (lambda2, lambda_n) = sc.graph.lambda2_lambda_n();
-    Context { constants: constants(sc.game(), ne, 1.0), lambda2, lambda_n, m: inf_norm(sc.init.iter().flatten()), m_prime: inf_norm(ne) }
+    Context { constants: constants(sc.game(), ne, 1.0), lambda2, lambda_n, m: sc.init.max_abs(), m_prime: inf_norm(ne) }
 }
 
 pub fn problem<'a>(sc: &'a Scenario, cx: &'a Context) -> Problem<'a> {
@@ -31,7 +31,6 @@ pub fn problem<'a>(sc: &'a Scenario, cx: &'a Context) -> Problem<'a> {
         epsilon: sc.epsilon,
         m: cx.m,
         m_prime: cx.m_prime,
-        init: &sc.init,
     }
 }
 

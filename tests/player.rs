@@ -96,7 +96,7 @@ fn refresh_zooms_out_a_stream_the_scale_can_no_longer_follow() {
         .map(|i| {
             let mut cfg = setup.player_config(i);
             cfg.refresh_after = Some(3);
-            Player::new(cfg, sc.init[i.index()].clone()).unwrap()
+            Player::new(cfg, sc.init.row(i.index()).into_owned()).unwrap()
         })
         .collect();
     let recovered = drive(&setup, &mut refreshed, |_, _| {});

@@ -53,8 +53,6 @@ pub struct Problem<'a> {
     /// M = max_i |x^i(0)|_inf and M' = |x*|_inf.
     pub m: f64,
     pub m_prime: f64,
-    /// Initial estimates, for L0.
-    pub init: &'a [Vec<f64>],
 }
 
 /// The user's own parameters, to be checked.
@@ -180,7 +178,7 @@ pub fn design(p: &Problem, inp: &DesignInputs, user: &UserParams) -> Design {
     let al = alpha * p.lambda_n;
     let scale0 = eps * nu_v * m0 / al * (1.0 - inp.beta).sqrt() * (-(gamma + al) * period).exp();
     let levels = (m0 / scale0).ceil().max(level_bound(p.players, p.n, gamma, al, period, inp.a2).ceil()).max(1.0) as u32;
-    let initial_levels = Schedule::auto_initial_levels(scale0, p.init);
+    let initial_levels = Schedule::auto_initial_levels(scale0, p.m);
     let packer = Packer::new(p.n, levels);
     let (b0_period, b0_levels, b0_bps) = b0(p, ratio, nu_v, rho_v, inp, gamma);
 

@@ -211,6 +211,11 @@ impl Graph {
         ev
     }
 
+    /// An upper bound on lambda_N in O(edges): Gershgorin's, twice the largest weighted degree.
+    pub fn lambda_n_bound(&self) -> f64 {
+        self.adj.iter().map(|l| 2.0 * l.iter().map(|&(_, w)| w).sum::<f64>()).fold(0.0, f64::max)
+    }
+
     /// (lambda_2, lambda_N); lambda_2 = 0 for a single player.
     pub fn lambda2_lambda_n(&self) -> (f64, f64) {
         let ev = self.spectrum();
@@ -227,6 +232,10 @@ mod tests {
         let (l2, ln) = Graph::ring(5).unwrap().lambda2_lambda_n();
         assert!((l2 - 1.381966).abs() < 1e-6);
         assert!((ln - 3.618034).abs() < 1e-6);
+        assert_eq!(Graph::ring(5).unwrap().lambda_n_bound(), 4.0);
+        for g in [Graph::star(7).unwrap(), Graph::grid(12, None).unwrap(), Graph::random(30, 0.2, 3).unwrap()] {
+            assert!(g.lambda_n_bound() >= g.lambda2_lambda_n().1 - 1e-12);
+        }
     }
 
     #[test]

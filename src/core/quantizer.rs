@@ -71,8 +71,9 @@ impl Schedule {
     }
 
     /// The least L0 >= 1 for which no component of any initial estimate saturates at scale s0.
-    pub fn auto_initial_levels(scale0: f64, initial: &[Vec<f64>]) -> u32 {
-        let m = initial.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+    /// `largest`: max |x^i_r(0)| over every player and component.
+    pub fn auto_initial_levels(scale0: f64, largest: f64) -> u32 {
+        let m = largest;
         ((m / scale0 - 0.5).ceil().max(1.0)).min(u32::MAX as f64 / 4.0) as u32
     }
 }
@@ -226,7 +227,7 @@ mod tests {
 
         #[test]
         fn decoder_tracks_encoder_bit_for_bit(xs in proptest::collection::vec(-20.0f64..20.0, 1..40), steps in 1usize..30) {
-            let sched = Schedule { scale0: 0.5, decay: 0.3, period: 0.1, levels: 2, initial_levels: Schedule::auto_initial_levels(0.5, std::slice::from_ref(&xs)) };
+            let sched = Schedule { scale0: 0.5, decay: 0.3, period: 0.1, levels: 2, initial_levels: Schedule::auto_initial_levels(0.5, xs.iter().fold(0.0f64, |m, v| m.max(v.abs()))) };
             let mut enc = Encoder::new(xs.len());
             let mut dec = Decoder::new(xs.len());
             let mut x = xs.clone();

@@ -2,6 +2,7 @@
 //! the line; and the `--set` overrides.
 
 use super::auto::{Param, Tunable};
+use super::init::Init;
 use super::limits::{self, MAX_LEVELS, MAX_NAME_BYTES, MAX_PERIOD, MAX_SUBSTEPS, MAX_TICKS};
 use super::raw::{LevelsSpec, RawDynamics, RawInit, RawQuantizer};
 use super::ScenarioError;
@@ -141,12 +142,12 @@ pub(super) fn name(name: &str, derived: bool, cx: &Ctx) -> Result<(), ScenarioEr
 }
 
 /// x^i(0) for each player: N rows of n, given whole or as actions plus a per-player offset.
-pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Vec<Vec<f64>>, ScenarioError> {
+pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Init, ScenarioError> {
     let init = match (raw.estimates, raw.actions) {
         (Some(_), Some(_)) => return Err(cx.err("init.actions", "give either init.estimates or init.actions, not both")),
         (None, None) if raw.offset_step.is_some() => return Err(cx.err("init.offset_step", "only applies with init.actions")),
         // A new user's first file: every estimate starts at zero.
-        (None, None) => vec![vec![0.0; n]; big_n],
+        (None, None) => Init::Shifted { actions: vec![0.0; n], step: 0.0, players: big_n },
         (Some(rows), None) => {
             if raw.offset_step.is_some() {
                 return Err(cx.err("init.offset_step", "only applies with init.actions"));
@@ -157,19 +158,23 @@ pub(super) fn init(raw: RawInit, big_n: usize, n: usize, cx: &Ctx) -> Result<Vec
             if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != n) {
                 return Err(cx.err("init.estimates", format!("row {} has {} values, expected n = {n}", i + 1, r.len())));
             }
-            rows
+            for row in &rows {
+                cx.all_finite("init", row)?;
+            }
+            Init::Rows(rows)
         }
         (None, Some(actions)) => {
             if actions.len() != n {
                 return Err(cx.err("init.actions", format!("needs n = {n} values, got {}", actions.len())));
             }
             let step = cx.finite("init.offset_step", raw.offset_step.unwrap_or(0.0))?;
-            (0..big_n).map(|i| actions.iter().map(|a| a + step * i as f64).collect()).collect()
+            cx.all_finite("init", &actions)?;
+            let init = Init::Shifted { actions, step, players: big_n };
+            // The last row is the furthest out: finite there, finite everywhere.
+            cx.all_finite("init", init.row(big_n - 1).iter())?;
+            init
         }
     };
-    for row in &init {
-        cx.all_finite("init", row)?;
-    }
     Ok(init)
 }
 
@@ -271,8 +276,8 @@ pub(super) fn substeps(period: f64, rate: f64, cx: &Ctx) -> Result<usize, Scenar
 }
 
 /// The automatic L0 obeys the same limit as an explicit one: max |x^i(0)| / s0 bounds it.
-pub(super) fn auto_initial_levels(init: &[Vec<f64>], scale0: f64, cx: &Ctx) -> Result<(), ScenarioError> {
-    let m = init.iter().flatten().fold(0.0f64, |a, v| a.max(v.abs()));
+pub(super) fn auto_initial_levels(init: &Init, scale0: f64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = init.max_abs();
     let l0 = (m / scale0 - 0.5).ceil();
     if !l0.is_finite() || l0 > MAX_LEVELS as f64 {
         let msg = format!("initial estimates up to {m:.3e} at s0 = {scale0} need L0 = {l0:.3e} levels, more than the limit of {MAX_LEVELS}: scale them down, raise quantizer.scale0 or set quantizer.initial_levels");

@@ -68,7 +68,9 @@ pub fn time_scale(what: &str, v: f64) -> Result<f64, String> {
 /// The largest parts of a run's memory, in bytes, across its processes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Memory {
-    /// The dense n x n H (and the game around it) in each player process and the coordinator.
+    /// The game as its structure holds it (O(n) for energy and Cournot, H's nonzeros for a
+    /// quadratic game) and the initial estimates as the file gave them, in each player process
+    /// and the coordinator.
     pub game: u64,
     /// Each player's x, its integrator's stages and its copies of its neighbours' x_hat.
     pub copies: u64,
@@ -116,14 +118,19 @@ pub fn window(players: usize, window: u64) -> Result<u64, String> {
 /// [`crate::record::envelope`]).
 pub const PLOT_COLUMNS: usize = 600;
 
+/// What a process costs whatever the scenario: a player measured 11-12 MiB of peak RSS at 300
+/// players (`qnash bench net`), most of it the runtime, its threads' stacks and the binary.
+pub const BASE_BYTES: u64 = 12 << 20;
+
 /// The memory estimate of a `qnash run` (the larger of run and sim) of `players` players with
-/// these degrees, dimension `n` and `ticks` ticks, every term saturating.
-pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64) -> Memory {
+/// these degrees, dimension `n` and `ticks` ticks, whose game and initial estimates hold
+/// `held` numbers, every term saturating.
+pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64) -> Memory {
     let (big_n, n) = (players as u64, n as u64);
     let processes = big_n.saturating_add(1);
     let copies: u64 = degrees.map(|d| (d as u64).saturating_add(8).saturating_mul(n).saturating_mul(8)).fold(0, u64::saturating_add);
     Memory {
-        game: processes.saturating_mul(n.saturating_mul(n).saturating_mul(8)),
+        game: processes.saturating_mul(held.saturating_mul(8)),
         copies,
         telemetry: ticks
             .min(held_ticks(players))
@@ -131,7 +138,7 @@ pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ti
             .saturating_mul(n.saturating_mul(8).saturating_add(96))
             // The plotted series (at most 400 estimates, a bit rate per player, the error).
             .saturating_add((big_n.saturating_add(401)).saturating_mul(PLOT_COLUMNS as u64 * 2 * 48)),
-        base: processes.saturating_mul(16 << 20),
+        base: processes.saturating_mul(BASE_BYTES),
     }
 }
 
@@ -146,13 +153,16 @@ mod tests {
 
     #[test]
     fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
-        let paper = memory(5, [2; 5].into_iter(), 15, 400);
+        let paper = memory(5, [2; 5].into_iter(), 15, 400, 50);
         assert!(paper.total() < 200 << 20, "{paper:?}");
         // duration = 1e7 at T = 0.1: 1e8 ticks, streamed; what is held does not grow with them.
-        assert_eq!(memory(5, [2; 5].into_iter(), 15, 100_000_000), memory(5, [2; 5].into_iter(), 15, 1_000_000));
+        assert_eq!(memory(5, [2; 5].into_iter(), 15, 100_000_000, 50), memory(5, [2; 5].into_iter(), 15, 1_000_000, 50));
         // 1,000 Cournot players on a complete graph: each holds 999 copies of 1,000 values.
-        assert!(memory(1000, [999; 1000].into_iter(), 1000, 400).total() > MAX_MEMORY);
-        assert!(memory(usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX).total() == u64::MAX);
+        assert!(memory(1000, [999; 1000].into_iter(), 1000, 400, 3000).total() > MAX_MEMORY);
+        // On a ring their game is 3,000 numbers a process, not a 1,000 x 1,000 matrix.
+        let ring = memory(1000, [2; 1000].into_iter(), 1000, 50, 3000);
+        assert!(ring.game < 32 << 20 && ring.total() < 20 << 30, "{ring:?}");
+        assert!(memory(usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX).total() == u64::MAX);
         assert!(time_scale("t", 1e-300).is_err() && time_scale("t", f64::NAN).is_err() && time_scale("t", 10.0).is_ok());
     }
 }

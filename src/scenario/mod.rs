@@ -5,6 +5,7 @@
 pub mod auto;
 mod check;
 pub mod faults;
+mod init;
 pub mod limits;
 mod raw;
 mod scan;
@@ -12,6 +13,7 @@ mod setup;
 
 pub use auto::Tunable;
 pub use check::{apply_override, key_line};
+pub use init::Init;
 pub use setup::Setup;
 
 use std::path::Path;
@@ -77,8 +79,8 @@ pub struct Scenario {
     pub text: String,
     pub game: Arc<AffineGame>,
     pub graph: Graph,
-    /// x^i(0) for each player, N rows of n.
-    pub init: Vec<Vec<f64>>,
+    /// x^i(0) for each player.
+    pub init: Init,
     pub alpha: f64,
     pub epsilon: f64,
     /// `dynamics.integrator`: how players step between samples.
@@ -104,28 +106,36 @@ pub struct Scenario {
 
 /// The run's memory estimate against [`limits::MAX_MEMORY`], charged to the key that drives
 /// its largest part.
-fn check_memory(graph: &Graph, n: usize, ticks: u64, cx: &Ctx) -> Result<(), ScenarioError> {
-    let m = limits::memory(graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks);
+fn check_memory(graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = limits::memory(graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks, held);
     if m.total() <= limits::MAX_MEMORY {
         return Ok(());
     }
-    let key = if m.telemetry >= m.game.max(m.copies) { "run.duration" } else { "game" };
+    // The key that drives the largest part: the run's length, the graph's degrees (the copies
+    // each player keeps), or the game (its size, and its players' processes).
+    let parts = [(m.telemetry, "run.duration"), (m.copies, "graph"), (m.game.max(m.base), "game")];
+    let key = parts.iter().max_by_key(|p| p.0).map_or("game", |p| p.1);
     let msg = format!(
-        "the run would need about {} ({} of telemetry for {ticks} ticks, {} of game matrices, {} of estimates), more than the limit of {}",
+        "the run would need about {} ({} of telemetry for {ticks} ticks, {} of games and initial estimates, {} of estimates, {} for the processes themselves), more than the limit of {}",
         limits::gib(m.total()),
         limits::gib(m.telemetry),
         limits::gib(m.game),
         limits::gib(m.copies),
+        limits::gib(m.base),
         limits::gib(limits::MAX_MEMORY)
     );
     Err(cx.err(key, msg))
 }
 
+/// Beyond this many players the sub-steps take Gershgorin's bound on lambda_N rather than the
+/// Laplacian's spectrum, whose dense eigen-decomposition costs O(N^3) (seconds at 1,000).
+const SPECTRUM_PLAYERS: usize = 200;
+
 /// The flow's largest rate: continuous couples all players, so the bound covers consensus and
 /// gradient together.
 fn flow_rate(game: &dyn Game, graph: &Graph, center: &[f64], alpha: f64, epsilon: f64) -> f64 {
     let k = constants(game, center, 1.0);
-    let (_, lambda_n) = graph.lambda2_lambda_n();
+    let lambda_n = if graph.players() <= SPECTRUM_PLAYERS { graph.lambda2_lambda_n().1 } else { graph.lambda_n_bound() };
     alpha * lambda_n + epsilon * k.theta_f
 }
 
@@ -192,7 +202,8 @@ impl Scenario {
         let duration = check::duration(raw.run.duration.as_ref(), q.period, cx, &mut auto)?;
         auto.sort();
         let ticks = tick_count(duration, q.period);
-        check_memory(&graph, n, ticks, cx)?;
+        let held = game.held_values() as u64 + init.held_values() as u64;
+        check_memory(&graph, n, ticks, held, cx)?;
         if q.initial_levels.is_none() && !auto.contains(&Tunable::Scale0) {
             check::auto_initial_levels(&init, q.scale0, cx)?;
         }
@@ -202,7 +213,9 @@ impl Scenario {
         if let Some(s) = substeps {
             resolved.set(s).expect("a new cell is empty");
         } else if integrator == Integrator::Rk4 || raw.run.mode == Mode::Continuous {
-            resolved.set(check::substeps(q.period, flow_rate(&game, &graph, &init[0], alpha, epsilon), cx)?).expect("a new cell is empty");
+            resolved
+                .set(check::substeps(q.period, flow_rate(&game, &graph, &init.row(0), alpha, epsilon), cx)?)
+                .expect("a new cell is empty");
         }
         let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
         let mut seeds: Vec<(String, u64)> =
@@ -243,7 +256,7 @@ impl Scenario {
     /// runs; an exact run needs them only for its step check, and resolves them when asked.
     pub fn substeps(&self) -> usize {
         *self.substeps.get_or_init(|| {
-            let rate = flow_rate(self.game(), &self.graph, &self.init[0], self.alpha, self.epsilon);
+            let rate = flow_rate(self.game(), &self.graph, &self.init.row(0), self.alpha, self.epsilon);
             let s = self.period * rate / 0.05;
             if s.is_finite() && s <= limits::MAX_SUBSTEPS as f64 {
                 default_substeps(self.period, rate)
@@ -276,7 +289,7 @@ impl Scenario {
 
     /// L0, resolving "auto".
     pub fn resolved_initial_levels(&self) -> u32 {
-        self.initial_levels.unwrap_or_else(|| Schedule::auto_initial_levels(self.scale0, &self.init))
+        self.initial_levels.unwrap_or_else(|| Schedule::auto_initial_levels(self.scale0, self.init.max_abs()))
     }
 
     pub fn schedule(&self) -> Schedule {

@@ -23,7 +23,7 @@ pub struct Setup {
 impl Setup {
     /// Solves the equilibrium; the mode is the scenario's own.
     pub fn new(scenario: Scenario) -> Result<Self, NeError> {
-        let ne = ne::solve(scenario.game(), &scenario.init[0])?.ne;
+        let ne = ne::solve(scenario.game(), &scenario.init.row(0))?.ne;
         let mode = scenario.mode;
         Ok(Self { scenario, ne, mode })
     }
@@ -68,7 +68,7 @@ impl Setup {
     pub fn players(&self) -> Vec<Player> {
         PlayerId::all(self.scenario.graph.players())
             .map(|id| {
-                Player::new(self.player_config(id), self.scenario.init[id.index()].clone())
+                Player::new(self.player_config(id), self.scenario.init.row(id.index()).into_owned())
                     .expect("a scenario is accepted only with an integrator that steps its game")
             })
             .collect()

@@ -163,7 +163,7 @@ fn choose(prob: &Problem, archive: &[Entry], o: &TuneOptions) -> Result<(Outcome
 fn scan_initial_levels(prob: &Problem, best: (Outcome, Vec<Check>), o: &TuneOptions) -> Result<(Outcome, Vec<Check>), TuneError> {
     let sc = &prob.setup.scenario;
     let p = &best.0.params;
-    let auto = Schedule::auto_initial_levels(p.scale0, &sc.init);
+    let auto = Schedule::auto_initial_levels(p.scale0, sc.init.max_abs());
     if !prob.space.tune_initial_levels || p.initial_levels.is_some() || auto <= 1 {
         return Ok(best);
     }

@@ -187,7 +187,7 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
     if welcome.params.clock == ClockMode::Realtime {
         cfg.refresh_after = Some(welcome.params.refresh_after);
     }
-    let mut player = Player::new(cfg, setup.scenario.init[id.index()].clone()).map_err(|e| setup_err(e.to_string()))?;
+    let mut player = Player::new(cfg, setup.scenario.init.row(id.index()).into_owned()).map_err(|e| setup_err(e.to_string()))?;
     let (starts, outcome) = match &welcome.recovery {
         Some(r) => {
             let (starts, o) = rejoin(&mut player, r, found).map_err(|e| setup_err(e.to_string()))?;

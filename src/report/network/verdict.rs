@@ -126,7 +126,7 @@ pub(super) fn initial_state(setup: &Setup, net: &NetRun) -> Initial {
         // Only when its first process delivered no row before it was killed.
         kills.map(|f| f.at_tick).min().is_some_and(|at| first.is_none_or(|k| k > at))
     };
-    for (i, init) in setup.scenario.init.iter().enumerate() {
+    for (i, init) in setup.scenario.init.rows().enumerate() {
         let id = PlayerId::from_index(i);
         match net.rows.get(i).and_then(|r| r.initial_state.as_ref()) {
             None if killed(id) => {}

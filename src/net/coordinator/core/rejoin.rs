@@ -149,7 +149,7 @@ impl CoordinatorCore {
             ClockMode::Realtime => self.telemetry.positions[s.index()] + 1,
         };
         let sc = &self.cfg.setup.scenario;
-        let state = roster::restarted_stream(&sc.init[s.index()], position, sc.scale0);
+        let state = roster::restarted_stream(&sc.init.row(s.index()), position, sc.scale0);
         self.telemetry.auditor.forget(s, position);
         tracing::warn!(stream = %s, position, "no copy of this stream survived anywhere: it starts again at full precision");
         if let Some(r) = self.telemetry.kill_record(s) {

@@ -199,7 +199,7 @@ impl CoordinatorCore {
             Entry::FaultEnded { record, tick, .. } => self.end_fault(record as usize, tick),
             Entry::Lost { stream, position } => {
                 let sc = self.sc();
-                let state = roster::restarted_stream(&sc.init[stream.index()], position, sc.scale0);
+                let state = roster::restarted_stream(&sc.init.row(stream.index()), position, sc.scale0);
                 self.telemetry.auditor.forget(stream, position);
                 if let Some(r) = self.telemetry.kill_record(stream) {
                     r.state_lost = true;
