@@ -131,6 +131,22 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Start-up, simulator (exact and RK4) and lockstep ticks/s, players' and the run's peak RSS
+    /// of Cournot rings of each size, with the growth in N fitted over them.
+    Scale {
+        /// Ring sizes, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "5,20,100,300,1000", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
+        players: Vec<u64>,
+        /// Ticks of each run (the simulator's fixed costs weigh on small rings in short runs).
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
+        ticks: u64,
+        /// Where the generated scenarios and run outputs go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
         /// Ring sizes to measure, comma-separated.

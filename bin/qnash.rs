@@ -181,6 +181,16 @@ fn bench(which: BenchCmd) -> anyhow::Result<()> {
                 print!("{}", qnash::bench::long::table(&b));
             }
         }
+        BenchCmd::Scale { players, ticks, out, json } => {
+            let dir = qnash::bench::bench_dir(out)?;
+            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
+            let b = qnash::bench::scale::scale(&players, ticks, &dir).context("qnash bench scale")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                print!("{}", qnash::bench::scale::table(&b));
+            }
+        }
         BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } => {
             let dir = qnash::bench::bench_dir(out)?;
             let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir)).context("qnash bench net --clock realtime")?;

@@ -36,7 +36,8 @@
 //!   reports need; [`report`]: summary.json, the network figures
 //!   and the verdict, derived from measured facts only ([`report::network`]), CSVs and plots.
 //! - [`bench`](mod@bench): `qnash bench net` (networked against in-process ticks per second) and
-//!   `qnash bench clock` (the bare sleep loop under real-time jitter).
+//!   `qnash bench clock` (the bare sleep loop under real-time jitter), `qnash bench long` and
+//!   `qnash bench scale` (growth with the run's length and with its number of players).
 //! - [`chaos`]: `qnash chaos`, seeded campaigns of random overlapping fault schedules
 //!   ([`chaos::schedule`]) run over the network and checked against the system's invariants.
 //! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.

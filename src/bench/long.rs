@@ -37,13 +37,13 @@ pub struct LongBench {
     pub rss_ratio: Option<f64>,
 }
 
-fn io(what: String) -> impl FnOnce(std::io::Error) -> AppError {
+pub(super) fn io(what: String) -> impl FnOnce(std::io::Error) -> AppError {
     move |source| AppError::Launch(LaunchError::Io { what, source })
 }
 
 /// Runs the child and waits for it with `wait4`, which says how much memory it and its waited
 /// children took at most. Returns (exit status, peak RSS in KiB).
-fn run_measured(cmd: &mut Command) -> std::io::Result<(i32, u64)> {
+pub(super) fn run_measured(cmd: &mut Command) -> std::io::Result<(i32, u64)> {
     let child = cmd.spawn()?;
     let pid = child.id() as libc::pid_t;
     let mut status = 0;
@@ -82,7 +82,7 @@ fn sizes(dir: &Path) -> (u64, String, u64, u64) {
 }
 
 /// Least-squares slope of log(y) on log(x).
-fn exponent(pts: &[(f64, f64)]) -> Option<f64> {
+pub(super) fn exponent(pts: &[(f64, f64)]) -> Option<f64> {
     let pts: Vec<(f64, f64)> = pts.iter().filter(|p| p.0 > 0.0 && p.1 > 0.0).map(|p| (p.0.ln(), p.1.ln())).collect();
     let n = pts.len() as f64;
     if pts.len() < 2 {

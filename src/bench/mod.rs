@@ -1,11 +1,13 @@
 //! `qnash bench net`: lockstep ticks per second of N player processes against the in-process
 //! simulation of the same scenario, in one run, with start-up time and per-player peak RSS;
 //! `realtime` finds the highest real-time rate that holds; `clock` is the bare timer's floor;
-//! `long` what a run costs in memory and output as it gets longer.
+//! `long` what a run costs in memory and output as it gets longer; `scale` how it grows with the
+//! number of players.
 
 pub mod floor;
 pub mod long;
 pub mod realtime;
+pub mod scale;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

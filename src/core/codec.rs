@@ -112,13 +112,22 @@ impl Packer {
         assert_eq!(symbols.len(), self.n, "one symbol per component");
         let mut bits: BitVec<u8, Msb0> = BitVec::with_capacity(self.frame_len() * 8);
         let mut idx = 0;
+        // Digits gather in a u64 word, and a full word joins the chunk's value with one u128
+        // product, where a product a digit would cost as many.
+        let (base, (per_word, word)) = (self.base as u64, word_digits(self.base as u64));
         for &(m, nbits, _) in &self.chunks {
-            let mut v: u128 = 0;
+            let (mut v, mut acc, mut held): (u128, u64, usize) = (0, 0, 0);
             for &s in &symbols[idx..idx + m] {
-                let d = (s as i64 + self.levels as i64) as u128;
-                assert!(d < self.base, "symbol {s} outside -L..=L for L = {}", self.levels);
-                v = v * self.base + d;
+                let d = (s as i64 + self.levels as i64) as u64;
+                assert!(d < base, "symbol {s} outside -L..=L for L = {}", self.levels);
+                acc = acc * base + d;
+                held += 1;
+                if held == per_word {
+                    v = v * word as u128 + acc as u128;
+                    (acc, held) = (0, 0);
+                }
             }
+            v = v * (base as u128).pow(held as u32) + acc as u128;
             idx += m;
             let start = bits.len();
             bits.resize(start + nbits, false);

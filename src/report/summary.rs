@@ -5,6 +5,7 @@ use serde::Serialize;
 use super::bits::BitsTo;
 use super::network::NetFigures;
 use crate::core::codec::Packer;
+use crate::core::exact::Integrator;
 use crate::record::{Plan, RunRecord};
 use crate::scenario::{Mode, Setup};
 
@@ -79,13 +80,15 @@ pub fn plan(setup: &Setup) -> Plan {
     let (big_n, n) = (blocks.len(), blocks.iter().sum::<usize>());
     let offsets: Vec<usize> = blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect();
     let dims = blocks.iter().copied().max().unwrap_or(0).min(6);
-    let all: Vec<_> = (0..dims)
-        .flat_map(|r| (0..big_n).filter(move |&j| blocks[j] > r).map(move |j| (j, r)))
-        .flat_map(|(j, r)| (0..big_n).map(move |i| (i, j, r)))
-        .map(|(i, j, r)| (i, j, r, i * n + offsets[j] + r))
-        .collect();
-    let estimates =
-        if all.len() <= MAX_PLOTTED_ESTIMATES { all } else { all.into_iter().filter(|e| e.0 == e.1).take(MAX_PLOTTED_ESTIMATES).collect() };
+    let owned = (0..dims).flat_map(|r| (0..big_n).filter(move |&j| blocks[j] > r).map(move |j| (j, r)));
+    let all = owned.clone().flat_map(|(j, r)| (0..big_n).map(move |i| (i, j, r)));
+    let at = |(i, j, r): (usize, usize, usize)| (i, j, r, i * n + offsets[j] + r);
+    // Counted before it is built: a thousand players have a million estimates.
+    let estimates: Vec<_> = if owned.clone().count().saturating_mul(big_n) <= MAX_PLOTTED_ESTIMATES {
+        all.map(at).collect()
+    } else {
+        owned.map(|(j, r)| (j, j, r)).take(MAX_PLOTTED_ESTIMATES).map(at).collect()
+    };
     Plan { t_end: end, columns: PLOT_COLUMNS, fit: (FIT_START * end, end, FIT_FLOOR), estimates }
 }
 
@@ -128,7 +131,8 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         decay: sc.decay,
         alpha: sc.alpha,
         epsilon: sc.epsilon,
-        integrator: sc.integrator.as_str(),
+        // The continuous baseline couples every player into one ODE, which only RK4 steps.
+        integrator: if mode == Mode::Continuous { Integrator::Rk4 } else { sc.integrator }.as_str(),
         substeps: sc.substeps(),
         step_check: rec.step_check,
         payload_bits_per_message: bits,
