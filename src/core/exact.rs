@@ -54,7 +54,10 @@ pub enum ExactError {
     NotSymmetric { player: usize },
 }
 
-/// The coefficients of one step length, kept because a lockstep run steps by T every time.
+/// Step lengths whose coefficients are kept.
+const CACHED_STEPS: usize = 4;
+
+/// The coefficients of one step length, kept because a lockstep run steps by about T every time.
 #[derive(Debug, Clone)]
 struct Coefficients {
     dt: f64,
@@ -72,7 +75,9 @@ pub struct ExactStep {
     lambda: Vec<f64>,
     h_i: Vec<f64>,
     epsilon: f64,
-    cache: Option<Coefficients>,
+    /// The last few step lengths' coefficients: k T - (k - 1) T takes a few values that differ
+    /// in their last bits, so one entry would miss about every other tick.
+    cache: Vec<Coefficients>,
     scratch: [Vec<f64>; 4],
 }
 
@@ -106,7 +111,7 @@ impl ExactStep {
             lambda,
             h_i: affine.own_offset(player),
             epsilon,
-            cache: None,
+            cache: Vec::new(),
             scratch: [zeros(), zeros(), zeros(), zeros()],
         })
     }
@@ -114,10 +119,16 @@ impl ExactStep {
     /// Advances x (all n components) by `dt` under the held `drive`.
     pub fn step(&mut self, affine: &dyn Affine, drive: &[f64], x: &mut [f64], dt: f64) {
         let (off, ni) = (self.off, self.lambda.len());
-        if self.cache.as_ref().is_none_or(|c| c.dt != dt) {
-            let terms = self.lambda.iter().map(|&l| terms(l, dt)).collect();
-            self.cache = Some(Coefficients { dt, terms });
-        }
+        let at = match self.cache.iter().position(|c| c.dt == dt) {
+            Some(at) => at,
+            None => {
+                if self.cache.len() == CACHED_STEPS {
+                    self.cache.remove(0);
+                }
+                self.cache.push(Coefficients { dt, terms: self.lambda.iter().map(|&l| terms(l, dt)).collect() });
+                self.cache.len() - 1
+            }
+        };
         let [b0, b1, z, tmp] = &mut self.scratch;
         affine.coupling(self.player, x, b0);
         affine.coupling(self.player, drive, b1);
@@ -131,7 +142,7 @@ impl ExactStep {
                 transform(q, ni, v, tmp, true);
             }
         }
-        let terms = &self.cache.as_ref().expect("set above").terms;
+        let terms = &self.cache[at].terms;
         for r in 0..ni {
             let [e, p1, p2] = terms[r];
             z[r] = e * z[r] + p1 * b0[r] + p2 * b1[r];
@@ -178,14 +189,24 @@ fn terms(l: f64, dt: f64) -> [f64; 3] {
 
 /// Eigenvalues and eigenvectors (Q's columns, row-major Q) of the symmetric n x n matrix `a`,
 /// by cyclic Jacobi rotations until no off-diagonal element is left above round-off.
-fn jacobi(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
+fn jacobi(a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let (l, q, _) = jacobi_sweeps(a, n);
+    (l, q)
+}
+
+/// [`jacobi`], and how many sweeps it took (at most 100).
+fn jacobi_sweeps(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>, usize) {
     let mut q: Vec<f64> = (0..n * n).map(|p| if p / n == p % n { 1.0 } else { 0.0 }).collect();
+    let mut sweeps = 0;
     for _sweep in 0..100 {
-        let off: f64 = (0..n).flat_map(|r| (0..n).filter(move |&c| c != r).map(move |c| (r, c))).map(|(r, c)| a[r * n + c].powi(2)).sum();
+        // The upper triangle: a rotation zeroes its pair, where the lower element would keep
+        // a rounding leftover and the test never pass.
+        let off: f64 = (0..n).flat_map(|r| (r + 1..n).map(move |c| (r, c))).map(|(r, c)| a[r * n + c].powi(2)).sum();
         let diag: f64 = (0..n).map(|r| a[r * n + r].powi(2)).sum();
         if off <= f64::EPSILON * f64::EPSILON * diag * 1e-4 || off == 0.0 {
             break;
         }
+        sweeps += 1;
         for p in 0..n {
             for r in p + 1..n {
                 let apr = a[p * n + r];
@@ -207,6 +228,8 @@ fn jacobi(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
                     a[p * n + k] = c * apk - s * ark;
                     a[r * n + k] = s * apk + c * ark;
                 }
+                // The rotation's purpose, exactly: both halves of the pair are zero.
+                (a[p * n + r], a[r * n + p]) = (0.0, 0.0);
                 for k in 0..n {
                     let (qkp, qkr) = (q[k * n + p], q[k * n + r]);
                     q[k * n + p] = c * qkp - s * qkr;
@@ -215,7 +238,7 @@ fn jacobi(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
             }
         }
     }
-    ((0..n).map(|r| a[r * n + r]).collect(), q)
+    ((0..n).map(|r| a[r * n + r]).collect(), q, sweeps)
 }
 
 #[cfg(test)]

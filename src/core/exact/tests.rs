@@ -63,6 +63,24 @@ fn two_half_steps_are_one_whole_step() {
 }
 
 #[test]
+fn jacobi_stops_once_the_off_diagonal_is_round_off() {
+    // Cyclic Jacobi converges quadratically: a dozen sweeps for any small matrix, where a test
+    // of both triangles never stopped before the 100th.
+    let mut rng = crate::core::rng::SplitMix64::new(7);
+    for n in [2, 5, 12] {
+        let mut a = vec![0.0; n * n];
+        for r in 0..n {
+            for c in 0..=r {
+                let v = 2.0 * rng.next_f64() - 1.0 + if r == c { n as f64 } else { 0.0 };
+                (a[r * n + c], a[c * n + r]) = (v, v);
+            }
+        }
+        let (_, _, sweeps) = jacobi_sweeps(a, n);
+        assert!(sweeps <= 12, "n = {n}: {sweeps} sweeps");
+    }
+}
+
+#[test]
 fn jacobi_diagonalises_a_symmetric_matrix() {
     let a = vec![4.0, 1.0, -2.0, 1.0, 3.0, 0.5, -2.0, 0.5, 1.0];
     let (l, q) = jacobi(a.clone(), 3);

@@ -295,7 +295,9 @@ impl Affine for AffineGame {
 
     fn structured_ne(&self) -> Option<Vec<f64>> {
         match &self.form {
-            Form::Aggregative { agg, e, m, .. } => Some(structure::solve(agg, e, *m)),
+            // A d_i of zero (energy's 2 a_i + c, with a_i < 0 allowed) leaves H positive
+            // definite but D singular: then the dense solve.
+            Form::Aggregative { agg, e, m, .. } => Some(structure::solve(agg, e, *m)).filter(|x| x.iter().all(|v| v.is_finite())),
             Form::Quadratic { .. } => None,
         }
     }

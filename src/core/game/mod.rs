@@ -312,6 +312,16 @@ mod tests {
         }
     }
 
+    #[test]
+    fn an_energy_game_with_a_zero_in_d_is_solved_by_the_dense_system() {
+        // a = [-0.5, 1], c = 1: d = 2a + c = [0, 3], D is singular but H = [[1, 1], [1, 4]] is not.
+        let g = AffineGame::energy(vec![-0.5, 1.0], vec![vec![1.0], vec![2.0]], 1.0, vec![0.5]).unwrap();
+        let (h, hv) = g.as_affine().unwrap().dense();
+        let lu = h.lu().solve(&(-hv)).unwrap();
+        let ne = crate::core::ne::solve(&g, &[0.0, 0.0]).unwrap().ne;
+        assert!(ne.iter().zip(lu.iter()).all(|(a, b)| a.is_finite() && (a - b).abs() < 1e-12), "{ne:?} against {lu}");
+    }
+
     /// A game with a cubic term, so constants must be estimated.
     #[derive(Debug)]
     struct Cubic;

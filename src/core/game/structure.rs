@@ -62,7 +62,8 @@ pub fn constants(agg: &DiagPlusOnes, method: &'static str) -> Constants {
     Constants::new(agg.lambda_min(), own, vec![others; agg.d.len()], theta_f, method)
 }
 
-/// x* with H x* = -e: for each component r, (D + c 11^T) x^r = -e^r by Sherman-Morrison.
+/// x* with H x* = -e: for each component r, (D + c 11^T) x^r = -e^r by Sherman-Morrison, which
+/// needs every d_i != 0 (else the values are not finite, and the caller solves otherwise).
 pub fn solve(agg: &DiagPlusOnes, e: &[f64], m: usize) -> Vec<f64> {
     let big_n = agg.d.len();
     let mut x = vec![0.0; big_n * m];
