@@ -222,7 +222,8 @@ impl Packer {
 struct Groups {
     digits: usize,
     span: u64,
-    table: Vec<i32>,
+    /// Shared by the clones of a packer: the simulator's players take one codec's.
+    table: std::sync::Arc<[i32]>,
 }
 
 impl Groups {
@@ -236,7 +237,7 @@ impl Groups {
         let table = if span <= 1024 {
             (0..span).flat_map(|g| (0..digits).rev().map(move |p| (g / base.pow(p as u32) % base) as i32 - levels as i32)).collect()
         } else {
-            Vec::new()
+            std::sync::Arc::from([])
         };
         Self { digits, span, table }
     }

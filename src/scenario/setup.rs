@@ -46,6 +46,11 @@ impl Setup {
     }
 
     pub fn player_config(&self, id: PlayerId) -> PlayerConfig {
+        self.player_config_with(id, self.codec())
+    }
+
+    /// [`Setup::player_config`] with a codec already built (its packers' tables are shared).
+    fn player_config_with(&self, id: PlayerId, codec: LinkCodec) -> PlayerConfig {
         let sc = &self.scenario;
         PlayerConfig {
             id,
@@ -58,7 +63,7 @@ impl Setup {
                 Integrator::Exact => Stepping::Exact,
                 Integrator::Rk4 => Stepping::Rk4 { substeps: sc.substeps() },
             },
-            codec: self.codec(),
+            codec,
             ne: self.ne.clone(),
             refresh_after: None,
         }
@@ -66,9 +71,10 @@ impl Setup {
 
     /// Every player at its initial state.
     pub fn players(&self) -> Vec<Player> {
+        let codec = self.codec();
         PlayerId::all(self.scenario.graph.players())
             .map(|id| {
-                Player::new(self.player_config(id), self.scenario.init.row(id.index()).into_owned())
+                Player::new(self.player_config_with(id, codec.clone()), self.scenario.init.row(id.index()).into_owned())
                     .expect("a scenario is accepted only with an integrator that steps its game")
             })
             .collect()
