@@ -8,7 +8,7 @@ use thiserror::Error;
 
 use crate::core::codec::{decode_f64, encode_f64, DecodeError, Packer};
 use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
-use crate::core::exact::{ExactError, ExactStep, Integrator};
+use crate::core::exact::{ExactError, ExactStep};
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::core::quantizer::{Decoder, Encoder, Schedule};
@@ -42,15 +42,6 @@ pub enum Stepping {
     Exact,
     /// RK4 with this many sub-steps a period: any game.
     Rk4 { substeps: usize },
-}
-
-impl Stepping {
-    pub fn integrator(self) -> Integrator {
-        match self {
-            Self::Exact => Integrator::Exact,
-            Self::Rk4 { .. } => Integrator::Rk4,
-        }
-    }
 }
 
 #[derive(Debug, Clone)]

@@ -129,8 +129,7 @@ impl Space {
         let sc = &setup.scenario;
         let free: Vec<Tunable> = if sc.is_complete() { Tunable::ALL.to_vec() } else { sc.auto.clone() };
         let is_free = |t: Tunable| free.contains(&t);
-        let spread =
-            sc.init.rows().flat_map(|x| x.iter().zip(&setup.ne).map(|(a, b)| (a - b).abs()).collect::<Vec<_>>()).fold(0.0, f64::max);
+        let spread = sc.init.rows().map(|x| x.iter().zip(&setup.ne).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)).fold(0.0, f64::max);
         if !(spread > 0.0 && spread.is_finite()) {
             return Err(TuneError::Usage(format!("{}: the initial estimates already are the equilibrium; nothing to tune", sc.source)));
         }
