@@ -97,6 +97,12 @@ pub struct SimOptions<'a> {
 /// `qnash sim`: returns the summary of the scenario's own mode.
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let setup = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;
+    if o.compare && setup.scenario.substeps().is_none() {
+        return Err(AppError::Usage(format!(
+            "--compare: the continuous baseline steps RK4, and this scenario's gains (dynamics.alpha, dynamics.epsilon) need more than {} sub-steps a period: lower them or run.period, or leave out --compare",
+            crate::scenario::limits::MAX_SUBSTEPS
+        )));
+    }
     let out = o.out.clone().unwrap_or_else(|| default_out(&setup.scenario));
     std::fs::create_dir_all(&out).map_err(crate::report::io_err(&out))?;
     let ticks = setup.sampling().ticks;

@@ -144,7 +144,8 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
             }
         }
         if k == 0 {
-            rk4_check = Some(step_check(&players, sampling.period, sc.substeps()));
+            // None where RK4 could not follow the flow within the sub-step limit.
+            rk4_check = sc.substeps().map(|s| step_check(&players, sampling.period, s));
         }
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
@@ -181,11 +182,9 @@ fn step_check(players: &[Player], period: f64, substeps: usize) -> f64 {
     // players more than their whole exact run of 50 ticks.
     let every = players.len().div_ceil(32);
     for p in players.iter().step_by(every) {
-        let (mut a, mut b) = (p.clone(), p.clone());
-        b.set_stepping(fine).expect("RK4 steps any game");
-        a.advance_to(period);
-        b.advance_to(period);
-        for ((u, v), x0) in a.state().iter().zip(b.state()).zip(p.state()) {
+        let a = p.probe(p.config().stepping, period).expect("the player was built with its own stepping");
+        let b = p.probe(fine, period).expect("RK4 steps any game");
+        for ((u, v), x0) in a.iter().zip(&b).zip(p.state()) {
             diff = diff.max((u - v).abs());
             motion = motion.max((v - x0).abs());
         }
@@ -203,7 +202,7 @@ fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) 
         epsilon: sc.epsilon,
     };
     let mut xs: Vec<Vec<f64>> = sc.init.rows().map(|r| r.into_owned()).collect();
-    let steps = sc.substeps();
+    let steps = sc.substeps().expect("a continuous run is started only with its sub-steps within the limit");
     let ticks = sampling.ticks;
     let err = |xs: &[Vec<f64>]| xs.iter().map(|x| x.iter().zip(ne).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()).collect::<Vec<_>>();
     let mut series = Series::new(crate::report::summary::plan(setup));

@@ -6,7 +6,7 @@ use std::sync::Mutex;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::core::codec::Packer;
+use crate::core::codec::theoretical_bits;
 use crate::core::design::{self, DesignInputs};
 use crate::core::sampling::Sampling;
 use crate::report::figures::SweepPoint;
@@ -36,7 +36,7 @@ pub struct SweepConfig {
 
 /// n log2(2L+1) / T for a candidate (T, L).
 fn bound(n: usize, levels: u32, period: f64) -> f64 {
-    Sampling { period, ticks: 0, message_bits: Packer::new(n, levels).theoretical_bits() }.bound_bps()
+    Sampling { period, ticks: 0, message_bits: theoretical_bits(n, levels) }.bound_bps()
 }
 
 /// Duration that lets an error of e0 fall to tol at rate gamma, with 25% slack.

@@ -156,6 +156,13 @@ fn hostile_sizes_are_refused_naming_the_key_and_the_limit() {
     // RK4's sub-steps have a limit; the exact step needs none.
     let err = refused_within_4gb(&["sim", "--integrator", "rk4", "--set", "dynamics.alpha=1e12"]);
     assert!(err.contains("dynamics.alpha") && err.contains("limit of 100000"), "{err}");
+    // The exact run of those gains loads; what would step RK4 is refused up front or left out.
+    let err = refused_within_4gb(&["sim", "--compare", "--set", "dynamics.alpha=1e12"]);
+    assert!(err.contains("--compare") && err.contains("dynamics.alpha") && err.contains("100000 sub-steps"), "{err}");
+    let out = tmpdir("huge-gains");
+    run_ok(qnash().args(["sim", "--set", "dynamics.alpha=1e12", "--out"]).arg(&out));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!((s["integrator"].as_str(), s["substeps"].is_null(), s["step_check"].is_null()), (Some("exact"), true, true), "{s}");
     let err = refused_within_4gb(&["sim", "--set", "dynamics.integrator=euler"]);
     assert!(err.contains("dynamics.integrator") && err.contains("\"exact\" or \"rk4\"") && err.contains("euler"), "{err}");
     let err = refused_within_4gb(&["sim", "--set", "quantizer.period=1e300"]);

@@ -37,6 +37,11 @@ fn bitlen(v: u128) -> usize {
     128 - v.leading_zeros() as usize
 }
 
+/// n log2(2L+1): the bits a message of n symbols carries, without building its packer.
+pub fn theoretical_bits(n: usize, levels: u32) -> f64 {
+    n as f64 * ((2 * levels as u128 + 1) as f64).log2()
+}
+
 impl Packer {
     pub fn new(n: usize, levels: u32) -> Self {
         assert!(levels >= 1, "L >= 1 is validated before a packer is built");
@@ -79,7 +84,7 @@ impl Packer {
 
     /// n log2(2L+1), the information content of a message.
     pub fn theoretical_bits(&self) -> f64 {
-        self.n as f64 * (self.base as f64).log2()
+        theoretical_bits(self.n, self.levels)
     }
 
     /// How many values the first chunk can hold that the encoder never produces:

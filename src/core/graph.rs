@@ -1,7 +1,7 @@
 //! Communication graphs: undirected, connected, weighted, no self-loops. Player ids are 0-based
 //! inside the library and 1-based wherever a person reads or writes them, as in the paper.
 
-use nalgebra::{DMatrix, SymmetricEigen};
+use nalgebra::DMatrix;
 use thiserror::Error;
 
 use super::rng::SplitMix64;
@@ -206,7 +206,8 @@ impl Graph {
 
     /// Laplacian eigenvalues in ascending order.
     pub fn spectrum(&self) -> Vec<f64> {
-        let mut ev: Vec<f64> = SymmetricEigen::new(self.laplacian()).eigenvalues.iter().cloned().collect();
+        // Eigenvalues alone: the same rotations, without accumulating the vectors.
+        let mut ev: Vec<f64> = self.laplacian().symmetric_eigenvalues().iter().cloned().collect();
         ev.sort_by(|a, b| a.total_cmp(b));
         ev
     }

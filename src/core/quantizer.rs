@@ -7,17 +7,16 @@
 
 /// q(v) with 2L+1 levels: 0 on (-1/2, 1/2), i on [(2i-1)/2, (2i+1)/2), saturating at +-L, odd.
 pub fn quantize(v: f64, levels: u32) -> i32 {
-    let l = levels as f64;
     let mag = v.abs();
-    // NaN compares false everywhere and maps to 0, so a non-finite input can never leave the range.
     // floor(m + 1/2) capped at L, as a truncation: m + 1/2 >= 0, and L is an integer, so
     // min before the cast is the same as after it, and needs no call to the host's floor.
-    let q = if mag < 0.5 || mag.is_nan() { 0 } else { (mag + 0.5).min(l) as i32 };
-    if v < 0.0 {
-        -q
-    } else {
-        q
-    }
+    let t = (mag + 0.5).min(levels as f64) as i32;
+    // Masks, not branches: a differential symbol's sign and dead zone are close to coin tosses,
+    // and the mispredicted branches cost more than the division before them. NaN compares
+    // false, so it maps to 0 and a non-finite input can never leave the range.
+    let live = -((mag >= 0.5) as i32);
+    let neg = -((v < 0.0) as i32);
+    ((t & live) ^ neg) - neg
 }
 
 /// |v| > L + 1/2: the quantizer clipped and the error is no longer bounded by s/2.
@@ -210,11 +209,38 @@ mod tests {
         assert_eq!(quantize(1e9, l), 3);
         assert_eq!(quantize(-1e9, l), -3);
         assert_eq!(quantize(f64::NAN, l), 0);
+        assert_eq!(quantize(-f64::NAN, l), 0);
+        // 1/2 - 2^-54 + 1/2 rounds to 1: the dead zone is decided on |v|, not on the sum.
+        assert_eq!(quantize(0.49999999999999994, l), 0);
+        assert_eq!(quantize(-0.0, l), 0);
+        assert_eq!(quantize(f64::INFINITY, l), 3);
+        assert_eq!(quantize(f64::NEG_INFINITY, l), -3);
+        assert_eq!(quantize(-2.5e9, 1 << 30), -(1 << 30));
         assert!(!saturates(3.5, l));
         assert!(saturates(3.5000001, l));
     }
 
+    /// The definition, with the branches and the host's floor the fast form does without.
+    fn reference(v: f64, levels: u32) -> i32 {
+        if v.is_nan() || v.abs() < 0.5 {
+            return 0;
+        }
+        let q = (v.abs() + 0.5).floor().min(levels as f64) as i32;
+        if v < 0.0 {
+            -q
+        } else {
+            q
+        }
+    }
+
     proptest! {
+        #[test]
+        fn quantizer_is_the_definition_for_any_f64(bits in any::<u64>(), small in -40.0f64..40.0, l in 1u32..(1 << 30)) {
+            for v in [f64::from_bits(bits), small, small.round() + 0.5, small.round() - 0.5] {
+                prop_assert_eq!(quantize(v, l), reference(v, l), "v = {:e}, L = {}", v, l);
+            }
+        }
+
         #[test]
         fn quantizer_is_odd_bounded_and_within_half(v in -50.0f64..50.0, l in 1u32..20) {
             let q = quantize(v, l);

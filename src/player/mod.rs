@@ -198,7 +198,7 @@ impl Player {
     /// A player at x0; refused where the exact step cannot integrate its game.
     pub fn new(cfg: PlayerConfig, x0: Vec<f64>) -> Result<Self, PlayerError> {
         let n = x0.len();
-        let stepper = Self::stepper(&cfg, n)?;
+        let stepper = Self::stepper(&cfg, cfg.stepping, n)?;
         let own = match cfg.codec {
             LinkCodec::Quantized { .. } => OwnCopy::Quantized(Encoder::new(n)),
             LinkCodec::Float64 { .. } => OwnCopy::Float64(vec![0.0; n]),
@@ -228,9 +228,9 @@ impl Player {
         })
     }
 
-    fn stepper(cfg: &PlayerConfig, n: usize) -> Result<Stepper, PlayerError> {
+    fn stepper(cfg: &PlayerConfig, stepping: Stepping, n: usize) -> Result<Stepper, PlayerError> {
         let me = cfg.id;
-        match cfg.stepping {
+        match stepping {
             Stepping::Rk4 { substeps } => Ok(Stepper::Rk4 { rk: Rk4::new(n), substeps: substeps.max(1) }),
             Stepping::Exact => {
                 let game = cfg.game.as_ref();
@@ -262,11 +262,17 @@ impl Player {
         self.t
     }
 
-    /// Only for the step check: the same player integrated another way.
-    pub fn set_stepping(&mut self, stepping: Stepping) -> Result<(), PlayerError> {
-        self.cfg.stepping = stepping;
-        self.stepper = Self::stepper(&self.cfg, self.x.len())?;
-        Ok(())
+    /// Only for the step check: where this player's state would be `dt` from now under
+    /// `stepping`, with what it has received held. Steps a copy of the state alone: a clone of
+    /// the player would copy every decoder too, most of the check's cost at 100 players.
+    pub fn probe(&self, stepping: Stepping, dt: f64) -> Result<Vec<f64>, PlayerError> {
+        let n = self.x.len();
+        let mut stepper = Self::stepper(&self.cfg, stepping, n)?;
+        let mut drive = vec![0.0; n];
+        let mut x = self.x.clone();
+        self.drive_into(&mut drive);
+        flow(&mut stepper, &self.cfg, &drive, &mut x, dt);
+        Ok(x)
     }
 
     pub fn stats(&self) -> &PlayerStats {
@@ -316,27 +322,21 @@ impl Player {
         if dt <= 0.0 {
             return;
         }
+        let mut drive = std::mem::take(&mut self.drive);
+        self.drive_into(&mut drive);
+        flow(&mut self.stepper, &self.cfg, &drive, &mut self.x, dt);
+        self.drive = drive;
+        self.t = now;
+    }
+
+    /// The consensus drive of what this player holds: constant until its next frame.
+    fn drive_into(&self, drive: &mut [f64]) {
         let own = match &self.own {
             OwnCopy::Quantized(e) => e.xhat(),
             OwnCopy::Float64(v) => v.as_slice(),
         };
         let heard = self.cfg.neighbors.iter().zip(&self.peers).filter(|(_, p)| p.next_k() > 0);
-        consensus_drive(self.cfg.alpha, own, heard.map(|(&(_, w), p)| (w, p.xhat())), &mut self.drive);
-        let game = self.cfg.game.as_ref();
-        match &mut self.stepper {
-            Stepper::Rk4 { rk, substeps } => {
-                let h = self.cfg.sampling.period / *substeps as f64;
-                let ratio = dt / h;
-                let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
-                let flow = HeldFlow { game, player: self.cfg.id.index(), epsilon: self.cfg.epsilon, drive: &self.drive };
-                rk.player(&flow, &mut self.x, dt, steps);
-            }
-            Stepper::Exact(step) => {
-                let affine = game.as_affine().expect("Player::new built the exact step from this game's affine form");
-                step.step(affine, &self.drive, &mut self.x, dt);
-            }
-        }
-        self.t = now;
+        consensus_drive(self.cfg.alpha, own, heard.map(|(&(_, w), p)| (w, p.xhat())), drive);
     }
 
     /// Samples x(kT), encodes frame k and returns it for broadcast to every neighbour.
@@ -411,5 +411,23 @@ impl Player {
         }
         self.stats.frames_applied += 1;
         Ok(k)
+    }
+}
+
+/// x moved `dt` along the player's flow under a constant drive.
+fn flow(stepper: &mut Stepper, cfg: &PlayerConfig, drive: &[f64], x: &mut [f64], dt: f64) {
+    let game = cfg.game.as_ref();
+    match stepper {
+        Stepper::Rk4 { rk, substeps } => {
+            let h = cfg.sampling.period / *substeps as f64;
+            let ratio = dt / h;
+            let steps = if (ratio - ratio.round()).abs() < 1e-6 { ratio.round() } else { ratio.ceil() }.max(1.0) as usize;
+            let flow = HeldFlow { game, player: cfg.id.index(), epsilon: cfg.epsilon, drive };
+            rk.player(&flow, x, dt, steps);
+        }
+        Stepper::Exact(step) => {
+            let affine = game.as_affine().expect("Player::new built the exact step from this game's affine form");
+            step.step(affine, drive, x, dt);
+        }
     }
 }

@@ -9,7 +9,9 @@ pub type Point = (f64, f64);
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Envelope {
     t_end: f64,
-    /// Per column: its lowest and its highest point (one point twice while it has one).
+    columns: usize,
+    /// Per column: its lowest and its highest point (one point twice while it has one). Empty
+    /// while the series is short: hundreds of envelopes of a short run cost no columns.
     cols: Vec<Option<(Point, Point)>>,
     /// Columns are whole samples while the series is short: every point, in order.
     exact: Vec<Point>,
@@ -19,7 +21,7 @@ pub struct Envelope {
 impl Envelope {
     /// `columns` slices of [0, t_end]. A non-finite value is left out: no figure can place it.
     pub fn new(t_end: f64, columns: usize) -> Self {
-        Self { t_end: t_end.max(f64::MIN_POSITIVE), cols: vec![None; columns.max(1)], exact: Vec::new(), exact_full: false }
+        Self { t_end: t_end.max(f64::MIN_POSITIVE), columns: columns.max(1), cols: Vec::new(), exact: Vec::new(), exact_full: false }
     }
 
     pub fn push(&mut self, t: f64, v: f64) {
@@ -27,13 +29,20 @@ impl Envelope {
             return;
         }
         if !self.exact_full {
-            if self.exact.len() < 2 * self.cols.len() {
+            if self.exact.len() < 2 * self.columns {
                 self.exact.push((t, v));
-            } else {
-                self.exact_full = true;
-                self.exact = Vec::new();
+                return;
+            }
+            self.exact_full = true;
+            self.cols = vec![None; self.columns];
+            for (t, v) in std::mem::take(&mut self.exact) {
+                self.column(t, v);
             }
         }
+        self.column(t, v);
+    }
+
+    fn column(&mut self, t: f64, v: f64) {
         let n = self.cols.len();
         let c = ((t / self.t_end * n as f64).floor().max(0.0) as usize).min(n - 1);
         let slot = &mut self.cols[c];

@@ -42,7 +42,7 @@ pub struct Summary {
     /// How players stepped between samples: exact or rk4.
     pub integrator: &'static str,
     /// RK4 sub-steps per period (for an exact run: the step check's, at twice this).
-    pub substeps: usize,
+    pub substeps: Option<usize>,
     /// The first period's step against RK4 at twice the sub-steps, relative to the motion.
     pub step_check: Option<f64>,
     pub payload_bits_per_message: Option<usize>,

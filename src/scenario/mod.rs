@@ -26,7 +26,7 @@ use thiserror::Error;
 use self::check::Ctx;
 use self::faults::Fault;
 use self::raw::RawScenario;
-use crate::core::codec::Packer;
+use crate::core::codec::theoretical_bits;
 use crate::core::dynamics::default_substeps;
 use crate::core::exact::Integrator;
 use crate::core::game::{constants, AffineGame, Game};
@@ -86,7 +86,7 @@ pub struct Scenario {
     /// `dynamics.integrator`: how players step between samples.
     pub integrator: Integrator,
     /// RK4 sub-steps per period (see [`Scenario::substeps`]).
-    substeps: OnceLock<usize>,
+    substeps: OnceLock<Option<usize>>,
     pub period: f64,
     pub levels: u32,
     /// None means "auto" (computed from the initial states).
@@ -211,10 +211,10 @@ impl Scenario {
         // only if the step check asks.
         let resolved = OnceLock::new();
         if let Some(s) = substeps {
-            resolved.set(s).expect("a new cell is empty");
+            resolved.set(Some(s)).expect("a new cell is empty");
         } else if integrator == Integrator::Rk4 || raw.run.mode == Mode::Continuous {
             resolved
-                .set(check::substeps(q.period, flow_rate(&game, &graph, &init.row(0), alpha, epsilon), cx)?)
+                .set(Some(check::substeps(q.period, flow_rate(&game, &graph, &init.row(0), alpha, epsilon), cx)?))
                 .expect("a new cell is empty");
         }
         let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
@@ -252,17 +252,15 @@ impl Scenario {
     }
 
     /// RK4 sub-steps per period: `dynamics.substeps`, else [`default_substeps`] from the flow's
-    /// largest rate (at most [`limits::MAX_SUBSTEPS`]). Resolved at load for RK4 and continuous
-    /// runs; an exact run needs them only for its step check, and resolves them when asked.
-    pub fn substeps(&self) -> usize {
+    /// largest rate. Resolved at load for RK4 and continuous runs, which are refused beyond
+    /// [`limits::MAX_SUBSTEPS`]; an exact run needs them only for its step check and a
+    /// continuous baseline, resolves them when asked, and gets None where its gains need more
+    /// than the limit (its exact step does not care).
+    pub fn substeps(&self) -> Option<usize> {
         *self.substeps.get_or_init(|| {
             let rate = flow_rate(self.game(), &self.graph, &self.init.row(0), self.alpha, self.epsilon);
             let s = self.period * rate / 0.05;
-            if s.is_finite() && s <= limits::MAX_SUBSTEPS as f64 {
-                default_substeps(self.period, rate)
-            } else {
-                limits::MAX_SUBSTEPS
-            }
+            (s.is_finite() && s <= limits::MAX_SUBSTEPS as f64).then(|| default_substeps(self.period, rate))
         })
     }
 
@@ -280,7 +278,7 @@ impl Scenario {
     pub fn sampling(&self, mode: Mode) -> Sampling {
         let n = self.game.dim();
         let message_bits = match mode {
-            Mode::Quantized => Packer::new(n, self.levels).theoretical_bits(),
+            Mode::Quantized => theoretical_bits(n, self.levels),
             Mode::SampledF64 => 64.0 * n as f64,
             Mode::Continuous => 0.0,
         };

@@ -61,7 +61,9 @@ impl Setup {
             sampling: self.sampling(),
             stepping: match sc.integrator {
                 Integrator::Exact => Stepping::Exact,
-                Integrator::Rk4 => Stepping::Rk4 { substeps: sc.substeps() },
+                Integrator::Rk4 => {
+                    Stepping::Rk4 { substeps: sc.substeps().expect("an RK4 scenario is loaded only with its sub-steps within the limit") }
+                }
             },
             codec,
             ne: self.ne.clone(),
