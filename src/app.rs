@@ -67,7 +67,7 @@ pub fn load(path: Option<&Path>, overrides: &[String], design: DesignChoice, inp
         return Ok(Setup::new(tune::ready(sc)?)?);
     }
     let setup = Setup::new(sc)?;
-    let d = theory::design_for(&setup, inputs);
+    let d = theory::design_for(&setup, inputs)?;
     let mut ov = overrides.to_vec();
     ov.extend(theory::theory_overrides(&d));
     if setup.scenario.auto.contains(&Tunable::Duration) {
@@ -280,7 +280,7 @@ pub fn ne(scenario: Option<&Path>, overrides: &[String]) -> Result<crate::core::
 /// `qnash design`: needs only the game and the graph, so a bare file is not tuned first.
 pub fn design(scenario: Option<&Path>, overrides: &[String], inputs: &DesignInputs) -> Result<Design, AppError> {
     let setup = Setup::new(Scenario::load(scenario, overrides)?)?;
-    let mut d = theory::design_for(&setup, inputs);
+    let mut d = theory::design_for(&setup, inputs)?;
     // Placeholders are no parameters to check; an empty list says so (see design_human).
     if !setup.scenario.is_complete() {
         d.conditions.clear();

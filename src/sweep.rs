@@ -60,7 +60,7 @@ fn point(setup: &Setup, cfg: &SweepConfig, gamma: f64) -> Result<SweepPoint, Sce
     let mut cands: Vec<(f64, f64, u32)> =
         cfg.periods.iter().flat_map(|&t| (1..=cfg.max_levels).map(move |l| (bound(n, l, t), t, l))).collect();
     cands.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let cx = theory::context(base, ne);
+    let cx = theory::context(base, ne)?;
     let prob = theory::problem(base, &cx);
     let d = design::design(&prob, &cfg.design, &theory::user_params(base));
     let (_, _, b0) = design::b0(&prob, d.alpha_over_epsilon, d.nu, d.rho, &cfg.design, gamma);

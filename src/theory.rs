@@ -2,7 +2,7 @@
 
 use crate::core::design::{self, Design, DesignInputs, Problem, UserParams};
 use crate::core::game::{constants, Constants};
-use crate::scenario::{Scenario, Setup};
+use crate::scenario::{Scenario, ScenarioError, Setup};
 
 fn inf_norm<'a>(v: impl IntoIterator<Item = &'a f64>) -> f64 {
     v.into_iter().fold(0.0, |a, x| a.max(x.abs()))
@@ -16,9 +16,9 @@ pub struct Context {
     pub m_prime: f64,
 }
 
-pub fn context(sc: &Scenario, ne: &[f64]) -> Context {
-    let (lambda2, lambda_n) = sc.graph.lambda2_lambda_n();
-    Context { constants: constants(sc.game(), ne, 1.0), lambda2, lambda_n, m: sc.init.max_abs(), m_prime: inf_norm(ne) }
+pub fn context(sc: &Scenario, ne: &[f64]) -> Result<Context, ScenarioError> {
+    let (lambda2, lambda_n) = sc.spectrum()?;
+    Ok(Context { constants: constants(sc.game(), ne, 1.0), lambda2, lambda_n, m: sc.init.max_abs(), m_prime: inf_norm(ne) })
 }
 
 pub fn problem<'a>(sc: &'a Scenario, cx: &'a Context) -> Problem<'a> {
@@ -46,10 +46,10 @@ pub fn user_params(sc: &Scenario) -> UserParams {
     }
 }
 
-pub fn design_for(setup: &Setup, inputs: &DesignInputs) -> Design {
+pub fn design_for(setup: &Setup, inputs: &DesignInputs) -> Result<Design, ScenarioError> {
     let sc = &setup.scenario;
-    let cx = context(sc, &setup.ne);
-    design::design(&problem(sc, &cx), inputs, &user_params(sc))
+    let cx = context(sc, &setup.ne)?;
+    Ok(design::design(&problem(sc, &cx), inputs, &user_params(sc)))
 }
 
 /// The `--set` overrides that turn a scenario into its theory design.

@@ -57,6 +57,19 @@ impl Estimates<'_> {
         }
     }
 
+    /// Each player's estimate of its own action alone, concatenated into `out` (cleared
+    /// first): player i's block `blocks[i]` at offset `offsets[i]` of its row.
+    pub fn own_into(&self, blocks: &[usize], offsets: &[usize], out: &mut Vec<f64>) {
+        out.clear();
+        let n: usize = blocks.iter().sum();
+        for (i, (&b, &off)) in blocks.iter().zip(offsets).enumerate() {
+            match self {
+                Self::Flat(x) => out.extend_from_slice(&x[i * n + off..i * n + off + b]),
+                Self::Rows(r) => out.extend_from_slice(&r[i][off..off + b]),
+            }
+        }
+    }
+
     /// The concatenation, into `out` (cleared first).
     pub fn flatten_into(&self, out: &mut Vec<f64>) {
         out.clear();

@@ -6,6 +6,9 @@ use super::plots::{color, write, Panel, Series};
 use super::ReportError;
 use crate::record::RunRecord;
 
+/// The most players Fig. 3's legend names.
+const LEGEND_PLAYERS: usize = 10;
+
 /// Fig. 3: for each action dimension r, every player's estimate of every `x_j[r]` (colour = owner j),
 /// with `x*_j[r]` dashed; the lines the run's plan kept (see [`super::summary::plan`]).
 pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result<(), ReportError> {
@@ -23,12 +26,20 @@ pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result
             series: Vec::new(),
         })
         .collect();
+    // x* is drawn for the players whose estimates are plotted, and the legend names at most
+    // LEGEND_PLAYERS of them: a thousand entries would hide the figure.
+    let (mut plotted, mut named) = (std::collections::BTreeSet::new(), std::collections::BTreeSet::new());
     for ((i, j, r), points) in rec.series.estimates() {
-        let label = (i == j).then(|| format!("x_{}[{}] (all players' estimates)", j + 1, r + 1));
+        let name = i == j && (named.contains(&j) || named.len() < LEGEND_PLAYERS);
+        let label = name.then(|| format!("x_{}[{}] (all players' estimates)", j + 1, r + 1));
+        if name {
+            named.insert(j);
+        }
+        plotted.insert(j);
         panels[r].series.push(Series { label, points, color: color(j), dashed: false, width: if i == j { 2 } else { 1 } });
     }
-    for (j, &nj) in blocks.iter().enumerate() {
-        for (r, panel) in panels.iter_mut().enumerate().take(nj) {
+    for &j in &plotted {
+        for (r, panel) in panels.iter_mut().enumerate().take(blocks[j]) {
             let x = ne[offsets[j] + r];
             panel.series.push(Series { label: None, points: vec![(0.0, x), (t_end, x)], color: color(j), dashed: true, width: 1 });
         }

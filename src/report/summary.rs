@@ -53,7 +53,12 @@ pub struct Summary {
     pub saturations: u64,
     /// Payload bits per edge until error/error(0) fell below 1e-3, 1e-6, 1e-9 and stayed there.
     pub bits_per_edge_to: BitsTo,
+    /// Every player's final x^i, where N n is at most [`MAX_SUMMARY_STATES`]; else empty, and
+    /// `final_states_sha256` alone tells two runs' final states apart.
     pub final_states: Vec<Vec<f64>>,
+    /// SHA-256 of every final state's f64 bits, little-endian, player by player: equal for
+    /// two runs exactly where their final states are bit-identical, at any size.
+    pub final_states_sha256: String,
     pub wall_seconds: f64,
     /// Every random seed the run used, by what it seeded.
     pub seeds: Vec<(String, u64)>,
@@ -74,6 +79,19 @@ pub use crate::scenario::limits::PLOT_COLUMNS;
 pub const MAX_PLOTTED_ESTIMATES: usize = 400;
 
 /// What a run's [`crate::record::Series`] keeps for this scenario's reports.
+/// The most final-state values summary.json holds: a 1,000-firm ring's million, about 20 MB
+/// of JSON; 10,000 firms would be 2 GB.
+pub const MAX_SUMMARY_STATES: usize = 1 << 20;
+
+fn states_sha256(states: &[Vec<f64>]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for row in states {
+        h.update(row.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect::<Vec<u8>>());
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
 pub fn plan(setup: &Setup) -> Plan {
     let end = setup.sampling().end();
     let blocks = setup.scenario.game().blocks();
@@ -141,7 +159,12 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         measured_bandwidth_bps: measured,
         saturations: rec.saturations,
         bits_per_edge_to: BitsTo::of(rec, sc.period),
-        final_states: rec.final_states.clone(),
+        final_states: if rec.final_states.iter().map(Vec::len).sum::<usize>() <= MAX_SUMMARY_STATES {
+            rec.final_states.clone()
+        } else {
+            Vec::new()
+        },
+        final_states_sha256: states_sha256(&rec.final_states),
         wall_seconds: rec.wall_seconds,
         seeds: sc.seeds.clone(),
         trajectory: None,

@@ -23,9 +23,32 @@ pub struct TrajectoryInfo {
     pub format: &'static str,
     /// Rows, one a sample (t = kT for every tick the run kept, then the end).
     pub rows: u64,
-    /// Rows that hold every estimate.
+    /// Rows that hold the estimates.
     pub estimate_rows: u64,
     pub estimates_every: u64,
+    /// Which estimates those rows hold: "all" (every player's x^i, N n columns) or "own" (each
+    /// player's estimate of its own action: n columns, where N n is more than
+    /// [`MAX_ESTIMATE_COLUMNS`]).
+    pub estimates: &'static str,
+}
+
+/// The most estimate columns a row holds: beyond, each player's own action alone. A row of
+/// every estimate of 1,000 players would be a million fields, empty ones included, every tick.
+pub const MAX_ESTIMATE_COLUMNS: usize = 1 << 16;
+
+/// Every estimate, or each player's own where every estimate would be too wide.
+fn own_only(blocks: &[usize]) -> bool {
+    blocks.len().saturating_mul(blocks.iter().sum::<usize>()) > MAX_ESTIMATE_COLUMNS
+}
+
+/// The estimate columns of a row.
+fn estimate_width(blocks: &[usize]) -> usize {
+    let n: usize = blocks.iter().sum();
+    if own_only(blocks) {
+        n
+    } else {
+        blocks.len() * n
+    }
 }
 
 /// How much of the trajectory a snapshot of the record vouches for: the file's (or the spool's)
@@ -57,6 +80,8 @@ pub struct TrajectoryWriter {
     every: u64,
     ticks: u64,
     width: usize,
+    /// Each player's block and its offset, where a row keeps each player's own estimate alone.
+    own: Option<(Vec<usize>, Vec<usize>)>,
     rows: u64,
     estimate_rows: u64,
     /// The first write that failed; later samples are not written, and `finish` reports it.
@@ -67,13 +92,15 @@ pub struct TrajectoryWriter {
     flat: Vec<f64>,
 }
 
-/// The columns: t, error, error_i, then every estimate `x{i}_{j}_{r}`.
+/// The columns: t, error, error_i, then every estimate `x{i}_{j}_{r}` (player i's of player
+/// j's action r), or only the `x{i}_{i}_{r}` where every estimate would be too wide.
 fn header(blocks: &[usize]) -> Vec<String> {
     let big_n = blocks.len();
     let mut header = vec!["t".to_string(), "error".to_string()];
     header.extend((1..=big_n).map(|i| format!("error_{i}")));
+    let own = own_only(blocks);
     for i in 1..=big_n {
-        for (j, &nj) in blocks.iter().enumerate() {
+        for (j, &nj) in blocks.iter().enumerate().filter(|(j, _)| !own || *j + 1 == i) {
             header.extend((1..=nj).map(|r| format!("x{i}_{}_{r}", j + 1)));
         }
     }
@@ -125,7 +152,8 @@ impl TrajectoryWriter {
                 Backend::Csv { w: Box::new(w), buf: String::new() }
             }
         };
-        let width = blocks.len() * blocks.iter().sum::<usize>();
+        let width = estimate_width(blocks);
+        let own = own_only(blocks).then(|| (blocks.to_vec(), blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect()));
         let (rows, estimate_rows) = mark.map_or((0, 0), |m| (m.rows, m.estimate_rows));
         Ok(Self {
             path,
@@ -134,6 +162,7 @@ impl TrajectoryWriter {
             every: every.max(1),
             ticks,
             width,
+            own,
             rows,
             estimate_rows,
             failed: None,
@@ -144,8 +173,12 @@ impl TrajectoryWriter {
 
     fn row(&mut self, s: &Sample) -> Result<(), ReportError> {
         let mut flat = std::mem::take(&mut self.flat);
-        let keep = s.estimates.filter(|x| x.len() == self.width && (s.k % self.every == 0 || s.k >= self.ticks)).map(|x| {
-            x.flatten_into(&mut flat);
+        let full = self.own.as_ref().map_or(self.width, |(b, _)| b.len() * self.width);
+        let keep = s.estimates.filter(|x| x.len() == full && (s.k % self.every == 0 || s.k >= self.ticks)).map(|x| {
+            match &self.own {
+                Some((blocks, offsets)) => x.own_into(blocks, offsets, &mut flat),
+                None => x.flatten_into(&mut flat),
+            }
             &flat[..]
         });
         match &mut self.backend {
@@ -249,6 +282,7 @@ impl TrajectoryWriter {
             rows: self.rows,
             estimate_rows: self.estimate_rows,
             estimates_every: self.every,
+            estimates: if self.own.is_some() { "own" } else { "all" },
         }
     }
 }
@@ -298,7 +332,7 @@ pub const ESTIMATES_BUDGET: u64 = 30_000_000;
 /// Every estimate every this many ticks, so that they take about [`ESTIMATES_BUDGET`] bytes (a
 /// value is about 20 bytes of CSV): every tick for a short run, fewer the longer it is.
 pub fn auto_every(ticks: u64, blocks: &[usize]) -> u64 {
-    let width = (blocks.len() * blocks.iter().sum::<usize>()).max(1) as u64;
+    let width = estimate_width(blocks).max(1) as u64;
     let rows = (ESTIMATES_BUDGET / (20 * width)).max(1);
     ticks.div_ceil(rows).max(1)
 }

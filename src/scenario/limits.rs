@@ -6,11 +6,11 @@
 //! |---|---|
 //! | the scenario text | [`MAX_SCENARIO_BYTES`] (4 MiB) |
 //! | `name` (the folder `results/<name>/`) | [`MAX_NAME_BYTES`] (255), one plain path component |
-//! | elements of one array, counted before parsing | [`MAX_ARRAY_LEN`] (499,500: `graph.edges` of a complete graph of 1,000 players) |
+//! | elements of one array, counted before parsing | [`MAX_ARRAY_LEN`] (499,500: `graph.edges` of a complete graph of 1,000 players, about what 4 MiB of text holds) |
 //! | keys and table headers, counted before parsing | [`MAX_KEYS`] (65,536: about 9,000 faults) |
 //! | arrays and inline tables nested | [`MAX_NESTING`] (8; a scenario needs 3) |
-//! | players N | [`MAX_PLAYERS`] (1,000) |
-//! | dimension n (all actions) | [`MAX_DIM`] (2,000: H is n x n in every process) |
+//! | players N | [`MAX_PLAYERS`] (10,000; `qnash run` on one machine: what [`MAX_MEMORY`] holds, about 1,300) |
+//! | dimension n (all actions) | [`MAX_DIM`] (20,000; a quadratic game's H, written out, is bounded by the text's size) |
 //! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
 //! | period T | [`MAX_PERIOD`] (3,600 s) |
 //! | RK4 sub-steps per period | [`MAX_SUBSTEPS`] (100,000) |
@@ -18,7 +18,7 @@
 //! | a fault's duration | the run's duration, and a kill must end before the run does |
 //! | a delay's ms | the run's duration |
 //! | a garbage fault's connections | [`MAX_GARBAGE`] (100,000) |
-//! | the run's estimated memory | [`MAX_MEMORY`] (16 GiB, see [`memory`]) |
+//! | the run's estimated memory | [`MAX_MEMORY`] (16 GiB, see [`memory`]): one process at load, N + 1 for `qnash run`, the coordinator alone for `qnash coordinator` |
 //! | `--time-scale` | [`TIME_SCALE`] (1e-3 to 1e6) |
 
 /// Bytes of scenario text: a file, or the text after `--set` overrides.
@@ -26,18 +26,18 @@ pub const MAX_SCENARIO_BYTES: usize = 4 << 20;
 /// Before parsing (see `scan.rs`): the TOML parser keeps about 200 bytes a value and 1.7 KB a
 /// key, so these keep it within about 110 MB for the longest array and 110 MB for the keys
 /// (peak RSS of `qnash sim`), where 4 MiB of one array or of keys cost it 420 and 520 MB. The
-/// longest array a scenario needs is the edge list of the complete graph on [`MAX_PLAYERS`]
-/// players; the others (H's rows and columns, the estimates, the per-player lists) hold at most
+/// longest array a scenario needs is the edge list of the complete graph on 1,000 players,
+/// about as long as 4 MiB of text holds (larger graphs are given by kind); the others (H's rows and columns, the estimates, the per-player lists) hold at most
 /// [`MAX_DIM`] values each, and a scenario needs about 6 keys a fault and 40 besides. What the
 /// scan cannot bound is a text of many legitimate rows: H written out at n = 1,414 is 2 million
 /// values and costs the parser 360 MB, as it did before.
-pub const MAX_ARRAY_LEN: usize = MAX_PLAYERS * (MAX_PLAYERS - 1) / 2;
+pub const MAX_ARRAY_LEN: usize = 1000 * 999 / 2;
 pub const MAX_KEYS: usize = 1 << 16;
 pub const MAX_NESTING: usize = 8;
 /// A file name's longest on Linux (NAME_MAX).
 pub const MAX_NAME_BYTES: usize = 255;
-pub const MAX_PLAYERS: usize = 1000;
-pub const MAX_DIM: usize = 2000;
+pub const MAX_PLAYERS: usize = 10_000;
+pub const MAX_DIM: usize = 20_000;
 pub const MAX_TICKS: u64 = 10_000_000;
 /// Seconds.
 pub const MAX_PERIOD: f64 = 3600.0;
@@ -75,8 +75,8 @@ pub struct Memory {
     /// Each player's x, its integrator's stages and its copies of its neighbours' x_hat.
     pub copies: u64,
     /// The coordinator's rows held until every player reported their tick (at most
-    /// [`HELD_ROWS`], whatever the run's length) and the figures' envelopes. Samples stream to
-    /// the trajectory file; nothing keeps every tick.
+    /// [`HELD_ROWS`], whatever the run's length), the figures' envelopes and the final states.
+    /// Samples stream to the trajectory file; nothing keeps every tick.
     pub telemetry: u64,
     /// What each process costs whatever the scenario.
     pub base: u64,
@@ -122,22 +122,39 @@ pub const PLOT_COLUMNS: usize = 600;
 /// players (`qnash bench net`), most of it the runtime, its threads' stacks and the binary.
 pub const BASE_BYTES: u64 = 12 << 20;
 
-/// The memory estimate of a `qnash run` (the larger of run and sim) of `players` players with
-/// these degrees, dimension `n` and `ticks` ticks, whose game and initial estimates hold
-/// `held` numbers, every term saturating.
-pub fn memory(players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64) -> Memory {
+/// Where a run's processes are, for its memory estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Footprint {
+    /// `qnash sim` (and what any command loads): every player in one process.
+    Sim,
+    /// `qnash run`: N player processes and the coordinator on this machine.
+    Local,
+    /// `qnash coordinator`: the coordinator alone; each player's process is on its own host.
+    Coordinator,
+}
+
+/// The memory estimate of a run of `players` players with these degrees, dimension `n` and
+/// `ticks` ticks, whose game and initial estimates hold `held` numbers, where `footprint`
+/// puts its processes; every term saturating.
+pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64) -> Memory {
     let (big_n, n) = (players as u64, n as u64);
-    let processes = big_n.saturating_add(1);
-    let copies: u64 = degrees.map(|d| (d as u64).saturating_add(8).saturating_mul(n).saturating_mul(8)).fold(0, u64::saturating_add);
+    let processes = if footprint == Footprint::Local { big_n.saturating_add(1) } else { 1 };
+    let copies: u64 = match footprint {
+        Footprint::Coordinator => 0,
+        _ => degrees.map(|d| (d as u64).saturating_add(8).saturating_mul(n).saturating_mul(8)).fold(0, u64::saturating_add),
+    };
+    // The figures' series (at most 400 estimates, a bit rate per player, the error), and every
+    // final state twice (the record and the summary).
+    let plots = big_n.saturating_add(401).saturating_mul(PLOT_COLUMNS as u64 * 2 * 48);
+    let finals = big_n.saturating_mul(n).saturating_mul(16);
+    let rows = match footprint {
+        Footprint::Sim => 0,
+        _ => ticks.min(held_ticks(players)).saturating_mul(big_n).saturating_mul(n.saturating_mul(8).saturating_add(96)),
+    };
     Memory {
         game: processes.saturating_mul(held.saturating_mul(8)),
         copies,
-        telemetry: ticks
-            .min(held_ticks(players))
-            .saturating_mul(big_n)
-            .saturating_mul(n.saturating_mul(8).saturating_add(96))
-            // The plotted series (at most 400 estimates, a bit rate per player, the error).
-            .saturating_add((big_n.saturating_add(401)).saturating_mul(PLOT_COLUMNS as u64 * 2 * 48)),
+        telemetry: rows.saturating_add(plots).saturating_add(finals),
         base: processes.saturating_mul(BASE_BYTES),
     }
 }
@@ -153,16 +170,24 @@ mod tests {
 
     #[test]
     fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
-        let paper = memory(5, [2; 5].into_iter(), 15, 400, 50);
+        let local = |players, d: usize, n, ticks, held| memory(Footprint::Local, players, std::iter::repeat_n(d, players), n, ticks, held);
+        let paper = local(5, 2, 15, 400, 50);
         assert!(paper.total() < 200 << 20, "{paper:?}");
         // duration = 1e7 at T = 0.1: 1e8 ticks, streamed; what is held does not grow with them.
-        assert_eq!(memory(5, [2; 5].into_iter(), 15, 100_000_000, 50), memory(5, [2; 5].into_iter(), 15, 1_000_000, 50));
+        assert_eq!(local(5, 2, 15, 100_000_000, 50), local(5, 2, 15, 1_000_000, 50));
         // 1,000 Cournot players on a complete graph: each holds 999 copies of 1,000 values.
-        assert!(memory(1000, [999; 1000].into_iter(), 1000, 400, 3000).total() > MAX_MEMORY);
+        assert!(local(1000, 999, 1000, 400, 3000).total() > MAX_MEMORY);
         // On a ring their game is 3,000 numbers a process, not a 1,000 x 1,000 matrix.
-        let ring = memory(1000, [2; 1000].into_iter(), 1000, 50, 3000);
+        let ring = local(1000, 2, 1000, 50, 3000);
         assert!(ring.game < 32 << 20 && ring.total() < 20 << 30, "{ring:?}");
-        assert!(memory(usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX).total() == u64::MAX);
+        // 10,000 on a ring: one process holds them (8 GiB of copies), 10,001 processes do not.
+        let sim = memory(Footprint::Sim, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000);
+        assert!(sim.total() < MAX_MEMORY && sim.copies > 7 << 30, "{sim:?}");
+        assert!(local(10_000, 2, 10_000, 50, 30_000).total() > MAX_MEMORY);
+        let coord = memory(Footprint::Coordinator, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 4, 30_000);
+        assert!(coord.copies == 0 && coord.base == BASE_BYTES && coord.total() < MAX_MEMORY, "{coord:?}");
+        let huge = memory(Footprint::Local, usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX);
+        assert!(huge.total() == u64::MAX);
         assert!(time_scale("t", 1e-300).is_err() && time_scale("t", f64::NAN).is_err() && time_scale("t", 10.0).is_ok());
     }
 }

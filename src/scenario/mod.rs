@@ -25,6 +25,7 @@ use thiserror::Error;
 
 use self::check::Ctx;
 use self::faults::Fault;
+use self::limits::Footprint;
 use self::raw::RawScenario;
 use crate::core::codec::theoretical_bits;
 use crate::core::dynamics::default_substeps;
@@ -106,8 +107,8 @@ pub struct Scenario {
 
 /// The run's memory estimate against [`limits::MAX_MEMORY`], charged to the key that drives
 /// its largest part.
-fn check_memory(graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Result<(), ScenarioError> {
-    let m = limits::memory(graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks, held);
+fn check_memory(footprint: Footprint, graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = limits::memory(footprint, graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks, held);
     if m.total() <= limits::MAX_MEMORY {
         return Ok(());
     }
@@ -115,8 +116,18 @@ fn check_memory(graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Res
     // each player keeps), or the game (its size, and its players' processes).
     let parts = [(m.telemetry, "run.duration"), (m.copies, "graph"), (m.game.max(m.base), "game")];
     let key = parts.iter().max_by_key(|p| p.0).map_or("game", |p| p.1);
+    let (run, processes) = match footprint {
+        Footprint::Sim => ("the run", "the process itself".to_string()),
+        Footprint::Local => ("qnash run on this machine", format!("{} processes", graph.players() + 1)),
+        Footprint::Coordinator => ("the coordinator", "its process".to_string()),
+    };
+    let hint = if footprint == Footprint::Local {
+        "; qnash sim holds it in one process, and across hosts each host holds its own players"
+    } else {
+        ""
+    };
     let msg = format!(
-        "the run would need about {} ({} of telemetry for {ticks} ticks, {} of games and initial estimates, {} of estimates, {} for the processes themselves), more than the limit of {}",
+        "{run} would need about {} ({} of telemetry for {ticks} ticks, {} of games and initial estimates, {} of estimates, {} for {processes}), more than the limit of {}{hint}",
         limits::gib(m.total()),
         limits::gib(m.telemetry),
         limits::gib(m.game),
@@ -125,6 +136,33 @@ fn check_memory(graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Res
         limits::gib(limits::MAX_MEMORY)
     );
     Err(cx.err(key, msg))
+}
+
+/// The most players whose Laplacian spectrum (lambda_2 for the theory's design, the tuner's
+/// lambda_N) is computed: a dense eigen-decomposition, O(N^3), about 10 s at 2,000 here.
+pub const SPECTRUM_LIMIT: usize = 2000;
+
+impl Scenario {
+    /// (lambda_2, lambda_N) of the graph's Laplacian, for the theory's design and the tuner;
+    /// refused beyond [`SPECTRUM_LIMIT`] players, naming why, instead of computing for hours.
+    pub fn spectrum(&self) -> Result<(f64, f64), ScenarioError> {
+        let players = self.graph.players();
+        if players > SPECTRUM_LIMIT {
+            let msg = format!(
+                "the theory's design and the tuner need lambda_2 of the graph's Laplacian, a dense eigen-decomposition (O(N^3)); {players} players is more than the {SPECTRUM_LIMIT} it is computed for: give dynamics, quantizer and run keys in the file"
+            );
+            return Err(Ctx { file: &self.source, text: &self.text }.err("graph", msg));
+        }
+        Ok(self.graph.lambda2_lambda_n())
+    }
+
+    /// The memory check of [`Scenario::load`] for where a run puts its processes: at load, one
+    /// process holds every player; `qnash run` and `qnash coordinator` check their own.
+    pub fn check_memory(&self, footprint: Footprint) -> Result<(), ScenarioError> {
+        let held = self.game.held_values() as u64 + self.init.held_values() as u64;
+        let cx = Ctx { file: &self.source, text: &self.text };
+        check_memory(footprint, &self.graph, self.game.dim(), self.ticks(), held, &cx)
+    }
 }
 
 /// Beyond this many players the sub-steps take Gershgorin's bound on lambda_N rather than the
@@ -203,7 +241,7 @@ impl Scenario {
         auto.sort();
         let ticks = tick_count(duration, q.period);
         let held = game.held_values() as u64 + init.held_values() as u64;
-        check_memory(&graph, n, ticks, held, cx)?;
+        check_memory(Footprint::Sim, &graph, n, ticks, held, cx)?;
         if q.initial_levels.is_none() && !auto.contains(&Tunable::Scale0) {
             check::auto_initial_levels(&init, q.scale0, cx)?;
         }

@@ -197,7 +197,7 @@ pub fn tune(setup: &Setup, o: &TuneOptions) -> Result<Tuned, TuneError> {
     let started = Instant::now();
     let space = Space::new(setup, o.target)?;
     let prob = Problem::new(setup, space, o.target, o.late_frames, progress_bar(o))?;
-    let starts = prob.space.starts(setup);
+    let starts = prob.space.starts(setup)?;
     for (i, s) in robust::variants(o.seed, o.late_frames).iter().enumerate().filter(|(_, v)| matches!(v, robust::Variant::Redraw(_))) {
         tracing::info!(check = i, "robustness seed: {}", s.name());
     }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use super::TuneError;
 use crate::core::design::DesignInputs;
 use crate::core::game::constants;
-use crate::scenario::{Scenario, Setup, Tunable};
+use crate::scenario::{Scenario, ScenarioError, Setup, Tunable};
 use crate::theory;
 
 /// T when the file leaves it auto and nothing else pins it: the paper's sampling period.
@@ -155,7 +155,7 @@ impl Space {
         }
         let levels = if is_free(Tunable::Levels) { LEVELS.to_vec() } else { vec![sc.levels] };
         let tune_initial_levels = sc.is_complete() || sc.initial_levels.is_none();
-        let (_, lambda_n) = sc.graph.lambda2_lambda_n();
+        let (_, lambda_n) = sc.spectrum()?;
         let theta_f = constants(sc.game(), &setup.ne, 1.0).theta_f;
         Ok(Self { coords, free, base, levels, tune_initial_levels, lambda_n: lambda_n.max(1e-12), theta_f, spread, target })
     }
@@ -264,9 +264,9 @@ impl Space {
 
     /// Where the searches start: the theory's guaranteed design, a point at half the sampled
     /// consensus limit (alpha lambda_N T = 1 < 2), and a complete file's own parameters.
-    pub fn starts(&self, setup: &Setup) -> Vec<(&'static str, Params)> {
+    pub fn starts(&self, setup: &Setup) -> Result<Vec<(&'static str, Params)>, ScenarioError> {
         let t = self.base.period;
-        let d = theory::design_for(setup, &DesignInputs::default());
+        let d = theory::design_for(setup, &DesignInputs::default())?;
         let mut theory_p = self.base.clone();
         // The theory's products carried to this T; its L comes from the outer loop.
         (theory_p.alpha, theory_p.epsilon, theory_p.decay, theory_p.scale0) =
@@ -282,7 +282,7 @@ impl Space {
         if setup.scenario.is_complete() {
             out.push(("given", Params::of(&setup.scenario)));
         }
-        out
+        Ok(out)
     }
 }
 

@@ -34,7 +34,7 @@ fn write_addr(f: &Path, addr: &str) -> Result<(), LaunchError> {
 
 /// `qnash coordinator`. It prints its address and, with `addr_file`, writes it there.
 pub async fn coordinate(o: CoordinatorOptions) -> Result<Launched, LaunchError> {
-    let (setup, out) = o.net.prepare()?;
+    let (setup, out) = o.net.prepare(crate::scenario::limits::Footprint::Coordinator)?;
     super::damage_needs_checkpoints(&setup.scenario, o.checkpoints)?;
     let players = setup.scenario.graph.players();
     crate::net::fdlimit::ensure(crate::net::fdlimit::coordinator_need(players), &format!("a coordinator of {players} players"))?;

@@ -32,6 +32,7 @@ use crate::core::id::PlayerId;
 use crate::core::ne::NeError;
 use crate::report::default_out;
 use crate::scenario::faults::Fault;
+use crate::scenario::limits::Footprint;
 use crate::scenario::{Mode, Scenario, ScenarioError, Setup};
 
 #[derive(Debug, Error)]
@@ -106,14 +107,16 @@ pub struct Launched {
 }
 
 impl NetOptions {
-    /// Loads and checks the scenario, solves the equilibrium, creates the output folder.
-    fn prepare(&self) -> Result<(Setup, PathBuf), LaunchError> {
+    /// Loads and checks the scenario (its memory where `footprint` puts its processes), solves
+    /// the equilibrium, creates the output folder.
+    fn prepare(&self, footprint: Footprint) -> Result<(Setup, PathBuf), LaunchError> {
         crate::scenario::limits::time_scale("--time-scale", self.settings.params.time_scale).map_err(LaunchError::Usage)?;
         // A file with auto keys is tuned first; players get the tuned text (issue 12).
         let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
+        sc.check_memory(footprint)?;
         let out = self.out.clone().unwrap_or_else(|| default_out(&sc));
         crate::scenario::limits::window(sc.graph.players(), self.settings.window).map_err(LaunchError::Usage)?;
         let setup = Setup::new(sc)?;
@@ -243,7 +246,7 @@ fn check_resets(o: &RunOptions, sc: &Scenario) -> Result<(), LaunchError> {
 
 /// `qnash run`: until the run ends, a child dies, or `shutdown` says stop.
 pub async fn run(o: RunOptions, shutdown: Shutdown) -> Result<Ran, LaunchError> {
-    let (setup, out) = o.net.prepare()?;
+    let (setup, out) = o.net.prepare(Footprint::Local)?;
     damage_needs_checkpoints(&setup.scenario, o.checkpoint)?;
     check_resets(&o, &setup.scenario)?;
     fd_budget(&setup.scenario.graph)?;
