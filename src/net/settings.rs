@@ -119,8 +119,7 @@ pub fn resolved(p: RunParams, setup: &crate::scenario::Setup) -> RunParams {
         0 => crate::report::trajectory::auto_every(setup.sampling().ticks, setup.scenario.game().blocks()),
         m => m,
     };
-    let blocks = setup.scenario.game().blocks();
-    let columns = 2 + blocks.len() * (1 + blocks.iter().sum::<usize>());
+    let columns = crate::report::trajectory::columns(setup.scenario.game().blocks());
     RunParams { telemetry_every: every, trajectory: p.trajectory.resolved(setup.sampling().ticks, columns), ..p }
 }
 

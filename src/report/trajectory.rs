@@ -41,6 +41,11 @@ fn own_only(blocks: &[usize]) -> bool {
     blocks.len().saturating_mul(blocks.iter().sum::<usize>()) > MAX_ESTIMATE_COLUMNS
 }
 
+/// A row's columns: t, the error, each player's, and the estimates kept.
+pub fn columns(blocks: &[usize]) -> usize {
+    2 + blocks.len() + estimate_width(blocks)
+}
+
 /// The estimate columns of a row.
 fn estimate_width(blocks: &[usize]) -> usize {
     let n: usize = blocks.iter().sum();

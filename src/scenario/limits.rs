@@ -135,8 +135,9 @@ pub enum Footprint {
 
 /// The memory estimate of a run of `players` players with these degrees, dimension `n` and
 /// `ticks` ticks, whose game and initial estimates hold `held` numbers, where `footprint`
-/// puts its processes; every term saturating.
-pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64) -> Memory {
+/// puts its processes and players send their states every `every` ticks; every term
+/// saturating.
+pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64, every: u64) -> Memory {
     let (big_n, n) = (players as u64, n as u64);
     let processes = if footprint == Footprint::Local { big_n.saturating_add(1) } else { 1 };
     let copies: u64 = match footprint {
@@ -147,9 +148,13 @@ pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item 
     // final state twice (the record and the summary).
     let plots = big_n.saturating_add(401).saturating_mul(PLOT_COLUMNS as u64 * 2 * 48);
     let finals = big_n.saturating_mul(n).saturating_mul(16);
+    // The coordinator's held ticks: every player's errors, and its state where the tick keeps
+    // one (at most one tick in `every`, and the first).
+    let held_rows = ticks.min(held_ticks(players));
+    let with_states = held_rows.div_ceil(every.max(1)).saturating_add(1).min(held_rows);
     let rows = match footprint {
         Footprint::Sim => 0,
-        _ => ticks.min(held_ticks(players)).saturating_mul(big_n).saturating_mul(n.saturating_mul(8).saturating_add(96)),
+        _ => held_rows.saturating_mul(big_n).saturating_mul(96).saturating_add(with_states.saturating_mul(big_n).saturating_mul(n.saturating_mul(8))),
     };
     Memory {
         game: processes.saturating_mul(held.saturating_mul(8)),
@@ -170,7 +175,7 @@ mod tests {
 
     #[test]
     fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
-        let local = |players, d: usize, n, ticks, held| memory(Footprint::Local, players, std::iter::repeat_n(d, players), n, ticks, held);
+        let local = |players, d: usize, n, ticks, held| memory(Footprint::Local, players, std::iter::repeat_n(d, players), n, ticks, held, 1);
         let paper = local(5, 2, 15, 400, 50);
         assert!(paper.total() < 200 << 20, "{paper:?}");
         // duration = 1e7 at T = 0.1: 1e8 ticks, streamed; what is held does not grow with them.
@@ -181,12 +186,14 @@ mod tests {
         let ring = local(1000, 2, 1000, 50, 3000);
         assert!(ring.game < 32 << 20 && ring.total() < 20 << 30, "{ring:?}");
         // 10,000 on a ring: one process holds them (8 GiB of copies), 10,001 processes do not.
-        let sim = memory(Footprint::Sim, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000);
+        let sim = memory(Footprint::Sim, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000, 1);
         assert!(sim.total() < MAX_MEMORY && sim.copies > 7 << 30, "{sim:?}");
         assert!(local(10_000, 2, 10_000, 50, 30_000).total() > MAX_MEMORY);
-        let coord = memory(Footprint::Coordinator, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 4, 30_000);
-        assert!(coord.copies == 0 && coord.base == BASE_BYTES && coord.total() < MAX_MEMORY, "{coord:?}");
-        let huge = memory(Footprint::Local, usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX);
+        // Its coordinator alone, states sent at the first and last tick of 50: 1.6 GB of them.
+        let coord = |every| memory(Footprint::Coordinator, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000, every);
+        assert!(coord(50).copies == 0 && coord(50).base == BASE_BYTES && coord(50).total() < 4 << 30, "{:?}", coord(50));
+        assert!(coord(1).total() > MAX_MEMORY, "states every tick: {:?}", coord(1));
+        let huge = memory(Footprint::Local, usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX, 0);
         assert!(huge.total() == u64::MAX);
         assert!(time_scale("t", 1e-300).is_err() && time_scale("t", f64::NAN).is_err() && time_scale("t", 10.0).is_ok());
     }

@@ -107,8 +107,8 @@ pub struct Scenario {
 
 /// The run's memory estimate against [`limits::MAX_MEMORY`], charged to the key that drives
 /// its largest part.
-fn check_memory(footprint: Footprint, graph: &Graph, n: usize, ticks: u64, held: u64, cx: &Ctx) -> Result<(), ScenarioError> {
-    let m = limits::memory(footprint, graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks, held);
+fn check_memory(footprint: Footprint, graph: &Graph, n: usize, ticks: u64, held: u64, every: u64, cx: &Ctx) -> Result<(), ScenarioError> {
+    let m = limits::memory(footprint, graph.players(), (0..graph.players()).map(|i| graph.degree(i)), n, ticks, held, every);
     if m.total() <= limits::MAX_MEMORY {
         return Ok(());
     }
@@ -156,12 +156,13 @@ impl Scenario {
         Ok(self.graph.lambda2_lambda_n())
     }
 
-    /// The memory check of [`Scenario::load`] for where a run puts its processes: at load, one
-    /// process holds every player; `qnash run` and `qnash coordinator` check their own.
-    pub fn check_memory(&self, footprint: Footprint) -> Result<(), ScenarioError> {
+    /// The memory check of [`Scenario::load`] for where a run puts its processes, its players
+    /// sending their states every `every` ticks: at load, one process holds every player;
+    /// `qnash run` and `qnash coordinator` check their own.
+    pub fn check_memory(&self, footprint: Footprint, every: u64) -> Result<(), ScenarioError> {
         let held = self.game.held_values() as u64 + self.init.held_values() as u64;
         let cx = Ctx { file: &self.source, text: &self.text };
-        check_memory(footprint, &self.graph, self.game.dim(), self.ticks(), held, &cx)
+        check_memory(footprint, &self.graph, self.game.dim(), self.ticks(), held, every, &cx)
     }
 }
 
@@ -241,7 +242,7 @@ impl Scenario {
         auto.sort();
         let ticks = tick_count(duration, q.period);
         let held = game.held_values() as u64 + init.held_values() as u64;
-        check_memory(Footprint::Sim, &graph, n, ticks, held, cx)?;
+        check_memory(Footprint::Sim, &graph, n, ticks, held, 1, cx)?;
         if q.initial_levels.is_none() && !auto.contains(&Tunable::Scale0) {
             check::auto_initial_levels(&init, q.scale0, cx)?;
         }

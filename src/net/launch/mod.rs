@@ -116,7 +116,11 @@ impl NetOptions {
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
-        sc.check_memory(footprint)?;
+        let every = match self.settings.params.telemetry_every {
+            0 => crate::report::trajectory::auto_every(sc.ticks(), sc.game().blocks()),
+            m => m,
+        };
+        sc.check_memory(footprint, every)?;
         let out = self.out.clone().unwrap_or_else(|| default_out(&sc));
         crate::scenario::limits::window(sc.graph.players(), self.settings.window).map_err(LaunchError::Usage)?;
         let setup = Setup::new(sc)?;
