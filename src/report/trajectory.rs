@@ -337,7 +337,9 @@ pub const ESTIMATES_BUDGET: u64 = 30_000_000;
 /// Every estimate every this many ticks, so that they take about [`ESTIMATES_BUDGET`] bytes (a
 /// value is about 20 bytes of CSV): every tick for a short run, fewer the longer it is.
 pub fn auto_every(ticks: u64, blocks: &[usize]) -> u64 {
-    let width = estimate_width(blocks).max(1) as u64;
+    // Every estimate, N n, even where a row keeps each player's own: a networked player sends
+    // its whole state at this rate, and the coordinator holds it until the others' come.
+    let width = (blocks.len() * blocks.iter().sum::<usize>()).max(1) as u64;
     let rows = (ESTIMATES_BUDGET / (20 * width)).max(1);
     ticks.div_ceil(rows).max(1)
 }
