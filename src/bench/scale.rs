@@ -48,17 +48,33 @@ pub struct ScaleBench {
     pub exponents: Exponents,
 }
 
-fn sim_tps(text: &str, integrator: &str) -> Result<f64, AppError> {
-    let over = [format!("dynamics.integrator=\"{integrator}\"")];
-    let rec = simulate(&Setup::new(Scenario::from_str(text, "bench-scale", &over)?)?, false);
-    Ok(rec.ticks as f64 / rec.wall_seconds.max(1e-9))
+/// The simulator's best ticks/s with the exact step and with RK4, alternating, each run up to
+/// 3 times until it has taken a second: a short run on a noisy machine varies by half from
+/// one run to the next, and the best one is the machine's, not its neighbours'.
+fn sim_tps(text: &str) -> Result<(f64, f64), AppError> {
+    let setup = |integrator: &str| -> Result<Setup, AppError> {
+        let over = [format!("dynamics.integrator=\"{integrator}\"")];
+        Ok(Setup::new(Scenario::from_str(text, "bench-scale", &over)?)?)
+    };
+    let both = [setup("exact")?, setup("rk4")?];
+    let (mut best, mut spent) = ([0.0f64; 2], [0.0f64; 2]);
+    for _ in 0..3 {
+        for (i, s) in both.iter().enumerate() {
+            if spent[i] < 1.0 {
+                let rec = simulate(s, false);
+                spent[i] += rec.wall_seconds;
+                best[i] = best[i].max(rec.ticks as f64 / rec.wall_seconds.max(1e-9));
+            }
+        }
+    }
+    Ok((best[0], best[1]))
 }
 
 fn row(players: usize, ticks: u64, dir: &Path, exe: &Path) -> Result<ScaleRow, AppError> {
     let text = ring_scenario(players, ticks);
     let path = dir.join(format!("ring-{players}.toml"));
     std::fs::write(&path, &text).map_err(io(format!("write {}", path.display())))?;
-    let (exact, rk4) = (sim_tps(&text, "exact")?, sim_tps(&text, "rk4")?);
+    let (exact, rk4) = sim_tps(&text)?;
     let out = dir.join(format!("run-{players}"));
     let _ = std::fs::remove_dir_all(&out);
     let mut cmd = Command::new(exe);

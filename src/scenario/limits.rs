@@ -137,7 +137,15 @@ pub enum Footprint {
 /// `ticks` ticks, whose game and initial estimates hold `held` numbers, where `footprint`
 /// puts its processes and players send their states every `every` ticks; every term
 /// saturating.
-pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item = usize>, n: usize, ticks: u64, held: u64, every: u64) -> Memory {
+pub fn memory(
+    footprint: Footprint,
+    players: usize,
+    degrees: impl Iterator<Item = usize>,
+    n: usize,
+    ticks: u64,
+    held: u64,
+    every: u64,
+) -> Memory {
     let (big_n, n) = (players as u64, n as u64);
     let processes = if footprint == Footprint::Local { big_n.saturating_add(1) } else { 1 };
     let copies: u64 = match footprint {
@@ -154,7 +162,10 @@ pub fn memory(footprint: Footprint, players: usize, degrees: impl Iterator<Item 
     let with_states = held_rows.div_ceil(every.max(1)).saturating_add(1).min(held_rows);
     let rows = match footprint {
         Footprint::Sim => 0,
-        _ => held_rows.saturating_mul(big_n).saturating_mul(96).saturating_add(with_states.saturating_mul(big_n).saturating_mul(n.saturating_mul(8))),
+        _ => held_rows
+            .saturating_mul(big_n)
+            .saturating_mul(96)
+            .saturating_add(with_states.saturating_mul(big_n).saturating_mul(n.saturating_mul(8))),
     };
     Memory {
         game: processes.saturating_mul(held.saturating_mul(8)),
@@ -175,7 +186,8 @@ mod tests {
 
     #[test]
     fn the_paper_run_is_far_inside_the_limits_and_the_review_s_are_not() {
-        let local = |players, d: usize, n, ticks, held| memory(Footprint::Local, players, std::iter::repeat_n(d, players), n, ticks, held, 1);
+        let local =
+            |players, d: usize, n, ticks, held| memory(Footprint::Local, players, std::iter::repeat_n(d, players), n, ticks, held, 1);
         let paper = local(5, 2, 15, 400, 50);
         assert!(paper.total() < 200 << 20, "{paper:?}");
         // duration = 1e7 at T = 0.1: 1e8 ticks, streamed; what is held does not grow with them.
