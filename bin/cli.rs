@@ -114,14 +114,17 @@ pub enum BenchCmd {
     FloorNode { args: Vec<String> },
     /// Wake-up lateness of tokio's sleep, the timerfd deadline and a bare clock_nanosleep loop.
     Clock {
+        /// The period between deadlines, in milliseconds.
         #[arg(long, default_value_t = 10.0, value_parser = within(0.01, 60_000.0))]
         period_ms: f64,
+        /// Deadlines each clock waits for.
         #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
         ticks: u64,
     },
     /// Peak RSS, wall time and output size of `qnash run` at each length (lockstep, the
     /// embedded paper scenario), each in its own process, with the growth fitted over them.
     Long {
+        /// Run lengths in ticks, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "10000,100000,1000000", value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
         ticks: Vec<u64>,
         /// Where the runs write (default: a fresh folder under the system's temporary folder).
@@ -417,4 +420,32 @@ pub struct ChaosArgs {
     /// With --world: worker threads (default: one per core).
     #[arg(long, requires = "world", value_parser = clap::value_parser!(u64).range(1..=64))]
     pub workers: Option<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every command says what it does and every flag has a help line: `--help` is the first
+    /// documentation a user reads.
+    #[test]
+    fn every_command_and_flag_has_a_help_line() {
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            let here = format!("{path} {}", cmd.get_name()).trim().to_string();
+            if cmd.get_about().is_none() && path.contains(' ') {
+                missing.push(format!("{here}: no about"));
+            }
+            for a in cmd.get_arguments().filter(|a| !a.is_hide_set() && !matches!(a.get_id().as_str(), "help" | "version")) {
+                if a.get_help().is_none_or(|h| h.to_string().trim().is_empty()) {
+                    missing.push(format!("{here} {}", a.get_long().map_or(a.get_id().to_string(), |l| format!("--{l}"))));
+                }
+            }
+            for sub in cmd.get_subcommands().filter(|c| !c.is_hide_set()) {
+                walk(sub, &here, missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&super::Cli::command(), "", &mut missing);
+        assert!(missing.is_empty(), "without a help line:\n{}", missing.join("\n"));
+    }
 }

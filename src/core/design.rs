@@ -1,5 +1,5 @@
 //! The theory of Section 3 and Theorems 1-3: the parameters that the proofs guarantee, Theorem
-//! 3's bandwidth bound B0(gamma) from the proof's construction (ERRATA.md item 5), and a check of
+//! 3's bandwidth bound B0(gamma) from the proof's construction (docs/errata.md, item 5), and a check of
 //! a user's own parameters against each condition.
 
 use nalgebra::Matrix2;
@@ -97,7 +97,7 @@ pub struct Design {
     pub initial_levels: u32,
     pub bits_per_message: usize,
     pub bandwidth_bound_bps: f64,
-    /// Theorem 3 at gamma_0 = gamma, as in ERRATA.md: log2(2 L0 + 1) / T0 (one symbol).
+    /// Theorem 3 at gamma_0 = gamma, as in docs/errata.md (item 5): log2(2 L0 + 1) / T0 (one symbol).
     pub b0_bps: f64,
     /// The same construction for a whole message of n symbols: n log2(2 L0 + 1) / T0.
     pub b0_message_bps: f64,

@@ -103,7 +103,7 @@ pub fn fig5(dir: &Path, pts: &[SweepPoint]) -> Result<(), ReportError> {
     let series = vec![
         line("measured B (least n log2(2L+1)/T that converged)", 0, &|p| p.measured_bps, false),
         line("B0 = n log2(2L0+1)/T0 (Theorem 3, per message)", 3, &|p| Some(p.b0_message_bps), false),
-        line("B0 per symbol (ERRATA formula)", 1, &|p| Some(p.b0_bps), true),
+        line("B0 per symbol (docs/errata.md, item 5)", 1, &|p| Some(p.b0_bps), true),
         line("rate-distortion gamma log2 e", 2, &|p| Some(p.rate_distortion_bps), true),
     ];
     write(
