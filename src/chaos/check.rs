@@ -228,7 +228,9 @@ pub(crate) fn judge(s: &Schedule, clock: ClockMode, f: &Facts, base: &Value) -> 
             (Some(f), Some(i)) if i > 0.0 => Some(f / i),
             _ => None,
         };
-        if exact && v["final_states"] != base["final_states"] {
+        // The digest covers every state at any size; summary.json leaves the states out of a
+        // large game.
+        if exact && (!v["final_states_sha256"].is_string() || v["final_states_sha256"] != base["final_states_sha256"]) {
             fail.push("final states differ from the fault-free run's".into());
         }
         // Convergence is promised where the clock was kept and the run had time after its

@@ -83,7 +83,27 @@ pub struct ExactStep {
 
 impl ExactStep {
     pub fn new(affine: &dyn Affine, player: usize, off: usize, ni: usize, epsilon: f64) -> Result<Self, ExactError> {
-        let mut h_ii = affine.own_block(player);
+        let (lambda, q) = match affine.own_diagonal(player) {
+            Some(d) => (d.iter().map(|v| -epsilon * v).collect(), None),
+            None => Self::decompose(affine.own_block(player), player, ni, epsilon)?,
+        };
+        let zeros = || vec![0.0; ni];
+        Ok(Self {
+            player,
+            off,
+            q,
+            lambda,
+            h_i: affine.own_offset(player),
+            epsilon,
+            cache: Vec::new(),
+            scratch: [zeros(), zeros(), zeros(), zeros()],
+        })
+    }
+
+    /// The eigen-decomposition of -eps H_ii, refused where H_ii is not symmetric; Q = None where
+    /// it is diagonal.
+    #[allow(clippy::type_complexity)]
+    fn decompose(mut h_ii: Vec<f64>, player: usize, ni: usize, epsilon: f64) -> Result<(Vec<f64>, Option<Vec<f64>>), ExactError> {
         // The tolerance a quadratic game's file is held to; within it, the symmetric part.
         let near = |a: f64, b: f64| (a - b).abs() <= 1e-12 * (1.0 + a.abs());
         if !(0..ni).all(|r| (0..r).all(|c| near(h_ii[r * ni + c], h_ii[c * ni + r]))) {
@@ -96,23 +116,12 @@ impl ExactStep {
             }
         }
         let diagonal = (0..ni).all(|r| (0..ni).all(|c| r == c || h_ii[r * ni + c] == 0.0));
-        let (lambda, q) = if diagonal {
+        Ok(if diagonal {
             ((0..ni).map(|r| -epsilon * h_ii[r * ni + r]).collect(), None)
         } else {
             let a: Vec<f64> = h_ii.iter().map(|v| -epsilon * v).collect();
             let (l, q) = jacobi(a, ni);
             (l, Some(q))
-        };
-        let zeros = || vec![0.0; ni];
-        Ok(Self {
-            player,
-            off,
-            q,
-            lambda,
-            h_i: affine.own_offset(player),
-            epsilon,
-            cache: Vec::new(),
-            scratch: [zeros(), zeros(), zeros(), zeros()],
         })
     }
 

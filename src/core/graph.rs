@@ -29,6 +29,17 @@ fn fmt_components(c: &[Vec<usize>]) -> String {
         .join(", ")
 }
 
+/// The most edges a graph has. Each player keeps a copy of every estimate its neighbours
+/// send, 2 E n values in all; beyond a million edges (n >= N >= 1,415) that is more than the
+/// 16 GiB the memory estimate allows, so the graph is refused before it is built.
+pub const MAX_EDGES: usize = 1_000_000;
+
+fn too_many_edges(count: u64) -> GraphError {
+    GraphError::Spec(format!(
+        "{count} edges is more than the limit of {MAX_EDGES}: every player keeps a copy of each neighbour's estimates, which a graph this dense would not fit in memory"
+    ))
+}
+
 #[derive(Debug, Clone)]
 pub struct Graph {
     /// Sorted neighbour lists with weights; sorting fixes the order of every consensus sum.
@@ -43,6 +54,9 @@ impl Graph {
                 return Err(GraphError::Spec(format!("graph.weights has {} values for {} edges", w.len(), edges.len())));
             }
         }
+        if edges.len() > MAX_EDGES {
+            return Err(too_many_edges(edges.len() as u64));
+        }
         let mut adj = vec![Vec::new(); players];
         for (e, &(i, j)) in edges.iter().enumerate() {
             if i >= players || j >= players {
@@ -55,14 +69,16 @@ impl Graph {
             if !(w.is_finite() && w > 0.0) {
                 return Err(GraphError::BadWeight(w, i + 1, j + 1));
             }
-            if adj[i].iter().any(|&(k, _)| k == j) {
-                return Err(GraphError::Duplicate(i + 1, j + 1));
-            }
             adj[i].push((j, w));
             adj[j].push((i, w));
         }
-        for list in &mut adj {
+        // Duplicates found once the lists are sorted: a scan per edge cost a dense graph of
+        // 10,000 players minutes. The first found has i < j, the other end's list holding it too.
+        for (i, list) in adj.iter_mut().enumerate() {
             list.sort_by_key(|&(j, _)| j);
+            if let Some(w) = list.windows(2).find(|w| w[0].0 == w[1].0) {
+                return Err(GraphError::Duplicate(i + 1, w[0].0 + 1));
+            }
         }
         let g = Self { adj };
         let comps = g.components();
@@ -90,6 +106,10 @@ impl Graph {
     }
 
     pub fn complete(n: usize) -> Result<Self, GraphError> {
+        let count = (n as u64).saturating_mul(n.saturating_sub(1) as u64) / 2;
+        if count > MAX_EDGES as u64 {
+            return Err(too_many_edges(count));
+        }
         let edges: Vec<_> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
         Self::from_edges(n, &edges, None)
     }
@@ -127,6 +147,9 @@ impl Graph {
             for j in i + 1..n {
                 if rng.next_f64() < p {
                     edges.push((i, j));
+                    if edges.len() > MAX_EDGES {
+                        return Err(too_many_edges(edges.len() as u64));
+                    }
                 }
             }
         }

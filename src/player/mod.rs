@@ -267,7 +267,7 @@ impl Player {
     /// the player would copy every decoder too, most of the check's cost at 100 players.
     pub fn probe(&self, stepping: Stepping, dt: f64) -> Result<Vec<f64>, PlayerError> {
         let n = self.x.len();
-        let mut stepper = Self::stepper(&self.cfg, stepping, n)?;
+        let mut stepper = if stepping == self.cfg.stepping { self.stepper.clone() } else { Self::stepper(&self.cfg, stepping, n)? };
         let mut drive = vec![0.0; n];
         let mut x = self.x.clone();
         self.drive_into(&mut drive);

@@ -56,9 +56,10 @@ pub struct Summary {
     /// Every player's final x^i, where N n is at most [`MAX_SUMMARY_STATES`]; else empty, and
     /// `final_states_sha256` alone tells two runs' final states apart.
     pub final_states: Vec<Vec<f64>>,
-    /// SHA-256 of every final state's f64 bits, little-endian, player by player: equal for
-    /// two runs exactly where their final states are bit-identical, at any size.
-    pub final_states_sha256: String,
+    /// SHA-256 of the final states (their count, then each one's length and f64 bits,
+    /// little-endian): equal for two runs exactly where their final states are bit-identical,
+    /// at any size; null for a run that ended without them.
+    pub final_states_sha256: Option<String>,
     pub wall_seconds: f64,
     /// Every random seed the run used, by what it seeded.
     pub seeds: Vec<(String, u64)>,
@@ -83,13 +84,20 @@ pub const MAX_PLOTTED_ESTIMATES: usize = 400;
 /// of JSON; 10,000 firms would be 2 GB.
 pub const MAX_SUMMARY_STATES: usize = 1 << 20;
 
-fn states_sha256(states: &[Vec<f64>]) -> String {
+/// SHA-256 of the number of states, then each state's length and f64 bits, little-endian; None
+/// where the run has no final states (it ended early).
+fn states_sha256(states: &[Vec<f64>]) -> Option<String> {
     use sha2::{Digest, Sha256};
+    if states.is_empty() {
+        return None;
+    }
     let mut h = Sha256::new();
+    h.update((states.len() as u64).to_le_bytes());
     for row in states {
+        h.update((row.len() as u64).to_le_bytes());
         h.update(row.iter().flat_map(|v| v.to_bits().to_le_bytes()).collect::<Vec<u8>>());
     }
-    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    Some(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 pub fn plan(setup: &Setup) -> Plan {

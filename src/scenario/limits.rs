@@ -160,12 +160,15 @@ pub fn memory(
     // one (at most one tick in `every`, and the first).
     let held_rows = ticks.min(held_ticks(players));
     let with_states = held_rows.div_ceil(every.max(1)).saturating_add(1).min(held_rows);
+    let kept = held_rows
+        .saturating_mul(big_n)
+        .saturating_mul(96)
+        .saturating_add(with_states.saturating_mul(big_n).saturating_mul(n.saturating_mul(8)));
+    // The coordinator also keeps every player's t = 0 state for the audit, and a snapshot of
+    // its record serialises what it holds into one buffer.
     let rows = match footprint {
         Footprint::Sim => 0,
-        _ => held_rows
-            .saturating_mul(big_n)
-            .saturating_mul(96)
-            .saturating_add(with_states.saturating_mul(big_n).saturating_mul(n.saturating_mul(8))),
+        _ => kept.saturating_mul(2).saturating_add(big_n.saturating_mul(n).saturating_mul(8)),
     };
     Memory {
         game: processes.saturating_mul(held.saturating_mul(8)),
@@ -173,6 +176,39 @@ pub fn memory(
         telemetry: rows.saturating_add(plots).saturating_add(finals),
         base: processes.saturating_mul(BASE_BYTES),
     }
+}
+
+/// The largest control messages of a networked run against the 16 MiB any message may be
+/// ([`crate::net::proto::MAX_MESSAGE`]), checked before it starts: a restarted player of the
+/// largest degree is welcomed back with the scenario text, x* and its own and each neighbour's
+/// stream (n values each), and a telemetry batch of `batch` rows carries a state every `every`
+/// ticks.
+pub fn messages(max_degree: usize, n: usize, text_bytes: usize, batch: u64, every: u64) -> Result<(), String> {
+    let cap = crate::net::proto::MAX_MESSAGE as u64;
+    let stream = (n as u64).saturating_mul(8).saturating_add(64);
+    let welcome = (max_degree as u64 + 2).saturating_mul(stream).saturating_add(text_bytes as u64).saturating_add(4096);
+    if welcome > cap {
+        return Err(format!(
+            "a restarted player of degree {max_degree} would be welcomed back with {} streams of n = {n} values, {}, more than the {} a message may be: a sparser graph or fewer actions",
+            max_degree + 1,
+            mib(welcome),
+            mib(cap)
+        ));
+    }
+    let states = batch.div_ceil(every.max(1)).saturating_add(1).min(batch.max(1));
+    let rows = batch.saturating_mul(128).saturating_add(states.saturating_mul(stream));
+    if rows > cap {
+        return Err(format!(
+            "--batch {batch} rows with a state every {every} ticks (--telemetry-every) would be {}, more than the {} a message may be: a smaller --batch or a larger --telemetry-every",
+            mib(rows),
+            mib(cap)
+        ));
+    }
+    Ok(())
+}
+
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
 }
 
 /// Bytes in a human unit, for refusals.
@@ -201,12 +237,17 @@ mod tests {
         let sim = memory(Footprint::Sim, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000, 1);
         assert!(sim.total() < MAX_MEMORY && sim.copies > 7 << 30, "{sim:?}");
         assert!(local(10_000, 2, 10_000, 50, 30_000).total() > MAX_MEMORY);
-        // Its coordinator alone, states sent at the first and last tick of 50: 1.6 GB of them.
+        // Its coordinator alone, states sent at the first and last tick of 50 (1.6 GB of them,
+        // twice with the snapshot), the t = 0 and the final states: about 6 GB.
         let coord = |every| memory(Footprint::Coordinator, 10_000, std::iter::repeat_n(2, 10_000), 10_000, 50, 30_000, every);
-        assert!(coord(50).copies == 0 && coord(50).base == BASE_BYTES && coord(50).total() < 4 << 30, "{:?}", coord(50));
+        assert!(coord(50).copies == 0 && coord(50).base == BASE_BYTES && coord(50).total() < 7 << 30, "{:?}", coord(50));
         assert!(coord(1).total() > MAX_MEMORY, "states every tick: {:?}", coord(1));
         let huge = memory(Footprint::Local, usize::MAX, std::iter::repeat_n(usize::MAX, 3), usize::MAX, u64::MAX, u64::MAX, 0);
         assert!(huge.total() == u64::MAX);
+        // A hub of 999 neighbours of 2,000 values each is welcomed back in 15.3 MiB; 1,100 do not fit.
+        assert!(messages(999, 2000, 10_000, 64, 50).is_ok());
+        assert!(messages(1100, 2000, 10_000, 64, 50).unwrap_err().contains("degree 1100"));
+        assert!(messages(2, 20_000, 10_000, 64, 1).is_ok() && messages(2, 20_000, 10_000, 200, 1).unwrap_err().contains("--batch 200"));
         assert!(time_scale("t", 1e-300).is_err() && time_scale("t", f64::NAN).is_err() && time_scale("t", 10.0).is_ok());
     }
 }

@@ -239,6 +239,13 @@ impl Affine for AffineGame {
         }
     }
 
+    fn own_diagonal(&self, i: usize) -> Option<Vec<f64>> {
+        match &self.form {
+            Form::Aggregative { agg, .. } => Some(vec![agg.d[i] + agg.c; self.blocks[i]]),
+            Form::Quadratic { .. } => None,
+        }
+    }
+
     fn own_offset(&self, i: usize) -> Vec<f64> {
         let (off, ni) = (self.offsets[i], self.blocks[i]);
         match &self.form {

@@ -64,6 +64,11 @@ pub trait Game: Send + Sync + std::fmt::Debug {
 pub trait Affine: Send + Sync {
     /// H_ii, row-major, n_i x n_i.
     fn own_block(&self, i: usize) -> Vec<f64>;
+    /// H_ii's diagonal, where H_ii is diagonal: the exact step then needs no n_i x n_i block
+    /// (20,000 actions of one player would be 3.2 GB).
+    fn own_diagonal(&self, _i: usize) -> Option<Vec<f64>> {
+        None
+    }
     /// h_i.
     fn own_offset(&self, i: usize) -> Vec<f64>;
     /// sum_{j != i} H_ij v_j into `out` (length n_i), for any v of length n (v_i is ignored).

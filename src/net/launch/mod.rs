@@ -111,21 +111,32 @@ impl NetOptions {
     /// the equilibrium, creates the output folder.
     fn prepare(&self, footprint: Footprint) -> Result<(Setup, PathBuf), LaunchError> {
         crate::scenario::limits::time_scale("--time-scale", self.settings.params.time_scale).map_err(LaunchError::Usage)?;
-        // A file with auto keys is tuned first; players get the tuned text (issue 12).
-        let sc = crate::tune::ready(Scenario::load(self.scenario.as_deref(), &self.overrides)?)?;
+        // A file with auto keys is tuned first; players get the tuned text (issue 12). Its
+        // footprint is checked before the tuner's runs too: a run that cannot fit is not tuned.
+        let loaded = Scenario::load(self.scenario.as_deref(), &self.overrides)?;
+        loaded.check_memory(footprint, self.states_every(&loaded))?;
+        let sc = crate::tune::ready(loaded)?;
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
-        let every = match self.settings.params.telemetry_every {
-            0 => crate::report::trajectory::auto_every(sc.ticks(), sc.game().blocks()),
-            m => m,
-        };
+        let every = self.states_every(&sc);
         sc.check_memory(footprint, every)?;
+        let max_degree = (0..sc.graph.players()).map(|i| sc.graph.degree(i)).max().unwrap_or(0);
+        crate::scenario::limits::messages(max_degree, sc.game().dim(), sc.text.len(), self.settings.params.batch, every)
+            .map_err(LaunchError::Usage)?;
         let out = self.out.clone().unwrap_or_else(|| default_out(&sc));
         crate::scenario::limits::window(sc.graph.players(), self.settings.window).map_err(LaunchError::Usage)?;
         let setup = Setup::new(sc)?;
         std::fs::create_dir_all(&out).map_err(io(format!("create {}", out.display())))?;
         Ok((setup, out))
+    }
+
+    /// How often players send their states: `--telemetry-every`, resolved for this scenario.
+    fn states_every(&self, sc: &Scenario) -> u64 {
+        match self.settings.params.telemetry_every {
+            0 => crate::report::trajectory::auto_every(sc.ticks(), sc.game().blocks()),
+            m => m,
+        }
     }
 
     /// The coordinator's configuration for these settings: the one place a `CoordinatorConfig`

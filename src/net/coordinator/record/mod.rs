@@ -29,10 +29,12 @@ use crate::report::trajectory::Mark;
 ///    builds them too.
 /// 10: [`CheckpointOutcome::Unchecked`] (protocol 8), and the streams a welcome handed out
 ///     from their owners' checkpoints.
+/// 11: an envelope's columns allocated once its series outgrows its kept points (and their
+///     count held), in every snapshot's series and bit rates.
 ///
 /// A snapshot is the coordinator's own types as postcard: a change to any of them (the
 /// telemetry, the audit, the series, a fault) changes the record, and this goes up with it.
-pub const RECORD_VERSION: u32 = 10;
+pub const RECORD_VERSION: u32 = 11;
 
 /// The record starts again from a snapshot once this much was appended after the last one, or
 /// twice the snapshot's size if that is more: it stays under its header, a snapshot and this
