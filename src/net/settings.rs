@@ -112,13 +112,18 @@ pub fn parse_every(s: &str) -> Result<u64, String> {
     }
 }
 
+/// How often players send their states: `--telemetry-every` (0 is auto), resolved for `sc`.
+pub fn states_every(telemetry_every: u64, sc: &crate::scenario::Scenario) -> u64 {
+    match telemetry_every {
+        0 => crate::report::trajectory::auto_every(sc.ticks(), sc.game().blocks()),
+        m => m,
+    }
+}
+
 /// The run's parameters with `auto` made a value for this scenario: how often states are sent
 /// and every estimate kept ([`crate::report::trajectory::auto_every`]), and the trajectory's format.
 pub fn resolved(p: RunParams, setup: &crate::scenario::Setup) -> RunParams {
-    let every = match p.telemetry_every {
-        0 => crate::report::trajectory::auto_every(setup.sampling().ticks, setup.scenario.game().blocks()),
-        m => m,
-    };
+    let every = states_every(p.telemetry_every, &setup.scenario);
     let columns = crate::report::trajectory::columns(setup.scenario.game().blocks());
     RunParams { telemetry_every: every, trajectory: p.trajectory.resolved(setup.sampling().ticks, columns), ..p }
 }

@@ -12,7 +12,7 @@ const LEGEND_PLAYERS: usize = 10;
 /// Fig. 3: for each action dimension r, every player's estimate of every `x_j[r]` (colour = owner j),
 /// with `x*_j[r]` dashed; the lines the run's plan kept (see [`super::summary::plan`]).
 pub fn fig3(dir: &Path, rec: &RunRecord, blocks: &[usize], ne: &[f64]) -> Result<(), ReportError> {
-    let offsets: Vec<usize> = blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect();
+    let offsets = crate::core::game::offsets(blocks);
     let dims = blocks.iter().cloned().max().unwrap_or(0).min(6);
     let t_end = rec.series.t_end();
     let mut panels: Vec<Panel> = (0..dims)

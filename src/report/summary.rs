@@ -104,7 +104,7 @@ pub fn plan(setup: &Setup) -> Plan {
     let end = setup.sampling().end();
     let blocks = setup.scenario.game().blocks();
     let (big_n, n) = (blocks.len(), blocks.iter().sum::<usize>());
-    let offsets: Vec<usize> = blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect();
+    let offsets = crate::core::game::offsets(blocks);
     let dims = blocks.iter().copied().max().unwrap_or(0).min(6);
     let owned = (0..dims).flat_map(|r| (0..big_n).filter(move |&j| blocks[j] > r).map(move |j| (j, r)));
     let all = owned.clone().flat_map(|(j, r)| (0..big_n).map(move |i| (i, j, r)));

@@ -158,7 +158,7 @@ impl TrajectoryWriter {
             }
         };
         let width = estimate_width(blocks);
-        let own = own_only(blocks).then(|| (blocks.to_vec(), blocks.iter().scan(0, |a, &b| Some(std::mem::replace(a, *a + b))).collect()));
+        let own = own_only(blocks).then(|| (blocks.to_vec(), crate::core::game::offsets(blocks)));
         let (rows, estimate_rows) = mark.map_or((0, 0), |m| (m.rows, m.estimate_rows));
         Ok(Self {
             path,

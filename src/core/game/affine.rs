@@ -57,7 +57,8 @@ fn shape(key: &str, msg: impl Into<String>) -> GameError {
     GameError::Shape { key: key.into(), msg: msg.into() }
 }
 
-fn offsets(blocks: &[usize]) -> Vec<usize> {
+/// Where each player's block starts in x: the running sums of `blocks`.
+pub fn offsets(blocks: &[usize]) -> Vec<usize> {
     blocks.iter().scan(0, |acc, &b| Some(std::mem::replace(acc, *acc + b))).collect()
 }
 

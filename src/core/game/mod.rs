@@ -10,7 +10,7 @@ use thiserror::Error;
 mod affine;
 pub mod structure;
 
-pub use affine::AffineGame;
+pub use affine::{offsets, AffineGame};
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum GameError {

@@ -131,12 +131,9 @@ impl NetOptions {
         Ok((setup, out))
     }
 
-    /// How often players send their states: `--telemetry-every`, resolved for this scenario.
+    /// How often players send their states, resolved for this scenario.
     fn states_every(&self, sc: &Scenario) -> u64 {
-        match self.settings.params.telemetry_every {
-            0 => crate::report::trajectory::auto_every(sc.ticks(), sc.game().blocks()),
-            m => m,
-        }
+        crate::net::settings::states_every(self.settings.params.telemetry_every, sc)
     }
 
     /// The coordinator's configuration for these settings: the one place a `CoordinatorConfig`
