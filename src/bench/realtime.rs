@@ -1,5 +1,7 @@
 //! `qnash bench net --clock realtime`: the highest time-scale at which the paper scenario holds
-//! its real-time clock and still converges, next to its lockstep ticks per second.
+//! its real-time clock and still converges, next to its lockstep ticks per second. The scenario
+//! runs for `--ticks` ticks: its own 400 last a few tens of milliseconds at the rates sought,
+//! where one slow start decides the trial.
 
 use std::path::Path;
 
@@ -33,9 +35,10 @@ pub struct RealtimeLimit {
     pub trials: Vec<Trial>,
 }
 
-async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, f64), AppError> {
+async fn trial(dir: &Path, duration: &str, clock: ClockMode, time_scale: f64) -> Result<(Trial, f64), AppError> {
     let opts = RunOptions::plain(NetOptions {
         out: Some(dir.join(format!("{}-{time_scale}", clock.as_str()))),
+        overrides: vec![duration.to_string()],
         ..NetOptions::new(None, clock, time_scale)
     });
     let l = launch::run(opts, launch::Shutdown::never()).await?.into_here()?;
@@ -54,15 +57,17 @@ async fn trial(dir: &Path, clock: ClockMode, time_scale: f64) -> Result<(Trial, 
     Ok((t, x.ticks_per_wall_second))
 }
 
-/// Doubles the time-scale from 10 while the clock holds, then bisects (geometrically) between
-/// the last that held and the first that did not.
-pub async fn realtime_limit(dir: &Path) -> Result<RealtimeLimit, AppError> {
-    let (_, lockstep) = trial(dir, ClockMode::Lockstep, 1.0).await?;
+/// Doubles the time-scale from 40 while the clock holds, then bisects (geometrically) between
+/// the last that held and the first that did not; every run lasts `ticks` ticks.
+pub async fn realtime_limit(dir: &Path, ticks: u64) -> Result<RealtimeLimit, AppError> {
+    let period = crate::scenario::Scenario::load(None, &[])?.period;
+    let duration = format!("run.duration={}", ticks as f64 * period);
+    let (_, lockstep) = trial(dir, &duration, ClockMode::Lockstep, 1.0).await?;
     let mut trials = Vec::new();
     let (mut lo, mut hi) = (0.0f64, f64::INFINITY);
-    let mut ts = 10.0;
+    let mut ts = 40.0;
     while hi.is_infinite() && ts <= 1e6 {
-        let (t, _) = trial(dir, ClockMode::Realtime, ts).await?;
+        let (t, _) = trial(dir, &duration, ClockMode::Realtime, ts).await?;
         if t.held {
             lo = ts
         } else {
@@ -76,7 +81,7 @@ pub async fn realtime_limit(dir: &Path) -> Result<RealtimeLimit, AppError> {
             break;
         }
         let mid = (lo * hi).sqrt().round();
-        let (t, _) = trial(dir, ClockMode::Realtime, mid).await?;
+        let (t, _) = trial(dir, &duration, ClockMode::Realtime, mid).await?;
         if t.held {
             lo = mid
         } else {

@@ -49,8 +49,19 @@ impl Deadline {
 
     /// Waits until `deadline`. Cancel-safe: a later call re-arms the timer.
     pub async fn sleep_until(&self, deadline: Instant) -> io::Result<()> {
+        self.arm(deadline)?;
+        self.expired().await
+    }
+
+    /// Sets the timer to fire at `deadline`, replacing what it was set to.
+    pub fn arm(&self, deadline: Instant) -> io::Result<()> {
         let spec = Itimerspec { it_interval: Timespec { tv_sec: 0, tv_nsec: 0 }, it_value: absolute(deadline) };
         timerfd_settime(self.fd.get_ref(), TimerfdTimerFlags::ABSTIME, &spec)?;
+        Ok(())
+    }
+
+    /// Waits until the deadline last armed passes. Cancel-safe.
+    pub async fn expired(&self) -> io::Result<()> {
         loop {
             let mut guard = self.fd.readable().await?;
             // The expiration count: 8 bytes, read whole or not at all.

@@ -13,7 +13,12 @@ pub(super) const MAX_ADDR: usize = 256;
 pub(super) fn refused(msg: &ToPlayer, ticks: u64, wall_s: f64) -> Option<String> {
     let too_long = |d: &Duration| d.as_secs_f64() > wall_s + 1.0;
     Some(match msg {
-        ToPlayer::Tick { k } if *k >= ticks => format!("tick {k} of a run of {ticks} ticks"),
+        ToPlayer::Clock { k, until, .. } if *k >= ticks || *until > ticks => {
+            format!("a clock set at tick {k} up to {until} in a run of {ticks} ticks")
+        }
+        ToPlayer::Clock { due_in: d, .. } if too_long(d) => {
+            format!("a tick due in {d:?}, later than the run's {wall_s:.3} wall seconds")
+        }
         ToPlayer::Finish { ticks: t } if *t != ticks => format!("finish after {t} ticks in a run of {ticks}"),
         ToPlayer::LinkFault { fault: LinkFault::Cut { lasting }, .. }
         | ToPlayer::LinkFault { fault: LinkFault::Delay { lasting, .. }, .. }

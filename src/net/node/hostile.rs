@@ -33,7 +33,7 @@ fn duration() -> impl Strategy<Value = Duration> {
 fn control() -> impl Strategy<Value = ToPlayer> {
     prop_oneof![
         tick().prop_map(|until| ToPlayer::Grant { until }),
-        tick().prop_map(|k| ToPlayer::Tick { k }),
+        (tick(), duration(), tick(), any::<u32>()).prop_map(|(k, due_in, until, epoch)| ToPlayer::Clock { k, due_in, until, epoch }),
         tick().prop_map(|ticks| ToPlayer::Finish { ticks }),
         id().prop_map(|peer| ToPlayer::ResetLink { peer }),
         (id(), duration()).prop_map(|(peer, lasting)| ToPlayer::LinkFault { peer, fault: LinkFault::Cut { lasting } }),

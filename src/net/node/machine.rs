@@ -20,7 +20,11 @@ use crate::net::proto::{Batch, ClockMode, CopyDigest, LinkStats, RunParams, ToCo
 use crate::net::wire::{Control, Item, Wire};
 use crate::player::{Arrival, Player, PlayerError, StreamState};
 
+mod apply;
+mod clock;
 mod recovery;
+
+use self::clock::OwnClock;
 
 /// What the core asks its shell to do.
 #[derive(Debug)]
@@ -50,8 +54,8 @@ pub struct NodeCore {
     inbound: Vec<Inbound>,
     /// Lockstep: ticks below this may run.
     grant: u64,
-    /// Real time: ticks that came, in order.
-    due: VecDeque<u64>,
+    /// Real time: this player's own clock.
+    clock: OwnClock,
     finish: Option<u64>,
     ended_links: bool,
     /// Restarted in real time: the first tick may skip the ones missed while down.
@@ -77,6 +81,7 @@ impl NodeCore {
                 ..Default::default()
             })
             .collect();
+        let clock = OwnClock::new(player.config().sampling.period / params.time_scale);
         let mut telemetry = Telemetry::new(params, now);
         if restarted {
             // A rebuilt stream starts at a position its dead process may never have moved to
@@ -92,7 +97,7 @@ impl NodeCore {
             peers,
             inbound,
             grant: 0,
-            due: VecDeque::new(),
+            clock,
             finish: None,
             ended_links: false,
             restarted,
@@ -124,10 +129,20 @@ impl NodeCore {
         self.player.next_tick()
     }
 
-    /// When real-time telemetry is next due to go out even if nothing else happens (call
-    /// [`NodeCore::wake`] then).
+    /// When real time next needs a look even if nothing else happens: telemetry due to go out,
+    /// or the next tick on the player's clock (call [`NodeCore::wake`] then).
     pub fn poll_timeout(&self) -> Option<Instant> {
-        self.telemetry.next_flush(self.done())
+        let tick = match self.params.clock {
+            ClockMode::Realtime => self.clock.next_wake(self.player.next_tick(), self.run_ticks()),
+            _ => None,
+        };
+        let flush = self.telemetry.next_flush(self.done());
+        flush.into_iter().chain(tick).min()
+    }
+
+    /// The coordinator is gone: real time stops until one anchors the clock again.
+    pub fn hold_clock(&mut self) {
+        self.clock.hold();
     }
 
     pub fn pop(&mut self) -> Option<Output> {
@@ -152,10 +167,11 @@ impl NodeCore {
         self.check(&msg)?;
         match msg {
             ToPlayer::Grant { until } => self.grant = self.grant.max(until),
-            // A tick already run (sent again by a coordinator that resumed) is ignored.
-            ToPlayer::Tick { k } if k >= self.player.next_tick() => self.due.push_back(k),
-            ToPlayer::Tick { .. } => {}
-            ToPlayer::Finish { ticks } => self.finish = Some(ticks),
+            ToPlayer::Clock { k, due_in, until, epoch } => self.clock.set(k, due_in, until, epoch, now),
+            ToPlayer::Finish { ticks } => {
+                self.finish = Some(ticks);
+                self.clock.end();
+            }
             ToPlayer::ShareState { stream } => self.share_state(stream),
             ToPlayer::Repair { peer } if self.slot(peer).is_some() => {
                 let s = self.player.own_state();
@@ -255,7 +271,7 @@ impl NodeCore {
                 break;
             }
         }
-        self.maybe_end();
+        self.maybe_end(now);
         let stalled = self.params.clock == ClockMode::Lockstep && self.done() >= self.grant.min(self.run_ticks());
         if let Some(b) = self.telemetry.flush_if_due(now, self.done(), stalled || self.finish.is_some()) {
             self.out.push_back(Output::Report(ToCoordinator::Batch(Box::new(b))));
@@ -304,8 +320,11 @@ impl NodeCore {
             }
             ClockMode::Realtime => {
                 let next = self.player.next_tick();
-                let k = std::iter::from_fn(|| self.due.pop_front()).find(|&k| k >= next)?;
-                self.telemetry.tick_started(k, now, self.player.config().sampling.period / self.params.time_scale);
+                let latest = self.clock.latest_due(now, self.run_ticks()).filter(|&l| l >= next)?;
+                // A player behind its clock runs every tick it missed, late; a restarted one, or
+                // one whose coordinator was gone, goes on from the clock's tick (see `tick`).
+                let k = if self.clock.take_skip() || self.restarted { latest } else { next };
+                self.telemetry.tick_started(k, now, self.clock.due(k).unwrap_or(now));
                 Some(k)
             }
         }
@@ -315,76 +334,6 @@ impl NodeCore {
         match self.params.clock {
             ClockMode::Lockstep => Arrival::Sampled,
             ClockMode::Realtime => Arrival::At(self.telemetry.sim_now(now, &self.player.config().sampling, self.params.time_scale)),
-        }
-    }
-
-    fn apply(&mut self, i: usize, item: Item, now: Instant) {
-        let peer = self.peers[i];
-        let at = self.arrival(now);
-        let expected = self.player.peer_next_k(peer).unwrap_or(0);
-        let tick = self.player.next_tick();
-        match item {
-            Item::Data { .. } if self.inbound[i].distrusted => return,
-            Item::Data { k, bytes } => {
-                let st = &mut self.inbound[i].stats;
-                if k != expected {
-                    if k < expected {
-                        st.frames_duplicated += 1
-                    } else {
-                        st.frames_out_of_order += 1
-                    }
-                    tracing::error!(%peer, k, expected, "frame out of stream order dropped");
-                    return;
-                }
-                if let Err(e) = self.player.on_frame(peer, &bytes, at) {
-                    // Changed on the way: the link starts over from its last verified tag with a
-                    // resync, and the frames until then are not trusted (nor counted).
-                    self.decode_errors += 1;
-                    tracing::error!("{e}: the link resumes from its last verified tag");
-                    self.tampered(peer);
-                    self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
-                    return;
-                }
-                let st = &mut self.inbound[i].stats;
-                st.frames_applied += 1;
-                let late = tick.saturating_sub(1).saturating_sub(k);
-                st.lateness_ticks[lateness_bucket(late)] += 1;
-                if !self.inbound[i].unaligned && late > 0 {
-                    self.telemetry.late_frames = self.telemetry.late_frames.saturating_add(1);
-                }
-                self.inbound[i].remember(k, Applied::Frame);
-            }
-            Item::State { kind, state } => {
-                self.inbound[i].distrusted = false;
-                self.inbound[i].handed_unproven = false;
-                self.inbound[i].unaligned = true;
-                if kind == Control::Refresh {
-                    self.refresh_from_now(peer, "a neighbour refreshed");
-                }
-                let next_k = state.next_k;
-                if let Err(e) = self.player.resync_peer(peer, state, at) {
-                    tracing::error!("{e}");
-                    return;
-                }
-                if next_k < expected {
-                    self.inbound[i].set_back(next_k);
-                    self.inbound[i].proven_to = self.inbound[i].proven_to.min(next_k);
-                    tracing::warn!(%peer, next_k, expected, "copy set back to the owner's rebuilt stream");
-                    self.telemetry.copy_set_back(peer, next_k);
-                    self.out.push_back(Output::Report(ToCoordinator::CopyReset { owner: peer, from: next_k }));
-                }
-                let jumped = if kind == Control::Resync { next_k.saturating_sub(expected) } else { 0 };
-                let st = &mut self.inbound[i].stats;
-                *st.states_applied.of(kind) += 1;
-                st.superseded_by_resync += jumped;
-                self.inbound[i].remember(expected, Applied::State { kind, jumped });
-                tracing::info!(%peer, next_k, kind = kind.name(), "decoder set at full precision");
-            }
-            Item::Tag { .. } | Item::End { .. } => return,
-        }
-        let telemetry = &self.telemetry;
-        if let Some((k, Some(d))) = self.player.peer_digest(peer, |k| telemetry.audits(k)) {
-            self.telemetry.copy_moved(peer, k, d);
         }
     }
 
@@ -436,11 +385,12 @@ impl NodeCore {
     }
 
     /// Once the last tick ran, end every link's stream.
-    fn maybe_end(&mut self) {
+    fn maybe_end(&mut self, now: Instant) {
         let Some(ticks) = self.finish else { return };
         let all_ran = match self.params.clock {
             ClockMode::Lockstep => self.player.next_tick() >= ticks,
-            ClockMode::Realtime => self.due.is_empty(),
+            // Every tick due ran: once the Finish came, every tick of the run.
+            ClockMode::Realtime => self.clock.latest_due(now, ticks).is_none_or(|l| l < self.player.next_tick()),
         };
         if all_ran && !self.ended_links {
             self.ended_links = true;

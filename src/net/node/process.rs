@@ -205,6 +205,10 @@ impl Node {
         self.out.pop_front()
     }
 
+    pub fn clock(&self) -> crate::net::proto::ClockMode {
+        self.core.clock()
+    }
+
     pub fn poll_timeout(&self) -> Option<Instant> {
         if self.ended {
             return None;

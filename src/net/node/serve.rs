@@ -18,8 +18,10 @@ use super::NodeError;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint;
 use crate::net::link::ConnId;
+use crate::net::proto::ClockMode;
 use crate::net::proto::{Opener, Sealer, ToCoordinator};
 use crate::net::timeouts;
+use crate::net::timer::Deadline;
 use crate::net::transport::{Listener, Reader, TcpCounters, Writer};
 
 struct Conn {
@@ -52,6 +54,9 @@ pub(super) struct Shell {
     reg_args: Rc<RegArgs>,
     checkpoint: Option<PathBuf>,
     digest: String,
+    /// Real time: the timerfd the player's ticks wake on (tokio's wheel has 1 ms steps), and
+    /// the deadline it is armed for.
+    precise: Option<(Deadline, Option<Instant>)>,
 }
 
 impl Drop for Shell {
@@ -77,6 +82,13 @@ impl Shell {
         let acceptor = sockets::accept(listener, tx.clone());
         let reader = sockets::read_control(0, reader, opener, tx.clone());
         let ctl = Some(Control { sink: Sink::new(writer), sealer, reader });
+        let precise = (node.clock() == ClockMode::Realtime).then(Deadline::new).and_then(|d| match d {
+            Ok(d) => Some((d, None)),
+            Err(e) => {
+                tracing::warn!("no timerfd ({e}): real-time ticks wake on tokio's 1 ms timer");
+                None
+            }
+        });
         Self {
             id: reg_args.id,
             node,
@@ -92,6 +104,7 @@ impl Shell {
             checkpoint: reg_args.checkpoint.clone(),
             reg_args,
             digest,
+            precise,
         }
     }
 
@@ -109,11 +122,45 @@ impl Shell {
             // sleep even when its branch is off, hence a stand-in deadline).
             let wake = self.node.poll_timeout();
             let until = wake.unwrap_or_else(|| Instant::now() + timeouts::HANG_UP);
-            let input = tokio::select! {
-                ev = self.events.recv() => ev.and_then(|ev| self.event(ev)),
-                _ = tokio::time::sleep_until(until), if wake.is_some() => Some(Input::Timeout),
+            let precise = match (&mut self.precise, wake) {
+                (Some((timer, armed)), Some(w)) => {
+                    if *armed != Some(w) && timer.arm(w).is_ok() {
+                        *armed = Some(w);
+                    }
+                    (*armed == Some(w)).then_some(&*timer)
+                }
+                _ => None,
+            };
+            let (input, fired) = tokio::select! {
+                ev = self.events.recv() => (ev.map(Ok), false),
+                _ = tokio::time::sleep_until(until), if wake.is_some() && precise.is_none() => (Some(Err(())), false),
+                _ = async { precise.expect("on").expired().await }, if precise.is_some() => (Some(Err(())), true),
+            };
+            if fired {
+                // Its expiry is read: the same deadline again needs the timer armed again.
+                self.precise.as_mut().expect("fired").1 = None;
+            }
+            let input = match input {
+                Some(Ok(ev)) => self.event(ev),
+                Some(Err(())) => {
+                    self.take_arrived().await;
+                    Some(Input::Timeout)
+                }
+                None => None,
             };
             if let Some(input) = input {
+                self.node.handle(input, Instant::now());
+            }
+        }
+    }
+
+    /// A tick is due: what reached the sockets before it goes in first. The wake-up raced the
+    /// reader tasks, and a frame in the kernel on time is not late (yield_now lets the runtime
+    /// poll its sockets before this task runs again).
+    async fn take_arrived(&mut self) {
+        tokio::task::yield_now().await;
+        while let Ok(ev) = self.events.try_recv() {
+            if let Some(input) = self.event(ev) {
                 self.node.handle(input, Instant::now());
             }
         }

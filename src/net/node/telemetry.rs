@@ -21,9 +21,9 @@ pub(super) struct Telemetry {
     frame_bytes: u64,
     last_flush: Instant,
     reported_done: u64,
-    /// Real time: when tick `first.0` was due, the wall period, and the tick running now.
-    schedule: Option<(u64, Instant, Duration)>,
+    /// Real time: the tick running now, when it began, and when the player's clock had it due.
     current: Option<(u64, Instant)>,
+    current_due: Option<Instant>,
     /// Whether the tick running now overran (its due came before the last tick's work was done).
     overran: bool,
     /// Frames applied late since the last row.
@@ -46,8 +46,8 @@ impl Telemetry {
             frame_bytes: 0,
             last_flush: now,
             reported_done: 0,
-            schedule: None,
             current: None,
+            current_due: None,
             overran: false,
             late_frames: 0,
             work_done: None,
@@ -59,20 +59,10 @@ impl Telemetry {
         }
     }
 
-    fn due(&self, k: u64) -> Option<Instant> {
-        let (k0, at, period) = self.schedule?;
-        // The period comes from the coordinator's parameters: never trust it to fit a Duration.
-        let since = Duration::try_from_secs_f64(period.as_secs_f64() * k.saturating_sub(k0) as f64).ok()?;
-        at.checked_add(since)
-    }
-
-    /// Real time: tick k starts now; it was due on this player's own schedule, which starts at
-    /// its first tick.
-    pub(super) fn tick_started(&mut self, k: u64, now: Instant, wall_period: f64) {
-        if self.schedule.is_none() {
-            self.schedule = Some((k, now, Duration::try_from_secs_f64(wall_period).unwrap_or_default()));
-        }
-        self.overran = self.due(k).is_some_and(|due| self.work_done.is_some_and(|w| w > due));
+    /// Real time: tick k starts now; the player's clock had it due at `due`.
+    pub(super) fn tick_started(&mut self, k: u64, now: Instant, due: Instant) {
+        self.current_due = Some(due);
+        self.overran = self.work_done.is_some_and(|w| w > due);
         self.overruns += self.overran as u64;
         self.current = Some((k, now));
     }
@@ -93,15 +83,15 @@ impl Telemetry {
         }
     }
 
-    fn lateness_us(&self, k: u64, now: Instant) -> Option<i64> {
-        let due = self.due(k)?;
+    fn lateness_us(&self, now: Instant) -> Option<i64> {
+        let due = self.current_due?;
         Some(if now >= due { (now - due).as_micros() as i64 } else { -((due - now).as_micros() as i64) })
     }
 
     /// The row of tick k, just after it ran.
     pub(super) fn row(&mut self, k: u64, player: &Player, frame_len: u64, now: Instant) {
         let every = self.params.telemetry_every.max(1);
-        let lateness_us = if self.params.clock == ClockMode::Realtime { self.lateness_us(k, now) } else { None };
+        let lateness_us = if self.params.clock == ClockMode::Realtime { self.lateness_us(now) } else { None };
         self.rows.push(Row {
             k,
             error: player.error(),

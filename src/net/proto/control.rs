@@ -35,9 +35,18 @@ pub enum ToPlayer {
     Grant {
         until: u64,
     },
-    /// Real time: tick k is due now.
-    Tick {
+    /// Real time: the player's own clock. Tick `k` is due `due_in` after this message left the
+    /// coordinator, each later one a wall period after the one before, up to `until` (the next
+    /// fault's tick, a --max-lag hold, or the run's end), which waits for the next `Clock`. Sent
+    /// when the clock starts, after a fault's tick, at a hold and its end, to a player welcomed
+    /// while it runs, and every `timeouts::WATCH` against drift: never once a tick. Within one
+    /// `epoch` the schedule does not move, so a player keeps the earliest anchor (the one that
+    /// was delayed least on its way); the epoch changes where the coordinator moved it (a hold).
+    Clock {
         k: u64,
+        due_in: std::time::Duration,
+        until: u64,
+        epoch: u32,
     },
     /// The run is over after `ticks` ticks: drain the links, then send the final report.
     Finish {

@@ -27,7 +27,8 @@ use crate::player::StreamState;
 ///    whether the copy is proven.
 /// 7: the run's parameters name the trajectory file's format.
 /// 8: a state share says how far a tag proved the copy.
-pub const PROTOCOL_VERSION: u32 = 8;
+/// 9: real time runs on each player's own clock (`ToPlayer::Clock`), not a message every tick.
+pub const PROTOCOL_VERSION: u32 = 9;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;

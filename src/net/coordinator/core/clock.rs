@@ -1,6 +1,8 @@
 //! The two clocks. Lockstep grants windows of ticks and holds them at every fault's tick and
-//! while a player is down; real time releases tick k at start + k T / time-scale, stretched
-//! only when --max-lag asks.
+//! while a player is down. Real time has tick k due at start + k T / time-scale, stretched only
+//! when --max-lag asks: each player keeps that clock itself from an anchor (`ToPlayer::Clock`)
+//! sent when it starts, at a hold and its end, to a player welcomed while it runs, and every
+//! `timeouts::WATCH`. The coordinator walks the same ticks for their faults and its bounds.
 
 use std::time::Duration;
 
@@ -20,6 +22,22 @@ pub(super) struct Realtime {
     first: Duration,
     /// When the bounds were last looked at from a tick.
     last_watch: Duration,
+    /// When the players' clocks were last anchored, and the tick they run up to.
+    anchored: Duration,
+    until: u64,
+    /// Bumped wherever the schedule moves (a start, a resume, a hold's end).
+    epoch: u32,
+    /// Anchors sent in this epoch: the first come close together (see `anchor_gap`).
+    anchors: u32,
+}
+
+/// The first gap between anchors of an epoch; each next gap doubles, up to `timeouts::WATCH`.
+/// A player keeps the least delayed of its anchors, so a few early ones soon undo a first one
+/// read late (a busy machine delays a message by hundreds of microseconds).
+const FIRST_GAP: Duration = Duration::from_millis(1);
+
+fn anchor_gap(sent: u32) -> Duration {
+    FIRST_GAP.saturating_mul(1u32 << sent.min(16)).min(timeouts::WATCH)
 }
 
 /// The run time of `s` seconds, which may be before the run began (then zero).
@@ -80,10 +98,51 @@ impl CoordinatorCore {
         self.rt.start = self.now_s() - self.wall_period() * k0 as f64;
         self.rt.k0 = k0;
         self.rt.first = self.now;
+        self.new_epoch();
         self.rt.last_watch = at(self.rt.start);
         self.watch_at = Some(self.now + timeouts::WATCH);
         self.heard.start(self.now);
-        self.next_rt_tick(k0)
+        self.next_rt_tick(k0)?;
+        self.anchor_all();
+        Ok(())
+    }
+
+    /// The players' clock as it stands, for one player (None: not running in real time):
+    /// tick k is due so long after now, and ticks run up to the next fault's tick (which waits
+    /// for this clock to reach it), a --max-lag hold, or the run's end. Once every tick is out,
+    /// the last is due now (a player welcomed in the last period runs it).
+    pub(super) fn clock_msg(&self) -> Option<ToPlayer> {
+        let ticks = self.cfg.setup.sampling().ticks;
+        let (k, due, until) = match self.stage {
+            Stage::RtWait { k, due, .. } => (k, due, self.next_event_tick().unwrap_or(ticks).clamp(k, ticks)),
+            Stage::RtLag { k, .. } => (k, self.now, k),
+            Stage::RtTail { .. } | Stage::RtRejoinEnd { .. } => (ticks.checked_sub(1)?, self.now, ticks),
+            _ => return None,
+        };
+        Some(ToPlayer::Clock { k, due_in: due.saturating_sub(self.now), until, epoch: self.rt.epoch })
+    }
+
+    fn new_epoch(&mut self) {
+        self.rt.epoch = self.rt.epoch.wrapping_add(1);
+        self.rt.anchors = 0;
+    }
+
+    /// Every player's clock is set from this one's: a restarted player welcomed but not yet
+    /// live too (its Welcome's anchor may name an `until` this one moves past, and it would
+    /// hold there until the next).
+    fn anchor_all(&mut self) {
+        self.rt.anchored = self.now;
+        self.rt.anchors = self.rt.anchors.saturating_add(1);
+        if let Some(msg) = self.clock_msg() {
+            if let ToPlayer::Clock { until, .. } = msg {
+                self.rt.until = until;
+            }
+            for id in self.roster.ids().collect::<Vec<_>>() {
+                if self.roster.holds(id) {
+                    self.send(id, &msg);
+                }
+            }
+        }
     }
 
     fn next_rt_tick(&mut self, k: u64) -> Result<(), CoordError> {
@@ -96,6 +155,7 @@ impl CoordinatorCore {
             Some(lag) if k.saturating_sub(self.telemetry.min_done()) > lag => {
                 self.progress = super::watch::Progress::new(self.now);
                 self.stage = Stage::RtLag { k, held: self.now };
+                self.anchor_all();
                 Ok(())
             }
             _ => self.wait_for(k),
@@ -110,7 +170,10 @@ impl CoordinatorCore {
             return Ok(());
         }
         self.rt.start += self.now.saturating_sub(held).as_secs_f64();
-        self.wait_for(k)
+        self.new_epoch();
+        self.wait_for(k)?;
+        self.anchor_all();
+        Ok(())
     }
 
     /// The one home of a real-time tick's due time (tick `ticks` is the end of the last period).
@@ -121,14 +184,33 @@ impl CoordinatorCore {
     fn wait_for(&mut self, k: u64) -> Result<(), CoordError> {
         let due = self.tick_due(k);
         // Released by `advance` once due (at once if it is already).
-        self.stage = Stage::RtWait { k, due };
+        self.stage = Stage::RtWait { k, due, wake: self.wake(k, due) };
         self.flush_at = Some(self.now + timeouts::WATCH);
         Ok(())
     }
 
-    /// Tick `k` is due: its faults start, and it goes out.
-    pub(super) fn release(&mut self, k: u64, due: Duration) -> Result<(), CoordError> {
-        self.telemetry.coordinator_lateness_us.push(self.now.saturating_sub(due).as_micros() as i64);
+    /// When the coordinator must look at the clock next, waiting for tick `k`: at the next tick
+    /// where something happens (a fault starts, --max-lag may hold, the run ends), or the first
+    /// due at or after a look at the bounds, an anchor or a fault's end; never before `k`.
+    fn wake(&self, k: u64, due: Duration) -> Duration {
+        let ticks = self.cfg.setup.sampling().ticks;
+        let event = match self.cfg.max_lag {
+            Some(_) => k,
+            None => self.next_event_tick().unwrap_or(ticks).min(ticks.saturating_sub(1)),
+        };
+        let ends = self.telemetry.faults.iter().filter(|r| r.ongoing()).map(|r| at(r.end_s));
+        let looks = [self.rt.last_watch + timeouts::WATCH, self.rt.anchored + anchor_gap(self.rt.anchors)];
+        let first_after = |t: Duration| ((t.as_secs_f64() - self.rt.start) / self.wall_period()).ceil().max(0.0) as u64;
+        let w = looks.into_iter().chain(ends).map(first_after).chain([event]).min().unwrap_or(k).max(k);
+        if w == k {
+            due
+        } else {
+            self.tick_due(w)
+        }
+    }
+
+    /// Tick `k` is due: its faults start (the players run it on their own clocks).
+    pub(super) fn release(&mut self, k: u64) -> Result<(), CoordError> {
         self.tick_events(k)?;
         if matches!(self.stage, Stage::BeKilled { .. }) {
             return Ok(());
@@ -138,9 +220,19 @@ impl CoordinatorCore {
             self.rt.last_watch = self.now;
             self.watch_bounds(false)?;
         }
-        self.broadcast(&ToPlayer::Tick { k });
         self.show(k);
-        self.next_rt_tick(k + 1)
+        self.next_rt_tick(k + 1)?;
+        // Past a fault's tick the players may go on; against drift, from the next tick's due
+        // time (which a late release does not move) once any overdue ticks are walked.
+        let until = match self.clock_msg() {
+            Some(ToPlayer::Clock { until, .. }) => until,
+            _ => self.rt.until,
+        };
+        let ahead = matches!(self.stage, Stage::RtWait { due, .. } if due > self.now);
+        if until != self.rt.until || ahead && self.now.saturating_sub(self.rt.anchored) >= anchor_gap(self.rt.anchors) {
+            self.anchor_all();
+        }
+        Ok(())
     }
 
     /// Every tick is out: the last period runs out, then restarted players may come back.

@@ -40,6 +40,10 @@ impl CoordinatorCore {
     pub(super) fn send(&mut self, id: PlayerId, msg: &ToPlayer) {
         let slot = self.roster.slot_mut(id);
         if let Phase::Rejoining(r) = &mut slot.phase {
+            // A clock's anchor is relative to when it is sent: its Welcome brings a fresh one.
+            if matches!(msg, ToPlayer::Clock { .. }) {
+                return;
+            }
             if !matches!(msg, ToPlayer::Welcome(_) | ToPlayer::Refused { .. } | ToPlayer::Resumed { .. }) {
                 if r.held.len() < HELD_MAX {
                     r.held.push(msg.clone());

@@ -231,6 +231,9 @@ impl CoordinatorCore {
         for m in &r.held {
             self.send(i, m);
         }
+        if let Some(clock) = self.clock_msg() {
+            self.send(i, &clock);
+        }
         self.repairs_after_restart(i);
         self.refresh_from_now(i);
         // Its neighbours with a process learn where it listens; those still rejoining will find

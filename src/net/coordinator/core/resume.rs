@@ -58,6 +58,9 @@ impl CoordinatorCore {
             let until = self.granted;
             self.send(id, &ToPlayer::Grant { until });
         }
+        if let Some(clock) = self.clock_msg() {
+            self.send(id, &clock);
+        }
         if was_resuming && self.roster.resuming().is_empty() {
             self.resumed_all();
         }

@@ -33,10 +33,12 @@ pub(super) enum Stage {
         k: u64,
         held: Duration,
     },
-    /// Real time: tick `k` goes out at `due`.
+    /// Real time: tick `k` is due at `due`; the coordinator next looks at `wake` (the players
+    /// run the ticks between on their own clocks, and it walks them at once).
     RtWait {
         k: u64,
         due: Duration,
+        wake: Duration,
     },
     /// Real time: the last period runs out.
     RtTail {
@@ -85,7 +87,7 @@ impl Stage {
             | Stage::Floods { deadline }
             | Stage::Finals { deadline }
             | Stage::BeKilled { deadline } => Some(deadline),
-            Stage::RtWait { due, .. } => Some(due),
+            Stage::RtWait { wake, .. } => Some(wake),
             Stage::RtTail { until } => Some(until),
             Stage::RtRejoinEnd { next, .. } => Some(next),
             Stage::Replaying | Stage::AwaitResumed | Stage::Lockstep | Stage::RtLag { .. } | Stage::Ended => None,
@@ -193,9 +195,10 @@ impl CoordinatorCore {
                 Err(CoordError::Timeout { what: format!("final reports from players {}", self.telemetry.without_final()) })
             }
             Stage::BeKilled { .. } => Err(CoordError::Timeout { what: "the launcher to kill the coordinator".into() }),
-            Stage::RtWait { k, due } => {
-                let (k, due) = (*k, *due);
-                self.release(k, due)
+            Stage::RtWait { k, wake, .. } => {
+                let (k, wake) = (*k, *wake);
+                self.telemetry.coordinator_lateness_us.push(self.now.saturating_sub(wake).as_micros() as i64);
+                self.release(k)
             }
             Stage::RtTail { .. } => self.rejoin_at_end(self.now + timeouts::REJOIN_AT_END),
             Stage::RtRejoinEnd { deadline, .. } => {
@@ -229,9 +232,9 @@ impl CoordinatorCore {
                 let (k, held) = (*k, *held);
                 self.lagged(k, held)
             }
-            Stage::RtWait { k, due } if self.now >= *due => {
-                let (k, due) = (*k, *due);
-                self.release(k, due)
+            Stage::RtWait { k, due, .. } if self.now >= *due => {
+                let k = *k;
+                self.release(k)
             }
             Stage::RtRejoinEnd { deadline, .. } if self.roster.all_live() => {
                 let deadline = *deadline;

@@ -31,6 +31,8 @@ impl Node {
     /// after the Finish (or with no grace) the end; before it, the player registers again.
     pub(super) fn control_lost(&mut self, why: String, now: Instant) {
         self.reports.lost();
+        // Real time waits, as it did for a coordinator's ticks, until one anchors the clock again.
+        self.core.hold_clock();
         if self.hang_up_by.is_some() {
             return self.end_ok();
         }
