@@ -153,12 +153,12 @@ pub enum BenchCmd {
     /// Lockstep ticks/s of N player processes on a ring against the in-process simulation.
     Net {
         /// Ring sizes to measure, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "5,20,100", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
+        #[arg(long, value_delimiter = ',', default_value = "5,20,100,300", value_parser = clap::value_parser!(u64).range(2..=MAX_PLAYERS as u64))]
         players: Vec<u64>,
         /// Ticks of each run (and of the floor's rounds).
         #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TICKS))]
         ticks: u64,
-        /// realtime: find the highest time-scale at which the paper scenario holds its clock and
+        /// realtime: find the highest time-scale at which the paper scenario, run for --ticks ticks, holds its clock and
         /// converges to 1e-4, next to its lockstep ticks/s.
         #[arg(long, value_enum, default_value = "lockstep")]
         clock: ClockMode,

@@ -191,9 +191,9 @@ fn bench(which: BenchCmd) -> anyhow::Result<()> {
                 print!("{}", qnash::bench::scale::table(&b));
             }
         }
-        BenchCmd::Net { clock: ClockMode::Realtime, out, json, .. } => {
+        BenchCmd::Net { clock: ClockMode::Realtime, ticks, out, json, .. } => {
             let dir = qnash::bench::bench_dir(out)?;
-            let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir)).context("qnash bench net --clock realtime")?;
+            let r = runtime()?.block_on(qnash::bench::realtime::realtime_limit(&dir, ticks)).context("qnash bench net --clock realtime")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
