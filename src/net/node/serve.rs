@@ -157,9 +157,11 @@ impl Shell {
     /// A tick is due: what reached the sockets before it goes in first. The wake-up raced the
     /// reader tasks, and a frame in the kernel on time is not late (yield_now lets the runtime
     /// poll its sockets before this task runs again).
+    /// At most what is queued once the runtime looked: a flood cannot hold the tick back.
     async fn take_arrived(&mut self) {
         tokio::task::yield_now().await;
-        while let Ok(ev) = self.events.try_recv() {
+        for _ in 0..self.events.len() {
+            let Ok(ev) = self.events.try_recv() else { break };
             if let Some(input) = self.event(ev) {
                 self.node.handle(input, Instant::now());
             }

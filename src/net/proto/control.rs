@@ -37,9 +37,12 @@ pub enum ToPlayer {
     },
     /// Real time: the player's own clock. Tick `k` is due `due_in` after this message left the
     /// coordinator, each later one a wall period after the one before, up to `until` (the next
-    /// fault's tick, a --max-lag hold, or the run's end), which waits for the next `Clock`. Sent
-    /// when the clock starts, after a fault's tick, at a hold and its end, to a player welcomed
-    /// while it runs, and every `timeouts::WATCH` against drift: never once a tick. Within one
+    /// fault's tick, a --max-lag hold, or the run's end), which waits for the next `Clock`. The
+    /// player takes `due_in` from the message's arrival (no clock is shared). Sent when the
+    /// clock starts, after a fault's tick, at a hold and its end, to a player welcomed while it
+    /// runs, early in an epoch and then every `timeouts::WATCH` against drift: never once a
+    /// tick. A --max-lag hold is sent once the coordinator sees the lag, so players may run past
+    /// it by as long as the coordinator is late. Within one
     /// `epoch` the schedule does not move, so a player keeps the earliest anchor (the one that
     /// was delayed least on its way); the epoch changes where the coordinator moved it (a hold).
     Clock {

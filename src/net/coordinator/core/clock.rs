@@ -114,8 +114,15 @@ impl CoordinatorCore {
     pub(super) fn clock_msg(&self) -> Option<ToPlayer> {
         let ticks = self.cfg.setup.sampling().ticks;
         let (k, due, until) = match self.stage {
-            Stage::RtWait { k, due, .. } => (k, due, self.next_event_tick().unwrap_or(ticks).clamp(k, ticks)),
-            Stage::RtLag { k, .. } => (k, self.now, k),
+            Stage::RtWait { k, due, .. } => {
+                let until = self.next_event_tick().unwrap_or(ticks).clamp(k, ticks);
+                // Sent from an input before the overdue ticks are walked (a Welcome, a
+                // continuing player), "k is due now" would be late by the walk: the first tick
+                // still to come is named, on the schedule.
+                let ahead = self.first_after(self.now).clamp(k, until.saturating_sub(1).max(k));
+                (ahead, self.tick_due(ahead).max(due), until)
+            }
+            Stage::RtLag { k, .. } => (k, self.tick_due(k), k),
             Stage::RtTail { .. } | Stage::RtRejoinEnd { .. } => (ticks.checked_sub(1)?, self.now, ticks),
             _ => return None,
         };
@@ -200,13 +207,25 @@ impl CoordinatorCore {
         };
         let ends = self.telemetry.faults.iter().filter(|r| r.ongoing()).map(|r| at(r.end_s));
         let looks = [self.rt.last_watch + timeouts::WATCH, self.rt.anchored + anchor_gap(self.rt.anchors)];
-        let first_after = |t: Duration| ((t.as_secs_f64() - self.rt.start) / self.wall_period()).ceil().max(0.0) as u64;
-        let w = looks.into_iter().chain(ends).map(first_after).chain([event]).min().unwrap_or(k).max(k);
+        let w = looks.into_iter().chain(ends).map(|t| self.first_after(t)).chain([event]).min().unwrap_or(k).max(k);
         if w == k {
             due
         } else {
             self.tick_due(w)
         }
+    }
+
+    /// The first tick due at or after `t` (the float estimate corrected against `tick_due`, the
+    /// one home of a tick's due time).
+    fn first_after(&self, t: Duration) -> u64 {
+        let mut k = ((t.as_secs_f64() - self.rt.start) / self.wall_period()).ceil().max(0.0) as u64;
+        while k > 0 && self.tick_due(k - 1) >= t {
+            k -= 1;
+        }
+        while self.tick_due(k) < t && k < u64::MAX {
+            k += 1;
+        }
+        k
     }
 
     /// Tick `k` is due: its faults start (the players run it on their own clocks).
@@ -215,7 +234,9 @@ impl CoordinatorCore {
         if matches!(self.stage, Stage::BeKilled { .. }) {
             return Ok(());
         }
-        self.end_faults();
+        // A walk of overdue ticks ends a fault at the first tick due once its time is up, as a
+        // release on time would.
+        self.end_faults_by(self.tick_due(k).as_secs_f64().min(self.now_s()));
         if self.now.saturating_sub(self.rt.last_watch) >= timeouts::WATCH {
             self.rt.last_watch = self.now;
             self.watch_bounds(false)?;
@@ -231,6 +252,10 @@ impl CoordinatorCore {
         let ahead = matches!(self.stage, Stage::RtWait { due, .. } if due > self.now);
         if until != self.rt.until || ahead && self.now.saturating_sub(self.rt.anchored) >= anchor_gap(self.rt.anchors) {
             self.anchor_all();
+            // The next wake counts from this anchor.
+            if let Stage::RtWait { k, due, .. } = self.stage {
+                self.stage = Stage::RtWait { k, due, wake: self.wake(k, due) };
+            }
         }
         Ok(())
     }

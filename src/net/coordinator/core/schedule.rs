@@ -136,10 +136,15 @@ impl CoordinatorCore {
 
     /// Time-bound faults whose time is over end now.
     pub(super) fn end_faults(&mut self) {
-        let now = self.now_s();
+        self.end_faults_by(self.now_s());
+    }
+
+    /// The faults whose time is up by `by` (real time: the due time of the tick being walked,
+    /// which a walk of overdue ticks reaches after `now`) end at the tick the clock is at.
+    pub(super) fn end_faults_by(&mut self, by: f64) {
         for i in 0..self.telemetry.faults.len() {
             let r = &self.telemetry.faults[i];
-            if r.ongoing() && now >= r.end_s {
+            if r.ongoing() && by >= r.end_s {
                 self.end_fault(i, self.next_tick);
             }
         }

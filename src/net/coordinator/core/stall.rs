@@ -3,7 +3,7 @@
 //! between two looks means the process was stopped (SIGSTOP) or starved, and the players were
 //! not. The stall is reported as the coordinator's, every bound that counts silence moves on by
 //! its length (so no player is blamed for it), and in real time it makes the run late: the
-//! ticks it should have released in that time went out late.
+//! players' clocks went on, but the faults, anchors and bounds of that time came late.
 
 use std::time::Duration;
 

@@ -5,7 +5,7 @@
 //! anchor is taken on arrival, so it is late by the message's one-way delay (a process that was
 //! not scheduled reads it late). Within an epoch the player keeps the earliest schedule its
 //! anchors imply, and follows a later one only by `DRIFT` of the time since the last: the
-//! coordinator anchors at least every `timeouts::WATCH`, so delay never moves the clock and drift never
+//! coordinator anchors every `timeouts::WATCH` while its clock runs ahead, so delay never moves the clock and drift never
 //! adds up.
 
 use std::time::Duration;

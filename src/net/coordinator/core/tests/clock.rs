@@ -56,7 +56,7 @@ fn real_time_anchors_the_players_clocks_and_max_lag_holds_them_for_the_slowest_p
     assert_eq!(run.now, 20 * MS);
     // Tick 3 is three ahead of players that did nothing: the clocks hold before it.
     assert!(matches!(run.core.stage, Stage::RtLag { k: 3, .. }));
-    assert_eq!(clocks(&run.outputs).last(), Some(&(3, Duration::ZERO, 3)));
+    assert_eq!(clocks(&run.outputs).last(), Some(&(3, 10 * MS, 3)), "on the schedule: tick 3 is due at 30 ms");
     run.now = 100 * MS;
     assert!(clocks(&run.feed(Input::Timeout)).is_empty(), "a look at the bounds releases nothing");
     // Held for 80 ms, so the clock's origin moved by as much: tick 3 is due at 80 + 30 ms.
@@ -88,17 +88,18 @@ fn the_coordinator_wakes_for_anchors_and_looks_not_for_every_tick() {
     // The first anchors of the epoch come close together (the gaps double from 1 ms, each
     // rounded up to a tick), then one every look at the bounds.
     let times: Vec<u64> = anchors.iter().map(|a| a.0.as_millis() as u64).collect();
-    assert_eq!(&times[..9], &[0, 10, 20, 30, 50, 90, 150, 200, 250], "{times:?}");
-    assert!(times.windows(2).skip(6).all(|w| w[1] - w[0] == 50), "{times:?}");
+    assert_eq!(&times[..9], &[0, 10, 20, 30, 50, 90, 140, 190, 240], "{times:?}");
+    assert!(times.windows(2).skip(5).all(|w| w[1] - w[0] == 50), "{times:?}");
     // Anchors and looks at the bounds, the record's flushes and the watch: about 40 a second.
     assert!(wakes <= 50, "100 ticks went by in {wakes} wakes");
     assert_eq!(run.core.next_tick, 101, "and every one was walked");
     let mut late = Run::new(config(setup(""), ClockMode::Realtime));
     late.start();
-    while late.core.next_tick < 5 {
+    while late.now < 30 * MS {
         late.fire();
     }
-    // Woken 3 ms late for tick 5, the anchor of tick 6 still says it is due at 60 ms.
+    // Woken 3 ms late (its wake was at 50 ms), it walks ticks 4 and 5, and the anchor of tick 6
+    // still says it is due at 60 ms.
     late.now = 53 * MS;
     assert_eq!(clocks(&late.feed(Input::Timeout)), vec![(6, 7 * MS, ticks)]);
 }
@@ -135,8 +136,36 @@ fn the_players_clocks_wait_at_a_faults_tick_until_the_coordinator_started_it() {
     let fault = sent.iter().position(|(_, m)| matches!(m, ToPlayer::LinkFault { .. })).expect("the partition starts");
     let clock = sent.iter().position(|(_, m)| matches!(m, ToPlayer::Clock { .. })).expect("then the clocks go on");
     assert!(fault < clock, "the fault reaches a player before its clock may run the tick");
-    // Past it, up to the partition's end (a fault's end is an event too) or the run's.
+    // Past it, up to the next fault's tick or the run's end.
     let ToPlayer::Clock { k, due_in, until, .. } = &sent[clock].1 else { unreachable!() };
     assert_eq!((*k, *due_in), (4, 10 * MS));
     assert!(*until > 3 && *until <= ticks, "{until}");
+}
+
+#[test]
+fn a_walk_of_overdue_ticks_ends_a_fault_at_the_first_tick_due_once_its_time_is_up() {
+    // 0.3 s of simulated time at time-scale 10: 30 ms of wall time from tick 3, so it ends at
+    // tick 6 (due at 60 ms).
+    let faults = "[[faults]]\nat = 3\nkind = \"partition\"\ntarget = [1, 2]\nduration = 0.3\n";
+    let mut run = Run::new(config(setup(faults), ClockMode::Realtime));
+    run.start();
+    while run.core.next_tick <= 3 {
+        run.fire();
+    }
+    // Asleep until 95 ms: ticks 4 to 9 are walked at once.
+    run.now = 95 * MS;
+    run.feed(Input::Timeout);
+    assert_eq!(run.core.next_tick, 10);
+    assert_eq!(run.core.telemetry.faults[0].end_tick, Some(6), "{:?}", run.core.telemetry.faults[0]);
+}
+
+#[test]
+fn a_clock_sent_before_the_overdue_ticks_are_walked_names_the_first_tick_to_come() {
+    let mut run = Run::new(config(setup(""), ClockMode::Realtime));
+    let ticks = run.core.cfg.setup.sampling().ticks;
+    run.start();
+    // Tick 1 was due at 10 ms; at 34 ms, before any walk, ticks 1 to 3 are past.
+    run.core.now = 34 * MS;
+    let ToPlayer::Clock { k, due_in, until, .. } = run.core.clock_msg().expect("real time") else { unreachable!() };
+    assert_eq!((k, due_in, until), (4, 6 * MS, ticks));
 }
