@@ -47,7 +47,7 @@
 //!   tune-first step of `qnash sim` and `qnash run` on a file with auto keys ([`tune::ready`]).
 //! - [`world`]: a deterministic world that runs the production coordinator, node and link cores
 //!   in one process on a virtual clock, with seeded faults and mischief; `qnash chaos --world`
-//!   ([`world::campaign`]) checks and shrinks its schedules.
+//!   ([`world::campaign()`]) checks and shrinks its schedules.
 
 // Numeric kernels index several arrays with one loop variable; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]

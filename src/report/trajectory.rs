@@ -292,7 +292,7 @@ impl TrajectoryWriter {
     }
 }
 
-/// A Parquet run's rows, while it goes (see [`super::spool`]).
+/// A Parquet run's rows, while it goes (raw f64 rows, see the spool module of `report::trajectory`).
 pub const SPOOL: &str = "trajectory.spool";
 
 /// The spool's rows, in order, as a Parquet file at `path`.
