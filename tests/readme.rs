@@ -51,6 +51,7 @@ fn the_readmes_scenario_converges() {
     std::fs::write(dir.join("my.toml"), toml).unwrap();
     run_ok(qnash().arg("sim").arg(dir.join("my.toml")).arg("--out").arg(dir.join("out")));
     let s = json(&dir.join("out/summary.json"));
+    assert_eq!(s["schema_version"], 1, "docs/outputs.md documents this version");
     let (e0, e) = (s["initial_error"].as_f64().unwrap(), s["final_error"].as_f64().unwrap());
     assert!(e / e0 < 1e-6, "{e} from {e0}");
 }

@@ -13,9 +13,14 @@ use crate::scenario::{Mode, Setup};
 pub const FIT_FLOOR: f64 = 1e-12;
 /// The rate is fitted on t in [FIT_START * duration, duration].
 pub const FIT_START: f64 = 0.2;
+/// summary.json's `schema_version`: raised when a key is removed or changes meaning or unit (a
+/// key added leaves it), so a script can refuse a file it would misread (docs/outputs.md).
+pub const SCHEMA_VERSION: u32 = 1;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
+    /// [`SCHEMA_VERSION`].
+    pub schema_version: u32,
     pub scenario: String,
     pub source: String,
     pub digest: String,
@@ -136,6 +141,7 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         .map(|e| sampling.per_second(e.steady_payload_bits as f64 / e.steady_messages as f64))
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
     Summary {
+        schema_version: SCHEMA_VERSION,
         scenario: sc.name.clone(),
         source: sc.source.clone(),
         digest: sc.digest(),

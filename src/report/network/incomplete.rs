@@ -11,6 +11,8 @@ use crate::scenario::Setup;
 
 #[derive(Debug, Serialize)]
 pub struct IncompleteSummary<'a> {
+    /// [`crate::report::summary::SCHEMA_VERSION`], as a whole run's.
+    pub schema_version: u32,
     pub scenario: &'a str,
     pub digest: String,
     pub players: usize,
@@ -34,6 +36,7 @@ pub struct IncompleteSummary<'a> {
 
 pub fn incomplete<'a>(setup: &'a Setup, error: &'a str, p: &'a Partial) -> IncompleteSummary<'a> {
     IncompleteSummary {
+        schema_version: crate::report::summary::SCHEMA_VERSION,
         scenario: &setup.scenario.name,
         digest: setup.scenario.digest(),
         players: setup.scenario.graph.players(),
