@@ -4,6 +4,12 @@
 mod common;
 use common::*;
 
+/// The first block opened by `fence` whose text starts with `first`, without its fences.
+fn fenced<'a>(text: &'a str, fence: &str, first: &str) -> &'a str {
+    let start = text.find(&format!("{fence}{first}")).unwrap_or_else(|| panic!("no {fence:?} block starting {first:?}")) + fence.len();
+    &text[start..start + text[start..].find("```").expect("its closing fence")]
+}
+
 /// README.md and every page of docs/.
 fn pages() -> Vec<(String, String)> {
     let mut v = vec![("README.md".to_string(), std::fs::read_to_string(root().join("README.md")).unwrap())];
@@ -45,8 +51,7 @@ fn every_path_the_readme_and_the_docs_name_exists() {
 #[test]
 fn the_readmes_scenario_converges() {
     let text = std::fs::read_to_string(root().join("README.md")).unwrap();
-    let start = text.find("```toml\n").expect("a toml block") + 8;
-    let toml = &text[start..start + text[start..].find("```").unwrap()];
+    let toml = fenced(&text, "```toml\n", "");
     let dir = tmpdir("readme-scenario");
     std::fs::write(dir.join("my.toml"), toml).unwrap();
     run_ok(qnash().arg("sim").arg(dir.join("my.toml")).arg("--out").arg(dir.join("out")));
@@ -61,9 +66,7 @@ fn the_readmes_scenario_converges() {
 #[test]
 fn the_across_hosts_example_runs_verbatim() {
     let text = std::fs::read_to_string(root().join("docs/across-hosts.md")).unwrap();
-    let section = &text[..];
-    let start = section.find("```sh\n").expect("its sh block") + 6;
-    let block = &section[start..start + section[start..].find("```").unwrap()];
+    let block = fenced(&text, "```sh\n", "");
     let dir = tmpdir("readme-across");
     std::os::unix::fs::symlink(root().join("scenarios"), dir.join("scenarios")).unwrap();
     let bin = std::path::Path::new(env!("CARGO_BIN_EXE_qnash")).parent().unwrap();
@@ -106,8 +109,7 @@ fn shape(line: &str) -> String {
 #[test]
 fn the_readmes_sample_is_what_qnash_run_prints_numbers_aside() {
     let text = std::fs::read_to_string(root().join("README.md")).unwrap();
-    let start = text.find("```\nscenario paper-energy").expect("the sample") + 4;
-    let sample = &text[start..start + text[start..].find("```").unwrap()];
+    let sample = fenced(&text, "```\n", "scenario paper-energy");
     let dir = tmpdir("readme-sample");
     std::os::unix::fs::symlink(root().join("scenarios"), dir.join("scenarios")).unwrap();
     let out = qnash().args(["run", "scenarios/paper-energy.toml", "--out"]).arg(dir.join("run")).current_dir(&dir).output().unwrap();
