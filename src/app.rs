@@ -103,6 +103,9 @@ pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
             crate::scenario::limits::MAX_SUBSTEPS
         )));
     }
+    if o.delivery == Delivery::OneTickLate && setup.scenario.channel.is_some() {
+        return Err(AppError::Usage("--one-tick-late: the scenario's [channel] decides when frames arrive; give one or the other".into()));
+    }
     let out = o.out.clone().unwrap_or_else(|| default_out(&setup.scenario));
     std::fs::create_dir_all(&out).map_err(crate::report::io_err(&out))?;
     let ticks = setup.sampling().ticks;

@@ -9,14 +9,17 @@
 //!   [`core::game::structure`]), [`core::graph`],
 //!   [`core::id`] (player ids), [`core::sampling`] (time(k) and the bandwidth bound),
 //!   [`core::quantizer`] (eq. quanter, zoom-in scale, differential encoder/decoder),
-//!   [`core::codec`] (mixed-radix bit packing), [`core::dynamics`] (RK4 flows), [`core::exact`] (the exact step for affine games),
+//!   [`core::codec`] (mixed-radix bit packing), [`core::channel`] (a link's capacity, delay and
+//!   queue as a model of simulated time), [`core::dynamics`] (RK4 flows), [`core::exact`] (the exact step for affine games),
 //!   [`core::design`] (Section 3 and Theorems 1-3), [`core::ne`], [`core::rng`] (seeded SplitMix64).
 //! - [`player`]: the sans-IO player state machine. Ticks and frames in, frames and counters out;
 //!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).
 //! - [`scenario`]: TOML loading, `--set` overrides and validation, the limits on hostile input
-//!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), and [`scenario::Setup`],
+//!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), the links' channels
+//!   ([`scenario::channel`]), and [`scenario::Setup`],
 //!   what every run builds from a scenario.
-//! - [`sim`]: drives N players in memory through the same bytes the network carries.
+//! - [`sim`]: drives N players in memory through the same bytes the network carries (over a
+//!   `[channel]`, each frame at its arrival).
 //! - [`net`]: the networked system: players as processes over TCP ([`net::node`]: the sans-IO
 //!   [`net::node::Node`], a player's `NodeCore`, its links' [`net::link::LinkCore`]s and its
 //!   control link composed, under a shell that owns every socket and the one timer), the

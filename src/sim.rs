@@ -11,6 +11,8 @@ use crate::player::{Arrival, Outgoing, Player, Stepping};
 use crate::record::{Discard, EdgeCount, Estimates, RunRecord, Sample, Series, Sink};
 use crate::scenario::{Mode, Setup};
 
+mod channel;
+
 fn progress(total: u64, started: Instant, bar: &mut Option<ProgressBar>, k: u64, show: bool) {
     if !show {
         return;
@@ -121,14 +123,21 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
     let mut rk4_check = None;
     let mut late: Vec<Outgoing> = Vec::new();
     let mut sampler = Sampler::default();
+    // Over a channel, frames take effect where they arrive (the one-tick-late model is refused
+    // with a channel before a run starts).
+    let mut channels = channel::Channels::new(setup);
     for k in 0..ticks {
         let now = sampling.time(k);
+        if let Some(c) = &mut channels {
+            c.apply_due(&mut players, now, false);
+        }
         let mut out = Vec::with_capacity(big_n);
         for p in players.iter_mut() {
             out.push(p.on_tick(k, now).expect("ticks are issued in order"));
         }
         sampler.sample(&players, k, now, &mut series, sink);
         match delivery {
+            _ if channels.is_some() => channels.as_mut().expect("checked").send(k, &out),
             Delivery::OnTime => deliver(&mut players, sc, &out, Arrival::Sampled),
             Delivery::OneTickLate => deliver(&mut players, sc, &std::mem::replace(&mut late, out.clone()), Arrival::At(now)),
         }
@@ -150,6 +159,9 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
         progress(ticks, started, &mut bar, k + 1, show_progress);
     }
     let end = sampling.end();
+    if let Some(c) = &mut channels {
+        c.apply_due(&mut players, end, true);
+    }
     for p in players.iter_mut() {
         p.advance_to(end);
     }
@@ -162,6 +174,7 @@ fn simulate_sampled(setup: &Setup, delivery: Delivery, show_progress: bool, sink
     RunRecord {
         series,
         edges,
+        channels: channels.map_or_else(Vec::new, |c| c.finish(end)),
         saturations: players.iter().map(|p| p.stats().saturations).sum(),
         final_states: players.iter().map(|p| p.state().to_vec()).collect(),
         ticks,
@@ -237,6 +250,7 @@ fn simulate_continuous(setup: &Setup, show_progress: bool, sink: &mut dyn Sink) 
     RunRecord {
         series,
         edges: Vec::new(),
+        channels: Vec::new(),
         saturations: 0,
         final_states: xs,
         ticks,

@@ -1,5 +1,6 @@
 //! The numeric core: no I/O, no async, no clock. Everything here is deterministic.
 
+pub mod channel;
 pub mod codec;
 pub mod design;
 pub mod dynamics;

@@ -180,6 +180,17 @@ impl Wire {
         self.header(k, Control::End)
     }
 
+    /// What the stream puts on the line beside its data frames in steady state, for a channel's
+    /// model: its tags, every `tag_every` positions (0: untagged).
+    pub fn framing(&self, tag_every: u64) -> crate::core::channel::Framing {
+        let tagged = tag_every > 0 && self.tag_len > 0;
+        crate::core::channel::Framing {
+            frame_bytes: [self.frame_len(0) as u64, self.frame_len(1) as u64],
+            tag_every: if tagged { tag_every } else { 0 },
+            tag_bytes: if tagged { (self.header(1, Control::Tag).len() + self.tag_len) as u64 } else { 0 },
+        }
+    }
+
     /// A tag as a control frame at position k.
     pub fn encode_tag(&self, k: u64, tag: &[u8]) -> Vec<u8> {
         assert_eq!(tag.len(), self.tag_len, "tags have the run's tag length");

@@ -118,10 +118,21 @@ impl EdgeCount {
     }
 }
 
+/// What one directed edge's channel measured (a run over a `[channel]`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EdgeChannel {
+    pub from: PlayerId,
+    pub to: PlayerId,
+    pub spec: crate::core::channel::ChannelSpec,
+    pub stats: crate::core::channel::ChannelStats,
+}
+
 #[derive(Debug, Clone)]
 pub struct RunRecord {
     pub series: Series,
     pub edges: Vec<EdgeCount>,
+    /// Per directed edge, where the run had a channel (else empty).
+    pub channels: Vec<EdgeChannel>,
     pub saturations: u64,
     pub final_states: Vec<Vec<f64>>,
     pub ticks: u64,

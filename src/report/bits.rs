@@ -109,7 +109,19 @@ mod tests {
         let mut e = EdgeCount::new(PlayerId::from_index(0), PlayerId::from_index(1));
         (e.messages, e.steady_messages) = (ticks, ticks - 1);
         (e.payload_bits, e.steady_payload_bits) = (35 + 24 * (ticks - 1), 24 * (ticks - 1));
-        (RunRecord { series, edges: vec![e], saturations: 0, final_states: vec![], ticks, wall_seconds: 0.0, step_check: None }, trajectory)
+        (
+            RunRecord {
+                series,
+                edges: vec![e],
+                channels: Vec::new(),
+                saturations: 0,
+                final_states: vec![],
+                ticks,
+                wall_seconds: 0.0,
+                step_check: None,
+            },
+            trajectory,
+        )
     }
 
     #[test]

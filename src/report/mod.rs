@@ -1,6 +1,7 @@
 //! Reporting: summary.json, the CSVs and the plots, from a [`crate::record::RunRecord`].
 
 pub mod bits;
+pub mod channel;
 pub mod columnar;
 pub mod figures;
 pub mod network;

@@ -74,6 +74,9 @@ pub struct Summary {
     /// of the estimates.
     pub plot_columns: usize,
     pub plotted_estimates: usize,
+    /// Per-edge channel figures, for a run over a `[channel]` (else absent).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub channel: Option<super::channel::ChannelSummary>,
     /// Fields a networked run adds (bandwidth on the wire, per-edge figures, jitter, the audit).
     #[serde(flatten)]
     pub net: Option<NetFigures>,
@@ -184,6 +187,7 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         trajectory: None,
         plot_columns: PLOT_COLUMNS,
         plotted_estimates: rec.series.estimates().count(),
+        channel: super::channel::ChannelSummary::of(&rec.channels, sampling.end()),
         net: None,
     }
 }
@@ -217,6 +221,9 @@ impl Summary {
                 opt(self.measured_bandwidth_bps, "bit/s"),
                 opt(self.bandwidth_bound_bps, "bit/s")
             );
+        }
+        if let Some(c) = &self.channel {
+            s += &c.human();
         }
         s += &format!("  saturations {}, wall {:.3} s\n", self.saturations, self.wall_seconds);
         let b = &self.bits_per_edge_to;

@@ -3,6 +3,7 @@
 //! section, `faults` the fault schedule, `setup` what a run builds from a scenario.
 
 pub mod auto;
+pub mod channel;
 mod check;
 pub mod faults;
 mod init;
@@ -12,6 +13,7 @@ mod scan;
 mod setup;
 
 pub use auto::Tunable;
+pub use channel::ChannelPlan;
 pub use check::{apply_override, key_line};
 pub use init::Init;
 pub use setup::Setup;
@@ -100,6 +102,8 @@ pub struct Scenario {
     pub faults: Vec<Fault>,
     /// Every random seed the scenario uses (graph draw, garbage faults), for the logs and summary.
     pub seeds: Vec<(String, u64)>,
+    /// `[channel]`: what every directed edge can carry (None: frames arrive at their own tick).
+    pub channel: Option<ChannelPlan>,
     /// Keys the file left to `qnash tune` (absent or "auto"), in [`Tunable::ALL`] order; their
     /// fields hold placeholders (see [`auto`]).
     pub auto: Vec<Tunable>,
@@ -264,6 +268,27 @@ impl Scenario {
                 seeds.push((format!("faults[{i}] garbage"), *seed));
             }
         }
+        let channel = match raw.channel {
+            None => None,
+            Some(c) => {
+                let l0 = q.initial_levels.unwrap_or_else(|| Schedule::auto_initial_levels(q.scale0, init.max_abs()));
+                let carried = channel::Carried {
+                    graph: &graph,
+                    mode: raw.run.mode,
+                    frames: channel::frame_bytes(raw.run.mode, n, q.levels, l0),
+                    period: q.period,
+                    duration,
+                    faults: !faults.is_empty(),
+                };
+                let plan = channel::validate(c, &carried, cx)?;
+                let jitter = plan.default.jitter > 0.0 || plan.overrides.iter().any(|o| o.1.jitter > 0.0);
+                if jitter {
+                    tracing::info!(seed = plan.seed, "channel jitter seed");
+                    seeds.push(("channel jitter".to_string(), plan.seed));
+                }
+                Some(plan)
+            }
+        };
         let name = raw.name.unwrap_or_else(|| default_name(cx.file));
         Ok(Self {
             name,
@@ -286,6 +311,7 @@ impl Scenario {
             mode: raw.run.mode,
             faults,
             seeds,
+            channel,
             auto,
         })
     }

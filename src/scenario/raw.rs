@@ -30,6 +30,8 @@ pub(super) struct RawScenario {
     pub(super) run: RawRun,
     #[serde(default)]
     pub(super) faults: Vec<super::faults::RawFault>,
+    #[serde(default)]
+    pub(super) channel: Option<super::channel::RawChannel>,
 }
 
 #[derive(Debug, Deserialize)]

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use super::{Mode, Scenario};
+use crate::core::channel::{Framing, StreamModel};
 use crate::core::exact::Integrator;
 use crate::core::game::Game;
 use crate::core::id::PlayerId;
@@ -69,6 +70,13 @@ impl Setup {
             ne: self.ne.clone(),
             refresh_after: None,
         }
+    }
+
+    /// The channel of edge (from, to) carrying a stream framed so, or None without a
+    /// `[channel]`.
+    pub fn stream_model(&self, from: PlayerId, to: PlayerId, framing: Framing) -> Option<StreamModel> {
+        let plan = self.scenario.channel.as_ref()?;
+        Some(StreamModel::new(plan.spec(from, to), plan.edge_seed(from, to), self.sampling(), framing))
     }
 
     /// Every player at its initial state.

@@ -154,6 +154,7 @@ impl Process {
             checkpoint: self.checkpoints,
             restarted: built.checkpoint,
             seed,
+            channels: built.channels,
         };
         match Node::new(setup, now) {
             Ok(mut n) => {

@@ -263,6 +263,7 @@ impl Telemetry {
         RunRecord {
             series: self.samples.series.clone(),
             edges,
+            channels: Vec::new(),
             saturations,
             final_states: finals.iter().map(|f| f.state.clone()).collect(),
             ticks: sampling.ticks,

@@ -48,7 +48,14 @@ impl Harness {
             .into_iter()
             .map(|p| {
                 let wire = Wire::new(p.config().codec.clone(), params.tag_bytes as usize);
-                NodeCore::new(p, params, wire, false, now)
+                let framing = wire.framing(params.tag_every as u64);
+                let id = p.id();
+                let channels: Vec<_> = p.config().neighbors.iter().filter_map(|&(j, _)| setup.stream_model(j, id, framing)).collect();
+                let mut core = NodeCore::new(p, params, wire, false, now);
+                if !channels.is_empty() {
+                    core.set_channels(channels);
+                }
+                core
             })
             .collect();
         let mut pipes = Vec::new();
@@ -192,6 +199,35 @@ mod tests {
             assert_eq!(got, want, "delivery order from seed {seed} changed a bit");
             assert_eq!(h.auditor.report().diverged, 0);
             assert_eq!(h.auditor.report().unverifiable, 0);
+        }
+    }
+
+    #[test]
+    fn over_a_channel_any_delivery_order_gives_the_simulation_bit_for_bit() {
+        // Light, saturated, jittered, and slower than a period: arrivals that cross ticks and
+        // cross each other's links.
+        let channels = [
+            ["channel.capacity_bps=2400", "channel.delay=0.01", "channel.jitter=0"],
+            ["channel.capacity_bps=200", "channel.delay=0", "channel.jitter=0"],
+            ["channel.capacity_bps=300", "channel.delay=0.1", "channel.jitter=0.05"],
+            ["channel.capacity_bps=5000", "channel.delay=0.25", "channel.jitter=0.3"],
+        ];
+        for (c, ch) in channels.iter().enumerate() {
+            let ov: Vec<&str> = ["run.duration=3"].into_iter().chain(ch.iter().copied()).collect();
+            let setup = Setup::new(Scenario::load(None, &ov.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()).unwrap();
+            let want = simulate(&setup, false);
+            assert!(!want.channels.is_empty());
+            assert_ne!(
+                want.final_states,
+                simulate(&Setup::new(Scenario::load(None, &["run.duration=3".into()]).unwrap()).unwrap(), false).final_states
+            );
+            for seed in 0..3 {
+                let mut h = Harness::new(&ov, seed);
+                h.run(|_| {});
+                let got = h.close();
+                assert_eq!(got, want.final_states, "channel {c}: delivery order from seed {seed} changed a bit");
+                assert_eq!(h.auditor.report().diverged, 0);
+            }
         }
     }
 

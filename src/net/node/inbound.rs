@@ -31,6 +31,10 @@ pub(super) struct Inbound {
     /// The copy was handed to this restarted player from one found tampered with: shared as
     /// unproven until a state from its owner sets it.
     pub(super) handed_unproven: bool,
+    /// Lockstep over a channel: the link's model, and its next position with the arrival of
+    /// that frame.
+    pub(super) channel: Option<crate::core::channel::StreamModel>,
+    pub(super) due: Option<(u64, f64)>,
 }
 
 /// What applying one item counted.

@@ -21,6 +21,7 @@ use crate::net::wire::{Control, Item, Wire};
 use crate::player::{Arrival, Player, PlayerError, StreamState};
 
 mod apply;
+mod channel;
 mod clock;
 mod recovery;
 
@@ -181,7 +182,10 @@ impl NodeCore {
             }
             ToPlayer::Probe { seq } => {
                 let t = self.player.next_tick();
-                let waiting_on = self.peers.iter().copied().filter(|&j| self.player.peer_next_k(j).is_some_and(|n| n < t)).collect();
+                let waiting_on = match self.over_channels() {
+                    true => (0..self.peers.len()).filter(|&i| self.frame_due(i, t)).map(|i| self.peers[i]).collect(),
+                    false => self.peers.iter().copied().filter(|&j| self.player.peer_next_k(j).is_some_and(|n| n < t)).collect(),
+                };
                 self.out.push_back(Output::Report(ToCoordinator::Alive { seq, done: self.done(), waiting_on }));
             }
             ToPlayer::RefreshAfter { after } => self.player.enable_refresh(after),
@@ -252,8 +256,9 @@ impl NodeCore {
     /// Runs everything that can run now: items the clock allows, then ticks, until nothing moves.
     fn advance(&mut self, now: Instant) -> Result<(), PlayerError> {
         loop {
-            let mut moved = false;
-            for i in 0..self.inbound.len() {
+            let over = self.over_channels();
+            let mut moved = over && self.apply_over_channels(now);
+            for i in (0..self.inbound.len()).filter(|_| !over) {
                 // A distrusted link waits for nothing: its frames are dropped, and the resync that
                 // ends the distrust is taken at once (it may be ahead of this player's tick, and
                 // the frames up to it will not come).
@@ -306,6 +311,10 @@ impl NodeCore {
     pub fn done(&self) -> u64 {
         let t = self.player.next_tick();
         match self.params.clock {
+            // Over a channel, the frames below t not yet due are not waited for.
+            ClockMode::Lockstep if self.over_channels() => {
+                (0..self.peers.len()).filter(|&i| self.frame_due(i, t)).filter_map(|i| self.inbound[i].due.map(|d| d.0)).fold(t, u64::min)
+            }
             ClockMode::Lockstep => self.peers.iter().filter_map(|&j| self.player.peer_next_k(j)).fold(t, u64::min),
             ClockMode::Realtime => t,
         }
@@ -316,7 +325,11 @@ impl NodeCore {
             ClockMode::Lockstep => {
                 let t = self.player.next_tick();
                 let limit = self.grant.min(self.run_ticks());
-                (t < limit && self.player.ready_for(t)).then_some(t)
+                let ready = match self.over_channels() {
+                    true => self.player.next_tick() == t && !(0..self.inbound.len()).any(|i| self.frame_due(i, t)),
+                    false => self.player.ready_for(t),
+                };
+                (t < limit && ready).then_some(t)
             }
             ClockMode::Realtime => {
                 let next = self.player.next_tick();
@@ -412,6 +425,7 @@ impl NodeCore {
             self.player.skip_to(ticks);
         }
         self.player.advance_to(self.player.config().sampling.time(ticks));
+        let run_end = self.player.config().sampling.end();
         let batch = self.telemetry.flush(now, self.done());
         let own = self.player.own_digest();
         let copies = self.player.copy_digests().into_iter().map(|(j, next_k, digest)| (j, CopyDigest { next_k, digest })).collect();
@@ -419,7 +433,11 @@ impl NodeCore {
             batch,
             own: CopyDigest { next_k: own.0, digest: own.1 },
             copies,
-            recv: self.inbound.iter().map(|l| l.stats.clone()).collect(),
+            recv: self
+                .inbound
+                .iter_mut()
+                .map(|l| LinkStats { channel: l.channel.as_mut().map(|m| m.finish(run_end)), ..l.stats.clone() })
+                .collect(),
             overruns: self.telemetry.overruns,
             tick_span_s: self.telemetry.tick_span().as_secs_f64(),
             ticks_processed: self.telemetry.ticks_processed,

@@ -114,6 +114,7 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
             checkpoint: args.checkpoint.is_some(),
             restarted: built.checkpoint,
             seed: super::random_bytes(),
+            channels: built.channels,
         },
         Instant::now(),
     )?;

@@ -43,6 +43,8 @@ pub struct NodeSetup {
     pub restarted: Option<CheckpointOutcome>,
     /// Every link's nonces and redial jitter.
     pub seed: [u8; 32],
+    /// The channel of each link into this player (lockstep over a `[channel]`), else empty.
+    pub channels: Vec<crate::core::channel::StreamModel>,
 }
 
 pub enum Input {
@@ -139,7 +141,7 @@ pub struct Node {
 
 impl Node {
     pub fn new(setup: NodeSetup, now: Instant) -> Result<Self, NodeError> {
-        let NodeSetup { player, welcome, mut starts, secret, grace, checkpoint, restarted, seed } = setup;
+        let NodeSetup { player, welcome, mut starts, secret, grace, checkpoint, restarted, seed, channels } = setup;
         let id = player.id();
         let params = welcome.params;
         let wire = Wire::new(player.config().codec.clone(), params.tag_bytes as usize);
@@ -161,6 +163,9 @@ impl Node {
             links.push(LinkCore::new(spec, proto::mac(&seed, "link", &[&id_bytes(peer)]), now));
         }
         let mut core = NodeCore::new(player, params, wire, welcome.recovery.is_some(), now);
+        if !channels.is_empty() {
+            core.set_channels(channels);
+        }
         if let Some(r) = &welcome.recovery {
             core.vouched(&r.peers_proven);
         }

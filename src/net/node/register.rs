@@ -164,6 +164,9 @@ pub struct Built {
     pub starts: BTreeMap<PlayerId, LinkStart>,
     /// A restart: what became of its checkpoint.
     pub checkpoint: Option<CheckpointOutcome>,
+    /// The channel of each link into this player, in neighbour order (empty: none), framed as
+    /// the Welcome's link settings frame the stream.
+    pub channels: Vec<crate::core::channel::StreamModel>,
 }
 
 /// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
@@ -182,6 +185,9 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
         return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
     crate::scenario::limits::time_scale("the Welcome's time-scale", welcome.params.time_scale).map_err(setup_err)?;
+    if sc.channel.is_some() && welcome.params.clock == ClockMode::Realtime {
+        return Err(setup_err(crate::scenario::channel::REALTIME_REFUSED.into()));
+    }
     let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
     let mut cfg = setup.player_config(id);
     if welcome.params.clock == ClockMode::Realtime {
@@ -195,7 +201,10 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
         }
         None => (BTreeMap::new(), None),
     };
-    Ok(Built { player, starts, checkpoint: outcome })
+    let p = &welcome.params;
+    let framing = crate::net::wire::Wire::new(player.config().codec.clone(), p.tag_bytes as usize).framing(p.tag_every as u64);
+    let channels = player.config().neighbors.iter().filter_map(|&(j, _)| setup.stream_model(j, id, framing)).collect();
+    Ok(Built { player, starts, checkpoint: outcome, channels })
 }
 
 /// A restarted player rebuilt from the coordinator's `Recovery`, with its on-disk checkpoint

@@ -407,6 +407,8 @@ pub struct LinkStats {
     pub tampered: u64,
     /// Frames applied this many ticks after their own tick: [0 or early, 1, 2, 3, 4-7, 8-15, 16+].
     pub lateness_ticks: [u64; 7],
+    /// Lockstep over a channel: what the channel into this player measured.
+    pub channel: Option<crate::core::channel::ChannelStats>,
 }
 
 impl LinkStats {

@@ -42,6 +42,7 @@ impl CoordinatorCore {
             record: crate::record::RunRecord {
                 series: self.telemetry.samples.series.clone(),
                 edges: Vec::new(),
+                channels: Vec::new(),
                 saturations: 0,
                 final_states: Vec::new(),
                 ticks: sampling.ticks,
@@ -64,7 +65,8 @@ impl CoordinatorCore {
             let overhead = overhead_at_end(&finals, &recovery::touching(g, &r.fault.players(g.players())));
             r.at_end(all_agreed, sampling.ticks, now, overhead);
         }
-        let record = self.telemetry.record(&sampling, &finals, now);
+        let mut record = self.telemetry.record(&sampling, &finals, now);
+        record.channels = channels(self.cfg.setup.scenario.channel.as_ref(), &finals);
         let missing_samples = self.telemetry.missing_samples();
         let tail = self.telemetry.take_samples();
         let t = self.telemetry;
@@ -102,4 +104,21 @@ fn overhead_at_end(finals: &[FinalReport], pairs: &[(PlayerId, PlayerId)]) -> u6
             Some(l.stats.handshake_bytes + l.stats.replay_bytes + l.stats.control_bytes.total())
         })
         .sum()
+}
+
+/// What each link's channel measured, from its receiver's final report, in the simulator's
+/// edge order (sender, then receiver); empty without a channel.
+fn channels(plan: Option<&crate::scenario::ChannelPlan>, finals: &[crate::net::proto::FinalReport]) -> Vec<crate::record::EdgeChannel> {
+    let Some(plan) = plan else { return Vec::new() };
+    let mut out: Vec<_> = finals
+        .iter()
+        .flat_map(|f| {
+            f.links.iter().filter_map(move |l| {
+                let stats = l.stats.channel.clone()?;
+                Some(crate::record::EdgeChannel { from: l.peer, to: f.id, spec: plan.spec(l.peer, f.id), stats })
+            })
+        })
+        .collect();
+    out.sort_by_key(|c| (c.from, c.to));
+    out
 }

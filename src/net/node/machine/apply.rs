@@ -11,7 +11,7 @@ use crate::net::proto::ToCoordinator;
 impl NodeCore {
     pub(super) fn apply(&mut self, i: usize, item: Item, now: Instant) {
         let peer = self.peers[i];
-        let at = self.arrival(now);
+        let at = self.channel_arrival(i, &item).unwrap_or_else(|| self.arrival(now));
         let expected = self.player.peer_next_k(peer).unwrap_or(0);
         let tick = self.player.next_tick();
         match item {
@@ -36,9 +36,12 @@ impl NodeCore {
                     self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
                     return;
                 }
+                let over_channel = self.inbound[i].channel.is_some();
                 let st = &mut self.inbound[i].stats;
                 st.frames_applied += 1;
-                let late = tick.saturating_sub(1).saturating_sub(k);
+                // Over a channel a frame is applied where it arrives: on time by construction
+                // (how late the channel made it is the channel's figure).
+                let late = if over_channel { 0 } else { tick.saturating_sub(1).saturating_sub(k) };
                 st.lateness_ticks[lateness_bucket(late)] += 1;
                 if !self.inbound[i].unaligned && late > 0 {
                     self.telemetry.late_frames = self.telemetry.late_frames.saturating_add(1);

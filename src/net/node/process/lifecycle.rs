@@ -144,6 +144,7 @@ impl Node {
                 // Lowered where the copy was set back below where this process's started.
                 l.start_position = recv.start_position;
                 l.lateness_ticks = recv.lateness_ticks;
+                l.channel = recv.channel.clone();
                 LinkReport { peer: link.peer(), stats: l }
             })
             .collect();

@@ -71,6 +71,7 @@ impl World {
                     checkpoint: false,
                     restarted: None,
                     seed: [i as u8; 32],
+                    channels: Vec::new(),
                 };
                 Node::new(setup, now).unwrap()
             })

@@ -1,0 +1,82 @@
+//! Links with a capacity and a delay: lockstep over a channel against `qnash sim` over the same
+//! channel, a link slower than its stream, and what a channel refuses.
+
+mod common;
+use common::*;
+
+use std::path::Path;
+
+fn sim(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().arg("sim").args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
+
+fn net(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().args(["run", "--quiet"]).args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
+
+fn edges(s: &serde_json::Value) -> &Vec<serde_json::Value> {
+    s["channel"]["edges"].as_array().expect("a run over a channel reports its edges")
+}
+
+#[test]
+fn lockstep_over_a_2400_bit_s_10_ms_channel_equals_the_simulation_bit_for_bit() {
+    let d = tmpdir("channel-2400");
+    let set = ["--set", "channel.capacity_bps=2400", "--set", "channel.delay=0.01"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &set);
+    assert_eq!(
+        std::fs::read_to_string(d.join("sim/trajectory.csv")).unwrap(),
+        std::fs::read_to_string(d.join("run/trajectory.csv")).unwrap(),
+        "every error and estimate, as the exact f64s"
+    );
+    assert_eq!(s["final_states_sha256"], r["final_states_sha256"]);
+    assert_eq!(s["channel"], r["channel"], "the receivers measured what the simulator's channels did");
+    assert_eq!(r["verdict"], "clean");
+    assert_eq!(r["messages_lost"], 0);
+    // The delay changes the run: not the zero-delay one.
+    let plain = sim(&d.join("plain"), &[]);
+    assert_ne!(plain["final_states_sha256"], s["final_states_sha256"]);
+    assert!(s["final_error"].as_f64().unwrap() < 1e-6, "it still converges: {}", s["final_error"]);
+    assert_eq!(edges(&r).len(), 10);
+    for e in edges(&r) {
+        let u = e["channel_utilisation"].as_f64().unwrap();
+        assert!(u > 0.0 && u <= 1.0, "{e}");
+        assert_eq!(e["saturated"], false, "{e}");
+        assert_eq!(e["frames_late"], 0, "a 3-byte frame crosses in 20 ms of a 100 ms period: {e}");
+    }
+}
+
+#[test]
+fn a_200_bit_s_channel_under_the_payload_saturates_every_link_and_still_ends_clean() {
+    let d = tmpdir("channel-200");
+    let set = ["--set", "channel.capacity_bps=200", "--set", "run.duration=10"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &set);
+    assert_eq!(s["final_states_sha256"], r["final_states_sha256"]);
+    assert_eq!(s["channel"], r["channel"]);
+    assert_eq!(r["verdict"], "clean", "nothing was lost; lateness is the channel's");
+    assert_eq!(r["messages_lost"], 0);
+    assert_eq!(r["channel"]["saturated_links"], 10);
+    for e in edges(&r) {
+        assert!(e["channel_utilisation"].as_f64().unwrap() >= 0.95, "{e}");
+        assert!(e["offered_bps"].as_f64().unwrap() > 200.0, "{e}");
+        // The backlog drains after the end: about a third of the run's frames behind, at 250
+        // bit/s offered over 200.
+        let drain = e["drain_s"].as_f64().unwrap();
+        assert!(drain > 1.0 && drain < 10.0, "{e}");
+    }
+}
+
+#[test]
+fn a_channel_is_refused_in_real_time_and_with_one_tick_late_frames() {
+    let d = tmpdir("channel-refused");
+    let err =
+        run_err(qnash().args(["run", "--quiet", "--clock", "realtime", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("rt")));
+    assert!(err.contains("[channel]") && err.contains("--clock lockstep"), "{err}");
+    let err = run_err(qnash().args(["sim", "--one-tick-late", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("late")));
+    assert!(err.contains("--one-tick-late") && err.contains("[channel]"), "{err}");
+    let err = run_err(qnash().args(["sim", "--set", "channel.capacity_bps=0", "--out"]).arg(d.join("zero")));
+    assert!(err.contains("channel.capacity_bps") && err.contains("positive"), "{err}");
+}
