@@ -70,13 +70,41 @@ fn a_200_bit_s_channel_under_the_payload_saturates_every_link_and_still_ends_cle
 }
 
 #[test]
-fn a_channel_is_refused_in_real_time_and_with_one_tick_late_frames() {
+fn real_time_over_a_2400_bit_s_channel_ends_clean_and_near_the_simulation() {
+    let d = tmpdir("channel-rt-2400");
+    let set = ["--set", "channel.capacity_bps=2400", "--set", "channel.delay=0.01"];
+    let s = sim(&d.join("sim"), &set);
+    let r = net(&d.join("run"), &[&set[..], &["--clock", "realtime", "--time-scale", "10"]].concat());
+    assert_eq!(r["verdict"], "clean", "{}", r["verdict_reasons"]);
+    assert_eq!(r["messages_lost"], 0);
+    for e in edges(&r) {
+        let u = e["channel_utilisation"].as_f64().unwrap();
+        assert!(u > 0.0 && u <= 1.0, "{e}");
+    }
+    let (fs, fr) = (s["final_error"].as_f64().unwrap(), r["final_error"].as_f64().unwrap());
+    assert!((fr / fs).log10().abs() <= 1.0, "real time {fr:e} against the simulator's {fs:e}");
+}
+
+#[test]
+fn real_time_over_200_bit_s_saturates_every_link_loses_nothing_and_ends_clean() {
+    let d = tmpdir("channel-rt-200");
+    let set = ["--set", "channel.capacity_bps=200", "--set", "run.duration=10", "--clock", "realtime", "--time-scale", "10"];
+    let r = net(&d.join("run"), &set);
+    assert_eq!(r["verdict"], "clean", "{}", r["verdict_reasons"]);
+    assert_eq!(r["messages_lost"], 0);
+    assert_eq!(r["coordinator_stalls"].as_array().unwrap().len(), 0, "waiting for the backlog is no stall");
+    assert_eq!(r["channel"]["saturated_links"], 10);
+    for e in edges(&r) {
+        assert!(e["channel_utilisation"].as_f64().unwrap() >= 0.95, "{e}");
+        assert!(e["drain_s"].as_f64().unwrap() > 0.0, "the backlog crossed after the end: {e}");
+    }
+}
+
+#[test]
+fn a_channel_is_refused_with_one_tick_late_frames_and_a_zero_capacity() {
     let d = tmpdir("channel-refused");
-    let err =
-        run_err(qnash().args(["run", "--quiet", "--clock", "realtime", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("rt")));
-    assert!(err.contains("[channel]") && err.contains("--clock lockstep"), "{err}");
     let err = run_err(qnash().args(["sim", "--one-tick-late", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("late")));
     assert!(err.contains("--one-tick-late") && err.contains("[channel]"), "{err}");
-    let err = run_err(qnash().args(["sim", "--set", "channel.capacity_bps=0", "--out"]).arg(d.join("zero")));
+    let err = run_err(qnash().args(["run", "--quiet", "--set", "channel.capacity_bps=0", "--out"]).arg(d.join("zero")));
     assert!(err.contains("channel.capacity_bps") && err.contains("positive"), "{err}");
 }

@@ -118,27 +118,40 @@ pub struct ChannelStats {
     pub last_arrival: f64,
 }
 
-/// A channel's state: when the line frees up, and when the last frame arrived.
+/// A channel's state: when the line frees up, when the last frame arrived, what it measured.
 #[derive(Debug, Clone)]
 pub struct Channel {
     spec: ChannelSpec,
     rng: SplitMix64,
     busy_until: f64,
     last_arrive: f64,
+    /// Arrivals after the latest send, for the count of frames in flight.
+    flying: VecDeque<f64>,
+    /// The line's current busy stretch; earlier ones are folded into `stats.busy_s`.
+    stretch: Option<(f64, f64)>,
     stats: ChannelStats,
 }
 
 impl Channel {
     pub fn new(spec: ChannelSpec, seed: u64) -> Self {
-        Self { spec, rng: SplitMix64::new(seed), busy_until: 0.0, last_arrive: 0.0, stats: ChannelStats::default() }
+        Self {
+            spec,
+            rng: SplitMix64::new(seed),
+            busy_until: 0.0,
+            last_arrive: 0.0,
+            flying: VecDeque::new(),
+            stretch: None,
+            stats: ChannelStats::default(),
+        }
     }
 
     pub fn spec(&self) -> &ChannelSpec {
         &self.spec
     }
 
-    /// `bytes` handed to the channel at `sent` (never earlier than the previous send).
-    pub fn send(&mut self, sent: f64, bytes: u64) -> Transit {
+    /// `bytes` handed to the channel at `sent` (never earlier than the previous send); a frame
+    /// that arrives after `deadline` counts late.
+    pub fn send(&mut self, sent: f64, bytes: u64, deadline: Option<f64>) -> Transit {
         let s = &self.spec;
         let start = sent.max(self.busy_until);
         // The buffer holds what the line has not sent yet: the frame goes in once what is ahead
@@ -150,7 +163,14 @@ impl Channel {
         let arrive = (done + s.delay + jitter).max(self.last_arrive);
         self.busy_until = done;
         self.last_arrive = arrive;
+        self.busy(start, done);
+        // Arrivals never go back, so the frames still in flight are the newest ones.
+        while self.flying.front().is_some_and(|&a| a <= sent) {
+            self.flying.pop_front();
+        }
+        self.flying.push_back(arrive);
         let st = &mut self.stats;
+        st.max_in_flight = st.max_in_flight.max(self.flying.len() as u64);
         st.frames += 1;
         st.bytes += bytes;
         st.queueing.record(start - sent);
@@ -159,12 +179,30 @@ impl Channel {
             st.sender_waits += 1;
             st.max_sender_wait_s = st.max_sender_wait_s.max(enter - sent);
         }
+        if deadline.is_some_and(|d| arrive > d) {
+            st.frames_late += 1;
+        }
         st.last_arrival = arrive;
         Transit { sent, enter, start, done, arrive }
     }
 
-    pub fn stats(&self) -> &ChannelStats {
-        &self.stats
+    /// A busy line is one stretch; a stretch that ended before this one started is folded in.
+    fn busy(&mut self, start: f64, done: f64) {
+        match &mut self.stretch {
+            Some(s) if start <= s.1 => s.1 = done,
+            _ => {
+                self.stats.busy_s += self.stretch.map_or(0.0, |(a, b)| b - a);
+                self.stretch = Some((start, done));
+            }
+        }
+    }
+
+    /// What it measured, the line's busy time counted up to `until` (the run's end: every
+    /// earlier stretch ended before a frame sent within the run).
+    pub fn stats_until(&self, until: f64) -> ChannelStats {
+        let mut st = self.stats.clone();
+        st.busy_s += self.stretch.map_or(0.0, |(a, b)| b.min(until) - a.min(until));
+        st
     }
 }
 
@@ -187,15 +225,12 @@ pub struct StreamModel {
     /// Arrivals of frames k0.. not yet asked past, oldest first: frames in flight at most.
     arrivals: VecDeque<f64>,
     k0: u64,
-    /// Arrivals after the latest send, for the count of frames in flight.
-    flying: VecDeque<f64>,
-    busy: Vec<(f64, f64)>,
 }
 
 impl StreamModel {
     pub fn new(spec: ChannelSpec, seed: u64, sampling: Sampling, framing: Framing) -> Self {
         let channel = Channel::new(spec, seed);
-        Self { channel, sampling, framing, arrivals: VecDeque::new(), k0: 0, flying: VecDeque::new(), busy: Vec::new() }
+        Self { channel, sampling, framing, arrivals: VecDeque::new(), k0: 0 }
     }
 
     /// The bytes data frame k puts on the line, its tag included.
@@ -209,36 +244,13 @@ impl StreamModel {
         self.k0 + self.arrivals.len() as u64
     }
 
-    /// Sends frames up to k (they are sent in order whether or not anyone asks for them).
+    /// Sends frames up to k (they are sent in order whether or not anyone asks for them); a
+    /// frame is late where it arrives after the tick that follows its own.
     fn send_to(&mut self, k: u64) {
         while self.sent_up_to() <= k {
             let j = self.sent_up_to();
-            let sent = self.sampling.time(j);
-            let t = self.channel.send(sent, self.wire_bytes(j));
-            self.merge_busy(t.start, t.done);
-            if t.arrive > self.sampling.time(j + 1) {
-                self.channel.stats.frames_late += 1;
-            }
-            // Arrivals never go back, so the frames still in flight are the newest ones.
-            while self.flying.front().is_some_and(|&a| a <= sent) {
-                self.flying.pop_front();
-            }
-            self.flying.push_back(t.arrive);
-            self.channel.stats.max_in_flight = self.channel.stats.max_in_flight.max(self.flying.len() as u64);
+            let t = self.channel.send(self.sampling.time(j), self.wire_bytes(j), Some(self.sampling.time(j + 1)));
             self.arrivals.push_back(t.arrive);
-        }
-    }
-
-    /// Busy intervals, merged as they come (a busy line is one interval): kept short by
-    /// [`StreamModel::busy_before`] folding them into the total.
-    fn merge_busy(&mut self, start: f64, done: f64) {
-        match self.busy.last_mut() {
-            Some(last) if start <= last.1 => last.1 = done,
-            _ => {
-                let folded: f64 = self.busy.drain(..).map(|(a, b)| b - a).sum();
-                self.channel.stats.busy_s += folded;
-                self.busy.push((start, done));
-            }
         }
     }
 
@@ -270,9 +282,7 @@ impl StreamModel {
             self.send_to(self.sent_up_to());
             self.forget_before(u64::MAX);
         }
-        let mut st = self.channel.stats.clone();
-        st.busy_s += self.busy.iter().map(|&(a, b)| b.min(until) - a.min(until)).sum::<f64>();
-        st
+        self.channel.stats_until(until)
     }
 
     pub fn spec(&self) -> &ChannelSpec {

@@ -56,8 +56,9 @@ impl ChannelEdge {
             offered_bps,
             channel_utilisation,
             saturated: offered_bps > s.capacity_bps || channel_utilisation >= SATURATED,
-            queueing_p50_s: st.queueing.quantile(0.5).unwrap_or(0.0),
-            queueing_p99_s: st.queueing.quantile(0.99).unwrap_or(0.0),
+            // A bucket's upper edge can pass the largest value in it.
+            queueing_p50_s: st.queueing.quantile(0.5).unwrap_or(0.0).min(st.max_queueing_s),
+            queueing_p99_s: st.queueing.quantile(0.99).unwrap_or(0.0).min(st.max_queueing_s),
             queueing_max_s: st.max_queueing_s,
             frames_late: st.frames_late,
             sender_waits: st.sender_waits,

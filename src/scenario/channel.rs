@@ -33,10 +33,6 @@ struct RawEdgeChannel {
     buffer: Option<u64>,
 }
 
-/// Why a run over a `[channel]` is refused in real time.
-pub const REALTIME_REFUSED: &str =
-    "a [channel] is modelled in lockstep only so far (real time does not yet hold frames on the wall clock): run it with --clock lockstep";
-
 /// Every directed edge's channel: one spec, and the edges that override it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelPlan {

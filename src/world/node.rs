@@ -155,6 +155,8 @@ impl Process {
             restarted: built.checkpoint,
             seed,
             channels: built.channels,
+            shaping: built.shaping,
+            drain_allowance: built.drain_allowance,
         };
         match Node::new(setup, now) {
             Ok(mut n) => {

@@ -13,11 +13,11 @@ fn sampling(period: f64, ticks: u64) -> Sampling {
 #[test]
 fn an_idle_channel_delivers_after_the_frames_bits_and_the_delay() {
     let mut c = Channel::new(spec(2400.0, 0.01, 0.0, 100), 1);
-    let t = c.send(1.0, 3);
+    let t = c.send(1.0, 3, None);
     assert_eq!(t.start, 1.0);
     assert_eq!(t.done, 1.0 + 24.0 / 2400.0);
     assert_eq!(t.arrive, t.done + 0.01);
-    assert_eq!(c.stats().sender_waits, 0);
+    assert_eq!(c.stats_until(f64::INFINITY).sender_waits, 0);
 }
 
 #[test]
@@ -25,16 +25,16 @@ fn frames_queue_behind_the_one_on_the_line_and_the_sender_waits_past_the_buffer(
     // 8 bytes a second; frames of 4 bytes take 0.5 s; the buffer holds two of them, the one on
     // the line included.
     let mut c = Channel::new(spec(64.0, 0.0, 0.0, 8), 1);
-    let a = c.send(0.0, 4);
-    let b = c.send(0.0, 4);
-    let d = c.send(0.0, 4);
+    let a = c.send(0.0, 4, None);
+    let b = c.send(0.0, 4, None);
+    let d = c.send(0.0, 4, None);
     assert_eq!((a.start, b.start, d.start), (0.0, 0.5, 1.0));
     // b fits beside a at once; d waits until a has left the line.
     assert_eq!(b.enter, 0.0);
     assert_eq!(d.enter, 0.5);
-    assert_eq!(c.stats().sender_waits, 1);
-    assert_eq!(c.stats().max_sender_wait_s, 0.5);
-    assert_eq!(c.stats().max_queueing_s, 1.0);
+    assert_eq!(c.stats_until(f64::INFINITY).sender_waits, 1);
+    assert_eq!(c.stats_until(f64::INFINITY).max_sender_wait_s, 0.5);
+    assert_eq!(c.stats_until(f64::INFINITY).max_queueing_s, 1.0);
 }
 
 #[test]

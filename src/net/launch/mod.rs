@@ -119,9 +119,6 @@ impl NetOptions {
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
         }
-        if sc.channel.is_some() && self.settings.params.clock == crate::net::proto::ClockMode::Realtime {
-            return Err(LaunchError::Usage(crate::scenario::channel::REALTIME_REFUSED.into()));
-        }
         let every = self.states_every(&sc);
         sc.check_memory(footprint, every)?;
         let max_degree = (0..sc.graph.players()).map(|i| sc.graph.degree(i)).max().unwrap_or(0);

@@ -78,7 +78,10 @@ impl LinkCore {
     pub fn new(spec: LinkSpec, seed: [u8; 32], now: Instant) -> Self {
         let nonces = Nonces::new(seed);
         let backoff = Backoff::new(Policy::REDIAL, nonces.seed_u64("redial"));
-        let sender = Sender::new(spec.wire.clone(), spec.history, spec.tag_every, &spec.start);
+        let mut sender = Sender::new(spec.wire.clone(), spec.history, spec.tag_every, &spec.start);
+        if let Some(s) = &spec.shaping {
+            sender.shape(s);
+        }
         let recv_next = spec.start.recv_next;
         let mut link = Self {
             spec,
@@ -117,6 +120,11 @@ impl LinkCore {
 
     pub fn stats(&self) -> &LinkStats {
         &self.sender.stats
+    }
+
+    /// Real time over a channel: what this end's channel measured, busy time counted to `until`.
+    pub fn channel_stats(&self, until: f64) -> Option<crate::core::channel::ChannelStats> {
+        self.sender.channel_stats(until)
     }
 
     pub fn refusals(&self) -> LinkRefusals {

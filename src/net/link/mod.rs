@@ -120,6 +120,54 @@ pub struct LinkSpec {
     pub tag_every: u64,
     /// Where the streams stand when the link starts.
     pub start: LinkStart,
+    /// Real time over a `[channel]`: this end's channel to the peer.
+    pub shaping: Option<Shaping>,
+}
+
+impl Shaping {
+    /// How long after the run's end, at most, the last byte of a stream crosses this channel
+    /// (wall time): every byte the sender can put on it in the run (a frame, its tag share and,
+    /// in real time, a full-precision refresh every `refresh_after` ticks), at the capacity,
+    /// less the run, plus the delay and the jitter.
+    pub fn drain_bound(&self, wire: &crate::net::wire::Wire, ticks: u64, tag_every: u64, refresh_after: u32) -> std::time::Duration {
+        let f = wire.framing(tag_every);
+        let per_tick = f.frame_bytes[1] as f64 + f.tag_bytes as f64 / f.tag_every.max(1) as f64;
+        let refreshes = if refresh_after == 0 { 0 } else { ticks / refresh_after as u64 + 1 };
+        let bytes = ticks as f64 * per_tick + (refreshes * wire.max_item() as u64) as f64;
+        let s = &self.spec;
+        let sim = (bytes * 8.0 / s.capacity_bps - ticks as f64 * self.period).max(0.0) + s.delay + s.jitter;
+        std::time::Duration::from_secs_f64((sim / self.time_scale).min(1e6))
+    }
+}
+
+/// Real time over a `[channel]`: the longest any link's last bytes may take to cross after the
+/// run's end (see [`Shaping::drain_bound`]); zero in lockstep or without a channel. The
+/// players' drain bound and the coordinator's wait for final reports add it.
+pub fn channel_drain(setup: &crate::scenario::Setup, p: &crate::net::proto::RunParams) -> std::time::Duration {
+    let Some(plan) = setup.scenario.channel.as_ref().filter(|_| p.clock == crate::net::proto::ClockMode::Realtime) else {
+        return std::time::Duration::ZERO;
+    };
+    let wire = Wire::new(setup.codec(), p.tag_bytes as usize);
+    let g = &setup.scenario.graph;
+    let edges = (0..g.players()).flat_map(|i| g.neighbors(i).iter().map(move |&(j, _)| (PlayerId::from_index(i), PlayerId::from_index(j))));
+    edges
+        .map(|(i, j)| {
+            let s = Shaping { spec: plan.spec(i, j), seed: 0, time_scale: p.time_scale, period: setup.scenario.period };
+            s.drain_bound(&wire, setup.sampling().ticks, p.tag_every as u64, p.refresh_after)
+        })
+        .max()
+        .unwrap_or_default()
+}
+
+/// A link's channel on the wall clock: the scenario's spec in simulated units, and how they map
+/// to wall time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shaping {
+    pub spec: crate::core::channel::ChannelSpec,
+    pub seed: u64,
+    pub time_scale: f64,
+    /// T: a data frame that takes longer to arrive counts late.
+    pub period: f64,
 }
 
 #[derive(Debug, Clone, Default)]

@@ -59,6 +59,7 @@ fn spec(me: u32, peer: u32, history: usize, start: LinkStart) -> LinkSpec {
         history,
         tag_every: 2,
         start,
+        shaping: None,
     }
 }
 

@@ -9,7 +9,8 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use super::outbox::{Outbox, Plan};
-use super::{ConnId, LinkStart, OutItem, OutKind};
+use super::{ConnId, LinkStart, OutItem, OutKind, Shaping};
+use crate::core::channel::{Channel, ChannelStats};
 use crate::net::proto::auth::StreamMac;
 use crate::net::proto::{LinkStats, Resume, Resync};
 use crate::net::wire::{Control, Wire};
@@ -37,6 +38,34 @@ pub(super) struct Sender {
     delay: Option<(Duration, Instant)>,
     /// The stream's end was sent: nothing more is.
     pub(super) ended: bool,
+    /// Real time over a channel: bytes go when the channel delivers them.
+    shaper: Option<Shaper>,
+}
+
+/// Real time over a channel: the link's [`Channel`] on the wall clock, mapped to simulated time
+/// from the first byte it carries (the run's start, near enough), so its figures are in the
+/// same units as lockstep's. The bytes are held here until they arrive.
+pub(super) struct Shaper {
+    channel: Channel,
+    time_scale: f64,
+    period: f64,
+    origin: Option<Instant>,
+    last: f64,
+}
+
+impl Shaper {
+    pub(super) fn new(s: &Shaping) -> Self {
+        Self { channel: Channel::new(s.spec, s.seed), time_scale: s.time_scale, period: s.period, origin: None, last: 0.0 }
+    }
+
+    /// When `bytes` handed over at `now` arrive; a data frame later than a period is late.
+    fn due(&mut self, now: Instant, bytes: u64, data: bool) -> Instant {
+        let origin = *self.origin.get_or_insert(now);
+        let sent = (now.saturating_duration_since(origin).as_secs_f64() * self.time_scale).max(self.last);
+        self.last = sent;
+        let t = self.channel.send(sent, bytes, data.then_some(sent + self.period));
+        origin + Duration::from_secs_f64(t.arrive / self.time_scale)
+    }
 }
 
 impl Sender {
@@ -50,7 +79,17 @@ impl Sender {
             queue: VecDeque::new(),
             delay: None,
             ended: false,
+            shaper: None,
         }
+    }
+
+    pub(super) fn shape(&mut self, s: &Shaping) {
+        self.shaper = Some(Shaper::new(s));
+    }
+
+    /// What the channel measured, busy time counted to `until` (simulated, from its first byte).
+    pub(super) fn channel_stats(&self, until: f64) -> Option<ChannelStats> {
+        self.shaper.as_ref().map(|s| s.channel.stats_until(until))
     }
 
     pub(super) fn live_conn(&self) -> Option<ConnId> {
@@ -106,7 +145,8 @@ impl Sender {
             };
             for b in batch {
                 mac.update(&b);
-                self.queue.push_back((now, b));
+                let due = self.shaped(now, &b, false);
+                self.queue.push_back((due, b));
             }
             sent = true;
             want.resync = false;
@@ -144,7 +184,7 @@ impl Sender {
             if data {
                 self.stats.wire_frame_bytes += bytes.len() as u64;
             }
-            self.emit(bytes, now);
+            self.emit(bytes, now, data);
             // The peer applies a state only once a tag proves it: the tag goes right after.
             self.tag_if_due(after, !data, now);
         }
@@ -168,7 +208,7 @@ impl Sender {
         let bytes: Arc<[u8]> = self.wire.encode_end(at).into();
         self.stats.controls_sent.end += 1;
         self.stats.control_bytes.end += bytes.len() as u64;
-        self.emit(bytes, now);
+        self.emit(bytes, now, false);
     }
 
     /// A tag when `tag_every` positions passed since the last one (or, with `force`, when any
@@ -186,16 +226,22 @@ impl Sender {
         let bytes: Arc<[u8]> = self.wire.encode_tag(position, &tag).into();
         self.stats.controls_sent.tag += 1;
         self.stats.control_bytes.tag += bytes.len() as u64;
-        self.emit(bytes, now);
+        self.emit(bytes, now, false);
     }
 
     /// Queues bytes for the live connection, held for a delay fault's hold while it lasts.
-    fn emit(&mut self, bytes: Arc<[u8]>, now: Instant) {
+    fn emit(&mut self, bytes: Arc<[u8]>, now: Instant, data: bool) {
         if self.delay.is_some_and(|(_, until)| now >= until) {
             self.delay = None;
         }
         let due = self.delay.and_then(|(hold, _)| now.checked_add(hold)).unwrap_or(now);
+        let due = due.max(self.shaped(now, &bytes, data));
         self.queue.push_back((due, bytes));
+    }
+
+    /// When bytes handed over now may be written: at once, or when a channel delivers them.
+    fn shaped(&mut self, now: Instant, bytes: &[u8], data: bool) -> Instant {
+        self.shaper.as_mut().map_or(now, |s| s.due(now, bytes.len() as u64, data))
     }
 
     /// A resync state at position `at`, as a control frame, counted.

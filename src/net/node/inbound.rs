@@ -35,6 +35,9 @@ pub(super) struct Inbound {
     /// that frame.
     pub(super) channel: Option<crate::core::channel::StreamModel>,
     pub(super) due: Option<(u64, f64)>,
+    /// Real time over a channel: the sender holds frames until they arrive, so how late they
+    /// come is the channel's figure, not this player's pace.
+    pub(super) shaped: bool,
 }
 
 /// What applying one item counted.

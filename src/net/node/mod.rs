@@ -115,6 +115,8 @@ pub async fn run(args: NodeArgs) -> Result<(), NodeError> {
             restarted: built.checkpoint,
             seed: super::random_bytes(),
             channels: built.channels,
+            shaping: built.shaping,
+            drain_allowance: built.drain_allowance,
         },
         Instant::now(),
     )?;

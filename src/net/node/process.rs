@@ -45,6 +45,10 @@ pub struct NodeSetup {
     pub seed: [u8; 32],
     /// The channel of each link into this player (lockstep over a `[channel]`), else empty.
     pub channels: Vec<crate::core::channel::StreamModel>,
+    /// Real time over a `[channel]`: each link's channel from this player, else empty.
+    pub shaping: Vec<crate::net::link::Shaping>,
+    /// Added to the drain bound: what the channels into this player may still hold at the end.
+    pub drain_allowance: Duration,
 }
 
 pub enum Input {
@@ -130,6 +134,7 @@ pub struct Node {
     drain_by: Option<Instant>,
     /// The silent links were started over once at the drain bound.
     drain_reset: bool,
+    drain_allowance: Duration,
     /// The Final went out: the links only serve neighbours until the coordinator hangs up.
     hang_up_by: Option<Instant>,
     /// The run's Finish came: a lost connection now is the end, not something to wait out.
@@ -141,12 +146,13 @@ pub struct Node {
 
 impl Node {
     pub fn new(setup: NodeSetup, now: Instant) -> Result<Self, NodeError> {
-        let NodeSetup { player, welcome, mut starts, secret, grace, checkpoint, restarted, seed, channels } = setup;
+        let NodeSetup { player, welcome, mut starts, secret, grace, checkpoint, restarted, seed, channels, shaping, drain_allowance } =
+            setup;
         let id = player.id();
         let params = welcome.params;
         let wire = Wire::new(player.config().codec.clone(), params.tag_bytes as usize);
         let mut links = Vec::new();
-        for &(peer, _) in &player.config().neighbors {
+        for (slot, &(peer, _)) in player.config().neighbors.iter().enumerate() {
             let addr = welcome.peers.iter().find(|p| p.id == peer).map(|p| p.addr.clone());
             let addr = addr.ok_or_else(|| NodeError::Setup { id, msg: format!("no address for neighbour {peer}") })?;
             let spec = LinkSpec {
@@ -159,12 +165,16 @@ impl Node {
                 history: params.history as usize,
                 tag_every: if params.tag_bytes == 0 { 0 } else { params.tag_every as u64 },
                 start: starts.remove(&peer).unwrap_or_default(),
+                shaping: shaping.get(slot).copied(),
             };
             links.push(LinkCore::new(spec, proto::mac(&seed, "link", &[&id_bytes(peer)]), now));
         }
         let mut core = NodeCore::new(player, params, wire, welcome.recovery.is_some(), now);
         if !channels.is_empty() {
             core.set_channels(channels);
+        }
+        if !shaping.is_empty() {
+            core.set_shaped();
         }
         if let Some(r) = &welcome.recovery {
             core.vouched(&r.peers_proven);
@@ -184,6 +194,7 @@ impl Node {
             links_by: now + timeouts::LINKS_UP,
             drain_by: None,
             drain_reset: false,
+            drain_allowance,
             hang_up_by: None,
             finishing: false,
             reconnect: None,

@@ -167,6 +167,11 @@ pub struct Built {
     /// The channel of each link into this player, in neighbour order (empty: none), framed as
     /// the Welcome's link settings frame the stream.
     pub channels: Vec<crate::core::channel::StreamModel>,
+    /// Real time over a channel: each link's channel from this player, in neighbour order.
+    pub shaping: Vec<crate::net::link::Shaping>,
+    /// Real time over a channel: how long after the run the links into this player may take
+    /// to deliver their last bytes (zero without one).
+    pub drain_allowance: std::time::Duration,
 }
 
 /// Checks the scenario the coordinator sent and builds the player, rebuilt when it restarts.
@@ -185,9 +190,6 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
         return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
     crate::scenario::limits::time_scale("the Welcome's time-scale", welcome.params.time_scale).map_err(setup_err)?;
-    if sc.channel.is_some() && welcome.params.clock == ClockMode::Realtime {
-        return Err(setup_err(crate::scenario::channel::REALTIME_REFUSED.into()));
-    }
     let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
     let mut cfg = setup.player_config(id);
     if welcome.params.clock == ClockMode::Realtime {
@@ -203,8 +205,22 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
     };
     let p = &welcome.params;
     let framing = crate::net::wire::Wire::new(player.config().codec.clone(), p.tag_bytes as usize).framing(p.tag_every as u64);
-    let channels = player.config().neighbors.iter().filter_map(|&(j, _)| setup.stream_model(j, id, framing)).collect();
-    Ok(Built { player, starts, checkpoint: outcome, channels })
+    let lockstep = p.clock == ClockMode::Lockstep;
+    let neighbours = || player.config().neighbors.iter().map(|&(j, _)| j);
+    let channels = neighbours().filter(|_| lockstep).filter_map(|j| setup.stream_model(j, id, framing)).collect();
+    let shaping = match &setup.scenario.channel {
+        Some(plan) if !lockstep => neighbours()
+            .map(|j| crate::net::link::Shaping {
+                spec: plan.spec(id, j),
+                seed: plan.edge_seed(id, j),
+                time_scale: p.time_scale,
+                period: setup.scenario.period,
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    let drain_allowance = crate::net::link::channel_drain(&setup, p);
+    Ok(Built { player, starts, checkpoint: outcome, channels, shaping, drain_allowance })
 }
 
 /// A restarted player rebuilt from the coordinator's `Recovery`, with its on-disk checkpoint

@@ -409,6 +409,8 @@ pub struct LinkStats {
     pub lateness_ticks: [u64; 7],
     /// Lockstep over a channel: what the channel into this player measured.
     pub channel: Option<crate::core::channel::ChannelStats>,
+    /// Real time over a channel: what this player's channel to the peer measured.
+    pub send_channel: Option<crate::core::channel::ChannelStats>,
 }
 
 impl LinkStats {

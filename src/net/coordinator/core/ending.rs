@@ -113,9 +113,15 @@ fn channels(plan: Option<&crate::scenario::ChannelPlan>, finals: &[crate::net::p
     let mut out: Vec<_> = finals
         .iter()
         .flat_map(|f| {
+            // Lockstep: each receiver's model of the channel into it; real time: each sender's
+            // channel out of it, which held the bytes.
             f.links.iter().filter_map(move |l| {
-                let stats = l.stats.channel.clone()?;
-                Some(crate::record::EdgeChannel { from: l.peer, to: f.id, spec: plan.spec(l.peer, f.id), stats })
+                let edge = |from, to, stats| crate::record::EdgeChannel { from, to, spec: plan.spec(from, to), stats };
+                match (&l.stats.channel, &l.stats.send_channel) {
+                    (Some(s), _) => Some(edge(l.peer, f.id, s.clone())),
+                    (None, Some(s)) => Some(edge(f.id, l.peer, s.clone())),
+                    (None, None) => None,
+                }
             })
         })
         .collect();

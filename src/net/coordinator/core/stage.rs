@@ -322,7 +322,9 @@ impl CoordinatorCore {
         }
         let ticks = self.cfg.setup.sampling().ticks;
         self.broadcast(&ToPlayer::Finish { ticks });
-        self.stage = Stage::Finals { deadline: self.now + timeouts::FINAL_REPORTS };
+        // Over a channel, the players' last bytes may still be crossing it.
+        let drain = crate::net::link::channel_drain(&self.cfg.setup, &self.cfg.params);
+        self.stage = Stage::Finals { deadline: self.now + timeouts::FINAL_REPORTS + drain };
         Ok(())
     }
 

@@ -37,9 +37,11 @@ impl StallWatch {
         self.last = now;
     }
 
-    /// The gap since the last look, if it was a stall.
+    /// The gap since the last look, if it was a stall. A disarmed watch stays disarmed: after
+    /// the clock, nothing wakes the core on schedule, and a quiet wait is no stall.
     fn look(&mut self, now: Duration) -> Option<Duration> {
-        let gap = now.saturating_sub(self.last.replace(now)?);
+        let last = self.last.as_mut()?;
+        let gap = now.saturating_sub(std::mem::replace(last, now));
         (gap > timeouts::COORDINATOR_STALL).then_some(gap)
     }
 }
@@ -71,6 +73,7 @@ mod tests {
         let mut w = StallWatch::default();
         let t0 = Duration::from_secs(3);
         assert_eq!(w.look(t0), None, "not armed");
+        assert_eq!(w.look(t0 + Duration::from_secs(60)), None, "still not armed");
         let t1 = t0 + Duration::from_millis(1);
         w.arm(Some(t1));
         assert_eq!(w.look(t1 + timeouts::WATCH), None);
@@ -78,5 +81,8 @@ mod tests {
         assert_eq!(w.look(late), Some(timeouts::COORDINATOR_STALL * 2));
         w.arm(None);
         assert_eq!(w.look(late + Duration::from_secs(60)), None);
+        // Looks after the clock do not arm it again (they did: a long wait for the players'
+        // last bytes over a slow channel was then taken for a stall).
+        assert_eq!(w.look(late + Duration::from_secs(120)), None);
     }
 }

@@ -36,7 +36,7 @@ impl NodeCore {
                     self.out.push_back(Output::Link { peer, cmd: LinkCmd::Distrust });
                     return;
                 }
-                let over_channel = self.inbound[i].channel.is_some();
+                let over_channel = self.inbound[i].channel.is_some() || self.inbound[i].shaped;
                 let st = &mut self.inbound[i].stats;
                 st.frames_applied += 1;
                 // Over a channel a frame is applied where it arrives: on time by construction

@@ -20,6 +20,11 @@ impl NodeCore {
         }
     }
 
+    /// Real time over a channel: every link's sender holds its frames until they arrive.
+    pub fn set_shaped(&mut self) {
+        self.inbound.iter_mut().for_each(|l| l.shaped = true);
+    }
+
     pub(super) fn over_channels(&self) -> bool {
         self.inbound.first().is_some_and(|l| l.channel.is_some())
     }

@@ -103,7 +103,7 @@ impl Node {
             Some(_) => {}
             None if self.ready && self.core.finished() => self.final_report(now),
             None if self.core.ending() => {
-                let by = *self.drain_by.get_or_insert(now + timeouts::DRAIN);
+                let by = *self.drain_by.get_or_insert(now + timeouts::DRAIN + self.drain_allowance);
                 if now >= by && !self.drain_reset {
                     // An end can be lost on a connection that looks alive (its bytes changed on
                     // the way, so the reader waits for an item that never completes). The end is
@@ -115,7 +115,8 @@ impl Node {
                         self.with_link(peer, |l| l.command(crate::net::link::LinkCmd::Distrust, now));
                     }
                 } else if now >= by {
-                    self.fail(format!("neighbours' streams did not end within {:?} of the run's end", timeouts::DRAIN));
+                    let bound = timeouts::DRAIN + self.drain_allowance;
+                    self.fail(format!("neighbours' streams did not end within {bound:?} of the run's end"));
                 }
             }
             None => {}
@@ -126,6 +127,7 @@ impl Node {
     /// fills in what only the OS knows: peak RSS, control bytes written, TCP_INFO per link.
     fn final_report(&mut self, now: Instant) {
         let closing = self.core.close(now);
+        let run_end = self.core.player().config().sampling.end();
         self.hang_up_by = Some(now + timeouts::HANG_UP);
         if let Some(b) = closing.batch.clone() {
             self.report(ToCoordinator::Batch(Box::new(b)));
@@ -145,6 +147,7 @@ impl Node {
                 l.start_position = recv.start_position;
                 l.lateness_ticks = recv.lateness_ticks;
                 l.channel = recv.channel.clone();
+                l.send_channel = link.channel_stats(run_end);
                 LinkReport { peer: link.peer(), stats: l }
             })
             .collect();

@@ -72,6 +72,8 @@ impl World {
                     restarted: None,
                     seed: [i as u8; 32],
                     channels: Vec::new(),
+                    shaping: Vec::new(),
+                    drain_allowance: Duration::ZERO,
                 };
                 Node::new(setup, now).unwrap()
             })
