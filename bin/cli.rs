@@ -315,20 +315,28 @@ pub enum Cmd {
         #[arg(long)]
         no_late_check: bool,
     },
-    /// Least bandwidth per convergence rate (Fig. 5).
+    /// Least bandwidth per convergence rate (Fig. 5); with --capacity, the final error over
+    /// channels of each capacity and delay.
     Sweep {
         #[command(flatten)]
         common: Common,
         /// Comma-separated gamma values.
-        #[arg(long, value_delimiter = ',', required = true, value_parser = within(1e-6, 1e6))]
+        #[arg(long, value_delimiter = ',', required_unless_present = "capacity", value_parser = within(1e-6, 1e6))]
         gamma: Vec<f64>,
+        /// Channel capacities as multiples of the bound n log2(2L+1)/T: runs the scenario over a
+        /// [channel] of each capacity and --delay, instead of Fig. 5's sweep.
+        #[arg(long, value_delimiter = ',', conflicts_with = "gamma", value_parser = within(1e-6, 1e6))]
+        capacity: Vec<f64>,
+        /// With --capacity: one-way channel delays, simulated seconds.
+        #[arg(long, value_delimiter = ',', default_value = "0,0.01,0.05,0.1,0.2", requires = "capacity", value_parser = within(0.0, 1e7))]
+        delay: Vec<f64>,
         /// Candidate periods T.
         #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03,0.05,0.07,0.1,0.14,0.2,0.3,0.5,0.7,1.0", value_parser = within(1e-6, MAX_PERIOD))]
         periods: Vec<f64>,
         /// The largest L of the (T, L) grid.
         #[arg(long, default_value_t = 6)]
         max_levels: u32,
-        /// Final error every accepted run must reach.
+        /// Final error every accepted run must reach (with --capacity: what counts as converged).
         #[arg(long, default_value_t = 1e-4, value_parser = within(f64::MIN_POSITIVE, f64::MAX))]
         tol: f64,
         /// The longest run a gamma may take, in simulated seconds (each run lasts long enough for

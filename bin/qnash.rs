@@ -119,8 +119,34 @@ fn run() -> anyhow::Result<()> {
             o.threads = threads.unwrap_or(o.threads);
             app::tune(common.scenario.as_deref(), &common.overrides(), out, &o).context("qnash tune")?;
         }
-        Cmd::Sweep { common, gamma, periods, max_levels, tol, max_duration, rate_slack, fixed_gains, threads, out, theory } => {
+        Cmd::Sweep {
+            common,
+            gamma,
+            capacity,
+            delay,
+            periods,
+            max_levels,
+            tol,
+            max_duration,
+            rate_slack,
+            fixed_gains,
+            threads,
+            out,
+            theory,
+        } => {
             let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            if !capacity.is_empty() {
+                let cfg = qnash::sweep::channel::ChannelSweepConfig {
+                    capacities: capacity,
+                    delays: delay,
+                    tolerance: tol,
+                    threads,
+                    overrides: common.overrides(),
+                    design: theory.inputs()?,
+                };
+                app::run_channel_sweep(common.scenario.as_deref(), &cfg, out).context("qnash sweep")?;
+                return Ok(());
+            }
             let cfg = SweepConfig {
                 gammas: gamma,
                 periods,

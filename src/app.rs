@@ -361,6 +361,54 @@ pub fn run_sweep(scenario: Option<&Path>, cfg: &SweepConfig, out: Option<PathBuf
     Ok(pts)
 }
 
+/// `qnash sweep --capacity … --delay …`: channel.csv, channel.json and channel.png/svg.
+pub fn run_channel_sweep(
+    scenario: Option<&Path>,
+    cfg: &sweep::channel::ChannelSweepConfig,
+    out: Option<PathBuf>,
+) -> Result<sweep::channel::ChannelSweep, AppError> {
+    let positive = |v: &[f64]| !v.is_empty() && v.iter().all(|x| x.is_finite() && *x > 0.0);
+    if !positive(&cfg.capacities) || cfg.delays.is_empty() || cfg.delays.iter().any(|d| !(d.is_finite() && *d >= 0.0)) {
+        return Err(AppError::Usage("--capacity needs positive multiples of the bound, --delay seconds of 0 or more".into()));
+    }
+    let setup = load(scenario, &cfg.overrides, DesignChoice::Scenario, &cfg.design)?;
+    let out = out.unwrap_or_else(|| default_out(&setup.scenario).join("sweep"));
+    std::fs::create_dir_all(&out).map_err(io_err(&out))?;
+    let sw = sweep::channel::sweep(&setup, cfg)?;
+    sweep::write_csv(&out.join("channel.csv"), &sw.points)?;
+    write_json(&out.join("channel.json"), &sw)?;
+    figures::fig_channel(&out, &sw)?;
+    println!("bound {:.2} bit/s, B0 {:.2} bit/s; converged: final error <= {:e}", sw.bound_bps, sw.b0_message_bps, sw.tolerance);
+    println!(
+        "{:>9} {:>11} {:>8} {:>11} {:>8} {:>6} {:>6} {:>9}",
+        "cap/bound", "cap bit/s", "delay s", "error", "rate", "util", "sat", "late"
+    );
+    for p in &sw.points {
+        let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+        let e = p.final_error.map_or_else(|| "refused".into(), |e| format!("{e:.2e}"));
+        let (sat, late) = (p.saturated_links.map_or("-".into(), |v| v.to_string()), p.frames_late.map_or("-".into(), |v| v.to_string()));
+        println!(
+            "{:>9.3} {:>11.1} {:>8} {:>11} {:>8} {:>6} {:>6} {:>9}",
+            p.capacity_over_bound,
+            p.capacity_bps,
+            p.delay_s,
+            e,
+            f(p.convergence_rate),
+            f(p.max_utilisation),
+            sat,
+            late
+        );
+    }
+    for (d, l) in &sw.least {
+        match l {
+            Some((bps, r)) => println!("delay {d} s: converges from {bps:.1} bit/s ({r:.3} x the bound)"),
+            None => println!("delay {d} s: no capacity of the grid converged"),
+        }
+    }
+    println!("wrote {}", out.display());
+    Ok(sw)
+}
+
 /// `qnash tune`: writes tuned.toml, pareto.csv, bits.png/svg and tune.json and returns the report.
 pub fn tune(scenario: Option<&Path>, overrides: &[String], out: Option<PathBuf>, o: &TuneOptions) -> Result<TuneReport, AppError> {
     let setup = Setup::new(Scenario::load(scenario, overrides)?)?;

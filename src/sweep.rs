@@ -15,6 +15,8 @@ use crate::scenario::{Mode, Scenario, ScenarioError, Setup};
 use crate::sim::simulate;
 use crate::theory;
 
+pub mod channel;
+
 #[derive(Debug, Clone)]
 pub struct SweepConfig {
     pub gammas: Vec<f64>,
@@ -132,8 +134,8 @@ pub fn sweep(setup: &Setup, cfg: &SweepConfig, show_progress: bool) -> Result<Ve
     results.into_inner().expect("workers joined").into_iter().map(|r| r.expect("every index was taken")).collect()
 }
 
-/// sweep.csv.
-pub fn write_csv(path: &std::path::Path, pts: &[SweepPoint]) -> Result<(), crate::report::ReportError> {
+/// sweep.csv (or channel.csv): a row a point.
+pub fn write_csv<T: serde::Serialize>(path: &std::path::Path, pts: &[T]) -> Result<(), crate::report::ReportError> {
     let mut w =
         csv::Writer::from_path(path).map_err(|source| crate::report::ReportError::Csv { path: path.display().to_string(), source })?;
     for p in pts {

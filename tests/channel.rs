@@ -101,10 +101,34 @@ fn real_time_over_200_bit_s_saturates_every_link_loses_nothing_and_ends_clean() 
 }
 
 #[test]
-fn a_channel_is_refused_with_one_tick_late_frames_and_a_zero_capacity() {
+fn a_channel_is_refused_with_one_tick_late_frames_a_zero_capacity_and_other_tags_in_lockstep() {
     let d = tmpdir("channel-refused");
     let err = run_err(qnash().args(["sim", "--one-tick-late", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("late")));
     assert!(err.contains("--one-tick-late") && err.contains("[channel]"), "{err}");
     let err = run_err(qnash().args(["run", "--quiet", "--set", "channel.capacity_bps=0", "--out"]).arg(d.join("zero")));
     assert!(err.contains("channel.capacity_bps") && err.contains("positive"), "{err}");
+    // Lockstep over a channel keeps the simulator's framing: other tags would move every arrival.
+    let err =
+        run_err(qnash().args(["run", "--quiet", "--tag-every", "16", "--set", "channel.capacity_bps=2400", "--out"]).arg(d.join("tags")));
+    assert!(err.contains("--tag-every 64") && err.contains("bit-identical"), "{err}");
+}
+
+#[test]
+fn the_capacity_delay_sweep_finds_where_the_paper_scenario_stops_converging() {
+    let d = tmpdir("channel-sweep");
+    let out = run_ok(qnash().args(["sweep", "--capacity", "1,4,16", "--delay", "0,0.2", "--tol", "1e-6", "--out"]).arg(&d));
+    let text = String::from_utf8_lossy(&out.stdout);
+    for f in ["channel.csv", "channel.json", "channel.png", "channel.svg"] {
+        assert!(d.join(f).exists(), "missing {f}");
+    }
+    let j = json(&d.join("channel.json"));
+    assert_eq!(j["points"].as_array().unwrap().len(), 6);
+    // At the bound a frame takes a whole period to cross, as late as --one-tick-late: no
+    // convergence; four times the bound does, without delay; a delay of two periods never.
+    let least = j["least"].as_array().unwrap();
+    let (bps, ratio) = (least[0][1][0].as_f64().unwrap(), least[0][1][1].as_f64().unwrap());
+    assert!(ratio > 1.0 && ratio <= 4.0, "{text}");
+    assert!((bps / j["bound_bps"].as_f64().unwrap() - ratio).abs() < 1e-9);
+    assert!(least[1][1].is_null(), "{text}");
+    assert!(text.contains("delay 0.2 s: no capacity of the grid converged"), "{text}");
 }

@@ -50,30 +50,29 @@ pub struct Transit {
 }
 
 /// Queueing delays on a log scale (8 buckets an octave from 1 µs): bounded memory at any run
-/// length, quantiles within 9%.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// length (at most [`BUCKETS`], and only those a delay fell in: a few for most links, which
+/// matters at a million edges), quantiles within 9%.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct DelayHistogram {
-    /// [0]: under 1 µs; [b]: up to 2^(b/8) µs.
-    counts: Vec<u64>,
+    /// (bucket, count), by bucket; 0: under 1 µs; b: up to 2^(b/8) µs.
+    counts: Vec<(u16, u64)>,
 }
 
 const BUCKETS_PER_OCTAVE: f64 = 8.0;
-const BUCKETS: usize = 8 * 48 + 1;
-
-impl Default for DelayHistogram {
-    fn default() -> Self {
-        Self { counts: vec![0; BUCKETS] }
-    }
-}
+/// From 1 µs to 2^48 µs (nine years), and the zero bucket.
+pub const BUCKETS: usize = 8 * 48 + 1;
 
 impl DelayHistogram {
     pub fn record(&mut self, seconds: f64) {
         let us = seconds * 1e6;
-        let b = if us <= 1.0 { 0 } else { ((us.log2() * BUCKETS_PER_OCTAVE).ceil() as usize).min(BUCKETS - 1) };
-        self.counts[b] += 1;
+        let b = if us <= 1.0 { 0 } else { ((us.log2() * BUCKETS_PER_OCTAVE).ceil() as usize).min(BUCKETS - 1) as u16 };
+        match self.counts.binary_search_by_key(&b, |c| c.0) {
+            Ok(i) => self.counts[i].1 += 1,
+            Err(i) => self.counts.insert(i, (b, 1)),
+        }
     }
 
-    fn upper_s(b: usize) -> f64 {
+    fn upper_s(b: u16) -> f64 {
         if b == 0 {
             0.0
         } else {
@@ -83,13 +82,13 @@ impl DelayHistogram {
 
     /// The q-quantile's bucket's upper edge, seconds (None with no sample).
     pub fn quantile(&self, q: f64) -> Option<f64> {
-        let total: u64 = self.counts.iter().sum();
+        let total: u64 = self.counts.iter().map(|c| c.1).sum();
         if total == 0 {
             return None;
         }
         let rank = ((q * total as f64).ceil() as u64).clamp(1, total);
         let mut seen = 0;
-        self.counts.iter().enumerate().find_map(|(b, &c)| {
+        self.counts.iter().find_map(|&(b, c)| {
             seen += c;
             (seen >= rank).then(|| Self::upper_s(b))
         })
@@ -99,6 +98,7 @@ impl DelayHistogram {
 /// What a channel measured.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ChannelStats {
+    /// Data frames; `bytes` counts every byte (tags and controls too).
     pub frames: u64,
     pub bytes: u64,
     /// Seconds the line was busy before `until` (see [`StreamModel::finish`]).
@@ -149,9 +149,10 @@ impl Channel {
         &self.spec
     }
 
-    /// `bytes` handed to the channel at `sent` (never earlier than the previous send); a frame
-    /// that arrives after `deadline` counts late.
-    pub fn send(&mut self, sent: f64, bytes: u64, deadline: Option<f64>) -> Transit {
+    /// `bytes` handed to the channel at `sent` (never earlier than the previous send). With
+    /// `frame`, they are a data frame, late if it arrives after that time; without, control
+    /// bytes (tags, states, the end), which count in bytes and busy time only.
+    pub fn send(&mut self, sent: f64, bytes: u64, frame: Option<f64>) -> Transit {
         let s = &self.spec;
         let start = sent.max(self.busy_until);
         // The buffer holds what the line has not sent yet: the frame goes in once what is ahead
@@ -171,7 +172,7 @@ impl Channel {
         self.flying.push_back(arrive);
         let st = &mut self.stats;
         st.max_in_flight = st.max_in_flight.max(self.flying.len() as u64);
-        st.frames += 1;
+        st.frames += u64::from(frame.is_some());
         st.bytes += bytes;
         st.queueing.record(start - sent);
         st.max_queueing_s = st.max_queueing_s.max(start - sent);
@@ -179,7 +180,7 @@ impl Channel {
             st.sender_waits += 1;
             st.max_sender_wait_s = st.max_sender_wait_s.max(enter - sent);
         }
-        if deadline.is_some_and(|d| arrive > d) {
+        if frame.is_some_and(|d| arrive > d) {
             st.frames_late += 1;
         }
         st.last_arrival = arrive;
@@ -220,6 +221,7 @@ pub struct Framing {
 #[derive(Debug, Clone)]
 pub struct StreamModel {
     channel: Channel,
+    seed: u64,
     sampling: Sampling,
     framing: Framing,
     /// Arrivals of frames k0.. not yet asked past, oldest first: frames in flight at most.
@@ -230,14 +232,14 @@ pub struct StreamModel {
 impl StreamModel {
     pub fn new(spec: ChannelSpec, seed: u64, sampling: Sampling, framing: Framing) -> Self {
         let channel = Channel::new(spec, seed);
-        Self { channel, sampling, framing, arrivals: VecDeque::new(), k0: 0 }
+        Self { channel, seed, sampling, framing, arrivals: VecDeque::new(), k0: 0 }
     }
 
-    /// The bytes data frame k puts on the line, its tag included.
-    pub fn wire_bytes(&self, k: u64) -> u64 {
+    /// The bytes of data frame k, and of the tag that follows it (0: none).
+    pub fn wire_bytes(&self, k: u64) -> (u64, u64) {
         let f = &self.framing;
         let tagged = f.tag_every > 0 && f.tag_bytes > 0 && (k + 1) % f.tag_every == 0;
-        f.frame_bytes[usize::from(k > 0)] + if tagged { f.tag_bytes } else { 0 }
+        (f.frame_bytes[usize::from(k > 0)], if tagged { f.tag_bytes } else { 0 })
     }
 
     fn sent_up_to(&self) -> u64 {
@@ -249,19 +251,27 @@ impl StreamModel {
     fn send_to(&mut self, k: u64) {
         while self.sent_up_to() <= k {
             let j = self.sent_up_to();
-            let t = self.channel.send(self.sampling.time(j), self.wire_bytes(j), Some(self.sampling.time(j + 1)));
+            let (sent, (data, tag)) = (self.sampling.time(j), self.wire_bytes(j));
+            let t = self.channel.send(sent, data, Some(self.sampling.time(j + 1)));
+            // The tag follows its frame on the line: the frame does not wait for it.
+            if tag > 0 {
+                self.channel.send(sent, tag, None);
+            }
             self.arrivals.push_back(t.arrive);
         }
     }
 
-    /// When data frame k arrives (never, past the run's last frame). Asks must not go back past
-    /// a position already forgotten ([`StreamModel::forget_before`]); a later ask sends the
-    /// frames between.
+    /// When data frame k arrives (never, past the run's last frame); a later ask sends the
+    /// frames between. An ask below what was forgotten ([`StreamModel::forget_before`]: a
+    /// stream set back to an older position) starts the model over from frame 0, which gives
+    /// the same f64s and the same figures: they depend on the stream alone.
     pub fn arrival(&mut self, k: u64) -> f64 {
         if k >= self.sampling.ticks {
             return f64::INFINITY;
         }
-        assert!(k >= self.k0, "frame {k} was forgotten (positions below {} are)", self.k0);
+        if k < self.k0 {
+            *self = Self::new(self.channel.spec, self.seed, self.sampling, self.framing);
+        }
         self.send_to(k);
         self.arrivals[(k - self.k0) as usize]
     }

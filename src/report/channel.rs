@@ -69,10 +69,18 @@ impl ChannelEdge {
     }
 }
 
+/// The most edges summary.json lists one by one (a complete graph of 1,000 players has about a
+/// million); the totals below cover every edge.
+pub const MAX_LISTED_EDGES: usize = 10_000;
+
 /// Every edge's figures, and the few lines a person reads.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ChannelSummary {
+    /// Each directed edge, up to [`MAX_LISTED_EDGES`] (else empty).
     pub edges: Vec<ChannelEdge>,
+    pub links: usize,
+    /// The least and the largest capacity over the links, bit/s.
+    pub capacity_bps: [f64; 2],
     pub saturated_links: usize,
     pub frames_late: u64,
     pub max_utilisation: f64,
@@ -86,27 +94,33 @@ impl ChannelSummary {
         if channels.is_empty() {
             return None;
         }
-        let edges: Vec<ChannelEdge> = channels.iter().map(|c| ChannelEdge::of(c, end)).collect();
+        let mut edges: Vec<ChannelEdge> = channels.iter().map(|c| ChannelEdge::of(c, end)).collect();
         let max = |f: fn(&ChannelEdge) -> f64| edges.iter().map(f).fold(0.0, f64::max);
-        Some(Self {
+        let caps = edges.iter().map(|e| e.capacity_bps).fold([f64::INFINITY, 0.0f64], |[lo, hi], c| [lo.min(c), hi.max(c)]);
+        let mut s = Self {
+            links: edges.len(),
+            capacity_bps: caps,
             saturated_links: edges.iter().filter(|e| e.saturated).count(),
             frames_late: edges.iter().map(|e| e.frames_late).sum(),
             max_utilisation: max(|e| e.channel_utilisation),
             max_queueing_s: max(|e| e.queueing_max_s),
             max_drain_s: max(|e| e.drain_s),
-            edges,
-        })
+            edges: Vec::new(),
+        };
+        if edges.len() <= MAX_LISTED_EDGES {
+            s.edges = std::mem::take(&mut edges);
+        }
+        Some(s)
     }
 
     pub fn human(&self) -> String {
-        let caps = self.edges.iter().map(|e| e.capacity_bps);
-        let (lo, hi) = caps.fold((f64::INFINITY, 0.0f64), |(lo, hi), c| (lo.min(c), hi.max(c)));
+        let [lo, hi] = self.capacity_bps;
         let cap = if lo == hi { format!("{lo} bit/s") } else { format!("{lo}-{hi} bit/s") };
         format!(
             "  channel {cap}: utilisation up to {:.3}, {} of {} links saturated, {} frames late, queueing up to {:.4} s, last arrival {:.4} s after the end\n",
             self.max_utilisation,
             self.saturated_links,
-            self.edges.len(),
+            self.links,
             self.frames_late,
             self.max_queueing_s,
             self.max_drain_s

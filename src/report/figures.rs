@@ -176,3 +176,60 @@ pub fn fig_bits(dir: &Path, runs: &[(&str, &RunRecord, f64)], n: usize) -> Resul
 }
 
 const BLACK_RGB: plotters::style::RGBColor = plotters::style::RGBColor(0, 0, 0);
+
+/// The capacity-delay figure: the final error against the channel's capacity, one
+/// line per delay, with the bound n log2(2L+1)/T and Theorem 3's B0 drawn upright.
+pub fn fig_channel(dir: &Path, sw: &crate::sweep::channel::ChannelSweep) -> Result<(), ReportError> {
+    let delays: Vec<f64> = sw.least.iter().map(|l| l.0).collect();
+    let mut series: Vec<Series> = delays
+        .iter()
+        .enumerate()
+        .map(|(idx, &d)| Series {
+            label: Some(format!("delay {d} s")),
+            points: sw.points.iter().filter(|p| p.delay_s == d).filter_map(|p| p.final_error.map(|e| (p.capacity_bps, e))).collect(),
+            color: color(idx),
+            dashed: false,
+            width: 2,
+        })
+        .collect();
+    let errs = sw.points.iter().filter_map(|p| p.final_error).filter(|e| e.is_finite() && *e > 1e-300);
+    let (lo, hi) = errs.fold((f64::INFINITY, 0.0f64), |(a, b), e| (a.min(e), b.max(e)));
+    if lo <= hi {
+        let upright = |x: f64| vec![(x, lo), (x, hi)];
+        series.push(Series {
+            label: Some("bound n log2(2L+1)/T".into()),
+            points: upright(sw.bound_bps),
+            color: BLACK_RGB,
+            dashed: true,
+            width: 1,
+        });
+        series.push(Series {
+            label: Some("B0 (Theorem 3, per message)".into()),
+            points: upright(sw.b0_message_bps),
+            color: color(delays.len() + 1),
+            dashed: true,
+            width: 1,
+        });
+        series.push(Series {
+            label: Some(format!("target {:e}", sw.tolerance)),
+            points: sw
+                .points
+                .iter()
+                .map(|p| p.capacity_bps)
+                .fold(None, |m: Option<(f64, f64)>, c| Some(m.map_or((c, c), |(a, b)| (a.min(c), b.max(c)))))
+                .map_or_else(Vec::new, |(a, b)| vec![(a, sw.tolerance), (b, sw.tolerance)]),
+            color: BLACK_RGB,
+            dashed: true,
+            width: 1,
+        });
+    }
+    let panel = Panel {
+        title: "final error against channel capacity, by delay".into(),
+        x_label: "capacity [bit/s]".into(),
+        y_label: "final error |x - 1 (x) x*|".into(),
+        log_y: true,
+        legend_low: false,
+        series,
+    };
+    super::plots::write_log_log(dir, "channel", &panel)
+}

@@ -74,8 +74,13 @@ pub(super) struct Carried<'a> {
     pub(super) faults: bool,
 }
 
-/// Room for a tag and a control header beside a frame, in the default buffer.
-const FRAME_SLACK: u64 = 32;
+/// Bytes of a tag frame beyond its header (the size of a frame, and a byte): the longest tag.
+const TAG_SLACK: u64 = 33;
+
+/// The least buffer: a whole frame and the tag that may follow it.
+fn least_buffer(largest: u64) -> u64 {
+    2 * largest + TAG_SLACK
+}
 
 pub(super) fn validate(raw: RawChannel, run: &Carried, cx: &Ctx) -> Result<ChannelPlan, ScenarioError> {
     if run.mode == Mode::Continuous {
@@ -142,50 +147,55 @@ fn spec(
     };
     let delay = seconds("delay", e.delay, base.map_or(0.0, |b| b.delay))?;
     let jitter = seconds("jitter", e.jitter, base.map_or(0.0, |b| b.jitter))?;
-    let buffer = e.buffer.or(base.map(|b| b.buffer)).unwrap_or(4 * (largest + FRAME_SLACK));
-    if buffer < largest + FRAME_SLACK || buffer > 1 << 30 {
+    let buffer = e.buffer.or(base.map(|b| b.buffer)).unwrap_or(4 * least_buffer(largest));
+    if buffer < least_buffer(largest) || buffer > 1 << 30 {
         let msg =
-            format!("{buffer} bytes: the buffer must hold a whole frame and its tag ({} bytes) and at most 1 GiB", largest + FRAME_SLACK);
+            format!("{buffer} bytes: the buffer must hold a whole frame and its tag ({} bytes) and at most 1 GiB", least_buffer(largest));
         return Err(cx.err(&k("buffer"), msg));
     }
     let s = ChannelSpec { capacity_bps, delay, jitter, buffer };
-    let first = s.transmit_s(run.frames[0]) + delay;
-    if first >= run.duration {
+    let transmit = s.transmit_s(run.frames[0]);
+    if transmit + delay >= run.duration {
         let msg = format!(
-            "the first frame ({} bytes) takes {first:.4e} s to cross at {capacity_bps} bit/s with a {delay} s delay, not within the run ({} s)",
-            run.frames[0], run.duration
+            "the first frame ({} bytes) takes {:.4e} s to cross at {capacity_bps} bit/s with a {delay} s delay, not within the run ({} s)",
+            run.frames[0],
+            transmit + delay,
+            run.duration
         );
-        return Err(cx.err(&k("capacity_bps"), msg));
+        return Err(cx.err(&k(if delay > transmit { "delay" } else { "capacity_bps" }), msg));
     }
     Ok(s)
 }
 
-/// The most frames all links together may hold in flight: a receiver keeps each one (about 64
-/// bytes with its bookkeeping) until it arrives.
-pub const MAX_IN_FLIGHT: f64 = (1u64 << 24) as f64;
+/// The most bytes all links together may hold in flight: a receiver (lockstep) or a sender (real
+/// time) keeps each frame, with about 64 bytes of bookkeeping, until it arrives.
+pub const MAX_IN_FLIGHT_BYTES: f64 = (1u64 << 30) as f64;
+const FRAME_BOOKKEEPING: u64 = 64;
 
-/// A link slower than its stream falls behind for the whole run, and its receiver holds every
-/// frame sent and not yet arrived: refused where all links together would pass
-/// [`MAX_IN_FLIGHT`], naming the slowest link's capacity and what would keep up.
+/// A link slower than its stream falls behind for the whole run, and every frame sent and not
+/// yet arrived is held: refused where all links together would hold more than
+/// [`MAX_IN_FLIGHT_BYTES`], naming the slowest link's capacity and what would keep up.
 fn check_backlog(plan: &ChannelPlan, run: &Carried, cx: &Ctx) -> Result<(), ScenarioError> {
-    let frame = run.frames[1] + FRAME_SLACK / 4;
+    // A frame and its share of the tags, which in the worst case come with every eighth frame.
+    let on_line = run.frames[1] + (run.frames[1] + TAG_SLACK) / 8;
     let estimate = |s: &ChannelSpec| {
-        let behind = (s.transmit_s(frame) - run.period).max(0.0) * run.duration / run.period;
-        (behind, 1.0 + (behind + s.transmit_s(frame) + s.delay + s.jitter) / run.period)
+        let behind = (s.transmit_s(on_line) - run.period).max(0.0) * run.duration / run.period;
+        let frames = (1.0 + (behind + s.transmit_s(on_line) + s.delay + s.jitter) / run.period).min(run.duration / run.period);
+        (behind, frames * (run.frames[1] + FRAME_BOOKKEEPING) as f64)
     };
     let edges = (0..run.graph.players()).map(|i| run.graph.degree(i)).sum::<usize>();
     let plain = edges.saturating_sub(plan.overrides.len()) as f64;
     let total = plain * estimate(&plan.default).1 + plan.overrides.iter().map(|o| estimate(&o.1).1).sum::<f64>();
-    if total <= MAX_IN_FLIGHT {
+    if total <= MAX_IN_FLIGHT_BYTES {
         return Ok(());
     }
     let (key, slowest) = std::iter::once(("channel.capacity_bps".to_string(), plan.default))
         .chain(plan.overrides.iter().map(|o| (format!("channel.edges ({} -> {})", o.0 .0, o.0 .1), o.1)))
         .min_by(|a, b| a.1.capacity_bps.total_cmp(&b.1.capacity_bps))
         .expect("the default is there");
-    let keeps_up = frame as f64 * 8.0 / run.period;
+    let keeps_up = on_line as f64 * 8.0 / run.period;
     let msg = format!(
-        "at {} bit/s a link falls {:.3e} s behind over the run; its {edges} links would hold about {total:.3e} frames in flight at once, more than the limit of {MAX_IN_FLIGHT}: about {keeps_up:.0} bit/s keeps up with the stream",
+        "at {} bit/s a link falls {:.3e} s behind over the run; its {edges} links would hold about {total:.3e} bytes of frames in flight at once, more than the limit of 1 GiB: about {keeps_up:.0} bit/s keeps up with the stream",
         slowest.capacity_bps,
         estimate(&slowest).0
     );

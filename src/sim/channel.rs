@@ -3,7 +3,8 @@
 //! player applies the same frames at the same f64 times (`net::node`), so the two agree bit for
 //! bit.
 
-use std::collections::VecDeque;
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, VecDeque};
 use std::sync::Arc;
 
 use crate::core::channel::StreamModel;
@@ -27,6 +28,26 @@ pub(super) struct Channels {
     links: Vec<Link>,
     /// Each receiver's in-links.
     into: Vec<Vec<usize>>,
+    /// Kept from call to call, so that applying allocates nothing.
+    heap: BinaryHeap<Reverse<(Time, usize)>>,
+}
+
+/// An arrival, ordered (arrivals are finite).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Time(f64);
+
+impl Eq for Time {}
+
+impl PartialOrd for Time {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Time {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0)
+    }
 }
 
 impl Channels {
@@ -47,7 +68,7 @@ impl Channels {
                 links.push(Link { from, to, model, pending: VecDeque::new() });
             }
         }
-        Some(Self { links, into })
+        Some(Self { links, into, heap: BinaryHeap::new() })
     }
 
     /// Tick k's frames enter their channels.
@@ -66,19 +87,25 @@ impl Channels {
     /// stepped to it first; with `end`, every frame left, those after the end at the end (where
     /// they move nothing).
     pub(super) fn apply_due(&mut self, players: &mut [Player], now: f64, end: bool) {
+        // The in-links' fronts, earliest first: O(log d) a frame, for any degree.
+        let mut heap = std::mem::take(&mut self.heap);
         for (j, ins) in self.into.iter().enumerate() {
-            loop {
-                let next = ins
-                    .iter()
-                    .filter_map(|&e| self.links[e].pending.front().map(|f| (f.0, e)))
-                    .filter(|&(at, _)| end || at <= now)
-                    .min_by(|a, b| a.0.total_cmp(&b.0));
-                let Some((at, e)) = next else { break };
+            heap.clear();
+            heap.extend(ins.iter().filter_map(|&e| self.links[e].pending.front().map(|f| Reverse((Time(f.0), e)))));
+            while let Some(&Reverse((Time(at), e))) = heap.peek() {
+                if !end && at > now {
+                    break;
+                }
+                heap.pop();
                 let (_, frame) = self.links[e].pending.pop_front().expect("the front was seen");
                 let from = self.links[e].from;
                 players[j].on_frame(from, &frame, Arrival::At(at.min(now))).expect("frames made by the same codec decode");
+                if let Some(f) = self.links[e].pending.front() {
+                    heap.push(Reverse((Time(f.0), e)));
+                }
             }
         }
+        self.heap = heap;
     }
 
     /// Each edge's figures, its busy time counted to the run's end.

@@ -40,11 +40,11 @@ fn frames_queue_behind_the_one_on_the_line_and_the_sender_waits_past_the_buffer(
 #[test]
 fn the_tag_goes_with_every_tag_every_th_frame() {
     let m = StreamModel::new(spec(1e6, 0.0, 0.0, 1000), 1, sampling(0.1, 10), Framing { frame_bytes: [5, 3], tag_every: 4, tag_bytes: 7 });
-    let bytes: Vec<u64> = (0..9).map(|k| m.wire_bytes(k)).collect();
-    assert_eq!(bytes, [5, 3, 3, 10, 3, 3, 3, 10, 3]);
+    let bytes: Vec<(u64, u64)> = (0..9).map(|k| m.wire_bytes(k)).collect();
+    assert_eq!(bytes, [(5, 0), (3, 0), (3, 0), (3, 7), (3, 0), (3, 0), (3, 0), (3, 7), (3, 0)]);
     let untagged =
         StreamModel::new(spec(1e6, 0.0, 0.0, 1000), 1, sampling(0.1, 10), Framing { frame_bytes: [5, 3], tag_every: 4, tag_bytes: 0 });
-    assert_eq!(untagged.wire_bytes(3), 3);
+    assert_eq!(untagged.wire_bytes(3), (3, 0));
 }
 
 #[test]
@@ -65,6 +65,19 @@ fn a_saturated_stream_keeps_the_line_busy_and_falls_behind() {
     assert!(st.frames_late > 90, "{} late", st.frames_late);
     assert!(st.max_in_flight > 20, "in flight {}", st.max_in_flight);
     assert!(st.last_arrival > 1.5 * end - 1.0);
+}
+
+#[test]
+fn a_frame_does_not_wait_for_the_tag_that_follows_it() {
+    let framing = |tag_bytes| Framing { frame_bytes: [3, 3], tag_every: 1, tag_bytes };
+    let mut tagged = StreamModel::new(spec(2400.0, 0.0, 0.0, 1000), 1, sampling(0.1, 10), framing(100));
+    let mut bare = StreamModel::new(spec(2400.0, 0.0, 0.0, 1000), 1, sampling(0.1, 10), framing(0));
+    assert_eq!(tagged.arrival(0), bare.arrival(0));
+    // Frame 1 queues behind frame 0's tag (100 bytes: a third of a second).
+    assert!(tagged.arrival(1) > bare.arrival(1) + 0.2);
+    let (t, b) = (tagged.finish(1.0), bare.finish(1.0));
+    assert_eq!((t.frames, b.frames), (10, 10), "tags are not frames");
+    assert_eq!(t.bytes, 10 * 103);
 }
 
 #[test]
@@ -112,7 +125,8 @@ proptest! {
         for (k, a) in every.iter().enumerate() {
             prop_assert!(*a > 0.01 * k as f64, "frame {k} arrived at {a}, before it was sent");
         }
-        // Asked in jumps, forgetting as it goes: the same f64s.
+        // Asked in jumps, forgetting as it goes, and once set back below what it forgot: the
+        // same f64s.
         let mut jumpy = StreamModel::new(s, seed, sampling(0.01, 400), Framing { frame_bytes: [5, 3], tag_every: 8, tag_bytes: 5 });
         let mut k = 0u64;
         for step in asks {
@@ -120,5 +134,8 @@ proptest! {
             prop_assert_eq!(jumpy.arrival(k).to_bits(), every[k as usize].to_bits());
             jumpy.forget_before(k);
         }
+        let back = k / 2;
+        prop_assert_eq!(jumpy.arrival(back).to_bits(), every[back as usize].to_bits());
+        prop_assert_eq!(jumpy.finish(4.0), all.finish(4.0), "the figures are the stream's alone");
     }
 }

@@ -25,7 +25,7 @@ use tokio::sync::mpsc;
 use self::flock::{io, Exit, Flock};
 use super::coordinator::{CoordError, Coordinator, CoordinatorConfig, LinkReset, NetRun, Partial};
 use super::netns::Netns;
-use super::proto::ClockMode;
+use super::proto::{ClockMode, RunParams};
 use super::settings::RunSettings;
 use super::timeouts;
 use crate::core::id::PlayerId;
@@ -118,6 +118,15 @@ impl NetOptions {
         let sc = crate::tune::ready(loaded)?;
         if sc.mode == Mode::Continuous {
             return Err(LaunchError::Usage("mode = continuous exchanges no messages; run it with qnash sim".into()));
+        }
+        let p = &self.settings.params;
+        let default_tags = (p.tag_bytes, p.tag_every) == (RunParams::DEFAULT.tag_bytes, RunParams::DEFAULT.tag_every);
+        if sc.channel.is_some() && p.clock == ClockMode::Lockstep && !default_tags {
+            return Err(LaunchError::Usage(format!(
+                "over a [channel] the tags take the line too, and qnash sim frames the stream with the default ones (--auth-tag {}, --tag-every {}): lockstep keeps them, so that it stays bit-identical to qnash sim",
+                RunParams::DEFAULT.tag_bytes,
+                RunParams::DEFAULT.tag_every
+            )));
         }
         let every = self.states_every(&sc);
         sc.check_memory(footprint, every)?;

@@ -16,8 +16,8 @@ fn a_channel_loads_with_its_defaults_and_overrides() {
     let sc = load(&["channel.capacity_bps=2400", "channel.delay=0.01"]).unwrap();
     let plan = sc.channel.unwrap();
     assert_eq!((plan.default.capacity_bps, plan.default.delay, plan.default.jitter), (2400.0, 0.01, 0.0));
-    // Four of the largest frame (the first, at L0 = 2: 5 bytes), with room for their tags.
-    assert_eq!(plan.default.buffer, 4 * (5 + 32));
+    // Four times a frame and its tag, for the largest frame (the first, at L0 = 2: 5 bytes).
+    assert_eq!(plan.default.buffer, 4 * (2 * 5 + 33));
     assert!(load(&[]).unwrap().channel.is_none());
     let text = format!("{PAPER_ENERGY}\n[channel]\ncapacity_bps = 2400\n[[channel.edges]]\nfrom = 2\nto = 1\ndelay = 0.5\n");
     let sc = Scenario::from_str(&text, "x.toml", &[]).unwrap();
@@ -48,13 +48,14 @@ fn a_channel_too_slow_for_one_frame_within_the_run_is_refused_with_the_figure() 
     // The first frame's 5 bytes at 0.5 bit/s: 80 s, the run is 40 s.
     refused(&["channel.capacity_bps=0.5"], "channel.capacity_bps", "takes 8.0000e1 s to cross");
     // And a delay that leaves no time for it.
-    refused(&["channel.capacity_bps=24", "channel.delay=39.5"], "channel.capacity_bps", "not within the run");
+    refused(&["channel.capacity_bps=24", "channel.delay=39.5"], "channel.delay", "not within the run");
 }
 
 #[test]
 fn a_link_that_falls_behind_too_far_is_refused_naming_what_keeps_up() {
-    // 10^6 ticks at a twentieth of the stream's rate: millions of frames in flight.
-    refused(&["channel.capacity_bps=12", "run.duration=100000"], "channel.capacity_bps", "keeps up with the stream");
+    // 10^7 ticks at a twentieth of the stream's rate: nearly every frame still in flight at the
+    // end, 67 bytes each on 10 links.
+    refused(&["channel.capacity_bps=12", "run.duration=1000000"], "channel.capacity_bps", "keeps up with the stream");
     // The same capacity over the paper's 400 ticks is only slow.
     assert!(load(&["channel.capacity_bps=12"]).is_ok());
 }
