@@ -132,3 +132,17 @@ fn the_capacity_delay_sweep_finds_where_the_paper_scenario_stops_converging() {
     assert!(least[1][1].is_null(), "{text}");
     assert!(text.contains("delay 0.2 s: no capacity of the grid converged"), "{text}");
 }
+
+#[test]
+fn the_tuner_tunes_for_the_channel_it_is_given() {
+    let d = tmpdir("channel-tune");
+    run_ok(qnash().args(["tune", "--set", "channel.capacity_bps=300", "--set", "channel.delay=0.01", "--budget", "300", "--out"]).arg(&d));
+    let j = json(&d.join("tune.json"));
+    // Over a channel T decides how late a frame comes, so it is searched; and the channel, not a
+    // one-tick-late variant, decides lateness.
+    assert_eq!(j["period_searched"], true);
+    let checks: Vec<String> = j["checks"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
+    assert!(!checks.iter().any(|c| c.contains("one tick late")), "{checks:?}");
+    let tuned = std::fs::read_to_string(d.join("tuned.toml")).unwrap();
+    assert!(tuned.contains("[channel]") && tuned.contains("capacity_bps = 300"), "the tuned file keeps its channel: {tuned}");
+}

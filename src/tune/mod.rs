@@ -186,6 +186,8 @@ fn scan_initial_levels(prob: &Problem, best: (Outcome, Vec<Check>), o: &TuneOpti
 
 /// Tunes the setup's scenario.
 pub fn tune(setup: &Setup, o: &TuneOptions) -> Result<Tuned, TuneError> {
+    // Over a channel, the channel decides when frames arrive: one tick late is not a variant.
+    let o = &TuneOptions { late_frames: o.late_frames && setup.scenario.channel.is_none(), ..o.clone() };
     if !(o.target > 0.0 && o.target < 1.0) {
         return Err(TuneError::Usage(format!("--target must be in (0, 1), got {}", o.target)));
     }

@@ -144,8 +144,9 @@ impl Space {
                 coords.push(c);
             }
         }
-        // T matters only when a fixed alpha, epsilon or gamma turns it into a product.
-        let pinned = [Tunable::Alpha, Tunable::Epsilon, Tunable::Decay].iter().any(|t| !is_free(*t));
+        // T matters only when a fixed alpha, epsilon or gamma turns it into a product, or when a
+        // channel's capacity and delay (in seconds) decide how late a frame of T comes.
+        let pinned = [Tunable::Alpha, Tunable::Epsilon, Tunable::Decay].iter().any(|t| !is_free(*t)) || sc.channel.is_some();
         if is_free(Tunable::Period) && pinned {
             coords.push(Coord::Period);
         }
@@ -168,7 +169,8 @@ impl Space {
         &self.free
     }
 
-    /// Whether T is one of the search's coordinates (only when a fixed gain or decay makes it matter).
+    /// Whether T is one of the search's coordinates (only when a fixed gain or decay, or a
+    /// channel, makes it matter).
     pub fn searches_period(&self) -> bool {
         self.coords.contains(&Coord::Period)
     }
