@@ -43,7 +43,8 @@
 //!   `qnash bench scale` (growth with the run's length and with its number of players).
 //! - [`chaos`]: `qnash chaos`, seeded campaigns of random overlapping fault schedules
 //!   ([`chaos::schedule`]) run over the network and checked against the system's invariants.
-//! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5.
+//! - [`theory`]: the design calculator applied to a scenario; [`sweep`]: the measured side of Fig. 5,
+//!   and ([`sweep::channel`]) the final error over channels of each capacity and delay.
 //! - [`tune`]: `qnash tune`, the fewest payload bits per edge to a target accuracy ([`tune::space`]
 //!   what is searched, [`tune::objective`] what a point is worth, [`tune::search`] the parallel
 //!   Nelder-Mead, [`tune::robust`] the checks, [`tune::outputs`] what it writes), and the
