@@ -103,7 +103,7 @@ pub struct ChannelStats {
     pub bytes: u64,
     /// Seconds the line was busy before `until` (see [`StreamModel::finish`]).
     pub busy_s: f64,
-    /// From sent to the line starting on it.
+    /// A data frame's wait from sent to the line starting on it.
     pub queueing: DelayHistogram,
     pub max_queueing_s: f64,
     /// Frames that waited at the sender for room in the buffer, and the longest wait.
@@ -174,8 +174,11 @@ impl Channel {
         st.max_in_flight = st.max_in_flight.max(self.flying.len() as u64);
         st.frames += u64::from(frame.is_some());
         st.bytes += bytes;
-        st.queueing.record(start - sent);
-        st.max_queueing_s = st.max_queueing_s.max(start - sent);
+        // A frame's queueing: a tag waits for its own frame by design.
+        if frame.is_some() {
+            st.queueing.record(start - sent);
+            st.max_queueing_s = st.max_queueing_s.max(start - sent);
+        }
         if enter > sent {
             st.sender_waits += 1;
             st.max_sender_wait_s = st.max_sender_wait_s.max(enter - sent);

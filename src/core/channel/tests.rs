@@ -25,9 +25,9 @@ fn frames_queue_behind_the_one_on_the_line_and_the_sender_waits_past_the_buffer(
     // 8 bytes a second; frames of 4 bytes take 0.5 s; the buffer holds two of them, the one on
     // the line included.
     let mut c = Channel::new(spec(64.0, 0.0, 0.0, 8), 1);
-    let a = c.send(0.0, 4, None);
-    let b = c.send(0.0, 4, None);
-    let d = c.send(0.0, 4, None);
+    let a = c.send(0.0, 4, Some(f64::INFINITY));
+    let b = c.send(0.0, 4, Some(f64::INFINITY));
+    let d = c.send(0.0, 4, Some(f64::INFINITY));
     assert_eq!((a.start, b.start, d.start), (0.0, 0.5, 1.0));
     // b fits beside a at once; d waits until a has left the line.
     assert_eq!(b.enter, 0.0);
