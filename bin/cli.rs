@@ -314,6 +314,10 @@ pub enum Cmd {
         /// consensus is the bottleneck, at the price of that robustness.
         #[arg(long)]
         no_late_check: bool,
+        /// Start no simulation after this many seconds (0: no limit, and the search is the same
+        /// on any machine); the cheapest candidate's checks still run.
+        #[arg(long, default_value_t = qnash::tune::DEFAULT_TIME_LIMIT.as_secs_f64(), value_parser = within(0.0, 1e9))]
+        time_limit: f64,
     },
     /// Least bandwidth per convergence rate (Fig. 5); with --capacity, the final error over
     /// channels of each capacity and delay.

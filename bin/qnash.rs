@@ -114,8 +114,9 @@ fn run() -> anyhow::Result<()> {
                 println!("x* = {:?}\nresidual |F(x*)| = {:e} ({})", eq.ne, eq.residual, eq.method);
             }
         }
-        Cmd::Tune { common, target, budget, out, threads, seed, no_late_check } => {
-            let mut o = qnash::tune::TuneOptions { target, budget, seed, late_frames: !no_late_check, ..Default::default() };
+        Cmd::Tune { common, target, budget, out, threads, seed, no_late_check, time_limit } => {
+            let time_limit = (time_limit > 0.0).then(|| std::time::Duration::from_secs_f64(time_limit));
+            let mut o = qnash::tune::TuneOptions { target, budget, seed, late_frames: !no_late_check, time_limit, ..Default::default() };
             o.threads = threads.unwrap_or(o.threads);
             app::tune(common.scenario.as_deref(), &common.overrides(), out, &o).context("qnash tune")?;
         }

@@ -117,3 +117,40 @@ fn run_on_a_bare_file_tunes_first_and_the_players_get_the_tuned_text() {
     assert!(s["bits_per_edge_to"]["1e-6"].is_u64(), "{}", s["bits_per_edge_to"]);
     assert_eq!(s["decoder_agreement"], 1.0);
 }
+
+/// Ten firms on a path: the consensus is slow (lambda_2 / lambda_N about 0.025), and the target
+/// takes runs of thousands of simulated seconds.
+const SLOW_COURNOT: &str = r#"
+[game]
+kind = "cournot"
+players = 10
+intercept = 20.0
+slope = 0.5
+marginal_cost = [1, 2, 3, 1, 2, 3, 1, 2, 3, 1]
+[graph]
+kind = "path"
+"#;
+
+/// Every `--flag` in `text` is a flag of `qnash <cmd>`.
+fn flags_exist(text: &str, cmd: &str) {
+    let help = String::from_utf8_lossy(&run_ok(qnash().args([cmd, "--help"])).stdout).to_string();
+    for w in text.split(|c: char| !(c.is_ascii_alphanumeric() || c == '-')).filter(|w| w.starts_with("--")) {
+        assert!(help.contains(w), "`{w}` is suggested but `qnash {cmd}` has no such flag:\n{text}");
+    }
+}
+
+#[test]
+fn a_tuner_out_of_time_says_what_it_reached_and_suggests_only_flags_that_exist() {
+    let dir = tmpdir("tune-slow");
+    let p = write(&dir, "slow.toml", SLOW_COURNOT);
+    // A second is not enough for this game, whatever the machine.
+    let err = run_err(qnash().arg("tune").arg(&p).args(["--time-limit", "1", "--target", "1e-12", "--out"]).arg(dir.join("tune")));
+    assert!(err.contains("stopped at the time limit of 1 s"), "{err}");
+    assert!(err.contains("the best reached error/error(0) = "), "{err}");
+    assert!(err.contains("falling at") || err.contains("was not falling"), "{err}");
+    flags_exist(&err, "tune");
+    // The tune-first step of qnash sim names its own knobs, none of them a flag sim lacks.
+    let err = run_err(qnash().env("QNASH_TUNE_SECONDS", "1").arg("sim").arg(&p).arg("--out").arg(dir.join("sim")));
+    assert!(err.contains("QNASH_TUNE_SECONDS") && err.contains("stopped at the time limit"), "{err}");
+    flags_exist(&err, "sim");
+}

@@ -38,8 +38,50 @@ pub enum TuneError {
     Usage(String),
     #[error("Nelder-Mead: {0}")]
     Optimiser(String),
-    #[error("no candidate met error/error(0) <= {target:e} and kept it in {runs} runs; try a larger --budget or a looser --target")]
-    NotFound { target: f64, runs: usize },
+    #[error("no candidate met error/error(0) <= {target:e} and kept it in {runs} runs ({}){}; {}", stop, best.as_ref().map(|b| b.to_string()).unwrap_or_default(), hint.say())]
+    NotFound { target: f64, runs: usize, stop: String, best: Option<Best>, hint: Hint },
+}
+
+/// The best a failed search reached, and what the target would take at its measured rate.
+#[derive(Debug, Clone)]
+pub struct Best {
+    pub relative_error: f64,
+    pub duration: f64,
+    /// Its error's rate of decay over the run's second half, 1/s.
+    pub rate: Option<f64>,
+    /// At that rate: the duration the target needs, and the payload bits per edge until then.
+    pub needs: Option<(f64, f64)>,
+}
+
+impl std::fmt::Display for Best {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, ": the best reached error/error(0) = {:.2e} in {:.1} s", self.relative_error, self.duration)?;
+        match (self.rate, self.needs) {
+            (Some(r), Some((d, bits))) => {
+                write!(f, ", falling at {r:.4} /s; at that rate the target needs about {d:.0} s and {bits:.3e} payload bits per edge")
+            }
+            _ => write!(f, ", and was not falling"),
+        }
+    }
+}
+
+/// Where the tuner was started from, so that what it suggests exists there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Hint {
+    /// `qnash tune`: its flags.
+    #[default]
+    Tune,
+    /// The tune-first step of `qnash sim` and `qnash run`: their environment and the file.
+    TuneFirst,
+}
+
+impl Hint {
+    fn say(self) -> &'static str {
+        match self {
+            Hint::Tune => "give it more time (--time-limit SECONDS, 0 for none) or runs (--budget RUNS), or a looser --target",
+            Hint::TuneFirst => "give the tune-first step more time (QNASH_TUNE_SECONDS, 0 for none) or runs (QNASH_TUNE_BUDGET), or give the file its own dynamics, quantizer and run keys",
+        }
+    }
 }
 
 // The networked run's tune-first step reports through the launcher's own error type.
@@ -72,12 +114,30 @@ pub struct TuneOptions {
     /// Require the target with every frame one tick late too (search and checks).
     pub late_frames: bool,
     pub progress: bool,
+    /// The search starts no simulation past this (None: no limit, and the search is the same on
+    /// any machine); the checks of the cheapest candidate still run.
+    pub time_limit: Option<std::time::Duration>,
+    pub hint: Hint,
 }
+
+/// The default time limit: about two minutes (docs/tuning.md).
+pub const DEFAULT_TIME_LIMIT: std::time::Duration = std::time::Duration::from_secs(120);
+/// Environment variable with the tune-first step's time limit in seconds (0: none).
+pub const SECONDS_VAR: &str = "QNASH_TUNE_SECONDS";
 
 impl Default for TuneOptions {
     fn default() -> Self {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        Self { target: 1e-6, budget: DEFAULT_BUDGET, threads, seed: 1, late_frames: true, progress: true }
+        Self {
+            target: 1e-6,
+            budget: DEFAULT_BUDGET,
+            threads,
+            seed: 1,
+            late_frames: true,
+            progress: true,
+            time_limit: Some(DEFAULT_TIME_LIMIT),
+            hint: Hint::Tune,
+        }
     }
 }
 
@@ -126,7 +186,10 @@ pub fn parallel_map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T
 
 fn progress_bar(o: &TuneOptions) -> ProgressBar {
     let bar = if o.progress { ProgressBar::new(o.budget as u64) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("tune {bar:40} {pos}/{len} runs {elapsed} eta {eta}").expect("static template"));
+    bar.set_style(ProgressStyle::with_template("tune {bar:40} {pos}/{len} runs {elapsed} eta {eta} {msg}").expect("static template"));
+    if let Some(l) = o.time_limit {
+        bar.set_message(format!("(stops starting runs at {:.0} s)", l.as_secs_f64()));
+    }
     bar
 }
 
@@ -147,7 +210,8 @@ fn choose(prob: &Problem, archive: &[Entry], o: &TuneOptions) -> Result<(Outcome
     let checks_cost = robust::variants(o.seed, o.late_frames).len();
     let mut first: Option<(Outcome, Vec<Check>)> = None;
     for c in cands {
-        if prob.runs() + checks_cost > o.budget {
+        // The cheapest candidate is checked even past the time limit: a result needs its checks.
+        if prob.runs() + checks_cost > o.budget || (first.is_some() && prob.out_of_time()) {
             break;
         }
         let checks = robust::run_checks(prob, &c.params, o.seed, o.threads)?;
@@ -156,7 +220,30 @@ fn choose(prob: &Problem, archive: &[Entry], o: &TuneOptions) -> Result<(Outcome
         }
         first.get_or_insert((c.clone(), checks));
     }
-    first.ok_or(TuneError::NotFound { target: o.target, runs: prob.runs() })
+    first.ok_or_else(|| not_found(prob, archive, o))
+}
+
+/// Why nothing was found, with the best the search reached and what the target would take.
+fn not_found(prob: &Problem, archive: &[Entry], o: &TuneOptions) -> TuneError {
+    let best = archive
+        .iter()
+        .map(|e| &e.outcome)
+        .filter(|x| x.final_relative_error.is_finite())
+        .min_by(|a, b| a.final_relative_error.total_cmp(&b.final_relative_error));
+    let best = best.map(|b| {
+        let (rate, duration) = (b.rate.filter(|r| *r > 0.0), b.params.duration);
+        let needs = rate.map(|r| {
+            let d = duration + (b.final_relative_error / o.target).ln().max(0.0) / r;
+            (d, b.bits_per_second * d)
+        });
+        Best { relative_error: b.final_relative_error, duration, rate, needs }
+    });
+    let stop = if prob.out_of_time() {
+        format!("stopped at the time limit of {:.0} s", o.time_limit.unwrap_or_default().as_secs_f64())
+    } else {
+        "the budget is spent".to_string()
+    };
+    TuneError::NotFound { target: o.target, runs: prob.runs(), stop, best, hint: o.hint }
 }
 
 /// The cheapest L0 below auto that still passes every check, if the budget allows trying.
@@ -167,13 +254,13 @@ fn scan_initial_levels(prob: &Problem, best: (Outcome, Vec<Check>), o: &TuneOpti
     if !prob.space.tune_initial_levels || p.initial_levels.is_some() || auto <= 1 {
         return Ok(best);
     }
-    let room = o.budget.saturating_sub(prob.runs()) / 2;
+    let room = if prob.out_of_time() { 0 } else { o.budget.saturating_sub(prob.runs()) / 2 };
     let tries: Vec<Params> = (1..auto).take(room).map(|l| Params { initial_levels: Some(l), ..p.clone() }).collect();
     let outcomes: Vec<Outcome> = parallel_map(&tries, o.threads, |q| prob.evaluate(q)).into_iter().collect::<Result<_, _>>()?;
     let mut better: Vec<&Outcome> = outcomes.iter().filter(|q| q.feasible() && q.bits < best.0.bits).collect();
     better.sort_by_key(|q| q.bits);
     for q in better {
-        if prob.runs() + robust::variants(o.seed, o.late_frames).len() > o.budget {
+        if prob.runs() + robust::variants(o.seed, o.late_frames).len() > o.budget || prob.out_of_time() {
             break;
         }
         let checks = robust::run_checks(prob, &q.params, o.seed, o.threads)?;
@@ -198,7 +285,8 @@ pub fn tune(setup: &Setup, o: &TuneOptions) -> Result<Tuned, TuneError> {
     }
     let started = Instant::now();
     let space = Space::new(setup, o.target)?;
-    let prob = Problem::new(setup, space, o.target, o.late_frames, progress_bar(o))?;
+    let mut prob = Problem::new(setup, space, o.target, o.late_frames, progress_bar(o))?;
+    prob.deadline = o.time_limit.map(|l| started + l);
     let starts = prob.space.starts(setup)?;
     for (i, s) in robust::variants(o.seed, o.late_frames).iter().enumerate().filter(|(_, v)| matches!(v, robust::Variant::Redraw(_))) {
         tracing::info!(check = i, "robustness seed: {}", s.name());
@@ -233,10 +321,19 @@ pub fn ready(sc: Scenario) -> Result<Scenario, TuneError> {
     let source = sc.source.clone();
     let keys: Vec<&str> = sc.auto.iter().map(|t| t.key()).collect();
     let setup = Setup::new(sc)?;
-    let mut o = TuneOptions::default();
-    // The one knob of the tune-first step, since sim and run have no tune flags.
+    // The knobs of the tune-first step are in the environment, since sim and run have no tune flags.
+    let mut o = TuneOptions { hint: Hint::TuneFirst, ..Default::default() };
     if let Ok(v) = std::env::var(BUDGET_VAR) {
         o.budget = v.trim().parse().map_err(|_| TuneError::Usage(format!("{BUDGET_VAR}={v}: expected a number of runs")))?;
+    }
+    if let Ok(v) = std::env::var(SECONDS_VAR) {
+        let s: f64 = v
+            .trim()
+            .parse()
+            .ok()
+            .filter(|s: &f64| s.is_finite() && *s >= 0.0)
+            .ok_or_else(|| TuneError::Usage(format!("{SECONDS_VAR}={v}: expected seconds, 0 or more")))?;
+        o.time_limit = (s > 0.0).then(|| std::time::Duration::from_secs_f64(s.min(1e9)));
     }
     let t = tune(&setup, &o)?;
     let p = &t.params;

@@ -38,6 +38,10 @@ pub struct Outcome {
     pub cost: f64,
     /// Every screen variant met the target and kept it.
     pub screen_ok: bool,
+    /// The on-time error's rate of decay over the run's second half, 1/s (None: not falling).
+    pub rate: Option<f64>,
+    /// The busiest edge's payload bits per simulated second.
+    pub bits_per_second: f64,
     /// Simulations the evaluation took (1, or 2 with the late run).
     #[serde(skip)]
     pub runs: usize,
@@ -63,6 +67,8 @@ pub struct Problem<'a> {
     pub screen: Vec<Variant>,
     pub bar: ProgressBar,
     runs: AtomicUsize,
+    /// No simulation starts past this (see [`super::TuneOptions::time_limit`]).
+    pub deadline: Option<std::time::Instant>,
 }
 
 fn set(table: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
@@ -92,12 +98,18 @@ impl<'a> Problem<'a> {
         } else {
             robust::variants(0, false).into_iter().filter(|v| !matches!(v, Variant::Redraw(_))).collect()
         };
-        Ok(Self { setup, table, space, target, late, screen, bar, runs: AtomicUsize::new(0) })
+        Ok(Self { setup, table, space, target, late, screen, bar, runs: AtomicUsize::new(0), deadline: None })
     }
 
-    /// The most simulations one evaluation takes.
+    /// The time limit passed: the search stops where it is.
+    pub fn out_of_time(&self) -> bool {
+        self.deadline.is_some_and(|d| std::time::Instant::now() >= d)
+    }
+
+    /// The most simulations one evaluation takes: a run that did not settle, its longer run, and
+    /// the screen.
     pub fn evaluation_runs(&self) -> usize {
-        1 + self.screen.len()
+        2 + self.screen.len()
     }
 
     /// Simulations run so far.
@@ -145,9 +157,39 @@ impl<'a> Problem<'a> {
         (rec, traj)
     }
 
-    /// Runs `p` on time and, if that settled early enough, each screen variant in turn until
-    /// one fails.
+    /// Runs `p` on time, once more for longer where its error was still falling at a rate that
+    /// reaches the target within the scenario's limits, and, if that settled early enough, each
+    /// screen variant in turn until one fails.
     pub fn evaluate(&self, p: &Params) -> Result<Outcome, TuneError> {
+        let first = self.evaluate_on_time(p)?;
+        match self.extended(&first) {
+            Some(q) if !self.out_of_time() => {
+                let mut again = self.evaluate_on_time(&q)?;
+                again.runs += first.runs;
+                Ok(if again.cost <= first.cost { again } else { Outcome { runs: again.runs, ..first } })
+            }
+            _ => Ok(first),
+        }
+    }
+
+    /// A run that missed the target but whose error was falling: the duration its measured rate
+    /// needs to reach the target and show it stays there, with a quarter more (at most 8 times
+    /// the run, and the scenario's tick limit).
+    fn extended(&self, o: &Outcome) -> Option<Params> {
+        let free = self.space.free().contains(&crate::scenario::Tunable::Duration);
+        if o.bits.is_some() || !free || o.final_relative_error <= self.target {
+            return None;
+        }
+        let rate = o.rate?;
+        let p = &o.params;
+        let needed = (o.final_relative_error / self.target).ln() / rate + self.space.stay(p.decay * p.period) as f64 * p.period;
+        let max = (crate::scenario::limits::MAX_TICKS as f64 * p.period).min(8.0 * p.duration);
+        let duration = super::space::round6((p.duration + 1.25 * needed).min(max));
+        (duration > p.duration * 1.05).then(|| Params { duration, ..p.clone() })
+    }
+
+    /// One on-time run of `p`, and its screen variants if it settled early enough.
+    fn evaluate_on_time(&self, p: &Params) -> Result<Outcome, TuneError> {
         let setup = self.setup_of(&self.text(p, true, |_| ()))?;
         let (rec, traj) = self.simulate(&setup, Delivery::OnTime);
         let errors = traj.total_errors();
@@ -165,6 +207,8 @@ impl<'a> Problem<'a> {
             cost: 0.0,
             screen_ok: false,
             runs: 1,
+            rate: decay_rate(&errors, p.period),
+            bits_per_second: rec.edges.iter().map(|e| e.payload_bits as f64).fold(0.0, f64::max) / (rec.ticks as f64 * p.period),
         };
         let smooth = |k: f64| rec.edges.iter().map(|e| edge_bits(e, k)).fold(0.0, f64::max);
         let Some(k) = settled else {
@@ -188,6 +232,16 @@ impl<'a> Problem<'a> {
         out.screen_ok = true;
         Ok(out)
     }
+}
+
+/// The error's rate of decay over the second half of the samples (one a tick), 1/s: None where it
+/// did not fall, or fell to round-off.
+fn decay_rate(errors: &[f64], period: f64) -> Option<f64> {
+    let (mid, end) = (errors.len() / 2, errors.len().checked_sub(1)?);
+    let (a, b) = (errors[mid], errors[end]);
+    let ok = |e: f64| e.is_finite() && e > 1e-300;
+    let r = (a.ln() - b.ln()) / ((end - mid) as f64 * period);
+    (end > mid && ok(a) && ok(b) && r.is_finite() && r > 0.0).then_some(r)
 }
 
 /// FAIL plus the decades a failed run ended above the target, so the search feels its way back.

@@ -1,7 +1,7 @@
 //! The search: one job per (L, starting point), each a Nelder-Mead (argmin) in the continuous
 //! coordinates, restarted from its best point with a smaller simplex until its share of the
 //! budget is spent. Jobs run in parallel; each job is sequential and deterministic, so the whole
-//! search is too, whatever the thread timing.
+//! search is too, whatever the thread timing, unless the time limit stops it.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -70,7 +70,7 @@ impl JobCost<'_, '_> {
         if let Some(c) = st.cache.get(&key) {
             return *c;
         }
-        if st.left < self.prob.evaluation_runs() || st.error.is_some() {
+        if st.left < self.prob.evaluation_runs() || st.error.is_some() || self.prob.out_of_time() {
             return SPENT;
         }
         match self.prob.evaluate(&p) {
@@ -129,7 +129,8 @@ fn run_job(prob: &Problem, job: &Job) -> Result<Vec<Outcome>, TuneError> {
         state: Mutex::new(JobState { left: job.budget, cache: HashMap::new(), entries: Vec::new(), error: None }),
     };
     let need = prob.evaluation_runs();
-    let left = |c: &JobCost| c.state.lock().expect("one thread per job").left;
+    // Runs left to this job, none once the time limit passed.
+    let left = |c: &JobCost| if prob.out_of_time() { 0 } else { c.state.lock().expect("one thread per job").left };
     match &job.kind {
         JobKind::Sample(points) => {
             for u in points.iter().take_while(|_| left(&cost) >= need) {
