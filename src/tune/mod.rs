@@ -95,7 +95,7 @@ impl From<TuneError> for crate::net::launch::LaunchError {
     }
 }
 
-/// The default budget: about 1.5 minutes for the paper game on two cores (docs/tuning.md).
+/// The default budget: about 12 s for the paper game on two cores (docs/tuning.md).
 pub const DEFAULT_BUDGET: usize = 3000;
 /// Environment variable with the budget of the tune-first step (default [`DEFAULT_BUDGET`]).
 pub const BUDGET_VAR: &str = "QNASH_TUNE_BUDGET";
