@@ -39,6 +39,7 @@ impl ChannelSpec {
 /// When one frame crossed, in simulated seconds.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Transit {
+    /// It was handed to the channel.
     pub sent: f64,
     /// It entered the channel's buffer (later than `sent` when the buffer was full).
     pub enter: f64,
@@ -46,6 +47,8 @@ pub struct Transit {
     pub start: f64,
     /// Its last bit left the line.
     pub done: f64,
+    /// It reached the far end: `done`, the delay and the jitter later, and never before the
+    /// frame ahead of it.
     pub arrive: f64,
 }
 
@@ -63,6 +66,7 @@ const BUCKETS_PER_OCTAVE: f64 = 8.0;
 pub const BUCKETS: usize = 8 * 48 + 1;
 
 impl DelayHistogram {
+    /// One delay, in seconds (anything not finite or past nine years lands in the last bucket).
     pub fn record(&mut self, seconds: f64) {
         let us = seconds * 1e6;
         let b = if us <= 1.0 { 0 } else { ((us.log2() * BUCKETS_PER_OCTAVE).ceil() as usize).min(BUCKETS - 1) as u16 };
@@ -100,14 +104,17 @@ impl DelayHistogram {
 pub struct ChannelStats {
     /// Data frames; `bytes` counts every byte (tags and controls too).
     pub frames: u64,
+    /// Every byte handed to the channel.
     pub bytes: u64,
     /// Seconds the line was busy before `until` (see [`StreamModel::finish`]).
     pub busy_s: f64,
     /// A data frame's wait from sent to the line starting on it.
     pub queueing: DelayHistogram,
+    /// The longest of those waits.
     pub max_queueing_s: f64,
     /// Frames that waited at the sender for room in the buffer, and the longest wait.
     pub sender_waits: u64,
+    /// The longest wait at the sender.
     pub max_sender_wait_s: f64,
     /// Data frames that arrived after the tick following their own: they missed the sample
     /// they were meant for.
@@ -133,6 +140,7 @@ pub struct Channel {
 }
 
 impl Channel {
+    /// An idle channel; `seed` draws its jitter.
     pub fn new(spec: ChannelSpec, seed: u64) -> Self {
         Self {
             spec,
@@ -145,6 +153,7 @@ impl Channel {
         }
     }
 
+    /// What it was built with.
     pub fn spec(&self) -> &ChannelSpec {
         &self.spec
     }
@@ -216,7 +225,9 @@ impl Channel {
 pub struct Framing {
     /// Bytes of frame 0 and of every later frame.
     pub frame_bytes: [u64; 2],
+    /// A tag after every this many frames (0: none).
     pub tag_every: u64,
+    /// Bytes of a tag frame, its header included.
     pub tag_bytes: u64,
 }
 
@@ -233,6 +244,7 @@ pub struct StreamModel {
 }
 
 impl StreamModel {
+    /// The stream of a run sampled so, framed so, through an idle channel.
     pub fn new(spec: ChannelSpec, seed: u64, sampling: Sampling, framing: Framing) -> Self {
         let channel = Channel::new(spec, seed);
         Self { channel, seed, sampling, framing, arrivals: VecDeque::new(), k0: 0 }
@@ -298,6 +310,7 @@ impl StreamModel {
         self.channel.stats_until(until)
     }
 
+    /// The channel's spec.
     pub fn spec(&self) -> &ChannelSpec {
         self.channel.spec()
     }

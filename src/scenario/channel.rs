@@ -36,6 +36,7 @@ struct RawEdgeChannel {
 /// Every directed edge's channel: one spec, and the edges that override it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelPlan {
+    /// `[channel]` itself: every edge no override names.
     pub default: ChannelSpec,
     /// (from, to) in id order, each once.
     pub overrides: Vec<((PlayerId, PlayerId), ChannelSpec)>,
@@ -44,6 +45,7 @@ pub struct ChannelPlan {
 }
 
 impl ChannelPlan {
+    /// Edge (from, to)'s channel.
     pub fn spec(&self, from: PlayerId, to: PlayerId) -> ChannelSpec {
         self.overrides.binary_search_by_key(&(from, to), |o| o.0).map_or(self.default, |i| self.overrides[i].1)
     }
