@@ -4,17 +4,7 @@
 mod common;
 use common::*;
 
-use std::path::Path;
-
-fn sim(dir: &Path, extra: &[&str]) -> serde_json::Value {
-    run_ok(qnash().arg("sim").args(extra).arg("--out").arg(dir));
-    json(&dir.join("summary.json"))
-}
-
-fn net(dir: &Path, extra: &[&str]) -> serde_json::Value {
-    run_ok(qnash().args(["run", "--quiet"]).args(extra).arg("--out").arg(dir));
-    json(&dir.join("summary.json"))
-}
+use common::{run_summary as net, sim_summary as sim};
 
 fn edges(s: &serde_json::Value) -> &Vec<serde_json::Value> {
     s["channel"]["edges"].as_array().expect("a run over a channel reports its edges")

@@ -5,21 +5,12 @@ use common::*;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::path::Path;
 use std::time::{Duration, Instant};
 
 use qnash::core::id::PlayerId;
 use qnash::net::proto::{self, LinkMsg, ToCoordinator, ToPlayer, PROTOCOL_VERSION};
 
-fn sim(dir: &Path, extra: &[&str]) -> serde_json::Value {
-    run_ok(qnash().arg("sim").args(extra).arg("--out").arg(dir));
-    json(&dir.join("summary.json"))
-}
-
-fn net(dir: &Path, extra: &[&str]) -> serde_json::Value {
-    run_ok(qnash().args(["run", "--quiet"]).args(extra).arg("--out").arg(dir));
-    json(&dir.join("summary.json"))
-}
+use common::{run_summary as net, sim_summary as sim};
 
 #[test]
 fn lockstep_run_equals_the_simulation_bit_for_bit() {

@@ -3,9 +3,6 @@
 //! rate of each, and per delay the least capacity that still converges, found by bisection
 //! between the grid's points.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
-
 use serde::Serialize;
 
 use crate::core::design::{self, DesignInputs};
@@ -99,19 +96,7 @@ fn run(base: &Setup, cfg: &ChannelSweepConfig, ratio: f64, delay: f64) -> Channe
 /// Every (capacity, delay) of the grid on `threads` threads, in grid order.
 fn grid(base: &Setup, cfg: &ChannelSweepConfig) -> Vec<ChannelPoint> {
     let jobs: Vec<(f64, f64)> = cfg.delays.iter().flat_map(|&d| cfg.capacities.iter().map(move |&c| (c, d))).collect();
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<ChannelPoint>>> = Mutex::new(vec![None; jobs.len()]);
-    std::thread::scope(|s| {
-        for _ in 0..cfg.threads.max(1) {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::SeqCst);
-                let Some(&(c, d)) = jobs.get(i) else { break };
-                let p = run(base, cfg, c, d);
-                out.lock().expect("no worker panics while holding the lock")[i] = Some(p);
-            });
-        }
-    });
-    out.into_inner().expect("workers joined").into_iter().map(|p| p.expect("every job ran")).collect()
+    crate::tune::parallel_map(&jobs, cfg.threads, |&(c, d)| run(base, cfg, c, d))
 }
 
 /// The least converging capacity at `delay`: bisection (on a log scale) between the largest

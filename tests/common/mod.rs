@@ -111,3 +111,15 @@ pub fn coordinator_by_hand(addr: &Path, secret: &Path, out: &Path) -> Command {
     c.args(["coordinator", "--listen", "127.0.0.1:0"]).arg("--addr-file").arg(addr).arg("--secret-file").arg(secret).arg("--out").arg(out);
     c
 }
+
+/// `qnash sim` with `extra` into `dir`, and its summary.json.
+pub fn sim_summary(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().arg("sim").args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
+
+/// `qnash run --quiet` with `extra` into `dir`, and its summary.json.
+pub fn run_summary(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    run_ok(qnash().args(["run", "--quiet"]).args(extra).arg("--out").arg(dir));
+    json(&dir.join("summary.json"))
+}
