@@ -79,8 +79,7 @@ impl NodeCore {
         let mut moved = false;
         loop {
             let next = (0..self.inbound.len()).filter_map(|i| self.front_time(i).map(|at| (at, i))).min_by(|a, b| a.0.total_cmp(&b.0));
-            let Some((at, i)) = next.filter(|&(at, _)| at <= self.awaited()) else { return moved };
-            let _ = at;
+            let Some((_, i)) = next.filter(|&(at, _)| at <= self.awaited()) else { return moved };
             let item = self.inbound[i].queue.pop_front().expect("front exists");
             self.apply(i, item, now);
             self.refresh_due(i);
