@@ -94,6 +94,25 @@ pub struct SimOptions<'a> {
     pub trajectory: crate::record::TrajectoryFormat,
 }
 
+impl<'a> SimOptions<'a> {
+    /// `qnash sim`'s defaults for a scenario (None: the embedded one), writing to `out` (None:
+    /// `results/<name>`), with no progress bar.
+    pub fn new(scenario: Option<&'a Path>, out: Option<PathBuf>) -> Self {
+        Self {
+            scenario,
+            overrides: &[],
+            out,
+            compare: false,
+            design: DesignChoice::Scenario,
+            design_inputs: DesignInputs::default(),
+            progress: false,
+            delivery: Delivery::OnTime,
+            estimates_every: None,
+            trajectory: crate::record::TrajectoryFormat::Auto,
+        }
+    }
+}
+
 /// `qnash sim`: returns the summary of the scenario's own mode.
 pub fn sim(o: &SimOptions) -> Result<Summary, AppError> {
     let setup = load(o.scenario, o.overrides, o.design, &o.design_inputs)?;

@@ -2,8 +2,10 @@
 //! Liang and Li, run as N player processes over TCP and measured.
 //!
 //! # Layout
-//! - [`app`]: the subcommands as library functions; `bin/qnash.rs` only parses and dispatches,
-//!   and `bin/signals.rs` turns SIGINT/SIGTERM into the launcher's shutdown.
+//! - [`app`]: the subcommands as library functions; [`cli`]: the command line that parses and
+//!   dispatches to them (`bin/qnash.rs` only calls [`cli::main`], and a binary with game kinds of
+//!   its own does the same after registering them), whose `signals` turn SIGINT/SIGTERM into
+//!   the launcher's shutdown.
 //! - [`core`]: the numeric core, free of tokio and I/O: [`core::game`] (the `Game` and `Affine`
 //!   traits; the built-in games held by their structure, with closed forms in
 //!   [`core::game::structure`]), [`core::graph`],
@@ -16,7 +18,7 @@
 //!   `player::recovery` keeps copies in agreement through faults (resync, refresh, rebuild).
 //! - [`scenario`]: TOML loading, `--set` overrides and validation, the limits on hostile input
 //!   ([`scenario::limits`]), the fault schedule ([`scenario::faults`]), the links' channels
-//!   ([`scenario::channel`]), and [`scenario::Setup`],
+//!   ([`scenario::channel`]), game kinds of one's own ([`scenario::games`]), and [`scenario::Setup`],
 //!   what every run builds from a scenario.
 //! - [`sim`]: drives N players in memory through the same bytes the network carries (over a
 //!   `[channel]`, each frame at its arrival).
@@ -59,6 +61,7 @@
 pub mod app;
 pub mod bench;
 pub mod chaos;
+pub mod cli;
 pub mod core;
 pub mod net;
 pub mod player;

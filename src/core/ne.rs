@@ -3,7 +3,7 @@
 use nalgebra::DVector;
 use thiserror::Error;
 
-use super::game::{constants, Game};
+use super::game::{constants, jacobian, Game};
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum NeError {
@@ -11,6 +11,12 @@ pub enum NeError {
     Singular,
     #[error("gradient play did not reach residual {tol:e} in {iters} iterations (residual {residual:e})")]
     NoConvergence { iters: usize, residual: f64, tol: f64 },
+    #[error("the game's estimated strong monotonicity near x(0) is mu = {mu:e} (mu must be > 0): gradient play has no step that converges, and the dynamics no unique equilibrium to seek")]
+    NotMonotone { mu: f64 },
+    #[error(
+        "the pseudo-gradient is not finite at an iterate of gradient play ({residual}): the game's own_gradient returned NaN or infinity"
+    )]
+    NotFinite { residual: f64 },
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -27,9 +33,8 @@ pub fn residual(game: &dyn Game, x: &[f64]) -> f64 {
     f.iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
-/// Affine games: LU solve of H x = -h. Otherwise: the projection-free gradient play
-/// x <- x - (mu / theta_F^2) F(x), a contraction with factor sqrt(1 - mu^2/theta_F^2) for a
-/// mu-strongly monotone, theta_F-Lipschitz F, started at `start`.
+/// Affine games: LU solve of H x = -h. Otherwise, from `start`: damped Newton, then gradient
+/// play from where Newton stopped if it did not reach the tolerance.
 pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
     if let Some(affine) = game.as_affine() {
         if let Some(ne) = affine.structured_ne() {
@@ -44,23 +49,84 @@ pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
         let ne: Vec<f64> = x.iter().cloned().collect();
         return Ok(Equilibrium { residual: residual(game, &ne), ne, method: "LU solve of H x = -h" });
     }
+    // Checked first: Newton finds stationary points of games that have no equilibrium to seek.
     let k = constants(game, start, 10.0);
-    let step = k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE);
+    if !(k.mu > 0.0 && k.theta_f.is_finite()) {
+        return Err(NeError::NotMonotone { mu: k.mu });
+    }
+    let newton = damped_newton(game, start)?;
+    if newton.residual < TOL {
+        return Ok(newton);
+    }
+    gradient_play(game, &newton.ne, k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE))
+}
+
+/// The residual every iterative solve aims at.
+const TOL: f64 = 1e-12;
+
+/// Newton's method on F with central-difference Jacobians, each step halved until |F| falls
+/// (Armijo). For a strongly monotone F the Jacobian is nonsingular and -J^-1 F descends |F|^2,
+/// so it converges from anywhere, quadratically near x*, where gradient play's step (mu/theta_F^2,
+/// from a box's worst case) can need millions of iterations. Returns the best point it reached.
+fn damped_newton(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
+    let n = start.len();
+    let mut x = DVector::from_column_slice(start);
+    let (mut f, mut trial_f) = (vec![0.0; n], vec![0.0; n]);
+    game.pseudo_gradient(x.as_slice(), &mut f);
+    let mut r = norm(&f)?;
+    for _ in 0..100 {
+        if r < TOL {
+            break;
+        }
+        let Some(d) = jacobian(game, x.as_slice()).lu().solve(&(-DVector::from_column_slice(&f))) else { break };
+        let mut t = 1.0;
+        let found = loop {
+            let trial = &x + &d * t;
+            game.pseudo_gradient(trial.as_slice(), &mut trial_f);
+            let tr = norm(&trial_f)?;
+            if tr <= (1.0 - 1e-4 * t) * r {
+                break Some((trial, tr));
+            }
+            t *= 0.5;
+            if t < 1e-12 {
+                break None;
+            }
+        };
+        let Some((next, nr)) = found else { break };
+        x = next;
+        r = nr;
+        std::mem::swap(&mut f, &mut trial_f);
+    }
+    Ok(Equilibrium { ne: x.iter().cloned().collect(), residual: r, method: "Newton's method, central-difference Jacobians, damped" })
+}
+
+/// |v|, or why the game's gradient cannot be used.
+fn norm(v: &[f64]) -> Result<f64, NeError> {
+    let r = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if r.is_finite() {
+        Ok(r)
+    } else {
+        Err(NeError::NotFinite { residual: r })
+    }
+}
+
+/// The projection-free gradient play x <- x - (mu / theta_F^2) F(x), a contraction with factor
+/// sqrt(1 - mu^2/theta_F^2) for a mu-strongly monotone, theta_F-Lipschitz F: where Newton stalls.
+fn gradient_play(game: &dyn Game, start: &[f64], step: f64) -> Result<Equilibrium, NeError> {
     let mut x = DVector::from_column_slice(start);
     let mut f = vec![0.0; start.len()];
-    let tol = 1e-12;
     let iters = 1_000_000;
     for _ in 0..iters {
         game.pseudo_gradient(x.as_slice(), &mut f);
-        let r = f.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if r < tol {
+        let r = norm(&f)?;
+        if r < TOL {
             return Ok(Equilibrium { ne: x.iter().cloned().collect(), residual: r, method: "gradient play, step mu/theta_F^2" });
         }
         for (xi, fi) in x.iter_mut().zip(&f) {
             *xi -= step * fi;
         }
     }
-    Err(NeError::NoConvergence { iters, residual: residual(game, x.as_slice()), tol })
+    Err(NeError::NoConvergence { iters, residual: residual(game, x.as_slice()), tol: TOL })
 }
 
 #[cfg(test)]
@@ -102,5 +168,27 @@ mod tests {
         let eq = solve(&Cubic, &[3.0, -2.0]).unwrap();
         assert!(eq.residual < 1e-12);
         assert!((eq.ne[0] - eq.ne[1]).abs() < 1e-9, "symmetric game, symmetric NE");
+    }
+
+    #[derive(Debug)]
+    struct Repelling;
+    impl Game for Repelling {
+        fn blocks(&self) -> &[usize] {
+            &[1, 1]
+        }
+        fn cost(&self, i: usize, x: &[f64]) -> f64 {
+            -x[i] * x[i]
+        }
+        fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]) {
+            out[0] = -2.0 * x[i];
+        }
+    }
+
+    #[test]
+    fn a_game_that_is_not_monotone_is_refused_at_once() {
+        match solve(&Repelling, &[1.0, 1.0]) {
+            Err(NeError::NotMonotone { mu }) => assert!(mu <= 0.0, "{mu}"),
+            other => panic!("{other:?}"),
+        }
     }
 }

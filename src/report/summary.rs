@@ -25,7 +25,7 @@ pub struct Summary {
     pub source: String,
     pub digest: String,
     pub mode: String,
-    /// The game's kind: energy, quadratic or cournot.
+    /// The game's kind: energy, quadratic, cournot, or a kind of one's own (`scenario::games`).
     pub game: String,
     pub players: usize,
     pub n: usize,
@@ -149,7 +149,7 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         source: sc.source.clone(),
         digest: sc.digest(),
         mode: mode.as_str().into(),
-        game: sc.game.kind().into(),
+        game: sc.game.name().into(),
         players: sc.graph.players(),
         n,
         ne: ne.to_vec(),

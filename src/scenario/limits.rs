@@ -11,6 +11,7 @@
 //! | arrays and inline tables nested | [`MAX_NESTING`] (8; a scenario needs 3) |
 //! | players N | [`MAX_PLAYERS`] (10,000; `qnash run` on one machine: what [`MAX_MEMORY`] holds, about 1,300) |
 //! | dimension n (all actions) | [`MAX_DIM`] (20,000; a quadratic game's H, written out, is bounded by the text's size) |
+//! | dimension n of a game that is not affine (a kind of one's own) | [`MAX_ESTIMATED_DIM`] (500: its constants come from 64 n x n Jacobians) |
 //! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
 //! | period T | [`MAX_PERIOD`] (3,600 s) |
 //! | RK4 sub-steps per period | [`MAX_SUBSTEPS`] (100,000) |
@@ -38,6 +39,10 @@ pub const MAX_NESTING: usize = 8;
 pub const MAX_NAME_BYTES: usize = 255;
 pub const MAX_PLAYERS: usize = 10_000;
 pub const MAX_DIM: usize = 20_000;
+/// A game with no affine structure has its constants estimated from 64 central-difference
+/// Jacobians (2n gradients and an n x n eigen-solve each) and its equilibrium from Newton steps
+/// on them: at n = 500 about a second, growing as n^3.
+pub const MAX_ESTIMATED_DIM: usize = 500;
 pub const MAX_TICKS: u64 = 10_000_000;
 /// Seconds.
 pub const MAX_PERIOD: f64 = 3600.0;

@@ -6,6 +6,7 @@ pub mod auto;
 pub mod channel;
 mod check;
 pub mod faults;
+pub mod games;
 mod init;
 pub mod limits;
 mod raw;
@@ -32,7 +33,7 @@ use self::raw::RawScenario;
 use crate::core::codec::theoretical_bits;
 use crate::core::dynamics::default_substeps;
 use crate::core::exact::Integrator;
-use crate::core::game::{constants, AffineGame, Game};
+use crate::core::game::{constants, Game};
 use crate::core::graph::Graph;
 use crate::core::quantizer::Schedule;
 use crate::core::sampling::{tick_count, Sampling};
@@ -80,7 +81,7 @@ pub struct Scenario {
     pub source: String,
     /// The effective TOML (after overrides); its digest identifies the run to every process.
     pub text: String,
-    pub game: Arc<AffineGame>,
+    pub game: Arc<dyn Game>,
     pub graph: Graph,
     /// x^i(0) for each player.
     pub init: Init,
@@ -234,13 +235,13 @@ impl Scenario {
     fn validate(raw: RawScenario, cx: &Ctx, text: String) -> Result<Self, ScenarioError> {
         // First: a bad name is refused before the game's checks, which can take a while.
         check::name(raw.name.as_deref().unwrap_or(&default_name(cx.file)), raw.name.is_none(), cx)?;
-        let game = raw::build_game(raw.game, cx)?;
+        let game = raw::build_game(raw.game, &text, cx)?;
         let (big_n, n) = (game.players(), game.dim());
         let graph = raw::build_graph(&raw.graph, big_n).map_err(|e| cx.err(raw::graph_key(&raw.graph), e.to_string()))?;
         let init = check::init(raw.init, big_n, n, cx)?;
         let mut auto = Vec::new();
         let (alpha, epsilon, substeps) = check::dynamics(&raw.dynamics, cx, &mut auto)?;
-        let integrator = check::integrator(&raw.dynamics, &game, cx)?;
+        let integrator = check::integrator(&raw.dynamics, game.as_ref(), cx)?;
         let q = check::quantizer(&raw.quantizer, cx, &mut auto)?;
         let duration = check::duration(raw.run.duration.as_ref(), q.period, cx, &mut auto)?;
         auto.sort();
@@ -257,7 +258,7 @@ impl Scenario {
             resolved.set(Some(s)).expect("a new cell is empty");
         } else if integrator == Integrator::Rk4 || raw.run.mode == Mode::Continuous {
             resolved
-                .set(Some(check::substeps(q.period, flow_rate(&game, &graph, &init.row(0), alpha, epsilon), cx)?))
+                .set(Some(check::substeps(q.period, flow_rate(game.as_ref(), &graph, &init.row(0), alpha, epsilon), cx)?))
                 .expect("a new cell is empty");
         }
         let faults = faults::validate(raw.faults, &graph, q.period, ticks).map_err(|(key, msg)| cx.err(&key, msg))?;
@@ -295,7 +296,7 @@ impl Scenario {
             description: raw.description,
             source: cx.file.to_string(),
             text,
-            game: Arc::new(game),
+            game,
             graph,
             init,
             alpha,

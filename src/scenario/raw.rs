@@ -4,9 +4,11 @@ use serde::Deserialize;
 
 use super::auto::Param;
 use super::check::Ctx;
-use super::limits::{MAX_DIM, MAX_PLAYERS};
+use super::limits::{MAX_DIM, MAX_ESTIMATED_DIM, MAX_PLAYERS};
 use super::{Mode, ScenarioError};
-use crate::core::game::{AffineGame, GameError};
+use std::sync::Arc;
+
+use crate::core::game::{AffineGame, Game, GameError};
 use crate::core::graph::{Graph, GraphError};
 
 #[derive(Debug, Deserialize)]
@@ -43,6 +45,9 @@ pub(super) enum RawGame {
     Quadratic(RawQuadratic),
     #[serde(rename = "cournot")]
     Cournot(RawCournot),
+    /// A kind of one's own ([`super::games`]): its parameters are the rest of `[game]`.
+    #[serde(other)]
+    Registered,
 }
 
 #[derive(Debug, Deserialize)]
@@ -192,6 +197,7 @@ fn shape(g: &RawGame) -> ((usize, &'static str), (Option<usize>, &'static str)) 
             ((q.blocks.len(), "game.blocks"), (q.blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)), "game.blocks"))
         }
         RawGame::Cournot(c) => ((c.players, "game.players"), (Some(c.players), "game.players")),
+        RawGame::Registered => ((0, "game"), (Some(0), "game")),
     }
 }
 
@@ -208,7 +214,16 @@ fn check_shape(g: &RawGame, cx: &Ctx) -> Result<(), ScenarioError> {
     }
 }
 
-pub(super) fn build_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
+/// The game `[game]` describes; `effective` is the scenario's text after overrides, where a kind
+/// of one's own finds its parameters.
+pub(super) fn build_game(g: RawGame, effective: &str, cx: &Ctx) -> Result<Arc<dyn Game>, ScenarioError> {
+    if let RawGame::Registered = g {
+        return registered_game(effective, cx);
+    }
+    Ok(Arc::new(built_in_game(g, cx)?))
+}
+
+fn built_in_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
     check_shape(&g, cx)?;
     let map = |e: GameError| match e {
         GameError::Shape { key, msg } => cx.err(&key, msg),
@@ -233,5 +248,48 @@ pub(super) fn build_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioErr
             cx.game_params("game.marginal_cost", &c.marginal_cost)?;
             AffineGame::cournot(c.players, c.intercept, c.slope, c.marginal_cost).map_err(map)
         }
+        RawGame::Registered => unreachable!("build_game hands registered kinds to registered_game"),
+    }
+}
+
+/// A registered kind's game, held to the same limits on N and n as the built-in ones.
+fn registered_game(effective: &str, cx: &Ctx) -> Result<Arc<dyn Game>, ScenarioError> {
+    let mut doc: toml::Table = toml::from_str(effective).map_err(|e| cx.err("game", e.message().to_string()))?;
+    let Some(toml::Value::Table(mut table)) = doc.remove("game") else { return Err(cx.err("game", "must be a table")) };
+    let kind = match table.remove("kind") {
+        Some(toml::Value::String(k)) => k,
+        _ => return Err(cx.err("game.kind", "must be a string")),
+    };
+    let game = match super::games::build(&kind, table) {
+        None => {
+            let known = super::games::kinds().join(", ");
+            return Err(cx.err("game.kind", format!("unknown kind \"{}\" (known here: {known})", kind.escape_debug())));
+        }
+        Some(built) => built.map_err(|msg| cx.err("game", format!("kind \"{kind}\": {msg}")))?,
+    };
+    let blocks = game.blocks();
+    if blocks.is_empty() || blocks.contains(&0) {
+        return Err(cx.err("game", format!("kind \"{kind}\": every player needs at least one action, and there must be a player")));
+    }
+    if blocks.len() > MAX_PLAYERS {
+        return Err(cx.err("game", format!("{} players is more than the limit of {MAX_PLAYERS}", blocks.len())));
+    }
+    // A game with an affine structure meets the built-in kinds' limit; one without has its
+    // constants estimated from n x n Jacobians.
+    let limit = if game.as_affine().is_some() { MAX_DIM } else { MAX_ESTIMATED_DIM };
+    match blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)) {
+        Some(n) if n <= limit => Ok(game),
+        n => Err(cx.err(
+            "game",
+            format!(
+                "kind \"{kind}\": dimension n = {} (all players' actions) is more than the limit of {limit}{}",
+                n.map_or("overflow".to_string(), |n| n.to_string()),
+                if limit == MAX_ESTIMATED_DIM {
+                    " for a game that is not affine (its constants are estimated from n x n Jacobians)"
+                } else {
+                    ""
+                }
+            ),
+        )),
     }
 }

@@ -2,12 +2,9 @@
 //! in, and each player's configuration. The simulator, the player processes and the reports all
 //! start from one [`Setup`], so they agree on every number.
 
-use std::sync::Arc;
-
 use super::{Mode, Scenario};
 use crate::core::channel::{Framing, StreamModel};
 use crate::core::exact::Integrator;
-use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::core::ne::{self, NeError};
 use crate::core::sampling::Sampling;
@@ -55,7 +52,7 @@ impl Setup {
         let sc = &self.scenario;
         PlayerConfig {
             id,
-            game: sc.game.clone() as Arc<dyn Game>,
+            game: sc.game.clone(),
             neighbors: sc.graph.neighbors(id.index()).iter().map(|&(j, w)| (PlayerId::from_index(j), w)).collect(),
             alpha: sc.alpha,
             epsilon: sc.epsilon,

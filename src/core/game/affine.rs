@@ -161,14 +161,6 @@ impl AffineGame {
     pub fn kind(&self) -> &'static str {
         self.kind
     }
-
-    /// Numbers the game holds, for the memory estimate.
-    pub fn held_values(&self) -> usize {
-        match &self.form {
-            Form::Aggregative { agg, e, .. } => agg.d.len() + 2 * e.len(),
-            Form::Quadratic { rows, h } => 2 * rows.vals.len() + h.len(),
-        }
-    }
 }
 
 /// sum_j x_j^r over every player, each block of size m.
@@ -179,6 +171,13 @@ fn aggregate(x: &[f64], m: usize, r: usize) -> f64 {
 impl Game for AffineGame {
     fn name(&self) -> &str {
         self.kind
+    }
+
+    fn held_values(&self) -> usize {
+        match &self.form {
+            Form::Aggregative { agg, e, .. } => agg.d.len() + 2 * e.len(),
+            Form::Quadratic { rows, h } => 2 * rows.vals.len() + h.len(),
+        }
     }
 
     fn blocks(&self) -> &[usize] {

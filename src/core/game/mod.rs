@@ -39,6 +39,11 @@ pub trait Game: Send + Sync + std::fmt::Debug {
     fn as_affine(&self) -> Option<&dyn Affine> {
         None
     }
+    /// Numbers the game holds, for the memory estimate of a run (each player process holds
+    /// the game); the default supposes a few a dimension.
+    fn held_values(&self) -> usize {
+        4 * self.dim()
+    }
     fn players(&self) -> usize {
         self.blocks().len()
     }

@@ -3,7 +3,6 @@
 //! survives nowhere starts again at full precision and its fault says `state_lost`.
 
 use super::{ConnId, CoordinatorCore};
-use crate::core::game::Game;
 use crate::core::id::PlayerId;
 use crate::net::checkpoint::CheckpointOutcome;
 use crate::net::coordinator::record::Entry;

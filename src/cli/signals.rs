@@ -1,7 +1,7 @@
 //! The process's signals, which the binary owns: Ctrl-C and SIGTERM stop a run cleanly, with
 //! what it measured, through the library's [`Shutdown`].
 
-use qnash::net::launch::{Interrupt, Shutdown};
+use crate::net::launch::{Interrupt, Shutdown};
 use tokio::signal::unix::{signal, SignalKind};
 
 /// A shutdown on SIGINT or SIGTERM. The handlers are installed when the launcher first waits on

@@ -1,17 +1,17 @@
 //! The command line: every subcommand and flag, with the range checks done where a value is
-//! parsed. `qnash.rs` dispatches.
+//! parsed. [`super::main`] dispatches.
 
 use std::path::PathBuf;
 
+use crate::app::DesignChoice;
+use crate::core::design::DesignInputs;
+use crate::core::id::PlayerId;
+use crate::net::coordinator::LinkReset;
+use crate::net::launch::NetOptions;
+use crate::net::proto::ClockMode;
+use crate::net::settings::{parse_time_scale, RunSettings};
+use crate::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS};
 use clap::{Args, Parser, Subcommand};
-use qnash::app::DesignChoice;
-use qnash::core::design::DesignInputs;
-use qnash::core::id::PlayerId;
-use qnash::net::coordinator::LinkReset;
-use qnash::net::launch::NetOptions;
-use qnash::net::proto::ClockMode;
-use qnash::net::settings::{parse_time_scale, RunSettings};
-use qnash::scenario::limits::{MAX_PERIOD, MAX_PLAYERS, MAX_TICKS};
 
 #[derive(Parser)]
 #[command(name = "qnash", version, about = "Distributed Nash equilibrium seeking under quantized communication")]
@@ -266,11 +266,11 @@ pub enum Cmd {
         one_tick_late: bool,
         /// Keep every estimate in trajectory.csv every M ticks (errors every tick); auto: every
         /// tick for a short run, and so that the estimates take about 30 MB for a long one.
-        #[arg(long, default_value = "auto", value_parser = qnash::net::settings::parse_every)]
+        #[arg(long, default_value = "auto", value_parser = crate::net::settings::parse_every)]
         telemetry_every: u64,
         /// The trajectory file's format: csv, parquet, or auto (csv up to 10^5 ticks).
         #[arg(long, value_enum, default_value = "auto")]
-        trajectory: qnash::record::TrajectoryFormat,
+        trajectory: crate::record::TrajectoryFormat,
     },
     /// Theory of Section 3 and Theorems 1-3 for the scenario.
     Design {
@@ -299,7 +299,7 @@ pub enum Cmd {
         #[arg(long, default_value_t = 1e-6, value_parser = within(1e-15, 0.5))]
         target: f64,
         /// Simulations in all: the search, the robustness checks and the L0 scan.
-        #[arg(long, default_value_t = qnash::tune::DEFAULT_BUDGET)]
+        #[arg(long, default_value_t = crate::tune::DEFAULT_BUDGET)]
         budget: usize,
         /// Output folder (default results/<name>/tune/).
         #[arg(long)]
@@ -316,7 +316,7 @@ pub enum Cmd {
         no_late_check: bool,
         /// Start no simulation after this many seconds (0: no limit, and the search is the same
         /// on any machine); the cheapest candidate's checks still run.
-        #[arg(long, default_value_t = qnash::tune::DEFAULT_TIME_LIMIT.as_secs_f64(), value_parser = within(0.0, 1e9))]
+        #[arg(long, default_value_t = crate::tune::DEFAULT_TIME_LIMIT.as_secs_f64(), value_parser = within(0.0, 1e9))]
         time_limit: f64,
     },
     /// Least bandwidth per convergence rate (Fig. 5); with --capacity, the final error over
