@@ -62,12 +62,16 @@ pub mod app;
 pub mod bench;
 pub mod chaos;
 pub mod cli;
+#[warn(missing_docs)]
 pub mod core;
 pub mod net;
+#[warn(missing_docs)]
 pub mod player;
 pub mod record;
 pub mod report;
+#[warn(missing_docs)]
 pub mod scenario;
+#[warn(missing_docs)]
 pub mod sim;
 pub mod sweep;
 pub mod theory;

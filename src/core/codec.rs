@@ -8,15 +8,38 @@
 use bitvec::prelude::*;
 use thiserror::Error;
 
+/// Why a frame does not decode: the checks [`Packer::decode_into`] and [`decode_f64`] make before trusting its bytes.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum DecodeError {
     /// The one "ran out of bytes" error: the buffer is shorter than a message.
     #[error("frame too short: need {need} bytes, got {got}")]
-    Short { need: usize, got: usize },
+    Short {
+        /// Bytes a message takes.
+        need: usize,
+        /// Bytes the frame has.
+        got: usize,
+    },
+    /// The buffer is longer than a message: frames have one fixed size.
     #[error("frame too long: expected {need} bytes, got {got}")]
-    Oversized { need: usize, got: usize },
+    Oversized {
+        /// Bytes a message takes.
+        need: usize,
+        /// Bytes the frame has.
+        got: usize,
+    },
+    /// A chunk's value is at or above B^digits, which no symbols encode (in the first chunk, an escape code).
     #[error("chunk {chunk} holds {value}, outside the {digits}-digit range of base {base}")]
-    OutOfRange { chunk: usize, value: u128, digits: usize, base: u64 },
+    OutOfRange {
+        /// The chunk's index in the frame, from 0.
+        chunk: usize,
+        /// The value read.
+        value: u128,
+        /// The digits (symbols) the chunk holds.
+        digits: usize,
+        /// B = 2L+1.
+        base: u64,
+    },
+    /// A bit after the payload is set: the last byte's padding must be zero.
     #[error("padding bits after the payload are not zero")]
     Padding,
 }
@@ -43,6 +66,7 @@ pub fn theoretical_bits(n: usize, levels: u32) -> f64 {
 }
 
 impl Packer {
+    /// The layout for n symbols in 2L+1 levels; L >= 1.
     pub fn new(n: usize, levels: u32) -> Self {
         assert!(levels >= 1, "L >= 1 is validated before a packer is built");
         let base = 2 * levels as u128 + 1;
@@ -64,10 +88,12 @@ impl Packer {
         Self { n, levels, base, chunks, payload_bits, group: Groups::new(base as u64, levels) }
     }
 
+    /// n, the symbols of a message.
     pub fn symbols(&self) -> usize {
         self.n
     }
 
+    /// L, the levels either side of 0.
     pub fn levels(&self) -> u32 {
         self.levels
     }
@@ -142,6 +168,7 @@ impl Packer {
         bits.into_vec()
     }
 
+    /// The n symbols of a frame of exactly `frame_len` bytes, each in -L..=L.
     pub fn decode(&self, frame: &[u8]) -> Result<Vec<i32>, DecodeError> {
         let mut out = vec![0i32; self.n];
         self.decode_into(frame, &mut out)?;
@@ -268,6 +295,7 @@ pub fn encode_f64(values: &[f64]) -> Vec<u8> {
 /// control code in the low 32.
 pub const F64_ESCAPE: u64 = 0x7FF4_0000_0000_0000;
 
+/// The n elements of a sampled-f64 frame of exactly 8 n bytes.
 pub fn decode_f64(frame: &[u8], n: usize) -> Result<Vec<f64>, DecodeError> {
     let need = 8 * n;
     match frame.len().cmp(&need) {

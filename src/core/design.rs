@@ -15,8 +15,11 @@ use super::sampling::Sampling;
 pub struct DesignInputs {
     /// alpha / epsilon; None = twice the least admissible ratio.
     pub ratio: Option<f64>,
+    /// beta in (0, 1): the share of nu the decay takes, gamma = epsilon nu beta / 4.
     pub beta: f64,
+    /// a1 in (0, 1): the bound of condition (a1), which caps the period T.
     pub a1: f64,
+    /// a2 in (0, 1 - a1): the margin in the level bound sqrt(N n) e^((gamma + alpha lambda_N) T) / (2 a2) - 1/2.
     pub a2: f64,
     /// rho_0 > 1 of Theorem 3's proof.
     pub rho0: f64,
@@ -44,72 +47,119 @@ impl Default for DesignInputs {
 /// The problem the theory is applied to.
 #[derive(Debug, Clone)]
 pub struct Problem<'a> {
+    /// The game's mu, theta and theta_F (Assumption 2 and Lemma 2).
     pub constants: &'a Constants,
+    /// N, the number of players.
     pub players: usize,
+    /// n, the length of the whole action vector: the symbols in one message.
     pub n: usize,
+    /// lambda_2 of the graph's Laplacian, its algebraic connectivity.
     pub lambda2: f64,
+    /// lambda_N, the Laplacian's largest eigenvalue.
     pub lambda_n: f64,
+    /// The gradient gain epsilon, which the design keeps; alpha = (alpha / epsilon) epsilon.
     pub epsilon: f64,
     /// M = max_i |x^i(0)|_inf and M' = |x*|_inf.
     pub m: f64,
+    /// M' = |x*|_inf; M0 = M + M' is the spread that s0 and L must cover.
     pub m_prime: f64,
 }
 
 /// The user's own parameters, to be checked.
 #[derive(Debug, Clone, Copy)]
 pub struct UserParams {
+    /// The consensus gain alpha.
     pub alpha: f64,
+    /// The gradient gain epsilon.
     pub epsilon: f64,
+    /// The sampling period T, in seconds.
     pub period: f64,
+    /// L, the quantizer's levels either side of 0 for messages k >= 1.
     pub levels: u32,
+    /// L0, the levels of the first message (k = 0).
     pub initial_levels: u32,
+    /// s0, the zoom-in scale of the first message, in the units of the actions.
     pub scale0: f64,
+    /// The zoom-in decay gamma of s(k) = s0 e^{-gamma k T}, in 1/s.
     pub decay: f64,
 }
 
+/// One condition of Section 3, evaluated at the user's own parameters.
 #[derive(Debug, Clone, Serialize)]
 pub struct Condition {
+    /// Which condition: gain, nu_positive, beta, a1, scale0, levels, a2 or initial_levels.
     pub name: String,
+    /// Whether the user's parameters meet it.
     pub holds: bool,
+    /// The values compared, for a person to read.
     pub detail: String,
 }
 
+/// What `qnash design` reports: the constants of the game and the graph, the parameters the
+/// theory guarantees, Theorem 3's bound B0 and its fit, and the user's parameters checked.
 #[derive(Debug, Clone, Serialize)]
 pub struct Design {
+    /// mu, the strong-monotonicity constant of F.
     pub mu: f64,
+    /// The paper's theta, max_i sqrt(theta_i^2 + theta_{-i}^2).
     pub theta: f64,
+    /// theta_F, the Lipschitz constant of the augmented mapping F(x^1..x^N).
     pub theta_f: f64,
+    /// lambda_2 of the graph's Laplacian.
     pub lambda2: f64,
+    /// lambda_N, the Laplacian's largest eigenvalue.
     pub lambda_n: f64,
+    /// The ratio alpha / epsilon the design uses: `--ratio`, or twice the least admissible.
     pub alpha_over_epsilon: f64,
+    /// The least admissible ratio, (theta^2/mu + theta) / lambda2; the gain condition needs more.
     pub alpha_over_epsilon_min: f64,
+    /// The consensus gain, alpha = (alpha / epsilon) epsilon.
     pub alpha: f64,
+    /// The gradient gain epsilon, the problem's own.
     pub epsilon: f64,
+    /// The input beta.
     pub beta: f64,
+    /// The input a1.
     pub a1: f64,
+    /// The input a2.
     pub a2: f64,
+    /// nu at the design's ratio (see [`nu`]); positive when the gain condition holds.
     pub nu: f64,
+    /// gamma = epsilon nu beta / 4, in 1/s: the guaranteed rate, and the design's zoom-in decay.
     pub gamma: f64,
+    /// rho of condition (a1) (see [`rho`]).
     pub rho: f64,
+    /// T, the largest period that meets condition (a1), in seconds.
     pub period: f64,
+    /// s0 = epsilon nu M0 / (alpha lambda_N) sqrt(1 - beta) e^{-(gamma + alpha lambda_N) T}, M0 = M + M'.
     pub scale0: f64,
+    /// L = max(ceil(M0 / s0), the level bound), at least 1.
     pub levels: u32,
+    /// L0, the least that leaves no component of the first message saturated at s0.
     pub initial_levels: u32,
+    /// Payload bits of one packed message of n symbols in 2L+1 levels.
     pub bits_per_message: usize,
+    /// The paper's bound on a link, n log2(2L+1) / T, in bit/s.
     pub bandwidth_bound_bps: f64,
     /// Theorem 3 at gamma_0 = gamma, as in docs/errata.md (item 5): log2(2 L0 + 1) / T0 (one symbol).
     pub b0_bps: f64,
     /// The same construction for a whole message of n symbols: n log2(2 L0 + 1) / T0.
     pub b0_message_bps: f64,
+    /// T0 = 1 / (b1 gamma + b2) of the construction, in seconds.
     pub b0_period: f64,
+    /// The construction's L0 (its levels, not the first message's L0).
     pub b0_levels: u64,
     /// Least-squares fit B0(gamma) ~ c1 gamma + c2 over `fit_gamma_range`.
     pub c1: f64,
+    /// The fit's intercept, in bit/s.
     pub c2: f64,
+    /// [gamma / 10, 10 gamma], the range of gamma (1/s) the fit samples at 60 points.
     pub fit_gamma_range: [f64; 2],
     /// The slope the paper's derivation gives, log2(e) (1 + 4 c0 lambda_N / (nu beta)).
     pub c1_paper: f64,
+    /// gamma log2 e, in bit/s: the rate-distortion floor for a decay gamma.
     pub rate_distortion_bound_bps: f64,
+    /// Each condition, evaluated by [`check`] at the user's own parameters.
     pub conditions: Vec<Condition>,
 }
 
@@ -164,6 +214,8 @@ pub fn b0(p: &Problem, ratio: f64, nu: f64, rho: f64, inp: &DesignInputs, gamma0
     (t0, l0, ((2 * l0 + 1) as f64).log2() / t0)
 }
 
+/// The theory's design for `p`: the ratio, nu, gamma and rho, the largest T meeting (a1), s0, L and
+/// L0, Theorem 3's B0 at gamma with its affine fit, and [`check`] of the user's parameters.
 pub fn design(p: &Problem, inp: &DesignInputs, user: &UserParams) -> Design {
     let k = p.constants;
     let min_ratio = (k.theta * k.theta / k.mu + k.theta) / p.lambda2;

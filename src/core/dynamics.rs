@@ -14,9 +14,13 @@ pub fn default_substeps(period: f64, rate_bound: f64) -> usize {
 /// alpha sum_j a_ij (xhat^j - xhat^i) is constant there, because decoders hold their estimates.
 #[derive(Clone, Copy)]
 pub struct HeldFlow<'a> {
+    /// The game whose own gradient drives the player's block.
     pub game: &'a dyn Game,
+    /// The player i (0-based) whose estimate this is.
     pub player: usize,
+    /// The gradient gain multiplying grad_i J_i(x^i).
     pub epsilon: f64,
+    /// The held consensus drive alpha sum_j a_ij (xhat^j - xhat^i), length n.
     pub drive: &'a [f64],
 }
 
@@ -29,6 +33,7 @@ pub struct Rk4 {
 }
 
 impl Rk4 {
+    /// Buffers for estimates of length n (the full action profile).
     pub fn new(n: usize) -> Self {
         Self { k: [vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]], tmp: vec![0.0; n], grad: Vec::new() }
     }
@@ -80,9 +85,13 @@ pub fn consensus_drive<'a>(alpha: f64, own: &[f64], neighbors: impl Iterator<Ite
 
 /// The ideal-communication baseline: all N estimates as one coupled ODE with xhat = x.
 pub struct Continuous<'g> {
+    /// The game whose own gradients drive each player's block.
     pub game: &'g dyn Game,
+    /// Per player i: its (j, a_ij) neighbour and weight pairs, in the order they are summed.
     pub neighbors: Vec<Vec<(usize, f64)>>,
+    /// The consensus gain.
     pub alpha: f64,
+    /// The gradient gain.
     pub epsilon: f64,
 }
 
@@ -99,6 +108,7 @@ impl Continuous<'_> {
         }
     }
 
+    /// Integrates all N estimates `xs` together over `dt` in `steps` equal RK4 steps.
     pub fn integrate(&self, xs: &mut [Vec<f64>], dt: f64, steps: usize) {
         let zero = || xs.iter().map(|x| vec![0.0; x.len()]).collect::<Vec<_>>();
         let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (zero(), zero(), zero(), zero(), zero());

@@ -30,6 +30,7 @@ pub enum Integrator {
 }
 
 impl Integrator {
+    /// The name a scenario file uses for it.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Exact => "exact",
@@ -37,6 +38,7 @@ impl Integrator {
         }
     }
 
+    /// The integrator a scenario file names, or None for an unknown name.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "exact" => Some(Self::Exact),
@@ -46,12 +48,21 @@ impl Integrator {
     }
 }
 
+/// Why the exact step cannot be used.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum ExactError {
+    /// The game has no affine pseudo-gradient.
     #[error("the exact step needs a game with an affine pseudo-gradient, and {game} is not one; use the rk4 integrator")]
-    NotAffine { game: String },
+    NotAffine {
+        /// The game's name.
+        game: String,
+    },
+    /// The player's own block H_ii is not symmetric within 1e-12, so it has no orthogonal eigenbasis.
     #[error("the exact step needs player {player}'s own block H_ii to be symmetric")]
-    NotSymmetric { player: usize },
+    NotSymmetric {
+        /// The player (0-based).
+        player: usize,
+    },
 }
 
 /// Step lengths whose coefficients are kept.
@@ -82,6 +93,8 @@ pub struct ExactStep {
 }
 
 impl ExactStep {
+    /// Player `player`'s step, its block `ni` long at offset `off` in x, with gradient gain `epsilon`; refused where
+    /// H_ii is not symmetric.
     pub fn new(affine: &dyn Affine, player: usize, off: usize, ni: usize, epsilon: f64) -> Result<Self, ExactError> {
         let (lambda, q) = match affine.own_diagonal(player) {
             Some(d) => (d.iter().map(|v| -epsilon * v).collect(), None),

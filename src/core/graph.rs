@@ -6,18 +6,26 @@ use thiserror::Error;
 
 use super::rng::SplitMix64;
 
+/// Why a graph is refused. Players are named by 1-based number, but for Disconnected's components
+/// (0-based indices, printed 1-based).
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum GraphError {
+    /// The graph is not connected; holds its components, each sorted.
     #[error("graph is disconnected; its components are {}", fmt_components(.0))]
     Disconnected(Vec<Vec<usize>>),
+    /// An edge from this player to itself.
     #[error("self-loop on player {0}")]
     SelfLoop(usize),
+    /// An edge (i, j) naming a player outside 1..=N; holds i, j and N.
     #[error("edge [{0}, {1}] names a player outside 1..={2}")]
     OutOfRange(usize, usize, usize),
+    /// The edge (i, j) appears twice, in either orientation.
     #[error("edge [{0}, {1}] is listed twice")]
     Duplicate(usize, usize),
+    /// A weight that is not finite and positive, with the edge it is on.
     #[error("edge weight {0} on [{1}, {2}] must be finite and > 0")]
     BadWeight(f64, usize, usize),
+    /// Any other refusal of the graph's specification (kind, size, weights, p, rows), as a message.
     #[error("{0}")]
     Spec(String),
 }
@@ -40,6 +48,7 @@ fn too_many_edges(count: u64) -> GraphError {
     ))
 }
 
+/// An undirected, connected, weighted graph on players 0..N without self-loops, checked when built.
 #[derive(Debug, Clone)]
 pub struct Graph {
     /// Sorted neighbour lists with weights; sorting fixes the order of every consensus sum.
@@ -88,6 +97,7 @@ impl Graph {
         Ok(g)
     }
 
+    /// The ring 0-1-..-(n-1)-0; for n = 1 no edge, for n = 2 the one edge.
     pub fn ring(n: usize) -> Result<Self, GraphError> {
         match n {
             0 => Err(GraphError::Spec("a graph needs at least one player".into())),
@@ -97,14 +107,17 @@ impl Graph {
         }
     }
 
+    /// The path 0-1-..-(n-1).
     pub fn path(n: usize) -> Result<Self, GraphError> {
         Self::from_edges(n, &(1..n).map(|i| (i - 1, i)).collect::<Vec<_>>(), None)
     }
 
+    /// The star with player 0 at its centre.
     pub fn star(n: usize) -> Result<Self, GraphError> {
         Self::from_edges(n, &(1..n).map(|i| (0, i)).collect::<Vec<_>>(), None)
     }
 
+    /// Every pair joined; refused beyond [`MAX_EDGES`] before the edges are listed.
     pub fn complete(n: usize) -> Result<Self, GraphError> {
         let count = (n as u64).saturating_mul(n.saturating_sub(1) as u64) / 2;
         if count > MAX_EDGES as u64 {
@@ -162,6 +175,7 @@ impl Graph {
         })
     }
 
+    /// N, the number of players.
     pub fn players(&self) -> usize {
         self.adj.len()
     }
@@ -171,6 +185,7 @@ impl Graph {
         &self.adj[i]
     }
 
+    /// The number of neighbours of player i.
     pub fn degree(&self, i: usize) -> usize {
         self.adj[i].len()
     }
@@ -215,6 +230,7 @@ impl Graph {
         comps
     }
 
+    /// The weighted Laplacian L = D - A, N x N.
     pub fn laplacian(&self) -> DMatrix<f64> {
         let n = self.adj.len();
         let mut l = DMatrix::zeros(n, n);

@@ -25,6 +25,7 @@ impl PlayerId {
         Self::from_number(n).filter(|p| p.index() < players)
     }
 
+    /// The 0-based array index.
     pub fn index(self) -> usize {
         self.0 as usize
     }

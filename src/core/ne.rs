@@ -5,28 +5,50 @@ use thiserror::Error;
 
 use super::game::{constants, jacobian, Game};
 
+/// Why no equilibrium could be computed.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum NeError {
+    /// An affine game's H has no LU solve.
     #[error("the linear system H x = -h is singular")]
     Singular,
+    /// Gradient play ran out of iterations before |F| fell below the tolerance.
     #[error("gradient play did not reach residual {tol:e} in {iters} iterations (residual {residual:e})")]
-    NoConvergence { iters: usize, residual: f64, tol: f64 },
+    NoConvergence {
+        /// The iterations gradient play ran.
+        iters: usize,
+        /// |F(x)| at the last iterate.
+        residual: f64,
+        /// The |F| it aimed at.
+        tol: f64,
+    },
+    /// A non-affine game's estimated mu near the start is not positive (or theta_F is not finite).
     #[error("the game's estimated strong monotonicity near x(0) is mu = {mu:e} (mu must be > 0): gradient play has no step that converges, and the dynamics no unique equilibrium to seek")]
-    NotMonotone { mu: f64 },
+    NotMonotone {
+        /// The estimated strong-monotonicity constant.
+        mu: f64,
+    },
+    /// The game's gradient returned NaN or infinity during Newton or gradient play.
     #[error(
         "the pseudo-gradient is not finite at an iterate of gradient play ({residual}): the game's own_gradient returned NaN or infinity"
     )]
-    NotFinite { residual: f64 },
+    NotFinite {
+        /// The norm |F| that was not finite.
+        residual: f64,
+    },
 }
 
+/// A computed Nash equilibrium and how well and how it was obtained.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Equilibrium {
+    /// x*, the stacked action profile (length n).
     pub ne: Vec<f64>,
     /// |F(x*)|.
     pub residual: f64,
+    /// How x* was computed, for reports.
     pub method: &'static str,
 }
 
+/// |F(x)|, the Euclidean norm of the pseudo-gradient at x: zero exactly at the equilibrium.
 pub fn residual(game: &dyn Game, x: &[f64]) -> f64 {
     let mut f = vec![0.0; x.len()];
     game.pseudo_gradient(x, &mut f);

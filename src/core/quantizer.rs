@@ -27,8 +27,11 @@ pub fn saturates(v: f64, levels: u32) -> bool {
 /// The zoom-in schedule.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Schedule {
+    /// s0, the scale of the first message, in the units of the estimates.
     pub scale0: f64,
+    /// gamma, the zoom-in decay, in 1/s.
     pub decay: f64,
+    /// T, the sampling period, in seconds.
     pub period: f64,
     /// L for k >= 1.
     pub levels: u32,
@@ -41,7 +44,9 @@ pub struct Schedule {
 /// zoom back out by starting a new epoch, which decoders learn with the resync.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Epoch {
+    /// The stream position the epoch starts at.
     pub k0: u64,
+    /// The scale s(k0) at that position.
     pub scale: f64,
 }
 
@@ -56,11 +61,13 @@ impl Schedule {
         Epoch { k0: 0, scale: self.scale0 }
     }
 
+    /// s(k) within epoch `e`: e.scale e^{-gamma (k - k0) T}, and e.scale for k <= k0.
     pub fn scale_in(&self, e: &Epoch, k: u64) -> f64 {
         // The portable exp: every host's decoders must agree on s(k) to the bit.
         e.scale * libm::exp(-(self.decay * self.period) * k.saturating_sub(e.k0) as f64)
     }
 
+    /// L0 for message 0, L for every later one.
     pub fn levels_at(&self, k: u64) -> u32 {
         if k == 0 {
             self.initial_levels
@@ -88,6 +95,7 @@ pub struct Decoder {
 }
 
 impl Decoder {
+    /// A fresh copy of n components, x_hat = 0, awaiting message 0 in the paper's epoch.
     pub fn new(n: usize) -> Self {
         Self { xhat: vec![0.0; n], next_k: 0, epoch: None }
     }
@@ -102,10 +110,12 @@ impl Decoder {
         self.epoch.unwrap_or_else(|| sched.origin())
     }
 
+    /// The decoded estimate x_hat.
     pub fn xhat(&self) -> &[f64] {
         &self.xhat
     }
 
+    /// The stream position of the next message to apply.
     pub fn next_k(&self) -> u64 {
         self.next_k
     }
@@ -129,12 +139,16 @@ pub struct Encoder {
 /// What one encode produced.
 #[derive(Debug, Clone)]
 pub struct Encoded {
+    /// The message's stream position.
     pub k: u64,
+    /// One symbol in -L..=L per component.
     pub symbols: Vec<i32>,
+    /// How many components saturated (|v| > L + 1/2).
     pub saturations: u32,
 }
 
 impl Encoder {
+    /// A fresh encoder for n components, at message 0 of the paper's epoch.
     pub fn new(n: usize) -> Self {
         Self { own: Decoder::new(n) }
     }
@@ -144,14 +158,17 @@ impl Encoder {
         Self { own: Decoder::resumed(xhat, next_k, epoch) }
     }
 
+    /// The zoom-in epoch in force, as its decoders see it.
     pub fn epoch(&self, sched: &Schedule) -> Epoch {
         self.own.epoch(sched)
     }
 
+    /// The sender's own copy of x_hat, equal to every decoder's.
     pub fn xhat(&self) -> &[f64] {
         self.own.xhat()
     }
 
+    /// The stream position the next message will take.
     pub fn next_k(&self) -> u64 {
         self.own.next_k()
     }
@@ -164,6 +181,8 @@ impl Encoder {
         self.own = Decoder::resumed(x.to_vec(), next_k, Epoch { k0: next_k, scale });
     }
 
+    /// Quantizes x against x_hat at the scale s(k) (message 0: x itself), and applies the result to
+    /// the own copy as a decoder will.
     pub fn encode(&mut self, x: &[f64], sched: &Schedule) -> Encoded {
         let k = self.own.next_k;
         let s = sched.scale_in(&self.own.epoch(sched), k);

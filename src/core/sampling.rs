@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+/// A run's clock and message size: period T, tick count and the information bits a message carries.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Sampling {
     /// T, in simulated seconds.

@@ -4,9 +4,7 @@
 
 use std::sync::Arc;
 
-use thiserror::Error;
-
-use crate::core::codec::{decode_f64, encode_f64, DecodeError, Packer};
+use crate::core::codec::{decode_f64, encode_f64, Packer};
 use crate::core::dynamics::{consensus_drive, HeldFlow, Rk4};
 use crate::core::exact::{ExactError, ExactStep};
 use crate::core::game::Game;
@@ -14,26 +12,10 @@ use crate::core::id::PlayerId;
 use crate::core::quantizer::{Decoder, Encoder, Schedule};
 use crate::core::sampling::Sampling;
 
+mod error;
 mod recovery;
+pub use error::PlayerError;
 pub use recovery::{state_digest, xhat_digest, Rebuild, StreamState};
-
-#[derive(Debug, Error, Clone, PartialEq)]
-pub enum PlayerError {
-    #[error("player {me}: frame from {from}, which is not a neighbour")]
-    UnknownPeer { me: PlayerId, from: PlayerId },
-    #[error("player {me}: bad frame k = {k} from player {from}: {source}")]
-    Decode { me: PlayerId, from: PlayerId, k: u64, source: DecodeError },
-    #[error("player {me}: state from {from} has {got} values, expected {need}")]
-    Resync { me: PlayerId, from: PlayerId, got: usize, need: usize },
-    #[error("player {me}: tick {got} out of order (expected {expected})")]
-    TickOrder { me: PlayerId, expected: u64, got: u64 },
-    #[error("player {me}: state from {from} at stream position {k}, past any this run reaches ({max})")]
-    Position { me: PlayerId, from: PlayerId, k: u64, max: u64 },
-    #[error("player {me}: control message refused: {what}")]
-    BadControl { me: PlayerId, what: String },
-    #[error("player {me}: {source}")]
-    Stepping { me: PlayerId, source: ExactError },
-}
 
 /// How a player integrates its flow between samples.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,7 +23,10 @@ pub enum Stepping {
     /// The closed form of [`crate::core::exact`]: affine games.
     Exact,
     /// RK4 with this many sub-steps a period: any game.
-    Rk4 { substeps: usize },
+    Rk4 {
+        /// RK4 steps per sampling period T (0 counts as 1).
+        substeps: usize,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -56,12 +41,23 @@ enum Stepper {
 #[derive(Debug, Clone)]
 pub enum LinkCodec {
     /// The paper's scheme: differential, zoom-in, 2L+1 levels, mixed-radix packed.
-    Quantized { schedule: Schedule, first: Packer, rest: Packer },
+    Quantized {
+        /// The zoom-in scale s(k) and the levels L0 and L.
+        schedule: Schedule,
+        /// Packing of frame 0, in 2 L0 + 1 levels.
+        first: Packer,
+        /// Packing of every later frame, in 2L + 1 levels.
+        rest: Packer,
+    },
     /// Baseline: x(kT) as raw f64, 64 bits an element.
-    Float64 { n: usize },
+    Float64 {
+        /// Elements per frame: the length of x.
+        n: usize,
+    },
 }
 
 impl LinkCodec {
+    /// The paper's scheme for messages of `n` elements, with both packers built from `schedule`.
     pub fn quantized(schedule: Schedule, n: usize) -> Self {
         Self::Quantized { schedule, first: Packer::new(n, schedule.initial_levels), rest: Packer::new(n, schedule.levels) }
     }
@@ -74,6 +70,7 @@ impl LinkCodec {
         }
     }
 
+    /// Information bits of frame k, before padding to whole bytes.
     pub fn payload_bits(&self, k: u64) -> usize {
         match self {
             Self::Quantized { first, rest, .. } => if k == 0 { first } else { rest }.payload_bits(),
@@ -85,15 +82,21 @@ impl LinkCodec {
 /// Everything a player knows before the run starts.
 #[derive(Debug, Clone)]
 pub struct PlayerConfig {
+    /// This player.
     pub id: PlayerId,
+    /// The game; the player descends the gradient of its own cost in it.
     pub game: Arc<dyn Game>,
     /// Sorted (neighbour id, a_ij).
     pub neighbors: Vec<(PlayerId, f64)>,
+    /// Consensus gain on sum_j a_ij (xhat^j - xhat^i).
     pub alpha: f64,
+    /// Gradient gain on grad_i J_i(x^i).
     pub epsilon: f64,
     /// The sampling instants kT.
     pub sampling: Sampling,
+    /// How x is integrated between samples.
     pub stepping: Stepping,
+    /// How frames are formed, on this player's stream and every neighbour's.
     pub codec: LinkCodec,
     /// x*, for reporting the player's own error only.
     pub ne: Vec<f64>,
@@ -114,11 +117,16 @@ pub enum Arrival {
     At(f64),
 }
 
+/// A player's counters since it was built; a rebuild keeps them.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PlayerStats {
+    /// Frames broadcast, one a tick.
     pub frames_sent: u64,
+    /// Their information bits, before byte padding (a broadcast counts once, not per neighbour).
     pub payload_bits_sent: u64,
+    /// Elements that saturated the quantizer in them (|v| > L + 1/2).
     pub saturations: u64,
+    /// Neighbours' frames decoded and applied.
     pub frames_applied: u64,
     /// Full-precision refreshes after sustained saturation.
     pub refreshes: u64,
@@ -162,8 +170,11 @@ pub struct Outgoing {
     pub stream_k: u64,
     /// The stream position after this frame (one more, or two after a refresh).
     pub next_stream_k: u64,
+    /// The encoded frame, [`LinkCodec::frame_len`] of stream_k bytes.
     pub frame: Vec<u8>,
+    /// Its information bits, before byte padding.
     pub payload_bits: usize,
+    /// Elements that saturated the quantizer in it (|v| > L + 1/2); 0 for raw f64.
     pub saturations: u32,
     /// After this frame the encoder refreshed x_hat := x at full precision and zoomed out (see
     /// [`PlayerConfig::refresh_after`]); every neighbour's decoder must be resynchronised to it.
@@ -173,6 +184,7 @@ pub struct Outgoing {
     pub before_refresh: Option<StreamState>,
 }
 
+/// One player's state machine: x^i, its own encoder, a decoder per neighbour and its counters.
 #[derive(Debug, Clone)]
 pub struct Player {
     cfg: PlayerConfig,
@@ -245,14 +257,17 @@ impl Player {
         }
     }
 
+    /// This player's id.
     pub fn id(&self) -> PlayerId {
         self.cfg.id
     }
 
+    /// Its configuration (`refresh_after` as [`Player::enable_refresh`] may have set it).
     pub fn config(&self) -> &PlayerConfig {
         &self.cfg
     }
 
+    /// x^i, this player's estimate of every player's action, at [`Player::time`].
     pub fn state(&self) -> &[f64] {
         &self.x
     }
@@ -275,10 +290,12 @@ impl Player {
         Ok(x)
     }
 
+    /// Its counters so far.
     pub fn stats(&self) -> &PlayerStats {
         &self.stats
     }
 
+    /// The tick [`Player::on_tick`] runs next.
     pub fn next_tick(&self) -> u64 {
         self.next_tick
     }

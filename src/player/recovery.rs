@@ -11,8 +11,11 @@ use crate::core::quantizer::{Decoder, Encoder, Epoch};
 /// One stream's decoder state, exactly: position, x_hat and zoom-in epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StreamState {
+    /// The stream position of the next frame.
     pub next_k: u64,
+    /// The decoded estimate x_hat at that position, length n.
     pub xhat: Vec<f64>,
+    /// Where the zoom-in scale s(k) restarted ((0, 0) for raw f64 streams).
     pub epoch: Epoch,
 }
 
@@ -20,13 +23,16 @@ pub struct StreamState {
 /// and each neighbour's own stream.
 #[derive(Debug, Clone)]
 pub struct Rebuild {
+    /// This player's own stream, as its neighbours decoded it.
     pub own: StreamState,
     /// x^i from an on-disk checkpoint at the same stream position, when one was kept; without
     /// it x^i := the decoded x_hat^i.
     pub checkpoint: Option<Vec<f64>>,
     /// (neighbour, its stream).
     pub peers: Vec<(PlayerId, StreamState)>,
+    /// The tick the rebuilt player runs next.
     pub next_tick: u64,
+    /// Simulated time in seconds its x is taken to stand at.
     pub time: f64,
     /// The own stream was lost everywhere and starts again: x^i keeps its initial estimate.
     pub reinit: bool,
@@ -70,6 +76,7 @@ impl Player {
         }
     }
 
+    /// This player's own stream state, which every neighbour's decoder of it should equal.
     pub fn own_state(&self) -> StreamState {
         let epoch = match (&self.own, &self.cfg.codec) {
             (OwnCopy::Quantized(e), LinkCodec::Quantized { schedule, .. }) => e.epoch(schedule),
@@ -78,6 +85,7 @@ impl Player {
         StreamState { next_k: self.own_next_k(), xhat: self.own_xhat().to_vec(), epoch }
     }
 
+    /// This player's copy of neighbour `j`'s stream; `None` if `j` is not a neighbour.
     pub fn peer_state(&self, j: PlayerId) -> Option<StreamState> {
         let p = &self.peers[self.peer_index(j)?];
         let epoch = match (p, &self.cfg.codec) {

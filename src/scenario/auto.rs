@@ -13,16 +13,24 @@ use serde::{Deserialize, Serialize};
 /// L0 that does not saturate the first message" from the start, and a file that says so is complete.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub enum Tunable {
+    /// `dynamics.alpha`, the consensus gain.
     Alpha,
+    /// `dynamics.epsilon`, the gradient gain.
     Epsilon,
+    /// `quantizer.period`, T in seconds.
     Period,
+    /// `quantizer.levels`, L.
     Levels,
+    /// `quantizer.scale0`, s0.
     Scale0,
+    /// `quantizer.decay`, gamma in 1/s.
     Decay,
+    /// `run.duration`, in seconds.
     Duration,
 }
 
 impl Tunable {
+    /// Every tunable key, in their sort order (the order of [`super::Scenario::auto`]).
     pub const ALL: [Tunable; 7] =
         [Tunable::Alpha, Tunable::Epsilon, Tunable::Period, Tunable::Levels, Tunable::Scale0, Tunable::Decay, Tunable::Duration];
 

@@ -100,8 +100,10 @@ pub enum CheckpointDamage {
 }
 
 impl CheckpointDamage {
+    /// Every damage, in the order error messages list them.
     pub const ALL: [Self; 4] = [Self::Flip, Self::Truncate, Self::Stale, Self::Foreign];
 
+    /// The damage as `checkpoint` names it.
     pub fn name(self) -> &'static str {
         match self {
             Self::Flip => "flip",
@@ -126,8 +128,11 @@ pub struct Edge(pub PlayerId, pub PlayerId);
 /// What a fault hits, as reports show it: a player id, or a link `[i, j]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Target {
+    /// A player: a kill, pause or garbage.
     Player(PlayerId),
+    /// A link, the lower id first: a partition, delay or os-partition.
     Link(PlayerId, PlayerId),
+    /// The coordinator: a kill with `target = "coordinator"`.
     Coordinator,
 }
 
@@ -156,20 +161,73 @@ impl std::fmt::Display for Target {
 pub enum Fault {
     /// SIGKILL the player, restart it after `down`; it rebuilds its state from its neighbours
     /// (or its checkpoint, which `checkpoint` damages in between).
-    Kill { at: u64, player: PlayerId, down: Duration, checkpoint: Option<CheckpointDamage> },
+    Kill {
+        /// The tick it happens at (`at`).
+        at: u64,
+        /// The player killed (`target`).
+        player: PlayerId,
+        /// How long it stays down before the restart (`duration`), simulated time.
+        down: Duration,
+        /// `checkpoint`: how its checkpoint is damaged before the restart, if at all.
+        checkpoint: Option<CheckpointDamage>,
+    },
     /// SIGKILL the coordinator, start it again after `down` from its record (`--resume`); the
     /// players keep their state and register again.
-    KillCoordinator { at: u64, down: Duration },
+    KillCoordinator {
+        /// The tick it happens at (`at`).
+        at: u64,
+        /// How long it stays down before it is started again (`duration`), simulated time.
+        down: Duration,
+    },
     /// SIGSTOP, then SIGCONT after `lasting`.
-    Pause { at: u64, player: PlayerId, lasting: Duration },
+    Pause {
+        /// The tick it starts at (`at`).
+        at: u64,
+        /// The player stopped (`target`).
+        player: PlayerId,
+        /// How long it stays stopped (`duration`), simulated time.
+        lasting: Duration,
+    },
     /// Cut one link in the transport's fault layer (refuse and close), repaired after `lasting`.
-    Partition { at: u64, link: Edge, lasting: Duration },
+    Partition {
+        /// The tick it starts at (`at`).
+        at: u64,
+        /// The link cut (`target`).
+        link: Edge,
+        /// How long it stays cut (`duration`), simulated time.
+        lasting: Duration,
+    },
     /// Hold every message on one link for `hold`, for `lasting`.
-    Delay { at: u64, link: Edge, lasting: Duration, hold: Duration },
+    Delay {
+        /// The tick it starts at (`at`).
+        at: u64,
+        /// The link whose messages are held (`target`).
+        link: Edge,
+        /// How long messages are held for (`duration`), simulated time.
+        lasting: Duration,
+        /// How long each message is held (`ms`), simulated time.
+        hold: Duration,
+    },
     /// Open connections to the player's port and send random bytes, bad handshakes, wrong MACs.
-    Garbage { at: u64, player: PlayerId, connections: u32, seed: u64 },
+    Garbage {
+        /// The tick it happens at (`at`).
+        at: u64,
+        /// The player whose port is flooded (`target`).
+        player: PlayerId,
+        /// How many bad connections are opened (`connections`, 30 by default).
+        connections: u32,
+        /// The seed of the random bytes (`seed`, by default derived from `at`), logged.
+        seed: u64,
+    },
     /// Cut one link with an nft drop rule between network namespaces (root, `ip netns`, `nft`).
-    OsPartition { at: u64, link: Edge, lasting: Duration },
+    OsPartition {
+        /// The tick it starts at (`at`).
+        at: u64,
+        /// The link cut (`target`).
+        link: Edge,
+        /// How long the drop rule stays (`duration`), simulated time.
+        lasting: Duration,
+    },
 }
 
 impl Fault {
@@ -186,6 +244,7 @@ impl Fault {
         }
     }
 
+    /// The kind as `kind` and docs/faults.md name it; a coordinator's kill is a `kill` too.
     pub fn name(&self) -> &'static str {
         match self {
             Self::Kill { .. } | Self::KillCoordinator { .. } => "kill",
@@ -197,6 +256,7 @@ impl Fault {
         }
     }
 
+    /// What it hits, as reports show it.
     pub fn target(&self) -> Target {
         match *self {
             Self::Kill { player, .. } | Self::Pause { player, .. } | Self::Garbage { player, .. } => Target::Player(player),

@@ -4,15 +4,24 @@
 
 use std::borrow::Cow;
 
+/// `[init]`: x^i(0) of every player, in the form the file gave it.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Init {
     /// `init.estimates`: N rows of n.
     Rows(Vec<Vec<f64>>),
     /// `init.actions` (zeros by default): x^i(0) = actions + step (i - 1) 1.
-    Shifted { actions: Vec<f64>, step: f64, players: usize },
+    Shifted {
+        /// `init.actions`: n values, x^1(0).
+        actions: Vec<f64>,
+        /// `init.offset_step` (0 by default): what each next player adds to every component.
+        step: f64,
+        /// N, the number of rows it stands for.
+        players: usize,
+    },
 }
 
 impl Init {
+    /// N, the number of players (rows).
     pub fn players(&self) -> usize {
         match self {
             Self::Rows(r) => r.len(),
@@ -28,6 +37,7 @@ impl Init {
         }
     }
 
+    /// x^i(0) of every player, in index order.
     pub fn rows(&self) -> impl Iterator<Item = Cow<'_, [f64]>> + '_ {
         (0..self.players()).map(|i| self.row(i))
     }

@@ -33,21 +33,29 @@ pub const MAX_SCENARIO_BYTES: usize = 4 << 20;
 /// scan cannot bound is a text of many legitimate rows: H written out at n = 1,414 is 2 million
 /// values and costs the parser 360 MB, as it did before.
 pub const MAX_ARRAY_LEN: usize = 1000 * 999 / 2;
+/// Keys and table headers, counted before parsing: enough for about 9,000 faults.
 pub const MAX_KEYS: usize = 1 << 16;
+/// Depth of nested arrays and inline tables, counted before parsing; a scenario needs 3.
 pub const MAX_NESTING: usize = 8;
 /// A file name's longest on Linux (NAME_MAX).
 pub const MAX_NAME_BYTES: usize = 255;
+/// Players N of a game.
 pub const MAX_PLAYERS: usize = 10_000;
+/// Dimension n of a game: all players' actions together.
 pub const MAX_DIM: usize = 20_000;
 /// A game with no affine structure has its constants estimated from 64 central-difference
 /// Jacobians (2n gradients and an n x n eigen-solve each) and its equilibrium from Newton steps
 /// on them: at n = 500 about a second, growing as n^3.
 pub const MAX_ESTIMATED_DIM: usize = 500;
+/// Ticks of a run: `run.duration` / `quantizer.period`.
 pub const MAX_TICKS: u64 = 10_000_000;
 /// Seconds.
 pub const MAX_PERIOD: f64 = 3600.0;
+/// RK4 sub-steps per period: `dynamics.substeps`, or the default the gains need.
 pub const MAX_SUBSTEPS: usize = 100_000;
+/// L (`quantizer.levels`) and L0 (`quantizer.initial_levels`, the automatic one too).
 pub const MAX_LEVELS: i64 = 1 << 20;
+/// Connections one garbage fault opens (`connections`).
 pub const MAX_GARBAGE: u32 = 100_000;
 /// The largest magnitude of any number in a scenario: a game's products of such numbers stay
 /// finite.
@@ -88,6 +96,7 @@ pub struct Memory {
 }
 
 impl Memory {
+    /// The sum of the parts, bytes (saturating).
     pub fn total(&self) -> u64 {
         self.game.saturating_add(self.copies).saturating_add(self.telemetry).saturating_add(self.base)
     }

@@ -40,29 +40,65 @@ use crate::core::sampling::{tick_count, Sampling};
 
 /// The paper scenario, embedded so `qnash sim` and `qnash run` work with no file at hand.
 pub const PAPER_ENERGY: &str = include_str!("../../scenarios/paper-energy.toml");
+/// What messages call the embedded scenario's source, in place of a path.
 pub const EMBEDDED_NAME: &str = "scenarios/paper-energy.toml (embedded)";
 
+/// Why a scenario was refused; every variant names where it came from.
 #[derive(Debug, Error)]
 pub enum ScenarioError {
+    /// The file could not be read.
     #[error("{file}: cannot read: {source}")]
-    Io { file: String, source: std::io::Error },
+    Io {
+        /// The path as given.
+        file: String,
+        /// What the read failed with.
+        source: std::io::Error,
+    },
+    /// The text is too long, or not TOML of a scenario's shape (an unknown key, a wrong type).
     #[error("{file}: {msg}")]
-    Parse { file: String, msg: String },
+    Parse {
+        /// The path as given, or [`EMBEDDED_NAME`].
+        file: String,
+        /// The size limit, or the parser's message cut at [`limits::MAX_ERROR_CHARS`] characters.
+        msg: String,
+    },
+    /// A value the checks refused, or a limit of the pre-parse scan.
     #[error("{file}: key `{key}`{}: {msg}", line.map(|l| format!(" (line {l})")).unwrap_or_default())]
-    Invalid { file: String, key: String, line: Option<usize>, msg: String },
+    Invalid {
+        /// The path as given, or [`EMBEDDED_NAME`].
+        file: String,
+        /// The key as the TOML names it, e.g. `quantizer.period` or `faults[2].at`.
+        key: String,
+        /// The key's line in the file as written, where one can be found.
+        line: Option<usize>,
+        /// What is wrong with it.
+        msg: String,
+    },
+    /// A `--set` argument that could not be applied.
     #[error("--set {arg}: {msg}")]
-    Override { arg: String, msg: String },
+    Override {
+        /// The argument as given, `table.key=value`.
+        arg: String,
+        /// What is wrong with it.
+        msg: String,
+    },
 }
 
+/// `run.mode`: what neighbours exchange.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Mode {
+    /// The paper's scheme: differentially encoded, zoom-in scaled symbols of 2L+1 levels every T.
     Quantized,
+    /// The unquantized baseline: x(kT) as raw f64 every T, 64 bits an element.
     SampledF64,
+    /// Ideal communication: all estimates as one coupled ODE with x_hat = x, integrated with RK4;
+    /// no messages, so `qnash sim` only.
     Continuous,
 }
 
 impl Mode {
+    /// The name as `run.mode` writes it.
     pub fn as_str(&self) -> &'static str {
         match self {
             Mode::Quantized => "quantized",
@@ -75,29 +111,41 @@ impl Mode {
 /// A validated scenario.
 #[derive(Debug, Clone)]
 pub struct Scenario {
+    /// `name`, or the file's stem without one; also the folder `results/<name>/`.
     pub name: String,
+    /// `description`: free text, if the file has one.
     pub description: Option<String>,
     /// Where it came from, for messages.
     pub source: String,
     /// The effective TOML (after overrides); its digest identifies the run to every process.
     pub text: String,
+    /// `[game]`: the game, shared with every player built from it.
     pub game: Arc<dyn Game>,
+    /// `[graph]`: who talks to whom, with the edge weights a_ij.
     pub graph: Graph,
     /// x^i(0) for each player.
     pub init: Init,
+    /// `dynamics.alpha`: the gain of the consensus term on the neighbours' decoded estimates.
     pub alpha: f64,
+    /// `dynamics.epsilon`: the gain of the gradient step on each player's own cost.
     pub epsilon: f64,
     /// `dynamics.integrator`: how players step between samples.
     pub integrator: Integrator,
     /// RK4 sub-steps per period (see [`Scenario::substeps`]).
     substeps: OnceLock<Option<usize>>,
+    /// `quantizer.period`: the sampling period T, seconds.
     pub period: f64,
+    /// `quantizer.levels`: L, so messages k >= 1 have 2L+1 levels a symbol.
     pub levels: u32,
     /// None means "auto" (computed from the initial states).
     pub initial_levels: Option<u32>,
+    /// `quantizer.scale0`: s0, the zoom-in's scale at k = 0.
     pub scale0: f64,
+    /// `quantizer.decay`: gamma, 1/s; the scale is s(k) = s0 e^{-gamma k T}.
     pub decay: f64,
+    /// `run.duration`: simulated seconds.
     pub duration: f64,
+    /// `run.mode`: what neighbours exchange.
     pub mode: Mode,
     /// The `[[faults]]` schedule, sorted by tick; executed by `qnash run`, ignored by `qnash sim`.
     pub faults: Vec<Fault>,
@@ -201,6 +249,8 @@ impl Scenario {
         }
     }
 
+    /// Parses and validates `text`, which messages call `file`, after applying the `--set`
+    /// `overrides` (each `table.key=value`).
     pub fn from_str(text: &str, file: &str, overrides: &[String]) -> Result<Self, ScenarioError> {
         let too_long = |len: usize| ScenarioError::Parse {
             file: file.into(),
@@ -356,6 +406,7 @@ impl Scenario {
         self.initial_levels.unwrap_or_else(|| Schedule::auto_initial_levels(self.scale0, self.init.max_abs()))
     }
 
+    /// The zoom-in schedule every encoder and decoder uses: s0, gamma, T, L and the resolved L0.
     pub fn schedule(&self) -> Schedule {
         Schedule {
             scale0: self.scale0,
@@ -371,6 +422,7 @@ impl Scenario {
         Sha256::digest(self.text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
     }
 
+    /// The game, borrowed from its shared handle.
     pub fn game(&self) -> &dyn Game {
         self.game.as_ref()
     }

@@ -10,11 +10,14 @@ use crate::core::ne::{self, NeError};
 use crate::core::sampling::Sampling;
 use crate::player::{LinkCodec, Player, PlayerConfig, Stepping};
 
+/// A scenario ready to run: the equilibrium it is measured against and the mode it runs in.
 #[derive(Debug, Clone)]
 pub struct Setup {
+    /// The scenario it was built from.
     pub scenario: Scenario,
     /// x*, which errors are measured against.
     pub ne: Vec<f64>,
+    /// The mode it runs in: the scenario's `run.mode`, or another from [`Setup::in_mode`].
     pub mode: Mode,
 }
 
@@ -31,10 +34,13 @@ impl Setup {
         Self { mode, ..self.clone() }
     }
 
+    /// When ticks happen and the bandwidth bound, in this setup's mode.
     pub fn sampling(&self) -> Sampling {
         self.scenario.sampling(self.mode)
     }
 
+    /// How links encode a message: raw f64 in sampled-f64, else the quantized scheme on the
+    /// scenario's schedule.
     pub fn codec(&self) -> LinkCodec {
         let n = self.scenario.game.dim();
         match self.mode {
@@ -43,6 +49,8 @@ impl Setup {
         }
     }
 
+    /// Player `id`'s configuration: its neighbours and weights, the gains, the sampling, how it
+    /// steps between samples and the codec.
     pub fn player_config(&self, id: PlayerId) -> PlayerConfig {
         self.player_config_with(id, self.codec())
     }

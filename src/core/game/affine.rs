@@ -158,6 +158,7 @@ impl AffineGame {
         Ok(g)
     }
 
+    /// The built-in form: "energy", "cournot" or "quadratic".
     pub fn kind(&self) -> &'static str {
         self.kind
     }

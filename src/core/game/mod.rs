@@ -12,14 +12,25 @@ pub mod structure;
 
 pub use affine::{offsets, AffineGame};
 
+/// Why a built-in game could not be constructed.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum GameError {
+    /// (H + H^T)/2 is not positive definite, so the game has no guaranteed unique equilibrium.
     #[error(
         "the game is not strongly monotone: (H+H^T)/2 has lambda_min = {lambda_min:.6e} <= 0, so no unique Nash equilibrium is guaranteed"
     )]
-    NotStronglyMonotone { lambda_min: f64 },
+    NotStronglyMonotone {
+        /// The least eigenvalue of (H + H^T)/2; NaN where the game's numbers are not finite.
+        lambda_min: f64,
+    },
+    /// The game's parameters have the wrong sizes or an invalid value.
     #[error("{key}: {msg}")]
-    Shape { key: String, msg: String },
+    Shape {
+        /// The scenario key at fault, such as `game.b`.
+        key: String,
+        /// What is wrong with it.
+        msg: String,
+    },
 }
 
 /// What the dynamics and the theory need from a noncooperative game.
@@ -44,9 +55,11 @@ pub trait Game: Send + Sync + std::fmt::Debug {
     fn held_values(&self) -> usize {
         4 * self.dim()
     }
+    /// N, the number of players.
     fn players(&self) -> usize {
         self.blocks().len()
     }
+    /// n, the length of the stacked action profile.
     fn dim(&self) -> usize {
         self.blocks().iter().sum()
     }
@@ -146,6 +159,7 @@ fn constants_from_jacobian(blocks: &[usize], h: &DMatrix<f64>) -> (f64, Vec<f64>
 }
 
 impl Constants {
+    /// Assembles the constants, with theta = max_i sqrt(theta_i^2 + theta_{-i}^2) computed from the per-player ones.
     pub fn new(mu: f64, theta_own: Vec<f64>, theta_others: Vec<f64>, theta_f: f64, method: &'static str) -> Self {
         let theta = theta_own.iter().zip(&theta_others).map(|(a, b)| (a * a + b * b).sqrt()).fold(0.0, f64::max);
         Self { mu, theta_own, theta_others, theta, theta_f, method }

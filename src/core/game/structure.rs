@@ -7,7 +7,9 @@ use super::Constants;
 /// D + c 11^T, with D = diag(d).
 #[derive(Debug, Clone)]
 pub struct DiagPlusOnes {
+    /// D's diagonal, one entry per player.
     pub d: Vec<f64>,
+    /// The weight c of the all-ones part.
     pub c: f64,
 }
 
