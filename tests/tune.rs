@@ -154,3 +154,30 @@ fn a_tuner_out_of_time_says_what_it_reached_and_suggests_only_flags_that_exist()
     assert!(err.contains("QNASH_TUNE_SECONDS") && err.contains("stopped at the time limit"), "{err}");
     flags_exist(&err, "sim");
 }
+
+/// Small bare files of two kinds on a star and a path, as `qnash bench bare` runs them (each a
+/// `qnash sim` that tunes first): each converges to the target or says why. The whole campaign,
+/// 4 to 50 players over every kind and graph, is `qnash bench bare` (docs/tuning.md).
+#[test]
+fn bare_files_on_a_star_and_a_path_converge_in_sim_or_say_why() {
+    let dir = tmpdir("bare-campaign");
+    let out = run_ok(
+        qnash()
+            .args(["bench", "bare", "--players", "4", "--graphs", "star,path", "--kinds", "quadratic,energy"])
+            .args(["--time-limit", "30", "--json", "--out"])
+            .arg(&dir),
+    );
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    for r in &rows {
+        match r["outcome"].as_str().unwrap() {
+            "converged" => assert!(r["relative_error"].as_f64().unwrap() <= 1e-6, "{r}"),
+            "explained" => {
+                let m = r["message"].as_str().unwrap();
+                assert!(m.contains("the best reached") && m.contains("QNASH_TUNE_SECONDS"), "{r}");
+            }
+            _ => panic!("neither converged nor explained: {r}"),
+        }
+        assert!(dir.join(format!("bare-{}-{}-4.toml", r["kind"].as_str().unwrap(), r["graph"].as_str().unwrap())).exists());
+    }
+}

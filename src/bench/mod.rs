@@ -2,8 +2,9 @@
 //! simulation of the same scenario, in one run, with start-up time and per-player peak RSS;
 //! `realtime` finds the highest real-time rate that holds; `clock` is the bare timer's floor;
 //! `long` what a run costs in memory and output as it gets longer; `scale` how it grows with the
-//! number of players.
+//! number of players; `bare` whether bare files of every kind, graph and size converge or say why.
 
+pub mod bare;
 pub mod floor;
 pub mod long;
 pub mod realtime;

@@ -134,6 +134,32 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Bare files (only [game] and [graph]) of each kind, graph and size, each run by `qnash sim`
+    /// (so tuned first): converged, explained (the tuner's account of why not) or failed, and how
+    /// long each took against the time limit. Writes the files, their runs and bare.json.
+    Bare {
+        /// Numbers of players, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "4,10,20,50", value_parser = clap::value_parser!(u64).range(2..=200))]
+        players: Vec<u64>,
+        /// Graph kinds, comma-separated: ring, path, star, random.
+        #[arg(long, value_delimiter = ',', default_value = "ring,path,star,random")]
+        graphs: Vec<String>,
+        /// Game kinds, comma-separated: energy, quadratic, cournot.
+        #[arg(long, value_delimiter = ',', default_value = "energy,quadratic,cournot")]
+        kinds: Vec<String>,
+        /// Each tuner's time limit in seconds (QNASH_TUNE_SECONDS of each `qnash sim`).
+        #[arg(long, default_value_t = crate::tune::DEFAULT_TIME_LIMIT.as_secs_f64(), value_parser = within(0.0, 1e9))]
+        time_limit: f64,
+        /// The seed the games (and random graphs) are drawn from.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Where the files and runs go (default: a temporary folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Start-up, simulator (exact and RK4) and lockstep ticks/s, players' and the run's peak RSS
     /// of Cournot rings of each size, with the growth in N fitted over them.
     Scale {

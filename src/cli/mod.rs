@@ -215,6 +215,17 @@ fn bench(which: BenchCmd) -> anyhow::Result<()> {
                 print!("{}", crate::bench::long::table(&b));
             }
         }
+        BenchCmd::Bare { players, graphs, kinds, time_limit, seed, out, json } => {
+            let dir = crate::bench::bench_dir(out)?;
+            let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();
+            let rows = crate::bench::bare::campaign(&kinds, &graphs, &players, time_limit, seed, &dir).context("qnash bench bare")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                rows.iter().for_each(|r| println!("{}", crate::bench::bare::line(r)));
+                println!("wrote {}", dir.join("bare.json").display());
+            }
+        }
         BenchCmd::Scale { players, ticks, out, json } => {
             let dir = crate::bench::bench_dir(out)?;
             let players: Vec<usize> = players.into_iter().map(|p| p as usize).collect();

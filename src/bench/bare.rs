@@ -1,0 +1,206 @@
+//! `qnash bench bare`: a campaign of bare scenario files (only `[game]` and `[graph]`), each run by
+//! `qnash sim` as a user would run it, so tuned first. Each must converge to the tune-first
+//! target or say why, within the tuner's time limit. The games are drawn from a seed: Cournot
+//! markets, energy games of the paper's shape, and diagonally dominant quadratic games.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::app::AppError;
+use crate::core::rng::SplitMix64;
+use crate::net::launch::LaunchError;
+use crate::scenario::Scenario;
+
+/// The three built-in kinds and the graph kinds a bare file can name without edges.
+pub const KINDS: [&str; 3] = ["energy", "quadratic", "cournot"];
+pub const GRAPHS: [&str; 4] = ["ring", "path", "star", "random"];
+
+/// The tune-first step's target (`tune::ready`): error/error(0) at most this.
+const TARGET: f64 = 1e-6;
+
+/// What became of one bare file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// `qnash sim` exited 0 with error/error(0) at most the target.
+    Converged,
+    /// It stopped with the tuner's account: the best accuracy, the rate, what the target needs.
+    Explained,
+    /// Anything else: a run that ended above the target, or an error without that account.
+    Failed,
+}
+
+/// One bare file's run.
+#[derive(Debug, Clone, Serialize)]
+pub struct BareRow {
+    pub kind: String,
+    pub graph: String,
+    pub players: usize,
+    /// All actions, n.
+    pub n: usize,
+    pub outcome: Outcome,
+    /// Wall seconds of the whole `qnash sim`, tuning included.
+    pub seconds: f64,
+    /// `seconds` over the tuner's time limit: past 1 the tuner's checks and the final run
+    /// outlasted it.
+    pub over_limit: f64,
+    /// error/error(0) at the end, for a run that finished.
+    pub relative_error: Option<f64>,
+    /// Payload bits per edge to error/error(0) 1e-6, for a run that got there.
+    pub bits_to_target: Option<u64>,
+    /// The explanation, or the error, as `qnash sim` printed it (its last line).
+    pub message: String,
+}
+
+/// The campaign: every kind x graph x size, `time_limit` seconds for each tuner.
+pub fn campaign(
+    kinds: &[String],
+    graphs: &[String],
+    players: &[usize],
+    time_limit: f64,
+    seed: u64,
+    dir: &Path,
+) -> Result<Vec<BareRow>, AppError> {
+    let exe = std::env::current_exe().map_err(|source| LaunchError::Io { what: "locate the qnash binary".into(), source })?;
+    let mut rows = Vec::new();
+    for kind in kinds {
+        for graph in graphs {
+            for &n in players {
+                let (file, text) = write_bare(dir, kind, graph, n, seed)?;
+                let sc = Scenario::from_str(&text, &file.display().to_string(), &[])?;
+                let row = run_one(&exe, &file, dir, time_limit)?;
+                let row = BareRow { kind: kind.clone(), graph: graph.clone(), players: n, n: sc.game().dim(), ..row };
+                eprintln!("{}", line(&row));
+                rows.push(row);
+            }
+        }
+    }
+    let json = serde_json::to_string_pretty(&rows).expect("rows serialise");
+    std::fs::write(dir.join("bare.json"), json + "\n").map_err(crate::report::io_err(&dir.join("bare.json")))?;
+    Ok(rows)
+}
+
+/// One row as the campaign prints it.
+pub fn line(r: &BareRow) -> String {
+    let err = r.relative_error.map_or("-".into(), |e| format!("{e:.2e}"));
+    let bits = r.bits_to_target.map_or("-".into(), |b| b.to_string());
+    format!(
+        "{:>9} {:>6} N={:<3} {:>10} {:>7.1} s ({:.2} of the limit)  error {err:>8}  bits {bits:>7}  {}",
+        r.kind,
+        r.graph,
+        r.players,
+        format!("{:?}", r.outcome).to_lowercase(),
+        r.seconds,
+        r.over_limit,
+        if r.outcome == Outcome::Converged { "" } else { r.message.as_str() }
+    )
+}
+
+fn run_one(exe: &Path, file: &Path, dir: &Path, time_limit: f64) -> Result<BareRow, AppError> {
+    let out = dir.join("runs").join(file.file_stem().unwrap_or_default());
+    let started = Instant::now();
+    let done = Command::new(exe)
+        .arg("sim")
+        .arg(file)
+        .arg("--out")
+        .arg(&out)
+        .env("QNASH_TUNE_SECONDS", time_limit.to_string())
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .map_err(|source| LaunchError::Io { what: "run qnash sim".into(), source })?;
+    let seconds = started.elapsed().as_secs_f64();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    let message = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string();
+    let summary: Option<serde_json::Value> =
+        std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let relative_error = summary.as_ref().and_then(|s| Some(s["final_error"].as_f64()? / s["initial_error"].as_f64()?));
+    let bits_to_target = summary.as_ref().and_then(|s| s["bits_per_edge_to"]["1e-6"].as_u64());
+    let outcome = if done.status.success() && relative_error.is_some_and(|e| e <= TARGET) {
+        Outcome::Converged
+    } else if !done.status.success() && message.contains("no candidate met") && message.contains("the best reached") {
+        Outcome::Explained
+    } else {
+        Outcome::Failed
+    };
+    Ok(BareRow {
+        kind: String::new(),
+        graph: String::new(),
+        players: 0,
+        n: 0,
+        outcome,
+        seconds,
+        over_limit: if time_limit > 0.0 { seconds / time_limit } else { 0.0 },
+        relative_error,
+        bits_to_target,
+        message,
+    })
+}
+
+/// Writes the bare file of `kind` on `graph` with `n` players, drawn from `seed`.
+fn write_bare(dir: &Path, kind: &str, graph: &str, n: usize, seed: u64) -> Result<(PathBuf, String), AppError> {
+    let name = format!("bare-{kind}-{graph}-{n}");
+    let mut rng = SplitMix64::new(seed ^ (n as u64).wrapping_mul(0x9e37_79b9) ^ hash(kind) ^ hash(graph).rotate_left(17));
+    let game = match kind {
+        "cournot" => cournot(n, &mut rng),
+        "energy" => energy(n, &mut rng),
+        "quadratic" => quadratic(n, &mut rng),
+        other => return Err(AppError::Usage(format!("--kinds: unknown game kind \"{other}\" ({})", KINDS.join(", ")))),
+    };
+    let graph_text = match graph {
+        "random" => format!("kind = \"random\"\nseed = {}\np = {}\n", rng.next_u64() % 1_000_000, random_p(n)),
+        g if GRAPHS.contains(&g) => format!("kind = \"{g}\"\n"),
+        other => return Err(AppError::Usage(format!("--graphs: unknown graph kind \"{other}\" ({})", GRAPHS.join(", ")))),
+    };
+    let text = format!("name = \"{name}\"\n[game]\n{game}[graph]\n{graph_text}");
+    let file = dir.join(format!("{name}.toml"));
+    std::fs::write(&file, &text).map_err(crate::report::io_err(&file))?;
+    Ok((file, text))
+}
+
+/// Edge probability of a random graph that is connected with high probability (a drawn graph
+/// that is not is refused by the scenario, naming its components).
+fn random_p(n: usize) -> f64 {
+    (3.0 * (n as f64).ln() / n as f64).min(1.0)
+}
+
+fn hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * rng.next_f64()
+}
+
+fn list(v: impl IntoIterator<Item = f64>) -> String {
+    let items: Vec<String> = v.into_iter().map(|x| format!("{x:.3}")).collect();
+    format!("[{}]", items.join(", "))
+}
+
+fn cournot(n: usize, rng: &mut SplitMix64) -> String {
+    let costs = list((0..n).map(|_| uniform(rng, 1.0, 3.0)));
+    format!("kind = \"cournot\"\nplayers = {n}\nintercept = 20.0\nslope = {:.3}\nmarginal_cost = {costs}\n", uniform(rng, 0.3, 1.0))
+}
+
+/// The paper's energy game with N players of 2 actions each: a_i in (0.5, 1), rising b rows.
+fn energy(n: usize, rng: &mut SplitMix64) -> String {
+    let a = list((0..n).map(|_| uniform(rng, 0.5, 1.0)));
+    let rows: Vec<String> = (0..n)
+        .map(|_| {
+            let b0 = uniform(rng, 8.0, 30.0);
+            list([b0, b0 + uniform(rng, 0.5, 4.0)])
+        })
+        .collect();
+    format!("kind = \"energy\"\na = {a}\nb = [{}]\nc = 0.001\nd = [10.0, 12.0]\n", rows.join(", "))
+}
+
+/// One action a player; H diagonally dominant (diagonal in (1, 3), each row's other entries
+/// summing below 0.5 in magnitude), so (H+H^T)/2 is positive definite.
+fn quadratic(n: usize, rng: &mut SplitMix64) -> String {
+    let rows: Vec<String> =
+        (0..n).map(|i| list((0..n).map(|j| if i == j { uniform(rng, 1.0, 3.0) } else { uniform(rng, -0.5, 0.5) / n as f64 }))).collect();
+    let h = list((0..n).map(|_| uniform(rng, -5.0, 5.0)));
+    format!("kind = \"quadratic\"\nblocks = {}\nH = [{}]\nh = {h}\n", list((0..n).map(|_| 1.0)).replace(".000", ""), rows.join(", "))
+}
