@@ -52,9 +52,7 @@ fn the_example_runs_its_game_in_sim_and_as_player_processes_to_a_clean_verdict()
 #[test]
 fn the_kind_is_known_only_where_it_is_registered_and_its_parameters_are_checked_by_name() {
     let dir = tmpdir("custom-game-errors");
-    // The example writes its scenario file; the plain qnash binary does not know the kind.
-    let made = example().current_dir(&dir).args(["ne", "--help"]).output().unwrap();
-    assert!(made.status.success());
+    // The plain qnash binary does not know the kind, and says which kinds it knows.
     let file = dir.join("market.toml");
     std::fs::write(
         &file,
@@ -64,7 +62,7 @@ fn the_kind_is_known_only_where_it_is_registered_and_its_parameters_are_checked_
     let plain = qnash().arg("ne").arg(&file).output().unwrap();
     let (_, err) = text(&plain);
     assert!(!plain.status.success());
-    assert!(err.contains("game.kind") && err.contains("unknown kind \"convex-cournot\"") && err.contains("cournot"), "{err}");
+    assert!(err.contains("game.kind") && err.contains("unknown kind \"convex-cournot\" (known here: energy, quadratic, cournot)"), "{err}");
 
     let ne = example().arg("ne").arg(&file).output().unwrap();
     assert!(ne.status.success(), "{:?}", text(&ne));

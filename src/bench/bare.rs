@@ -1,11 +1,11 @@
 //! `qnash bench bare`: a campaign of bare scenario files (only `[game]` and `[graph]`), each run by
-//! `qnash sim` as a user would run it, so tuned first. Each must converge to the tune-first
-//! target or say why, within the tuner's time limit. The games are drawn from a seed: Cournot
+//! `qnash sim` as a user would run it, so tuned first. Each should converge to the tune-first
+//! target or say why; the row says which, and how long it took against the tuner's time limit. The games are drawn from a seed: Cournot
 //! markets, energy games of the paper's shape, and diagonally dominant quadratic games.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::Instant;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
@@ -55,7 +55,8 @@ pub struct BareRow {
     pub message: String,
 }
 
-/// The campaign: every kind x graph x size, `time_limit` seconds for each tuner.
+/// The campaign: every kind x graph x size, `time_limit` seconds for each tuner. bare.json is
+/// written after every row, so an interrupted campaign keeps what it measured.
 pub fn campaign(
     kinds: &[String],
     graphs: &[String],
@@ -70,17 +71,37 @@ pub fn campaign(
         for graph in graphs {
             for &n in players {
                 let (file, text) = write_bare(dir, kind, graph, n, seed)?;
-                let sc = Scenario::from_str(&text, &file.display().to_string(), &[])?;
-                let row = run_one(&exe, &file, dir, time_limit)?;
-                let row = BareRow { kind: kind.clone(), graph: graph.clone(), players: n, n: sc.game().dim(), ..row };
+                let blank = BareRow::new(kind, graph, n);
+                let row = match Scenario::from_str(&text, &file.display().to_string(), &[]) {
+                    Ok(sc) => BareRow { n: sc.game().dim(), ..run_one(&exe, &file, dir, time_limit, blank)? },
+                    Err(e) => BareRow { message: format!("the generated file was refused: {e}"), ..blank },
+                };
                 eprintln!("{}", line(&row));
                 rows.push(row);
+                let json = serde_json::to_string_pretty(&rows).expect("rows serialise");
+                std::fs::write(dir.join("bare.json"), json + "\n").map_err(crate::report::io_err(&dir.join("bare.json")))?;
             }
         }
     }
-    let json = serde_json::to_string_pretty(&rows).expect("rows serialise");
-    std::fs::write(dir.join("bare.json"), json + "\n").map_err(crate::report::io_err(&dir.join("bare.json")))?;
     Ok(rows)
+}
+
+impl BareRow {
+    /// A row that has not run: failed until it says otherwise.
+    fn new(kind: &str, graph: &str, players: usize) -> Self {
+        Self {
+            kind: kind.into(),
+            graph: graph.into(),
+            players,
+            n: 0,
+            outcome: Outcome::Failed,
+            seconds: 0.0,
+            over_limit: 0.0,
+            relative_error: None,
+            bits_to_target: None,
+            message: String::new(),
+        }
+    }
 }
 
 /// One row as the campaign prints it.
@@ -99,44 +120,63 @@ pub fn line(r: &BareRow) -> String {
     )
 }
 
-fn run_one(exe: &Path, file: &Path, dir: &Path, time_limit: f64) -> Result<BareRow, AppError> {
+fn run_one(exe: &Path, file: &Path, dir: &Path, time_limit: f64, row: BareRow) -> Result<BareRow, AppError> {
     let out = dir.join("runs").join(file.file_stem().unwrap_or_default());
+    // A summary left by an earlier campaign in the same folder must not be read as this run's.
+    let _ = std::fs::remove_dir_all(&out);
+    let io = |what: &str| {
+        let what = what.to_string();
+        move |source| LaunchError::Io { what, source }
+    };
+    let log = dir.join("runs").join(format!("{}.stderr", file.file_stem().unwrap_or_default().to_string_lossy()));
+    std::fs::create_dir_all(dir.join("runs")).map_err(io("create the runs folder"))?;
+    let stderr = std::fs::File::create(&log).map_err(io("create the run's stderr file"))?;
     let started = Instant::now();
-    let done = Command::new(exe)
+    let mut child = Command::new(exe)
         .arg("sim")
         .arg(file)
         .arg("--out")
         .arg(&out)
         .env("QNASH_TUNE_SECONDS", time_limit.to_string())
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .map_err(|source| LaunchError::Io { what: "run qnash sim".into(), source })?;
+        .envs([("RUST_BACKTRACE", "0"), ("RUST_LIB_BACKTRACE", "0")])
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .map_err(io("run qnash sim"))?;
+    // The tuner stops starting runs at the limit; its checks and the tuned run come after. A
+    // run four times as long and five minutes more is stuck.
+    let allowed = if time_limit > 0.0 { Some(Duration::from_secs_f64(4.0 * time_limit + 300.0)) } else { None };
+    let status = loop {
+        if let Some(status) = child.try_wait().map_err(io("wait for qnash sim"))? {
+            break Some(status);
+        }
+        if allowed.is_some_and(|a| started.elapsed() > a) {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
     let seconds = started.elapsed().as_secs_f64();
-    let stderr = String::from_utf8_lossy(&done.stderr);
-    let message = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string();
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
     let summary: Option<serde_json::Value> =
         std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
     let relative_error = summary.as_ref().and_then(|s| Some(s["final_error"].as_f64()? / s["initial_error"].as_f64()?));
     let bits_to_target = summary.as_ref().and_then(|s| s["bits_per_edge_to"]["1e-6"].as_u64());
-    let outcome = if done.status.success() && relative_error.is_some_and(|e| e <= TARGET) {
-        Outcome::Converged
-    } else if !done.status.success() && message.contains("no candidate met") && message.contains("the best reached") {
-        Outcome::Explained
-    } else {
-        Outcome::Failed
+    let account = text.lines().find(|l| l.contains("no candidate met")).map(str::trim);
+    let last = text.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim();
+    let ok = status.is_some_and(|s| s.success());
+    let outcome = match (ok, account) {
+        (true, _) if relative_error.is_some_and(|e| e <= TARGET) => Outcome::Converged,
+        (false, Some(a)) if status.is_some() && a.contains("the best reached") => Outcome::Explained,
+        _ => Outcome::Failed,
     };
-    Ok(BareRow {
-        kind: String::new(),
-        graph: String::new(),
-        players: 0,
-        n: 0,
-        outcome,
-        seconds,
-        over_limit: if time_limit > 0.0 { seconds / time_limit } else { 0.0 },
-        relative_error,
-        bits_to_target,
-        message,
-    })
+    let message = match status {
+        None => format!("did not end within {:.0} s, and was killed", allowed.map_or(0.0, |a| a.as_secs_f64())),
+        Some(_) => account.unwrap_or(last).to_string(),
+    };
+    let over_limit = if time_limit > 0.0 { seconds / time_limit } else { 0.0 };
+    Ok(BareRow { outcome, seconds, over_limit, relative_error, bits_to_target, message, ..row })
 }
 
 /// Writes the bare file of `kind` on `graph` with `n` players, drawn from `seed`.

@@ -21,15 +21,16 @@ pub use signals::shutdown as shutdown_on_signals;
 
 fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default.into());
+    // A binary of one's own may have installed its own subscriber before calling main: it is kept.
     match log_file {
         Some(p) => {
             let f = std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("log file {}", p.display()))?;
-            tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).with_writer(std::sync::Mutex::new(f)).init();
+            tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).with_writer(std::sync::Mutex::new(f)).try_init().ok();
         }
         // Colour only for a person at a terminal: a redirected stderr is a log file.
         None => {
             let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).init()
+            tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).try_init().ok();
         }
     }
     Ok(())

@@ -27,13 +27,11 @@ pub enum NeError {
         /// The estimated strong-monotonicity constant.
         mu: f64,
     },
-    /// The game's gradient returned NaN or infinity during Newton or gradient play.
-    #[error(
-        "the pseudo-gradient is not finite at an iterate of gradient play ({residual}): the game's own_gradient returned NaN or infinity"
-    )]
+    /// The game's gradient returned NaN or infinity where the solve needed it.
+    #[error("the game's pseudo-gradient is not finite {at}: its own_gradient returned NaN or infinity there")]
     NotFinite {
-        /// The norm |F| that was not finite.
-        residual: f64,
+        /// Where: at the start, at the sample points of the estimated Jacobians, at an iterate.
+        at: &'static str,
     },
 }
 
@@ -73,82 +71,109 @@ pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
     }
     // Checked first: Newton finds stationary points of games that have no equilibrium to seek.
     let k = constants(game, start, 10.0);
-    if !(k.mu > 0.0 && k.theta_f.is_finite()) {
+    if !(k.mu.is_finite() && k.theta_f.is_finite()) {
+        return Err(NeError::NotFinite { at: "near the start, where its Jacobians were sampled" });
+    }
+    if k.mu <= 0.0 {
         return Err(NeError::NotMonotone { mu: k.mu });
     }
-    let newton = damped_newton(game, start)?;
-    if newton.residual < TOL {
-        return Ok(newton);
+    let mut f = vec![0.0; start.len()];
+    game.pseudo_gradient(start, &mut f);
+    let r0 = norm(&f).ok_or(NeError::NotFinite { at: "at the start" })?;
+    // Relative to the gradient's own scale: with terms of 1e6, rounding alone leaves |F| ~ 1e-10.
+    let tol = TOL * r0.max(1.0);
+    let newton = damped_newton(game, start, tol);
+    if newton.residual <= tol || newton.stalled && newton.residual <= ROUNDING * r0.max(1.0) {
+        return Ok(newton.eq());
     }
-    gradient_play(game, &newton.ne, k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE))
+    gradient_play(game, &newton.x, k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE), tol)
 }
 
-/// The residual every iterative solve aims at.
+/// The residual every iterative solve aims at, relative to |F(start)| where that is above 1.
 const TOL: f64 = 1e-12;
+/// A Newton step that can no longer lower |F| has met rounding: accepted below this (relative).
+const ROUNDING: f64 = 1e-9;
+
+/// Where Newton stopped.
+struct Newton {
+    x: Vec<f64>,
+    residual: f64,
+    /// No step along the Newton direction lowered |F|: rounding, or a singular Jacobian.
+    stalled: bool,
+}
+
+impl Newton {
+    fn eq(self) -> Equilibrium {
+        Equilibrium { ne: self.x, residual: self.residual, method: "Newton's method, central-difference Jacobians, damped" }
+    }
+}
 
 /// Newton's method on F with central-difference Jacobians, each step halved until |F| falls
 /// (Armijo). For a strongly monotone F the Jacobian is nonsingular and -J^-1 F descends |F|^2,
 /// so it converges from anywhere, quadratically near x*, where gradient play's step (mu/theta_F^2,
 /// from a box's worst case) can need millions of iterations. Returns the best point it reached.
-fn damped_newton(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
+fn damped_newton(game: &dyn Game, start: &[f64], tol: f64) -> Newton {
     let n = start.len();
     let mut x = DVector::from_column_slice(start);
     let (mut f, mut trial_f) = (vec![0.0; n], vec![0.0; n]);
     game.pseudo_gradient(x.as_slice(), &mut f);
-    let mut r = norm(&f)?;
+    let mut r = norm(&f).unwrap_or(f64::INFINITY);
+    let mut stalled = false;
     for _ in 0..100 {
-        if r < TOL {
+        if r <= tol {
             break;
         }
-        let Some(d) = jacobian(game, x.as_slice()).lu().solve(&(-DVector::from_column_slice(&f))) else { break };
+        let Some(d) = jacobian(game, x.as_slice()).lu().solve(&(-DVector::from_column_slice(&f))) else {
+            stalled = true;
+            break;
+        };
         let mut t = 1.0;
         let found = loop {
             let trial = &x + &d * t;
             game.pseudo_gradient(trial.as_slice(), &mut trial_f);
-            let tr = norm(&trial_f)?;
-            if tr <= (1.0 - 1e-4 * t) * r {
-                break Some((trial, tr));
+            // A step out of the gradient's domain (NaN, infinity) is a step too long.
+            if norm(&trial_f).is_some_and(|tr| tr <= (1.0 - 1e-4 * t) * r) {
+                break Some((trial, norm(&trial_f).unwrap_or(f64::INFINITY)));
             }
             t *= 0.5;
             if t < 1e-12 {
                 break None;
             }
         };
-        let Some((next, nr)) = found else { break };
+        let Some((next, nr)) = found else {
+            stalled = true;
+            break;
+        };
         x = next;
         r = nr;
         std::mem::swap(&mut f, &mut trial_f);
     }
-    Ok(Equilibrium { ne: x.iter().cloned().collect(), residual: r, method: "Newton's method, central-difference Jacobians, damped" })
+    Newton { x: x.iter().cloned().collect(), residual: r, stalled }
 }
 
-/// |v|, or why the game's gradient cannot be used.
-fn norm(v: &[f64]) -> Result<f64, NeError> {
+/// |v|, where it is finite.
+fn norm(v: &[f64]) -> Option<f64> {
     let r = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-    if r.is_finite() {
-        Ok(r)
-    } else {
-        Err(NeError::NotFinite { residual: r })
-    }
+    r.is_finite().then_some(r)
 }
 
 /// The projection-free gradient play x <- x - (mu / theta_F^2) F(x), a contraction with factor
 /// sqrt(1 - mu^2/theta_F^2) for a mu-strongly monotone, theta_F-Lipschitz F: where Newton stalls.
-fn gradient_play(game: &dyn Game, start: &[f64], step: f64) -> Result<Equilibrium, NeError> {
+fn gradient_play(game: &dyn Game, start: &[f64], step: f64, tol: f64) -> Result<Equilibrium, NeError> {
     let mut x = DVector::from_column_slice(start);
     let mut f = vec![0.0; start.len()];
-    let iters = 1_000_000;
+    let iters = 100_000;
     for _ in 0..iters {
         game.pseudo_gradient(x.as_slice(), &mut f);
-        let r = norm(&f)?;
-        if r < TOL {
+        let r = norm(&f).ok_or(NeError::NotFinite { at: "at an iterate of gradient play" })?;
+        if r <= tol {
             return Ok(Equilibrium { ne: x.iter().cloned().collect(), residual: r, method: "gradient play, step mu/theta_F^2" });
         }
         for (xi, fi) in x.iter_mut().zip(&f) {
             *xi -= step * fi;
         }
     }
-    Err(NeError::NoConvergence { iters, residual: residual(game, x.as_slice()), tol: TOL })
+    Err(NeError::NoConvergence { iters, residual: residual(game, x.as_slice()), tol })
 }
 
 #[cfg(test)]
@@ -212,5 +237,51 @@ mod tests {
             Err(NeError::NotMonotone { mu }) => assert!(mu <= 0.0, "{mu}"),
             other => panic!("{other:?}"),
         }
+    }
+
+    /// F(x) = ln x + x - 2, defined only for x > 0: a full Newton step from 30 leaves the domain.
+    #[derive(Debug)]
+    struct Logarithmic;
+    impl Game for Logarithmic {
+        fn blocks(&self) -> &[usize] {
+            &[1]
+        }
+        fn cost(&self, _: usize, x: &[f64]) -> f64 {
+            x[0] * x[0].ln() + x[0] * x[0] / 2.0 - 3.0 * x[0]
+        }
+        fn own_gradient(&self, _: usize, x: &[f64], out: &mut [f64]) {
+            out[0] = x[0].ln() + x[0] - 2.0;
+        }
+    }
+
+    #[test]
+    fn a_newton_step_out_of_the_domain_is_halved_not_refused() {
+        let eq = solve(&Logarithmic, &[30.0]).unwrap();
+        assert!(eq.residual < 1e-12, "{eq:?}");
+        assert!((eq.ne[0] - 1.5571455989976).abs() < 1e-9, "{eq:?}");
+    }
+
+    /// The cubic game with every gradient a million times larger: rounding alone leaves |F|
+    /// far above an absolute 1e-12.
+    #[derive(Debug)]
+    struct Scaled;
+    impl Game for Scaled {
+        fn blocks(&self) -> &[usize] {
+            &[1, 1]
+        }
+        fn cost(&self, i: usize, x: &[f64]) -> f64 {
+            1e6 * Cubic.cost(i, x)
+        }
+        fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]) {
+            Cubic.own_gradient(i, x, out);
+            out[0] *= 1e6;
+        }
+    }
+
+    #[test]
+    fn the_tolerance_follows_the_gradient_s_scale() {
+        let (big, small) = (solve(&Scaled, &[3.0, -2.0]).unwrap(), solve(&Cubic, &[3.0, -2.0]).unwrap());
+        assert!(big.method.starts_with("Newton"), "{big:?}");
+        assert!((big.ne[0] - small.ne[0]).abs() < 1e-9, "{big:?} vs {small:?}");
     }
 }

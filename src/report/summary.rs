@@ -149,7 +149,7 @@ pub fn summarize(setup: &Setup, rec: &RunRecord) -> Summary {
         source: sc.source.clone(),
         digest: sc.digest(),
         mode: mode.as_str().into(),
-        game: sc.game.name().into(),
+        game: sc.game_kind.clone(),
         players: sc.graph.players(),
         n,
         ne: ne.to_vec(),

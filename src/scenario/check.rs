@@ -267,6 +267,9 @@ pub(super) fn duration(p: Option<&Param>, period: f64, cx: &Ctx, auto: &mut Vec<
 /// The default RK4 sub-steps per period, from the flow's largest rate, which large gains can
 /// push past any bound.
 pub(super) fn substeps(period: f64, rate: f64, cx: &Ctx) -> Result<usize, ScenarioError> {
+    if rate.is_nan() {
+        return Err(cx.err("game", "the pseudo-gradient is not finite near x(0), where its Jacobians were sampled for the flow's rate"));
+    }
     let s = period * rate / 0.05;
     if !s.is_finite() || s > MAX_SUBSTEPS as f64 {
         let msg = format!("alpha and epsilon need {s:.3e} RK4 sub-steps per period (T times the flow's rate / 0.05), more than the limit of {MAX_SUBSTEPS}: lower the gains or T");

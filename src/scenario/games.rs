@@ -186,7 +186,7 @@ mod tests {
         let exact = scenario("cubic-limits", 4, "[dynamics]\nintegrator = \"exact\"\n").unwrap_err();
         assert!(exact.contains("dynamics.integrator"), "{exact}");
         let big = scenario("cubic-limits", crate::scenario::limits::MAX_ESTIMATED_DIM + 1, "").unwrap_err();
-        assert!(big.contains("more than the limit of 500") && big.contains("not affine"), "{big}");
+        assert!(big.contains("more than the limit of 100") && big.contains("kind of one's own"), "{big}");
         let none = scenario("cubic-limits", 0, "").unwrap_err();
         assert!(none.contains("at least one action"), "{none}");
         let unknown = scenario("cubic-limits", 4, "").and_then(|_| scenario("no-such-kind", 4, "")).unwrap_err();
@@ -194,5 +194,33 @@ mod tests {
         let field = Scenario::from_str("[game]\nkind = \"cubic-limits\"\nplayers = \"4\"\n[graph]\nkind = \"ring\"\n", "test", &[]);
         let field = field.unwrap_err().to_string();
         assert!(field.contains("game.players"), "{field}");
+    }
+
+    #[derive(Debug)]
+    struct Broken {
+        blocks: Vec<usize>,
+    }
+
+    impl Game for Broken {
+        fn blocks(&self) -> &[usize] {
+            &self.blocks
+        }
+        fn cost(&self, _: usize, _: &[f64]) -> f64 {
+            f64::NAN
+        }
+        fn own_gradient(&self, _: usize, _: &[f64], out: &mut [f64]) {
+            out[0] = f64::NAN;
+        }
+    }
+
+    #[test]
+    fn a_gradient_that_is_not_finite_refuses_the_scenario_naming_the_game() {
+        register("broken", |p: Size| Ok(Broken { blocks: vec![1; p.players] })).unwrap();
+        let err = scenario("broken", 3, "").unwrap_err();
+        assert!(err.contains("key `game`") && err.contains("not finite"), "{err}");
+        // With the sub-steps given, the scenario loads; the equilibrium refuses it.
+        let sc = scenario("broken", 3, "[dynamics]\nsubsteps = 4\n").unwrap();
+        let ne = crate::scenario::Setup::new(sc).unwrap_err().to_string();
+        assert!(ne.contains("not finite"), "{ne}");
     }
 }

@@ -121,6 +121,8 @@ pub struct Scenario {
     pub text: String,
     /// `[game]`: the game, shared with every player built from it.
     pub game: Arc<dyn Game>,
+    /// `game.kind`: a built-in kind, or one a binary registered ([`games`]).
+    pub game_kind: String,
     /// `[graph]`: who talks to whom, with the edge weights a_ij.
     pub graph: Graph,
     /// x^i(0) for each player.
@@ -285,7 +287,7 @@ impl Scenario {
     fn validate(raw: RawScenario, cx: &Ctx, text: String) -> Result<Self, ScenarioError> {
         // First: a bad name is refused before the game's checks, which can take a while.
         check::name(raw.name.as_deref().unwrap_or(&default_name(cx.file)), raw.name.is_none(), cx)?;
-        let game = raw::build_game(raw.game, &text, cx)?;
+        let (game, game_kind) = raw::build_game(raw.game, &text, cx)?;
         let (big_n, n) = (game.players(), game.dim());
         let graph = raw::build_graph(&raw.graph, big_n).map_err(|e| cx.err(raw::graph_key(&raw.graph), e.to_string()))?;
         let init = check::init(raw.init, big_n, n, cx)?;
@@ -347,6 +349,7 @@ impl Scenario {
             source: cx.file.to_string(),
             text,
             game,
+            game_kind,
             graph,
             init,
             alpha,

@@ -216,11 +216,14 @@ fn check_shape(g: &RawGame, cx: &Ctx) -> Result<(), ScenarioError> {
 
 /// The game `[game]` describes; `effective` is the scenario's text after overrides, where a kind
 /// of one's own finds its parameters.
-pub(super) fn build_game(g: RawGame, effective: &str, cx: &Ctx) -> Result<Arc<dyn Game>, ScenarioError> {
+/// Returns the game and its `game.kind`.
+pub(super) fn build_game(g: RawGame, effective: &str, cx: &Ctx) -> Result<(Arc<dyn Game>, String), ScenarioError> {
     if let RawGame::Registered = g {
         return registered_game(effective, cx);
     }
-    Ok(Arc::new(built_in_game(g, cx)?))
+    let game = built_in_game(g, cx)?;
+    let kind = game.kind().to_string();
+    Ok((Arc::new(game), kind))
 }
 
 fn built_in_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
@@ -253,7 +256,7 @@ fn built_in_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
 }
 
 /// A registered kind's game, held to the same limits on N and n as the built-in ones.
-fn registered_game(effective: &str, cx: &Ctx) -> Result<Arc<dyn Game>, ScenarioError> {
+fn registered_game(effective: &str, cx: &Ctx) -> Result<(Arc<dyn Game>, String), ScenarioError> {
     let mut doc: toml::Table = toml::from_str(effective).map_err(|e| cx.err("game", e.message().to_string()))?;
     let Some(toml::Value::Table(mut table)) = doc.remove("game") else { return Err(cx.err("game", "must be a table")) };
     let kind = match table.remove("kind") {
@@ -274,21 +277,15 @@ fn registered_game(effective: &str, cx: &Ctx) -> Result<Arc<dyn Game>, ScenarioE
     if blocks.len() > MAX_PLAYERS {
         return Err(cx.err("game", format!("{} players is more than the limit of {MAX_PLAYERS}", blocks.len())));
     }
-    // A game with an affine structure meets the built-in kinds' limit; one without has its
-    // constants estimated from n x n Jacobians.
-    let limit = if game.as_affine().is_some() { MAX_DIM } else { MAX_ESTIMATED_DIM };
+    // Every process of a run estimates a registered game's constants from n x n Jacobians (and
+    // an affine one's, unless its structure gives closed forms, from its dense H).
     match blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)) {
-        Some(n) if n <= limit => Ok(game),
+        Some(n) if n <= MAX_ESTIMATED_DIM => Ok((game, kind)),
         n => Err(cx.err(
             "game",
             format!(
-                "kind \"{kind}\": dimension n = {} (all players' actions) is more than the limit of {limit}{}",
+                "kind \"{kind}\": dimension n = {} (all players' actions) is more than the limit of {MAX_ESTIMATED_DIM} for a kind of one's own: every process of a run estimates its constants from n x n Jacobians",
                 n.map_or("overflow".to_string(), |n| n.to_string()),
-                if limit == MAX_ESTIMATED_DIM {
-                    " for a game that is not affine (its constants are estimated from n x n Jacobians)"
-                } else {
-                    ""
-                }
             ),
         )),
     }

@@ -202,7 +202,8 @@ pub fn jacobian(game: &dyn Game, x: &[f64]) -> DMatrix<f64> {
 
 /// Estimated constants: Jacobians at `samples` seeded points uniform in the box center +- radius.
 /// mu is the least lambda_min of the symmetric part seen, the thetas the largest norms seen; the
-/// estimate is only as good as the box covers the trajectories.
+/// estimate is only as good as the box covers the trajectories. All NaN where a Jacobian is not
+/// finite.
 pub fn estimate_constants(game: &dyn Game, center: &[f64], radius: f64, samples: usize, seed: u64) -> (f64, Vec<f64>, Vec<f64>, f64) {
     let mut rng = super::rng::SplitMix64::new(seed);
     let mut mu = f64::INFINITY;
@@ -212,6 +213,11 @@ pub fn estimate_constants(game: &dyn Game, center: &[f64], radius: f64, samples:
     for s in 0..samples {
         let x: Vec<f64> = center.iter().map(|c| if s == 0 { *c } else { c + radius * (2.0 * rng.next_f64() - 1.0) }).collect();
         let jac = jacobian(game, &x);
+        // NaN would pass through min and max unseen, and an infinite matrix sends the SVD into
+        // a loop: not-a-number constants say the game cannot be used here.
+        if jac.iter().any(|v| !v.is_finite()) {
+            return (f64::NAN, vec![f64::NAN; game.players()], vec![f64::NAN; game.players()], f64::NAN);
+        }
         let (m, o, r, tf) = constants_from_jacobian(game.blocks(), &jac);
         mu = mu.min(m);
         for i in 0..own.len() {
