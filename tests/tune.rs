@@ -164,7 +164,7 @@ fn bare_files_on_a_star_and_a_path_converge_in_sim_or_say_why() {
     let out = run_ok(
         qnash()
             .args(["bench", "bare", "--players", "4", "--graphs", "star,path", "--kinds", "quadratic,energy"])
-            .args(["--time-limit", "30", "--json", "--out"])
+            .args(["--time-limit", "15", "--json", "--out"])
             .arg(&dir),
     );
     let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
