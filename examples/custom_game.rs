@@ -69,8 +69,11 @@ impl ConvexCournot {
         if !(p.curvature >= 0.0 && p.curvature.is_finite()) {
             return Err(format!("curvature must be finite and at least 0, got {}", p.curvature));
         }
-        if p.marginal_cost.len() < 2 || !p.intercept.is_finite() || p.marginal_cost.iter().any(|c| !c.is_finite()) {
-            return Err("marginal_cost needs a finite number for each of at least 2 firms, and intercept must be finite".into());
+        if !p.intercept.is_finite() {
+            return Err(format!("intercept must be finite, got {}", p.intercept));
+        }
+        if p.marginal_cost.len() < 2 || p.marginal_cost.iter().any(|c| !c.is_finite()) {
+            return Err("marginal_cost needs a finite number for each of at least 2 firms".into());
         }
         let blocks = vec![1; p.marginal_cost.len()];
         Ok(Self { intercept: p.intercept, slope: p.slope, curvature: p.curvature, marginal_cost: p.marginal_cost, blocks })

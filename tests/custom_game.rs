@@ -67,7 +67,7 @@ fn the_kind_is_known_only_where_it_is_registered_and_its_parameters_are_checked_
     let ne = example().arg("ne").arg(&file).output().unwrap();
     assert!(ne.status.success(), "{:?}", text(&ne));
 
-    for (set, names) in [("game.bogus=1", "bogus"), ("game.slope=-1", "slope"), ("game.curvature=\"x\"", "game.curvature")] {
+    for (set, names) in [("game.bogus=1", "game.bogus"), ("game.slope=-1", "slope"), ("game.curvature=\"x\"", "game.curvature")] {
         let o = example().arg("ne").arg(&file).args(["--set", set]).output().unwrap();
         let (_, err) = text(&o);
         assert!(!o.status.success(), "{set} was accepted");

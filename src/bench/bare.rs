@@ -10,16 +10,17 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use crate::app::AppError;
+use crate::bench::long::io;
 use crate::core::rng::SplitMix64;
-use crate::net::launch::LaunchError;
+use crate::scenario::games::BUILT_IN;
 use crate::scenario::Scenario;
+use crate::tune::{TuneOptions, SECONDS_VAR};
 
-/// The three built-in kinds and the graph kinds a bare file can name without edges.
-pub const KINDS: [&str; 3] = ["energy", "quadratic", "cournot"];
+/// The graph kinds a bare file can name without edges.
 pub const GRAPHS: [&str; 4] = ["ring", "path", "star", "random"];
 
-/// The tune-first step's target (`tune::ready`): error/error(0) at most this.
-const TARGET: f64 = 1e-6;
+/// How long a run may take with no tuner time limit (`--time-limit 0`) before it is stuck.
+const UNLIMITED_CAP: Duration = Duration::from_secs(3600);
 
 /// What became of one bare file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -65,7 +66,14 @@ pub fn campaign(
     seed: u64,
     dir: &Path,
 ) -> Result<Vec<BareRow>, AppError> {
-    let exe = std::env::current_exe().map_err(|source| LaunchError::Io { what: "locate the qnash binary".into(), source })?;
+    // Every name checked before the first run: a typo in the last kind must not wait for hours.
+    if let Some(k) = kinds.iter().find(|k| !BUILT_IN.contains(&k.as_str())) {
+        return Err(AppError::Usage(format!("--kinds: unknown game kind \"{k}\" ({})", BUILT_IN.join(", "))));
+    }
+    if let Some(g) = graphs.iter().find(|g| !GRAPHS.contains(&g.as_str())) {
+        return Err(AppError::Usage(format!("--graphs: unknown graph kind \"{g}\" ({})", GRAPHS.join(", "))));
+    }
+    let exe = std::env::current_exe().map_err(io("locate the qnash binary".into()))?;
     let mut rows = Vec::new();
     for kind in kinds {
         for graph in graphs {
@@ -121,36 +129,33 @@ pub fn line(r: &BareRow) -> String {
 }
 
 fn run_one(exe: &Path, file: &Path, dir: &Path, time_limit: f64, row: BareRow) -> Result<BareRow, AppError> {
-    let out = dir.join("runs").join(file.file_stem().unwrap_or_default());
+    let stem = file.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+    let out = dir.join("runs").join(&stem);
     // A summary left by an earlier campaign in the same folder must not be read as this run's.
     let _ = std::fs::remove_dir_all(&out);
-    let io = |what: &str| {
-        let what = what.to_string();
-        move |source| LaunchError::Io { what, source }
-    };
-    let log = dir.join("runs").join(format!("{}.stderr", file.file_stem().unwrap_or_default().to_string_lossy()));
-    std::fs::create_dir_all(dir.join("runs")).map_err(io("create the runs folder"))?;
-    let stderr = std::fs::File::create(&log).map_err(io("create the run's stderr file"))?;
+    let log = dir.join("runs").join(format!("{stem}.stderr"));
+    std::fs::create_dir_all(dir.join("runs")).map_err(io("create the runs folder".into()))?;
+    let stderr = std::fs::File::create(&log).map_err(io("create the run's stderr file".into()))?;
     let started = Instant::now();
     let mut child = Command::new(exe)
         .arg("sim")
         .arg(file)
         .arg("--out")
         .arg(&out)
-        .env("QNASH_TUNE_SECONDS", time_limit.to_string())
+        .env(SECONDS_VAR, time_limit.to_string())
         .envs([("RUST_BACKTRACE", "0"), ("RUST_LIB_BACKTRACE", "0")])
         .stdout(Stdio::null())
         .stderr(stderr)
         .spawn()
-        .map_err(io("run qnash sim"))?;
+        .map_err(io("run qnash sim".into()))?;
     // The tuner stops starting runs at the limit; its checks and the tuned run come after. A
     // run four times as long and five minutes more is stuck.
-    let allowed = if time_limit > 0.0 { Some(Duration::from_secs_f64(4.0 * time_limit + 300.0)) } else { None };
+    let allowed = if time_limit > 0.0 { Duration::from_secs_f64(4.0 * time_limit + 300.0) } else { UNLIMITED_CAP };
     let status = loop {
-        if let Some(status) = child.try_wait().map_err(io("wait for qnash sim"))? {
+        if let Some(status) = child.try_wait().map_err(io("wait for qnash sim".into()))? {
             break Some(status);
         }
-        if allowed.is_some_and(|a| started.elapsed() > a) {
+        if started.elapsed() > allowed {
             let _ = child.kill();
             let _ = child.wait();
             break None;
@@ -158,25 +163,28 @@ fn run_one(exe: &Path, file: &Path, dir: &Path, time_limit: f64, row: BareRow) -
         std::thread::sleep(Duration::from_millis(50));
     };
     let seconds = started.elapsed().as_secs_f64();
+    let over_limit = if time_limit > 0.0 { seconds / time_limit } else { 0.0 };
     let text = std::fs::read_to_string(&log).unwrap_or_default();
-    let summary: Option<serde_json::Value> =
-        std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    let relative_error = summary.as_ref().and_then(|s| Some(s["final_error"].as_f64()? / s["initial_error"].as_f64()?));
-    let bits_to_target = summary.as_ref().and_then(|s| s["bits_per_edge_to"]["1e-6"].as_u64());
-    let account = text.lines().find(|l| l.contains("no candidate met")).map(str::trim);
-    let last = text.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim();
-    let ok = status.is_some_and(|s| s.success());
+    let summary = std::fs::read_to_string(out.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let row = BareRow { seconds, over_limit, ..row };
+    Ok(match status {
+        None => BareRow { message: format!("did not end within {:.0} s, and was killed", allowed.as_secs_f64()), ..row },
+        Some(status) => classify(status.success(), &text, summary.as_ref(), row),
+    })
+}
+
+/// A finished run's outcome from its exit, its stderr and its summary.json.
+fn classify(ok: bool, stderr: &str, summary: Option<&serde_json::Value>, row: BareRow) -> BareRow {
+    let relative_error = summary.and_then(|s| Some(s["final_error"].as_f64()? / s["initial_error"].as_f64()?));
+    let bits_to_target = summary.and_then(|s| s["bits_per_edge_to"]["1e-6"].as_u64());
+    let account = stderr.lines().find(|l| l.contains("no candidate met")).map(str::trim);
+    let last = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim();
     let outcome = match (ok, account) {
-        (true, _) if relative_error.is_some_and(|e| e <= TARGET) => Outcome::Converged,
-        (false, Some(a)) if status.is_some() && a.contains("the best reached") => Outcome::Explained,
+        (true, _) if relative_error.is_some_and(|e| e <= TuneOptions::default().target) => Outcome::Converged,
+        (false, Some(a)) if a.contains("the best reached") => Outcome::Explained,
         _ => Outcome::Failed,
     };
-    let message = match status {
-        None => format!("did not end within {:.0} s, and was killed", allowed.map_or(0.0, |a| a.as_secs_f64())),
-        Some(_) => account.unwrap_or(last).to_string(),
-    };
-    let over_limit = if time_limit > 0.0 { seconds / time_limit } else { 0.0 };
-    Ok(BareRow { outcome, seconds, over_limit, relative_error, bits_to_target, message, ..row })
+    BareRow { outcome, relative_error, bits_to_target, message: account.unwrap_or(last).to_string(), ..row }
 }
 
 /// Writes the bare file of `kind` on `graph` with `n` players, drawn from `seed`.
@@ -187,12 +195,12 @@ fn write_bare(dir: &Path, kind: &str, graph: &str, n: usize, seed: u64) -> Resul
         "cournot" => cournot(n, &mut rng),
         "energy" => energy(n, &mut rng),
         "quadratic" => quadratic(n, &mut rng),
-        other => return Err(AppError::Usage(format!("--kinds: unknown game kind \"{other}\" ({})", KINDS.join(", ")))),
+        other => return Err(AppError::Usage(format!("--kinds: unknown game kind \"{other}\""))),
     };
     let graph_text = match graph {
         "random" => format!("kind = \"random\"\nseed = {}\np = {}\n", rng.next_u64() % 1_000_000, random_p(n)),
         g if GRAPHS.contains(&g) => format!("kind = \"{g}\"\n"),
-        other => return Err(AppError::Usage(format!("--graphs: unknown graph kind \"{other}\" ({})", GRAPHS.join(", ")))),
+        other => return Err(AppError::Usage(format!("--graphs: unknown graph kind \"{other}\""))),
     };
     let text = format!("name = \"{name}\"\n[game]\n{game}[graph]\n{graph_text}");
     let file = dir.join(format!("{name}.toml"));

@@ -36,14 +36,10 @@ fn init_tracing(log_file: Option<&std::path::Path>, default: &str) -> anyhow::Re
     Ok(())
 }
 
-/// The launcher and coordinator are one event loop too: on two cores shared with N players,
-/// a wake-up that crosses threads costs more than it buys.
+/// Every process is one event loop (a player, the launcher, the coordinator): its tasks share
+/// one thread, and on two cores shared with N players a wake-up that crosses threads costs more
+/// than it buys.
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
-}
-
-/// A player is one event loop: its tasks share one thread, so no wake-up crosses a core.
-fn player_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }
 
@@ -177,7 +173,7 @@ fn run() -> anyhow::Result<()> {
 fn player(p: PlayerArgs) -> anyhow::Result<()> {
     let id = node::resolve_id(p.id).map_err(anyhow::Error::msg)?;
     let secret = crate::net::load_secret(p.secret_file.as_deref()).map_err(anyhow::Error::msg)?;
-    let rt = player_runtime()?;
+    let rt = runtime()?;
     let coordinator = rt.block_on(node::coordinator_address(p.coordinator, p.coordinator_file.as_deref())).map_err(anyhow::Error::msg)?;
     let args = NodeArgs {
         id,

@@ -82,8 +82,8 @@ pub fn solve(game: &dyn Game, start: &[f64]) -> Result<Equilibrium, NeError> {
     let r0 = norm(&f).ok_or(NeError::NotFinite { at: "at the start" })?;
     // Relative to the gradient's own scale: with terms of 1e6, rounding alone leaves |F| ~ 1e-10.
     let tol = TOL * r0.max(1.0);
-    let newton = damped_newton(game, start, tol);
-    if newton.residual <= tol || newton.stalled && newton.residual <= ROUNDING * r0.max(1.0) {
+    let newton = damped_newton(game, start, f, r0, tol);
+    if newton.residual <= tol || (newton.stalled && newton.residual <= ROUNDING * r0.max(1.0)) {
         return Ok(newton.eq());
     }
     gradient_play(game, &newton.x, k.mu / (k.theta_f * k.theta_f).max(f64::MIN_POSITIVE), tol)
@@ -112,35 +112,17 @@ impl Newton {
 /// (Armijo). For a strongly monotone F the Jacobian is nonsingular and -J^-1 F descends |F|^2,
 /// so it converges from anywhere, quadratically near x*, where gradient play's step (mu/theta_F^2,
 /// from a box's worst case) can need millions of iterations. Returns the best point it reached.
-fn damped_newton(game: &dyn Game, start: &[f64], tol: f64) -> Newton {
-    let n = start.len();
+fn damped_newton(game: &dyn Game, start: &[f64], f0: Vec<f64>, r0: f64, tol: f64) -> Newton {
     let mut x = DVector::from_column_slice(start);
-    let (mut f, mut trial_f) = (vec![0.0; n], vec![0.0; n]);
-    game.pseudo_gradient(x.as_slice(), &mut f);
-    let mut r = norm(&f).unwrap_or(f64::INFINITY);
+    let (mut f, mut trial_f) = (f0, vec![0.0; start.len()]);
+    let mut r = r0;
     let mut stalled = false;
     for _ in 0..100 {
         if r <= tol {
             break;
         }
-        let Some(d) = jacobian(game, x.as_slice()).lu().solve(&(-DVector::from_column_slice(&f))) else {
-            stalled = true;
-            break;
-        };
-        let mut t = 1.0;
-        let found = loop {
-            let trial = &x + &d * t;
-            game.pseudo_gradient(trial.as_slice(), &mut trial_f);
-            // A step out of the gradient's domain (NaN, infinity) is a step too long.
-            if norm(&trial_f).is_some_and(|tr| tr <= (1.0 - 1e-4 * t) * r) {
-                break Some((trial, norm(&trial_f).unwrap_or(f64::INFINITY)));
-            }
-            t *= 0.5;
-            if t < 1e-12 {
-                break None;
-            }
-        };
-        let Some((next, nr)) = found else {
+        let step = jacobian(game, x.as_slice()).lu().solve(&(-DVector::from_column_slice(&f)));
+        let Some((next, nr)) = step.and_then(|d| line_search(game, &x, &d, r, &mut trial_f)) else {
             stalled = true;
             break;
         };
@@ -149,6 +131,22 @@ fn damped_newton(game: &dyn Game, start: &[f64], tol: f64) -> Newton {
         std::mem::swap(&mut f, &mut trial_f);
     }
     Newton { x: x.iter().cloned().collect(), residual: r, stalled }
+}
+
+/// The longest of x + d, x + d/2, ... that lowers |F| from `r` enough (Armijo), with its |F|
+/// (and F in `trial_f`); None below a step of 1e-12.
+fn line_search(game: &dyn Game, x: &DVector<f64>, d: &DVector<f64>, r: f64, trial_f: &mut [f64]) -> Option<(DVector<f64>, f64)> {
+    let mut t = 1.0;
+    while t >= 1e-12 {
+        let trial = x + d * t;
+        game.pseudo_gradient(trial.as_slice(), trial_f);
+        // A step out of the gradient's domain (NaN, infinity) is a step too long.
+        match norm(trial_f) {
+            Some(tr) if tr <= (1.0 - 1e-4 * t) * r => return Some((trial, tr)),
+            _ => t *= 0.5,
+        }
+    }
+    None
 }
 
 /// |v|, where it is finite.
@@ -211,10 +209,24 @@ mod tests {
     }
 
     #[test]
-    fn gradient_play_solves_a_nonaffine_game() {
+    fn newton_solves_a_nonaffine_game() {
         let eq = solve(&Cubic, &[3.0, -2.0]).unwrap();
+        assert!(eq.method.starts_with("Newton"), "{eq:?}");
         assert!(eq.residual < 1e-12);
         assert!((eq.ne[0] - eq.ne[1]).abs() < 1e-9, "symmetric game, symmetric NE");
+    }
+
+    #[test]
+    fn gradient_play_converges_stops_at_its_cap_and_names_a_gradient_that_is_not_finite() {
+        let newton = solve(&Cubic, &[3.0, -2.0]).unwrap();
+        let eq = gradient_play(&Cubic, &[3.0, -2.0], 0.1, 1e-12).unwrap();
+        assert!(eq.method.starts_with("gradient play") && eq.residual <= 1e-12, "{eq:?}");
+        assert!((eq.ne[0] - newton.ne[0]).abs() < 1e-9, "{eq:?} vs {newton:?}");
+        match gradient_play(&Cubic, &[3.0, -2.0], 1e-9, 1e-12) {
+            Err(NeError::NoConvergence { iters, .. }) => assert_eq!(iters, 100_000),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(gradient_play(&Logarithmic, &[-1.0], 0.1, 1e-12), Err(NeError::NotFinite { .. })));
     }
 
     #[derive(Debug)]
@@ -256,9 +268,13 @@ mod tests {
 
     #[test]
     fn a_newton_step_out_of_the_domain_is_halved_not_refused() {
-        let eq = solve(&Logarithmic, &[30.0]).unwrap();
-        assert!(eq.residual < 1e-12, "{eq:?}");
-        assert!((eq.ne[0] - 1.5571455989976).abs() < 1e-9, "{eq:?}");
+        // From 1, the box its constants are sampled in reaches far past x = 0: those points
+        // are skipped, not a reason to refuse.
+        for start in [30.0, 1.0] {
+            let eq = solve(&Logarithmic, &[start]).unwrap();
+            assert!(eq.residual < 1e-12, "{eq:?}");
+            assert!((eq.ne[0] - 1.5571455989976).abs() < 1e-9, "{eq:?}");
+        }
     }
 
     /// The cubic game with every gradient a million times larger: rounding alone leaves |F|

@@ -68,7 +68,14 @@ pub enum RegisterError {
 }
 
 /// Builds a game from `[game]` less its `kind`, or says, in words, what is wrong with it.
-type Builder = Arc<dyn Fn(toml::Table) -> Result<Arc<dyn Game>, String> + Send + Sync>;
+type Builder = Arc<dyn Fn(toml::Table) -> Result<Arc<dyn Game>, Refusal> + Send + Sync>;
+
+/// Why a kind refused its parameters: the key under `[game]` at fault where one is known (a
+/// field the parameters do not have, a value of the wrong type), and what is wrong.
+pub(super) struct Refusal {
+    pub(super) key: Option<String>,
+    pub(super) msg: String,
+}
 
 fn register_map() -> &'static RwLock<BTreeMap<String, Builder>> {
     static KINDS: RwLock<BTreeMap<String, Builder>> = RwLock::new(BTreeMap::new());
@@ -91,9 +98,10 @@ where
     }
     let builder: Builder = Arc::new(move |table: toml::Table| {
         // Through text, so that a value of the wrong type can be traced to its key by its span.
-        let text = toml::to_string(&table).map_err(|e| e.to_string())?;
-        let params: P = toml::from_str(&text).map_err(|e| keyed(&text, &e))?;
-        Ok(Arc::new(build(params)?) as Arc<dyn Game>)
+        let refused = |msg| Refusal { key: None, msg };
+        let text = toml::to_string(&table).map_err(|e| refused(e.to_string()))?;
+        let params: P = toml::from_str(&text).map_err(|e| Refusal { key: key_of(&text, &e), msg: e.message().to_string() })?;
+        Ok(Arc::new(build(params).map_err(refused)?) as Arc<dyn Game>)
     });
     let mut kinds = register_map().write().unwrap_or_else(|e| e.into_inner());
     if kinds.contains_key(kind) {
@@ -103,17 +111,17 @@ where
     Ok(())
 }
 
-/// The error's message, led by `game.<key>` where its span lies on one `key = value` line.
-fn keyed(text: &str, e: &toml::de::Error) -> String {
-    let key = e.span().filter(|s| !text[s.clone()].contains('\n')).and_then(|s| {
-        let line = text[..s.start].rsplit('\n').next()?;
-        let key = line.split_once('=')?.0.trim();
-        (!key.is_empty()).then(|| key.to_string())
-    });
-    match key {
-        Some(k) => format!("game.{k}: {}", e.message()),
-        None => e.message().to_string(),
+/// The key of the `key = value` line the error's span lies on: a value of the wrong type, or
+/// (the span on the key itself) a field the parameters do not have.
+fn key_of(text: &str, e: &toml::de::Error) -> Option<String> {
+    let s = e.span()?;
+    let start = text[..s.start].rfind('\n').map_or(0, |i| i + 1);
+    let end = text[s.start..].find('\n').map_or(text.len(), |i| s.start + i);
+    if s.end > end {
+        return None;
     }
+    let key = text[start..end].split_once('=')?.0.trim();
+    (!key.is_empty()).then(|| key.trim_matches('"').to_string())
 }
 
 /// Every kind a scenario may name in this process: the built-in ones, then the registered ones.
@@ -123,7 +131,7 @@ pub fn kinds() -> Vec<String> {
 }
 
 /// The game of a registered kind from its parameters; None when no such kind is registered.
-pub(super) fn build(kind: &str, params: toml::Table) -> Option<Result<Arc<dyn Game>, String>> {
+pub(super) fn build(kind: &str, params: toml::Table) -> Option<Result<Arc<dyn Game>, Refusal>> {
     let builder = register_map().read().unwrap_or_else(|e| e.into_inner()).get(kind).cloned()?;
     // Outside the lock: a builder may take a while, and may itself parse a scenario.
     Some(builder(params))
@@ -194,6 +202,57 @@ mod tests {
         let field = Scenario::from_str("[game]\nkind = \"cubic-limits\"\nplayers = \"4\"\n[graph]\nkind = \"ring\"\n", "test", &[]);
         let field = field.unwrap_err().to_string();
         assert!(field.contains("game.players"), "{field}");
+        // A field the parameters do not have: its key, on its own line.
+        let bogus = scenario("cubic-limits", 4, "").and_then(|_| {
+            Scenario::from_str("[game]\nkind = \"cubic-limits\"\nplayers = 4\nbogus = 1\n[graph]\nkind = \"ring\"\n", "test", &[])
+                .map_err(|e| e.to_string())
+        });
+        let bogus = bogus.unwrap_err();
+        assert!(bogus.contains("game.bogus") && bogus.contains("line 4") && bogus.contains("unknown field"), "{bogus}");
+    }
+
+    /// F(x) = -x: affine, and pushing every player away from 0.
+    #[derive(Debug)]
+    struct Repelling {
+        blocks: Vec<usize>,
+    }
+
+    impl Game for Repelling {
+        fn blocks(&self) -> &[usize] {
+            &self.blocks
+        }
+        fn cost(&self, i: usize, x: &[f64]) -> f64 {
+            -x[i] * x[i] / 2.0
+        }
+        fn own_gradient(&self, i: usize, x: &[f64], out: &mut [f64]) {
+            out[0] = -x[i];
+        }
+        fn as_affine(&self) -> Option<&dyn crate::core::game::Affine> {
+            Some(self)
+        }
+    }
+
+    impl crate::core::game::Affine for Repelling {
+        fn own_block(&self, _: usize) -> Vec<f64> {
+            vec![-1.0]
+        }
+        fn own_offset(&self, _: usize) -> Vec<f64> {
+            vec![0.0]
+        }
+        fn coupling(&self, _: usize, _: &[f64], out: &mut [f64]) {
+            out[0] = 0.0;
+        }
+        fn dense(&self) -> (nalgebra::DMatrix<f64>, nalgebra::DVector<f64>) {
+            let n = self.blocks.len();
+            (-nalgebra::DMatrix::identity(n, n), nalgebra::DVector::zeros(n))
+        }
+    }
+
+    #[test]
+    fn an_affine_kind_that_is_not_strongly_monotone_is_refused_at_load() {
+        register("repelling-affine", |p: Size| Ok(Repelling { blocks: vec![1; p.players] })).unwrap();
+        let err = scenario("repelling-affine", 3, "").unwrap_err();
+        assert!(err.contains("key `game`") && err.contains("not strongly monotone") && err.contains("-1.000e0"), "{err}");
     }
 
     #[derive(Debug)]

@@ -11,7 +11,7 @@
 //! | arrays and inline tables nested | [`MAX_NESTING`] (8; a scenario needs 3) |
 //! | players N | [`MAX_PLAYERS`] (10,000; `qnash run` on one machine: what [`MAX_MEMORY`] holds, about 1,300) |
 //! | dimension n (all actions) | [`MAX_DIM`] (20,000; a quadratic game's H, written out, is bounded by the text's size) |
-//! | dimension n of a kind of one's own ([`super::games`]) | [`MAX_ESTIMATED_DIM`] (100: its constants come from 64 n x n Jacobians, in every process) |
+//! | dimension n of a kind of one's own ([`super::games`]) | [`MAX_ESTIMATED_DIM`] (100: its constants come from n x n Jacobians or its dense H, in every process) |
 //! | ticks (duration / T) | [`MAX_TICKS`] (10,000,000) |
 //! | period T | [`MAX_PERIOD`] (3,600 s) |
 //! | RK4 sub-steps per period | [`MAX_SUBSTEPS`] (100,000) |
@@ -43,10 +43,11 @@ pub const MAX_NAME_BYTES: usize = 255;
 pub const MAX_PLAYERS: usize = 10_000;
 /// Dimension n of a game: all players' actions together.
 pub const MAX_DIM: usize = 20_000;
-/// A kind of one's own has its constants estimated from 64 central-difference Jacobians (2n
-/// gradients, an n x n eigen-solve and SVD each) and its equilibrium from Newton steps on them,
-/// and every process of a run does this when it parses the scenario: each player at its Welcome,
-/// the tuner for each candidate. The cost grows as n^3; at n = 100 it is a fraction of a second.
+/// A kind of one's own that is not affine has its constants estimated from 64 central-difference
+/// Jacobians (2n gradients, an n x n eigen-solve and SVD each) and its equilibrium from Newton
+/// steps on them; an affine one without closed forms, from its dense n x n H. Every process of a
+/// run does this when it parses the scenario: each player at its Welcome, the tuner for each
+/// candidate. The cost grows as n^3; at n = 100 it is a fraction of a second.
 pub const MAX_ESTIMATED_DIM: usize = 100;
 /// Ticks of a run: `run.duration` / `quantizer.period`.
 pub const MAX_TICKS: u64 = 10_000_000;

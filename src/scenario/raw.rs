@@ -255,7 +255,7 @@ fn built_in_game(g: RawGame, cx: &Ctx) -> Result<AffineGame, ScenarioError> {
     }
 }
 
-/// A registered kind's game, held to the same limits on N and n as the built-in ones.
+/// A registered kind's game, at most [`MAX_ESTIMATED_DIM`] actions in all (so N is too).
 fn registered_game(effective: &str, cx: &Ctx) -> Result<(Arc<dyn Game>, String), ScenarioError> {
     let mut doc: toml::Table = toml::from_str(effective).map_err(|e| cx.err("game", e.message().to_string()))?;
     let Some(toml::Value::Table(mut table)) = doc.remove("game") else { return Err(cx.err("game", "must be a table")) };
@@ -268,25 +268,33 @@ fn registered_game(effective: &str, cx: &Ctx) -> Result<(Arc<dyn Game>, String),
             let known = super::games::kinds().join(", ");
             return Err(cx.err("game.kind", format!("unknown kind \"{}\" (known here: {known})", kind.escape_debug())));
         }
-        Some(built) => built.map_err(|msg| cx.err("game", format!("kind \"{kind}\": {msg}")))?,
+        Some(built) => built.map_err(|r| match r.key {
+            Some(key) => cx.err(&format!("game.{key}"), r.msg),
+            None => cx.err("game", format!("kind \"{kind}\": {}", r.msg)),
+        })?,
     };
     let blocks = game.blocks();
     if blocks.is_empty() || blocks.contains(&0) {
         return Err(cx.err("game", format!("kind \"{kind}\": every player needs at least one action, and there must be a player")));
     }
-    if blocks.len() > MAX_PLAYERS {
-        return Err(cx.err("game", format!("{} players is more than the limit of {MAX_PLAYERS}", blocks.len())));
-    }
     // Every process of a run estimates a registered game's constants from n x n Jacobians (and
     // an affine one's, unless its structure gives closed forms, from its dense H).
-    match blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)) {
-        Some(n) if n <= MAX_ESTIMATED_DIM => Ok((game, kind)),
-        n => Err(cx.err(
-            "game",
-            format!(
-                "kind \"{kind}\": dimension n = {} (all players' actions) is more than the limit of {MAX_ESTIMATED_DIM} for a kind of one's own: every process of a run estimates its constants from n x n Jacobians",
-                n.map_or("overflow".to_string(), |n| n.to_string()),
-            ),
-        )),
+    let n = match blocks.iter().try_fold(0usize, |s, &b| s.checked_add(b)) {
+        Some(n) if n <= MAX_ESTIMATED_DIM => n,
+        n => {
+            let n = n.map_or("overflow".to_string(), |n| n.to_string());
+            return Err(cx.err("game", format!("kind \"{kind}\": dimension n = {n} (all players' actions) is more than the limit of {MAX_ESTIMATED_DIM} for a kind of one's own: every process of a run estimates its constants from n x n Jacobians")));
+        }
+    };
+    // An affine game's equilibrium is one solve, with no sampled mu to check first (see ne).
+    if game.as_affine().is_some() {
+        let mu = crate::core::game::constants(&*game, &vec![0.0; n], 1.0).mu;
+        if mu.is_nan() || mu <= 0.0 {
+            return Err(cx.err(
+                "game",
+                format!("kind \"{kind}\": not strongly monotone (mu = {mu:.3e} from its H): it has no unique equilibrium to seek"),
+            ));
+        }
     }
+    Ok((game, kind))
 }

@@ -202,8 +202,9 @@ pub fn jacobian(game: &dyn Game, x: &[f64]) -> DMatrix<f64> {
 
 /// Estimated constants: Jacobians at `samples` seeded points uniform in the box center +- radius.
 /// mu is the least lambda_min of the symmetric part seen, the thetas the largest norms seen; the
-/// estimate is only as good as the box covers the trajectories. All NaN where a Jacobian is not
-/// finite.
+/// estimate is only as good as the box covers the trajectories. A point where the Jacobian is not
+/// finite is skipped (the box may reach past the game's domain, say x > 0, where it is not
+/// played); all NaN where it is not finite at the center itself.
 pub fn estimate_constants(game: &dyn Game, center: &[f64], radius: f64, samples: usize, seed: u64) -> (f64, Vec<f64>, Vec<f64>, f64) {
     let mut rng = super::rng::SplitMix64::new(seed);
     let mut mu = f64::INFINITY;
@@ -214,9 +215,12 @@ pub fn estimate_constants(game: &dyn Game, center: &[f64], radius: f64, samples:
         let x: Vec<f64> = center.iter().map(|c| if s == 0 { *c } else { c + radius * (2.0 * rng.next_f64() - 1.0) }).collect();
         let jac = jacobian(game, &x);
         // NaN would pass through min and max unseen, and an infinite matrix sends the SVD into
-        // a loop: not-a-number constants say the game cannot be used here.
+        // a loop: not-a-number constants say the game cannot be used where it starts.
         if jac.iter().any(|v| !v.is_finite()) {
-            return (f64::NAN, vec![f64::NAN; game.players()], vec![f64::NAN; game.players()], f64::NAN);
+            if s == 0 {
+                return (f64::NAN, vec![f64::NAN; game.players()], vec![f64::NAN; game.players()], f64::NAN);
+            }
+            continue;
         }
         let (m, o, r, tf) = constants_from_jacobian(game.blocks(), &jac);
         mu = mu.min(m);
