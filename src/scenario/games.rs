@@ -211,6 +211,22 @@ mod tests {
         assert!(bogus.contains("game.bogus") && bogus.contains("line 4") && bogus.contains("unknown field"), "{bogus}");
     }
 
+    #[test]
+    fn a_welcome_s_solution_loads_the_same_scenario_without_solving_again() {
+        use crate::scenario::Setup;
+        register("cubic-welcome", cubic).unwrap();
+        let sc = scenario("cubic-welcome", 4, "").unwrap();
+        let setup = Setup::new(sc.clone()).unwrap();
+        let s = sc.substeps().expect("RK4 resolves them at load");
+        let again = Scenario::with_substeps(&sc.text, "test", s).unwrap();
+        assert_eq!((again.substeps(), again.digest()), (Some(s), sc.digest()));
+        assert_eq!(Setup::solved(again, setup.ne.clone()).unwrap().ne, setup.ne);
+        let short = Setup::solved(sc.clone(), vec![0.0; 3]).unwrap_err();
+        assert!(short.contains("3 values for a game of 4 actions"), "{short}");
+        assert!(Setup::solved(sc.clone(), vec![f64::NAN; 4]).unwrap_err().contains("not finite"));
+        assert!(Scenario::with_substeps(&sc.text, "test", 0).is_err());
+    }
+
     /// F(x) = -x: affine, and pushing every player away from 0.
     #[derive(Debug)]
     struct Repelling {

@@ -254,6 +254,22 @@ impl Scenario {
     /// Parses and validates `text`, which messages call `file`, after applying the `--set`
     /// `overrides` (each `table.key=value`).
     pub fn from_str(text: &str, file: &str, overrides: &[String]) -> Result<Self, ScenarioError> {
+        Self::parse(text, file, overrides, None)
+    }
+
+    /// The text as [`Scenario::from_str`] loads it, with the RK4 sub-steps another process
+    /// resolved from it (a player's Welcome): the estimate of the flow's rate is not made again.
+    pub fn with_substeps(text: &str, file: &str, substeps: usize) -> Result<Self, ScenarioError> {
+        if substeps == 0 || substeps > limits::MAX_SUBSTEPS {
+            return Err(ScenarioError::Parse {
+                file: file.into(),
+                msg: format!("{substeps} sub-steps given: 1 to {}", limits::MAX_SUBSTEPS),
+            });
+        }
+        Self::parse(text, file, &[], Some(substeps))
+    }
+
+    fn parse(text: &str, file: &str, overrides: &[String], known_substeps: Option<usize>) -> Result<Self, ScenarioError> {
         let too_long = |len: usize| ScenarioError::Parse {
             file: file.into(),
             msg: format!("{len} bytes of scenario text is more than the limit of {} bytes", limits::MAX_SCENARIO_BYTES),
@@ -281,10 +297,10 @@ impl Scenario {
         }
         let raw: RawScenario = toml::from_str(&effective).map_err(|e| parse_err(e, note))?;
         // Line numbers refer to the file as the user wrote it.
-        Self::validate(raw, &Ctx { file, text }, effective)
+        Self::validate(raw, &Ctx { file, text }, effective, known_substeps)
     }
 
-    fn validate(raw: RawScenario, cx: &Ctx, text: String) -> Result<Self, ScenarioError> {
+    fn validate(raw: RawScenario, cx: &Ctx, text: String, known_substeps: Option<usize>) -> Result<Self, ScenarioError> {
         // First: a bad name is refused before the game's checks, which can take a while.
         check::name(raw.name.as_deref().unwrap_or(&default_name(cx.file)), raw.name.is_none(), cx)?;
         let (game, game_kind) = raw::build_game(raw.game, &text, cx)?;
@@ -306,7 +322,7 @@ impl Scenario {
         // The default sub-steps need the graph's spectrum, O(N^3): an exact run resolves them
         // only if the step check asks.
         let resolved = OnceLock::new();
-        if let Some(s) = substeps {
+        if let Some(s) = substeps.or(known_substeps) {
             resolved.set(Some(s)).expect("a new cell is empty");
         } else if integrator == Integrator::Rk4 || raw.run.mode == Mode::Continuous {
             resolved

@@ -29,6 +29,20 @@ impl Setup {
         Ok(Self { scenario, ne, mode })
     }
 
+    /// With the equilibrium another process solved for this scenario (a player's Welcome, from
+    /// its coordinator), so that it is not solved again; it must have the game's dimension.
+    pub fn solved(scenario: Scenario, ne: Vec<f64>) -> Result<Self, String> {
+        let n = scenario.game().dim();
+        if ne.len() != n {
+            return Err(format!("an equilibrium of {} values for a game of {n} actions", ne.len()));
+        }
+        if ne.iter().any(|v| !v.is_finite()) {
+            return Err("an equilibrium with a value that is not finite".into());
+        }
+        let mode = scenario.mode;
+        Ok(Self { scenario, ne, mode })
+    }
+
     /// The same problem in another mode (for `qnash sim --compare`).
     pub fn in_mode(&self, mode: Mode) -> Self {
         Self { mode, ..self.clone() }

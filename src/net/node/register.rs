@@ -178,8 +178,13 @@ pub struct Built {
 pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Built, NodeError> {
     let setup_err = |msg: String| NodeError::Setup { id, msg };
     // The scenario's errors quote the coordinator's text: only a short escaped prefix of them.
-    let sc = Scenario::from_str(&welcome.scenario, &crate::net::printable(&welcome.source, 200), &[])
-        .map_err(|e| setup_err(crate::net::printable(&e.to_string(), 500)))?;
+    let source = crate::net::printable(&welcome.source, 200);
+    let substeps = welcome.solved.as_ref().and_then(|s| s.substeps);
+    let sc = match substeps {
+        Some(s) => Scenario::with_substeps(&welcome.scenario, &source, s as usize),
+        None => Scenario::from_str(&welcome.scenario, &source, &[]),
+    };
+    let sc = sc.map_err(|e| setup_err(crate::net::printable(&e.to_string(), 500)))?;
     if sc.digest() != welcome.digest {
         return Err(setup_err("scenario text does not match its digest".into()));
     }
@@ -190,7 +195,10 @@ pub fn build_player(id: PlayerId, welcome: &Welcome, found: Found) -> Result<Bui
         return Err(setup_err(format!("id {id} is outside 1..={}", sc.graph.players())));
     }
     crate::scenario::limits::time_scale("the Welcome's time-scale", welcome.params.time_scale).map_err(setup_err)?;
-    let setup = Setup::new(sc).map_err(|e| setup_err(e.to_string()))?;
+    let setup = match &welcome.solved {
+        Some(s) => Setup::solved(sc, s.ne.clone()).map_err(|e| setup_err(format!("the Welcome's solution: {e}")))?,
+        None => Setup::new(sc).map_err(|e| setup_err(e.to_string()))?,
+    };
     let mut cfg = setup.player_config(id);
     if welcome.params.clock == ClockMode::Realtime {
         cfg.refresh_after = Some(welcome.params.refresh_after);

@@ -204,6 +204,17 @@ pub struct Welcome {
     pub params: RunParams,
     /// Present when this player restarts after a kill.
     pub recovery: Option<Recovery>,
+    /// For a game kind of one's own: what the coordinator estimated and solved from the
+    /// scenario, which every player would otherwise do again at a cost that grows as n^3.
+    pub solved: Option<Solved>,
+}
+
+/// The coordinator's equilibrium and RK4 sub-steps of the scenario it welcomes a player to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Solved {
+    pub ne: Vec<f64>,
+    /// None for a scenario that resolves them only when asked (the exact step).
+    pub substeps: Option<u32>,
 }
 
 /// What a player registers with: all of it is under the registration's MAC, and salts the

@@ -28,7 +28,9 @@ use crate::player::StreamState;
 /// 7: the run's parameters name the trajectory file's format.
 /// 8: a state share says how far a tag proved the copy.
 /// 9: real time runs on each player's own clock (`ToPlayer::Clock`), not a message every tick.
-pub const PROTOCOL_VERSION: u32 = 10;
+/// 10: a player's final report carries what the channel into it measured.
+/// 11: a Welcome to a game kind of one's own carries its equilibrium and sub-steps ([`Solved`]).
+pub const PROTOCOL_VERSION: u32 = 11;
 /// Largest message body of any kind; anything longer is garbage or an attack. What a reader
 /// accepts at a given moment is usually far less: see [`caps`].
 pub const MAX_MESSAGE: usize = 16 << 20;

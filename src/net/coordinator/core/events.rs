@@ -10,7 +10,7 @@ use crate::net::coordinator::roster::{Phase, HELD_MAX};
 use crate::net::coordinator::telemetry::Repair;
 use crate::net::coordinator::CoordError;
 use crate::net::printable;
-use crate::net::proto::{PeerInfo, Recovery, ToCoordinator, ToPlayer, Welcome};
+use crate::net::proto::{PeerInfo, Recovery, Solved, ToCoordinator, ToPlayer, Welcome};
 use crate::scenario::faults::Fault;
 
 impl CoordinatorCore {
@@ -32,7 +32,18 @@ impl CoordinatorCore {
             peers,
             params: self.cfg.params,
             recovery,
+            solved: self.solved(),
         }
+    }
+
+    /// A kind of one's own has its constants estimated and its equilibrium solved (n^3): each
+    /// player takes the coordinator's rather than doing it again. The built-in kinds' are closed
+    /// forms, and a Welcome does not grow with n for them.
+    fn solved(&self) -> Option<Solved> {
+        let setup = &self.cfg.setup;
+        let kind = setup.scenario.game_kind.as_str();
+        (!crate::scenario::games::BUILT_IN.contains(&kind))
+            .then(|| Solved { ne: setup.ne.clone(), substeps: setup.scenario.substeps().and_then(|s| u32::try_from(s).ok()) })
     }
 
     /// To `id`'s connection, if it has one; a rejoining player gets its control messages right

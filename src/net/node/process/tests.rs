@@ -61,6 +61,7 @@ impl World {
                     peers: peers.clone(),
                     params,
                     recovery: None,
+                    solved: None,
                 };
                 let setup = NodeSetup {
                     player,
