@@ -269,7 +269,7 @@ fn registered_game(effective: &str, cx: &Ctx) -> Result<(Arc<dyn Game>, String),
             return Err(cx.err("game.kind", format!("unknown kind \"{}\" (known here: {known})", kind.escape_debug())));
         }
         Some(built) => built.map_err(|r| match r.key {
-            Some(key) => cx.err(&format!("game.{key}"), r.msg),
+            Some(key) => cx.err(&format!("game.{key}"), format!("kind \"{kind}\": {}", r.msg)),
             None => cx.err("game", format!("kind \"{kind}\": {}", r.msg)),
         })?,
     };
